@@ -1,0 +1,27 @@
+"""neogrid-jax: exact power flow, neural surrogates, VVO and DEQ-trained VVC in JAX."""
+
+import importlib.metadata
+
+from ._data import Dataset as Dataset, load_dataset as load_dataset, make_dataset as make_dataset
+from ._feeder import (
+    Feeder as Feeder,
+    from_pandapower as from_pandapower,
+    ieee33 as ieee33,
+    radial_feeder as radial_feeder,
+)
+from ._fixed_point import (
+    RESULTS as RESULTS,
+    AbstractFixedPointSolver as AbstractFixedPointSolver,
+    Anderson as Anderson,
+    FixedPointSolution as FixedPointSolution,
+    FixedPointStats as FixedPointStats,
+    Picard as Picard,
+    fixed_point as fixed_point,
+    fixed_point_vjp as fixed_point_vjp,
+)
+from ._powerflow import PowerFlowSolution as PowerFlowSolution, power_flow as power_flow
+
+try:
+    __version__ = importlib.metadata.version("neogrid-jax")
+except importlib.metadata.PackageNotFoundError:  # pragma: no cover - source checkout
+    __version__ = "0.0.0+unknown"

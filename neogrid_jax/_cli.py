@@ -1,0 +1,81 @@
+"""The `neogrid` command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+FEEDERS = ("ieee33",)
+
+
+def _feeder(name: str):
+    from ._feeder import ieee33
+
+    if name == "ieee33":
+        return ieee33()
+    raise SystemExit(f"neogrid: unknown feeder {name!r}; known: {', '.join(FEEDERS)}")
+
+
+def _cmd_powerflow(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from ._plots import plot_voltage_profile
+    from ._powerflow import power_flow
+
+    feeder = _feeder(args.feeder)
+    sol = power_flow(feeder, feeder.p_nom, feeder.q_nom)
+    if not bool(sol.converged):
+        print("neogrid: the nominal power flow did not converge", file=sys.stderr)
+        return 1
+    v = np.asarray(sol.v)
+    print(feeder.summary())
+    print(
+        f"power flow: converged in {int(sol.iterations)} sweeps, residual {float(sol.residual):.1e}"
+    )
+    print(
+        f"mean |v - 1| = {100 * np.mean(np.abs(v - 1)):.2f} %, "
+        f"min v = {v.min():.4f} p.u. at bus {feeder.bus_names[int(v.argmin())]}"
+    )
+    print()
+    print("| bus | v (p.u.) | angle (deg) | p (MW) | q (MVAr) |")
+    print("|---:|---:|---:|---:|---:|")
+    ang = np.degrees(np.asarray(sol.angle))
+    for i in range(feeder.n_bus):
+        print(
+            f"| {feeder.bus_names[i]} | {v[i]:.5f} | {ang[i]:.3f} | "
+            f"{float(feeder.p_nom[i]):.4f} | {float(feeder.q_nom[i]):.4f} |"
+        )
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        png = out / f"{feeder.name}_nominal_profile.png"
+        plot_voltage_profile(
+            {"nominal load": v},
+            png,
+            bus_labels=list(feeder.bus_names),
+            title=f"{feeder.name}: exact AC voltage profile at nominal load",
+        )
+    except OSError as e:
+        print(f"neogrid: cannot write to {str(out)!r}: {e}", file=sys.stderr)
+        return 1
+    print(f"\nwrote {png}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="neogrid", description="neogrid-jax command line")
+    sub = parser.add_subparsers(dest="command", required=True)
+    pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")
+    pf.add_argument("--feeder", default="ieee33", choices=FEEDERS)
+    pf.add_argument("--out", default="results")
+    pf.set_defaults(func=_cmd_powerflow)
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""Datasets of net loads and exact voltages (CONVENTIONS.md section 3)."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._feeder import Feeder
+from ._io import array_digest, atomic_savez, read_npz
+from ._powerflow import power_flow
+
+FORMAT_VERSION = 1
+
+
+class Dataset(eqx.Module):
+    """Scenarios of net loads with their exact AC power-flow voltages.
+
+    **Fields:**
+
+    - `p`, `q`: net loads (MW / MVAr), shape `(n_samples, N)`.
+    - `v`: exact voltage magnitudes (p.u.), shape `(n_samples, N)`.
+    - `feeder_name`, `feeder_hash`: the feeder it was made for.
+    - `seed`: the seed it was generated from.
+    - `recipe`: the generation settings (a dict, stored as sorted items).
+    """
+
+    p: Float[Array, "samples n"]
+    q: Float[Array, "samples n"]
+    v: Float[Array, "samples n"]
+    feeder_name: str = eqx.field(static=True)
+    feeder_hash: str = eqx.field(static=True)
+    seed: int = eqx.field(static=True)
+    recipe: tuple[tuple[str, Any], ...] = eqx.field(static=True)
+
+    def __check_init__(self):
+        shapes = {np.shape(self.p), np.shape(self.q), np.shape(self.v)}
+        if len(shapes) != 1 or len(np.shape(self.p)) != 2:
+            raise ValueError(
+                "`p`, `q` and `v` must be 2-D arrays of one shape (samples, N); got "
+                f"{np.shape(self.p)}, {np.shape(self.q)}, {np.shape(self.v)}."
+            )
+
+    def __len__(self) -> int:
+        return int(np.shape(self.p)[0])
+
+    @property
+    def n_bus(self) -> int:
+        return int(np.shape(self.p)[1])
+
+    def subset(self, index) -> Dataset:
+        """The samples selected by `index` (a slice or integer array)."""
+        return Dataset(
+            self.p[index], self.q[index], self.v[index], self.feeder_name,
+            self.feeder_hash, self.seed, self.recipe,
+        )  # fmt: skip
+
+    def split(self, n_train: int | float = 0.8) -> tuple[Dataset, Dataset]:
+        """Split in order into (train, test).
+
+        **Arguments:**
+
+        - `n_train`: the number of training samples, or a fraction in (0, 1).
+
+        **Returns:**
+
+        `(train, test)`; both non-empty.
+        """
+        n = len(self)
+        k = int(round(n_train * n)) if isinstance(n_train, float) else int(n_train)
+        if not (0 < k < n):
+            raise ValueError(
+                f"`n_train` must leave both splits non-empty: got {n_train} for {n} samples."
+            )
+        return self.subset(slice(0, k)), self.subset(slice(k, n))
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Save as `.npz` (no pickle), atomically."""
+        p, q, v = (np.asarray(a) for a in (self.p, self.q, self.v))
+        meta = dict(
+            kind="neogrid-dataset",
+            format=FORMAT_VERSION,
+            feeder_name=self.feeder_name,
+            feeder_hash=self.feeder_hash,
+            seed=self.seed,
+            recipe=dict(self.recipe),
+            digest=array_digest(p, q, v),
+        )
+        atomic_savez(path, meta, p=p, q=q, v=v)
+
+
+def _recipe(d: dict) -> tuple[tuple[str, Any], ...]:
+    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
+
+
+def load_dataset(path: str | os.PathLike, feeder: Feeder | None = None) -> Dataset:
+    """Load a dataset saved by [`neogrid_jax.Dataset.save`][].
+
+    **Arguments:**
+
+    - `path`: the `.npz` file.
+    - `feeder`: if given, the dataset must have been made for this feeder.
+
+    **Returns:**
+
+    The [`neogrid_jax.Dataset`][].
+
+    **Raises:**
+
+    `ValueError` for a truncated or corrupted file, or one made for another feeder.
+    """
+    meta, arrays = read_npz(path, "dataset")
+    if meta.get("kind") != "neogrid-dataset":
+        raise ValueError(f"{str(path)!r} is not a neogrid-jax dataset (kind={meta.get('kind')!r}).")
+    try:
+        p, q, v = arrays["p"], arrays["q"], arrays["v"]
+    except KeyError as e:
+        raise ValueError(f"{str(path)!r} is missing array {e}.") from e
+    if array_digest(p, q, v) != meta.get("digest"):
+        raise ValueError(f"{str(path)!r} is corrupted: its arrays do not match their digest.")
+    if feeder is not None and meta["feeder_hash"] != feeder.fingerprint():
+        raise ValueError(
+            f"{str(path)!r} was made for feeder {meta['feeder_name']!r} "
+            f"(hash {meta['feeder_hash']}), not for {feeder.name!r} (hash {feeder.fingerprint()})."
+        )
+    return Dataset(
+        jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), meta["feeder_name"],
+        meta["feeder_hash"], int(meta["seed"]), _recipe(meta["recipe"]),
+    )  # fmt: skip
+
+
+def sample_loads(
+    feeder: Feeder,
+    n_samples: int,
+    *,
+    seed: int,
+    load_spread: float = 0.1,
+    q_perturbation: tuple[float, float] | None = (-0.8, 0.2),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random net loads: `p_nom (1 + u)`, `q_nom (1 + u') + w` (see `make_dataset`)."""
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
+    if not (0 <= load_spread < 1):
+        raise ValueError(f"`load_spread` must lie in [0, 1), got {load_spread}.")
+    rng = np.random.default_rng(seed)
+    n = feeder.n_bus
+    p_nom = np.asarray(feeder.p_nom)
+    q_nom = np.asarray(feeder.q_nom)
+    u = rng.uniform(-load_spread, load_spread, size=(n_samples, n))
+    u2 = rng.uniform(-load_spread, load_spread, size=(n_samples, n))
+    p = p_nom * (1 + u)
+    q = q_nom * (1 + u2)
+    if q_perturbation is not None:
+        lo, hi = map(float, q_perturbation)
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise ValueError(
+                f"`q_perturbation` must be a finite (low, high) pair, got {q_perturbation}."
+            )
+        q = q + rng.uniform(lo, hi, size=(n_samples, n))
+    return p, q
+
+
+def make_dataset(
+    feeder: Feeder,
+    n_samples: int,
+    *,
+    seed: int = 0,
+    load_spread: float = 0.1,
+    q_perturbation: tuple[float, float] | None = (-0.8, 0.2),
+) -> Dataset:
+    """Generate scenarios and their exact AC voltages (CONVENTIONS.md section 3).
+
+    Per sample and bus, independently: `p = p_nom (1 + u)`, `q = q_nom (1 + u')` with
+    `u, u' ~ U(-load_spread, load_spread)`; then, unless `q_perturbation` is `None`,
+    `q += w` with `w ~ U(*q_perturbation)` MVAr. Dataset 1 (surrogate training) is the
+    default; dataset 2 (VVO/VVC) is `q_perturbation=None`. Same seed, same bytes.
+
+    **Arguments:**
+
+    - `feeder`: the feeder.
+    - `n_samples`: number of scenarios.
+    - `seed`: the integer seed of the numpy generator.
+    - `load_spread`: relative load perturbation (0.1 = +-10 %).
+    - `q_perturbation`: range of the additive reactive perturbation (MVAr), or `None`.
+
+    **Returns:**
+
+    A [`neogrid_jax.Dataset`][].
+
+    **Raises:**
+
+    `ValueError` if some scenario's power flow does not converge.
+    """
+    p, q = sample_loads(
+        feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation
+    )
+    sol = power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    ok = np.asarray(sol.converged)
+    if not ok.all():
+        raise ValueError(
+            f"{int((~ok).sum())} of {n_samples} scenarios did not converge; reduce the "
+            "perturbation or check the feeder."
+        )
+    recipe = dict(
+        load_spread=float(load_spread),
+        q_perturbation=None if q_perturbation is None else tuple(float(a) for a in q_perturbation),
+        n_samples=int(n_samples),
+    )
+    return Dataset(
+        jnp.asarray(p), jnp.asarray(q), sol.v, feeder.name, feeder.fingerprint(), int(seed),
+        _recipe(recipe),
+    )  # fmt: skip

@@ -1,0 +1,622 @@
+"""Radial feeders: the network data every other module reads.
+
+A [`neogrid_jax.Feeder`][] holds the tree (parent of each bus), the exact bus admittance
+data of the non-slack buses (from which the exact AC power flow is solved), the branch
+series impedances (from which LinDistFlow's sensitivities are formed), nominal net loads,
+and the DER placement with its var limits.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import warnings
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Complex, Float, Int
+
+# IEEE 33-bus defaults (CONVENTIONS.md section 2).
+IEEE33_Q_MIN = -0.1
+IEEE33_Q_MAX = 0.6
+IEEE33_Q_HAT = 0.6
+IEEE33_ALT_DER_BUSES = (4, 8, 12, 16, 18, 22, 25, 32)  # pandapower indices
+
+
+class Feeder(eqx.Module):
+    """A radial distribution feeder rooted at the slack (substation) bus.
+
+    Buses are numbered `0..N-1` without the slack, in pandapower bus order. Powers are in
+    MW / MVAr, net load (consumption) positive; voltages in p.u.
+
+    **Fields:**
+
+    - `name`: a label.
+    - `bus_names`: the pandapower bus index of each feeder bus.
+    - `parent`: parent of each bus; `-1` for a bus fed directly by the slack.
+    - `r`, `x`: series resistance / reactance (p.u. on `base_mva`) of the branch from
+        `parent[i]` to bus `i`.
+    - `y_diag`: diagonal of the bus admittance matrix restricted to non-slack buses
+        (p.u.), including shunts, line charging and transformer magnetising branches.
+    - `y_up`: `Y[i, parent(i)]` (or `Y[i, slack]` when `parent[i] == -1`).
+    - `y_down`: `Y[parent(i), i]` (unused when `parent[i] == -1`).
+    - `p_nom`, `q_nom`: nominal net loads (MW, MVAr).
+    - `base_mva`: the per-unit power base.
+    - `v0`: slack voltage magnitude (p.u.); `v0_angle`: its angle (radians).
+    - `der_buses`: indices of the DER buses; `q_min`, `q_max`: VVO var limits per DER
+        (MVAr, injection positive); `q_hat`: VVC var capacity per DER (MVAr).
+    - `order`, `levels`: the breadth-first order of the buses and the offsets of each
+        depth level in it (used by the linear-time tree sweeps).
+    """
+
+    name: str = eqx.field(static=True)
+    bus_names: tuple[int, ...] = eqx.field(static=True)
+    parent: Int[Array, " n"]
+    r: Float[Array, " n"]
+    x: Float[Array, " n"]
+    y_diag: Complex[Array, " n"]
+    y_up: Complex[Array, " n"]
+    y_down: Complex[Array, " n"]
+    p_nom: Float[Array, " n"]
+    q_nom: Float[Array, " n"]
+    base_mva: float = eqx.field(static=True)
+    v0: float = eqx.field(static=True)
+    v0_angle: float = eqx.field(static=True)
+    der_buses: Int[Array, " d"]
+    q_min: Float[Array, " d"]
+    q_max: Float[Array, " d"]
+    q_hat: Float[Array, " d"]
+    order: tuple[int, ...] = eqx.field(static=True)
+    levels: tuple[int, ...] = eqx.field(static=True)
+    parent_static: tuple[int, ...] = eqx.field(static=True)
+
+    @property
+    def n_bus(self) -> int:
+        """Number of non-slack buses N."""
+        return len(self.bus_names)
+
+    @property
+    def n_der(self) -> int:
+        """Number of DER buses."""
+        return int(self.der_buses.shape[0])
+
+    @property
+    def depth(self) -> int:
+        """Number of depth levels of the tree."""
+        return len(self.levels) - 1
+
+    @property
+    def R(self) -> Float[Array, "n n"]:
+        """LinDistFlow sensitivity of voltage to active net load, p.u. per MW.
+
+        `R[i, j]` is the resistance of the path shared by buses i and j from the slack,
+        divided by `base_mva`.
+        """
+        return jnp.asarray(_common_path(self.parent_static, np.asarray(self.r))) / self.base_mva
+
+    @property
+    def X(self) -> Float[Array, "n n"]:
+        """LinDistFlow sensitivity of voltage to reactive net load, p.u. per MVAr."""
+        return jnp.asarray(_common_path(self.parent_static, np.asarray(self.x))) / self.base_mva
+
+    def fingerprint(self) -> str:
+        """A short hash of the feeder's data (topology, admittances, loads, DERs)."""
+        h = hashlib.sha256()
+        h.update(self.name.encode())
+        for a in (
+            self.parent,
+            self.y_diag,
+            self.y_up,
+            self.y_down,
+            self.p_nom,
+            self.q_nom,
+            self.der_buses,
+            self.q_min,
+            self.q_max,
+            self.q_hat,
+        ):
+            h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
+        h.update(repr((self.base_mva, self.v0, self.v0_angle)).encode())
+        return h.hexdigest()[:16]
+
+    def summary(self) -> str:
+        """A human-readable summary."""
+        return (
+            f"Feeder {self.name!r}: {self.n_bus} buses + slack, depth {self.depth}, "
+            f"{self.n_der} DERs, base {self.base_mva:g} MVA, v0 = {self.v0:g} p.u., "
+            f"load {float(np.sum(self.p_nom)):.4g} MW / {float(np.sum(self.q_nom)):.4g} MVAr"
+        )
+
+
+def _common_path(parent: Sequence[int], z: np.ndarray) -> np.ndarray:
+    """M[i, j] = sum of z over the branches shared by the paths slack->i and slack->j."""
+    n = len(parent)
+    order = _bfs_order(parent)
+    m = np.zeros((n, n))
+    for i in order:  # parents before children
+        p = parent[i]
+        if p >= 0:
+            m[i, :] = m[p, :]
+            m[:, i] = m[:, p]
+            m[i, i] = m[p, p] + z[i]
+        else:
+            m[i, i] = z[i]
+    return m
+
+
+def _bfs_order(parent: Sequence[int]) -> list[int]:
+    n = len(parent)
+    children: list[list[int]] = [[] for _ in range(n)]
+    roots = []
+    for i, p in enumerate(parent):
+        (roots if p < 0 else children[p]).append(i)
+    order, frontier = [], roots
+    while frontier:
+        order.extend(frontier)
+        frontier = [c for i in frontier for c in children[i]]
+    return order
+
+
+def _levels(parent: Sequence[int]) -> tuple[list[int], list[int]]:
+    n = len(parent)
+    children: list[list[int]] = [[] for _ in range(n)]
+    roots = []
+    for i, p in enumerate(parent):
+        (roots if p < 0 else children[p]).append(i)
+    order, ptr, frontier = [], [0], roots
+    while frontier:
+        order.extend(frontier)
+        ptr.append(len(order))
+        frontier = [c for i in frontier for c in children[i]]
+    return order, ptr
+
+
+def _tree_from_edges(n_total: int, slack: int, edges: list[tuple[int, int]], names) -> np.ndarray:
+    """Parent array (over all n_total nodes, slack's parent = -2) of a tree; errors otherwise."""
+    adj: list[list[int]] = [[] for _ in range(n_total)]
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    parent = np.full(n_total, -3, dtype=np.int64)
+    parent[slack] = -2
+    stack = [slack]
+    while stack:
+        i = stack.pop()
+        for j in adj[i]:
+            if parent[j] == -3:
+                parent[j] = i
+                stack.append(j)
+            elif j != parent[i]:
+                # reached an already-visited node that is not our parent: a cycle
+                raise ValueError(
+                    f"The network is meshed: buses {names[i]} and {names[j]} close a loop. "
+                    "Only radial feeders are supported; open a switch or take a line out of "
+                    "service to make it radial."
+                )
+    unreached = [names[k] for k in range(n_total) if parent[k] == -3]
+    if unreached:
+        raise ValueError(
+            f"Buses {unreached[:10]}{'...' if len(unreached) > 10 else ''} are not connected "
+            "to the slack bus."
+        )
+    return parent
+
+
+def _check_der(n: int, der_buses, q_min, q_max, q_hat):
+    der = np.asarray(der_buses, dtype=np.int64).reshape(-1)
+    if der.size and (der.min() < 0 or der.max() >= n):
+        raise ValueError(f"`der_buses` must be feeder bus indices in [0, {n}); got {der.tolist()}.")
+    if len(set(der.tolist())) != der.size:
+        raise ValueError(f"`der_buses` contains duplicates: {der.tolist()}.")
+    d = der.size
+
+    def per_der(v, label):
+        a = np.broadcast_to(np.asarray(v, dtype=np.float64), (d,)).copy()
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"`{label}` must be finite; got {a.tolist()}.")
+        return a
+
+    qmin, qmax, qhat = per_der(q_min, "q_min"), per_der(q_max, "q_max"), per_der(q_hat, "q_hat")
+    if np.any(qmin > qmax):
+        raise ValueError(
+            f"Inverted var limits: `q_min` > `q_max` for DERs at {der[qmin > qmax].tolist()}."
+        )
+    if np.any(qhat < 0):
+        raise ValueError("`q_hat` must be non-negative.")
+    return der, qmin, qmax, qhat
+
+
+def _make_feeder(
+    *,
+    name,
+    bus_names,
+    parent,
+    r,
+    x,
+    y_diag,
+    y_up,
+    y_down,
+    p_nom,
+    q_nom,
+    base_mva,
+    v0,
+    v0_angle,
+    der_buses,
+    q_min,
+    q_max,
+    q_hat,
+) -> Feeder:
+    parent = np.asarray(parent, dtype=np.int64)
+    n = parent.size
+    for label, a in (("r", r), ("x", x)):
+        a = np.asarray(a)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"Branch impedances `{label}` must be finite.")
+        if np.any(a < 0):
+            raise ValueError(
+                f"Branch impedances `{label}` must be non-negative; got a negative value."
+            )
+    if np.any(np.asarray(r) ** 2 + np.asarray(x) ** 2 == 0):
+        raise ValueError("A branch has zero impedance (r = x = 0); merge its buses instead.")
+    for label, a in (("y_diag", y_diag), ("y_up", y_up), ("y_down", y_down)):
+        if not np.all(np.isfinite(np.asarray(a))):
+            raise ValueError(f"Admittance data `{label}` must be finite.")
+    for label, a in (("p_nom", p_nom), ("q_nom", q_nom)):
+        if np.asarray(a).shape != (n,) or not np.all(np.isfinite(np.asarray(a))):
+            raise ValueError(f"`{label}` must be a finite array of shape ({n},).")
+    if not (np.isfinite(base_mva) and base_mva > 0):
+        raise ValueError(f"`base_mva` must be positive, got {base_mva}.")
+    if not (np.isfinite(v0) and v0 > 0):
+        raise ValueError(f"`v0` must be positive, got {v0}.")
+    der, qmin, qmax, qhat = _check_der(n, der_buses, q_min, q_max, q_hat)
+    order, ptr = _levels(parent.tolist())
+    return Feeder(
+        name=str(name),
+        bus_names=tuple(int(b) for b in bus_names),
+        parent=jnp.asarray(parent),
+        r=jnp.asarray(r, dtype=jnp.float64),
+        x=jnp.asarray(x, dtype=jnp.float64),
+        y_diag=jnp.asarray(y_diag, dtype=jnp.complex128),
+        y_up=jnp.asarray(y_up, dtype=jnp.complex128),
+        y_down=jnp.asarray(y_down, dtype=jnp.complex128),
+        p_nom=jnp.asarray(p_nom, dtype=jnp.float64),
+        q_nom=jnp.asarray(q_nom, dtype=jnp.float64),
+        base_mva=float(base_mva),
+        v0=float(v0),
+        v0_angle=float(v0_angle),
+        der_buses=jnp.asarray(der),
+        q_min=jnp.asarray(qmin),
+        q_max=jnp.asarray(qmax),
+        q_hat=jnp.asarray(qhat),
+        order=tuple(order),
+        levels=tuple(ptr),
+        parent_static=tuple(int(p) for p in parent),
+    )
+
+
+def radial_feeder(
+    parent: Sequence[int],
+    r: Sequence[float],
+    x: Sequence[float],
+    p_nom: Sequence[float],
+    q_nom: Sequence[float],
+    *,
+    base_mva: float = 1.0,
+    v0: float = 1.0,
+    shunt: Sequence[complex] | None = None,
+    der_buses: Sequence[int] | None = None,
+    q_min: float | Sequence[float] = IEEE33_Q_MIN,
+    q_max: float | Sequence[float] = IEEE33_Q_MAX,
+    q_hat: float | Sequence[float] = IEEE33_Q_HAT,
+    name: str = "radial",
+) -> Feeder:
+    """Build a feeder from a parent array and series branch impedances.
+
+    **Arguments:**
+
+    - `parent`: parent of each bus (`-1` = the slack); must describe a tree.
+    - `r`, `x`: series impedance of the branch into each bus, p.u. on `base_mva`.
+    - `p_nom`, `q_nom`: nominal net loads, MW / MVAr.
+    - `base_mva`: power base; `v0`: slack voltage magnitude.
+    - `shunt`: optional shunt admittance per bus (p.u.).
+    - `der_buses`: DER bus indices (default: every bus).
+    - `q_min`, `q_max`, `q_hat`: var limits per DER (scalars broadcast).
+    - `name`: a label.
+
+    **Returns:**
+
+    A [`neogrid_jax.Feeder`][].
+    """
+    parent = np.asarray(parent, dtype=np.int64).reshape(-1)
+    n = parent.size
+    if n == 0:
+        raise ValueError("`parent` must have at least one bus.")
+    r = np.asarray(r, dtype=np.float64).reshape(-1)
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    if r.shape != (n,) or x.shape != (n,):
+        raise ValueError(f"`r` and `x` must have shape ({n},) like `parent`.")
+    if np.any((parent < -1) | (parent >= n)):
+        raise ValueError("`parent` entries must be -1 (the slack) or bus indices in [0, N).")
+    names = list(range(n)) + ["slack"]
+    edges = [(i, n if p < 0 else int(p)) for i, p in enumerate(parent)]
+    if len({tuple(sorted(e)) for e in edges}) != len(edges) or any(a == b for a, b in edges):
+        raise ValueError("`parent` must describe a tree: a bus cannot be its own parent.")
+    _tree_from_edges(n + 1, n, edges, names)
+    for label, a in (("r", r), ("x", x)):
+        if not np.all(np.isfinite(a)) or np.any(a < 0):
+            raise ValueError(f"Branch impedances `{label}` must be finite and non-negative.")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y = 1.0 / (r + 1j * x)
+    if not np.all(np.isfinite(y)):
+        raise ValueError("A branch has zero impedance (r = x = 0).")
+    y_diag = y.copy()
+    for i, p in enumerate(parent):
+        if p >= 0:
+            y_diag[p] += y[i]
+    if shunt is not None:
+        y_diag = y_diag + np.asarray(shunt, dtype=np.complex128).reshape(n)
+    return _make_feeder(
+        name=name,
+        bus_names=range(1, n + 1),
+        parent=parent,
+        r=r,
+        x=x,
+        y_diag=y_diag,
+        y_up=-y,
+        y_down=-y,
+        p_nom=np.asarray(p_nom, dtype=np.float64).reshape(-1),
+        q_nom=np.asarray(q_nom, dtype=np.float64).reshape(-1),
+        base_mva=base_mva,
+        v0=v0,
+        v0_angle=0.0,
+        der_buses=np.arange(n) if der_buses is None else der_buses,
+        q_min=q_min,
+        q_max=q_max,
+        q_hat=q_hat,
+    )
+
+
+def _pandapower_ppc(net):
+    """The full ppc pandapower builds for a power flow, and its bus lookup."""
+    from pandapower.auxiliary import _add_ppc_options
+    from pandapower.pd2ppc import _pd2ppc
+
+    net = copy.deepcopy(net)
+    net["_options"] = {}
+    _add_ppc_options(
+        net,
+        calculate_voltage_angles=True,
+        trafo_model="t",
+        check_connectivity=False,
+        mode="pf",
+        switch_rx_ratio=2,
+        init_vm_pu="flat",
+        init_va_degree="flat",
+        enforce_q_lims=False,
+        enforce_p_lims=False,
+        recycle=None,
+        voltage_depend_loads=False,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ppc, _ = _pd2ppc(net)
+    return ppc, net._pd2ppc_lookups["bus"]
+
+
+def from_pandapower(
+    net,
+    *,
+    der_buses: Sequence[int] | None = None,
+    q_min: float | Sequence[float] = IEEE33_Q_MIN,
+    q_max: float | Sequence[float] = IEEE33_Q_MAX,
+    q_hat: float | Sequence[float] = IEEE33_Q_HAT,
+    name: str | None = None,
+) -> Feeder:
+    """Build a feeder from a radial pandapower network.
+
+    Reads the per-unit branch and bus data pandapower itself builds for its power flow
+    (lines with charging, two-winding transformers with taps and magnetising branches,
+    shunts, bus-bus switches); out-of-service elements and open switches are left out.
+    Nominal net loads are pandapower's aggregated bus demand (loads minus static
+    generators, with their scaling).
+
+    **Arguments:**
+
+    - `net`: a pandapower network with exactly one slack (`ext_grid`) and a radial
+        topology.
+    - `der_buses`: pandapower bus indices hosting DERs (default: every bus with a
+        nonzero nominal load).
+    - `q_min`, `q_max`, `q_hat`: var limits per DER, MVAr (scalars broadcast).
+    - `name`: a label (default: `net.name` or "pandapower").
+
+    **Returns:**
+
+    A [`neogrid_jax.Feeder`][].
+
+    **Raises:**
+
+    `ValueError` for a meshed network, more than one slack, voltage-controlled generators,
+    a bus not connected to the slack, unknown DER buses, inverted var limits, non-finite or
+    negative impedances.
+    """
+    from pandapower.pypower.idx_brch import BR_STATUS, F_BUS, T_BUS
+    from pandapower.pypower.idx_bus import BUS_TYPE, NONE, PD, QD, REF, VA, VM
+    from pandapower.pypower.makeYbus import makeYbus
+
+    n_slack = int(net.ext_grid.in_service.sum())
+    if "slack" in net.gen and len(net.gen):
+        n_slack += int((net.gen.slack & net.gen.in_service).sum())
+    if n_slack != 1:
+        raise ValueError(f"The network must have exactly one slack (ext_grid); found {n_slack}.")
+    if len(net.gen) and bool(net.gen.in_service.any()):
+        raise ValueError(
+            "Voltage-controlled generators (net.gen) are not supported; model DERs as sgen."
+        )
+    if len(net.trafo3w) and bool(net.trafo3w.in_service.any()):
+        raise ValueError("Three-winding transformers (net.trafo3w) are not supported.")
+    for col in (
+        "const_z_p_percent",
+        "const_i_p_percent",
+        "const_z_q_percent",
+        "const_i_q_percent",
+        "const_z_percent",
+        "const_i_percent",
+    ):
+        if (
+            col in net.load
+            and len(net.load)
+            and bool((net.load[col][net.load.in_service] != 0).any())
+        ):
+            raise ValueError(
+                f"Voltage-dependent loads ({col} != 0) are not supported; use constant power."
+            )
+    for col in ("r_ohm_per_km", "x_ohm_per_km"):
+        vals = net.line[col][net.line.in_service].to_numpy(dtype=float)
+        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
+            raise ValueError(f"Line impedances `{col}` must be finite and non-negative.")
+
+    ppc, lookup = _pandapower_ppc(net)
+    bus, branch = ppc["bus"], ppc["branch"]
+    base_mva = float(ppc["baseMVA"])
+    in_service_pp = net.bus.index[net.bus.in_service].to_numpy()
+    ppc_of_pp = {int(b): int(lookup[b]) for b in in_service_pp}
+    active = sorted(set(ppc_of_pp.values()))
+    slack_rows = [k for k in active if int(bus[k, BUS_TYPE]) == REF]
+    if len(slack_rows) != 1:
+        raise ValueError(f"Expected one slack bus in the network; found {len(slack_rows)}.")
+    slack = slack_rows[0]
+    pp_names: dict[int, int] = {}
+    for b in sorted(ppc_of_pp):
+        pp_names.setdefault(ppc_of_pp[b], b)
+    names = {k: pp_names.get(k, f"internal-{k}") for k in range(bus.shape[0])}
+
+    status = branch[:, BR_STATUS].real > 0
+    f = branch[:, F_BUS].real.astype(np.int64)
+    t = branch[:, T_BUS].real.astype(np.int64)
+    mapped = set(active)
+    alive = sorted(
+        mapped
+        | {
+            k
+            for k in range(bus.shape[0])
+            if k not in set(lookup.tolist()) and int(bus[k, BUS_TYPE]) != NONE
+        }
+    )
+    keep = status & np.isin(f, alive) & np.isin(t, alive)
+    br = branch[keep]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ybus, _, _ = makeYbus(base_mva, bus, br)
+    ybus = ybus.tocsr()
+    if not np.all(np.isfinite(ybus.data)):
+        raise ValueError("Branch impedances must be finite and nonzero.")
+    # Auxiliary ppc buses (e.g. open line ends) without a pandapower bus are leaves with
+    # no load; they are eliminated exactly by Kron reduction onto their neighbour.
+    used = sorted(set(f[keep].tolist()) | set(t[keep].tolist()) | set(active))
+    edges = sorted({tuple(sorted((int(a), int(b)))) for a, b in zip(f[keep], t[keep]) if a != b})
+    idx = {k: i for i, k in enumerate(used)}
+    local_edges = [(idx[a], idx[b]) for a, b in edges]
+    parent_all = _tree_from_edges(len(used), idx[slack], local_edges, [names[k] for k in used])
+    ydense = ybus[np.ix_(used, used)].toarray()
+    aux = [i for i, k in enumerate(used) if k not in pp_names]
+    children_count = np.bincount(parent_all[parent_all >= 0], minlength=len(used))
+    for i in aux:
+        if children_count[i] != 0:
+            raise ValueError(
+                "Internal auxiliary buses with downstream buses are not supported "
+                f"(ppc bus {used[i]})."
+            )
+        if abs(bus[used[i], PD]) + abs(bus[used[i], QD]) > 0:
+            raise ValueError(f"Auxiliary ppc bus {used[i]} carries load; not supported.")
+        p = parent_all[i]
+        ydense[p, p] -= ydense[p, i] * ydense[i, p] / ydense[i, i]
+    real_nodes = [i for i in range(len(used)) if i not in set(aux) and i != idx[slack]]
+    pos = {i: j for j, i in enumerate(real_nodes)}
+    n = len(real_nodes)
+    parent = np.array(
+        [-1 if parent_all[i] == idx[slack] else pos[parent_all[i]] for i in real_nodes],
+        dtype=np.int64,
+    )
+    s_idx = idx[slack]
+    y_diag = np.array([ydense[i, i] for i in real_nodes])
+    y_up = np.array(
+        [ydense[i, s_idx if parent_all[i] == s_idx else parent_all[i]] for i in real_nodes]
+    )
+    y_down = np.array(
+        [ydense[s_idx if parent_all[i] == s_idx else parent_all[i], i] for i in real_nodes]
+    )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -1.0 / y_up
+    if not np.all(np.isfinite(z)):
+        raise ValueError("A branch has zero admittance (infinite impedance).")
+    rows = [used[i] for i in real_nodes]
+    p_nom = bus[rows, PD].real.astype(np.float64)
+    q_nom = bus[rows, QD].real.astype(np.float64)
+    bus_names = [pp_names[k] for k in rows]
+    pp_to_feeder = {b: pos[idx[k]] for b, k in ppc_of_pp.items() if k in idx and idx[k] in pos}
+    if der_buses is None:
+        der = [i for i in range(n) if p_nom[i] != 0 or q_nom[i] != 0]
+    else:
+        unknown = [b for b in der_buses if int(b) not in pp_to_feeder]
+        if unknown:
+            raise ValueError(
+                f"`der_buses` {unknown} are not non-slack, in-service buses of the network."
+            )
+        der = [pp_to_feeder[int(b)] for b in der_buses]
+    return _make_feeder(
+        name=name
+        or (net.name if isinstance(getattr(net, "name", None), str) and net.name else "pandapower"),
+        bus_names=bus_names,
+        parent=parent,
+        r=np.abs(z.real),
+        x=np.abs(z.imag),
+        y_diag=y_diag,
+        y_up=y_up,
+        y_down=y_down,
+        p_nom=p_nom,
+        q_nom=q_nom,
+        base_mva=base_mva,
+        v0=float(bus[slack, VM].real),
+        v0_angle=float(np.deg2rad(bus[slack, VA].real)),
+        der_buses=der,
+        q_min=q_min,
+        q_max=q_max,
+        q_hat=q_hat,
+    )
+
+
+def ieee33(
+    *,
+    der_buses: Sequence[int] | str | None = None,
+    q_min: float | Sequence[float] = IEEE33_Q_MIN,
+    q_max: float | Sequence[float] = IEEE33_Q_MAX,
+    q_hat: float | Sequence[float] = IEEE33_Q_HAT,
+) -> Feeder:
+    """The IEEE 33-bus feeder (Baran & Wu 1989; pandapower `case33bw`).
+
+    **Arguments:**
+
+    - `der_buses`: pandapower bus indices of the DERs; default every load bus (all 32);
+        `"paper8"` for the alternative placement at paper buses
+        {5, 9, 13, 17, 19, 23, 26, 33}.
+    - `q_min`, `q_max`: VVO var limits per DER (default -0.1, +0.6 MVAr).
+    - `q_hat`: VVC var capacity per DER (default 0.6 MVAr).
+
+    **Returns:**
+
+    A [`neogrid_jax.Feeder`][] with 32 buses.
+    """
+    import pandapower.networks as pn
+
+    if isinstance(der_buses, str):
+        if der_buses != "paper8":
+            raise ValueError(f"Unknown DER placement {der_buses!r}; use 'paper8' or a list.")
+        der_buses = IEEE33_ALT_DER_BUSES
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        net = pn.case33bw()
+    return from_pandapower(
+        net, der_buses=der_buses, q_min=q_min, q_max=q_max, q_hat=q_hat, name="ieee33"
+    )

@@ -1,0 +1,77 @@
+"""Atomic file writes and safe `.npz` reading (no pickle anywhere)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` through a temporary file in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """As [`atomic_write_bytes`][] for UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_savez(path: str | os.PathLike, meta: dict[str, Any], **arrays: np.ndarray) -> Path:
+    """Save arrays and JSON metadata to `.npz` atomically, without pickle."""
+    buf = io.BytesIO()
+    np.savez(buf, __meta__=np.array(json.dumps(meta, sort_keys=True)), **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_npz(path: str | os.PathLike, what: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Read an `.npz` written by [`atomic_savez`][]; clear errors for bad files."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"No {what} file at {str(path)!r}.")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
+        raise ValueError(
+            f"{str(path)!r} is not a readable {what} file (truncated or corrupted?): {e}"
+        ) from e
+    if "__meta__" not in arrays:
+        raise ValueError(f"{str(path)!r} is not a neogrid-jax {what} file (no metadata).")
+    try:
+        meta = json.loads(str(arrays.pop("__meta__")))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{str(path)!r} has corrupted metadata: {e}") from e
+    return meta, arrays
+
+
+def array_digest(*arrays: np.ndarray) -> str:
+    """A SHA-256 digest of array bytes (to detect silent corruption)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()

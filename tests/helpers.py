@@ -1,0 +1,38 @@
+"""Shared test helpers: independent references (pandapower) and finite differences."""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import numpy as np
+
+
+def pandapower_voltages(net, feeder, p, q, tolerance_mva=1e-10):
+    """Run pandapower Newton at net loads (p, q) given in feeder order; |v| in feeder order.
+
+    All loads and static generators are replaced by one load per feeder bus.
+    """
+    import pandapower as pp
+
+    net = copy.deepcopy(net)
+    net.load.drop(net.load.index, inplace=True)
+    net.sgen.drop(net.sgen.index, inplace=True)
+    for i, b in enumerate(feeder.bus_names):
+        pp.create_load(net, bus=b, p_mw=float(p[i]), q_mvar=float(q[i]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net, algorithm="nr", tolerance_mva=tolerance_mva, init="flat", max_iteration=50)
+    return net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()
+
+
+def central_difference(f, x, i, h=1e-6):
+    e = np.zeros_like(np.asarray(x))
+    e.flat[i] = h
+    return (float(f(x + e)) - float(f(x - e))) / (2 * h)
+
+
+def quiet_pandapower_network(factory, *args, **kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return factory(*args, **kwargs)

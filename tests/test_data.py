@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+import neogrid_jax as ng
+
+
+@pytest.fixture(scope="module")
+def feeder():
+    return ng.ieee33()
+
+
+def test_same_seed_same_bytes(feeder):
+    a = ng.make_dataset(feeder, 64, seed=3)
+    b = ng.make_dataset(feeder, 64, seed=3)
+    c = ng.make_dataset(feeder, 64, seed=4)
+    for x, y in ((a.p, b.p), (a.q, b.q), (a.v, b.v)):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+    assert not np.array_equal(np.asarray(a.p), np.asarray(c.p))
+
+
+def test_recipe_ranges(feeder):
+    d1 = ng.make_dataset(feeder, 500, seed=0)
+    d2 = ng.make_dataset(feeder, 500, seed=0, q_perturbation=None)
+    ratio = np.asarray(d2.p) / np.asarray(feeder.p_nom)
+    assert ratio.min() >= 0.9 and ratio.max() <= 1.1
+    dq = np.asarray(d1.q) - np.asarray(feeder.q_nom)
+    qn = 0.1 * float(feeder.q_nom.max())
+    assert dq.min() >= -0.8 - qn and dq.max() <= 0.2 + qn
+    assert dq.min() < -0.7  # the perturbation is really there
+
+
+def test_save_load_round_trip(feeder, tmp_path):
+    d = ng.make_dataset(feeder, 20, seed=1)
+    d.save(tmp_path / "d.npz")
+    e = ng.load_dataset(tmp_path / "d.npz", feeder)
+    assert np.array_equal(np.asarray(d.v), np.asarray(e.v)) and e.recipe == d.recipe
+    assert e.seed == 1 and e.feeder_hash == feeder.fingerprint()
+
+
+def test_wrong_feeder_rejected(feeder, tmp_path):
+    d = ng.make_dataset(feeder, 5, seed=1)
+    d.save(tmp_path / "d.npz")
+    with pytest.raises(ValueError, match="made for feeder"):
+        ng.load_dataset(tmp_path / "d.npz", ng.ieee33(q_max=0.3))
+
+
+def test_truncated_and_corrupted_files(feeder, tmp_path):
+    d = ng.make_dataset(feeder, 5, seed=1)
+    path = tmp_path / "d.npz"
+    d.save(path)
+    raw = path.read_bytes()
+    (tmp_path / "t.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupted"):
+        ng.load_dataset(tmp_path / "t.npz")
+    # same metadata, different array contents -> digest mismatch
+    import json
+
+    meta = json.loads(str(np.load(path)["__meta__"]))
+    np.savez(
+        tmp_path / "c.npz",
+        __meta__=np.array(json.dumps(meta)),
+        p=np.asarray(d.p) + 1,
+        q=np.asarray(d.q),
+        v=np.asarray(d.v),
+    )
+    with pytest.raises(ValueError, match="corrupted"):
+        ng.load_dataset(tmp_path / "c.npz")
+    with pytest.raises(FileNotFoundError):
+        ng.load_dataset(tmp_path / "missing.npz")
+
+
+def test_split(feeder):
+    d = ng.make_dataset(feeder, 10, seed=0)
+    tr, te = d.split(0.8)
+    assert len(tr) == 8 and len(te) == 2
+    assert np.array_equal(np.asarray(te.p), np.asarray(d.p[8:]))
+    with pytest.raises(ValueError, match="non-empty"):
+        d.split(10)
+
+
+def test_bad_arguments(feeder):
+    with pytest.raises(ValueError, match="n_samples"):
+        ng.make_dataset(feeder, 0)
+    with pytest.raises(ValueError, match="q_perturbation"):
+        ng.make_dataset(feeder, 3, q_perturbation=(0.2, -0.8))

@@ -1,0 +1,153 @@
+import warnings
+
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandapower as pp
+import pandapower.networks as pn
+import pytest
+from helpers import central_difference, pandapower_voltages, quiet_pandapower_network
+from hypothesis import given, settings
+
+import neogrid_jax as ng
+
+
+@pytest.fixture(scope="module")
+def feeder():
+    return ng.ieee33()
+
+
+def test_nominal_check_values(feeder):
+    sol = ng.power_flow(feeder, feeder.p_nom, feeder.q_nom)
+    assert bool(sol.converged)
+    v = np.asarray(sol.v)
+    assert abs(100 * np.mean(np.abs(v - 1)) - 5.32) <= 0.01
+    assert round(float(v.min()), 4) == 0.9131
+    assert feeder.bus_names[int(v.argmin())] + 1 == 18  # paper numbering
+
+
+def test_agrees_with_pandapower_on_dataset1_scenarios(feeder):
+    net = quiet_pandapower_network(pn.case33bw)
+    p, q = ng._data.sample_loads(feeder, 200, seed=7)
+    sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    assert bool(jnp.all(sol.converged))
+    ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(200)])
+    assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
+
+
+@pytest.mark.parametrize(
+    "factory", [lambda: pn.create_cigre_network_mv(with_der="pv_wind"), pn.create_cigre_network_lv]
+)
+def test_agrees_with_pandapower_on_other_feeders(factory):
+    net = quiet_pandapower_network(factory)
+    feeder = ng.from_pandapower(net)
+    p, q = ng._data.sample_loads(feeder, 20, seed=1, q_perturbation=None)
+    sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    assert bool(jnp.all(sol.converged))
+    ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(20)])
+    assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
+
+
+def test_dense_and_sweep_agree(feeder):
+    p, q = ng._data.sample_loads(feeder, 50, seed=3)
+    a = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q), method="dense")
+    b = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q), method="sweep")
+    assert np.max(np.abs(np.asarray(a.v - b.v))) <= 1e-10
+
+
+def test_gradient_matches_finite_differences(feeder):
+    w = jnp.linspace(0.5, 1.5, feeder.n_bus)
+
+    def loss(p, q):
+        return jnp.sum(w * ng.power_flow(feeder, p, q).v ** 2)
+
+    gp, gq = jax.grad(loss, argnums=(0, 1))(feeder.p_nom, feeder.q_nom)
+    for i in (0, 5, 17, 31):
+        fd_p = central_difference(lambda p: loss(p, feeder.q_nom), feeder.p_nom, i)
+        fd_q = central_difference(lambda q: loss(feeder.p_nom, q), feeder.q_nom, i)
+        assert abs(float(gp[i]) - fd_p) <= 1e-6 * max(abs(fd_p), 1e-3)
+        assert abs(float(gq[i]) - fd_q) <= 1e-6 * max(abs(fd_q), 1e-3)
+
+
+def test_batched_gradient_matches_single(feeder):
+    p, q = ng._data.sample_loads(feeder, 3, seed=0)
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    g = jax.grad(lambda p: jnp.sum(ng.power_flow(feeder, p, q).v))(p)
+    g1 = jax.grad(lambda p1: jnp.sum(ng.power_flow(feeder, p1, q[1]).v))(p[1])
+    assert np.allclose(np.asarray(g[1]), np.asarray(g1), rtol=1e-9, atol=1e-12)
+
+
+def test_overload_is_flagged(feeder):
+    sol = ng.power_flow(feeder, 8 * feeder.p_nom, 8 * feeder.q_nom)
+    assert not bool(sol.converged)
+    assert bool(jnp.all(jnp.isnan(sol.v)))
+
+
+def test_nonfinite_input_is_flagged(feeder):
+    p = feeder.p_nom.at[3].set(jnp.nan)
+    q = jnp.stack([feeder.q_nom, feeder.q_nom.at[0].set(jnp.inf)])
+    sol = ng.power_flow(feeder, jnp.stack([p, feeder.p_nom]), q)
+    assert np.asarray(sol.converged).tolist() == [False, False]
+    good = ng.power_flow(feeder, jnp.stack([feeder.p_nom, p]), jnp.stack([feeder.q_nom] * 2))
+    assert np.asarray(good.converged).tolist() == [True, False]
+
+
+@pytest.mark.parametrize(
+    "p_shape, q_shape", [((31,), (31,)), ((32,), (2, 32)), ((2, 3, 32), (2, 3, 32))]
+)
+def test_bad_shapes(feeder, p_shape, q_shape):
+    with pytest.raises(ValueError, match="`p`"):
+        ng.power_flow(feeder, jnp.zeros(p_shape), jnp.zeros(q_shape))
+
+
+def test_bad_method(feeder):
+    with pytest.raises(ValueError, match="method"):
+        ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, method="newton")
+
+
+def _random_tree_net(parents, r, x, p, q):
+    net = pp.create_empty_network(sn_mva=1.0)
+    buses = [pp.create_bus(net, vn_kv=12.66) for _ in range(len(parents) + 1)]
+    pp.create_ext_grid(net, buses[0], vm_pu=1.0)
+    zbase = 12.66**2 / 1.0
+    for i, par in enumerate(parents):
+        pp.create_line_from_parameters(
+            net, buses[par + 1], buses[i + 1], length_km=1.0, r_ohm_per_km=r[i] * zbase,
+            x_ohm_per_km=x[i] * zbase, c_nf_per_km=0.0, max_i_ka=10.0,
+        )  # fmt: skip
+        pp.create_load(net, buses[i + 1], p_mw=p[i], q_mvar=q[i])
+    return net
+
+
+@st.composite
+def trees(draw):
+    n = draw(st.integers(2, 25))
+    parents = [draw(st.integers(-1, i - 1)) for i in range(n)]
+    r = draw(st.lists(st.floats(1e-4, 5e-3), min_size=n, max_size=n))
+    x = draw(st.lists(st.floats(1e-4, 5e-3), min_size=n, max_size=n))
+    p = draw(st.lists(st.floats(-0.2, 0.5), min_size=n, max_size=n))
+    q = draw(st.lists(st.floats(-0.3, 0.3), min_size=n, max_size=n))
+    return parents, r, x, p, q
+
+
+@settings(max_examples=15, deadline=None)
+@given(trees())
+def test_random_trees_agree_with_pandapower(tree):
+    parents, r, x, p, q = tree
+    net = _random_tree_net(parents, r, x, p, q)
+    feeder = ng.from_pandapower(net)
+    sol = ng.power_flow(feeder, feeder.p_nom, feeder.q_nom)
+    assert bool(sol.converged)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50)
+    ref = net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()
+    assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
+    # the same tree built directly from its per-unit data
+    direct = ng.radial_feeder(parents, r, x, p, q, base_mva=1.0)
+    v2 = ng.power_flow(direct, direct.p_nom, direct.q_nom).v
+    assert np.max(np.abs(np.asarray(v2) - np.asarray(sol.v))) <= 1e-10
+    # an overloaded copy is flagged, never returned as a solution
+    over = ng.power_flow(direct, 1e3 * (jnp.abs(direct.p_nom) + 1), direct.q_nom)
+    assert not bool(over.converged)
