@@ -150,6 +150,29 @@ class Picard(AbstractFixedPointSolver):
         return x, _result_code(converged, nonfinite), FixedPointStats(k, res)
 
 
+def _spd_solve(a: Array, b: Array) -> Array:
+    """Solve a small SPD system by an unrolled Cholesky factorisation.
+
+    Unrolled (the size is static and small), so that under `vmap` it is plain vectorised
+    arithmetic rather than a batched LAPACK call. A non-positive pivot yields NaN, which
+    the caller treats as an ill-conditioned system.
+    """
+    m = a.shape[0]
+    low = [[None] * m for _ in range(m)]
+    for j in range(m):
+        d = a[j, j] - sum(low[j][k] * low[j][k] for k in range(j))
+        low[j][j] = jnp.sqrt(jnp.where(d > 0, d, jnp.nan))
+        for i in range(j + 1, m):
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+    z = []
+    for i in range(m):
+        z.append((b[i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i])
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
+    return jnp.stack(x)
+
+
 class Anderson(AbstractFixedPointSolver):
     """Anderson acceleration (type II, Walker & Ni 2011) with safeguards.
 
@@ -217,16 +240,11 @@ class Anderson(AbstractFixedPointSolver):
             gram = rs @ rs.T
             scale = jnp.maximum(jnp.max(jnp.diag(gram)), jnp.finfo(dtype).tiny)
             mask2 = valid[:, None] & valid[None, :]
-            gram = jnp.where(mask2, gram, 0.0) + eye * jnp.where(valid, self.ridge * scale, 1.0)
-            # Normalise so that the bordered system is well scaled.
-            gram = gram / scale
-            v = valid.astype(dtype)
-            top = jnp.concatenate([jnp.zeros((1,), dtype), v])[None, :]
-            side = jnp.concatenate([v[:, None], gram], axis=1)
-            system = jnp.concatenate([top, side], axis=0)
-            rhs = jnp.zeros((m + 1,), dtype).at[0].set(1.0)
-            alpha = jnp.linalg.solve(system, rhs)[1:]
-            alpha = jnp.where(valid, alpha, 0.0)
+            # Invalid slots become identity rows (weight 0 after masking the right side).
+            gram = jnp.where(mask2, gram / scale, 0.0) + eye * jnp.where(valid, self.ridge, 1.0)
+            # min ||R^T alpha|| s.t. sum(alpha) = 1  <=>  alpha = y / sum(y), G y = 1.
+            y = _spd_solve(gram, valid.astype(dtype))
+            alpha = jnp.where(valid, y, 0.0) / jnp.sum(jnp.where(valid, y, 0.0))
             ok = jnp.all(jnp.isfinite(alpha)) & (jnp.max(jnp.abs(alpha)) < 1e8)
             safe_alpha = jnp.where(ok, alpha, onehot.astype(dtype))
             mixed = self.mixing * (safe_alpha @ fs) + (1 - self.mixing) * (safe_alpha @ xs)
@@ -411,7 +429,8 @@ def fixed_point(
         )
     if not callable(fn):
         raise ValueError("`fn` must be callable as `fn(x, args)`.")
-    x0 = jax.tree.map(jnp.asarray, x0)
+    # The fixed point does not depend on the initial guess: no gradient flows to `x0`.
+    x0 = jax.lax.stop_gradient(jax.tree.map(jnp.asarray, x0))
     _check_structure(fn, x0, args)
     closed = _strip_weak_consts(eqx.filter_closure_convert(lambda x: fn(x, args), x0))
     value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw)

@@ -1,0 +1,184 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from helpers import central_difference
+
+import neogrid_jax as ng
+
+N = 8
+
+
+def _problem(seed=0, contraction=0.9):
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    w = jax.random.normal(k1, (N, N))
+    w = contraction * w / jnp.linalg.norm(w, 2)
+    u = jax.random.normal(k2, (N, 3))
+    return w, u
+
+
+def tanh_map(x, args):
+    w, u, a = args
+    return jnp.tanh(w @ x + u @ a)
+
+
+def affine_map(x, args):
+    a_mat, b = args
+    return a_mat @ x + b
+
+
+A0 = jnp.array([0.3, -0.2, 0.5])
+
+
+@pytest.mark.parametrize("solver", [ng.Anderson(), ng.Picard()])
+def test_value_tanh(solver):
+    w, u = _problem()
+    sol = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0), solver=solver)
+    assert bool(sol.result == ng.RESULTS.successful)
+    assert float(jnp.max(jnp.abs(tanh_map(sol.value, (w, u, A0)) - sol.value))) <= 1e-10
+
+
+@pytest.mark.parametrize("solver", [ng.Anderson(), ng.Picard()])
+def test_value_and_gradient_affine_closed_form(solver):
+    w, _ = _problem(1, 0.8)
+    b = jnp.linspace(-1.0, 1.0, N)
+    exact = jnp.linalg.solve(jnp.eye(N) - w, b)
+    sol = ng.fixed_point(affine_map, jnp.zeros(N), (w, b), solver=solver)
+    assert float(jnp.max(jnp.abs(sol.value - exact))) <= 1e-10
+    c = jnp.arange(1.0, N + 1)
+    grad_b = jax.grad(lambda b: c @ ng.fixed_point(affine_map, jnp.zeros(N), (w, b)).value)(b)
+    exact_grad = jnp.linalg.solve((jnp.eye(N) - w).T, c)
+    assert float(jnp.max(jnp.abs(grad_b - exact_grad) / jnp.abs(exact_grad))) <= 1e-6
+
+
+def _tanh_loss(a, w, u, solver=None):
+    x = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a), solver=solver).value
+    return jnp.sum(x**2) + jnp.sum(jnp.sin(x))
+
+
+def test_gradient_tanh_closed_form_fd_and_unrolled():
+    w, u = _problem()
+    g = jax.grad(_tanh_loss)(A0, w, u)
+    # closed form: dx/da = (I - D W)^-1 D U
+    x = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0)).value
+    d = jnp.diag(1 - jnp.tanh(w @ x + u @ A0) ** 2)
+    dx = jnp.linalg.solve(jnp.eye(N) - d @ w, d @ u)
+    closed = (2 * x + jnp.cos(x)) @ dx
+    assert np.allclose(np.asarray(g), np.asarray(closed), rtol=1e-6)
+    for i in range(3):
+        fd = central_difference(lambda a: _tanh_loss(a, w, u), A0, i)
+        assert abs(float(g[i]) - fd) <= 1e-6 * abs(fd)
+
+    def unrolled(a):
+        x = jnp.zeros(N)
+        for _ in range(400):
+            x = tanh_map(x, (w, u, a))
+        return jnp.sum(x**2) + jnp.sum(jnp.sin(x))
+
+    assert np.allclose(np.asarray(jax.grad(unrolled)(A0)), np.asarray(g), rtol=1e-8)
+
+
+def test_gradient_through_closure_and_jit():
+    w, u = _problem()
+
+    @jax.jit
+    def loss(s):
+        fn = lambda x, _: jnp.tanh(s * (w @ x) + u @ A0)
+        return jnp.sum(ng.fixed_point(fn, jnp.zeros(N), None).value)
+
+    fd = central_difference(loss, jnp.asarray(1.0), 0)
+    assert abs(float(jax.grad(loss)(1.0)) - fd) <= 1e-6 * abs(fd)
+
+
+def test_anderson_needs_fewer_evaluations_on_slow_contraction():
+    w, _ = _problem(2, 0.95)
+    w = 0.5 * (w + w.T)  # symmetric, spectral radius ~0.95 at most
+    w = 0.95 * w / jnp.max(jnp.abs(jnp.linalg.eigvalsh(w)))
+    b = jnp.ones(N)
+    a = ng.fixed_point(affine_map, jnp.zeros(N), (w, b), solver=ng.Anderson())
+    p = ng.fixed_point(affine_map, jnp.zeros(N), (w, b), solver=ng.Picard(max_steps=5000))
+    ratio = int(p.stats.steps) / int(a.stats.steps)
+    print(f"Picard/Anderson evaluations: {int(p.stats.steps)}/{int(a.stats.steps)} = {ratio:.1f}")
+    assert ratio >= 3
+
+
+def test_matches_optimistix():
+    w, u = _problem(3)
+    ours = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0)).value
+    theirs = optx.fixed_point(
+        tanh_map, optx.FixedPointIteration(rtol=1e-12, atol=1e-12), jnp.zeros(N), (w, u, A0),
+        max_steps=10_000,
+    ).value  # fmt: skip
+    assert float(jnp.max(jnp.abs(ours - theirs))) <= 1e-10
+
+
+def test_vmap_reports_per_sample_codes():
+    def fn(x, c):
+        return c * x + 1.0
+
+    cs = jnp.array([0.5, 1.5, 0.9])
+    sols = jax.vmap(
+        lambda c: ng.fixed_point(fn, jnp.zeros(2), c, solver=ng.Picard(max_steps=300), throw=False)
+    )(cs)
+    assert np.asarray(sols.result == ng.RESULTS.successful).tolist() == [True, False, True]
+    assert np.asarray(sols.result == ng.RESULTS.max_steps_reached).tolist() == [False, True, False]
+    assert int(sols.stats.steps[1]) == 300 and int(sols.stats.steps[0]) < 300
+
+
+def test_nan_reports_nonfinite_and_throw_raises():
+    w, u = _problem()
+    bad = (w, u, A0.at[0].set(jnp.nan))
+    sol = ng.fixed_point(tanh_map, jnp.zeros(N), bad, throw=False)
+    assert bool(sol.result == ng.RESULTS.nonfinite)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="non-finite"):
+        jax.block_until_ready(ng.fixed_point(tanh_map, jnp.zeros(N), bad).value)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="max_steps"):
+        jax.block_until_ready(
+            ng.fixed_point(lambda x, _: 1 - x, jnp.zeros(2), None, solver=ng.Picard()).value
+        )
+
+
+def test_failed_adjoint_never_returns_a_gradient():
+    # forward converges (from the fixed point itself), adjoint cannot (J = 1.5 I).
+    fn = lambda x, a: jnp.where(jnp.abs(x - a) < 1e-300, x, a + 1.5 * (x - a))
+    loss = lambda a, throw: jnp.sum(
+        ng.fixed_point(fn, a, a, solver=ng.Picard(max_steps=50), throw=throw).value
+    )
+    g = jax.grad(lambda a: loss(a, False))(jnp.ones(2))
+    assert bool(jnp.all(jnp.isnan(g)))
+    with pytest.raises(eqx.EquinoxRuntimeError):
+        jax.block_until_ready(jax.grad(lambda a: loss(a, True))(jnp.ones(2)))
+
+
+def test_adjoint_stats_are_reported():
+    w, u = _problem()
+    x = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0)).value
+    grads, adj = ng.fixed_point_vjp(tanh_map, x, (w, u, A0), 2 * x)
+    assert bool(adj.result == ng.RESULTS.successful) and int(adj.stats.steps) > 0
+    g = jax.grad(lambda a: jnp.sum(ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a)).value ** 2))(A0)
+    assert np.allclose(np.asarray(grads[2]), np.asarray(g), rtol=1e-8)
+
+
+def test_singular_gram_never_nan():
+    # a map that converges in one step makes the residual history exactly collinear/zero
+    sol = ng.fixed_point(lambda x, b: 0.0 * x + b, jnp.zeros(3), jnp.ones(3))
+    assert bool(sol.result == ng.RESULTS.successful)
+    assert np.allclose(np.asarray(sol.value), 1.0)
+    lin = ng.fixed_point(lambda x, b: 0.5 * x + b, jnp.zeros(3), jnp.ones(3),
+                         solver=ng.Anderson(history=8))
+    assert np.allclose(np.asarray(lin.value), 2.0)
+
+
+def test_structural_errors():
+    with pytest.raises(ValueError, match="same structure"):
+        ng.fixed_point(lambda x, a: (x, x), jnp.zeros(2), None)
+    with pytest.raises(ValueError, match="shapes"):
+        ng.fixed_point(lambda x, a: jnp.zeros(3), jnp.zeros(2), None)
+    with pytest.raises(ValueError, match="solver"):
+        ng.fixed_point(lambda x, a: x, jnp.zeros(2), None, solver="anderson")
+    with pytest.raises(ValueError, match="history"):
+        ng.Anderson(history=0)
+    with pytest.raises(ValueError, match="damping"):
+        ng.Picard(damping=1.5)
