@@ -83,7 +83,9 @@ def main():
                      float(jnp.max(jnp.abs(value - ref)))))  # fmt: skip
     except ImportError:
         print("(jaxopt not installed: skipped)")
-    print(f"{BATCH} problems, n = {N}, contraction 0.95, tolerance {TOL:g}, device {jax.devices()[0]}")
+    print(
+        f"{BATCH} problems, n = {N}, contraction 0.95, tolerance {TOL:g}, device {jax.devices()[0]}"
+    )
     print("| solver | map evaluations (max) | wall time (ms) | max |x - x_Anderson| |")
     print("|---|---:|---:|---:|")
     for label, steps, dt, diff in rows:

@@ -22,7 +22,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._feeder import Feeder
 from ._fixed_point import RESULTS, Picard, fixed_point
 
-DENSE_MAX_BUSES = 256
+DENSE_MAX_BUSES = 128
 
 
 class PowerFlowSolution(eqx.Module):
@@ -175,7 +175,7 @@ def power_flow(
     - `feeder`: a [`neogrid_jax.Feeder`][].
     - `p`, `q`: net loads (MW / MVAr, consumption positive), shape `(N,)` or `(B, N)`.
     - `method`: `"sweep"` (O(N) tree sweeps), `"dense"` (dense impedance products) or
-        `"auto"` (dense up to 256 buses).
+        `"auto"` (dense up to 128 buses).
     - `tol`: stop when the voltage update is below `tol` p.u. (per scenario).
     - `chunk_size`: scenarios solved together (vectorised); each chunk stops when its
         own scenarios have converged.

@@ -157,7 +157,9 @@ def test_adjoint_stats_are_reported():
     x = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0)).value
     grads, adj = ng.fixed_point_vjp(tanh_map, x, (w, u, A0), 2 * x)
     assert bool(adj.result == ng.RESULTS.successful) and int(adj.stats.steps) > 0
-    g = jax.grad(lambda a: jnp.sum(ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a)).value ** 2))(A0)
+    g = jax.grad(lambda a: jnp.sum(ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a)).value ** 2))(
+        A0
+    )
     assert np.allclose(np.asarray(grads[2]), np.asarray(g), rtol=1e-8)
 
 
@@ -166,8 +168,9 @@ def test_singular_gram_never_nan():
     sol = ng.fixed_point(lambda x, b: 0.0 * x + b, jnp.zeros(3), jnp.ones(3))
     assert bool(sol.result == ng.RESULTS.successful)
     assert np.allclose(np.asarray(sol.value), 1.0)
-    lin = ng.fixed_point(lambda x, b: 0.5 * x + b, jnp.zeros(3), jnp.ones(3),
-                         solver=ng.Anderson(history=8))
+    lin = ng.fixed_point(
+        lambda x, b: 0.5 * x + b, jnp.zeros(3), jnp.ones(3), solver=ng.Anderson(history=8)
+    )
     assert np.allclose(np.asarray(lin.value), 2.0)
 
 
