@@ -19,7 +19,20 @@ from ._fixed_point import (
     fixed_point as fixed_point,
     fixed_point_vjp as fixed_point_vjp,
 )
+from ._metrics import (
+    Table as Table,
+    deviation_stats as deviation_stats,
+    surrogate_table as surrogate_table,
+)
 from ._powerflow import PowerFlowSolution as PowerFlowSolution, power_flow as power_flow
+from ._serialise import load_model as load_model, save_model as save_model
+from ._surrogates import (
+    MLP as MLP,
+    LeastSquares as LeastSquares,
+    LinDistFlow as LinDistFlow,
+    fit_least_squares as fit_least_squares,
+    fit_mlp as fit_mlp,
+)
 
 try:
     __version__ = importlib.metadata.version("neogrid-jax")

@@ -1,0 +1,294 @@
+"""Power-flow surrogates `v = f(p, q)`: LinDistFlow, least squares and a ReLU network.
+
+Every surrogate is an `eqx.Module` called as `model(p, q)` on net loads (MW / MVAr) with
+any leading batch dimensions; pure, jittable, vmappable and differentiable.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from ._data import Dataset
+from ._feeder import Feeder
+
+
+def _check_pq(n: int, p, q):
+    p = jnp.asarray(p)
+    q = jnp.asarray(q)
+    if p.shape != q.shape or p.ndim < 1 or p.shape[-1] != n:
+        raise ValueError(
+            f"`p` and `q` must have one shape (..., {n}); got {p.shape} and {q.shape}."
+        )
+    return p, q
+
+
+class LinDistFlow(eqx.Module):
+    """The LinDistFlow model `v = v0 - R p - X q` built from the feeder alone.
+
+    **Arguments:**
+
+    - `feeder`: the [`neogrid_jax.Feeder`][]; `R`, `X` are its common-path sensitivities.
+    """
+
+    R: Float[Array, "n n"]
+    X: Float[Array, "n n"]
+    v0: float = eqx.field(static=True)
+    feeder_hash: str = eqx.field(static=True)
+
+    def __init__(self, feeder: Feeder | None = None, *, R=None, X=None, v0=1.0, feeder_hash=""):
+        if feeder is not None:
+            R, X, v0, feeder_hash = feeder.R, feeder.X, feeder.v0, feeder.fingerprint()
+        if R is None or X is None:
+            raise ValueError("LinDistFlow needs a `feeder` (or `R` and `X`).")
+        self.R = jnp.asarray(R)
+        self.X = jnp.asarray(X)
+        self.v0 = float(v0)
+        self.feeder_hash = feeder_hash
+
+    @property
+    def n_bus(self) -> int:
+        return int(self.R.shape[0])
+
+    def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
+        p, q = _check_pq(self.n_bus, p, q)
+        return self.v0 - p @ self.R.T - q @ self.X.T
+
+
+class LeastSquares(eqx.Module):
+    """The affine map `v = W [p; q] + b` (the paper's "Linear Regression (LS)")."""
+
+    W: Float[Array, "n two_n"]
+    b: Float[Array, " n"]
+    feeder_hash: str = eqx.field(static=True, default="")
+
+    @property
+    def n_bus(self) -> int:
+        return int(self.b.shape[0])
+
+    def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
+        p, q = _check_pq(self.n_bus, p, q)
+        return jnp.concatenate([p, q], axis=-1) @ self.W.T + self.b
+
+
+class MLP(eqx.Module):
+    """A ReLU network `[p; q] -> v` with min-max scaling folded in.
+
+    Inputs are scaled to [0, 1] with the training split's `x_min`, `x_max`; the network
+    predicts scaled voltages, unscaled with `y_min`, `y_max`.
+    """
+
+    weights: tuple[Float[Array, "out in"], ...]
+    biases: tuple[Float[Array, " out"], ...]
+    x_min: Float[Array, " two_n"]
+    x_max: Float[Array, " two_n"]
+    y_min: Float[Array, " n"]
+    y_max: Float[Array, " n"]
+    feeder_hash: str = eqx.field(static=True, default="")
+
+    @property
+    def n_bus(self) -> int:
+        return int(self.y_min.shape[0])
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        return tuple(int(w.shape[0]) for w in self.weights[:-1])
+
+    def scaled(self, z: Float[Array, "*batch two_n"]) -> Float[Array, "*batch n"]:
+        """The network on scaled inputs, returning scaled outputs."""
+        h = z
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            h = jax.nn.relu(h @ w.T + b)
+        return h @ self.weights[-1].T + self.biases[-1]
+
+    def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
+        p, q = _check_pq(self.n_bus, p, q)
+        x = jnp.concatenate([p, q], axis=-1)
+        z = (x - self.x_min) / (self.x_max - self.x_min)
+        return self.y_min + (self.y_max - self.y_min) * self.scaled(z)
+
+    def affine_relu(self):
+        """`(W1, b1, W2, b2)` in physical units with `v = W2 relu(W1 [p; q] + b1) + b2`.
+
+        Only for one hidden layer (what the VVO MILP embeds).
+        """
+        if len(self.weights) != 2:
+            raise ValueError(
+                f"affine_relu() needs exactly one hidden layer; this network has hidden={self.hidden}."
+            )
+        w1, w2 = self.weights
+        b1, b2 = self.biases
+        sx = 1.0 / (self.x_max - self.x_min)
+        sy = self.y_max - self.y_min
+        return w1 * sx, b1 - (w1 * sx) @ self.x_min, sy[:, None] * w2, self.y_min + sy * b2
+
+
+def _training_arrays(train: Dataset):
+    if not isinstance(train, Dataset):
+        raise ValueError(f"`train` must be a Dataset, got {type(train).__name__}.")
+    if len(train) == 0:
+        raise ValueError("`train` is empty.")
+    x = np.concatenate([np.asarray(train.p), np.asarray(train.q)], axis=1)
+    y = np.asarray(train.v)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("`train` contains NaN or infinite values.")
+    return x, y
+
+
+def fit_least_squares(train: Dataset) -> LeastSquares:
+    """Fit the affine least-squares map `[p; q] -> v` in closed form.
+
+    **Arguments:**
+
+    - `train`: a [`neogrid_jax.Dataset`][] with at least `2N + 1` samples.
+
+    **Returns:**
+
+    A [`neogrid_jax.LeastSquares`][] model.
+    """
+    x, y = _training_arrays(train)
+    if x.shape[0] < x.shape[1] + 1:
+        raise ValueError(f"`train` needs at least {x.shape[1] + 1} samples for least squares.")
+    a = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    return LeastSquares(jnp.asarray(coef[:-1].T), jnp.asarray(coef[-1]), train.feeder_hash)
+
+
+def _init_mlp(sizes, key):
+    weights, biases = [], []
+    keys = jax.random.split(key, len(sizes) - 1)
+    for k, (fan_in, fan_out) in zip(keys, zip(sizes[:-1], sizes[1:])):
+        lim = 1.0 / math.sqrt(fan_in)
+        kw, kb = jax.random.split(k)
+        weights.append(jax.random.uniform(kw, (fan_out, fan_in), minval=-lim, maxval=lim))
+        biases.append(jax.random.uniform(kb, (fan_out,), minval=-lim, maxval=lim))
+    return tuple(weights), tuple(biases)
+
+
+def _affine_start(zx, zy, weights, biases, r):
+    """Start a one-hidden-layer network at a rank-r least-squares fit (scaled units)."""
+    k = weights[0].shape[0]
+    r = min(r, k, zx.shape[1], zy.shape[1])
+    a = np.concatenate([zx, np.ones((zx.shape[0], 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(a, zy, rcond=None)
+    lin, off = coef[:-1].T, coef[-1]  # zy ~ lin @ z + off
+    u, sv, vt = np.linalg.svd(lin, full_matrices=False)
+    w1 = np.array(weights[0])
+    b1 = np.array(biases[0])
+    w2 = np.zeros((zy.shape[1], k))
+    b2 = off.copy()
+    for j in range(r):
+        d = vt[j]
+        lo = np.minimum(d, 0).sum()  # min of d . z over the unit box
+        w1[j] = d
+        b1[j] = 0.05 - lo  # positive on the whole box: acts linearly there
+        w2[:, j] = u[:, j] * sv[j]
+        b2 = b2 - w2[:, j] * b1[j]
+    dtype = weights[0].dtype
+    return (
+        (jnp.asarray(w1, dtype), jnp.asarray(w2, dtype)),
+        (jnp.asarray(b1, dtype), jnp.asarray(b2, dtype)),
+    )
+
+
+def fit_mlp(
+    train: Dataset,
+    *,
+    hidden: int | tuple[int, ...] = 64,
+    key: PRNGKeyArray,
+    steps: int = 40_000,
+    batch_size: int = 256,
+    learning_rate: float = 3e-3,
+    final_learning_rate: float = 1e-5,
+    ls_units: int = 16,
+    progress: bool = True,
+    return_history: bool = False,
+):
+    """Train the ReLU network surrogate with Adam on min-max scaled data.
+
+    Mini-batches are drawn uniformly with replacement; the learning rate follows a cosine
+    decay from `learning_rate` to `final_learning_rate`. Training runs in chunks of jitted
+    `lax.scan` steps with a tqdm progress bar. A fixed `key` gives the same model.
+
+    **Arguments:**
+
+    - `train`: the training [`neogrid_jax.Dataset`][].
+    - `hidden`: hidden width, or a tuple of widths for a deeper network.
+    - `key`: a `jax.random` key (keyword-only).
+    - `steps`, `batch_size`, `learning_rate`, `final_learning_rate`: the optimisation.
+    - `ls_units`: for one hidden layer, this many units start as an always-active
+        rank-`ls_units` copy of the least-squares map (its leading singular directions),
+        with the other units' output weights at zero: training starts from the affine fit
+        and learns the nonlinear correction. 0 for a plain random start.
+    - `progress`: show a progress bar.
+    - `return_history`: also return the loss history (mean scaled MSE per chunk).
+
+    **Returns:**
+
+    An [`neogrid_jax.MLP`][], or `(mlp, history)` with `return_history=True`.
+    """
+    x, y = _training_arrays(train)
+    hidden = (hidden,) if isinstance(hidden, int) else tuple(int(h) for h in hidden)
+    if not hidden or min(hidden) < 1:
+        raise ValueError(f"`hidden` must be positive widths, got {hidden}.")
+    if steps < 1 or batch_size < 1:
+        raise ValueError("`steps` and `batch_size` must be positive.")
+    x_min, x_max = x.min(0), x.max(0)
+    x_max = np.where(x_max > x_min, x_max, x_min + 1.0)
+    y_min, y_max = y.min(0), y.max(0)
+    y_max = np.where(y_max > y_min, y_max, y_min + 1.0)
+    zx = jnp.asarray((x - x_min) / (x_max - x_min))
+    zy = jnp.asarray((y - y_min) / (y_max - y_min))
+    init_key, batch_key = jax.random.split(key)
+    weights, biases = _init_mlp((x.shape[1], *hidden, y.shape[1]), init_key)
+    if len(hidden) == 1 and ls_units > 0:
+        weights, biases = _affine_start(np.asarray(zx), np.asarray(zy), weights, biases, ls_units)
+    model = MLP(weights, biases, jnp.asarray(x_min), jnp.asarray(x_max), jnp.asarray(y_min),
+                jnp.asarray(y_max), train.feeder_hash)  # fmt: skip
+    schedule = optax.cosine_decay_schedule(
+        learning_rate, steps, final_learning_rate / learning_rate
+    )
+    opt = optax.adam(schedule)
+    trainable = (model.weights, model.biases)
+    state = opt.init(trainable)
+    n = zx.shape[0]
+
+    def loss_fn(tr, idx):
+        m = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, tr)
+        pred = m.scaled(zx[idx])
+        return jnp.mean((pred - zy[idx]) ** 2)
+
+    @eqx.filter_jit
+    def run_chunk(tr, state, keys):
+        def step(carry, k):
+            tr, state = carry
+            idx = jax.random.randint(k, (batch_size,), 0, n)
+            loss, g = jax.value_and_grad(loss_fn)(tr, idx)
+            updates, state = opt.update(g, state, tr)
+            return (optax.apply_updates(tr, updates), state), loss
+
+        (tr, state), losses = jax.lax.scan(step, (tr, state), keys)
+        return tr, state, jnp.mean(losses)
+
+    from tqdm.auto import tqdm
+
+    chunk = min(1000, steps)
+    n_chunks = -(-steps // chunk)
+    keys = jax.random.split(batch_key, n_chunks * chunk)
+    keys = keys.reshape((n_chunks, chunk) + keys.shape[1:])
+    history = []
+    bar = tqdm(range(n_chunks), desc="fit_mlp", disable=not progress, unit="kstep")
+    for c in bar:
+        # optax's schedules mix integer step counts with floats internally.
+        with jax.numpy_dtype_promotion("standard"):
+            trainable, state, loss = run_chunk(trainable, state, keys[c])
+        history.append(float(loss))
+        bar.set_postfix(scaled_mse=f"{history[-1]:.2e}")
+    model = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, trainable)
+    return (model, np.asarray(history)) if return_history else model

@@ -1,0 +1,138 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import neogrid_jax as ng
+from neogrid_jax._data import Dataset
+
+
+def _dataset(p, q, v, name="toy"):
+    return Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), name, "h", 0, ())
+
+
+def test_lindistflow_three_bus_by_hand():
+    # slack -(z0)- 0 -(z1)- 1 ; 0 -(z2)- 2 ; base 1 MVA
+    f = ng.radial_feeder([-1, 0, 0], [0.01, 0.02, 0.03], [0.02, 0.01, 0.04], [0, 0, 0], [0, 0, 0])
+    m = ng.LinDistFlow(f)
+    p = jnp.array([0.1, 0.2, 0.3])
+    q = jnp.array([0.05, -0.1, 0.2])
+    # v_i = 1 - sum_j R_ij p_j - X_ij q_j with R, X the common-path sums
+    v0 = 1 - 0.01 * 0.6 - 0.02 * 0.15
+    v1 = v0 - 0.02 * 0.2 - 0.01 * (-0.1)
+    v2 = v0 - 0.03 * 0.3 - 0.04 * 0.2
+    assert np.allclose(np.asarray(m(p, q)), [v0, v1, v2], atol=1e-15)
+    assert m(jnp.stack([p, p]), jnp.stack([q, q])).shape == (2, 3)
+
+
+def test_least_squares_recovers_affine_map():
+    rng = np.random.default_rng(0)
+    p, q = rng.normal(size=(200, 4)), rng.normal(size=(200, 4))
+    w = rng.normal(size=(4, 8))
+    b = rng.normal(size=4)
+    v = np.concatenate([p, q], 1) @ w.T + b
+    ls = ng.fit_least_squares(_dataset(p, q, v))
+    assert np.allclose(np.asarray(ls.W), w, atol=1e-10)
+    assert np.allclose(np.asarray(ls.b), b, atol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def smooth_data():
+    rng = np.random.default_rng(1)
+    p, q = rng.uniform(-1, 1, size=(3000, 3)), rng.uniform(-1, 1, size=(3000, 3))
+    v = np.stack([np.sin(p[:, 0]) + q[:, 1] ** 2, p[:, 1] * q[:, 2], np.abs(p[:, 2])], 1)
+    return _dataset(p, q, v)
+
+
+def test_mlp_fits_a_small_smooth_map(smooth_data):
+    tr, te = smooth_data.split(0.8)
+    nn = ng.fit_mlp(tr, hidden=32, key=jax.random.PRNGKey(0), steps=4000, progress=False)
+    mse = float(jnp.mean((nn(te.p, te.q) - te.v) ** 2))
+    ls = ng.fit_least_squares(tr)
+    mse_ls = float(jnp.mean((ls(te.p, te.q) - te.v) ** 2))
+    assert mse < 0.05 * mse_ls and mse < 2e-3
+    again = ng.fit_mlp(tr, hidden=32, key=jax.random.PRNGKey(0), steps=4000, progress=False)
+    assert all(np.array_equal(a, b) for a, b in zip(nn.weights, again.weights))
+
+
+def test_affine_relu_equivalence(smooth_data):
+    nn = ng.fit_mlp(smooth_data, hidden=16, key=jax.random.PRNGKey(1), steps=200, progress=False)
+    w1, b1, w2, b2 = nn.affine_relu()
+    x = jnp.concatenate([smooth_data.p, smooth_data.q], -1)
+    direct = jax.nn.relu(x @ w1.T + b1) @ w2.T + b2
+    assert float(jnp.max(jnp.abs(direct - nn(smooth_data.p, smooth_data.q)))) <= 1e-12
+    deep = ng.fit_mlp(smooth_data, hidden=(8, 8), key=jax.random.PRNGKey(1), steps=10,
+                      progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="one hidden layer"):
+        deep.affine_relu()
+
+
+def test_models_are_jittable_vmappable_differentiable(smooth_data):
+    nn = ng.fit_mlp(smooth_data, hidden=8, key=jax.random.PRNGKey(2), steps=10, progress=False)
+    ls = ng.fit_least_squares(smooth_data)
+    for m in (nn, ls):
+        p, q = smooth_data.p[:5], smooth_data.q[:5]
+        a = eqx.filter_jit(lambda m, p, q: m(p, q))(m, p, q)
+        b = jax.vmap(m)(p, q)
+        assert np.allclose(np.asarray(a), np.asarray(b))
+        g = jax.grad(lambda q, m=m, p=p: jnp.sum(m(p[0], q)))(q[0])
+        assert g.shape == (3,)
+
+
+@pytest.mark.parametrize("kind", ["lin", "ls", "mlp"])
+def test_save_load_round_trip_bit_exact(kind, smooth_data, tmp_path):
+    if kind == "lin":
+        m = ng.LinDistFlow(ng.radial_feeder([-1, 0, 1], [0.1] * 3, [0.1] * 3, [0] * 3, [0] * 3))
+    elif kind == "ls":
+        m = ng.fit_least_squares(smooth_data)
+    else:
+        m = ng.fit_mlp(smooth_data, hidden=(8, 4), key=jax.random.PRNGKey(0), steps=10,
+                       progress=False)  # fmt: skip
+    ng.save_model(tmp_path / "m.npz", m)
+    back = ng.load_model(tmp_path / "m.npz")
+    assert type(back) is type(m)
+    for a, b in zip(jax.tree.leaves(m), jax.tree.leaves(back)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def test_load_model_errors(smooth_data, tmp_path):
+    m = ng.fit_least_squares(smooth_data)
+    path = tmp_path / "m.npz"
+    ng.save_model(path, m)
+    raw = path.read_bytes()
+    (tmp_path / "t.npz").write_bytes(raw[:100])
+    with pytest.raises(ValueError, match="truncated or corrupted"):
+        ng.load_model(tmp_path / "t.npz")
+    with pytest.raises(ValueError, match="feeder"):
+        ng.load_model(path, ng.ieee33())
+    with pytest.raises(ValueError, match="save"):
+        ng.save_model(tmp_path / "x.npz", object())
+
+
+def test_bad_inputs(smooth_data):
+    nn = ng.fit_least_squares(smooth_data)
+    with pytest.raises(ValueError, match="shape"):
+        nn(jnp.zeros(4), jnp.zeros(4))
+    bad = _dataset(np.full((50, 3), np.nan), np.zeros((50, 3)), np.zeros((50, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        ng.fit_least_squares(bad)
+    with pytest.raises(ValueError, match="NaN"):
+        ng.fit_mlp(bad, key=jax.random.PRNGKey(0), steps=1, progress=False)
+    empty = smooth_data.subset(slice(0, 0))
+    with pytest.raises(ValueError, match="empty"):
+        ng.fit_mlp(empty, key=jax.random.PRNGKey(0), steps=1, progress=False)
+    with pytest.raises(ValueError, match="empty"):
+        ng.surrogate_table({"ls": nn}, empty)
+
+
+def test_surrogate_table_on_ieee33():
+    f = ng.ieee33()
+    d = ng.make_dataset(f, 1200, seed=0)
+    tr, te = d.split(1000)
+    table = ng.surrogate_table(
+        {"LinDistFlow": ng.LinDistFlow(f), "LS": ng.fit_least_squares(tr)}, te
+    )
+    rows = dict(table.rows)
+    assert rows["LS"][0] < rows["LinDistFlow"][0] < 1e-3
+    assert "| LS |" in table.markdown()
