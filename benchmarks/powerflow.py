@@ -5,7 +5,9 @@ The same 20,000 dataset-1 scenarios (CONVENTIONS.md section 3) are solved by:
 - `neogrid_jax.power_flow` (after warm-up; stops per chunk at a 1e-11 p.u. update),
 - a pandapower `runpp` loop (Newton, tolerance 1e-10; timed on 200 scenarios),
 - power-grid-model batch calculations (Newton-Raphson and iterative current, sequential
-  and all threads; error tolerance 1e-10), if installed.
+  and all threads; error tolerance 1e-10), if installed,
+- lightsim2grid `InjectionSweepCPP` with NR-KLU (flat start per scenario, 1 and 2
+  threads, tolerance 1e-10), if installed.
 
 Prints power flows per second, the ratio to neogrid_jax, and the max voltage difference to
 pandapower on the 200 scenarios. Then the time per scenario of `power_flow` on synthetic
@@ -101,6 +103,34 @@ def run_pgm(net, p, q):
     return results
 
 
+def run_lightsim2grid(net, p, q):
+    from lightsim2grid.gridmodel import init_from_pandapower
+    from lightsim2grid.lightsim2grid_cpp import InjectionSweepCPP
+
+    try:
+        from lightsim2grid.algorithm import AlgorithmType
+    except ImportError:  # older releases
+        from lightsim2grid.solver import SolverType as AlgorithmType
+    results = {}
+    v_init = np.ones(len(net.bus), dtype=complex)
+    for threads in (1, 2):
+        comp = InjectionSweepCPP(init_from_pandapower(net))
+        comp.change_algorithm(AlgorithmType.NR_KLU)
+        comp.nb_thread = threads
+        # the first modify call fixes the batch size: warm up at full size
+        comp.modify_load_p(np.ascontiguousarray(p))
+        comp.modify_load_q(np.ascontiguousarray(q))
+
+        def calc(comp=comp):
+            comp.compute(v_init, 50, 1e-10)
+            assert comp.get_status() == 1
+            return np.abs(comp.get_voltages())
+
+        u, dt = best_of(calc, repeat=2)
+        results[f"lightsim2grid InjectionSweep NR-KLU, {threads} thread(s)"] = (u[:, 1:], dt)
+    return results
+
+
 def synthetic(copies):
     base = ng.ieee33()
     par0 = np.asarray(base.parent_static)
@@ -122,6 +152,8 @@ def main():
     rows = []
     v_ng, dt = run_neogrid(feeder, p, q)
     rows.append(("neogrid_jax power_flow (auto = dense)", args.scenarios / dt, v_ng))
+    v_loose, dt = run_neogrid_method(feeder, p, q, "dense", tol=1e-9)
+    rows.append(("neogrid_jax power_flow (dense, tol=1e-9)", args.scenarios / dt, v_loose))
     v_sw, dt = run_neogrid_method(feeder, p, q, "sweep")
     rows.append(("neogrid_jax power_flow (sweep)", args.scenarios / dt, v_sw))
     n_pp = min(200, args.scenarios)
@@ -132,6 +164,11 @@ def main():
             rows.append((label, args.scenarios / dt, u))
     except ImportError:
         print("(power-grid-model not installed: pip install '.[bench]')")
+    try:
+        for label, (u, dt) in run_lightsim2grid(net, p, q).items():
+            rows.append((label, args.scenarios / dt, u))
+    except ImportError:
+        print("(lightsim2grid not installed: pip install '.[bench]')")
     ref = rows[0][1]
     print(f"case33bw, {args.scenarios} dataset-1 scenarios, device {jax.devices()[0]}")
     print("| tool | power flows / s | neogrid_jax / tool | max |v - v_pandapower| (200) |")
@@ -152,10 +189,11 @@ def main():
             print(f"| {f.n_bus} | {m} | {1e3 * dt:.1f} | {1e6 * dt / 1000 / f.n_bus:.3f} |")
 
 
-def run_neogrid_method(feeder, p, q, method):
+def run_neogrid_method(feeder, p, q, method, tol=1e-11):
     pj, qj = jnp.asarray(p), jnp.asarray(q)
-    jax.block_until_ready(ng.power_flow(feeder, pj, qj, method=method))
-    sol, dt = best_of(lambda: jax.block_until_ready(ng.power_flow(feeder, pj, qj, method=method)))
+    run = lambda: jax.block_until_ready(ng.power_flow(feeder, pj, qj, method=method, tol=tol))
+    run()
+    sol, dt = best_of(run)
     assert bool(jnp.all(sol.converged))
     return np.asarray(sol.v), dt
 
