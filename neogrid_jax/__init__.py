@@ -24,7 +24,18 @@ from ._metrics import (
     deviation_stats as deviation_stats,
     surrogate_table as surrogate_table,
 )
-from ._powerflow import PowerFlowSolution as PowerFlowSolution, power_flow as power_flow
+from ._powerflow import (
+    ExactPowerFlow as ExactPowerFlow,
+    PowerFlowSolution as PowerFlowSolution,
+    power_flow as power_flow,
+)
+from ._rules import (
+    VoltVarRule as VoltVarRule,
+    check_rule as check_rule,
+    ieee1547_default as ieee1547_default,
+    project_rule as project_rule,
+    spectral_radius as spectral_radius,
+)
 from ._serialise import load_model as load_model, save_model as save_model
 from ._surrogates import (
     MLP as MLP,
@@ -32,6 +43,15 @@ from ._surrogates import (
     LinDistFlow as LinDistFlow,
     fit_least_squares as fit_least_squares,
     fit_mlp as fit_mlp,
+)
+
+from ._vvc import (
+    ClosedLoopSolution as ClosedLoopSolution,
+    closed_loop as closed_loop,
+    evaluate_vvc as evaluate_vvc,
+    train_vvc as train_vvc,
+    unrolled_loop as unrolled_loop,
+    vvc_loss as vvc_loss,
 )
 
 try:

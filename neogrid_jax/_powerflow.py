@@ -224,3 +224,20 @@ def power_flow(
     vm = jnp.where(ok[..., None], jnp.abs(v), jnp.nan)
     va = jnp.where(ok[..., None], jnp.angle(v), jnp.nan)
     return PowerFlowSolution(vm.astype(dtype), va.astype(dtype), ok, stats.steps, stats.residual)
+
+
+class ExactPowerFlow(eqx.Module):
+    """The exact AC power flow as a model `v = model(p, q)`, like the surrogates.
+
+    Non-converged scenarios give NaN voltages (see [`neogrid_jax.power_flow`][]).
+    """
+
+    feeder: Feeder
+    tol: float = eqx.field(static=True, default=1e-11)
+
+    @property
+    def n_bus(self) -> int:
+        return self.feeder.n_bus
+
+    def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
+        return power_flow(self.feeder, p, q, tol=self.tol).v

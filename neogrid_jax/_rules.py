@@ -1,0 +1,182 @@
+"""IEEE 1547 piecewise-linear volt-var rules, their bounds and the stability set."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._feeder import Feeder
+
+V_REF_BOUNDS = (0.95, 1.05)
+DELTA_MAX = 0.03
+RAMP_MIN = 0.02  # sigma >= delta + RAMP_MIN
+SIGMA_MAX = 0.18
+
+
+class VoltVarRule(eqx.Module):
+    """IEEE 1547 volt-var rules at the DER buses, `q_g = rule(v_der)`.
+
+    Per DER i, with slope `alpha = q_bar / (sigma - delta)`:
+    `g(v) = alpha relu(v_ref - delta - v) - alpha relu(v_ref - sigma - v)
+            - alpha relu(v - v_ref - delta) + alpha relu(v - v_ref - sigma)`,
+    i.e. inject up to `q_bar` below the deadband, absorb up to `q_bar` above it.
+
+    **Fields** (arrays over the DERs): `v_ref` (p.u.), `delta` (deadband half-width, p.u.),
+    `sigma` (distance from `v_ref` where the ramp saturates, p.u.), `q_bar` (MVAr).
+    """
+
+    v_ref: Float[Array, " d"]
+    delta: Float[Array, " d"]
+    sigma: Float[Array, " d"]
+    q_bar: Float[Array, " d"]
+
+    @property
+    def n_der(self) -> int:
+        return int(jnp.shape(self.v_ref)[0])
+
+    @property
+    def alpha(self) -> Float[Array, " d"]:
+        """Ramp slopes (MVAr per p.u.)."""
+        return self.q_bar / (self.sigma - self.delta)
+
+    def __call__(self, v: Float[Array, "*batch d"]) -> Float[Array, "*batch d"]:
+        v = jnp.asarray(v)
+        if v.shape[-1:] != (self.n_der,):
+            raise ValueError(f"The rule has {self.n_der} DERs but got voltages of shape {v.shape}.")
+        a = self.alpha
+        r = jax.nn.relu
+        return a * (
+            r(self.v_ref - self.delta - v)
+            - r(self.v_ref - self.sigma - v)
+            - r(v - self.v_ref - self.delta)
+            + r(v - self.v_ref - self.sigma)
+        )
+
+    def curve(self) -> tuple[Float[Array, "d 4"], Float[Array, "d 4"]]:
+        """The standard's curve points: V1..V4 (p.u.) and Q1..Q4 (MVAr, injection +)."""
+        v = jnp.stack(
+            [self.v_ref - self.sigma, self.v_ref - self.delta, self.v_ref + self.delta,
+             self.v_ref + self.sigma], axis=-1,
+        )  # fmt: skip
+        z = jnp.zeros_like(self.q_bar)
+        q = jnp.stack([self.q_bar, z, z, -self.q_bar], axis=-1)
+        return v, q
+
+    @classmethod
+    def from_curve(cls, v_points, q_points) -> VoltVarRule:
+        """Build from symmetric curve points V1..V4, Q1..Q4 (as returned by `curve`)."""
+        v = jnp.asarray(v_points)
+        q = jnp.asarray(q_points)
+        if v.shape[-1] != 4 or q.shape != v.shape:
+            raise ValueError("`v_points` and `q_points` must have shape (d, 4).")
+        v_ref = 0.5 * (v[..., 1] + v[..., 2])
+        delta = 0.5 * (v[..., 2] - v[..., 1])
+        sigma = 0.5 * (v[..., 3] - v[..., 0])
+        if not np.allclose(np.asarray(v_ref), np.asarray(0.5 * (v[..., 0] + v[..., 3]))):
+            raise ValueError("Only curves symmetric about v_ref are supported.")
+        if not np.allclose(np.asarray(q[..., 0]), np.asarray(-q[..., 3])):
+            raise ValueError("Only curves with Q1 = -Q4 are supported.")
+        return cls(v_ref, delta, sigma, q[..., 0])
+
+
+def stability_row_sums(feeder: Feeder) -> Float[Array, " d"]:
+    """`sum_{j in D} |X_ij|` for each DER i (p.u. per MVAr)."""
+    d = feeder.der_buses
+    return jnp.sum(jnp.abs(feeder.X[d][:, d]), axis=1)
+
+
+def spectral_radius(rule: VoltVarRule, feeder: Feeder) -> Float[Array, ""]:
+    """Spectral radius of `diag(alpha) X_DD` (< 1 means a contractive LinDistFlow loop)."""
+    d = feeder.der_buses
+    m = rule.alpha[:, None] * feeder.X[d][:, d]
+    return jnp.max(jnp.abs(jnp.linalg.eigvals(m)))
+
+
+def _project_delta_sigma(delta, sigma):
+    """Exact Euclidean projection onto {0 <= d <= 0.03, d + 0.02 <= s <= 0.18} (per DER)."""
+    inside = (
+        (delta >= 0) & (delta <= DELTA_MAX) & (sigma >= delta + RAMP_MIN) & (sigma <= SIGMA_MAX)
+    )
+    cands = []
+    # edge d = 0, s in [0.02, 0.18]
+    cands.append((jnp.zeros_like(delta), jnp.clip(sigma, RAMP_MIN, SIGMA_MAX)))
+    # edge d = 0.03, s in [0.05, 0.18]
+    cands.append(
+        (jnp.full_like(delta, DELTA_MAX), jnp.clip(sigma, DELTA_MAX + RAMP_MIN, SIGMA_MAX))
+    )
+    # edge s = 0.18, d in [0, 0.03]
+    cands.append((jnp.clip(delta, 0.0, DELTA_MAX), jnp.full_like(sigma, SIGMA_MAX)))
+    # edge s = d + 0.02, d in [0, 0.03]: project onto the line, then clip
+    t = jnp.clip(0.5 * (delta + sigma - RAMP_MIN), 0.0, DELTA_MAX)
+    cands.append((t, t + RAMP_MIN))
+    dist = jnp.stack([(cd - delta) ** 2 + (cs - sigma) ** 2 for cd, cs in cands])
+    best = jnp.argmin(dist, axis=0)
+    cd = jnp.choose(best, [c[0] for c in cands], mode="clip")
+    cs = jnp.choose(best, [c[1] for c in cands], mode="clip")
+    return jnp.where(inside, delta, cd), jnp.where(inside, sigma, cs)
+
+
+def project_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1) -> VoltVarRule:
+    """Project onto the IEEE 1547 bounds, then enforce the stability constraint.
+
+    1. The exact Euclidean projection onto the box `0.95 <= v_ref <= 1.05`,
+       `0 <= q_bar <= q_hat` and the polygon `0 <= delta <= 0.03`,
+       `delta + 0.02 <= sigma <= 0.18` (closed form per DER: the point itself if inside,
+       else the nearest of its projections onto the polygon's four edges).
+    2. The polytopic stability constraint `alpha_i sum_{j in D} |X_ij| <= 1 - eps` is then
+       enforced by lowering `q_bar` alone to `(1 - eps) (sigma - delta) / sum_j |X_ij|`
+       where it is exceeded (the breakpoints stay where step 1 put them). The result
+       satisfies every constraint, and the map is idempotent.
+
+    **Arguments:**
+
+    - `rule`: the rule.
+    - `feeder`: supplies `q_hat`, the DER buses and `X`.
+    - `eps`: the stability margin.
+
+    **Returns:**
+
+    The projected [`neogrid_jax.VoltVarRule`][].
+    """
+    if rule.n_der != feeder.n_der:
+        raise ValueError(f"The rule has {rule.n_der} DERs but the feeder has {feeder.n_der}.")
+    if not (0.0 <= eps < 1.0):
+        raise ValueError(f"`eps` must lie in [0, 1), got {eps}.")
+    v_ref = jnp.clip(rule.v_ref, *V_REF_BOUNDS)
+    delta, sigma = _project_delta_sigma(rule.delta, rule.sigma)
+    q_bar = jnp.clip(rule.q_bar, 0.0, feeder.q_hat)
+    q_stab = (1.0 - eps) * (sigma - delta) / stability_row_sums(feeder)
+    return VoltVarRule(v_ref, delta, sigma, jnp.minimum(q_bar, q_stab))
+
+
+def check_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1, tol: float = 1e-9) -> dict:
+    """Which IEEE 1547 bounds and stability constraints a rule violates (by more than `tol`).
+
+    **Returns:**
+
+    A dict `name -> number of DERs violating it`; all zero for a feasible rule.
+    """
+    r = jax.tree.map(np.asarray, rule)
+    qh = np.asarray(feeder.q_hat)
+    stab = np.asarray(rule.alpha * stability_row_sums(feeder))
+    return {
+        "v_ref": int(np.sum((r.v_ref < V_REF_BOUNDS[0] - tol) | (r.v_ref > V_REF_BOUNDS[1] + tol))),
+        "delta": int(np.sum((r.delta < -tol) | (r.delta > DELTA_MAX + tol))),
+        "sigma": int(np.sum((r.sigma < r.delta + RAMP_MIN - tol) | (r.sigma > SIGMA_MAX + tol))),
+        "q_bar": int(np.sum((r.q_bar < -tol) | (r.q_bar > qh + tol))),
+        "stability": int(np.sum(stab > 1 - eps + tol)),
+    }
+
+
+def ieee1547_default(feeder: Feeder, eps: float = 0.1) -> VoltVarRule:
+    """The "Initial weights" rule: IEEE 1547-2018 Category B shape, projected.
+
+    V1..V4 = 0.92, 0.98, 1.02, 1.08 p.u. (`v_ref = 1`, `delta = 0.02`, `sigma = 0.08`),
+    `q_bar = q_hat`, then [`neogrid_jax.project_rule`][].
+    """
+    d = feeder.n_der
+    rule = VoltVarRule(jnp.ones(d), jnp.full(d, 0.02), jnp.full(d, 0.08), feeder.q_hat)
+    return project_rule(rule, feeder, eps)

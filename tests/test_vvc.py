@@ -1,0 +1,145 @@
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import neogrid_jax as ng
+from neogrid_jax._rules import _project_delta_sigma
+
+
+@pytest.fixture(scope="module")
+def feeder():
+    return ng.ieee33()
+
+
+@pytest.fixture(scope="module")
+def scenarios(feeder):
+    return ng.make_dataset(feeder, 24, seed=1, q_perturbation=None)
+
+
+def _rule(d=1, v_ref=1.0, delta=0.02, sigma=0.08, q_bar=0.5):
+    return ng.VoltVarRule(jnp.full(d, v_ref), jnp.full(d, delta), jnp.full(d, sigma),
+                          jnp.full(d, q_bar))  # fmt: skip
+
+
+def test_rule_breakpoints_symmetry_saturation():
+    r = _rule()
+    v = jnp.array([[0.90], [0.92], [0.95], [0.98], [1.0], [1.02], [1.05], [1.08], [1.2]])
+    q = np.asarray(r(v))[:, 0]
+    assert np.allclose(q, [0.5, 0.5, 0.25, 0.0, 0.0, 0.0, -0.25, -0.5, -0.5], atol=1e-12)
+    x = jnp.linspace(0.0, 0.3, 31)[:, None]
+    assert np.allclose(np.asarray(r(1.0 + x)), -np.asarray(r(1.0 - x)), atol=1e-12)
+    vp, qp = r.curve()
+    assert np.allclose(np.asarray(vp), [[0.92, 0.98, 1.02, 1.08]])
+    back = ng.VoltVarRule.from_curve(vp, qp)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(r)):
+        assert np.allclose(np.asarray(a), np.asarray(b))
+
+
+def test_projection_feasible_idempotent_and_closest(feeder):
+    key = jax.random.PRNGKey(0)
+    ks = jax.random.split(key, 4)
+    d = feeder.n_der
+    raw = ng.VoltVarRule(
+        1 + 0.2 * jax.random.normal(ks[0], (d,)), 0.05 * jax.random.normal(ks[1], (d,)),
+        0.1 + 0.1 * jax.random.normal(ks[2], (d,)), jax.random.uniform(ks[3], (d,), maxval=1.0),
+    )  # fmt: skip
+    proj = ng.project_rule(raw, feeder)
+    assert not any(ng.check_rule(proj, feeder).values())
+    again = ng.project_rule(proj, feeder)
+    for a, b in zip(jax.tree.leaves(proj), jax.tree.leaves(again)):
+        assert np.allclose(np.asarray(a), np.asarray(b), atol=1e-15)
+    # the (delta, sigma) projection is the closest feasible point: brute force on a fine grid
+    grid_d, grid_s = np.meshgrid(np.linspace(0, 0.03, 301), np.linspace(0.02, 0.18, 1601))
+    feas = grid_s >= grid_d + 0.02 - 1e-12
+    pts = np.stack([grid_d[feas], grid_s[feas]], 1)
+    for dl, sg in itertools.product([-0.02, 0.01, 0.05], [-0.05, 0.03, 0.1, 0.3]):
+        pd, ps = (float(a) for a in _project_delta_sigma(jnp.array(dl), jnp.array(sg)))
+        ours = (pd - dl) ** 2 + (ps - sg) ** 2
+        brute = np.min((pts[:, 0] - dl) ** 2 + (pts[:, 1] - sg) ** 2)
+        assert ours <= brute + 1e-9
+        assert 0 <= pd <= 0.03 and pd + 0.02 - 1e-12 <= ps <= 0.18
+
+
+def test_default_rule_is_feasible_and_stable(feeder):
+    r = ng.ieee1547_default(feeder)
+    assert not any(ng.check_rule(r, feeder).values())
+    assert float(ng.spectral_radius(r, feeder)) < 1.0
+
+
+@pytest.mark.parametrize("model_kind", ["lin", "ac"])
+def test_closed_loop_equals_direct_iteration(feeder, scenarios, model_kind):
+    model = ng.LinDistFlow(feeder) if model_kind == "lin" else ng.ExactPowerFlow(feeder)
+    rule = ng.ieee1547_default(feeder)
+    p, q = scenarios.p[0], scenarios.q[0]
+    sol = ng.closed_loop(model, feeder, rule, p, q)
+    v = jnp.ones(feeder.n_bus)
+    der = feeder.der_buses
+    for _ in range(600):
+        v = model(p, q.at[der].add(-rule(v[der])))
+    assert float(jnp.max(jnp.abs(sol.v - v))) <= 1e-9
+    assert np.allclose(np.asarray(sol.q_g), np.asarray(rule(sol.v[der])))
+
+
+def test_deq_gradient_matches_finite_differences(feeder, scenarios):
+    model = ng.LinDistFlow(feeder)
+    rule = ng.ieee1547_default(feeder)
+    rule = ng.VoltVarRule(rule.v_ref + 0.01, rule.delta + 0.005, rule.sigma, 0.8 * rule.q_bar)
+    p, q = scenarios.p[:4], scenarios.q[:4]
+    loss = lambda r: ng.vvc_loss(model, feeder, r, p, q)
+    g = jax.grad(loss)(rule)
+    for field in ("v_ref", "delta", "sigma", "q_bar"):
+        for i in (0, 17):
+            h = 1e-6
+            arr = getattr(rule, field)
+            kw = {k: getattr(rule, k) for k in ("v_ref", "delta", "sigma", "q_bar")}
+            kw[field] = arr.at[i].add(h)
+            plus = ng.VoltVarRule(**kw)
+            kw[field] = arr.at[i].add(-h)
+            minus = ng.VoltVarRule(**kw)
+            fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
+            got = float(getattr(g, field)[i])
+            assert abs(got - fd) <= 1e-6 * max(abs(fd), 1e-4), (field, i, got, fd)
+
+
+def test_unrolled_gradient_approaches_deq(feeder, scenarios):
+    model = ng.LinDistFlow(feeder)
+    rule = ng.ieee1547_default(feeder)
+    p, q = scenarios.p[:4], scenarios.q[:4]
+    g = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q))(rule)
+    gu = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, method="unroll",
+                                        unroll_steps=300))(rule)  # fmt: skip
+    a = jnp.concatenate(jax.tree.leaves(g))
+    b = jnp.concatenate(jax.tree.leaves(gu))
+    assert float(a @ b / (jnp.linalg.norm(a) * jnp.linalg.norm(b))) > 0.9999
+
+
+def test_short_training_lowers_the_loss(feeder, scenarios):
+    model = ng.LinDistFlow(feeder)
+    rule, hist = ng.train_vvc(model, feeder, scenarios, epochs=5, batch_size=8,
+                              key=jax.random.PRNGKey(0), progress=False)  # fmt: skip
+    init = ng.ieee1547_default(feeder)
+    before = float(ng.vvc_loss(model, feeder, init, scenarios.p, scenarios.q))
+    after = float(ng.vvc_loss(model, feeder, rule, scenarios.p, scenarios.q))
+    assert after < before and len(hist["loss"]) == 5
+    assert not any(ng.check_rule(rule, feeder).values())
+
+
+def test_bad_inputs(feeder, scenarios):
+    with pytest.raises(ValueError, match="DERs"):
+        ng.closed_loop("ac", feeder, _rule(d=3), scenarios.p[0], scenarios.q[0])
+    wild = _rule(d=feeder.n_der, q_bar=5.0)
+    with pytest.raises(ValueError, match="project"):
+        ng.evaluate_vvc(feeder, {"wild": wild}, scenarios)
+    nan_p = scenarios.p.at[0, 0].set(jnp.nan)
+    with pytest.raises(ValueError, match="NaN"):
+        ng.train_vvc("ac", feeder, (nan_p, scenarios.q), epochs=1, key=jax.random.PRNGKey(0),
+                     progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="NaN"):
+        ng.evaluate_vvc(feeder, {}, (nan_p, scenarios.q))
+    with pytest.raises(ValueError, match="method"):
+        ng.train_vvc("ac", feeder, scenarios, method="rnn", key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="'ac'"):
+        ng.closed_loop("dc", feeder, ng.ieee1547_default(feeder), scenarios.p[0], scenarios.q[0])
