@@ -44,7 +44,6 @@ from ._surrogates import (
     fit_least_squares as fit_least_squares,
     fit_mlp as fit_mlp,
 )
-
 from ._vvc import (
     ClosedLoopSolution as ClosedLoopSolution,
     closed_loop as closed_loop,
