@@ -72,7 +72,7 @@ def main():
         g_ref = flat(g_ref)
         for t in TS:
             for method in ("deq", "unroll"):
-                solver = ng.Anderson(rtol=1e-10, atol=1e-12, max_steps=300)
+                solver = ng.Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
                 f = grad_fn(model, feeder, method, t, solver)
                 mem = f.lower(rule, p, q).compile().memory_analysis()
                 temp = getattr(mem, "temp_size_in_bytes", float("nan"))

@@ -52,6 +52,15 @@ from ._vvc import (
     unrolled_loop as unrolled_loop,
     vvc_loss as vvc_loss,
 )
+from ._vvo import (
+    VVOError as VVOError,
+    VVOProblem as VVOProblem,
+    VVOSolution as VVOSolution,
+    evaluate_vvo as evaluate_vvo,
+    solve_vvo as solve_vvo,
+    verify_vvo as verify_vvo,
+    vvo_reference as vvo_reference,
+)
 
 try:
     __version__ = importlib.metadata.version("neogrid-jax")

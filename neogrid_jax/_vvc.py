@@ -70,7 +70,7 @@ def closed_loop(
     """The closed-loop equilibrium of the volt-var rule with model `f`.
 
     Solves `v* = f(p, q - g(v*)|_D)` with [`neogrid_jax.fixed_point`][] (Anderson by
-    default) from a flat start; differentiable in the rule (and model) parameters by the
+    default, history 3) from a flat start; differentiable in the rule (and model) parameters by the
     implicit adjoint.
 
     **Arguments:**
@@ -94,7 +94,9 @@ def closed_loop(
         raise ValueError(
             f"`p` and `q` must have shape ({n},) or (B, {n}); got {p.shape}, {q.shape}."
         )
-    solver = Anderson(rtol=1e-10, atol=1e-12, max_steps=300) if solver is None else solver
+    solver = (
+        Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300) if solver is None else solver
+    )
     der = feeder.der_buses
     fn = _loop_map(model, der)
 

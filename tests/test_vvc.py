@@ -143,3 +143,20 @@ def test_bad_inputs(feeder, scenarios):
         ng.train_vvc("ac", feeder, scenarios, method="rnn", key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="'ac'"):
         ng.closed_loop("dc", feeder, ng.ieee1547_default(feeder), scenarios.p[0], scenarios.q[0])
+
+
+def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios):
+    import pandapower.networks as pn
+    from helpers import pandapower_volt_var, quiet_pandapower_network
+
+    net = quiet_pandapower_network(pn.case33bw)
+    base = ng.ieee1547_default(feeder)
+    other = ng.project_rule(
+        ng.VoltVarRule(base.v_ref + 0.03, base.delta - 0.01, base.sigma + 0.02, base.q_bar),
+        feeder,
+    )
+    for rule, k in ((base, 0), (other, 1)):
+        v = ng.closed_loop("ac", feeder, rule, scenarios.p[k], scenarios.q[k]).v
+        ref = pandapower_volt_var(net, feeder, rule, np.asarray(scenarios.p[k]),
+                                  np.asarray(scenarios.q[k]))  # fmt: skip
+        assert np.max(np.abs(ref - np.asarray(v))) <= 1e-6

@@ -1,0 +1,148 @@
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+import neogrid_jax as ng
+
+
+@pytest.fixture(scope="module")
+def feeder():
+    return ng.ieee33(der_buses="paper8")
+
+
+@pytest.fixture(scope="module")
+def data(feeder):
+    return ng.make_dataset(feeder, 1500, seed=0)
+
+
+@pytest.fixture(scope="module")
+def scenarios(feeder):
+    return ng.make_dataset(feeder, 5, seed=1, q_perturbation=None)
+
+
+@pytest.fixture(scope="module")
+def small_nn(data):
+    return ng.fit_mlp(data, hidden=6, key=jax.random.PRNGKey(3), steps=400, ls_units=2,
+                      progress=False)  # fmt: skip
+
+
+def _brute_force(model, feeder, p, q):
+    """min over all activation patterns of the LP with that pattern fixed (scipy HiGHS)."""
+    w1, b1, w2, b2 = (np.asarray(a) for a in model.affine_relu())
+    n, der = feeder.n_bus, np.asarray(feeder.der_buses)
+    d, k = der.size, w1.shape[0]
+    z0 = w1 @ np.concatenate([p, q]) + b1
+    a = -w1[:, n + der]
+    lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+    best = np.inf
+    for pattern in itertools.product([0, 1], repeat=k):
+        s = np.array(pattern, float)
+        c_s = w2 @ (s * z0) + b2
+        g_s = w2 @ (s[:, None] * a)
+        # variables [qg (d), t (n)]: min sum t, t >= +-(c + G qg - 1)
+        a_ub = np.block([[g_s, -np.eye(n)], [-g_s, -np.eye(n)]])
+        b_ub = np.concatenate([1 - c_s, c_s - 1])
+        sign = np.where(s > 0, -1.0, 1.0)  # active: z >= 0 -> -A qg <= z0
+        a_ub = np.vstack([a_ub, np.hstack([sign[:, None] * a, np.zeros((k, n))])])
+        b_ub = np.concatenate([b_ub, -sign * z0])
+        res = linprog(np.r_[np.zeros(d), np.ones(n)], A_ub=a_ub, b_ub=b_ub,
+                      bounds=[*zip(lo, hi), *[(0, None)] * n], method="highs")  # fmt: skip
+        if res.status == 0:
+            best = min(best, res.fun)
+    return best
+
+
+def test_milp_equals_brute_force_over_activation_patterns(feeder, small_nn, scenarios):
+    prob = ng.VVOProblem(small_nn, feeder)
+    for k in range(5):
+        p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+        sol = prob.solve(p, q, mip_gap=1e-9)
+        assert sol.status == "optimal"
+        assert abs(sol.objective - _brute_force(small_nn, feeder, p, q)) <= 1e-6
+
+
+def test_lp_models_verified_and_within_limits(feeder, data, scenarios):
+    for model in (ng.LinDistFlow(feeder), ng.fit_least_squares(data)):
+        sol = ng.solve_vvo(model, feeder, scenarios.p[0], scenarios.q[0])
+        assert sol.status == "optimal" and sol.n_binary == 0
+        assert np.all(sol.q_g <= np.asarray(feeder.q_max) + 1e-9)
+        assert np.all(sol.q_g >= np.asarray(feeder.q_min) - 1e-9)
+
+
+def test_highs_agrees_with_scip(feeder, data, scenarios):
+    pytest.importorskip("pyscipopt")
+    nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
+    prob = ng.VVOProblem(nn, feeder)
+    for k in range(2):
+        p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+        a = prob.solve(p, q, mip_gap=1e-9)
+        b = prob.solve(p, q, solver="SCIP", mip_gap=1e-9)
+        assert abs(a.objective - b.objective) <= 1e-6
+
+
+def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
+    """The cvxpy 1.9.3 + HiGHS bug returned 'optimal' points inconsistent with the model
+    (an expression divided by a scalar, e.g. `X @ q / 10`). With the pinned cvxpy we
+    reproduce its effect on the returned point and check that verification rejects it."""
+    import cvxpy as cp
+
+    model = ng.LinDistFlow(feeder)
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    sol = ng.solve_vvo(model, feeder, p, q)
+    ng.verify_vvo(model, feeder, p, q, sol)  # the genuine answer passes
+    wrong = ng.VVOSolution(sol.q_g / 10, sol.v_model, sol.objective, "optimal", 0.0, 0, 0.0)
+    with pytest.raises(ng.VVOError, match="Verification failed"):
+        ng.verify_vvo(model, feeder, p, q, wrong)
+    # the original case: an LP written with `X @ q / 10`, solved through cvxpy + HiGHS
+    x = np.asarray(model.X)[:, np.asarray(feeder.der_buses)]
+    qv = cp.Variable(x.shape[1])
+    t = cp.Variable(x.shape[0])
+    c = np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
+    v = c + 10 * (x @ qv / 10)
+    prob = cp.Problem(cp.Minimize(cp.sum(t)), [t >= v - 1, t >= 1 - v, qv >= -0.1, qv <= 0.6])
+    prob.solve(solver=cp.HIGHS)
+    answer = ng.VVOSolution(np.asarray(qv.value), np.asarray(v.value), float(prob.value),
+                            prob.status, 0.0, 0, 0.0)  # fmt: skip
+    if tuple(int(a) for a in cp.__version__.split(".")[:2]) >= (1, 9):
+        with pytest.raises(ng.VVOError):
+            ng.verify_vvo(model, feeder, p, q, answer)
+    else:
+        ng.verify_vvo(model, feeder, p, q, answer)  # correct on the pinned cvxpy
+        assert abs(answer.objective - sol.objective) <= 1e-7
+
+
+def test_bad_inputs(feeder, data, scenarios, small_nn):
+    p, q = scenarios.p[0], scenarios.q[0]
+    inverted = eqx.tree_at(lambda f: f.q_min, feeder, feeder.q_max + 0.1)
+    with pytest.raises(ValueError, match="inverted"):
+        ng.solve_vvo(ng.LinDistFlow(feeder), inverted, p, q)
+    nonfinite = eqx.tree_at(lambda f: f.q_max, feeder, feeder.q_max.at[0].set(jnp.inf))
+    with pytest.raises(ValueError, match="finite"):
+        ng.solve_vvo(ng.LinDistFlow(feeder), nonfinite, p, q)
+    other = ng.radial_feeder([-1, 0, 1], [0.1] * 3, [0.1] * 3, [0.1] * 3, [0.0] * 3)
+    with pytest.raises(ValueError, match="buses"):
+        ng.solve_vvo(ng.LinDistFlow(other), feeder, p, q)
+    deep = ng.fit_mlp(data, hidden=(4, 4), key=jax.random.PRNGKey(0), steps=10, progress=False)
+    with pytest.raises(ValueError, match="one hidden layer"):
+        ng.solve_vvo(deep, feeder, p, q)
+    with pytest.raises(ValueError, match="supports LinDistFlow"):
+        ng.solve_vvo(ng.ExactPowerFlow(feeder), feeder, p, q)
+    with pytest.raises(ValueError, match="finite"):
+        ng.solve_vvo(small_nn, feeder, p.at[0].set(jnp.nan), q)
+
+
+def test_exact_ac_reference_beats_or_matches_surrogate_setpoints(feeder, data, scenarios):
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    ref = ng.vvo_reference(feeder, p, q)
+    der = np.asarray(feeder.der_buses)
+    for model in (ng.LinDistFlow(feeder), ng.fit_least_squares(data)):
+        sol = ng.solve_vvo(model, feeder, p, q)
+        qn = q.copy()
+        qn[der] -= sol.q_g
+        v = np.asarray(ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(qn)).v)
+        assert ref.objective <= np.sum(np.abs(v - 1)) + 1e-9
