@@ -61,3 +61,67 @@ def plot_voltage_profile(
     ax.legend(fontsize=8)
     _save(fig, path)
     plt.close(fig)
+
+
+def plot_parity(v_true, v_pred, path, *, title="NN surrogate vs exact AC voltages", n_max=4000):
+    """Scatter of predicted against exact voltages (p.u.)."""
+    plt = _pyplot()
+    t = np.asarray(v_true).ravel()
+    p = np.asarray(v_pred).ravel()
+    if t.size > n_max * 32:
+        idx = np.random.default_rng(0).choice(t.size, n_max * 32, replace=False)
+        t, p = t[idx], p[idx]
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.scatter(t, p, s=1, alpha=0.3)
+    lo, hi = float(min(t.min(), p.min())), float(max(t.max(), p.max()))
+    ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+    ax.set_xlabel("exact |v| (p.u.)")
+    ax.set_ylabel("predicted |v| (p.u.)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_rules(rules: Mapping[str, object], path, *, reference: str | None = None,
+               title="Volt-var curves per DER"):  # fmt: skip
+    """The rules' q(v) curves for every DER (thin lines), one panel per rule."""
+    plt = _pyplot()
+    labels = list(rules)
+    fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 3.5), sharey=True,
+                             squeeze=False)  # fmt: skip
+    v = np.linspace(0.85, 1.15, 301)
+    for ax, label in zip(axes[0], labels):
+        rule = rules[label]
+        d = int(np.shape(rule.v_ref)[0])
+        q = np.asarray(rule(np.repeat(v[:, None], d, axis=1)))
+        ax.plot(v, q, lw=0.7, alpha=0.6)
+        if reference is not None and label != reference:
+            qr = np.asarray(rules[reference](np.repeat(v[:, None], d, axis=1)))
+            ax.plot(v, qr[:, 0], "k--", lw=1.5, label=f"{reference} (first DER)")
+            ax.legend(fontsize=7)
+        ax.set_title(label)
+        ax.set_xlabel("v (p.u.)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("q_g (MVAr, injection +)")
+    fig.suptitle(title, y=1.04)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabel="loss",
+                title="Training curves", logy=True):  # fmt: skip
+    """Loss curves, one line per label."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, y in curves.items():
+        ax.plot(np.arange(1, len(y) + 1), np.asarray(y), label=label)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(fig, path)
+    plt.close(fig)

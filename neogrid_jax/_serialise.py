@@ -11,6 +11,7 @@ import numpy as np
 
 from ._feeder import Feeder
 from ._io import array_digest, atomic_savez, read_npz
+from ._rules import VoltVarRule
 from ._surrogates import MLP, LeastSquares, LinDistFlow
 
 FORMAT_VERSION = 1
@@ -23,10 +24,15 @@ def _describe(model) -> dict:
         return dict(kind="LeastSquares", n_bus=model.n_bus)
     if isinstance(model, MLP):
         return dict(kind="MLP", n_bus=model.n_bus, hidden=list(model.hidden))
+    if isinstance(model, VoltVarRule):
+        return dict(kind="VoltVarRule", n_der=model.n_der)
     raise ValueError(f"save_model does not know how to save a {type(model).__name__}.")
 
 
 def _skeleton(meta: dict):
+    if meta.get("kind") == "VoltVarRule":
+        d = int(meta["n_der"])
+        return VoltVarRule(*(jnp.zeros(d) for _ in range(4)))
     n = int(meta["n_bus"])
     h = meta.get("feeder_hash", "")
     kind = meta.get("kind")
@@ -43,7 +49,7 @@ def _skeleton(meta: dict):
 
 
 def save_model(path: str | os.PathLike, model) -> None:
-    """Save a surrogate (LinDistFlow, LeastSquares, MLP) atomically.
+    """Save a surrogate (LinDistFlow, LeastSquares, MLP) or a VoltVarRule atomically.
 
     **Arguments:**
 
@@ -51,7 +57,7 @@ def save_model(path: str | os.PathLike, model) -> None:
     - `model`: the model.
     """
     meta = _describe(model)
-    meta.update(kind_format=FORMAT_VERSION, feeder_hash=model.feeder_hash)
+    meta.update(kind_format=FORMAT_VERSION, feeder_hash=getattr(model, "feeder_hash", ""))
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, model)
     leaves = np.frombuffer(buf.getvalue(), dtype=np.uint8)
@@ -78,7 +84,11 @@ def load_model(path: str | os.PathLike, feeder: Feeder | None = None):
     meta, arrays = read_npz(path, "model")
     if "leaves" not in arrays or array_digest(arrays["leaves"]) != meta.get("digest"):
         raise ValueError(f"{str(path)!r} is corrupted: its data does not match its digest.")
-    if feeder is not None and meta.get("feeder_hash") != feeder.fingerprint():
+    if (
+        feeder is not None
+        and meta.get("feeder_hash")
+        and meta["feeder_hash"] != feeder.fingerprint()
+    ):
         raise ValueError(
             f"{str(path)!r} holds a model for feeder hash {meta.get('feeder_hash')!r}, "
             f"not for {feeder.name!r} ({feeder.fingerprint()})."
