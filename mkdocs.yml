@@ -2,6 +2,7 @@ site_name: neogrid-jax
 docs_dir: docs
 nav:
   - Home: index.md
+  - Quick start: quickstart.md
   - Conventions: conventions.md
   - Concepts: concepts.md
   - API: api.md

@@ -48,6 +48,7 @@ from ._vvc import (
     ClosedLoopSolution as ClosedLoopSolution,
     closed_loop as closed_loop,
     evaluate_vvc as evaluate_vvc,
+    pandapower_closed_loop as pandapower_closed_loop,
     train_vvc as train_vvc,
     unrolled_loop as unrolled_loop,
     vvc_loss as vvc_loss,

@@ -268,6 +268,10 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
             histories[label] = hist["loss"]
             seconds[label] = hist["seconds"]
             save_model(out / f"rule_{rule_keys[label]}.npz", rule)
+            print(
+                f"  trained the {label} rule: {settings['vvc_epochs']} epochs in "
+                f"{hist['seconds']:.1f} s, final loss {hist['loss'][-1]:.4e}"
+            )
         rules["Initial weights"] = ieee1547_default(feeder, settings["vvc_eps"])
         stats = _rule_stats(rules, feeder, settings["vvc_eps"])
         for label, s in stats.items():

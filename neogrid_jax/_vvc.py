@@ -293,3 +293,50 @@ def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1) ->
     rows.append(("No correction", (s["mean_deviation_pct"], s["pct_above_5"], s["pct_above_7"])))
     return Table("VVC on the exact AC power flow", ("mean |v-1| (%)", "> 5 % (%)", "> 7 % (%)"),
                  tuple(rows), (".2f", ".2f", ".2f"))  # fmt: skip
+
+
+def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
+                           damping: float = 1.5, max_iter: int = 300) -> np.ndarray:  # fmt: skip
+    """The same closed loop run by pandapower's own `DERController` with a `QVCurve`.
+
+    An independent cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"`: DERs
+    become static generators (p = 0, sn_mva = 1 so curve values are MVAr) at the feeder's
+    DER buses, loads one per feeder bus, and pandapower iterates its controllers with
+    Newton power flows (tolerance 1e-10 MVA) to convergence.
+
+    **Arguments:**
+
+    - `net`: the pandapower network the feeder was built from.
+    - `feeder`, `rule`: as for `closed_loop`.
+    - `p`, `q`: one scenario's net loads (MW / MVAr), shape `(N,)`.
+    - `damping`, `max_iter`: pandapower's controller damping and iteration limit.
+
+    **Returns:**
+
+    The equilibrium voltage magnitudes in feeder order.
+    """
+    import copy
+    import warnings
+
+    import pandapower as pp
+    from pandapower.control import DERController
+    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
+
+    _check_rule_feeder(rule, feeder)
+    net = copy.deepcopy(net)
+    net.load.drop(net.load.index, inplace=True)
+    net.sgen.drop(net.sgen.index, inplace=True)
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    for i, b in enumerate(feeder.bus_names):
+        pp.create_load(net, bus=b, p_mw=float(p[i]), q_mvar=float(q[i]))
+    vp, qp = (np.asarray(a) for a in rule.curve())
+    for k, i in enumerate(np.asarray(feeder.der_buses)):
+        sg = pp.create_sgen(net, bus=feeder.bus_names[int(i)], p_mw=0.0, q_mvar=0.0, sn_mva=1.0)
+        curve = QVCurve(vm_points_pu=list(vp[k]), q_points_pu=list(qp[k]))
+        DERController(net, [sg], q_model=QModelQVCurve(curve), damping_coef=damping,
+                      max_q_error=1e-10, max_p_error=1e-10)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50,
+                 run_control=True, max_iter=max_iter)  # fmt: skip
+    return net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()

@@ -401,7 +401,10 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
             solve = lambda pp, qq: vvo_reference(feeder, pp, qq)  # noqa: E731
         sols = []
         for k in range(p.shape[0]):
-            sols.append(solve(p[k], q[k]))
+            sol = solve(p[k], q[k])
+            if sol.status != "optimal":
+                raise VVOError(f"{label}: scenario {k} ended with status {sol.status!r}.")
+            sols.append(sol)
             bar.update()
         qg = np.stack([s.q_g for s in sols])
         qn = q.copy()

@@ -36,31 +36,3 @@ def quiet_pandapower_network(factory, *args, **kwargs):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return factory(*args, **kwargs)
-
-
-def pandapower_volt_var(net, feeder, rule, p, q, damping=1.5, max_iter=300):
-    """The closed loop with pandapower's own DERController / QVCurve, run to convergence.
-
-    DERs are static generators (p = 0, sn_mva = 1, so curve values are MVAr) at the
-    feeder's DER buses; loads are one per feeder bus. Returns |v| in feeder order.
-    """
-    import pandapower as pp
-    from pandapower.control import DERController
-    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
-
-    net = copy.deepcopy(net)
-    net.load.drop(net.load.index, inplace=True)
-    net.sgen.drop(net.sgen.index, inplace=True)
-    for i, b in enumerate(feeder.bus_names):
-        pp.create_load(net, bus=b, p_mw=float(p[i]), q_mvar=float(q[i]))
-    vp, qp = (np.asarray(a) for a in rule.curve())
-    for k, i in enumerate(np.asarray(feeder.der_buses)):
-        sg = pp.create_sgen(net, bus=feeder.bus_names[int(i)], p_mw=0.0, q_mvar=0.0, sn_mva=1.0)
-        curve = QVCurve(vm_points_pu=list(vp[k]), q_points_pu=list(qp[k]))
-        DERController(net, [sg], q_model=QModelQVCurve(curve), damping_coef=damping,
-                      max_q_error=1e-10, max_p_error=1e-10)  # fmt: skip
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50,
-                 run_control=True, max_iter=max_iter)  # fmt: skip
-    return net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()

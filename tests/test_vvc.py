@@ -147,7 +147,7 @@ def test_bad_inputs(feeder, scenarios):
 
 def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios):
     import pandapower.networks as pn
-    from helpers import pandapower_volt_var, quiet_pandapower_network
+    from helpers import quiet_pandapower_network
 
     net = quiet_pandapower_network(pn.case33bw)
     base = ng.ieee1547_default(feeder)
@@ -157,6 +157,6 @@ def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios)
     )
     for rule, k in ((base, 0), (other, 1)):
         v = ng.closed_loop("ac", feeder, rule, scenarios.p[k], scenarios.q[k]).v
-        ref = pandapower_volt_var(net, feeder, rule, np.asarray(scenarios.p[k]),
+        ref = ng.pandapower_closed_loop(net, feeder, rule, np.asarray(scenarios.p[k]),
                                   np.asarray(scenarios.q[k]))  # fmt: skip
         assert np.max(np.abs(ref - np.asarray(v))) <= 1e-6
