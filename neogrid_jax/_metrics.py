@@ -22,11 +22,13 @@ class Table:
         return {
             "title": self.title,
             "columns": list(self.columns),
-            "rows": {label: dict(zip(self.columns, vals)) for label, vals in self.rows},
+            "rows": [
+                dict(model=label, **dict(zip(self.columns, vals))) for label, vals in self.rows
+            ],
         }
 
     def markdown(self) -> str:
-        head = "| model | " + " | ".join(self.columns) + " |"
+        head = "| model | " + " | ".join(c.replace("|", "\\|") for c in self.columns) + " |"
         sep = "|---|" + "---:|" * len(self.columns)
         body = [
             f"| {label} | " + " | ".join(format(v, f) for v, f in zip(vals, self.formats)) + " |"

@@ -53,6 +53,7 @@ _FILE_KEYS = {"LinDistFlow": "lin", "Linear Regression (LS)": "ls", "NEO-Grid (N
 def settings_for(feeder_name: str, seed: int, quick: bool) -> dict:
     """All settings of a run (what the cache is keyed on)."""
     return dict(
+        cache_format=2,
         feeder=feeder_name,
         seed=int(seed),
         quick=bool(quick),
@@ -342,10 +343,12 @@ def _plots(out, feeder, models, test1, test2, vvo_v, rules, rec1, rec3):
 
 def _fmt_table(table: dict, paper: dict | None, fmts, paper_fmt=".2f") -> str:
     cols = table["columns"]
-    head = "| model | " + " | ".join(cols) + (" | paper |" if paper else " |")
+    head = "| model | " + " | ".join(c.replace("|", "\\|") for c in cols)
+    head += " | paper |" if paper else " |"
     sep = "|---|" + "---:|" * len(cols) + ("---|" if paper else "")
     lines = [head, sep]
-    for label, vals in table["rows"].items():
+    for row in table["rows"]:
+        label, vals = row["model"], row
         cells = " | ".join(format(vals[c], f) for c, f in zip(cols, fmts))
         pap = ""
         if paper is not None:

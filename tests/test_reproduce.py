@@ -21,7 +21,10 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys):
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
     first = time.perf_counter() - t0
     res = json.loads((out / "results.json").read_text())
-    t1, t2, t3 = (res["tables"][k]["rows"] for k in ("table1", "table2", "table3"))
+    t1, t2, t3 = (
+        {r["model"]: {c: v for c, v in r.items() if c != "model"} for r in res["tables"][k]["rows"]}
+        for k in ("table1", "table2", "table3")
+    )
     for table in (t1, t2, t3):
         for row in table.values():
             assert all(np.isfinite(v) for v in row.values())
