@@ -86,7 +86,7 @@ def main():
     print(
         f"{BATCH} problems, n = {N}, contraction 0.95, tolerance {TOL:g}, device {jax.devices()[0]}"
     )
-    print("| solver | map evaluations (max) | wall time (ms) | max |x - x_Anderson| |")
+    print("| solver | map evaluations (max) | wall time (ms) | max \\|x - x_Anderson\\| |")
     print("|---|---:|---:|---:|")
     for label, steps, dt, diff in rows:
         print(f"| {label} | {steps} | {1e3 * dt:.1f} | {diff:.1e} |")

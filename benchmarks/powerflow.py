@@ -55,6 +55,7 @@ def run_neogrid(feeder, p, q):
 def run_pandapower(net, p, q):
     net = copy.deepcopy(net)
     loads = net.load.index.to_numpy()
+    pp.runpp(net, algorithm="nr", tolerance_mva=1e-10)  # warm-up (numba compilation, if any)
     out = []
     t = time.perf_counter()
     for k in range(p.shape[0]):
@@ -171,7 +172,7 @@ def main():
         print("(lightsim2grid not installed: pip install '.[bench]')")
     ref = rows[0][1]
     print(f"case33bw, {args.scenarios} dataset-1 scenarios, device {jax.devices()[0]}")
-    print("| tool | power flows / s | neogrid_jax / tool | max |v - v_pandapower| (200) |")
+    print("| tool | power flows / s | neogrid_jax / tool | max \\|v - v_pandapower\\| (200) |")
     print("|---|---:|---:|---:|")
     for label, rate, v in rows:
         diff = np.max(np.abs(v[:n_pp] - v_pp))
