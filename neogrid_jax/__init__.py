@@ -59,6 +59,7 @@ from ._vvo import (
     VVOSolution as VVOSolution,
     evaluate_vvo as evaluate_vvo,
     solve_vvo as solve_vvo,
+    solve_vvo_batch as solve_vvo_batch,
     verify_vvo as verify_vvo,
     vvo_reference as vvo_reference,
 )

@@ -365,8 +365,102 @@ def vvo_reference(feeder: Feeder, p, q, *, q0=None, max_iter: int = 200, tol: fl
     return VVOSolution(qg, v, f, "optimal", elapsed, 0, abs(f2 - f))
 
 
+_WORKER: dict = {}
+
+
+def _worker_init(feeder_fields: dict, model_path: str | None, options: dict) -> None:
+    jax.config.update("jax_enable_x64", True)
+    from ._serialise import load_model
+
+    fields = {
+        k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in feeder_fields.items()
+    }
+    feeder = Feeder(**fields)
+    _WORKER["feeder"] = feeder
+    _WORKER["options"] = options
+    _WORKER["problem"] = None if model_path is None else VVOProblem(load_model(model_path), feeder)
+
+
+def _worker_solve(scenario):
+    p, q = scenario
+    if _WORKER["problem"] is None:
+        return vvo_reference(_WORKER["feeder"], p, q)
+    return _WORKER["problem"].solve(p, q, **_WORKER["options"])
+
+
+def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: str = "HIGHS",
+                    time_limit: float | None = None, mip_gap: float = 1e-7,
+                    progress: bool = False) -> list[VVOSolution]:  # fmt: skip
+    """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
+
+    **Arguments:**
+
+    - `model`: a surrogate as for [`neogrid_jax.solve_vvo`][], or `"ac"` for
+        [`neogrid_jax.vvo_reference`][].
+    - `feeder`: the feeder; `p`, `q`: `(B, N)` scenarios.
+    - `workers`: number of worker processes (spawned; each loads the model from a
+        temporary `.npz` written by `save_model`, so no model object is pickled).
+    - `solver`, `time_limit`, `mip_gap`: as for `solve_vvo`.
+    - `progress`: show a progress bar.
+
+    **Returns:**
+
+    One [`neogrid_jax.VVOSolution`][] per scenario, in order. Raises `VVOError` unless
+    every solve is optimal and verified.
+    """
+    import concurrent.futures as cf
+    import dataclasses as dc
+    import multiprocessing as mp
+    import tempfile
+
+    from tqdm.auto import tqdm
+
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    if p.ndim != 2 or p.shape != q.shape or p.shape[1] != feeder.n_bus:
+        raise ValueError(f"`p` and `q` must have shape (B, {feeder.n_bus}).")
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"`workers` must be a positive integer, got {workers}.")
+    options = dict(solver=solver, time_limit=time_limit, mip_gap=mip_gap)
+    reference = isinstance(model, str)
+    if reference and model != "ac":
+        raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
+    scenarios = [(p[k], q[k]) for k in range(p.shape[0])]
+    bar = tqdm(total=len(scenarios), desc="solve_vvo", disable=not progress)
+    if workers == 1:
+        prob = None if reference else VVOProblem(model, feeder)
+        sols = []
+        for pk, qk in scenarios:
+            sols.append(
+                vvo_reference(feeder, pk, qk) if reference else prob.solve(pk, qk, **options)
+            )
+            bar.update()
+    else:
+        from ._serialise import save_model
+
+        fields = {f.name: getattr(feeder, f.name) for f in dc.fields(feeder)}
+        fields = {k: np.asarray(v) if isinstance(v, jax.Array) else v for k, v in fields.items()}
+        with tempfile.TemporaryDirectory() as tmp:
+            path = None
+            if not reference:
+                path = f"{tmp}/model.npz"
+                save_model(path, model)
+            ctx = mp.get_context("spawn")
+            with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                        initargs=(fields, path, options)) as pool:  # fmt: skip
+                sols = []
+                for sol in pool.map(_worker_solve, scenarios):
+                    sols.append(sol)
+                    bar.update()
+    bar.close()
+    for k, sol in enumerate(sols):
+        if sol.status != "optimal":
+            raise VVOError(f"Scenario {k} ended with status {sol.status!r}.")
+    return sols
+
+
 def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
-                 progress: bool = True) -> tuple[Table, dict]:  # fmt: skip
+                 workers: int = 1, progress: bool = True) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 2: exact AC voltages at each method's VVO setpoints.
 
     **Arguments:**
@@ -375,6 +469,7 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
     - `models`: label -> surrogate (`LinDistFlow`, `LeastSquares`, one-hidden-layer `MLP`).
     - `p`, `q`: the test scenarios, `(B, N)`.
     - `reference`: add the exact-AC optimum row.
+    - `workers`: worker processes for the solves (see [`neogrid_jax.solve_vvo_batch`][]).
     - `progress`: show a progress bar.
 
     **Returns:**
@@ -383,8 +478,6 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
     1 %, 3 %, 5 %, median and max solve time per scenario), and per label the setpoints,
     exact voltages, objectives and solve times.
     """
-    from tqdm.auto import tqdm
-
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     if p.ndim != 2 or p.shape != q.shape or p.shape[1] != feeder.n_bus:
@@ -392,20 +485,11 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
     der = np.asarray(feeder.der_buses)
     details = {}
     labels = list(models) + (["Exact AC (reference)"] if reference else [])
-    bar = tqdm(total=len(labels) * p.shape[0], desc="evaluate_vvo", disable=not progress)
     for label in labels:
-        if label in models:
-            prob = VVOProblem(models[label], feeder)
-            solve = lambda pp, qq, prob=prob: prob.solve(pp, qq)  # noqa: E731
-        else:
-            solve = lambda pp, qq: vvo_reference(feeder, pp, qq)  # noqa: E731
-        sols = []
-        for k in range(p.shape[0]):
-            sol = solve(p[k], q[k])
-            if sol.status != "optimal":
-                raise VVOError(f"{label}: scenario {k} ended with status {sol.status!r}.")
-            sols.append(sol)
-            bar.update()
+        model = models.get(label, "ac")
+        if progress:
+            print(f"  VVO with {label} ...", flush=True)
+        sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress)
         qg = np.stack([s.q_g for s in sols])
         qn = q.copy()
         qn[:, der] -= qg
@@ -415,7 +499,6 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
         details[label] = dict(q_g=qg, v=np.asarray(pf.v), objective=[s.objective for s in sols],
                               solve_time=[s.solve_time for s in sols],
                               n_binary=[s.n_binary for s in sols])  # fmt: skip
-    bar.close()
     pf0 = power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
     details["No correction"] = dict(q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(pf0.v),
                                     solve_time=[0.0])  # fmt: skip

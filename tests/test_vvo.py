@@ -146,3 +146,14 @@ def test_exact_ac_reference_beats_or_matches_surrogate_setpoints(feeder, data, s
         qn[der] -= sol.q_g
         v = np.asarray(ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(qn)).v)
         assert ref.objective <= np.sum(np.abs(v - 1)) + 1e-9
+
+
+def test_parallel_workers_give_the_same_answers(feeder, small_nn, scenarios):
+    p, q = scenarios.p[:3], scenarios.q[:3]
+    serial = ng.solve_vvo_batch(small_nn, feeder, p, q, workers=1)
+    parallel = ng.solve_vvo_batch(small_nn, feeder, p, q, workers=2)
+    for a, b in zip(serial, parallel):
+        assert abs(a.objective - b.objective) <= 1e-9
+        assert np.allclose(a.q_g, b.q_g, atol=1e-7)
+    with pytest.raises(ValueError, match="workers"):
+        ng.solve_vvo_batch(small_nn, feeder, p, q, workers=0)
