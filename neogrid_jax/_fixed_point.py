@@ -17,7 +17,7 @@ import jax
 import jax.lax as lax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
-from jaxtyping import Array, Bool, Float, Int, PyTree
+from jaxtyping import Array, Float, Int, PyTree
 
 
 class RESULTS(eqx.Enumeration):
@@ -309,10 +309,6 @@ def _solve_fwd(perturbed, fn, x0, solver, adjoint_solver, throw):
     return out, out[0]
 
 
-def _zero_like_cotangent(value):
-    return jax.tree.map(jnp.zeros_like, value)
-
-
 @_solve.def_bwd
 def _solve_bwd(residuals, grad_obj, perturbed, fn, x0, solver, adjoint_solver, throw):
     del x0
@@ -470,8 +466,3 @@ def fixed_point_vjp(
     _, adj = _adjoint(flat_lam_fn, value, cotangent, solver)
     (grads,) = vjp_args(adj.value)
     return grads, adj
-
-
-def converged(result: RESULTS) -> Bool[Array, "*batch"]:
-    """`True` where `result` is `RESULTS.successful`."""
-    return result == RESULTS.successful
