@@ -119,23 +119,41 @@ def _project_delta_sigma(delta, sigma):
     return jnp.where(inside, delta, cd), jnp.where(inside, sigma, cs)
 
 
-def project_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1) -> VoltVarRule:
-    """Project onto the IEEE 1547 bounds, then enforce the stability constraint.
+def _project_box(delta, sigma, q_bar, q_hat):
+    delta, sigma = _project_delta_sigma(delta, sigma)
+    return delta, sigma, jnp.clip(q_bar, 0.0, q_hat)
 
-    1. The exact Euclidean projection onto the box `0.95 <= v_ref <= 1.05`,
-       `0 <= q_bar <= q_hat` and the polygon `0 <= delta <= 0.03`,
-       `delta + 0.02 <= sigma <= 0.18` (closed form per DER: the point itself if inside,
-       else the nearest of its projections onto the polygon's four edges).
-    2. The polytopic stability constraint `alpha_i sum_{j in D} |X_ij| <= 1 - eps` is then
-       enforced by lowering `q_bar` alone to `(1 - eps) (sigma - delta) / sum_j |X_ij|`
-       where it is exceeded (the breakpoints stay where step 1 put them). The result
-       satisfies every constraint, and the map is idempotent.
+
+def _project_halfspace(delta, sigma, q_bar, c):
+    """Projection onto {q_bar <= c (sigma - delta)}, normal (c, -c, 1) in (delta, sigma, q_bar)."""
+    viol = q_bar - c * (sigma - delta)
+    t = jnp.maximum(viol, 0.0) / (2 * c * c + 1)
+    return delta - t * c, sigma + t * c, q_bar - t
+
+
+def project_rule(
+    rule: VoltVarRule, feeder: Feeder, eps: float = 0.1, *, iterations: int = 200
+) -> VoltVarRule:
+    """The Euclidean projection onto the IEEE 1547 bounds and the stability set.
+
+    Per DER the constraints on `(delta, sigma, q_bar)` form a convex polytope: the polygon
+    `0 <= delta <= 0.03`, `delta + 0.02 <= sigma <= 0.18`, the box `0 <= q_bar <= q_hat`,
+    and the polytopic stability condition `alpha_i sum_{j in D} |X_ij| <= 1 - eps`, which
+    with `alpha = q_bar / (sigma - delta)` is the half-space
+    `q_bar <= c_i (sigma - delta)`, `c_i = (1 - eps) / sum_{j in D} |X_ij|`. `v_ref` is
+    clipped to `[0.95, 1.05]`. The projection onto the polytope is computed by Dykstra's
+    alternating projections between the polygon-box (closed form: the point itself if
+    inside, else the nearest of its projections onto the polygon's edges) and the
+    half-space (closed form), `iterations` rounds, vectorised over the DERs. A last
+    feasibility step lowers `q_bar` to `c_i (sigma - delta)` where round-off leaves it above,
+    so the result satisfies every constraint exactly; a feasible rule is returned unchanged.
 
     **Arguments:**
 
     - `rule`: the rule.
     - `feeder`: supplies `q_hat`, the DER buses and `X`.
     - `eps`: the stability margin.
+    - `iterations`: Dykstra rounds.
 
     **Returns:**
 
@@ -146,10 +164,23 @@ def project_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1) -> VoltVar
     if not (0.0 <= eps < 1.0):
         raise ValueError(f"`eps` must lie in [0, 1), got {eps}.")
     v_ref = jnp.clip(rule.v_ref, *V_REF_BOUNDS)
-    delta, sigma = _project_delta_sigma(rule.delta, rule.sigma)
-    q_bar = jnp.clip(rule.q_bar, 0.0, feeder.q_hat)
-    q_stab = (1.0 - eps) * (sigma - delta) / stability_row_sums(feeder)
-    return VoltVarRule(v_ref, delta, sigma, jnp.minimum(q_bar, q_stab))
+    c = (1.0 - eps) / stability_row_sums(feeder)
+    q_hat = feeder.q_hat
+    x0 = (rule.delta, rule.sigma, rule.q_bar)
+    zero = tuple(jnp.zeros_like(a) for a in x0)
+
+    def body(_, carry):
+        x, pa, pb = carry
+        y = _project_box(*(xi + pi for xi, pi in zip(x, pa)), q_hat)
+        pa = tuple(xi + pi - yi for xi, pi, yi in zip(x, pa, y))
+        x = _project_halfspace(*(yi + qi for yi, qi in zip(y, pb)), c)
+        pb = tuple(yi + qi - xi for yi, qi, xi in zip(y, pb, x))
+        return x, pa, pb
+
+    x, _, _ = jax.lax.fori_loop(0, iterations, body, (x0, zero, zero))
+    delta, sigma, q_bar = _project_box(*x, q_hat)
+    q_bar = jnp.minimum(q_bar, c * (sigma - delta))
+    return VoltVarRule(v_ref, delta, sigma, q_bar)
 
 
 def check_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1, tol: float = 1e-9) -> dict:

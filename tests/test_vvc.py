@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import neogrid_jax as ng
-from neogrid_jax._rules import _project_delta_sigma
+from neogrid_jax._rules import _project_delta_sigma, stability_row_sums
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +61,19 @@ def test_projection_feasible_idempotent_and_closest(feeder):
         brute = np.min((pts[:, 0] - dl) ** 2 + (pts[:, 1] - sg) ** 2)
         assert ours <= brute + 1e-9
         assert 0 <= pd <= 0.03 and pd + 0.02 - 1e-12 <= ps <= 0.18
+    # the joint (delta, sigma, q_bar) projection with the stability half-space, per DER
+    c = np.asarray(0.9 / stability_row_sums(feeder))
+    grid = np.meshgrid(np.linspace(0, 0.03, 31), np.linspace(0.02, 0.18, 161),
+                       np.linspace(0, 0.6, 301), indexing="ij")  # fmt: skip
+    for i in (int(np.argmin(c)), int(np.argmax(c)), 5):
+        ok = (grid[1] >= grid[0] + 0.02 - 1e-12) & (grid[2] <= c[i] * (grid[1] - grid[0]) + 1e-12)
+        pts3 = np.stack([g[ok] for g in grid], 1)
+        for x in ([0.0, 0.03, 0.6], [0.04, 0.01, 0.3], [0.01, 0.2, 0.05]):
+            d = feeder.n_der
+            r = ng.VoltVarRule(jnp.ones(d), jnp.full(d, x[0]), jnp.full(d, x[1]), jnp.full(d, x[2]))
+            pr = ng.project_rule(r, feeder)
+            ours = np.array([float(pr.delta[i]), float(pr.sigma[i]), float(pr.q_bar[i])])
+            assert np.sum((ours - x) ** 2) <= np.min(np.sum((pts3 - x) ** 2, 1)) + 1e-9
 
 
 def test_default_rule_is_feasible_and_stable(feeder):
