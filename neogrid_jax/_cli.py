@@ -106,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     pf.add_argument("--out", default="results")
     pf.set_defaults(func=_cmd_powerflow)
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")
-    rp.add_argument("--feeder", default="ieee33", help="feeder name (default ieee33)")
+    rp.add_argument("--feeder", default="ieee33",
+                    help="ieee33 (a DER at every load bus) or ieee33-paper8 (8 DERs)")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 2 min)")

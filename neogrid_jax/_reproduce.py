@@ -45,7 +45,10 @@ PAPER_TABLE3 = {
     "Initial weights": (4.76, 53.12, 18.75),
     "No correction": (5.32, 65.31, 43.59),
 }
-FEEDERS: dict[str, Callable[[], Feeder]] = {"ieee33": ieee33}
+FEEDERS: dict[str, Callable[[], Feeder]] = {
+    "ieee33": ieee33,
+    "ieee33-paper8": lambda: ieee33(der_buses="paper8"),
+}
 SURROGATES = ("LinDistFlow", "Linear Regression (LS)", "NEO-Grid (NN)")
 _FILE_KEYS = {"LinDistFlow": "lin", "Linear Regression (LS)": "ls", "NEO-Grid (NN)": "nn"}
 
