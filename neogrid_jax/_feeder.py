@@ -94,12 +94,14 @@ class Feeder(eqx.Module):
         `R[i, j]` is the resistance of the path shared by buses i and j from the slack,
         divided by `base_mva`.
         """
-        return jnp.asarray(_common_path(self.parent_static, np.asarray(self.r))) / self.base_mva
+        t = jnp.asarray(_path_matrix(self.parent_static))
+        return (t * self.r) @ t.T / self.base_mva
 
     @property
     def X(self) -> Float[Array, "n n"]:
         """LinDistFlow sensitivity of voltage to reactive net load, p.u. per MVAr."""
-        return jnp.asarray(_common_path(self.parent_static, np.asarray(self.x))) / self.base_mva
+        t = jnp.asarray(_path_matrix(self.parent_static))
+        return (t * self.x) @ t.T / self.base_mva
 
     def fingerprint(self) -> str:
         """A short hash of the feeder's data (topology, admittances, loads, DERs)."""
@@ -130,33 +132,19 @@ class Feeder(eqx.Module):
         )
 
 
-def _common_path(parent: Sequence[int], z: np.ndarray) -> np.ndarray:
-    """M[i, j] = sum of z over the branches shared by the paths slack->i and slack->j."""
+def _path_matrix(parent: Sequence[int]) -> np.ndarray:
+    """T[i, k] = 1 if the branch into bus k lies on the path from the slack to bus i.
+
+    The common-path impedance is then `T diag(z) T^T`.
+    """
     n = len(parent)
-    order = _bfs_order(parent)
-    m = np.zeros((n, n))
+    order, _ = _levels(parent)
+    t = np.zeros((n, n))
     for i in order:  # parents before children
-        p = parent[i]
-        if p >= 0:
-            m[i, :] = m[p, :]
-            m[:, i] = m[:, p]
-            m[i, i] = m[p, p] + z[i]
-        else:
-            m[i, i] = z[i]
-    return m
-
-
-def _bfs_order(parent: Sequence[int]) -> list[int]:
-    n = len(parent)
-    children: list[list[int]] = [[] for _ in range(n)]
-    roots = []
-    for i, p in enumerate(parent):
-        (roots if p < 0 else children[p]).append(i)
-    order, frontier = [], roots
-    while frontier:
-        order.extend(frontier)
-        frontier = [c for i in frontier for c in children[i]]
-    return order
+        if parent[i] >= 0:
+            t[i] = t[parent[i]]
+        t[i, i] = 1.0
+    return t
 
 
 def _levels(parent: Sequence[int]) -> tuple[list[int], list[int]]:

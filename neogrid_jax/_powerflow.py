@@ -125,7 +125,6 @@ def _check_loads(feeder: Feeder, p, q):
 
 
 def _solve_one(feeder, method, solver, p, q, consts):
-    s = jax.lax.complex(p, q) / feeder.base_mva
     if method == "dense":
         (zblock, w) = consts
         n = p.shape[-1]
@@ -143,7 +142,7 @@ def _solve_one(feeder, method, solver, p, q, consts):
     else:
         (u, a, lcoef, b_slack, order, inv, parent_local) = consts
         levels = feeder.levels
-        s_o = s[order]
+        s_o = (jax.lax.complex(p, q) / feeder.base_mva)[order]
 
         def step(x, s_o):
             v = jax.lax.complex(x[0], x[1])

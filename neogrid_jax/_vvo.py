@@ -165,14 +165,12 @@ class VVOProblem:
         if self.kind == "lp":
             self.c.value = self._c_fn(p, q)
             return 0
-        n = self.feeder.n_bus
         x = np.concatenate([p, q])
         z0 = self._w1 @ x + self._b1
         a = self._a
         lo_q, hi_q = self.lo, self.hi
         low = z0 + np.minimum(a * lo_q, a * hi_q).sum(1)
         up = z0 + np.maximum(a * lo_q, a * hi_q).sum(1)
-        del n
         if self.big_m is not None:
             low = np.minimum(low, -self.big_m)
             up = np.maximum(up, self.big_m)
