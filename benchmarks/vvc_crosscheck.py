@@ -19,9 +19,7 @@ import numpy as np  # noqa: E402
 import pandapower.networks as pn  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-
-RULES = {"NEO-Grid (NN)": "nn", "Linear Regression (LS)": "ls", "LinDistFlow": "lin",
-         "Exact AC (reference)": "ac"}  # fmt: skip
+from neogrid_jax._reproduce import RULE_KEYS  # noqa: E402
 
 
 def main():
@@ -35,7 +33,7 @@ def main():
         net = pn.case33bw()
     d2 = ng.load_dataset(out / "dataset2.npz", feeder)
     test = d2.subset(slice(80, 100))
-    rules = {label: ng.load_model(out / f"rule_{k}.npz") for label, k in RULES.items()}
+    rules = {label: ng.load_model(out / f"rule_{k}.npz") for label, k in RULE_KEYS.items()}
     rules["Initial weights"] = ng.ieee1547_default(feeder)
     print(
         "| rule | scenarios | all converged | max abs dv vs pandapower DERController (p.u.) | seconds |"

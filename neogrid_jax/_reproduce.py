@@ -51,6 +51,9 @@ FEEDERS: dict[str, Callable[[], Feeder]] = {
 }
 SURROGATES = ("LinDistFlow", "Linear Regression (LS)", "NEO-Grid (NN)")
 _FILE_KEYS = {"LinDistFlow": "lin", "Linear Regression (LS)": "ls", "NEO-Grid (NN)": "nn"}
+AC_REFERENCE = "Exact AC (reference)"
+# Trained rules and their file keys (`rule_<key>.npz`): one per surrogate plus the exact AC.
+RULE_KEYS = {**_FILE_KEYS, AC_REFERENCE: "ac"}
 
 
 def settings_for(feeder_name: str, seed: int, quick: bool) -> dict:
@@ -239,7 +242,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
             arrays[f"v_{i}"] = np.asarray(dd["v"])
         atomic_savez(out / "vvo.npz", {"labels": list(details)}, **arrays)
         gaps = {}
-        ref = "Exact AC (reference)"
+        ref = AC_REFERENCE
         mean = {label: vals[0] for label, vals in table.rows}
         for label in models:
             gaps[label] = mean[label] - mean[ref]
@@ -257,9 +260,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     # ---- VVC (Table 3) --------------------------------------------------------------------
     rule_models = {"NEO-Grid (NN)": models["NEO-Grid (NN)"],
                    "Linear Regression (LS)": models["Linear Regression (LS)"],
-                   "LinDistFlow": models["LinDistFlow"], "Exact AC (reference)": "ac"}  # fmt: skip
-    rule_keys = {"NEO-Grid (NN)": "nn", "Linear Regression (LS)": "ls", "LinDistFlow": "lin",
-                 "Exact AC (reference)": "ac"}  # fmt: skip
+                   "LinDistFlow": models["LinDistFlow"], AC_REFERENCE: "ac"}  # fmt: skip
 
     def vvc_compute():
         rules, histories, seconds = {}, {}, {}
@@ -271,7 +272,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
             rules[label] = rule
             histories[label] = hist["loss"]
             seconds[label] = hist["seconds"]
-            save_model(out / f"rule_{rule_keys[label]}.npz", rule)
+            save_model(out / f"rule_{RULE_KEYS[label]}.npz", rule)
             print(
                 f"  trained the {label} rule: {settings['vvc_epochs']} epochs in "
                 f"{hist['seconds']:.1f} s, final loss {hist['loss'][-1]:.4e}"
@@ -284,12 +285,12 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
         table = evaluate_vvc(feeder, rules, test2, eps=settings["vvc_eps"])
         mean = {label: vals[0] for label, vals in table.rows}
         rec = dict(table=table.as_dict(), histories=histories, train_seconds=seconds,
-                   rules=stats, gap_nn_to_ac_pct=mean["NEO-Grid (NN)"] - mean["Exact AC (reference)"],
+                   rules=stats, gap_nn_to_ac_pct=mean["NEO-Grid (NN)"] - mean[AC_REFERENCE],
                    summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
         return rec, rules
 
     def vvc_load(_):
-        rules = {label: load_model(out / f"rule_{k}.npz") for label, k in rule_keys.items()}
+        rules = {label: load_model(out / f"rule_{k}.npz") for label, k in RULE_KEYS.items()}
         rules["Initial weights"] = ieee1547_default(feeder, settings["vvc_eps"])
         return rules
 

@@ -16,7 +16,17 @@ from ._feeder import Feeder
 from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, fixed_point
 from ._metrics import Table, deviation_stats
 from ._powerflow import ExactPowerFlow
-from ._rules import VoltVarRule, check_rule, project_rule
+from ._rules import (
+    DELTA_MAX,
+    RAMP_MIN,
+    SIGMA_MAX,
+    V_REF_BOUNDS,
+    VoltVarRule,
+    check_rule,
+    ieee1547_default,
+    project_rule,
+    stability_row_sums,
+)
 
 
 class ClosedLoopSolution(eqx.Module):
@@ -153,8 +163,6 @@ def _scenarios(scenarios):
 
 
 def _active_constraints(rule: VoltVarRule, feeder: Feeder, eps: float, tol=1e-9) -> int:
-    from ._rules import DELTA_MAX, RAMP_MIN, SIGMA_MAX, V_REF_BOUNDS, stability_row_sums
-
     r = jax.tree.map(np.asarray, rule)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))
     act = (
@@ -207,12 +215,12 @@ def train_vvc(
     `(rule, history)`; `history` holds per-epoch `loss`, `active_constraints`, and
     `seconds` (wall time of the whole training).
     """
-    from ._rules import ieee1547_default
-
     if method not in ("deq", "unroll"):
         raise ValueError(f"`method` must be 'deq' or 'unroll', got {method!r}.")
     if epochs < 1 or batch_size < 1 or unroll_steps < 1:
         raise ValueError("`epochs`, `batch_size` and `unroll_steps` must be positive.")
+    if not (lr > 0):
+        raise ValueError(f"`lr` must be positive, got {lr}.")
     model = _resolve_model(model, feeder)
     p_all, q_all = _scenarios(scenarios)
     if p_all.shape[1] != feeder.n_bus:

@@ -154,6 +154,8 @@ def test_bad_inputs(feeder, scenarios):
         ng.evaluate_vvc(feeder, {}, (nan_p, scenarios.q))
     with pytest.raises(ValueError, match="method"):
         ng.train_vvc("ac", feeder, scenarios, method="rnn", key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="lr"):
+        ng.train_vvc("ac", feeder, scenarios, lr=-1.0, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="'ac'"):
         ng.closed_loop("dc", feeder, ng.ieee1547_default(feeder), scenarios.p[0], scenarios.q[0])
 
