@@ -5,8 +5,13 @@ import importlib.metadata
 from ._data import Dataset as Dataset, load_dataset as load_dataset, make_dataset as make_dataset
 from ._feeder import (
     Feeder as Feeder,
+    cigre_lv as cigre_lv,
+    cigre_mv as cigre_mv,
+    der_load_scale as der_load_scale,
+    feeder_by_name as feeder_by_name,
     from_pandapower as from_pandapower,
     ieee33 as ieee33,
+    load_scaled_limits as load_scaled_limits,
     radial_feeder as radial_feeder,
 )
 from ._fixed_point import (
@@ -37,6 +42,12 @@ from ._rules import (
     spectral_radius as spectral_radius,
 )
 from ._serialise import load_model as load_model, save_model as save_model
+from ._sharding import (
+    batch_sharding as batch_sharding,
+    default_mesh as default_mesh,
+    gather as gather,
+    shard_batch as shard_batch,
+)
 from ._surrogates import (
     MLP as MLP,
     LeastSquares as LeastSquares,

@@ -6,15 +6,16 @@ import argparse
 import sys
 from pathlib import Path
 
-FEEDERS = ("ieee33",)
+FEEDERS = ("ieee33", "ieee33-paper8", "cigre-mv", "cigre-lv")  # see _feeder.FEEDERS
 
 
 def _feeder(name: str):
-    from ._feeder import ieee33
+    from ._feeder import feeder_by_name
 
-    if name == "ieee33":
-        return ieee33()
-    raise SystemExit(f"neogrid: unknown feeder {name!r}; known: {', '.join(FEEDERS)}")
+    try:
+        return feeder_by_name(name)
+    except ValueError as e:
+        raise SystemExit(f"neogrid: {e}") from None
 
 
 def _cmd_powerflow(args) -> int:
@@ -70,7 +71,8 @@ def _cmd_reproduce(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from ._reproduce import FEEDERS, run_reproduce
+    from ._feeder import FEEDERS
+    from ._reproduce import run_reproduce
 
     if args.feeder not in FEEDERS:
         print(f"neogrid: unknown feeder {args.feeder!r}; known: {', '.join(FEEDERS)}",
@@ -107,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     pf.set_defaults(func=_cmd_powerflow)
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")
     rp.add_argument("--feeder", default="ieee33",
-                    help="ieee33 (a DER at every load bus) or ieee33-paper8 (8 DERs)")  # fmt: skip
+                    help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
+                         "cigre-mv or cigre-lv (var limits scaled to load)")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 2 min)")

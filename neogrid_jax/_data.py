@@ -8,11 +8,13 @@ from typing import Any
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
 from ._feeder import Feeder
 from ._io import array_digest, atomic_savez, read_npz
 from ._powerflow import power_flow
+from ._sharding import gather
 
 FORMAT_VERSION = 1
 
@@ -140,8 +142,9 @@ def sample_loads(
     seed: int,
     load_spread: float = 0.1,
     q_perturbation: tuple[float, float] | None = (-0.8, 0.2),
+    q_scale: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Random net loads: `p_nom (1 + u)`, `q_nom (1 + u') + w` (see `make_dataset`)."""
+    """Random net loads: `p_nom (1 + u)`, `q_nom (1 + u') + q_scale w` (see `make_dataset`)."""
     if int(n_samples) != n_samples or n_samples < 1:
         raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
     if not (0 <= load_spread < 1):
@@ -160,8 +163,16 @@ def sample_loads(
             raise ValueError(
                 f"`q_perturbation` must be a finite (low, high) pair, got {q_perturbation}."
             )
-        q = q + rng.uniform(lo, hi, size=(n_samples, n))
+        w = rng.uniform(lo, hi, size=(n_samples, n))
+        q = q + (w if q_scale is None else w * _q_scale(q_scale, n))
     return p, q
+
+
+def _q_scale(q_scale, n) -> np.ndarray:
+    s = np.asarray(q_scale, dtype=np.float64)
+    if s.shape != (n,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+        raise ValueError(f"`q_scale` must be a non-negative finite array of shape ({n},).")
+    return s
 
 
 def make_dataset(
@@ -171,12 +182,15 @@ def make_dataset(
     seed: int = 0,
     load_spread: float = 0.1,
     q_perturbation: tuple[float, float] | None = (-0.8, 0.2),
+    q_scale: np.ndarray | None = None,
+    mesh: Mesh | None = None,
 ) -> Dataset:
     """Generate scenarios and their exact AC voltages (CONVENTIONS.md section 3).
 
     Per sample and bus, independently: `p = p_nom (1 + u)`, `q = q_nom (1 + u')` with
     `u, u' ~ U(-load_spread, load_spread)`; then, unless `q_perturbation` is `None`,
-    `q += w` with `w ~ U(*q_perturbation)` MVAr. Dataset 1 (surrogate training) is the
+    `q += q_scale w` with `w ~ U(*q_perturbation)` MVAr (`q_scale`, per bus, defaults to
+    1: the paper's recipe; feeders other than IEEE 33 scale it to their loads). Dataset 1 (surrogate training) is the
     default; dataset 2 (VVO/VVC) is `q_perturbation=None`. Same seed, same bytes.
 
     **Arguments:**
@@ -186,6 +200,9 @@ def make_dataset(
     - `seed`: the integer seed of the numpy generator.
     - `load_spread`: relative load perturbation (0.1 = +-10 %).
     - `q_perturbation`: range of the additive reactive perturbation (MVAr), or `None`.
+    - `q_scale`: optional per-bus multiplier of that perturbation, shape `(N,)`.
+    - `mesh`: a `jax.sharding.Mesh` whose devices share the power flows (default: every
+        local device). The sampling is seeded numpy, so the dataset does not depend on it.
 
     **Returns:**
 
@@ -196,10 +213,11 @@ def make_dataset(
     `ValueError` if some scenario's power flow does not converge.
     """
     p, q = sample_loads(
-        feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation
-    )
-    sol = power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
-    ok = np.asarray(sol.converged)
+        feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation,
+        q_scale=q_scale,
+    )  # fmt: skip
+    sol = power_flow(feeder, jnp.asarray(p), jnp.asarray(q), mesh=mesh)
+    ok = gather(sol.converged)
     if not ok.all():
         raise ValueError(
             f"{int((~ok).sum())} of {n_samples} scenarios did not converge; reduce the "
@@ -210,7 +228,9 @@ def make_dataset(
         q_perturbation=None if q_perturbation is None else tuple(float(a) for a in q_perturbation),
         n_samples=int(n_samples),
     )
+    if q_scale is not None and q_perturbation is not None:
+        recipe["q_scale"] = tuple(float(a) for a in _q_scale(q_scale, feeder.n_bus))
     return Dataset(
-        jnp.asarray(p), jnp.asarray(q), sol.v, feeder.name, feeder.fingerprint(), int(seed),
+        jnp.asarray(p), jnp.asarray(q), jnp.asarray(gather(sol.v)), feeder.name, feeder.fingerprint(), int(seed),
         _recipe(recipe),
     )  # fmt: skip

@@ -11,7 +11,8 @@ from __future__ import annotations
 import copy
 import hashlib
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -608,3 +609,135 @@ def ieee33(
     return from_pandapower(
         net, der_buses=der_buses, q_min=q_min, q_max=q_max, q_hat=q_hat, name="ieee33"
     )
+
+
+# Var capacity per MVA of DER-bus load: IEEE 33's 0.6 MVAr per DER over its mean bus
+# apparent load, 0.142142 MVA (so `load_scaled_limits` gives IEEE 33 its paper limits on
+# average).
+IEEE33_MEAN_BUS_MVA = 0.14214206199367133
+VAR_PER_LOAD_MVA = IEEE33_Q_HAT / IEEE33_MEAN_BUS_MVA
+CIGRE_MV_DER_BUSES = (3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 14)
+CIGRE_LV_DER_BUSES = (12, 16, 17, 18, 19, 22, 35, 36, 37, 40, 41, 42, 43)
+
+
+def der_load_scale(feeder: Feeder) -> np.ndarray:
+    """Per bus: the DER bus's nominal apparent load over IEEE 33's mean (0 off the DERs).
+
+    **Returns:**
+
+    A numpy array of shape `(N,)`; `|p_nom + j q_nom| / 0.142142 MVA` at DER buses.
+    """
+    s = np.abs(np.asarray(feeder.p_nom) + 1j * np.asarray(feeder.q_nom)) / IEEE33_MEAN_BUS_MVA
+    out = np.zeros(feeder.n_bus)
+    der = np.asarray(feeder.der_buses)
+    out[der] = s[der]
+    return out
+
+
+def load_scaled_limits(
+    net, der_buses: Sequence[int], *, var_ratio: float = VAR_PER_LOAD_MVA, name: str
+) -> Feeder:
+    """A feeder from pandapower with DER var limits proportional to each DER bus's load.
+
+    Per DER at a bus of nominal apparent load `|S|` (MVA): `q_hat = q_max = var_ratio |S|`
+    and `q_min = -q_hat / 6`, the IEEE 33 defaults' shape (-0.1 / +0.6 MVAr) and, with the
+    default `var_ratio = 0.6 / 0.142142 = 4.22` MVAr per MVA, their size on average.
+
+    **Arguments:**
+
+    - `net`: a radial pandapower network (see [`neogrid_jax.from_pandapower`][]).
+    - `der_buses`: pandapower bus indices of the DERs; each must carry a nonzero load.
+    - `var_ratio`: MVAr of var capacity per MVA of the bus's nominal load.
+    - `name`: the feeder's label.
+
+    **Returns:**
+
+    A [`neogrid_jax.Feeder`][].
+    """
+    if not (np.isfinite(var_ratio) and var_ratio > 0):
+        raise ValueError(f"`var_ratio` must be positive, got {var_ratio}.")
+    base = from_pandapower(net, der_buses=der_buses, name=name)
+    der = np.asarray(base.der_buses)
+    s = np.abs(np.asarray(base.p_nom) + 1j * np.asarray(base.q_nom))[der]
+    if np.any(s == 0):
+        bad = [base.bus_names[i] for i in der[s == 0]]
+        raise ValueError(f"`der_buses` {bad} carry no load; their var limits would be zero.")
+    q_hat = var_ratio * s
+    return from_pandapower(net, der_buses=der_buses, q_min=-q_hat / 6, q_max=q_hat,
+                           q_hat=q_hat, name=name)  # fmt: skip
+
+
+def cigre_mv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
+    """The CIGRE MV benchmark feeder (pandapower `create_cigre_network_mv`, no DER).
+
+    14 buses behind two 110/20 kV transformers, switches S1-S3 open as shipped (radial).
+    DERs at the 11 customer load buses 3-11, 13, 14 (pandapower indices); buses 1 and
+    12, whose 20 MW loads stand for the rest of the substation, carry none. Var limits
+    scale with each DER bus's load ([`neogrid_jax.load_scaled_limits`][]).
+    """
+    import pandapower.networks as pn
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        net = pn.create_cigre_network_mv(with_der=False)
+    return load_scaled_limits(net, CIGRE_MV_DER_BUSES, var_ratio=var_ratio, name="cigre-mv")
+
+
+def cigre_lv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
+    """The CIGRE LV benchmark network (pandapower `create_cigre_network_lv`).
+
+    40 buses: residential, industrial and commercial 0.4 kV feeders behind three
+    20/0.4 kV transformers. DERs at the 13 customer buses (pandapower indices 12, 16-19,
+    22, 35-37, 40-43); the transformer busbars R1 and C1, whose loads aggregate other
+    customers, carry none. Var limits scale with each DER bus's load
+    ([`neogrid_jax.load_scaled_limits`][]).
+    """
+    import pandapower.networks as pn
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        net = pn.create_cigre_network_lv()
+    return load_scaled_limits(net, CIGRE_LV_DER_BUSES, var_ratio=var_ratio, name="cigre-lv")
+
+
+class FeederSpec(NamedTuple):
+    """A named feeder of `neogrid reproduce` / `neogrid powerflow`.
+
+    **Fields:** `build` (returns the [`neogrid_jax.Feeder`][]), `description`,
+    `paper` (compare the tables with the paper's), `scaled_perturbation` (dataset 1's
+    reactive perturbation is scaled per DER bus by [`neogrid_jax.der_load_scale`][] and
+    zero elsewhere, instead of the paper's uniform -0.8..0.2 MVAr on every bus), and
+    `bus_offset` (added to pandapower bus indices in plots: 1 gives the paper's numbering).
+    """
+
+    build: Callable[[], Feeder]
+    description: str
+    paper: bool
+    scaled_perturbation: bool
+    bus_offset: int
+
+
+FEEDERS: dict[str, FeederSpec] = {
+    "ieee33": FeederSpec(ieee33, "IEEE 33-bus (case33bw), a DER at each of the 32 load buses",
+                         True, False, 1),
+    "ieee33-paper8": FeederSpec(lambda: ieee33(der_buses="paper8"),
+                                "IEEE 33-bus with 8 DERs at paper buses 5, 9, 13, 17, 19, 23, "
+                                "26, 33", True, False, 1),
+    "cigre-mv": FeederSpec(cigre_mv, "CIGRE MV (14 buses, 20 kV), 11 DERs at the customer "
+                           "load buses, var limits scaled to load", False, True, 0),
+    "cigre-lv": FeederSpec(cigre_lv, "CIGRE LV (40 buses, 0.4 kV, three transformers), 13 "
+                           "DERs at the customer buses, var limits scaled to load",
+                           False, True, 0),
+}  # fmt: skip
+
+
+def feeder_by_name(name: str) -> Feeder:
+    """Build a named feeder (`"ieee33"`, `"ieee33-paper8"`, `"cigre-mv"`, `"cigre-lv"`).
+
+    **Raises:**
+
+    `ValueError` naming the known feeders for an unknown `name`.
+    """
+    if name not in FEEDERS:
+        raise ValueError(f"Unknown feeder {name!r}; known feeders: {', '.join(FEEDERS)}.")
+    return FEEDERS[name].build()

@@ -368,6 +368,30 @@ def _check_structure(fn, x0, args) -> None:
             )
 
 
+class _Closure(eqx.Module):
+    """A closure-converted `fn(x)` evaluated from its jaxpr.
+
+    Like calling equinox's closure-converted function, but the input check compares only
+    shapes and dtypes: inside `jax.shard_map` the loop carries acquire a (manual-axis)
+    sharding that the example input lacks, and the stricter check would reject them.
+    """
+
+    closed: Any
+
+    def __call__(self, x):
+        c = self.closed
+        if not hasattr(c, "jaxpr"):  # nothing was closed over
+            return c.fn(x)
+        flat = jax.tree.leaves(x)
+        expected = c.in_dynamic_struct[0]
+        if len(flat) != len(expected) or any(
+            jnp.shape(a) != e.shape or jnp.result_type(a) != e.dtype for a, e in zip(flat, expected)
+        ):
+            raise ValueError("internal error: fixed-point map called with a different structure")
+        out = jax.core.eval_jaxpr(c.jaxpr, c.consts, *flat)
+        return jax.tree.unflatten(c.out_dynamic_struct[1], out)
+
+
 def _strip_weak_consts(closed):
     # Weakly typed closed-over tracers (a Python float under `jax.grad`) otherwise lose
     # their gradient across `filter_custom_vjp`; give each an explicit dtype.
@@ -378,6 +402,10 @@ def _strip_weak_consts(closed):
         jnp.asarray(c, dtype=jnp.result_type(c)) if eqx.is_array_like(c) else c for c in consts
     ]
     return eqx.tree_at(lambda c: c.consts, closed, fixed)
+
+
+def _closure_convert(fn, x0):
+    return _Closure(_strip_weak_consts(eqx.filter_closure_convert(fn, x0)))
 
 
 def fixed_point(
@@ -428,7 +456,7 @@ def fixed_point(
     # The fixed point does not depend on the initial guess: no gradient flows to `x0`.
     x0 = jax.lax.stop_gradient(jax.tree.map(jnp.asarray, x0))
     _check_structure(fn, x0, args)
-    closed = _strip_weak_consts(eqx.filter_closure_convert(lambda x: fn(x, args), x0))
+    closed = _closure_convert(lambda x: fn(x, args), x0)
     value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw)
     return FixedPointSolution(value, result, stats)
 

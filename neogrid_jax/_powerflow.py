@@ -17,10 +17,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._feeder import Feeder
 from ._fixed_point import RESULTS, Picard, fixed_point
+from ._sharding import resolve_mesh, sharded_map
 
 DENSE_MAX_BUSES = 128
 
@@ -166,6 +168,7 @@ def power_flow(
     tol: float = 1e-11,
     max_iter: int = 100,
     chunk_size: int = 128,
+    mesh: Mesh | None = None,
 ) -> PowerFlowSolution:
     """Exact AC power flow of a radial feeder, batched, jitted and differentiable.
 
@@ -180,6 +183,9 @@ def power_flow(
         own scenarios have converged.
     - `max_iter`: maximum sweeps; scenarios that do not converge (e.g. loads beyond
         voltage collapse, or non-finite input) are flagged and returned as NaN.
+    - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
+        local device, [`neogrid_jax.default_mesh`][]). Each scenario stops on its own
+        criterion, so the result does not depend on how the batch is split.
 
     **Returns:**
 
@@ -214,8 +220,13 @@ def power_flow(
     one = lambda pp, qq: _solve_one(feeder, method, solver, pp, qq, consts)  # noqa: E731
     if p.ndim == 2:
         # Chunks that fit in cache, each iterating only until its own scenarios converge.
-        chunk = min(chunk_size, p.shape[0])
-        v, result, stats = jax.lax.map(lambda pq: one(*pq), (p, q), batch_size=chunk)
+        mesh = resolve_mesh(mesh)
+        chunk = min(chunk_size, -(-p.shape[0] // mesh.size))
+
+        def local(pp, qq):
+            return jax.lax.map(lambda pq: one(*pq), (pp, qq), batch_size=chunk)
+
+        v, result, stats = sharded_map(local, mesh, p, q)
     else:
         v, result, stats = one(p, q)
     ok = (result == RESULTS.successful) & jnp.all(jnp.isfinite(v), axis=-1)

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from ._data import load_dataset, make_dataset
-from ._feeder import Feeder, ieee33
+from ._feeder import FEEDERS, der_load_scale, feeder_by_name
 from ._io import atomic_savez, atomic_write_text, read_npz
 from ._metrics import surrogate_table
 from ._rules import check_rule, ieee1547_default, spectral_radius
@@ -44,10 +44,6 @@ PAPER_TABLE3 = {
     "Linear Regression (LS)": (4.55, 50.00, 26.56),
     "Initial weights": (4.76, 53.12, 18.75),
     "No correction": (5.32, 65.31, 43.59),
-}
-FEEDERS: dict[str, Callable[[], Feeder]] = {
-    "ieee33": ieee33,
-    "ieee33-paper8": lambda: ieee33(der_buses="paper8"),
 }
 SURROGATES = ("LinDistFlow", "Linear Regression (LS)", "NEO-Grid (NN)")
 _FILE_KEYS = {"LinDistFlow": "lin", "Linear Regression (LS)": "ls", "NEO-Grid (NN)": "nn"}
@@ -154,8 +150,8 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     - `force`: recompute every stage.
     - `progress`: progress bars.
     """
-    if feeder_name not in FEEDERS:
-        raise ValueError(f"Unknown feeder {feeder_name!r}; known feeders: {', '.join(FEEDERS)}.")
+    feeder = feeder_by_name(feeder_name)  # ValueError naming the known feeders
+    spec = FEEDERS[feeder_name]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     probe = out / ".write_test"
@@ -163,7 +159,6 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     probe.unlink()
     t_start = time.perf_counter()
     settings = settings_for(feeder_name, seed, quick)
-    feeder = FEEDERS[feeder_name]()
     cache = StageCache(out, dict(settings, feeder_hash=feeder.fingerprint()), force)
     timings, cached = {}, {}
 
@@ -188,7 +183,8 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
 
     # ---- data ---------------------------------------------------------------------------
     def data_compute():
-        d1 = make_dataset(feeder, settings["n_dataset1"], seed=seed)
+        q_scale = der_load_scale(feeder) if spec.scaled_perturbation else None
+        d1 = make_dataset(feeder, settings["n_dataset1"], seed=seed, q_scale=q_scale)
         d2 = make_dataset(feeder, settings["n_dataset2"], seed=seed + 1, q_perturbation=None)
         d1.save(out / "dataset1.npz")
         d2.save(out / "dataset2.npz")
@@ -298,10 +294,16 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
 
     # ---- report ---------------------------------------------------------------------------
     t0 = time.perf_counter()
-    _plots(out, feeder, models, test1, test2, vvo_v, rules, rec1, rec3)
+    _plots(out, feeder, spec, models, test1, test2, vvo_v, rules, rec1, rec3)
     results = dict(
         settings=settings, feeder=dict(name=feeder.name, hash=feeder.fingerprint(),
-                                       n_bus=feeder.n_bus, n_der=feeder.n_der),  # fmt: skip
+                                       n_bus=feeder.n_bus, n_der=feeder.n_der,
+                                       description=spec.description, paper=spec.paper,
+                                       der_buses=[feeder.bus_names[i] for i in
+                                                  np.asarray(feeder.der_buses)],
+                                       q_min=np.asarray(feeder.q_min).tolist(),
+                                       q_max=np.asarray(feeder.q_max).tolist(),
+                                       q_hat=np.asarray(feeder.q_hat).tolist()),  # fmt: skip
         tables=dict(table1=rec1["table"], table2=rec2["table"], table3=rec3["table"]),
         vvo_gap_to_reference_pct=rec2["gap_to_reference_pct"],
         vvc_gap_nn_to_ac_pct=rec3["gap_nn_to_ac_pct"], vvc_rules=rec3["rules"],
@@ -318,7 +320,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     return results
 
 
-def _plots(out, feeder, models, test1, test2, vvo_v, rules, rec1, rec3):
+def _plots(out, feeder, spec, models, test1, test2, vvo_v, rules, rec1, rec3):
     from ._plots import plot_curves, plot_parity, plot_rules, plot_voltage_profile
 
     k = 0
@@ -331,8 +333,11 @@ def _plots(out, feeder, models, test1, test2, vvo_v, rules, rec1, rec3):
         sol = closed_loop("ac", feeder, rule, test2.p[k], test2.q[k])
         eq[f"VVC {label}"] = np.asarray(sol.v)
     profiles.update(eq)
-    plot_voltage_profile(profiles, out / "voltage_profile.png", bus_labels=[b + 1 for b in feeder.bus_names],
-                         title="Exact AC voltages, test scenario 80 (paper bus numbering)")  # fmt: skip
+    numbering = "paper" if spec.bus_offset else "pandapower"
+    plot_voltage_profile(profiles, out / "voltage_profile.png",
+                         bus_labels=[b + spec.bus_offset for b in feeder.bus_names],
+                         title=f"{feeder.name}: exact AC voltages, test scenario 80 "
+                               f"({numbering} bus numbering)")  # fmt: skip
     plot_rules({"Initial weights": rules["Initial weights"], "NEO-Grid (NN)": rules["NEO-Grid (NN)"],
                 "Exact AC (reference)": rules["Exact AC (reference)"]}, out / "vvc_rules.png",
                reference="Initial weights")  # fmt: skip
@@ -364,10 +369,24 @@ def _fmt_table(table: dict, paper: dict | None, fmts, paper_fmt=".2f") -> str:
     return "\n".join(lines)
 
 
+def _feeder_lines(f: dict) -> str:
+    if "der_buses" not in f:
+        return ""
+    qh = np.asarray(f["q_hat"])
+    qmin, qmax = np.asarray(f["q_min"]), np.asarray(f["q_max"])
+    lim = (f"{qmin[0]:g} / {qmax[0]:g} MVAr per DER, VVC capacity {qh[0]:g} MVAr"
+           if np.ptp(qh) == 0 and np.ptp(qmin) == 0 and np.ptp(qmax) == 0
+           else f"scaled to each DER bus's load: q_max = q_hat from {qh.min():.3g} to "
+                f"{qh.max():.3g} MVAr (total {qh.sum():.3g}), q_min = -q_hat / 6")  # fmt: skip
+    return (f"{f.get('description', f['name'])}. DERs at pandapower buses "
+            f"{', '.join(str(b) for b in f['der_buses'])}; VVO limits {lim}.")  # fmt: skip
+
+
 def _report(results: dict) -> str:
     s = results["settings"]
     t = results["tables"]
     dev = results["device"]
+    paper = results["feeder"].get("paper", True)
     parts = [
         "# neogrid-jax: NEO-Grid reproduction report",
         "",
@@ -376,20 +395,26 @@ def _report(results: dict) -> str:
         f"run; device {dev['platform']} ({dev['kind']}); wall time {results['wall_seconds']:.0f} s.",
         "Every voltage in Tables 2 and 3 is an exact AC power-flow voltage.",
         "",
+        _feeder_lines(results["feeder"]),
+        "",
         "## Table 1: surrogate test-set voltage MSE (p.u.^2)",
         "",
-        _fmt_table(t["table1"], PAPER_TABLE1, (".3e", ".2e"), paper_fmt=".2e"),
+        _fmt_table(t["table1"], PAPER_TABLE1 if paper else None, (".3e", ".2e"), paper_fmt=".2e"),
         "",
-        f"## Table 2: VVO ({s['vvo_scenarios']} test scenarios; paper columns: mean, >1 %, >3 %, >5 %)",
+        f"## Table 2: VVO ({s['vvo_scenarios']} test scenarios"
+        + ("; paper columns: mean, >1 %, >3 %, >5 %)" if paper else ")"),
         "",
-        _fmt_table(t["table2"], PAPER_TABLE2, (".2f", ".2f", ".2f", ".2f", ".3f", ".3f")),
+        _fmt_table(
+            t["table2"], PAPER_TABLE2 if paper else None, (".2f", ".2f", ".2f", ".2f", ".3f", ".3f")
+        ),
         "",
         "Gap of each method's mean deviation to the exact-AC optimum (percentage points): "
         + ", ".join(f"{k} {v:+.3f}" for k, v in results["vvo_gap_to_reference_pct"].items()),
         "",
-        f"## Table 3: VVC ({s['vvc_epochs']} epochs; paper columns: mean, >5 %, >7 %)",
+        f"## Table 3: VVC ({s['vvc_epochs']} epochs"
+        + ("; paper columns: mean, >5 %, >7 %)" if paper else ")"),
         "",
-        _fmt_table(t["table3"], PAPER_TABLE3, (".2f", ".2f", ".2f")),
+        _fmt_table(t["table3"], PAPER_TABLE3 if paper else None, (".2f", ".2f", ".2f")),
         "",
         f"NN-trained rule minus AC-trained reference: {results['vvc_gap_nn_to_ac_pct']:+.3f} "
         "percentage points of mean deviation.",

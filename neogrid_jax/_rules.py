@@ -83,9 +83,24 @@ class VoltVarRule(eqx.Module):
 
 
 def stability_row_sums(feeder: Feeder) -> Float[Array, " d"]:
-    """`sum_{j in D} |X_ij|` for each DER i (p.u. per MVAr)."""
-    d = feeder.der_buses
-    return jnp.sum(jnp.abs(feeder.X[d][:, d]), axis=1)
+    """`sum_{j in D} |X_ij|` for each DER i (p.u. per MVAr), in O(N) tree passes.
+
+    `X_ij >= 0` is the reactance of the path shared by buses i and j, so the row sum is
+    `sum_{branches e on the path of i} x_e * (number of DERs below e) / base_mva`: DER
+    counts are accumulated from the leaves up, then path sums from the root down.
+    """
+    parent = np.asarray(feeder.parent_static)
+    order = np.asarray(feeder.order)
+    levels = feeder.levels
+    cnt = jnp.zeros(feeder.n_bus, feeder.x.dtype).at[feeder.der_buses].add(1.0)
+    for k in reversed(range(1, len(levels) - 1)):
+        idx = order[levels[k] : levels[k + 1]]
+        cnt = cnt.at[parent[idx]].add(cnt[idx])
+    acc = feeder.x * cnt / feeder.base_mva
+    for k in range(1, len(levels) - 1):
+        idx = order[levels[k] : levels[k + 1]]
+        acc = acc.at[idx].add(acc[parent[idx]])
+    return acc[feeder.der_buses]
 
 
 def spectral_radius(rule: VoltVarRule, feeder: Feeder) -> Float[Array, ""]:

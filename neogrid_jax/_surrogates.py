@@ -13,10 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._data import Dataset
 from ._feeder import Feeder
+from ._sharding import resolve_mesh, sharded_mean
 
 
 def _check_pq(n: int, p, q):
@@ -209,6 +211,7 @@ def fit_mlp(
     ls_units: int = 16,
     progress: bool = True,
     return_history: bool = False,
+    mesh: Mesh | None = None,
 ):
     """Train the ReLU network surrogate with Adam on min-max scaled data.
 
@@ -228,6 +231,8 @@ def fit_mlp(
         and learns the nonlinear correction. 0 for a plain random start.
     - `progress`: show a progress bar.
     - `return_history`: also return the loss history (mean scaled MSE per chunk).
+    - `mesh`: a `jax.sharding.Mesh` whose devices share each mini-batch (data parallel,
+        parameters replicated; default: every local device).
 
     **Returns:**
 
@@ -259,10 +264,15 @@ def fit_mlp(
     state = opt.init(trainable)
     n = zx.shape[0]
 
-    def loss_fn(tr, idx):
+    mesh = resolve_mesh(mesh)
+
+    def squared_errors(tr, x_batch, y_batch):
         m = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, tr)
-        pred = m.scaled(zx[idx])
-        return jnp.mean((pred - zy[idx]) ** 2)
+        return (m.scaled(x_batch) - y_batch) ** 2
+
+    def loss_fn(tr, idx):
+        # The mini-batch is split across the mesh's devices; gradients are all-reduced.
+        return sharded_mean(squared_errors, mesh, tr, zx[idx], zy[idx])
 
     @eqx.filter_jit
     def run_chunk(tr, state, keys):

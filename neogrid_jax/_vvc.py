@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._data import Dataset
@@ -27,6 +28,7 @@ from ._rules import (
     project_rule,
     stability_row_sums,
 )
+from ._sharding import resolve_mesh, sharded_mean
 
 
 class ClosedLoopSolution(eqx.Module):
@@ -133,15 +135,40 @@ def unrolled_loop(model, feeder: Feeder, rule: VoltVarRule, p, q, steps: int):
     return jax.vmap(one)(p, q) if jnp.ndim(p) == 2 else one(p, q)
 
 
-def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver=None):
-    """Mean over scenarios of `||v* - 1||^2` (the paper's DEQ loss)."""
+def _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver):
     if method == "deq":
         v = closed_loop(model, feeder, rule, p, q, solver=solver).v
     elif method == "unroll":
         v = unrolled_loop(model, feeder, rule, p, q, unroll_steps)
     else:
         raise ValueError(f"`method` must be 'deq' or 'unroll', got {method!r}.")
-    return jnp.mean(jnp.sum((v - 1.0) ** 2, axis=-1))
+    return jnp.sum((v - 1.0) ** 2, axis=-1)
+
+
+def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver=None, mesh=None):
+    """Mean over scenarios of `||v* - 1||^2` (the paper's DEQ loss).
+
+    **Arguments:**
+
+    - `model`, `feeder`, `rule`, `p`, `q`, `solver`: as in [`neogrid_jax.closed_loop`][].
+    - `method`: `"deq"` (equilibrium, implicit adjoint) or `"unroll"` (`unroll_steps`
+        closed-loop iterations from a flat start).
+    - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
+        local device); per-device sums are all-reduced.
+
+    **Returns:**
+
+    A scalar.
+    """
+    if jnp.ndim(p) != 2:
+        return jnp.mean(
+            _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver)
+        )  # fmt: skip
+
+    def losses(r, pp, qq):
+        return _scenario_losses(model, feeder, r, pp, qq, method, unroll_steps, solver)
+
+    return sharded_mean(losses, resolve_mesh(mesh), rule, jnp.asarray(p), jnp.asarray(q))
 
 
 def _scenarios(scenarios):
@@ -190,6 +217,7 @@ def train_vvc(
     eps: float = 0.1,
     solver: AbstractFixedPointSolver | None = None,
     progress: bool = True,
+    mesh: Mesh | None = None,
 ):
     """Train volt-var rules (the paper's Algorithm 1), projected after every Adam step.
 
@@ -209,6 +237,8 @@ def train_vvc(
     - `eps`: stability margin of the projection.
     - `solver`: fixed-point solver for `"deq"`.
     - `progress`: show a progress bar.
+    - `mesh`: a `jax.sharding.Mesh` whose devices share each mini-batch of scenarios
+        (default: every local device); the rule is replicated, the loss all-reduced.
 
     **Returns:**
 
@@ -225,6 +255,7 @@ def train_vvc(
     p_all, q_all = _scenarios(scenarios)
     if p_all.shape[1] != feeder.n_bus:
         raise ValueError(f"`scenarios` have {p_all.shape[1]} buses, the feeder {feeder.n_bus}.")
+    mesh = resolve_mesh(mesh)
     rule = ieee1547_default(feeder, eps) if init is None else project_rule(init, feeder, eps)
     _check_rule_feeder(rule, feeder)
     opt = optax.adam(lr)
@@ -234,7 +265,15 @@ def train_vvc(
     def step(rule, state, p, q):
         loss, grads = eqx.filter_value_and_grad(
             lambda r: vvc_loss(
-                model, feeder, r, p, q, method=method, unroll_steps=unroll_steps, solver=solver
+                model,
+                feeder,
+                r,
+                p,
+                q,
+                method=method,
+                unroll_steps=unroll_steps,
+                solver=solver,
+                mesh=mesh,
             )  # fmt: skip
         )(rule)
         updates, state = opt.update(grads, state, rule)

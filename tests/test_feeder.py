@@ -80,3 +80,39 @@ def test_radial_feeder_rejects_cycles():
 def test_fingerprint_changes_with_data():
     a, b = ng.ieee33(), ng.ieee33(q_max=0.5)
     assert a.fingerprint() == ng.ieee33().fingerprint() != b.fingerprint()
+
+
+def test_load_scaled_feeders():
+    base = ng.ieee33()
+    s33 = np.abs(np.asarray(base.p_nom) + 1j * np.asarray(base.q_nom))
+    assert np.isclose(s33.mean(), ng._feeder.IEEE33_MEAN_BUS_MVA, rtol=1e-12)
+    for name, n_bus, n_der in (("cigre-mv", 14, 11), ("cigre-lv", 40, 13)):
+        f = ng.feeder_by_name(name)
+        assert (f.n_bus, f.n_der) == (n_bus, n_der)
+        d = np.asarray(f.der_buses)
+        s = np.abs(np.asarray(f.p_nom) + 1j * np.asarray(f.q_nom))[d]
+        np.testing.assert_allclose(np.asarray(f.q_hat), ng._feeder.VAR_PER_LOAD_MVA * s)
+        np.testing.assert_allclose(np.asarray(f.q_max), np.asarray(f.q_hat))
+        np.testing.assert_allclose(np.asarray(f.q_min), -np.asarray(f.q_hat) / 6)
+        scale = ng.der_load_scale(f)
+        assert np.all(scale[np.setdiff1d(np.arange(n_bus), d)] == 0)
+        np.testing.assert_allclose(scale[d], s / ng._feeder.IEEE33_MEAN_BUS_MVA)
+    with pytest.raises(ValueError, match="known feeders"):
+        ng.feeder_by_name("ieee13")
+
+
+def test_load_scaled_limits_rejects_unloaded_der_bus():
+    net = quiet_pandapower_network(pn.create_cigre_network_mv, with_der=False)
+    with pytest.raises(ValueError, match="carry no load"):
+        ng.load_scaled_limits(net, [2, 3], name="x")  # bus 2 has no load
+    with pytest.raises(ValueError, match="var_ratio"):
+        ng.load_scaled_limits(net, [3], var_ratio=0.0, name="x")
+
+
+def test_stability_row_sums_match_dense():
+    from neogrid_jax._rules import stability_row_sums
+
+    for f in (ng.ieee33(), ng.ieee33(der_buses="paper8"), ng.cigre_lv()):
+        d = np.asarray(f.der_buses)
+        dense = np.abs(np.asarray(f.X)[d][:, d]).sum(axis=1)
+        np.testing.assert_allclose(np.asarray(stability_row_sums(f)), dense, rtol=1e-12)

@@ -151,3 +151,21 @@ def test_random_trees_agree_with_pandapower(tree):
     # an overloaded copy is flagged, never returned as a solution
     over = ng.power_flow(direct, 1e3 * (jnp.abs(direct.p_nom) + 1), direct.q_nom)
     assert not bool(over.converged)
+
+
+@pytest.mark.parametrize("name", ["cigre-mv", "cigre-lv"])
+def test_reproduce_feeders_agree_with_pandapower(name):
+    """The feeders of `neogrid reproduce --feeder cigre-*`, on their dataset-1 recipe."""
+    feeder = ng.feeder_by_name(name)
+    factory = {
+        "cigre-mv": lambda: pn.create_cigre_network_mv(with_der=False),
+        "cigre-lv": pn.create_cigre_network_lv,
+    }[name]
+    net = quiet_pandapower_network(factory)
+    p, q = ng._data.sample_loads(feeder, 30, seed=4, q_scale=ng.der_load_scale(feeder))
+    sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    assert bool(jnp.all(sol.converged))
+    ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(30)])
+    assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
+    # the perturbation moved the voltages well beyond the nominal profile
+    assert np.ptp(ref, axis=0).max() > 0.02

@@ -85,3 +85,27 @@ def test_interrupted_stage_keeps_finished_ones(tmp_path, monkeypatch):
     monkeypatch.setattr(rp, "evaluate_vvo", boom)
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 130
     assert (out / "stage_surrogates.json").exists() and not (out / "stage_vvo.json").exists()
+
+
+def test_reproduce_quick_cigre_mv(tmp_path):
+    out = tmp_path / "mv"
+    assert main(["reproduce", "--feeder", "cigre-mv", "--quick", "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["feeder"]["name"] == "cigre-mv" and res["feeder"]["n_der"] == 11
+    assert res["feeder"]["der_buses"] == [3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 14]
+    tables = {
+        k: {r["model"]: r for r in res["tables"][k]["rows"]} for k in ("table1", "table2", "table3")
+    }
+    mse = {k: v["voltage MSE (p.u.^2)"] for k, v in tables["table1"].items()}
+    assert mse["NEO-Grid (NN)"] < mse["Linear Regression (LS)"] < mse["LinDistFlow"]
+    for k in ("table2", "table3"):
+        mean = {m: r["mean |v-1| (%)"] for m, r in tables[k].items()}
+        assert max(mean, key=mean.get) == "No correction"
+        assert all(np.isfinite(v) for v in mean.values())
+    report = (out / "report.md").read_text()
+    assert "paper" not in report.split("## Table 1")[1].split("## Settings")[0].lower()
+    assert "DERs at pandapower buses 3, 4, 5" in report
+    for name in PNGS:
+        with Image.open(out / name) as im:
+            im.verify()

@@ -1,0 +1,167 @@
+"""Scenario-batch parallelism across devices on JAX's own machinery.
+
+Every batched entry point ([`neogrid_jax.power_flow`][], [`neogrid_jax.make_dataset`][],
+[`neogrid_jax.fit_mlp`][], [`neogrid_jax.train_vvc`][]) takes a `mesh`: a
+`jax.sharding.Mesh` whose devices share the scenario batch (the batch axis is split over
+all the mesh's axes, `NamedSharding(mesh, PartitionSpec(mesh.axis_names))`). The default
+is [`neogrid_jax.default_mesh`][], every local device. Inside the jitted computation the
+batch is padded to a multiple of the device count (with copies of its last scenario, so
+padded scenarios are valid and converge), constrained to that sharding, and processed
+per device by `jax.shard_map`; reductions (training losses) are `psum`s over the mesh.
+A one-device mesh runs the plain single-device code.
+
+Multi-host runs: call `jax.distributed.initialize()` in every process first, build one
+global mesh, e.g. `jax.make_mesh((jax.device_count(),), ("batch",))`, and pass it as
+`mesh=`; every process passes the same full scenario arrays (the generators are seeded,
+so they are identical) and [`neogrid_jax.gather`][] brings results back to each host.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+BATCH_AXIS = "batch"
+
+
+def default_mesh() -> Mesh:
+    """A one-axis mesh (`"batch"`) over every local device.
+
+    **Returns:**
+
+    A `jax.sharding.Mesh`.
+    """
+    return Mesh(np.asarray(jax.local_devices()), (BATCH_AXIS,))
+
+
+def resolve_mesh(mesh: Mesh | None) -> Mesh:
+    """`mesh`, or [`neogrid_jax.default_mesh`][] if `None`; a clear error otherwise."""
+    if mesh is None:
+        return default_mesh()
+    if not isinstance(mesh, Mesh):
+        raise ValueError(f"`mesh` must be a jax.sharding.Mesh or None, got {type(mesh).__name__}.")
+    return mesh
+
+
+def batch_spec(mesh: Mesh) -> PartitionSpec:
+    """The PartitionSpec splitting a leading batch axis over every axis of `mesh`."""
+    return PartitionSpec(tuple(mesh.axis_names))
+
+
+def batch_sharding(mesh: Mesh | None = None) -> NamedSharding:
+    """The `NamedSharding` that splits a leading scenario axis across `mesh`.
+
+    **Arguments:**
+
+    - `mesh`: a `jax.sharding.Mesh` (default: [`neogrid_jax.default_mesh`][]).
+
+    **Returns:**
+
+    A `jax.sharding.NamedSharding`.
+    """
+    mesh = resolve_mesh(mesh)
+    return NamedSharding(mesh, batch_spec(mesh))
+
+
+def _pad(x, size):
+    n = x.shape[0]
+    if n == size:
+        return x
+    return jnp.concatenate([x, jnp.broadcast_to(x[-1:], (size - n,) + x.shape[1:])])
+
+
+def _padded_size(n: int, mesh: Mesh) -> int:
+    return -(-n // mesh.size) * mesh.size
+
+
+def sharded_map(fn: Callable, mesh: Mesh, *batched):
+    """Apply `fn` (batch in, batch out) with its leading axis split across `mesh`.
+
+    Traced inside jit. `fn` receives each device's shard of `batched` and returns arrays
+    (or pytrees of arrays) with the same leading axis.
+    """
+    n = batched[0].shape[0]
+    if mesh.size == 1:
+        return fn(*batched)
+    size = _padded_size(n, mesh)
+    sharding = NamedSharding(mesh, batch_spec(mesh))
+    args = tuple(jax.lax.with_sharding_constraint(_pad(x, size), sharding) for x in batched)
+    spec = batch_spec(mesh)
+    out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+    return jax.tree.map(lambda a: a[:n], out)
+
+
+def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):
+    """The mean of every entry of `fn(params, *batch) -> per-example values (B, ...)`.
+
+    With a multi-device `mesh` the batch is split across it (padded examples are masked
+    out) and the per-device sums are `psum`-reduced; `params` are replicated, so gradients
+    with respect to them are summed over the devices by the transpose of the replication.
+    On one device this is exactly `jnp.mean(fn(params, *batched))`.
+    """
+    n = batched[0].shape[0]
+    if mesh.size == 1:
+        return jnp.mean(fn(params, *batched))
+    size = _padded_size(n, mesh)
+    sharding = NamedSharding(mesh, batch_spec(mesh))
+    args = tuple(jax.lax.with_sharding_constraint(_pad(x, size), sharding) for x in batched)
+    mask = jax.lax.with_sharding_constraint(jnp.arange(size) < n, sharding)
+    spec = batch_spec(mesh)
+    axes = tuple(mesh.axis_names)
+    per_example = []
+
+    def local(params, mask, *xs):
+        vals = fn(params, *xs)
+        per_example.append(int(np.prod(vals.shape[1:])))
+        keep = mask.reshape(mask.shape + (1,) * (vals.ndim - 1))
+        return jax.lax.psum(jnp.sum(jnp.where(keep, vals, 0.0)), axes)
+
+    total = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(PartitionSpec(), spec) + (spec,) * len(args),
+        out_specs=PartitionSpec(),
+        check_vma=False,
+    )(params, mask, *args)
+    return total / (n * per_example[0])
+
+
+def shard_batch(x, mesh: Mesh | None = None):
+    """Place an array with its leading (scenario) axis split across `mesh`.
+
+    The leading axis must be divisible by the number of devices of `mesh`.
+
+    **Arguments:**
+
+    - `x`: an array of shape `(B, ...)`.
+    - `mesh`: a `jax.sharding.Mesh` (default: [`neogrid_jax.default_mesh`][]).
+
+    **Returns:**
+
+    A `jax.Array` with sharding [`neogrid_jax.batch_sharding`][]`(mesh)`.
+    """
+    mesh = resolve_mesh(mesh)
+    x = jnp.asarray(x) if not isinstance(x, np.ndarray) else x
+    if x.ndim == 0 or x.shape[0] % mesh.size:
+        raise ValueError(
+            f"`x` needs a leading axis divisible by the mesh's {mesh.size} devices; "
+            f"got shape {x.shape}."
+        )
+    return jax.device_put(x, batch_sharding(mesh))
+
+
+def gather(x):
+    """Bring a (possibly multi-host) array back to this host as numpy.
+
+    Arrays spread over devices of other processes are all-gathered
+    (`jax.experimental.multihost_utils.process_allgather`); others are copied.
+    """
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)

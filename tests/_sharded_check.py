@@ -1,0 +1,77 @@
+"""Run in a subprocess with two host devices (see test_sharding.py); prints JSON.
+
+Compares each batched entry point on a two-device mesh against a one-device mesh.
+"""
+
+import os
+
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 " + os.environ.get(
+    "XLA_FLAGS", ""
+)
+
+import json  # noqa: E402
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh  # noqa: E402
+
+import neogrid_jax as ng  # noqa: E402
+
+
+def maxdiff(a, b):
+    return float(max(np.max(np.abs(np.asarray(x) - np.asarray(y)))
+                     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))))  # fmt: skip
+
+
+def main():
+    devices = jax.devices()
+    assert len(devices) == 2, devices
+    one = Mesh(np.asarray(devices[:1]), ("batch",))
+    two = ng.default_mesh()
+    out = {"devices": len(devices), "default_mesh_size": int(two.size)}
+    feeder = ng.ieee33()
+    p, q = ng._data.sample_loads(feeder, 301, seed=3)
+    for method, n in (("dense", 300), ("sweep", 301)):  # 301: exercises the padding
+        a = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=one)
+        b = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=two)
+        out[f"pf_{method}"] = maxdiff(a.v, b.v)
+        out[f"pf_{method}_angle"] = maxdiff(a.angle, b.angle)
+        out[f"pf_{method}_same_iterations"] = bool(np.array_equal(a.iterations, b.iterations))
+        out[f"pf_{method}_converged"] = bool(np.all(a.converged) and np.all(b.converged))
+        if method == "dense":  # an even batch stays sharded over both devices
+            out["pf_output_spec"] = str(b.v.sharding.spec)
+            out["pf_output_devices"] = len(b.v.sharding.device_set)
+    # Gradients through the sharded power flow.
+    g1, g2 = (
+        jax.grad(lambda pp, m=m: ng.power_flow(feeder, pp, q[:8], mesh=m).v.sum())(p[:8])
+        for m in (one, two)
+    )
+    out["pf_grad"] = maxdiff(g1, g2)
+    d1 = ng.make_dataset(feeder, 101, seed=5, mesh=one)
+    d2 = ng.make_dataset(feeder, 101, seed=5, mesh=two)
+    out["dataset_v"] = maxdiff(d1.v, d2.v)
+    out["dataset_pq_equal"] = bool(np.array_equal(d1.p, d2.p) and np.array_equal(d1.q, d2.q))
+    key = jax.random.PRNGKey(0)
+    m1 = ng.fit_mlp(d1, hidden=16, key=key, steps=1, batch_size=63, progress=False, mesh=one)
+    m2 = ng.fit_mlp(d1, hidden=16, key=key, steps=1, batch_size=63, progress=False, mesh=two)
+    out["mlp_step"] = maxdiff((m1.weights, m1.biases), (m2.weights, m2.biases))
+    m0 = ng.fit_mlp(d1, hidden=16, key=key, steps=1, batch_size=63, progress=False,
+                    learning_rate=1e-12, final_learning_rate=1e-12, mesh=one)  # fmt: skip
+    out["mlp_step_size"] = maxdiff((m1.weights, m1.biases), (m0.weights, m0.biases))
+    d = ng.make_dataset(feeder, 15, seed=6, q_perturbation=None)  # odd batch
+    lin = ng.LinDistFlow(feeder)
+    r1, _ = ng.train_vvc(lin, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
+                         mesh=one)  # fmt: skip
+    r2, _ = ng.train_vvc(lin, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
+                         mesh=two)  # fmt: skip
+    out["vvc_step"] = maxdiff(r1, r2)
+    out["vvc_step_size"] = maxdiff(r1, ng.ieee1547_default(feeder))
+    print("RESULT " + json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

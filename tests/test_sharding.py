@@ -1,0 +1,84 @@
+"""Sharded batches across two (forced) host devices give the single-device numbers."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from jax.sharding import Mesh
+
+import neogrid_jax as ng
+
+TOL = 1e-12
+
+
+@pytest.fixture(scope="module")
+def two_device_run():
+    # XLA_FLAGS must be set before JAX starts, so the check runs in a fresh interpreter.
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    script = Path(__file__).with_name("_sharded_check.py")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          env=env, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :])
+
+
+def test_two_devices_seen(two_device_run):
+    assert two_device_run["devices"] == 2
+    assert two_device_run["default_mesh_size"] == 2
+
+
+@pytest.mark.parametrize("method", ["dense", "sweep"])
+def test_sharded_power_flow_matches(two_device_run, method):
+    r = two_device_run
+    assert r[f"pf_{method}_converged"]
+    assert r[f"pf_{method}"] <= TOL
+    assert r[f"pf_{method}_angle"] <= TOL
+    assert r[f"pf_{method}_same_iterations"]
+    assert r["pf_grad"] <= TOL
+
+
+def test_sharded_output_is_split(two_device_run):
+    assert two_device_run["pf_output_spec"] == "P('batch',)"
+    assert two_device_run["pf_output_devices"] == 2
+
+
+def test_sharded_dataset_matches(two_device_run):
+    assert two_device_run["dataset_pq_equal"]
+    assert two_device_run["dataset_v"] <= TOL
+
+
+def test_sharded_training_steps_match(two_device_run):
+    r = two_device_run
+    # The steps moved the parameters (so the comparison is not vacuous) ...
+    assert r["mlp_step_size"] > 1e-4
+    assert r["vvc_step_size"] > 1e-4
+    # ... by the same amounts on one and on two devices.
+    assert r["mlp_step"] <= TOL
+    assert r["vvc_step"] <= TOL
+
+
+def test_one_device_mesh_is_plain_path():
+    feeder = ng.ieee33()
+    p, q = ng._data.sample_loads(feeder, 5, seed=0)
+    one = Mesh(np.asarray(jax.devices()[:1]), ("batch",))
+    a = ng.power_flow(feeder, p, q, mesh=one)
+    b = ng.power_flow(feeder, p, q)
+    np.testing.assert_array_equal(np.asarray(a.v), np.asarray(b.v))
+
+
+def test_bad_mesh_and_shard_batch_errors():
+    feeder = ng.ieee33()
+    p, q = ng._data.sample_loads(feeder, 2, seed=0)
+    with pytest.raises(ValueError, match="mesh"):
+        ng.power_flow(feeder, p, q, mesh="gpu")
+    mesh = ng.default_mesh()
+    x = ng.shard_batch(np.zeros((mesh.size * 3, 4)), mesh)
+    assert x.sharding == ng.batch_sharding(mesh)
+    with pytest.raises(ValueError, match="divisible"):
+        ng.shard_batch(np.zeros((mesh.size * 3 + 1, 4)) if mesh.size > 1 else np.zeros(()), mesh)
