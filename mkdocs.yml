@@ -5,5 +5,6 @@ nav:
   - Quick start: quickstart.md
   - Conventions: conventions.md
   - Concepts: concepts.md
+  - Devices and sharding: parallel.md
   - API: api.md
   - Results: results.md

@@ -82,6 +82,7 @@ class VoltVarRule(eqx.Module):
         return cls(v_ref, delta, sigma, q[..., 0])
 
 
+@eqx.filter_jit
 def stability_row_sums(feeder: Feeder) -> Float[Array, " d"]:
     """`sum_{j in D} |X_ij|` for each DER i (p.u. per MVAr), in O(N) tree passes.
 
