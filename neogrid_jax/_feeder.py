@@ -110,6 +110,8 @@ class Feeder(eqx.Module):
         h.update(self.name.encode())
         for a in (
             self.parent,
+            self.r,
+            self.x,
             self.y_diag,
             self.y_up,
             self.y_down,
@@ -536,8 +538,12 @@ def from_pandapower(
     y_down = np.array(
         [ydense[s_idx if parent_all[i] == s_idx else parent_all[i], i] for i in real_nodes]
     )
+    # Series impedance of each branch for LinDistFlow. For a line Y[i,p] = Y[p,i] = -y. A
+    # transformer with tap t and phase shift theta has Y[i,p] Y[p,i] = y^2 / t^2, and the
+    # phase cancels in that product: z = 1 / sqrt(Y[i,p] Y[p,i]) is its series impedance
+    # referred through the tap. -1 / Y[i,p] alone would be z rotated by theta.
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = -1.0 / y_up
+        z = 1.0 / np.sqrt(y_up * y_down)
     if not np.all(np.isfinite(z)):
         raise ValueError("A branch has zero admittance (infinite impedance).")
     rows = [used[i] for i in real_nodes]

@@ -67,6 +67,25 @@ def batch_sharding(mesh: Mesh | None = None) -> NamedSharding:
     return NamedSharding(mesh, batch_spec(mesh))
 
 
+def _constrain(x, mesh: Mesh):
+    """Lay `x` out with its leading axis split across `mesh` (Auto or Explicit axes)."""
+    sharding = NamedSharding(mesh, batch_spec(mesh))
+    types = getattr(mesh, "axis_types", ())
+    if any(t == jax.sharding.AxisType.Explicit for t in types):
+        return jax.sharding.reshard(x, sharding)
+    return jax.lax.with_sharding_constraint(x, sharding)
+
+
+def _unpad(x, n: int, mesh: Mesh):
+    """The first `n` rows of a padded batch (replicated first if the mesh is Explicit)."""
+    if x.shape[0] == n:
+        return x
+    types = getattr(mesh, "axis_types", ())
+    if any(t == jax.sharding.AxisType.Explicit for t in types):
+        x = jax.sharding.reshard(x, NamedSharding(mesh, PartitionSpec()))
+    return x[:n]
+
+
 def _pad(x, size):
     n = x.shape[0]
     if n == size:
@@ -88,11 +107,10 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched):
     if mesh.size == 1:
         return fn(*batched)
     size = _padded_size(n, mesh)
-    sharding = NamedSharding(mesh, batch_spec(mesh))
-    args = tuple(jax.lax.with_sharding_constraint(_pad(x, size), sharding) for x in batched)
+    args = tuple(_constrain(_pad(x, size), mesh) for x in batched)
     spec = batch_spec(mesh)
     out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
-    return jax.tree.map(lambda a: a[:n], out)
+    return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
 def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):
@@ -107,9 +125,8 @@ def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):
     if mesh.size == 1:
         return jnp.mean(fn(params, *batched))
     size = _padded_size(n, mesh)
-    sharding = NamedSharding(mesh, batch_spec(mesh))
-    args = tuple(jax.lax.with_sharding_constraint(_pad(x, size), sharding) for x in batched)
-    mask = jax.lax.with_sharding_constraint(jnp.arange(size) < n, sharding)
+    args = tuple(_constrain(_pad(x, size), mesh) for x in batched)
+    mask = _constrain(jnp.arange(size) < n, mesh)
     spec = batch_spec(mesh)
     axes = tuple(mesh.axis_names)
     per_example = []

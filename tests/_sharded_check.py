@@ -45,6 +45,11 @@ def main():
         if method == "dense":  # an even batch stays sharded over both devices
             out["pf_output_spec"] = str(b.v.sharding.spec)
             out["pf_output_devices"] = len(b.v.sharding.device_set)
+    # A mesh from jax.make_mesh has Explicit axes (resharded, not constrained).
+    explicit = jax.make_mesh((2,), ("batch",))
+    c = ng.power_flow(feeder, p[:301], q[:301], method="dense", mesh=explicit)
+    ref = ng.power_flow(feeder, p[:301], q[:301], method="dense", mesh=one)
+    out["pf_explicit_mesh"] = maxdiff(c.v, ref.v)
     # Gradients through the sharded power flow.
     g1, g2 = (
         jax.grad(lambda pp, m=m: ng.power_flow(feeder, pp, q[:8], mesh=m).v.sum())(p[:8])

@@ -116,3 +116,21 @@ def test_stability_row_sums_match_dense():
         d = np.asarray(f.der_buses)
         dense = np.abs(np.asarray(f.X)[d][:, d]).sum(axis=1)
         np.testing.assert_allclose(np.asarray(stability_row_sums(f)), dense, rtol=1e-12)
+
+
+def test_phase_shifting_transformer_series_impedance():
+    """CIGRE MV's 110/20 kV transformers (Dyn, 30 degrees): r, x are the trafo's own."""
+    f = ng.cigre_mv()
+    net = quiet_pandapower_network(pn.create_cigre_network_mv, with_der=False)
+    t = net.trafo.iloc[0]
+    z = t.vk_percent / 100 * f.base_mva / t.sn_mva
+    r = t.vkr_percent / 100 * f.base_mva / t.sn_mva
+    for b in (1, 12):  # the two transformer secondaries
+        i = f.bus_names.index(b)
+        assert np.isclose(float(f.r[i]), r, rtol=1e-6)
+        assert np.isclose(float(f.x[i]), np.sqrt(z**2 - r**2), rtol=1e-6)
+    # LinDistFlow's nominal error is then 1.1 % (cable charging, v0 = 1.03), not the
+    # 4.4 % the phase-rotated impedance -1 / Y[i, p] gave.
+    v = np.asarray(ng.power_flow(f, f.p_nom, f.q_nom).v)
+    lin = np.asarray(ng.LinDistFlow(f)(f.p_nom, f.q_nom))
+    assert np.max(np.abs(v - lin)) < 0.015

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +42,24 @@ def test_sharded_power_flow_matches(two_device_run, method):
     assert r[f"pf_{method}_angle"] <= TOL
     assert r[f"pf_{method}_same_iterations"]
     assert r["pf_grad"] <= TOL
+
+
+def test_explicit_axis_mesh(two_device_run):
+    assert two_device_run["pf_explicit_mesh"] <= TOL
+
+
+def test_two_processes_with_jax_distributed():
+    """benchmarks/multihost_cpu.py: two CPU processes joined by jax.distributed (gloo)."""
+    script = Path(__file__).parents[1] / "benchmarks" / "multihost_cpu.py"
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("process ")]
+    assert len(lines) == 2
+    for ln in lines:
+        assert "2 global devices (1 local)" in ln and "fully addressable: False" in ln
+        diffs = [float(x) for x in re.findall(r"\d\.\de[+-]\d\d", ln.split("= ")[1])]
+        assert len(diffs) == 2 and max(diffs) <= TOL, ln
 
 
 def test_sharded_output_is_split(two_device_run):

@@ -1,0 +1,104 @@
+"""Multi-process check on one machine: `jax.distributed` over two CPU processes.
+
+Starts two processes, each with one CPU device. Each one calls
+`jax.distributed.initialize` (coordinator on localhost, gloo CPU collectives), builds the
+two-device global mesh, and runs the sharded power flow and dataset generation of
+docs/parallel.md on the same seeded scenarios. It then gathers the results and compares
+them with a single-process run.
+
+    python benchmarks/multihost_cpu.py
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+
+N_SCENARIOS = 200
+
+
+def worker(process_id: int, port: int, out_path: str) -> None:
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
+                               process_id=process_id, local_device_ids=[0])  # fmt: skip
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import neogrid_jax as ng
+
+    mesh = jax.make_mesh((jax.device_count(),), ("batch",))
+    feeder = ng.ieee33()
+    p, q = ng._data.sample_loads(feeder, N_SCENARIOS, seed=0)
+    sol = ng.power_flow(feeder, p, q, mesh=mesh)
+    v = ng.gather(sol.v)
+    data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
+    meta = dict(process=jax.process_index(), processes=jax.process_count(),
+                devices=jax.device_count(), local_devices=jax.local_device_count(),
+                fully_addressable=bool(sol.v.is_fully_addressable))  # fmt: skip
+    from neogrid_jax._io import atomic_savez
+
+    atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v))
+    jax.distributed.shutdown()
+
+
+def main() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    tmp = tempfile.mkdtemp(prefix="neogrid-multihost-")
+    paths = [os.path.join(tmp, f"worker{i}.npz") for i in range(2)]
+    logs = [open(os.path.join(tmp, f"worker{i}.log"), "w") for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, __file__, "--worker", str(i), str(port), paths[i]],
+            env=env,
+            stdout=logs[i],
+            stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    from neogrid_jax._io import read_npz
+
+    results = []
+    for i, pr in enumerate(procs):
+        code = pr.wait(timeout=600)
+        logs[i].close()
+        if code != 0:
+            print(open(logs[i].name).read()[-3000:])
+            raise SystemExit(f"worker {i} failed with code {code} (log: {logs[i].name})")
+        meta, arrays = read_npz(paths[i], "worker result")
+        results.append(dict(meta, **arrays))
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import neogrid_jax as ng
+
+    feeder = ng.ieee33()
+    p, q = ng._data.sample_loads(feeder, N_SCENARIOS, seed=0)
+    ref = np.asarray(ng.power_flow(feeder, p, q).v)
+    ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
+    for r in results:
+        dv = np.max(np.abs(np.asarray(r["v"]) - ref))
+        dd = np.max(np.abs(np.asarray(r["dataset_v"]) - ref_data))
+        print(
+            f"process {r['process']} of {r['processes']}: {r['devices']} global devices "
+            f"({r['local_devices']} local), output fully addressable: {r['fully_addressable']}; "
+            f"max |v - single-process v| = {dv:.1e} (power flow), {dd:.1e} (dataset)"
+        )
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--worker":
+        worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
+    else:
+        main()
