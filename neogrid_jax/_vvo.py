@@ -235,8 +235,10 @@ class VVOProblem:
 def verify_vvo(model, feeder: Feeder, p, q, sol: VVOSolution, tol: float = VERIFY_TOL) -> None:
     """Re-evaluate the surrogate at `sol.q_g`; raise `VVOError` unless it matches.
 
-    Checks the var limits, that the optimiser's voltages equal the model's at `q_g`, and
-    that the reported objective equals `sum |v - 1|` of the model's voltages.
+    Checks the var limits, that the optimiser's voltages equal the model's at `q_g` (to
+    `tol` p.u.), and that the reported objective equals `sum |v - 1|` of the model's
+    voltages to `tol` per bus (`N tol` in all: each of the N absolute-value terms may sit
+    within the solver's feasibility tolerance).
     """
     der = np.asarray(feeder.der_buses)
     lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
@@ -247,7 +249,7 @@ def verify_vvo(model, feeder: Feeder, p, q, sol: VVOSolution, tol: float = VERIF
     v = np.asarray(model(jnp.asarray(p), jnp.asarray(qn)))
     err_v = float(np.max(np.abs(v - sol.v_model)))
     err_obj = abs(float(np.sum(np.abs(v - 1))) - sol.objective)
-    if err_v > tol or err_obj > tol:
+    if err_v > tol or err_obj > tol * max(1, v.size):
         raise VVOError(
             f"Verification failed: at the returned q_g the model gives voltages differing by "
             f"{err_v:.2e} p.u. and an objective differing by {err_obj:.2e} from the solver's "

@@ -17,8 +17,7 @@ import neogrid_jax as ng
 TOL = 1e-12
 
 
-@pytest.fixture(scope="module")
-def two_device_run():
+def _two_device_run():
     # XLA_FLAGS must be set before JAX starts, so the check runs in a fresh interpreter.
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     script = Path(__file__).with_name("_sharded_check.py")
@@ -29,23 +28,25 @@ def two_device_run():
     return json.loads(line[len("RESULT ") :])
 
 
-def test_two_devices_seen(two_device_run):
-    assert two_device_run["devices"] == 2
-    assert two_device_run["default_mesh_size"] == 2
-
-
-@pytest.mark.parametrize("method", ["dense", "sweep"])
-def test_sharded_power_flow_matches(two_device_run, method):
-    r = two_device_run
-    assert r[f"pf_{method}_converged"]
-    assert r[f"pf_{method}"] <= TOL
-    assert r[f"pf_{method}_angle"] <= TOL
-    assert r[f"pf_{method}_same_iterations"]
+def test_sharded_equals_unsharded_on_two_devices():
+    """One subprocess (about a minute) checks everything, so xdist cannot run it twice."""
+    r = _two_device_run()
+    assert r["devices"] == 2 and r["default_mesh_size"] == 2
+    for method in ("dense", "sweep"):  # power flow
+        assert r[f"pf_{method}_converged"], method
+        assert r[f"pf_{method}"] <= TOL, (method, r[f"pf_{method}"])
+        assert r[f"pf_{method}_angle"] <= TOL, method
+        assert r[f"pf_{method}_same_iterations"], method
     assert r["pf_grad"] <= TOL
-
-
-def test_explicit_axis_mesh(two_device_run):
-    assert two_device_run["pf_explicit_mesh"] <= TOL
+    assert r["pf_explicit_mesh"] <= TOL  # a jax.make_mesh (Explicit axes) mesh
+    # an even batch stays split over both devices
+    assert r["pf_output_spec"] == "P('batch',)" and r["pf_output_devices"] == 2
+    # dataset generation
+    assert r["dataset_pq_equal"] and r["dataset_v"] <= TOL
+    # one training step each: it moved the parameters (the comparison is not vacuous) ...
+    assert r["mlp_step_size"] > 1e-4 and r["vvc_step_size"] > 1e-4
+    # ... by the same amounts on one and on two devices
+    assert r["mlp_step"] <= TOL and r["vvc_step"] <= TOL
 
 
 def test_two_processes_with_jax_distributed():
@@ -60,26 +61,6 @@ def test_two_processes_with_jax_distributed():
         assert "2 global devices (1 local)" in ln and "fully addressable: False" in ln
         diffs = [float(x) for x in re.findall(r"\d\.\de[+-]\d\d", ln.split("= ")[1])]
         assert len(diffs) == 2 and max(diffs) <= TOL, ln
-
-
-def test_sharded_output_is_split(two_device_run):
-    assert two_device_run["pf_output_spec"] == "P('batch',)"
-    assert two_device_run["pf_output_devices"] == 2
-
-
-def test_sharded_dataset_matches(two_device_run):
-    assert two_device_run["dataset_pq_equal"]
-    assert two_device_run["dataset_v"] <= TOL
-
-
-def test_sharded_training_steps_match(two_device_run):
-    r = two_device_run
-    # The steps moved the parameters (so the comparison is not vacuous) ...
-    assert r["mlp_step_size"] > 1e-4
-    assert r["vvc_step_size"] > 1e-4
-    # ... by the same amounts on one and on two devices.
-    assert r["mlp_step"] <= TOL
-    assert r["vvc_step"] <= TOL
 
 
 def test_one_device_mesh_is_plain_path():
