@@ -6,8 +6,6 @@ import argparse
 import sys
 from pathlib import Path
 
-FEEDERS = ("ieee33", "ieee33-paper8", "cigre-mv", "cigre-lv")  # see _feeder.FEEDERS
-
 
 def _feeder(name: str):
     from ._feeder import feeder_by_name
@@ -101,10 +99,12 @@ def _cmd_reproduce(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ._feeder import FEEDERS
+
     parser = argparse.ArgumentParser(prog="neogrid", description="neogrid-jax command line")
     sub = parser.add_subparsers(dest="command", required=True)
     pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")
-    pf.add_argument("--feeder", default="ieee33", choices=FEEDERS)
+    pf.add_argument("--feeder", default="ieee33", choices=list(FEEDERS))
     pf.add_argument("--out", default="results")
     pf.set_defaults(func=_cmd_powerflow)
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")

@@ -149,8 +149,10 @@ def sample_loads(
         raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
     if not (0 <= load_spread < 1):
         raise ValueError(f"`load_spread` must lie in [0, 1), got {load_spread}.")
-    rng = np.random.default_rng(seed)
     n = feeder.n_bus
+    if q_scale is not None:
+        q_scale = _q_scale(q_scale, n)
+    rng = np.random.default_rng(seed)
     p_nom = np.asarray(feeder.p_nom)
     q_nom = np.asarray(feeder.q_nom)
     u = rng.uniform(-load_spread, load_spread, size=(n_samples, n))
@@ -164,7 +166,7 @@ def sample_loads(
                 f"`q_perturbation` must be a finite (low, high) pair, got {q_perturbation}."
             )
         w = rng.uniform(lo, hi, size=(n_samples, n))
-        q = q + (w if q_scale is None else w * _q_scale(q_scale, n))
+        q = q + (w if q_scale is None else w * q_scale)
     return p, q
 
 
@@ -189,9 +191,10 @@ def make_dataset(
 
     Per sample and bus, independently: `p = p_nom (1 + u)`, `q = q_nom (1 + u')` with
     `u, u' ~ U(-load_spread, load_spread)`; then, unless `q_perturbation` is `None`,
-    `q += q_scale w` with `w ~ U(*q_perturbation)` MVAr (`q_scale`, per bus, defaults to
-    1: the paper's recipe; feeders other than IEEE 33 scale it to their loads). Dataset 1 (surrogate training) is the
-    default; dataset 2 (VVO/VVC) is `q_perturbation=None`. Same seed, same bytes.
+    `q += q_scale w` with `w ~ U(*q_perturbation)` MVAr. `q_scale` (per bus) defaults
+    to 1, the paper's recipe; feeders other than IEEE 33 scale it to their loads. Dataset
+    1 (surrogate training) is the default; dataset 2 (VVO/VVC) is `q_perturbation=None`.
+    Same seed, same bytes.
 
     **Arguments:**
 
@@ -212,6 +215,8 @@ def make_dataset(
 
     `ValueError` if some scenario's power flow does not converge.
     """
+    if q_scale is not None:
+        q_scale = _q_scale(q_scale, feeder.n_bus)
     p, q = sample_loads(
         feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation,
         q_scale=q_scale,
@@ -229,7 +234,7 @@ def make_dataset(
         n_samples=int(n_samples),
     )
     if q_scale is not None and q_perturbation is not None:
-        recipe["q_scale"] = tuple(float(a) for a in _q_scale(q_scale, feeder.n_bus))
+        recipe["q_scale"] = tuple(float(a) for a in q_scale)
     return Dataset(
         jnp.asarray(p), jnp.asarray(q), jnp.asarray(gather(sol.v)), feeder.name, feeder.fingerprint(), int(seed),
         _recipe(recipe),

@@ -633,6 +633,8 @@ def der_load_scale(feeder: Feeder) -> np.ndarray:
 
     A numpy array of shape `(N,)`; `|p_nom + j q_nom| / 0.142142 MVA` at DER buses.
     """
+    if not isinstance(feeder, Feeder):
+        raise ValueError(f"`feeder` must be a Feeder, got {type(feeder).__name__}.")
     s = np.abs(np.asarray(feeder.p_nom) + 1j * np.asarray(feeder.q_nom)) / IEEE33_MEAN_BUS_MVA
     out = np.zeros(feeder.n_bus)
     der = np.asarray(feeder.der_buses)
@@ -660,8 +662,12 @@ def load_scaled_limits(
 
     A [`neogrid_jax.Feeder`][].
     """
-    if not (np.isfinite(var_ratio) and var_ratio > 0):
-        raise ValueError(f"`var_ratio` must be positive, got {var_ratio}.")
+    try:
+        ok = bool(np.isfinite(var_ratio) and var_ratio > 0)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"`var_ratio` must be a positive number, got {var_ratio!r}.")
     base = from_pandapower(net, der_buses=der_buses, name=name)
     der = np.asarray(base.der_buses)
     s = np.abs(np.asarray(base.p_nom) + 1j * np.asarray(base.q_nom))[der]

@@ -67,11 +67,14 @@ def batch_sharding(mesh: Mesh | None = None) -> NamedSharding:
     return NamedSharding(mesh, batch_spec(mesh))
 
 
+def _is_explicit(mesh: Mesh) -> bool:
+    return any(t == jax.sharding.AxisType.Explicit for t in getattr(mesh, "axis_types", ()))
+
+
 def _constrain(x, mesh: Mesh):
     """Lay `x` out with its leading axis split across `mesh` (Auto or Explicit axes)."""
     sharding = NamedSharding(mesh, batch_spec(mesh))
-    types = getattr(mesh, "axis_types", ())
-    if any(t == jax.sharding.AxisType.Explicit for t in types):
+    if _is_explicit(mesh):
         return jax.sharding.reshard(x, sharding)
     return jax.lax.with_sharding_constraint(x, sharding)
 
@@ -80,8 +83,7 @@ def _unpad(x, n: int, mesh: Mesh):
     """The first `n` rows of a padded batch (replicated first if the mesh is Explicit)."""
     if x.shape[0] == n:
         return x
-    types = getattr(mesh, "axis_types", ())
-    if any(t == jax.sharding.AxisType.Explicit for t in types):
+    if _is_explicit(mesh):
         x = jax.sharding.reshard(x, NamedSharding(mesh, PartitionSpec()))
     return x[:n]
 
@@ -93,8 +95,10 @@ def _pad(x, size):
     return jnp.concatenate([x, jnp.broadcast_to(x[-1:], (size - n,) + x.shape[1:])])
 
 
-def _padded_size(n: int, mesh: Mesh) -> int:
-    return -(-n // mesh.size) * mesh.size
+def _split(batched, mesh: Mesh):
+    """Pad each batch to a multiple of the device count and split it across `mesh`."""
+    size = -(-batched[0].shape[0] // mesh.size) * mesh.size
+    return size, tuple(_constrain(_pad(x, size), mesh) for x in batched)
 
 
 def sharded_map(fn: Callable, mesh: Mesh, *batched):
@@ -106,8 +110,7 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched):
     n = batched[0].shape[0]
     if mesh.size == 1:
         return fn(*batched)
-    size = _padded_size(n, mesh)
-    args = tuple(_constrain(_pad(x, size), mesh) for x in batched)
+    _, args = _split(batched, mesh)
     spec = batch_spec(mesh)
     out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
@@ -124,27 +127,24 @@ def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):
     n = batched[0].shape[0]
     if mesh.size == 1:
         return jnp.mean(fn(params, *batched))
-    size = _padded_size(n, mesh)
-    args = tuple(_constrain(_pad(x, size), mesh) for x in batched)
+    size, args = _split(batched, mesh)
     mask = _constrain(jnp.arange(size) < n, mesh)
     spec = batch_spec(mesh)
     axes = tuple(mesh.axis_names)
-    per_example = []
 
     def local(params, mask, *xs):
         vals = fn(params, *xs)
-        per_example.append(int(np.prod(vals.shape[1:])))
         keep = mask.reshape(mask.shape + (1,) * (vals.ndim - 1))
-        return jax.lax.psum(jnp.sum(jnp.where(keep, vals, 0.0)), axes)
+        total = jax.lax.psum(jnp.sum(jnp.where(keep, vals, 0.0)), axes)
+        return total / (n * int(np.prod(vals.shape[1:])))
 
-    total = jax.shard_map(
+    return jax.shard_map(
         local,
         mesh=mesh,
         in_specs=(PartitionSpec(), spec) + (spec,) * len(args),
         out_specs=PartitionSpec(),
         check_vma=False,
     )(params, mask, *args)
-    return total / (n * per_example[0])
 
 
 def shard_batch(x, mesh: Mesh | None = None):
@@ -162,7 +162,8 @@ def shard_batch(x, mesh: Mesh | None = None):
     A `jax.Array` with sharding [`neogrid_jax.batch_sharding`][]`(mesh)`.
     """
     mesh = resolve_mesh(mesh)
-    x = jnp.asarray(x) if not isinstance(x, np.ndarray) else x
+    if not hasattr(x, "shape"):
+        x = np.asarray(x)
     if x.ndim == 0 or x.shape[0] % mesh.size:
         raise ValueError(
             f"`x` needs a leading axis divisible by the mesh's {mesh.size} devices; "

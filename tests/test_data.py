@@ -83,3 +83,24 @@ def test_bad_arguments(feeder):
         ng.make_dataset(feeder, 0)
     with pytest.raises(ValueError, match="q_perturbation"):
         ng.make_dataset(feeder, 3, q_perturbation=(0.2, -0.8))
+
+
+def test_q_scale_errors_and_effect():
+    feeder = ng.ieee33()
+    n = feeder.n_bus
+    for bad in (np.ones(n - 1), -np.ones(n), np.full(n, np.nan)):
+        with pytest.raises(ValueError, match="q_scale"):
+            ng._data.sample_loads(feeder, 2, seed=0, q_scale=bad)
+    with pytest.raises(ValueError, match="q_scale"):  # checked even without a perturbation
+        ng._data.sample_loads(feeder, 2, seed=0, q_perturbation=None, q_scale=np.ones(3))
+    _, q1 = ng._data.sample_loads(feeder, 4, seed=0)
+    _, q0 = ng._data.sample_loads(feeder, 4, seed=0, q_scale=np.zeros(n))
+    _, q2 = ng._data.sample_loads(feeder, 4, seed=0, q_scale=np.full(n, 2.0))
+    np.testing.assert_allclose(q2 - q0, 2 * (q1 - q0))  # the perturbation scales linearly
+
+
+def test_der_load_scale_and_var_ratio_errors():
+    with pytest.raises(ValueError, match="feeder"):
+        ng.der_load_scale("ieee33")
+    with pytest.raises(ValueError, match="var_ratio"):
+        ng.cigre_mv(var_ratio="large")
