@@ -2,8 +2,12 @@
 
 `fixed_point(fn, x0, args)` solves `x* = fn(x*, args)`. The forward solve runs under
 `lax.while_loop` and keeps none of its iterations; the backward pass solves the adjoint
-fixed point `lambda = J^T lambda + g` (with `J = d fn / d x` at `x*`) using vector-Jacobian
-products only, then returns `lambda^T d fn / d args`.
+system `(I - J^T) lambda = g` (with `J = d fn / d x` at `x*`), by default as the fixed point
+`lambda = J^T lambda + g` using vector-Jacobian products only, or with any lineax linear
+solver; then returns `lambda^T d fn / d args`.
+
+The solvers are also optimistix fixed-point solvers: `optx.fixed_point(fn, ng.Anderson(),
+y0)` runs the same iteration under optimistix's loop and adjoint.
 """
 
 from __future__ import annotations
@@ -16,12 +20,15 @@ import equinox as eqx
 import jax
 import jax.lax as lax
 import jax.numpy as jnp
+import jax.tree_util as jtu
+import lineax as lx
+import optimistix as optx
 from jax.flatten_util import ravel_pytree
-from jaxtyping import Array, Float, Int, PyTree
+from jaxtyping import Array, Bool, Float, Int, PyTree
 
 
 class RESULTS(eqx.Enumeration):
-    """Result codes of [`neogrid_jax.fixed_point`][]."""
+    """Result codes of [`neogrid_jax.fixed_point`][] (and of the solvers built on it)."""
 
     successful = ""
     max_steps_reached = (
@@ -30,6 +37,20 @@ class RESULTS(eqx.Enumeration):
         "to inspect `solution.result` per sample."
     )
     nonfinite = "The fixed-point iteration produced a non-finite (NaN or inf) value."
+    diverged = (
+        "The fixed-point iteration diverged: an iterate or its residual grew beyond "
+        "`divergence` times the problem's starting scale max(|x0|, |fn(x0)|). The map may "
+        "have no fixed point, or the iteration is not contractive from this start; check "
+        "the map, damp the iteration or start closer to the solution."
+    )
+    nonphysical = (
+        "The solution is not physical: a voltage magnitude is at or below 1e-3 p.u. (the "
+        "loads are beyond voltage collapse)."
+    )
+    linear_solve_failed = (
+        "The adjoint's linear solve (lineax) failed: (I - J^T) may be singular or the "
+        "iterative linear solver did not converge."
+    )
 
 
 class FixedPointStats(eqx.Module):
@@ -52,37 +73,96 @@ class FixedPointSolution(eqx.Module):
 
     - `value`: the fixed point (same pytree structure as `x0`).
     - `result`: a [`neogrid_jax.RESULTS`][] code, per sample under `vmap`.
-    - `stats`: a [`neogrid_jax.FixedPointStats`][] of the forward solve.
+    - `stats`: a [`neogrid_jax.FixedPointStats`][] of the solve.
     """
 
     value: PyTree[Array]
     result: RESULTS
     stats: FixedPointStats
 
+    @property
+    def converged(self) -> Bool[Array, "*batch"]:
+        """`result == RESULTS.successful`."""
+        return self.result == RESULTS.successful
 
-def _inf_norm(x: Array) -> Array:
+
+class _LoopState(eqx.Module):
+    """The loop carry of every solver: the iterate, counters and the solver's memory."""
+
+    x: Float[Array, " n"]
+    steps: Int[Array, ""]
+    residual: Float[Array, ""]
+    scale: Float[Array, ""]  # max(|x0|, |fn(x0)|), fixed at the first evaluation
+    converged: Bool[Array, ""]
+    failure: RESULTS  # `successful` until a non-finite value or divergence is seen
+    memory: Any
+
+
+def _max_norm(x: Array) -> Array:
     return jnp.max(jnp.abs(x)) if x.size > 0 else jnp.zeros((), x.dtype)
 
 
-def _result_code(converged: Array, nonfinite: Array) -> RESULTS:
-    return RESULTS.where(
-        converged,
-        RESULTS.successful,
-        RESULTS.where(nonfinite, RESULTS.nonfinite, RESULTS.max_steps_reached),
-    )
-
-
-class AbstractFixedPointSolver(eqx.Module):
+class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
     """Base class of the fixed-point solvers. A solver holds hyperparameters only.
 
-    Convergence test: `max |fn(x) - x| <= atol + rtol * max |fn(x)|`.
+    Convergence test: `max |fn(x) - x| <= atol + rtol * s`, with `s = max(max |x0|,
+    max |fn(x0)|)` the scale of the problem at the start, fixed for the whole solve, so
+    iterates that run off to infinity can never pass a relative test. An iterate or
+    residual larger than `divergence * s` ends the solve as `RESULTS.diverged`; a NaN or
+    inf as `RESULTS.nonfinite`.
+
+    Every solver is also an `optimistix.AbstractFixedPointSolver`, usable as
+    `optx.fixed_point(fn, solver, y0)` (optimistix's `max_steps` argument then applies).
     """
 
     rtol: eqx.AbstractVar[float]
     atol: eqx.AbstractVar[float]
     max_steps: eqx.AbstractVar[int]
+    divergence: eqx.AbstractVar[float]
+    norm: eqx.AbstractVar[Callable[[PyTree], Array]]
 
     @abc.abstractmethod
+    def _init_memory(self, x0: Float[Array, " n"]) -> Any:
+        """The solver's own loop state for a flat iterate like `x0`."""
+
+    @abc.abstractmethod
+    def _next(self, x, f, residual, steps, memory) -> tuple[Float[Array, " n"], Any]:
+        """The next iterate from `x`, `f = fn(x)` and the memory."""
+
+    def _check_common(self):
+        if self.max_steps < 1:
+            raise ValueError(f"`max_steps` must be at least 1, got {self.max_steps}.")
+        if not (self.rtol >= 0 and self.atol >= 0):
+            raise ValueError(
+                f"`rtol` and `atol` must be non-negative, got {self.rtol}, {self.atol}."
+            )
+        if not (self.divergence > 1):
+            raise ValueError(f"`divergence` must be greater than 1, got {self.divergence}.")
+
+    def _first_state(self, x0: Float[Array, " n"]) -> _LoopState:
+        zero = jnp.zeros((), x0.dtype)
+        return _LoopState(x0, jnp.array(0), zero + jnp.inf, zero, jnp.array(False),
+                          RESULTS.successful, self._init_memory(x0))  # fmt: skip
+
+    def _advance(self, fn: Callable[[Array], Array], state: _LoopState) -> _LoopState:
+        x = state.x
+        f = fn(x)
+        res = self.norm(f - x)
+        f_norm = self.norm(f)
+        scale = jnp.where(state.steps == 0, jnp.maximum(self.norm(x), f_norm), state.scale)
+        nonfinite = ~jnp.isfinite(res) | ~jnp.isfinite(f_norm)
+        converged = (res <= self.atol + self.rtol * scale) & ~nonfinite
+        bound = self.divergence * scale
+        diverged = ~converged & ((f_norm > bound) | (res > bound))
+        x_next, memory = self._next(x, f, res, state.steps, state.memory)
+        failure = RESULTS.where(
+            nonfinite,
+            RESULTS.nonfinite,
+            RESULTS.where(diverged, RESULTS.diverged, RESULTS.successful),
+        )
+        return _LoopState(jnp.where(converged, f, x_next), state.steps + 1, res, scale,
+                          converged, failure, memory)  # fmt: skip
+
     def run(
         self, fn: Callable[[Float[Array, " n"]], Float[Array, " n"]], x0: Float[Array, " n"]
     ) -> tuple[Float[Array, " n"], RESULTS, FixedPointStats]:
@@ -98,8 +178,48 @@ class AbstractFixedPointSolver(eqx.Module):
         `(value, result, stats)`.
         """
 
-    def _tolerance(self, f: Array) -> Array:
-        return self.atol + self.rtol * _inf_norm(f)
+        def cond(s: _LoopState):
+            return (s.steps < self.max_steps) & ~s.converged & (s.failure == RESULTS.successful)
+
+        s = lax.while_loop(cond, lambda s: self._advance(fn, s), self._first_state(x0))
+        ran_out = RESULTS.where(
+            s.failure == RESULTS.successful, RESULTS.max_steps_reached, s.failure
+        )
+        result = RESULTS.where(s.converged, RESULTS.successful, ran_out)
+        return s.x, result, FixedPointStats(s.steps, s.residual)
+
+    # ---- the optimistix interface ---------------------------------------------------------
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        del fn, args, options, f_struct, aux_struct, tags
+        return self._first_state(ravel_pytree(y)[0])
+
+    def step(self, fn, y, args, options, state, tags):
+        del options, tags
+        x, unravel = ravel_pytree(y)
+        aux = []
+
+        def flat(v):
+            f, a = fn(unravel(v), args)
+            aux.append(a)
+            return ravel_pytree(f)[0]
+
+        state = self._advance(flat, eqx.tree_at(lambda s: s.x, state, x))
+        return unravel(state.x), state, aux[0]
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, y, args, options, tags
+        failed = state.failure != RESULTS.successful
+        code = optx.RESULTS.where(
+            state.failure == RESULTS.nonfinite,
+            optx.RESULTS.nonfinite,
+            optx.RESULTS.where(failed, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful),
+        )
+        return state.converged | failed, code
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        del fn, args, options, state, tags, result
+        return y, aux, {}
 
 
 class Picard(AbstractFixedPointSolver):
@@ -110,44 +230,27 @@ class Picard(AbstractFixedPointSolver):
     - `damping`: in (0, 1]; 1 is the plain iteration.
     - `rtol`, `atol`: tolerances of the convergence test.
     - `max_steps`: maximum number of evaluations of the map.
+    - `divergence`: growth over the starting scale that counts as divergence.
+    - `norm`: the norm of the tests (optimistix convention; default the max norm).
     """
 
     damping: float = 1.0
     rtol: float = 1e-10
     atol: float = 1e-12
     max_steps: int = 2000
+    divergence: float = 1e8
+    norm: Callable[[PyTree], Array] = _max_norm
 
     def __check_init__(self):
         if not (0.0 < self.damping <= 1.0):
             raise ValueError(f"`damping` must lie in (0, 1], got {self.damping}.")
-        if self.max_steps < 1:
-            raise ValueError(f"`max_steps` must be at least 1, got {self.max_steps}.")
+        self._check_common()
 
-    def run(self, fn, x0):
-        dtype = x0.dtype
+    def _init_memory(self, x0):
+        return None
 
-        def cond(carry):
-            k, _, _, converged, nonfinite = carry
-            return (k < self.max_steps) & ~converged & ~nonfinite
-
-        def body(carry):
-            k, x, _, _, _ = carry
-            f = fn(x)
-            res = _inf_norm(f - x)
-            converged = res <= self._tolerance(f)
-            nonfinite = ~jnp.isfinite(res)
-            damped = x + self.damping * (f - x)
-            return k + 1, jnp.where(converged, f, damped), res, converged, nonfinite
-
-        init = (
-            jnp.array(0),
-            x0,
-            jnp.array(jnp.inf, dtype),
-            jnp.array(False),
-            jnp.array(False),
-        )
-        k, x, res, converged, nonfinite = lax.while_loop(cond, body, init)
-        return x, _result_code(converged, nonfinite), FixedPointStats(k, res)
+    def _next(self, x, f, residual, steps, memory):
+        return x + self.damping * (f - x), memory
 
 
 def _spd_solve(a: Array, b: Array) -> Array:
@@ -173,6 +276,13 @@ def _spd_solve(a: Array, b: Array) -> Array:
     return jnp.stack(x)
 
 
+class _AndersonMemory(eqx.Module):
+    xs: Float[Array, "m n"]  # past iterates
+    fs: Float[Array, "m n"]  # their map values
+    valid: Bool[Array, " m"]  # slots in use since the last restart
+    best: Float[Array, ""]  # smallest residual since the last restart
+
+
 class Anderson(AbstractFixedPointSolver):
     """Anderson acceleration (type II, Walker & Ni 2011) with safeguards.
 
@@ -192,7 +302,7 @@ class Anderson(AbstractFixedPointSolver):
         mixed iterates.
     - `ridge`: relative Tikhonov regularisation of the Gram matrix.
     - `restart_factor`: residual growth that triggers a restart.
-    - `rtol`, `atol`, `max_steps`: as for [`neogrid_jax.Picard`][].
+    - `rtol`, `atol`, `max_steps`, `divergence`, `norm`: as for [`neogrid_jax.Picard`][].
     """
 
     history: int = 5
@@ -202,6 +312,8 @@ class Anderson(AbstractFixedPointSolver):
     rtol: float = 1e-10
     atol: float = 1e-12
     max_steps: int = 500
+    divergence: float = 1e8
+    norm: Callable[[PyTree], Array] = _max_norm
 
     def __check_init__(self):
         if self.history < 1:
@@ -210,61 +322,40 @@ class Anderson(AbstractFixedPointSolver):
             raise ValueError(f"`mixing` must lie in (0, 1], got {self.mixing}.")
         if self.ridge < 0:
             raise ValueError(f"`ridge` must be non-negative, got {self.ridge}.")
-        if self.max_steps < 1:
-            raise ValueError(f"`max_steps` must be at least 1, got {self.max_steps}.")
+        self._check_common()
 
-    def run(self, fn, x0):
+    def _init_memory(self, x0):
+        m, n = self.history, x0.shape[0]
+        z = jnp.zeros((m, n), x0.dtype)
+        return _AndersonMemory(z, z, jnp.zeros((m,), bool), jnp.array(jnp.inf, x0.dtype))
+
+    def _next(self, x, f, residual, steps, memory):
         m = self.history
-        n = x0.shape[0]
-        dtype = x0.dtype
+        dtype = x.dtype
+        slot = steps % m
+        onehot = jnp.arange(m) == slot
+        grew = residual > self.restart_factor * memory.best
+        valid = jnp.where(grew, onehot, memory.valid | onehot)
+        best = jnp.where(grew, residual, jnp.minimum(memory.best, residual))
+        xs = memory.xs.at[slot].set(x)
+        fs = memory.fs.at[slot].set(f)
+        rs = jnp.where(valid[:, None], fs - xs, 0.0)
+        gram = rs @ rs.T
+        scale = jnp.maximum(jnp.max(jnp.diag(gram)), jnp.finfo(dtype).tiny)
+        mask2 = valid[:, None] & valid[None, :]
+        # Invalid slots become identity rows (weight 0 after masking the right side).
         eye = jnp.eye(m, dtype=dtype)
+        gram = jnp.where(mask2, gram / scale, 0.0) + eye * jnp.where(valid, self.ridge, 1.0)
+        # min ||R^T alpha|| s.t. sum(alpha) = 1  <=>  alpha = y / sum(y), G y = 1.
+        y = _spd_solve(gram, valid.astype(dtype))
+        alpha = jnp.where(valid, y, 0.0) / jnp.sum(jnp.where(valid, y, 0.0))
+        ok = jnp.all(jnp.isfinite(alpha)) & (jnp.max(jnp.abs(alpha)) < 1e8)
+        safe_alpha = jnp.where(ok, alpha, onehot.astype(dtype))
+        mixed = self.mixing * (safe_alpha @ fs) + (1 - self.mixing) * (safe_alpha @ xs)
+        return mixed, _AndersonMemory(xs, fs, jnp.where(ok, valid, onehot), best)
 
-        def cond(carry):
-            k, *_, converged, nonfinite = carry
-            return (k < self.max_steps) & ~converged & ~nonfinite
 
-        def body(carry):
-            k, x, xs, fs, valid, best, _, _, _ = carry
-            f = fn(x)
-            res = _inf_norm(f - x)
-            converged = res <= self._tolerance(f)
-            nonfinite = ~jnp.isfinite(res)
-            slot = k % m
-            onehot = jnp.arange(m) == slot
-            grew = res > self.restart_factor * best
-            valid = jnp.where(grew, onehot, valid | onehot)
-            best = jnp.where(grew, res, jnp.minimum(best, res))
-            xs = xs.at[slot].set(x)
-            fs = fs.at[slot].set(f)
-            rs = jnp.where(valid[:, None], fs - xs, 0.0)
-            gram = rs @ rs.T
-            scale = jnp.maximum(jnp.max(jnp.diag(gram)), jnp.finfo(dtype).tiny)
-            mask2 = valid[:, None] & valid[None, :]
-            # Invalid slots become identity rows (weight 0 after masking the right side).
-            gram = jnp.where(mask2, gram / scale, 0.0) + eye * jnp.where(valid, self.ridge, 1.0)
-            # min ||R^T alpha|| s.t. sum(alpha) = 1  <=>  alpha = y / sum(y), G y = 1.
-            y = _spd_solve(gram, valid.astype(dtype))
-            alpha = jnp.where(valid, y, 0.0) / jnp.sum(jnp.where(valid, y, 0.0))
-            ok = jnp.all(jnp.isfinite(alpha)) & (jnp.max(jnp.abs(alpha)) < 1e8)
-            safe_alpha = jnp.where(ok, alpha, onehot.astype(dtype))
-            mixed = self.mixing * (safe_alpha @ fs) + (1 - self.mixing) * (safe_alpha @ xs)
-            valid = jnp.where(ok, valid, onehot)
-            x_next = jnp.where(converged, f, mixed)
-            return k + 1, x_next, xs, fs, valid, best, res, converged, nonfinite
-
-        init = (
-            jnp.array(0),
-            x0,
-            jnp.zeros((m, n), dtype),
-            jnp.zeros((m, n), dtype),
-            jnp.zeros((m,), bool),
-            jnp.array(jnp.inf, dtype),
-            jnp.array(jnp.inf, dtype),
-            jnp.array(False),
-            jnp.array(False),
-        )
-        k, x, *_, res, converged, nonfinite = lax.while_loop(cond, body, init)
-        return x, _result_code(converged, nonfinite), FixedPointStats(k, res)
+AdjointSolver = AbstractFixedPointSolver | lx.AbstractLinearSolver
 
 
 def _forward(fn, x0, solver: AbstractFixedPointSolver, throw: bool):
@@ -279,22 +370,26 @@ def _forward(fn, x0, solver: AbstractFixedPointSolver, throw: bool):
     return unravel(value), result, stats
 
 
-def _adjoint(fn, value, cotangent, solver: AbstractFixedPointSolver):
-    """Solve lambda = J^T lambda + cotangent at the fixed point; return the VJP wrt `fn`.
-
-    `fn` is a closure-converted map `x -> fn(x)` whose closed-over arrays are its leaves.
-    """
+def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver) -> FixedPointSolution:
+    """Solve `(I - J^T) lambda = cotangent` at the fixed point `value` of `fn(x)`."""
     _, vjp_x = jax.vjp(fn, value)
     flat_g, unravel = ravel_pytree(cotangent)
 
-    def adjoint_map(lam):
-        return ravel_pytree(vjp_x(unravel(lam))[0])[0] + flat_g
+    def jt(lam):
+        return ravel_pytree(vjp_x(unravel(lam))[0])[0]
 
-    lam, result, stats = solver.run(adjoint_map, flat_g)
-    lam = unravel(lam)
-    _, vjp_params = eqx.filter_vjp(lambda f: f(value), fn)
-    (grads,) = vjp_params(lam)
-    return grads, FixedPointSolution(lam, result, stats)
+    if isinstance(solver, lx.AbstractLinearSolver):
+        struct = jax.ShapeDtypeStruct(flat_g.shape, flat_g.dtype)
+        op = lx.FunctionLinearOperator(lambda lam: lam - jt(lam), struct)
+        sol = lx.linear_solve(op, flat_g, solver=solver, throw=False)
+        lam = sol.value
+        res = _max_norm(lam - jt(lam) - flat_g)
+        ok = (sol.result == lx.RESULTS.successful) & jnp.isfinite(res)
+        result = RESULTS.where(ok, RESULTS.successful, RESULTS.linear_solve_failed)
+        steps = jnp.asarray(sol.stats.get("num_steps", 0))
+        return FixedPointSolution(unravel(lam), result, FixedPointStats(steps, res))
+    lam, result, stats = solver.run(lambda lam: jt(lam) + flat_g, flat_g)
+    return FixedPointSolution(unravel(lam), result, stats)
 
 
 @eqx.filter_custom_vjp
@@ -306,66 +401,41 @@ def _solve(fn, x0, solver, adjoint_solver, throw):
 def _solve_fwd(perturbed, fn, x0, solver, adjoint_solver, throw):
     del perturbed
     out = _forward(fn, x0, solver, throw)
-    return out, out[0]
+    return out, (out[0], out[1])
+
+
+def _where_leaves(tree, bad):
+    return jtu.tree_map(
+        lambda g: g if g is None else jnp.where(bad, jnp.nan, g), tree, is_leaf=lambda z: z is None
+    )
 
 
 @_solve.def_bwd
 def _solve_bwd(residuals, grad_obj, perturbed, fn, x0, solver, adjoint_solver, throw):
     del x0
-    value = residuals
-    g_value = grad_obj[0]
-    g_value = jax.tree.map(
+    value, forward_result = residuals
+    g_value = jtu.tree_map(
         lambda g, v: jnp.zeros_like(v) if g is None else g,
-        g_value,
+        grad_obj[0],
         value,
         is_leaf=lambda z: z is None,
     )
-    grads, adj = _adjoint(fn, value, g_value, adjoint_solver)
+    adj = _adjoint_solve(fn, value, g_value, adjoint_solver)
+    _, vjp_params = eqx.filter_vjp(lambda f: f(value), fn)
+    (grads,) = vjp_params(adj.value)
     failed = adj.result != RESULTS.successful
     if throw:
-        grads = jax.tree.map(
+        grads = jtu.tree_map(
             lambda g: g if g is None else adj.result.error_if(g, failed),
             grads,
             is_leaf=lambda z: z is None,
         )
     else:
-        grads = jax.tree.map(
-            lambda g: g if g is None else jnp.where(failed, jnp.nan, g),
-            grads,
-            is_leaf=lambda z: z is None,
-        )
-    grads = jax.tree.map(
-        lambda g, p: g if p else None,
-        grads,
-        perturbed,
-        is_leaf=lambda z: z is None,
-    )
-    return grads
-
-
-def _check_structure(fn, x0, args) -> None:
-    try:
-        out = jax.eval_shape(fn, x0, args)
-    except Exception as e:  # pragma: no cover - message passthrough
-        raise ValueError(f"`fn(x0, args)` failed to trace: {e}") from e
-    in_struct = jax.tree.structure(x0)
-    out_struct = jax.tree.structure(out)
-    if in_struct != out_struct:
-        raise ValueError(
-            "`fn(x, args)` must return a pytree with the same structure as `x0`; got "
-            f"{out_struct} for `x0` of structure {in_struct}."
-        )
-    for a, b in zip(jax.tree.leaves(x0), jax.tree.leaves(out)):
-        if jnp.shape(a) != b.shape or jnp.result_type(a) != b.dtype:
-            raise ValueError(
-                "`fn(x, args)` must return arrays of the same shapes and dtypes as `x0`; "
-                f"got {b.shape}/{b.dtype} for {jnp.shape(a)}/{jnp.result_type(a)}."
-            )
-    for a in jax.tree.leaves(x0):
-        if not jnp.issubdtype(jnp.result_type(a), jnp.floating):
-            raise ValueError(
-                f"`x0` must hold real floating-point arrays, got dtype {jnp.result_type(a)}."
-            )
+        # A gradient at a point that is not a fixed point (or from a failed adjoint) is
+        # never returned as a number.
+        grads = _where_leaves(grads, failed | (forward_result != RESULTS.successful))
+    return jtu.tree_map(lambda g, p: g if p else None, grads, perturbed,
+                        is_leaf=lambda z: z is None)  # fmt: skip
 
 
 class _Closure(eqx.Module):
@@ -380,8 +450,6 @@ class _Closure(eqx.Module):
 
     def __call__(self, x):
         c = self.closed
-        if not hasattr(c, "jaxpr"):  # nothing was closed over
-            return c.fn(x)
         flat = jax.tree.leaves(x)
         expected = c.in_dynamic_struct[0]
         if len(flat) != len(expected) or any(
@@ -404,8 +472,50 @@ def _strip_weak_consts(closed):
     return eqx.tree_at(lambda c: c.consts, closed, fixed)
 
 
-def _closure_convert(fn, x0):
-    return _Closure(_strip_weak_consts(eqx.filter_closure_convert(fn, x0)))
+def _check_x0(x0) -> None:
+    for a in jax.tree.leaves(x0):
+        if not jnp.issubdtype(jnp.result_type(a), jnp.floating):
+            raise ValueError(
+                f"`x0` must hold real floating-point arrays, got dtype {jnp.result_type(a)}."
+            )
+
+
+def _closure_convert(fn, x0) -> _Closure:
+    """Trace `fn` once at `x0`, check its output against `x0`, and hoist its closure."""
+    try:
+        closed = eqx.filter_closure_convert(lambda x: fn(x), x0)
+    except Exception as e:  # pragma: no cover - message passthrough
+        raise ValueError(f"`fn(x0, args)` failed to trace: {e}") from e
+    out_leaves, out_tree = closed.out_dynamic_struct
+    out_static = [s for s in closed.out_static[0] if s is not None]
+    in_tree = jax.tree.structure(x0)
+    if out_static or out_tree != in_tree:
+        raise ValueError(
+            "`fn(x, args)` must return a pytree of arrays with the same structure as `x0`; "
+            f"got {out_tree} for `x0` of structure {in_tree}."
+        )
+    for a, b in zip(jax.tree.leaves(x0), out_leaves):
+        if jnp.shape(a) != b.shape or jnp.result_type(a) != b.dtype:
+            raise ValueError(
+                "`fn(x, args)` must return arrays of the same shapes and dtypes as `x0`; "
+                f"got {b.shape}/{b.dtype} for {jnp.shape(a)}/{jnp.result_type(a)}."
+            )
+    return _Closure(_strip_weak_consts(closed))
+
+
+def _check_solvers(solver, adjoint_solver):
+    if solver is None:
+        solver = Anderson()
+    if not isinstance(solver, AbstractFixedPointSolver):
+        raise ValueError(f"`solver` must be a fixed-point solver, got {type(solver).__name__}.")
+    if adjoint_solver is None:
+        adjoint_solver = solver
+    if not isinstance(adjoint_solver, AbstractFixedPointSolver | lx.AbstractLinearSolver):
+        raise ValueError(
+            "`adjoint_solver` must be a fixed-point solver or a lineax linear solver, got "
+            f"{type(adjoint_solver).__name__}."
+        )
+    return solver, adjoint_solver
 
 
 def fixed_point(
@@ -414,16 +524,17 @@ def fixed_point(
     args: Any = None,
     *,
     solver: AbstractFixedPointSolver | None = None,
-    adjoint_solver: AbstractFixedPointSolver | None = None,
+    adjoint_solver: AdjointSolver | None = None,
     throw: bool = True,
 ) -> FixedPointSolution:
     """Solve `x* = fn(x*, args)`, differentiable in `args` by implicit differentiation.
 
     Gradients never backpropagate through the iterations: the backward pass solves the
-    adjoint fixed point `lambda = J^T lambda + g` (J the Jacobian of `fn` in `x` at `x*`,
-    applied only through vector-Jacobian products) and returns `lambda^T d fn / d args`,
-    also with respect to arrays that `fn` closes over. If the adjoint solve fails, the
-    gradient raises (`throw=True`) or is NaN (`throw=False`); it is never a silent number.
+    adjoint system `(I - J^T) lambda = g` (J the Jacobian of `fn` in `x` at `x*`, applied
+    only through vector-Jacobian products) and returns `lambda^T d fn / d args`, also with
+    respect to arrays that `fn` closes over. If the adjoint solve fails, the gradient
+    raises (`throw=True`) or is NaN (`throw=False`); so is the gradient of a sample whose
+    forward solve failed. It is never a silent number.
 
     Works under `jax.jit` and `jax.vmap` (per-sample result codes and step counts).
 
@@ -433,29 +544,28 @@ def fixed_point(
     - `x0`: initial guess, a pytree of real floating arrays.
     - `args`: any pytree of extra arguments.
     - `solver`: [`neogrid_jax.Anderson`][] (default) or [`neogrid_jax.Picard`][].
-    - `adjoint_solver`: solver of the adjoint fixed point; defaults to `solver`.
+    - `adjoint_solver`: the adjoint's solver: a fixed-point solver (default: `solver`),
+        iterating `lambda = J^T lambda + g`, or a lineax linear solver for
+        `(I - J^T) lambda = g` (e.g. `lineax.GMRES(rtol, atol)` for large or slowly
+        contracting problems, `lineax.LU()` to factorise the materialised Jacobian).
     - `throw`: raise a runtime error (through `equinox.error_if`) when the forward solve
         fails. With `throw=False` inspect `solution.result` instead.
 
     **Returns:**
 
     A [`neogrid_jax.FixedPointSolution`][].
+
+    **Raises:**
+
+    `ValueError` at trace time if `fn` does not return a pytree like `x0`, `x0` is not
+    real floating point, or a solver is of the wrong type.
     """
-    if solver is None:
-        solver = Anderson()
-    if not isinstance(solver, AbstractFixedPointSolver):
-        raise ValueError(f"`solver` must be a fixed-point solver, got {type(solver).__name__}.")
-    if adjoint_solver is None:
-        adjoint_solver = solver
-    if not isinstance(adjoint_solver, AbstractFixedPointSolver):
-        raise ValueError(
-            f"`adjoint_solver` must be a fixed-point solver, got {type(adjoint_solver).__name__}."
-        )
+    solver, adjoint_solver = _check_solvers(solver, adjoint_solver)
     if not callable(fn):
         raise ValueError("`fn` must be callable as `fn(x, args)`.")
     # The fixed point does not depend on the initial guess: no gradient flows to `x0`.
     x0 = jax.lax.stop_gradient(jax.tree.map(jnp.asarray, x0))
-    _check_structure(fn, x0, args)
+    _check_x0(x0)
     closed = _closure_convert(lambda x: fn(x, args), x0)
     value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw)
     return FixedPointSolution(value, result, stats)
@@ -467,7 +577,7 @@ def fixed_point_vjp(
     args: Any,
     cotangent: PyTree[Array],
     *,
-    solver: AbstractFixedPointSolver | None = None,
+    solver: AdjointSolver | None = None,
 ) -> tuple[Any, FixedPointSolution]:
     """The adjoint solve used by [`neogrid_jax.fixed_point`][]'s backward pass, exposed.
 
@@ -480,17 +590,15 @@ def fixed_point_vjp(
     - `value`: the fixed point `x*`.
     - `args`: the arguments of `fn`.
     - `cotangent`: `dL/dx*`, a pytree like `value`.
-    - `solver`: the adjoint solver (default [`neogrid_jax.Anderson`][]).
+    - `solver`: the adjoint solver (default [`neogrid_jax.Anderson`][]; or a lineax solver).
 
     **Returns:**
 
     `(grad_args, adjoint_solution)`: the gradient with respect to `args`, and the
     [`neogrid_jax.FixedPointSolution`][] of the adjoint vector `lambda`.
     """
-    if solver is None:
-        solver = Anderson()
+    _, solver = _check_solvers(Anderson(), Anderson() if solver is None else solver)
+    adj = _adjoint_solve(lambda x: fn(x, args), value, cotangent, solver)
     _, vjp_args = eqx.filter_vjp(lambda a: fn(value, a), args)
-    flat_lam_fn = eqx.filter_closure_convert(lambda x: fn(x, args), value)
-    _, adj = _adjoint(flat_lam_fn, value, cotangent, solver)
     (grads,) = vjp_args(adj.value)
     return grads, adj

@@ -1,6 +1,7 @@
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 import pytest
@@ -118,13 +119,98 @@ def test_vmap_reports_per_sample_codes():
     def fn(x, c):
         return c * x + 1.0
 
-    cs = jnp.array([0.5, 1.5, 0.9])
+    # c = -1 oscillates (0, 1, 0, ...) and never converges; c = 1.5 runs off to infinity.
+    cs = jnp.array([0.5, -1.0, 0.9, 1.5])
     sols = jax.vmap(
         lambda c: ng.fixed_point(fn, jnp.zeros(2), c, solver=ng.Picard(max_steps=300), throw=False)
     )(cs)
-    assert np.asarray(sols.result == ng.RESULTS.successful).tolist() == [True, False, True]
-    assert np.asarray(sols.result == ng.RESULTS.max_steps_reached).tolist() == [False, True, False]
+    assert np.asarray(sols.result == ng.RESULTS.successful).tolist() == [True, False, True, False]
+    assert np.asarray(sols.result == ng.RESULTS.max_steps_reached).tolist() == [
+        False, True, False, False,
+    ]  # fmt: skip
+    assert np.asarray(sols.result == ng.RESULTS.diverged).tolist() == [False, False, False, True]
     assert int(sols.stats.steps[1]) == 300 and int(sols.stats.steps[0]) < 300
+    assert int(sols.stats.steps[3]) < 100  # divergence is detected early, not at max_steps
+
+
+# Maps without a fixed point: x - fn(x) never vanishes (scalar and vector, nonlinear).
+def _drift(x, _):
+    return x - 1.0 - 0.1 * jnp.sin(x)  # x - fn(x) = 1 + 0.1 sin(x) >= 0.9
+
+
+def _tanh_push(x, args):
+    w, _, _ = args
+    return x + 1.0 + 0.5 * jnp.tanh(w @ x)  # every entry of fn(x) - x is >= 0.5
+
+
+def _shift(x, _):
+    return x + jnp.arange(1.0, x.size + 1)
+
+
+NO_FIXED_POINT = [
+    ("drift", _drift, jnp.zeros(1)),
+    ("drift-vector", _drift, jnp.linspace(-1.0, 1.0, 5)),
+    ("tanh-push", _tanh_push, jnp.zeros(N)),
+    ("shift", _shift, jnp.zeros(4)),
+]
+
+
+@pytest.mark.parametrize("solver", [ng.Anderson(), ng.Picard(max_steps=500)])
+@pytest.mark.parametrize("name, fn, x0", NO_FIXED_POINT, ids=[c[0] for c in NO_FIXED_POINT])
+def test_no_fixed_point_is_never_successful(solver, name, fn, x0):
+    w, u = _problem()
+    args = (w, u, A0)
+    sol = ng.fixed_point(fn, x0, args, solver=solver, throw=False)
+    assert bool(sol.result == ng.RESULTS.diverged) or bool(
+        sol.result == ng.RESULTS.max_steps_reached
+    ), name
+    # the last residual, measured independently, is far from the tolerance
+    x = sol.value
+    assert float(jnp.max(jnp.abs(fn(x, args) - x))) > 0.1
+    with pytest.raises(eqx.EquinoxRuntimeError, match="diverged|max_steps"):
+        jax.block_until_ready(ng.fixed_point(fn, x0, args, solver=solver).value)
+
+
+def test_reported_fixed_points_are_fixed_points_in_absolute_terms():
+    """The iterate's own size never loosens the test (the 1.3e10 case of the old rule)."""
+    for fn, x0 in ((_drift, jnp.zeros(1)), (_shift, jnp.zeros(3))):
+        sol = ng.fixed_point(fn, x0, None, throw=False)
+        assert not bool(sol.result == ng.RESULTS.successful)
+        assert float(sol.stats.residual) > 0.5
+
+
+def _mixed(x, a):
+    # a = 1: no fixed point; a = 0: a contraction with fixed point near 0.2
+    good = 0.5 * jnp.tanh(x) + 0.2
+    return a * _drift(x, None) + (1 - a) * good
+
+
+@pytest.mark.parametrize("solver", [ng.Anderson(), ng.Picard(max_steps=400)])
+def test_bad_samples_inside_vmap_and_grad(solver):
+    a = jnp.array([0.0, 1.0, 0.0])
+    x0 = jnp.zeros((3, 2))
+
+    def solve(x0, a, throw):
+        return ng.fixed_point(_mixed, x0, a, solver=solver, throw=throw)
+
+    sols = jax.vmap(lambda x, a: solve(x, a, False))(x0, a)
+    assert np.asarray(sols.result == ng.RESULTS.successful).tolist() == [True, False, True]
+    single = solve(jnp.zeros(2), jnp.asarray(0.0), True).value
+    assert np.allclose(np.asarray(sols.value[0]), np.asarray(single), atol=1e-12)
+    with pytest.raises(eqx.EquinoxRuntimeError):
+        jax.block_until_ready(jax.vmap(lambda x, a: solve(x, a, True).value)(x0, a))
+
+    # gradients: NaN for the sample without a fixed point, exact for the others
+    def loss(a, throw):
+        return jnp.sum(jax.vmap(lambda x, a: solve(x, a, throw).value)(x0, a) ** 2)
+
+    g = jax.grad(lambda a: loss(a, False))(a)
+    assert bool(jnp.isnan(g[1])) and bool(jnp.all(jnp.isfinite(g[jnp.array([0, 2])])))
+    fd = central_difference(lambda s: jnp.sum(solve(jnp.zeros(2), s, True).value ** 2),
+                            jnp.asarray(0.0), 0)  # fmt: skip
+    assert abs(float(g[0]) - fd) <= 1e-6 * abs(fd)
+    with pytest.raises(eqx.EquinoxRuntimeError):
+        jax.block_until_ready(jax.grad(lambda a: loss(a, True))(a))
 
 
 def test_nan_reports_nonfinite_and_throw_raises():
@@ -185,3 +271,52 @@ def test_structural_errors():
         ng.Anderson(history=0)
     with pytest.raises(ValueError, match="damping"):
         ng.Picard(damping=1.5)
+
+
+@pytest.mark.parametrize("solver", [ng.Anderson(), ng.Picard()])
+def test_optimistix_fixed_point_with_our_solvers(solver):
+    w, u = _problem(3)
+    args = (w, u, A0)
+    ours = ng.fixed_point(tanh_map, jnp.zeros(N), args, solver=solver)
+    theirs = optx.fixed_point(tanh_map, solver, jnp.zeros(N), args, max_steps=solver.max_steps)
+    assert bool(theirs.result == optx.RESULTS.successful)
+    # the same iteration under optimistix's loop: same iterate, same number of steps
+    assert float(jnp.max(jnp.abs(ours.value - theirs.value))) <= 1e-14
+    assert int(theirs.stats["num_steps"]) == int(ours.stats.steps)
+    g_ours = jax.grad(lambda a: jnp.sum(ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a),
+                                                       solver=solver).value ** 2))(A0)  # fmt: skip
+    g_optx = jax.grad(lambda a: jnp.sum(optx.fixed_point(tanh_map, solver, jnp.zeros(N),
+                                                         (w, u, a)).value ** 2))(A0)  # fmt: skip
+    assert np.allclose(np.asarray(g_ours), np.asarray(g_optx), rtol=1e-8)
+    # a map without a fixed point is a failure in optimistix's codes too
+    bad = optx.fixed_point(_drift, solver, jnp.zeros(1), max_steps=300, throw=False)
+    assert not bool(bad.result == optx.RESULTS.successful)
+    # pytree iterates work through optimistix as well
+    tree = optx.fixed_point(lambda y, _: {"a": 0.5 * y["a"] + 1.0, "b": jnp.cos(y["b"])},
+                            solver, {"a": jnp.zeros(2), "b": jnp.zeros(())})  # fmt: skip
+    assert np.allclose(np.asarray(tree.value["a"]), 2.0)
+    assert abs(float(tree.value["b"]) - 0.7390851332151607) <= 1e-9
+
+
+@pytest.mark.parametrize(
+    "adjoint", [lx.GMRES(rtol=1e-13, atol=1e-13), lx.LU()], ids=["gmres", "lu"]
+)
+def test_lineax_adjoint_matches_the_fixed_point_adjoint(adjoint):
+    w, u = _problem()
+
+    def loss(a, adj):
+        x = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a), adjoint_solver=adj).value
+        return jnp.sum(x**2) + jnp.sum(jnp.sin(x))
+
+    g_ref = jax.grad(lambda a: loss(a, None))(A0)
+    g_lx = jax.grad(lambda a: loss(a, adjoint))(A0)
+    assert np.allclose(np.asarray(g_lx), np.asarray(g_ref), rtol=1e-8)
+    x = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0)).value
+    grads, adj = ng.fixed_point_vjp(tanh_map, x, (w, u, A0), 2 * x, solver=adjoint)
+    assert bool(adj.result == ng.RESULTS.successful) and float(adj.stats.residual) <= 1e-10
+    grads_fp, _ = ng.fixed_point_vjp(tanh_map, x, (w, u, A0), 2 * x)
+    assert np.allclose(np.asarray(grads[2]), np.asarray(grads_fp[2]), rtol=1e-8)
+    # a singular adjoint system (J = I) is reported, never a number
+    fn = lambda x, a: x + 0.0 * a
+    _, bad = ng.fixed_point_vjp(fn, jnp.ones(2), jnp.ones(2), jnp.ones(2), solver=adjoint)
+    assert not bool(bad.result == ng.RESULTS.successful)
