@@ -95,7 +95,7 @@ def bench_power_flow(f, p, q):
         assert bool(np.all(sol.converged)), "a benchmark power flow did not converge"
         mem = _bytes(ng.power_flow.lower(f, p, q, method=method).compile().compiled)
         out[method] = dict(us_per_scenario=1e6 * t / p.shape[0], bytes_per_scenario=mem / p.shape[0],
-                           iterations=float(np.mean(sol.iterations)))  # fmt: skip
+                           iterations=float(np.mean(sol.steps)))  # fmt: skip
     return out
 
 

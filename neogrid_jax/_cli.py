@@ -32,9 +32,7 @@ def _cmd_powerflow(args) -> int:
         return 1
     v = np.asarray(sol.v)
     print(feeder.summary())
-    print(
-        f"power flow: converged in {int(sol.iterations)} sweeps, residual {float(sol.residual):.1e}"
-    )
+    print(f"power flow: converged in {int(sol.steps)} sweeps, residual {float(sol.residual):.1e}")
     print(
         f"mean |v - 1| = {100 * np.mean(np.abs(v - 1)):.2f} %, "
         f"min v = {v.min():.4f} p.u. at bus {feeder.bus_names[int(v.argmin())]}"

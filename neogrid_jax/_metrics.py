@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from ._data import Dataset
+
+
+class SolveError(RuntimeError):
+    """A solve that an evaluation relies on failed (no equilibrium, no optimum, ...)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,3 +73,58 @@ def deviation_stats(v, thresholds=(0.01, 0.03, 0.05)) -> dict:
     for t in thresholds:
         out[f"pct_above_{100 * t:g}"] = 100 * float((d > t).mean())
     return out
+
+
+# Extra columns of the tables on grids with over-voltage (CONVENTIONS.md section 8).
+LIMITS = ((">", 1.03), (">", 1.05), ("<", 0.97), ("<", 0.95))
+LIMIT_COLUMNS = ("max v (p.u.)", *(f"{s} {b:g} p.u. (%)" for s, b in LIMITS))
+
+
+def limit_stats(v) -> tuple[float, ...]:
+    """Max v (p.u.) and the % of entries above 1.03 / 1.05 and below 0.97 / 0.95 p.u."""
+    v = np.asarray(v)
+    shares = [100 * float(np.mean(v > b if s == ">" else v < b)) for s, b in LIMITS]
+    return (float(np.max(v)), *shares)
+
+
+def deviation_table(
+    title: str,
+    voltages: Mapping[str, np.ndarray],
+    *,
+    thresholds: Sequence[float] = (0.05, 0.07),
+    limits: bool = False,
+    extra: tuple[Sequence[str], Sequence[str], Mapping[str, Sequence[float]]] | None = None,
+) -> Table:
+    """The deviation table of Tables 2 and 3: one row per label of exact voltages.
+
+    **Arguments:**
+
+    - `title`: the table title.
+    - `voltages`: label -> voltages (p.u.), any shape; every entry counts.
+    - `thresholds`: the deviations whose exceedance (%) gets a column.
+    - `limits`: add max v and the shares above 1.03 / 1.05 and below 0.97 / 0.95 p.u.
+    - `extra`: `(columns, formats, values)` of further columns, `values[label]` per row
+        (rows without an entry get NaN).
+
+    **Returns:**
+
+    A [`neogrid_jax.Table`][]: mean |v-1| (%), the exceedance columns, then the rest.
+    """
+    cols = ["mean |v-1| (%)", *(f"> {100 * t:g} % (%)" for t in thresholds)]
+    fmts = [".2f"] * len(cols)
+    if limits:
+        cols += LIMIT_COLUMNS
+        fmts += [".4f"] + [".2f"] * (len(LIMIT_COLUMNS) - 1)
+    if extra is not None:
+        cols += list(extra[0])
+        fmts += list(extra[1])
+    rows = []
+    for label, v in voltages.items():
+        s = deviation_stats(v, thresholds)
+        vals = [s["mean_deviation_pct"], *(s[f"pct_above_{100 * t:g}"] for t in thresholds)]
+        if limits:
+            vals += limit_stats(v)
+        if extra is not None:
+            vals += list(extra[2].get(label, [np.nan] * len(extra[0])))
+        rows.append((label, tuple(float(x) for x in vals)))
+    return Table(title, tuple(cols), tuple(rows), tuple(fmts))

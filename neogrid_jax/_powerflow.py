@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Int
 
 from ._feeder import Feeder
 from ._fixed_point import RESULTS, Picard, fixed_point
@@ -34,20 +34,25 @@ class PowerFlowSolution(eqx.Module):
 
     - `v`: voltage magnitudes (p.u.), NaN where the scenario did not converge.
     - `angle`: voltage angles (radians), NaN where not converged.
-    - `converged`: per scenario.
-    - `iterations`: sweeps used per scenario.
+    - `result`: a [`neogrid_jax.RESULTS`][] code per scenario.
+    - `steps`: sweeps used per scenario.
     - `residual`: final max |V_k+1 - V_k| (p.u.) per scenario.
     """
 
     v: Float[Array, "*batch n"]
     angle: Float[Array, "*batch n"]
-    converged: Bool[Array, "*batch"]
-    iterations: Int[Array, "*batch"]
+    result: RESULTS
+    steps: Int[Array, "*batch"]
     residual: Float[Array, "*batch"]
+
+    @property
+    def converged(self) -> Bool[Array, "*batch"]:
+        """Per scenario: `result == RESULTS.successful`."""
+        return self.result == RESULTS.successful
 
 
 def _tree_data(feeder: Feeder):
-    """Permuted admittance data and the per-level parent maps (static numpy)."""
+    """The BFS order, its inverse and the per-level parent maps (static numpy)."""
     order = np.asarray(feeder.order)
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
@@ -99,14 +104,11 @@ def _tree_solve(b, u, a, lcoef, levels, parent_local):
 
 
 def _dense_y(feeder: Feeder):
-    n = feeder.n_bus
     par = np.asarray(feeder.parent_static)
     rows = np.nonzero(par >= 0)[0]
     y = jnp.diag(feeder.y_diag)
     y = y.at[rows, par[rows]].set(feeder.y_up[rows])
-    y = y.at[par[rows], rows].set(feeder.y_down[rows])
-    assert y.shape == (n, n)
-    return y
+    return y.at[par[rows], rows].set(feeder.y_down[rows])
 
 
 def _check_loads(feeder: Feeder, p, q):
@@ -123,39 +125,115 @@ def _check_loads(feeder: Feeder, p, q):
     for label, a in (("p", p), ("q", q)):
         if not jnp.issubdtype(a.dtype, jnp.floating):
             raise ValueError(f"`{label}` must be a floating-point array, got {a.dtype}.")
-    return p, q
+    dtype = jnp.result_type(p.dtype, q.dtype)
+    return p.astype(dtype), q.astype(dtype)
 
 
-def _solve_one(feeder, method, solver, p, q, consts):
-    if method == "dense":
-        (zblock, w) = consts
-        n = p.shape[-1]
-        pq = jnp.stack([p, q]) / feeder.base_mva
+def resolve_method(feeder: Feeder, method: str) -> str:
+    """`"dense"` or `"sweep"` for `method` (`"auto"`: dense up to `DENSE_MAX_BUSES` buses)."""
+    if method == "auto":
+        return "dense" if feeder.n_bus <= DENSE_MAX_BUSES else "sweep"
+    if method not in ("dense", "sweep"):
+        raise ValueError(f"`method` must be 'auto', 'dense' or 'sweep'; got {method!r}.")
+    return method
 
-        def step(x, pq):
+
+class ZBusMap(eqx.Module):
+    """One iteration of the exact power flow, `V <- Y_rr^{-1} (-conj(S / V) - Y_rs V_s)`.
+
+    The iterate is a real vector: `[Re V; Im V]` in bus order (dense method) or
+    `[Re V, Im V]` stacked in breadth-first order (sweep method). Built once per feeder
+    and method; [`neogrid_jax.power_flow`][] and the exact closed loop
+    ([`neogrid_jax.closed_loop`][] with `model="ac"`) both iterate it.
+    """
+
+    method: str = eqx.field(static=True)
+    base_mva: float = eqx.field(static=True)
+    arrays: tuple[Array, ...]  # dense: (zblock, w); sweep: (u, a, lcoef, b_slack)
+    tree: tuple = eqx.field(static=True)  # sweep: (order, inv, parent_local, levels)
+
+    def __init__(self, feeder: Feeder, method: str = "auto"):
+        self.method = resolve_method(feeder, method)
+        self.base_mva = feeder.base_mva
+        slack_v = feeder.v0 * np.exp(1j * feeder.v0_angle)
+        roots = jnp.asarray(np.asarray(feeder.parent_static) < 0)
+        b_slack = jnp.where(roots, feeder.y_up, 0.0) * slack_v
+        if self.method == "dense":
+            zrr = jnp.linalg.inv(_dense_y(feeder))
+            w = -zrr @ b_slack
+            # Row-vector real form: [Ir, Ii] @ zblock = [Re(Z I), Im(Z I)].
+            zr, zi = zrr.real, zrr.imag
+            zblock = jnp.block([[zr.T, zi.T], [-zi.T, zr.T]])
+            self.arrays = (zblock, jnp.concatenate([w.real, w.imag]))
+            self.tree = ()
+        else:
+            order, inv, parent_local = _tree_data(feeder)
+            u, a, lcoef = _pivots(feeder, order, parent_local)
+            self.arrays = (u, a, lcoef, b_slack[order])
+            self.tree = (tuple(order.tolist()), tuple(inv.tolist()),
+                         tuple(tuple(pl.tolist()) for pl in parent_local), feeder.levels)  # fmt: skip
+
+    def _sweep(self, b):
+        u, a, lcoef, _ = self.arrays
+        _, _, parent_local, levels = self.tree
+        return _tree_solve(b, u, a, lcoef, levels, [np.asarray(pl) for pl in parent_local])
+
+    def start(self) -> Float[Array, " m"]:
+        """The no-load voltages (all loads zero), the flat start of every solve."""
+        if self.method == "dense":
+            return self.arrays[1]
+        w = self._sweep(-self.arrays[3])
+        return jnp.stack([w.real, w.imag])
+
+    def __call__(self, x: Float[Array, " m"], p: Float[Array, " n"], q: Float[Array, " n"]):
+        """The next iterate at net loads `p`, `q` (MW / MVAr, bus order)."""
+        if self.method == "dense":
+            zblock, w = self.arrays
+            n = p.shape[-1]
             vr, vi = x[:n], x[n:]
             m2 = vr * vr + vi * vi
-            ir = (pq[0] * vr + pq[1] * vi) / m2
-            ii = (pq[0] * vi - pq[1] * vr) / m2
+            pp, qq = p / self.base_mva, q / self.base_mva
+            ir = (pp * vr + qq * vi) / m2
+            ii = (pp * vi - qq * vr) / m2
             return w - jnp.concatenate([ir, ii]) @ zblock
+        order = np.asarray(self.tree[0])
+        s_o = (jax.lax.complex(p, q) / self.base_mva)[order]
+        v = jax.lax.complex(x[0], x[1])
+        vn = self._sweep(-jnp.conj(s_o / v) - self.arrays[3])
+        return jnp.stack([vn.real, vn.imag])
 
-        sol = fixed_point(step, w, pq, solver=solver, throw=False)
-        v = jax.lax.complex(sol.value[:n], sol.value[n:])
-    else:
-        (u, a, lcoef, b_slack, order, inv, parent_local) = consts
-        levels = feeder.levels
-        s_o = (jax.lax.complex(p, q) / feeder.base_mva)[order]
+    def voltage(self, x: Float[Array, " m"]) -> Complex[Array, " n"]:
+        """The complex bus voltages (p.u., bus order) of an iterate."""
+        if self.method == "dense":
+            n = x.shape[0] // 2
+            return jax.lax.complex(x[:n], x[n:])
+        return jax.lax.complex(x[0], x[1])[np.asarray(self.tree[1])]
 
-        def step(x, s_o):
-            v = jax.lax.complex(x[0], x[1])
-            vn = _tree_solve(-jnp.conj(s_o / v) - b_slack, u, a, lcoef, levels, parent_local)
-            return jnp.stack([vn.real, vn.imag])
 
-        w = _tree_solve(-b_slack, u, a, lcoef, levels, parent_local)
-        x0 = jnp.stack([w.real, w.imag])
-        sol = fixed_point(step, x0, s_o, solver=solver, throw=False)
-        v = jax.lax.complex(sol.value[0], sol.value[1])[inv]
-    return v, sol.result, sol.stats
+def physical_result(result: RESULTS, v: Complex[Array, "*batch n"]) -> RESULTS:
+    """`result`, or a failure where a voltage is non-finite or collapsed (< 1e-3 p.u.)."""
+    finite = jnp.all(jnp.isfinite(v), axis=-1)
+    collapsed = jnp.any(jnp.abs(v) <= 1e-3, axis=-1)
+    ok = result == RESULTS.successful
+    return RESULTS.where(
+        ok & ~finite,
+        RESULTS.nonfinite,
+        RESULTS.where(ok & collapsed, RESULTS.nonphysical, result),
+    )
+
+
+def chunked(fn, mesh: Mesh | None, chunk_size: int, *batched):
+    """Map `fn` over the leading axis in chunks of `chunk_size`, split across `mesh`.
+
+    Each chunk is one vectorised solve that stops when its own scenarios are done.
+    """
+    mesh = resolve_mesh(mesh)
+    chunk = max(1, min(chunk_size, -(-batched[0].shape[0] // mesh.size)))
+
+    def local(*xs):
+        return jax.lax.map(lambda args: fn(*args), xs, batch_size=chunk)
+
+    return sharded_map(local, mesh, *batched)
 
 
 @eqx.filter_jit
@@ -166,7 +244,7 @@ def power_flow(
     *,
     method: str = "auto",
     tol: float = 1e-11,
-    max_iter: int = 100,
+    max_steps: int = 100,
     chunk_size: int = 128,
     mesh: Mesh | None = None,
 ) -> PowerFlowSolution:
@@ -179,10 +257,10 @@ def power_flow(
     - `method`: `"sweep"` (O(N) tree sweeps), `"dense"` (dense impedance products) or
         `"auto"` (dense up to 128 buses).
     - `tol`: stop when the voltage update is below `tol` p.u. (per scenario).
+    - `max_steps`: maximum sweeps; scenarios that do not converge (e.g. loads beyond
+        voltage collapse, or non-finite input) are flagged and returned as NaN.
     - `chunk_size`: scenarios solved together (vectorised); each chunk stops when its
         own scenarios have converged.
-    - `max_iter`: maximum sweeps; scenarios that do not converge (e.g. loads beyond
-        voltage collapse, or non-finite input) are flagged and returned as NaN.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device, [`neogrid_jax.default_mesh`][]). Each scenario stops on its own
         criterion, so the result does not depend on how the batch is split.
@@ -191,49 +269,32 @@ def power_flow(
 
     A [`neogrid_jax.PowerFlowSolution`][]. Gradients of `v` with respect to `p` and `q`
     come from implicit differentiation at the solution.
+
+    **Raises:**
+
+    `ValueError` for loads of the wrong shape or dtype, an unknown `method`, or a
+    non-positive `tol`.
     """
     p, q = _check_loads(feeder, p, q)
-    if method == "auto":
-        method = "dense" if feeder.n_bus <= DENSE_MAX_BUSES else "sweep"
-    if method not in ("dense", "sweep"):
-        raise ValueError(f"`method` must be 'auto', 'dense' or 'sweep'; got {method!r}.")
     if not (tol > 0):
         raise ValueError(f"`tol` must be positive, got {tol}.")
-    dtype = jnp.result_type(p.dtype, q.dtype)
-    p = p.astype(dtype)
-    q = q.astype(dtype)
-    solver = Picard(rtol=0.0, atol=tol, max_steps=max_iter)
-    slack_v = feeder.v0 * np.exp(1j * feeder.v0_angle)
-    roots = np.asarray(feeder.parent_static) < 0
-    b_slack_full = jnp.where(jnp.asarray(roots), feeder.y_up, 0.0) * slack_v
-    if method == "dense":
-        zrr = jnp.linalg.inv(_dense_y(feeder))
-        w = -zrr @ b_slack_full
-        # Row-vector real form: [Ir, Ii] @ zblock = [Re(Z I), Im(Z I)].
-        zr, zi = zrr.real, zrr.imag
-        zblock = jnp.block([[zr.T, zi.T], [-zi.T, zr.T]])
-        consts = (zblock, jnp.concatenate([w.real, w.imag]))
-    else:
-        order, inv, parent_local = _tree_data(feeder)
-        u, a, lcoef = _pivots(feeder, order, parent_local)
-        consts = (u, a, lcoef, b_slack_full[order], order, inv, parent_local)
-    one = lambda pp, qq: _solve_one(feeder, method, solver, pp, qq, consts)  # noqa: E731
+    zmap = ZBusMap(feeder, method)
+    solver = Picard(rtol=0.0, atol=tol, max_steps=max_steps)
+
+    def one(pp, qq):
+        sol = fixed_point(lambda x, pq: zmap(x, *pq), zmap.start(), (pp, qq), solver=solver,
+                          throw=False)  # fmt: skip
+        v = zmap.voltage(sol.value)
+        return v, physical_result(sol.result, v), sol.stats
+
     if p.ndim == 2:
-        # Chunks that fit in cache, each iterating only until its own scenarios converge.
-        mesh = resolve_mesh(mesh)
-        chunk = min(chunk_size, -(-p.shape[0] // mesh.size))
-
-        def local(pp, qq):
-            return jax.lax.map(lambda pq: one(*pq), (pp, qq), batch_size=chunk)
-
-        v, result, stats = sharded_map(local, mesh, p, q)
+        v, result, stats = chunked(one, mesh, chunk_size, p, q)
     else:
         v, result, stats = one(p, q)
-    ok = (result == RESULTS.successful) & jnp.all(jnp.isfinite(v), axis=-1)
-    ok = ok & jnp.all(jnp.abs(v) > 1e-3, axis=-1)
-    vm = jnp.where(ok[..., None], jnp.abs(v), jnp.nan)
-    va = jnp.where(ok[..., None], jnp.angle(v), jnp.nan)
-    return PowerFlowSolution(vm.astype(dtype), va.astype(dtype), ok, stats.steps, stats.residual)
+    ok = (result == RESULTS.successful)[..., None]
+    vm = jnp.where(ok, jnp.abs(v), jnp.nan).astype(p.dtype)
+    va = jnp.where(ok, jnp.angle(v), jnp.nan).astype(p.dtype)
+    return PowerFlowSolution(vm, va, result, stats.steps, stats.residual)
 
 
 class ExactPowerFlow(eqx.Module):

@@ -10,13 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import Mesh
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._data import Dataset
 from ._feeder import Feeder
 from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, fixed_point
-from ._metrics import Table, deviation_stats
-from ._powerflow import ExactPowerFlow
+from ._metrics import SolveError, Table, deviation_table
+from ._powerflow import ExactPowerFlow, ZBusMap, chunked, physical_result, power_flow
+from ._progress import progress_bar
 from ._rules import (
     DELTA_MAX,
     RAMP_MIN,
@@ -30,36 +31,37 @@ from ._rules import (
 )
 from ._sharding import resolve_mesh, sharded_mean
 
+CLOSED_LOOP_SOLVER = Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
+
 
 class ClosedLoopSolution(eqx.Module):
     """Closed-loop equilibrium `v* = f(p, q - g(v*)|_D)`.
 
-    **Fields:** `v` (p.u.), `q_g` (DER var injections, MVAr), `converged`, `steps`.
+    **Fields:** `v` (p.u.), `q_g` (DER var injections, MVAr), `result` (a
+    [`neogrid_jax.RESULTS`][] code per scenario), `steps` (evaluations of the loop map).
     """
 
     v: Float[Array, "*batch n"]
     q_g: Float[Array, "*batch d"]
-    converged: Bool[Array, "*batch"]
+    result: RESULTS
     steps: Int[Array, "*batch"]
 
+    @property
+    def converged(self):
+        """Per scenario: `result == RESULTS.successful`."""
+        return self.result == RESULTS.successful
 
-def _resolve_model(model, feeder: Feeder):
+
+def _is_exact(model) -> bool:
     if isinstance(model, str):
         if model != "ac":
             raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
-        return ExactPowerFlow(feeder)
+        return True
+    if isinstance(model, ExactPowerFlow):
+        return True
     if not callable(model):
-        raise ValueError("`model` must be callable as `model(p, q) -> v`.")
-    return model
-
-
-def _loop_map(model, der):
-    def fn(v, args):
-        rule, p, q = args
-        q_g = rule(v[der])
-        return model(p, q.at[der].add(-q_g))
-
-    return fn
+        raise ValueError("`model` must be callable as `model(p, q) -> v`, or 'ac'.")
+    return False
 
 
 def _check_rule_feeder(rule: VoltVarRule, feeder: Feeder):
@@ -69,6 +71,65 @@ def _check_rule_feeder(rule: VoltVarRule, feeder: Feeder):
         raise ValueError(f"The rule has {rule.n_der} DERs but the feeder has {feeder.n_der}.")
 
 
+def _check_pq(feeder: Feeder, p, q):
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    n = feeder.n_bus
+    if p.shape != q.shape or p.shape[-1:] != (n,) or p.ndim > 2:
+        raise ValueError(
+            f"`p` and `q` must have shape ({n},) or (B, {n}); got {p.shape}, {q.shape}."
+        )
+    return p, q
+
+
+def _loop(model, feeder: Feeder):
+    """`(fn, x0, volts)`: the closed-loop map on its iterate, its start, and |V| of it.
+
+    With a surrogate the iterate is the voltage vector and one step evaluates the model.
+    With the exact power flow the iterate is the complex voltage (as a real vector) and
+    one step is a single power-flow sweep at the rule's current injections: the loop and
+    the power flow converge together, to the same equilibrium as a power flow solved to
+    convergence inside every loop step, at a fraction of the cost.
+    """
+    der = feeder.der_buses
+    if _is_exact(model):
+        zmap = ZBusMap(feeder)
+
+        def volts(x):
+            return jnp.abs(zmap.voltage(x))
+
+        def fn(x, args):
+            rule, p, q = args
+            return zmap(x, p, q.at[der].add(-rule(volts(x)[der])))
+
+        return fn, zmap.start, volts, zmap.voltage
+
+    def fn_model(v, args):
+        rule, p, q = args
+        return model(p, q.at[der].add(-rule(v[der])))
+
+    return fn_model, lambda: jnp.ones(feeder.n_bus), lambda v: v, None
+
+
+def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size):
+    """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device."""
+    fn, start, volts, voltage = _loop(model, feeder)
+
+    def one(p1, q1):
+        x0 = start().astype(p1.dtype)
+        sol = fixed_point(fn, x0, (rule, p1, q1), solver=solver, throw=throw)
+        v = volts(sol.value)
+        result = sol.result if voltage is None else physical_result(sol.result, voltage(sol.value))
+        result = RESULTS.where(
+            (result == RESULTS.successful) & ~jnp.all(jnp.isfinite(v)), RESULTS.nonfinite, result
+        )
+        return v, result, sol.stats.steps
+
+    if p.ndim == 1:
+        return one(p, q)
+    return jax.lax.map(lambda pq: one(*pq), (p, q), batch_size=min(chunk_size, p.shape[0]))
+
+
+@eqx.filter_jit
 def closed_loop(
     model,
     feeder: Feeder,
@@ -78,66 +139,73 @@ def closed_loop(
     *,
     solver: AbstractFixedPointSolver | None = None,
     throw: bool = True,
+    chunk_size: int = 256,
+    mesh: Mesh | None = None,
 ) -> ClosedLoopSolution:
     """The closed-loop equilibrium of the volt-var rule with model `f`.
 
     Solves `v* = f(p, q - g(v*)|_D)` with [`neogrid_jax.fixed_point`][] (Anderson by
-    default, history 3) from a flat start; differentiable in the rule (and model) parameters by the
-    implicit adjoint.
+    default, history 3); differentiable in the rule (and model) parameters by the implicit
+    adjoint. With `model="ac"` the exact power flow and the loop are solved as one fixed
+    point (one power-flow sweep per step; see the docs' concepts page).
 
     **Arguments:**
 
-    - `model`: a surrogate `model(p, q) -> v`, or `"ac"` for the exact AC power flow.
+    - `model`: a surrogate `model(p, q) -> v`, or `"ac"` (or an
+        [`neogrid_jax.ExactPowerFlow`][]) for the exact AC power flow.
     - `feeder`: the feeder (DER buses).
     - `rule`: the [`neogrid_jax.VoltVarRule`][].
     - `p`, `q`: net loads (MW / MVAr), `(N,)` or `(B, N)`.
     - `solver`: the fixed-point solver.
-    - `throw`: raise if an equilibrium is not found.
+    - `throw`: raise if an equilibrium is not found; with `throw=False` read `result`.
+    - `chunk_size`: scenarios solved together; each chunk stops when its own are done.
+    - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
+        local device).
 
     **Returns:**
 
     A [`neogrid_jax.ClosedLoopSolution`][].
+
+    **Raises:**
+
+    `ValueError` for a rule of another size, loads of the wrong shape, or an unknown model.
     """
-    model = _resolve_model(model, feeder)
+    _is_exact(model)
     _check_rule_feeder(rule, feeder)
-    p, q = jnp.asarray(p), jnp.asarray(q)
-    n = feeder.n_bus
-    if p.shape != q.shape or p.shape[-1:] != (n,) or p.ndim > 2:
-        raise ValueError(
-            f"`p` and `q` must have shape ({n},) or (B, {n}); got {p.shape}, {q.shape}."
-        )
-    solver = (
-        Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300) if solver is None else solver
-    )
-    der = feeder.der_buses
-    fn = _loop_map(model, der)
+    p, q = _check_pq(feeder, p, q)
+    solver = CLOSED_LOOP_SOLVER if solver is None else solver
 
-    def one(p1, q1):
-        sol = fixed_point(fn, jnp.ones(n, p1.dtype), (rule, p1, q1), solver=solver, throw=throw)
-        return sol.value, sol.result == RESULTS.successful, sol.stats.steps
+    def one(pp, qq):
+        return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size)
 
-    v, ok, steps = jax.vmap(one)(p, q) if p.ndim == 2 else one(p, q)
-    return ClosedLoopSolution(v, rule(v[..., der]), ok & jnp.all(jnp.isfinite(v), -1), steps)
+    if p.ndim == 2:
+        v, result, steps = chunked(one, mesh, chunk_size, p, q)
+    else:
+        v, result, steps = one(p, q)
+    return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 
 def unrolled_loop(model, feeder: Feeder, rule: VoltVarRule, p, q, steps: int):
-    """`steps` iterations of the closed loop from a flat start (the RNN-style baseline)."""
-    model = _resolve_model(model, feeder)
-    fn = _loop_map(model, feeder.der_buses)
+    """`steps` iterations of the closed loop from a flat start (the RNN-style baseline).
+
+    With `model="ac"` each iteration is one power-flow sweep of the joint iteration that
+    [`neogrid_jax.closed_loop`][] solves to convergence.
+    """
+    fn, start, volts, _ = _loop(model, feeder)
 
     def one(p1, q1):
-        def body(v, _):
-            return fn(v, (rule, p1, q1)), None
+        def body(x, _):
+            return fn(x, (rule, p1, q1)), None
 
-        v, _ = jax.lax.scan(body, jnp.ones(feeder.n_bus, p1.dtype), None, length=steps)
-        return v
+        x, _ = jax.lax.scan(body, start().astype(p1.dtype), None, length=steps)
+        return volts(x)
 
     return jax.vmap(one)(p, q) if jnp.ndim(p) == 2 else one(p, q)
 
 
 def _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver):
     if method == "deq":
-        v = closed_loop(model, feeder, rule, p, q, solver=solver).v
+        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0])
     elif method == "unroll":
         v = unrolled_loop(model, feeder, rule, p, q, unroll_steps)
     else:
@@ -160,7 +228,10 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
 
     A scalar.
     """
-    if jnp.ndim(p) != 2:
+    _is_exact(model)
+    p, q = _check_pq(feeder, p, q)
+    solver = CLOSED_LOOP_SOLVER if solver is None else solver
+    if p.ndim != 2:
         return jnp.mean(
             _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver)
         )  # fmt: skip
@@ -168,7 +239,7 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
     def losses(r, pp, qq):
         return _scenario_losses(model, feeder, r, pp, qq, method, unroll_steps, solver)
 
-    return sharded_mean(losses, resolve_mesh(mesh), rule, jnp.asarray(p), jnp.asarray(q))
+    return sharded_mean(losses, resolve_mesh(mesh), rule, p, q)
 
 
 def _scenarios(scenarios):
@@ -211,12 +282,12 @@ def train_vvc(
     unroll_steps: int = 50,
     epochs: int = 500,
     batch_size: int = 16,
-    lr: float = 1e-3,
+    learning_rate: float = 1e-3,
     key: PRNGKeyArray,
     init: VoltVarRule | None = None,
     eps: float = 0.1,
     solver: AbstractFixedPointSolver | None = None,
-    progress: bool = True,
+    progress: bool | None = None,
     mesh: Mesh | None = None,
 ):
     """Train volt-var rules (the paper's Algorithm 1), projected after every Adam step.
@@ -231,12 +302,12 @@ def train_vvc(
     - `model`: the surrogate `f` (or `"ac"` for the exact power flow).
     - `feeder`: the feeder.
     - `scenarios`: a [`neogrid_jax.Dataset`][] or a `(p, q)` pair of `(B, N)` arrays.
-    - `method`, `unroll_steps`, `epochs`, `batch_size`, `lr`: as in the paper.
+    - `method`, `unroll_steps`, `epochs`, `batch_size`, `learning_rate`: as in the paper.
     - `key`: shuffles the mini-batches (keyword-only).
     - `init`: the initial rule (default [`neogrid_jax.ieee1547_default`][]).
     - `eps`: stability margin of the projection.
     - `solver`: fixed-point solver for `"deq"`.
-    - `progress`: show a progress bar.
+    - `progress`: show a progress bar (default: only on a terminal).
     - `mesh`: a `jax.sharding.Mesh` whose devices share each mini-batch of scenarios
         (default: every local device); the rule is replicated, the loss all-reduced.
 
@@ -244,21 +315,26 @@ def train_vvc(
 
     `(rule, history)`; `history` holds per-epoch `loss`, `active_constraints`, and
     `seconds` (wall time of the whole training).
+
+    **Raises:**
+
+    `ValueError` for an unknown `method`, non-positive sizes or learning rate, scenarios
+    of the wrong shape or with NaN, or a rule of another size.
     """
     if method not in ("deq", "unroll"):
         raise ValueError(f"`method` must be 'deq' or 'unroll', got {method!r}.")
     if epochs < 1 or batch_size < 1 or unroll_steps < 1:
         raise ValueError("`epochs`, `batch_size` and `unroll_steps` must be positive.")
-    if not (lr > 0):
-        raise ValueError(f"`lr` must be positive, got {lr}.")
-    model = _resolve_model(model, feeder)
+    if not (learning_rate > 0):
+        raise ValueError(f"`learning_rate` must be positive, got {learning_rate}.")
+    _is_exact(model)
     p_all, q_all = _scenarios(scenarios)
     if p_all.shape[1] != feeder.n_bus:
         raise ValueError(f"`scenarios` have {p_all.shape[1]} buses, the feeder {feeder.n_bus}.")
     mesh = resolve_mesh(mesh)
     rule = ieee1547_default(feeder, eps) if init is None else project_rule(init, feeder, eps)
     _check_rule_feeder(rule, feeder)
-    opt = optax.adam(lr)
+    opt = optax.adam(learning_rate)
     state = opt.init(rule)
 
     @eqx.filter_jit
@@ -280,12 +356,10 @@ def train_vvc(
         rule = project_rule(eqx.apply_updates(rule, updates), feeder, eps)
         return rule, state, loss
 
-    from tqdm.auto import tqdm
-
     n = p_all.shape[0]
     history = {"loss": [], "active_constraints": []}
     t0 = time.perf_counter()
-    bar = tqdm(range(epochs), desc=f"train_vvc[{method}]", disable=not progress)
+    bar = progress_bar(range(epochs), progress=progress, desc=f"train_vvc[{method}]")
     for _ in bar:
         key, sub = jax.random.split(key)
         perm = np.asarray(jax.random.permutation(sub, n))
@@ -294,15 +368,16 @@ def train_vvc(
             idx = perm[start : start + batch_size]
             with jax.numpy_dtype_promotion("standard"):  # optax mixes int counters and floats
                 rule, state, loss = step(rule, state, p_all[idx], q_all[idx])
-            losses.append(float(loss))
-        history["loss"].append(float(np.mean(losses)))
+            losses.append(loss)
+        history["loss"].append(float(np.mean(jax.device_get(losses))))
         history["active_constraints"].append(_active_constraints(rule, feeder, eps))
         bar.set_postfix(loss=f"{history['loss'][-1]:.4e}")
     history["seconds"] = time.perf_counter() - t0
     return rule, history
 
 
-def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1) -> Table:
+def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1,
+                 limits: bool = False, mesh: Mesh | None = None) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 3: closed-loop equilibria of each rule on the exact AC power flow.
 
     **Arguments:**
@@ -312,16 +387,22 @@ def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1) ->
         and the stability constraint: pass rules through `project_rule`).
     - `scenarios`: a [`neogrid_jax.Dataset`][] or `(p, q)` of the test scenarios.
     - `eps`: the stability margin the rules must meet.
+    - `limits`: add max v and the shares of entries above 1.03 / 1.05 and below 0.97 /
+        0.95 p.u. to the table.
+    - `mesh`: devices sharing the scenarios (default: every local device).
 
     **Returns:**
 
-    A [`neogrid_jax.Table`][] with mean deviation (%) and % of entries above 5 % and 7 %,
-    including a "No correction" row.
-    """
-    from ._powerflow import power_flow
+    `(table, voltages)`: the [`neogrid_jax.Table`][] with mean deviation (%) and % of
+    entries above 5 % and 7 % (and the limit columns), including a "No correction" row;
+    and label -> the exact equilibrium voltages `(B, N)` behind each row.
 
+    **Raises:**
+
+    `ValueError` for a rule that violates its constraints or bad scenarios;
+    [`neogrid_jax.SolveError`][] if an equilibrium or power flow does not converge.
+    """
     p, q = _scenarios(scenarios)
-    rows = []
     for label, rule in rules.items():
         _check_rule_feeder(rule, feeder)
         bad = {k: v for k, v in check_rule(rule, feeder, eps).items() if v}
@@ -330,60 +411,93 @@ def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1) ->
                 f"Rule {label!r} violates the IEEE 1547 / stability constraints {bad}; "
                 "project it with `project_rule` first."
             )
-        sol = closed_loop("ac", feeder, rule, p, q, throw=False)
+    voltages = {}
+    for label, rule in rules.items():
+        sol = closed_loop("ac", feeder, rule, p, q, throw=False, mesh=mesh)
         if not bool(jnp.all(sol.converged)):
-            raise RuntimeError(f"Rule {label!r}: a closed-loop AC equilibrium did not converge.")
-        s = deviation_stats(sol.v, thresholds=(0.05, 0.07))
-        rows.append((label, (s["mean_deviation_pct"], s["pct_above_5"], s["pct_above_7"])))
-    pf = power_flow(feeder, p, q)
-    s = deviation_stats(pf.v, thresholds=(0.05, 0.07))
-    rows.append(("No correction", (s["mean_deviation_pct"], s["pct_above_5"], s["pct_above_7"])))
-    return Table("VVC on the exact AC power flow", ("mean |v-1| (%)", "> 5 % (%)", "> 7 % (%)"),
-                 tuple(rows), (".2f", ".2f", ".2f"))  # fmt: skip
+            k = int(np.argmin(np.asarray(sol.converged)))
+            why = RESULTS[jax.tree.map(lambda r, k=k: r[k], sol.result)]
+            raise SolveError(
+                f"Rule {label!r}: the closed-loop AC equilibrium of scenario {k} did not "
+                f"converge: {why}"
+            )
+        voltages[label] = np.asarray(sol.v)
+    pf = power_flow(feeder, p, q, mesh=mesh)
+    if not bool(jnp.all(pf.converged)):
+        raise SolveError("The uncontrolled AC power flow of a scenario did not converge.")
+    voltages["No correction"] = np.asarray(pf.v)
+    table = deviation_table("VVC on the exact AC power flow", voltages, thresholds=(0.05, 0.07),
+                            limits=limits)  # fmt: skip
+    return table, voltages
 
 
-def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
-                           damping: float = 1.5, max_iter: int = 300) -> np.ndarray:  # fmt: skip
-    """The same closed loop run by pandapower's own `DERController` with a `QVCurve`.
-
-    An independent cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"`: DERs
-    become static generators (p = 0, sn_mva = 1 so curve values are MVAr) at the feeder's
-    DER buses, loads one per feeder bus, and pandapower iterates its controllers with
-    Newton power flows (tolerance 1e-10 MVA) to convergence.
-
-    **Arguments:**
-
-    - `net`: the pandapower network the feeder was built from.
-    - `feeder`, `rule`: as for `closed_loop`.
-    - `p`, `q`: one scenario's net loads (MW / MVAr), shape `(N,)`.
-    - `damping`, `max_iter`: pandapower's controller damping and iteration limit.
-
-    **Returns:**
-
-    The equilibrium voltage magnitudes in feeder order.
-    """
+def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):
+    """A copy of `net` with one load per feeder bus and a `DERController` per DER."""
     import copy
-    import warnings
 
     import pandapower as pp
     from pandapower.control import DERController
     from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 
-    _check_rule_feeder(rule, feeder)
     net = copy.deepcopy(net)
-    net.load.drop(net.load.index, inplace=True)
-    net.sgen.drop(net.sgen.index, inplace=True)
-    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-    for i, b in enumerate(feeder.bus_names):
-        pp.create_load(net, bus=b, p_mw=float(p[i]), q_mvar=float(q[i]))
+    # Every element that injects or draws power is replaced by the per-bus net loads:
+    # loads, static generators and storage (a storage unit left in place would count
+    # twice, since the per-bus loads already include it).
+    for element in ("load", "sgen", "storage"):
+        net[element] = net[element].iloc[0:0]
+    if "controller" in net:
+        net.controller = net.controller.iloc[0:0]
+    loads = [pp.create_load(net, bus=b, p_mw=0.0, q_mvar=0.0) for b in feeder.bus_names]
     vp, qp = (np.asarray(a) for a in rule.curve())
+    sgens = []
     for k, i in enumerate(np.asarray(feeder.der_buses)):
         sg = pp.create_sgen(net, bus=feeder.bus_names[int(i)], p_mw=0.0, q_mvar=0.0, sn_mva=1.0)
         curve = QVCurve(vm_points_pu=list(vp[k]), q_points_pu=list(qp[k]))
         DERController(net, [sg], q_model=QModelQVCurve(curve), damping_coef=damping,
                       max_q_error=1e-10, max_p_error=1e-10)  # fmt: skip
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50,
-                 run_control=True, max_iter=max_iter)  # fmt: skip
-    return net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()
+        sgens.append(sg)
+    return net, loads, sgens
+
+
+def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
+                           damping: float = 1.5, max_steps: int = 300) -> np.ndarray:  # fmt: skip
+    """The same closed loop run by pandapower's own `DERController` with a `QVCurve`.
+
+    An independent cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"`: DERs
+    become static generators (p = 0, sn_mva = 1 so curve values are MVAr) at the feeder's
+    DER buses; the network's loads, static generators and storage are replaced by one load
+    per feeder bus carrying its net load; and pandapower iterates its controllers with
+    Newton power flows (tolerance 1e-10 MVA, `init="auto"`, which also converges behind
+    phase-shifting transformers) to convergence.
+
+    **Arguments:**
+
+    - `net`: the pandapower network the feeder was built from.
+    - `feeder`, `rule`: as for `closed_loop`.
+    - `p`, `q`: net loads (MW / MVAr), `(N,)` for one scenario or `(T, N)` for several,
+        each solved from pandapower's own start.
+    - `damping`, `max_steps`: pandapower's controller damping and iteration limit.
+
+    **Returns:**
+
+    The equilibrium voltage magnitudes in feeder order, `(N,)` or `(T, N)`.
+    """
+    import warnings
+
+    import pandapower as pp
+
+    _check_rule_feeder(rule, feeder)
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    if p.shape != q.shape or p.shape[-1] != feeder.n_bus or p.ndim > 2:
+        raise ValueError(f"`p` and `q` must have shape (N,) or (T, N) with N = {feeder.n_bus}.")
+    net, loads, _ = _pandapower_der_net(net, feeder, rule, damping=damping)
+    out = []
+    for pk, qk in zip(np.atleast_2d(p), np.atleast_2d(q)):
+        net.load.loc[loads, "p_mw"] = pk
+        net.load.loc[loads, "q_mvar"] = qk
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="auto", max_iteration=50,
+                     run_control=True, max_iter=max_steps)  # fmt: skip
+        out.append(net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy())
+    return np.stack(out) if p.ndim == 2 else out[0]

@@ -40,7 +40,7 @@ def main():
         b = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=two)
         out[f"pf_{method}"] = maxdiff(a.v, b.v)
         out[f"pf_{method}_angle"] = maxdiff(a.angle, b.angle)
-        out[f"pf_{method}_same_iterations"] = bool(np.array_equal(a.iterations, b.iterations))
+        out[f"pf_{method}_same_iterations"] = bool(np.array_equal(a.steps, b.steps))
         out[f"pf_{method}_converged"] = bool(np.all(a.converged) and np.all(b.converged))
         if method == "dense":  # an even batch stays sharded over both devices
             out["pf_output_spec"] = str(b.v.sharding.spec)

@@ -1,5 +1,6 @@
 import itertools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,25 +97,44 @@ def test_closed_loop_equals_direct_iteration(feeder, scenarios, model_kind):
     assert np.allclose(np.asarray(sol.q_g), np.asarray(rule(sol.v[der])))
 
 
-def test_deq_gradient_matches_finite_differences(feeder, scenarios):
-    model = ng.LinDistFlow(feeder)
-    rule = ng.ieee1547_default(feeder)
-    rule = ng.VoltVarRule(rule.v_ref + 0.01, rule.delta + 0.005, rule.sigma, 0.8 * rule.q_bar)
-    p, q = scenarios.p[:4], scenarios.q[:4]
-    loss = lambda r: ng.vvc_loss(model, feeder, r, p, q)
+def _fd_check(loss, rule, fields=("v_ref", "delta", "sigma", "q_bar"), idx=(0, 17), h=1e-6,
+              rtol=1e-6, floor=1e-4):  # fmt: skip
+    loss = jax.jit(loss)
     g = jax.grad(loss)(rule)
-    for field in ("v_ref", "delta", "sigma", "q_bar"):
-        for i in (0, 17):
-            h = 1e-6
+    for field in fields:
+        for i in idx:
             arr = getattr(rule, field)
-            kw = {k: getattr(rule, k) for k in ("v_ref", "delta", "sigma", "q_bar")}
-            kw[field] = arr.at[i].add(h)
-            plus = ng.VoltVarRule(**kw)
-            kw[field] = arr.at[i].add(-h)
-            minus = ng.VoltVarRule(**kw)
+            plus = eqx.tree_at(lambda r, f=field: getattr(r, f), rule, arr.at[i].add(h))
+            minus = eqx.tree_at(lambda r, f=field: getattr(r, f), rule, arr.at[i].add(-h))
             fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
             got = float(getattr(g, field)[i])
-            assert abs(got - fd) <= 1e-6 * max(abs(fd), 1e-4), (field, i, got, fd)
+            assert abs(got - fd) <= rtol * max(abs(fd), floor), (field, i, got, fd)
+
+
+def _off_default(feeder):
+    rule = ng.ieee1547_default(feeder)
+    return ng.VoltVarRule(rule.v_ref + 0.01, rule.delta + 0.005, rule.sigma, 0.8 * rule.q_bar)
+
+
+def test_deq_gradient_matches_finite_differences(feeder, scenarios):
+    model = ng.LinDistFlow(feeder)
+    p, q = scenarios.p[:4], scenarios.q[:4]
+    _fd_check(lambda r: ng.vvc_loss(model, feeder, r, p, q), _off_default(feeder))
+
+
+def test_exact_ac_deq_gradient_matches_finite_differences(feeder, scenarios):
+    """The gradient that trains the "Exact AC" rule: the joint power-flow / loop fixed point."""
+    p, q = scenarios.p[:3], scenarios.q[:3]
+    _fd_check(lambda r: ng.vvc_loss("ac", feeder, r, p, q), _off_default(feeder))
+
+
+def test_mlp_deq_gradient_matches_finite_differences(feeder, scenarios):
+    train = ng.make_dataset(feeder, 600, seed=2)
+    nn = ng.fit_mlp(train, hidden=16, key=jax.random.PRNGKey(0), steps=300, progress=False)
+    p, q = scenarios.p[:3], scenarios.q[:3]
+    # The MLP is piecewise linear: a step of 1e-7 stays inside one linear region.
+    _fd_check(lambda r: ng.vvc_loss(nn, feeder, r, p, q), _off_default(feeder), h=1e-7,
+              rtol=1e-5)  # fmt: skip
 
 
 def test_unrolled_gradient_approaches_deq(feeder, scenarios):
@@ -154,8 +174,8 @@ def test_bad_inputs(feeder, scenarios):
         ng.evaluate_vvc(feeder, {}, (nan_p, scenarios.q))
     with pytest.raises(ValueError, match="method"):
         ng.train_vvc("ac", feeder, scenarios, method="rnn", key=jax.random.PRNGKey(0))
-    with pytest.raises(ValueError, match="lr"):
-        ng.train_vvc("ac", feeder, scenarios, lr=-1.0, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="learning_rate"):
+        ng.train_vvc("ac", feeder, scenarios, learning_rate=-1.0, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="'ac'"):
         ng.closed_loop("dc", feeder, ng.ieee1547_default(feeder), scenarios.p[0], scenarios.q[0])
 
@@ -175,3 +195,39 @@ def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios)
         ref = ng.pandapower_closed_loop(net, feeder, rule, np.asarray(scenarios.p[k]),
                                   np.asarray(scenarios.q[k]))  # fmt: skip
         assert np.max(np.abs(ref - np.asarray(v))) <= 1e-6
+
+
+def _jumping_model(feeder):
+    """A discontinuous 'surrogate': v = 1.1 where the DER buses' net q is negative, else 0.9.
+
+    With the default rule and 0 < |q| < q_bar at the DER buses the loop has no equilibrium:
+    v = 1.1 makes the DERs absorb (net q > 0, so v = 0.9), v = 0.9 makes them inject.
+    """
+    der = feeder.der_buses
+
+    def model(p, q):
+        return 1.0 - 0.1 * jnp.sign(jnp.sum(q[..., der], axis=-1, keepdims=True)) + 0.0 * p
+
+    return model
+
+
+def test_closed_loop_without_equilibrium_is_flagged(feeder, scenarios):
+    rule = ng.ieee1547_default(feeder)
+    model = _jumping_model(feeder)
+    q = jnp.full((2, feeder.n_bus), 1e-3)
+    p = jnp.zeros((2, feeder.n_bus))
+    sol = ng.closed_loop(model, feeder, rule, p, q, throw=False)
+    assert not bool(jnp.any(sol.converged))
+    with pytest.raises(eqx.EquinoxRuntimeError):
+        jax.block_until_ready(ng.closed_loop(model, feeder, rule, p, q).v)
+    # beside a good scenario, inside one batch: the good one is solved, the bad one flagged
+    mixed = ng.closed_loop(model, feeder, rule, p, q.at[0].set(0.0), throw=False)
+    assert np.asarray(mixed.converged).tolist() == [True, False]
+    # the exact loop at a load far beyond voltage collapse is flagged too, never a number
+    over = ng.closed_loop("ac", feeder, rule, 8 * scenarios.p[:2], 8 * scenarios.q[:2],
+                          throw=False)  # fmt: skip
+    assert not bool(jnp.any(over.converged))
+    table_input = (jnp.concatenate([scenarios.p[:1], 8 * scenarios.p[:1]]),
+                   jnp.concatenate([scenarios.q[:1], 8 * scenarios.q[:1]]))  # fmt: skip
+    with pytest.raises(ng.SolveError, match="scenario 1 did not converge"):
+        ng.evaluate_vvc(feeder, {"default": rule}, table_input)
