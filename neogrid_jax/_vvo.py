@@ -21,11 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._feeder import Feeder
-from ._metrics import Table, deviation_stats
+from ._highs import DenseLP, silence_highs_banner
+from ._metrics import SolveError, Table, deviation_table
 from ._powerflow import power_flow
+from ._progress import progress_bar
 from ._surrogates import MLP, LeastSquares, LinDistFlow
 
 VERIFY_TOL = 1e-6
+BOUND_MARGIN = 1e-7  # slack on LP-derived bounds and cutoffs (HiGHS's tolerances are 1e-7)
+MIP_ABS_GAP = 1e-10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,8 +37,11 @@ class VVOSolution:
     """One VVO solve.
 
     **Fields:** `q_g` (MVAr per DER), `v_model` (the surrogate's voltages at `q_g`),
-    `objective` (sum |v_model - 1|), `status`, `solve_time` (s, including the parameter
-    update), `n_binary` (binaries actually free in this scenario), `gap` (relative MIP gap).
+    `objective` (sum |v_model - 1|), `status`, `solve_time` (s, every stage included),
+    `n_binary` (binaries free in the MILP that was solved), `gap` (relative MIP gap),
+    `n_binary_interval` (binaries the interval bounds alone would leave free), `fallback`
+    (a check of the fast path failed and the plain interval-bound MILP gave the answer),
+    `stage_times` (seconds per stage: `incumbent`, `tighten`, `milp`).
     """
 
     q_g: np.ndarray
@@ -44,10 +51,17 @@ class VVOSolution:
     solve_time: float
     n_binary: int
     gap: float
+    n_binary_interval: int = 0
+    fallback: bool = False
+    stage_times: dict = dataclasses.field(default_factory=dict)
 
 
-class VVOError(RuntimeError):
+class VVOError(SolveError):
     """A VVO solve failed: infeasible, no incumbent, solver error, or failed verification."""
+
+
+class _FastPathError(Exception):
+    """A check of the incumbent / bound-tightening stages failed (never leaves this module)."""
 
 
 def _affine_in_qg(model, feeder: Feeder):
@@ -56,20 +70,15 @@ def _affine_in_qg(model, feeder: Feeder):
     n = feeder.n_bus
     if isinstance(model, LinDistFlow):
         g = np.asarray(model.X)[:, der]
+    elif isinstance(model, LeastSquares):
+        g = -np.asarray(model.W)[:, n + der]
+    else:
+        return None
 
-        def c(p, q):
-            return np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
+    def c(p, q):
+        return np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
 
-        return c, g
-    if isinstance(model, LeastSquares):
-        w = np.asarray(model.W)
-        g = -w[:, n + der]
-
-        def c(p, q):
-            return np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
-
-        return c, g
-    return None
+    return c, g
 
 
 def _check_inputs(model, feeder, p, q):
@@ -91,35 +100,272 @@ def _check_inputs(model, feeder, p, q):
     return p, q
 
 
+class _ReluNet:
+    """The one-hidden-layer network as VVO sees it: `z = z0 + A q_g`, `v = W2 relu(z) + b2`."""
+
+    def __init__(self, model: MLP, feeder: Feeder):
+        w1, b1, w2, b2 = (np.asarray(a, dtype=np.float64) for a in model.affine_relu())
+        n = feeder.n_bus
+        der = np.asarray(feeder.der_buses)
+        self.w1, self.b1, self.w2, self.b2 = w1, b1, w2, b2
+        self.a = -w1[:, n + der]  # z = z0 + A q_g (the DERs' injections lower the net q)
+        self.k, self.n, self.d = w1.shape[0], n, der.size
+
+    def z0(self, p, q) -> np.ndarray:
+        return self.w1 @ np.concatenate([p, q]) + self.b1
+
+    def interval_bounds(self, z0, lo, hi) -> tuple[np.ndarray, np.ndarray]:
+        """Exact pre-activation bounds over the q_g box (one layer: interval arithmetic)."""
+        a = self.a
+        return z0 + np.minimum(a * lo, a * hi).sum(1), z0 + np.maximum(a * lo, a * hi).sum(1)
+
+    def objective(self, z0, qg) -> float:
+        v = self.w2 @ np.maximum(z0 + self.a @ qg, 0.0) + self.b2
+        return float(np.sum(np.abs(v - 1)))
+
+
+class _Relaxation(DenseLP):
+    """The LP relaxation, with units fixed in place as bound tightening proves them."""
+
+    unit_row: dict
+    h_col: int
+
+    def fix_active(self, j: int, z0_j: float) -> None:
+        """`h_j = z_j`: the unit's row `h_j - A_j q >= z0_j` becomes an equality."""
+        self.highs.changeRowBounds(self.unit_row[j], z0_j, z0_j)
+
+    def fix_inactive(self, j: int) -> None:
+        """`h_j = 0`."""
+        self.highs.changeColBounds(self.h_col + j, 0.0, 0.0)
+
+
+class _FastPath:
+    """The stages before the MILP: a cheap incumbent and bound tightening under its cutoff.
+
+    All LPs are dense and small and are solved directly in HiGHS. The relaxation is the
+    big-M MILP with binaries relaxed (per free unit the triangle `h >= 0, h >= z,
+    h <= U (z - L) / (U - L)`), over variables `[q_g, h, t]`; a region LP fixes an
+    activation pattern and optimises over that linear piece of the network, over `[q_g, t]`.
+    """
+
+    def __init__(self, net: _ReluNet, lo, hi, *, rounds: int, max_moves: int = 20):
+        self.net, self.lo, self.hi = net, lo, hi
+        self.rounds, self.max_moves = rounds, max_moves
+
+    # ---- the relaxation -------------------------------------------------------------------
+    def relaxation(self, z0, low, up, cutoff) -> DenseLP:
+        net = self.net
+        k, n, d = net.k, net.n, net.d
+        active, inactive = low >= 0, up <= 0
+        free = ~(active | inactive)
+        rows, rlo, rhi = [], [], []
+        eye_k = np.eye(k)
+        for j in np.nonzero(~inactive)[0]:  # h_j - A_j q >= z0_j (= for active units)
+            rows.append(np.concatenate([-net.a[j], eye_k[j], np.zeros(n)]))
+            rlo.append(z0[j])
+            rhi.append(z0[j] if active[j] else np.inf)
+        for j in np.nonzero(free)[0]:  # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
+            s = up[j] / (up[j] - low[j])
+            rows.append(np.concatenate([-s * net.a[j], eye_k[j], np.zeros(n)]))
+            rlo.append(-np.inf)
+            rhi.append(s * (z0[j] - low[j]))
+        w2 = net.w2
+        rows += list(np.hstack([np.zeros((n, d)), -w2, np.eye(n)]))  # t - v >= -1 (v = W2 h + b2)
+        rlo += list(net.b2 - 1)
+        rhi += [np.inf] * n
+        rows += list(np.hstack([np.zeros((n, d)), w2, np.eye(n)]))  # t + v >= 1
+        rlo += list(1 - net.b2)
+        rhi += [np.inf] * n
+        rows.append(np.concatenate([np.zeros(d + k), np.ones(n)]))  # sum t <= cutoff
+        rlo.append(-np.inf)
+        rhi.append(cutoff)
+        h_hi = np.where(inactive, 0.0, np.inf)
+        col_lo = np.concatenate([self.lo, np.zeros(k), np.zeros(n)])
+        col_hi = np.concatenate([self.hi, h_hi, np.full(n, np.inf)])
+        lp = _Relaxation(np.asarray(rows), np.asarray(rlo), np.asarray(rhi), col_lo, col_hi)
+        lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
+        lp.h_col = d
+        return lp
+
+    # ---- the incumbent -------------------------------------------------------------------
+    def region_lp(self, z0, pattern, free):
+        """min sum |v - 1| over the linear piece where the free units follow `pattern`."""
+        net = self.net
+        n, d = net.n, net.d
+        s = pattern.astype(np.float64)
+        c = net.w2 @ (s * z0) + net.b2
+        g = net.w2 @ (s[:, None] * net.a)
+        fr = np.nonzero(free)[0]
+        sign = np.where(pattern[fr], 1.0, -1.0)  # active: A q >= -z0; inactive: -A q >= z0
+        a = np.vstack([
+            np.hstack([-g, np.eye(n)]), np.hstack([g, np.eye(n)]),
+            np.hstack([sign[:, None] * net.a[fr], np.zeros((fr.size, n))]),
+        ])  # fmt: skip
+        rlo = np.concatenate([c - 1, 1 - c, -sign * z0[fr]])
+        lp = DenseLP(a, rlo, np.full(rlo.size, np.inf), np.concatenate([self.lo, np.zeros(n)]),
+                     np.concatenate([self.hi, np.full(n, np.inf)]))  # fmt: skip
+        out = lp.solve(np.concatenate([np.zeros(d), np.ones(n)]))
+        return None if out is None else (out[0][:d], out[1])
+
+    def incumbent(self, z0, low, up):
+        """A feasible point, its objective, and the relaxation's optimum (a known point of the
+        relaxation for bound tightening): a walk over linear pieces of the network.
+
+        Starts in the piece of the relaxation's optimum; then, while a unit sits on the
+        boundary of the current piece (`z_j = 0`), tries the neighbouring piece with that
+        unit flipped and moves if it is better.
+        """
+        net = self.net
+        free = (low < 0) & (up > 0)
+        relaxed = self.relaxation(z0, low, up, np.inf).solve(
+            np.concatenate([np.zeros(net.d + net.k), np.ones(net.n)])
+        )
+        if relaxed is None:
+            raise _FastPathError("the LP relaxation has no optimum")
+        q = relaxed[0][: net.d]
+        pattern = (z0 + net.a @ q) > 0
+        best = self.region_lp(z0, pattern, free)
+        if best is None:
+            raise _FastPathError("the region LP of the relaxation's optimum failed")
+        for _ in range(self.max_moves):
+            z = z0 + net.a @ best[0]
+            tol = 1e-7 * (1 + np.abs(z0))
+            moved = False
+            for j in np.nonzero(free & (np.abs(z) <= tol))[0]:
+                flipped = pattern.copy()
+                flipped[j] = ~flipped[j]
+                cand = self.region_lp(z0, flipped, free)
+                if cand is not None and cand[1] < best[1] - 1e-12 * (1 + best[1]):
+                    pattern, best, moved = flipped, cand, True
+                    break
+            if not moved:
+                break
+        q_inc = np.clip(best[0], self.lo, self.hi)
+        return q_inc, net.objective(z0, q_inc), q
+
+    # ---- bound tightening ------------------------------------------------------------------
+    def tighten(self, z0, low, up, q_inc, q_relax, cutoff):
+        """Optimisation-based bounds over `{relaxation, sum t <= cutoff}`, `rounds` times.
+
+        Per free unit only the LP that could fix it is solved: the minimum of `z_j` if the
+        incumbent has `z_j > 0` (it may prove the unit active), else the maximum. A unit
+        that some known point of the relaxation (the incumbent, the relaxation's optimum
+        `q_relax`, or an earlier LP's optimum) shows on the other side cannot be fixed, so
+        its LP is skipped. Each fixed unit is
+        fixed in the LP at once (warm starts are kept), and the LPs run in an order that
+        keeps consecutive objectives alike. The bounds hold for every point at least as
+        good as the cutoff, so no optimum is lost (a skipped LP only leaves a bound loose).
+        """
+        net = self.net
+        low, up = low.copy(), up.copy()
+        z_inc = z0 + net.a @ q_inc
+        want_active = z_inc >= 0  # the side the incumbent is on
+        z_relax = z0 + net.a @ q_relax  # a point of the first round's relaxation only
+        for rnd in range(self.rounds):
+            free = (low < 0) & (up > 0)
+            if not free.any():
+                break
+            lp = self.relaxation(z0, low, up, cutoff)
+            lp.highs.setOptionValue("presolve", "off")
+            lp.highs.setOptionValue("simplex_strategy", 4)  # primal: the basis stays feasible
+            seen_pos, seen_neg = z_inc > 0, z_inc < 0
+            if rnd == 0:
+                seen_pos, seen_neg = seen_pos | (z_relax > 0), seen_neg | (z_relax < 0)
+            sign = np.where(want_active, 1.0, -1.0)
+            direction = sign[:, None] * net.a
+            direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+            todo = list(np.nonzero(free)[0])
+            last = None
+            changed = False
+            while todo:
+                if last is None:
+                    j = todo.pop(int(np.argmax(np.abs(z_inc[todo]))))
+                else:
+                    j = todo.pop(int(np.argmax(direction[todo] @ direction[last])))
+                if seen_neg[j] if want_active[j] else seen_pos[j]:
+                    continue  # a known point of the relaxation is on the other side
+                cost = np.concatenate([sign[j] * net.a[j], np.zeros(net.k + net.n)])
+                out = lp.solve(cost)
+                if out is None:
+                    raise _FastPathError(f"a bound-tightening LP of unit {j} failed")
+                last = j
+                z_seen = z0 + net.a @ out[0][: net.d]
+                seen_pos |= z_seen > 0
+                seen_neg |= z_seen < 0
+                val = sign[j] * (out[1] + sign[j] * z0[j])  # min z_j, or max z_j
+                margin = BOUND_MARGIN * (1 + abs(val))
+                if want_active[j]:
+                    low[j] = max(low[j], val - margin)
+                    if low[j] >= 0:
+                        lp.fix_active(j, z0[j])
+                        changed = True
+                else:
+                    up[j] = min(up[j], val + margin)
+                    if up[j] <= 0:
+                        lp.fix_inactive(j)
+                        changed = True
+            if not changed:
+                break
+        return low, up
+
+
 class VVOProblem:
     """A VVO problem for one model and feeder, built once and re-solved per scenario.
+
+    For the ReLU network the solve has three stages, each of which can be switched off:
+
+    1. `incumbent`: a feasible point from a walk over the network's linear pieces (a few
+       region LPs in HiGHS); its objective becomes HiGHS's `objective_bound`, a cutoff of the
+       MILP.
+    2. `tighten_rounds`: rounds of bound tightening: each free unit's pre-activation is
+       minimised or maximised over the LP relaxation with the cutoff, which fixes most
+       units (no binary) and shrinks the big-M of the rest. The bounds are valid for every
+       point at least as good as the incumbent, so no optimum is lost.
+    3. the big-M MILP through cvxpy + HiGHS with those bounds; with `heuristics=False`
+       (the default when an incumbent is known) HiGHS's RENS / RINS / root reduced-cost
+       heuristics are off, since the incumbent already is the best point they could find.
+
+    Checks: the incumbent's objective is recomputed from the network, the incumbent must
+    satisfy the tightened bounds, the MILP's objective may not exceed the incumbent's, and
+    the answer is verified against the surrogate. If any fails, the scenario is re-solved
+    as the plain interval-bound MILP and the solution is marked `fallback=True`.
 
     **Arguments:**
 
     - `model`: `LinDistFlow`, `LeastSquares` or a one-hidden-layer `MLP`.
     - `feeder`: the feeder (DER buses and var limits).
     - `big_m`: `None` for exact per-scenario bounds (default), or a number for a naive
-        uniform big-M with a binary on every hidden unit (for comparison).
+        uniform big-M with a binary on every hidden unit (for comparison; no fast path).
+    - `incumbent`: run stage 1 (the MLP only).
+    - `tighten_rounds`: rounds of stage 2 (0 switches it off; it needs the incumbent).
+    - `heuristics`: HiGHS's MIP heuristics on or off (`None`: off when an incumbent is
+        known).
     """
 
-    def __init__(self, model, feeder: Feeder, *, big_m: float | None = None):
+    def __init__(self, model, feeder: Feeder, *, big_m: float | None = None,
+                 incumbent: bool = True, tighten_rounds: int = 2,
+                 heuristics: bool | None = None):  # fmt: skip
         import cvxpy as cp
 
         t0 = time.perf_counter()
         model_n = getattr(model, "n_bus", None)
         if model_n is not None and model_n != feeder.n_bus:
             raise ValueError(f"The model has {model_n} buses but the feeder has {feeder.n_bus}.")
-        self.model = model
-        self.feeder = feeder
-        self.big_m = big_m
+        if int(tighten_rounds) != tighten_rounds or tighten_rounds < 0:
+            raise ValueError(
+                f"`tighten_rounds` must be a non-negative integer, got {tighten_rounds}."
+            )
+        if tighten_rounds and not incumbent:
+            raise ValueError("Bound tightening needs the incumbent's cutoff: set `incumbent=True`.")
+        self.model, self.feeder, self.big_m = model, feeder, big_m
         der = np.asarray(feeder.der_buses)
-        self.der = der
         n, d = feeder.n_bus, der.size
         self.lo, self.hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
         self.qg = cp.Variable(d, name="q_g")
         t = cp.Variable(n, name="t")
         cons = [self.qg >= self.lo, self.qg <= self.hi]
         affine = _affine_in_qg(model, feeder)
+        self.fast = None
         if affine is not None:
             self.kind = "lp"
             self._c_fn, g = affine
@@ -132,10 +378,10 @@ class VVOProblem:
                     f"hidden={model.hidden}."
                 )
             self.kind = "milp"
-            w1, b1, w2, b2 = (np.asarray(a) for a in model.affine_relu())
-            self._w1, self._b1 = w1, b1
-            k = w1.shape[0]
-            self._a = -w1[:, n + der]  # z = z0 + A q_g
+            self.net = net = _ReluNet(model, feeder)
+            k = net.k
+            if incumbent and big_m is None:
+                self.fast = _FastPath(net, self.lo, self.hi, rounds=int(tighten_rounds))
             self.z0 = cp.Parameter(k, name="z0")
             self.lpar = cp.Parameter(k, name="L", nonpos=True)
             self.upar = cp.Parameter(k, name="U", nonneg=True)
@@ -143,17 +389,18 @@ class VVOProblem:
             self.bhi = cp.Parameter(k, name="b_hi")
             h = cp.Variable(k, name="h")
             b = cp.Variable(k, boolean=True, name="b")
-            z = self.z0 + self._a @ self.qg
+            z = self.z0 + net.a @ self.qg
             cons += [
                 h >= 0, h >= z, h <= z - self.lpar + cp.multiply(self.lpar, b),
                 h <= cp.multiply(self.upar, b), b >= self.blo, b <= self.bhi,
             ]  # fmt: skip
-            v = w2 @ h + b2
+            v = net.w2 @ h + net.b2
         else:
             raise ValueError(
                 f"solve_vvo supports LinDistFlow, LeastSquares and one-hidden-layer ReLU MLP "
                 f"models; got {type(model).__name__}."
             )
+        self.heuristics = (self.fast is None) if heuristics is None else bool(heuristics)
         cons += [t >= v - 1, t >= 1 - v]
         self.v = v
         self.problem = cp.Problem(cp.Minimize(cp.sum(t)), cons)
@@ -161,16 +408,8 @@ class VVOProblem:
             raise RuntimeError("internal error: the VVO problem is not DPP")
         self.build_time = time.perf_counter() - t0
 
-    def _set_parameters(self, p, q) -> int:
-        if self.kind == "lp":
-            self.c.value = self._c_fn(p, q)
-            return 0
-        x = np.concatenate([p, q])
-        z0 = self._w1 @ x + self._b1
-        a = self._a
-        lo_q, hi_q = self.lo, self.hi
-        low = z0 + np.minimum(a * lo_q, a * hi_q).sum(1)
-        up = z0 + np.maximum(a * lo_q, a * hi_q).sum(1)
+    def _set_bounds(self, z0, low, up) -> int:
+        """Set the MILP's parameters; returns the number of free binaries."""
         if self.big_m is not None:
             low = np.minimum(low, -self.big_m)
             up = np.maximum(up, self.big_m)
@@ -178,8 +417,7 @@ class VVOProblem:
             self.blo.value = np.zeros_like(low)
             self.bhi.value = np.ones_like(low)
         else:
-            active = low >= 0
-            inactive = up <= 0
+            active, inactive = low >= 0, up <= 0
             free = ~(active | inactive)
             self.blo.value = active.astype(float)
             self.bhi.value = (~inactive).astype(float)
@@ -188,45 +426,121 @@ class VVOProblem:
         self.upar.value = np.maximum(up, 0.0)
         return int(free.sum())
 
-    def solve(self, p, q, *, solver: str = "HIGHS", time_limit: float | None = None,
-              mip_gap: float = 1e-7, verify: bool = True) -> VVOSolution:  # fmt: skip
-        """Solve for one scenario; see [`neogrid_jax.solve_vvo`][]."""
-        import cvxpy as cp
-
-        p, q = _check_inputs(self.model, self.feeder, p, q)
-        t0 = time.perf_counter()
-        n_bin = self._set_parameters(p, q)
+    def _options(self, solver: str, time_limit, mip_gap, heuristics: bool, cutoff=None) -> dict:
         opts = {}
-        if solver.upper() == "HIGHS":
+        if solver == "HIGHS":
             if time_limit is not None:
                 opts["time_limit"] = float(time_limit)
             if self.kind == "milp":
-                opts["mip_rel_gap"] = float(mip_gap)
-        elif solver.upper() == "SCIP":
+                # HiGHS also stops at an absolute gap (default 1e-6, i.e. 5e-5 relative on
+                # IEEE 33's objectives of about 0.02): keep it below the relative one.
+                opts.update(mip_rel_gap=float(mip_gap), mip_abs_gap=MIP_ABS_GAP)
+                if cutoff is not None:  # prune every node worse than the incumbent
+                    opts["objective_bound"] = float(cutoff)
+                if not heuristics:
+                    opts.update(mip_heuristic_run_rens=False, mip_heuristic_run_rins=False,
+                                mip_heuristic_run_root_reduced_cost=False)  # fmt: skip
+        elif solver == "SCIP":
             params = {"limits/gap": float(mip_gap)}
             if time_limit is not None:
                 params["limits/time"] = float(time_limit)
             opts["scip_params"] = params
+        return opts
+
+    def _run(self, solver, opts) -> tuple[np.ndarray, np.ndarray, float, str, float]:
+        import cvxpy as cp
+
+        if solver == "HIGHS":
+            silence_highs_banner()
         try:
-            self.problem.solve(solver=solver.upper(), **opts)
+            # No warm start: cvxpy would hand HiGHS the previous scenario's solution.
+            self.problem.solve(solver=solver, warm_start=False, **opts)
         except cp.error.SolverError as e:
             raise VVOError(f"The solver {solver} failed: {e}") from e
         status = self.problem.status
-        elapsed = time.perf_counter() - t0
         if status in ("infeasible", "infeasible_inaccurate", "unbounded"):
             raise VVOError(f"The VVO problem is {status}.")
         if self.qg.value is None:
             raise VVOError(f"The solver returned no solution (status {status!r}).")
-        q_g = np.asarray(self.qg.value, dtype=np.float64)
-        v_milp = np.asarray(self.v.value, dtype=np.float64).reshape(-1)
-        obj = float(self.problem.value)
         gap = 0.0
-        stats = getattr(self.problem, "solver_stats", None)
-        extra = getattr(stats, "extra_stats", None)
+        extra = getattr(getattr(self.problem, "solver_stats", None), "extra_stats", None)
         if self.kind == "milp" and extra is not None:
-            gap = float(getattr(extra, "mip_gap", 0.0) or 0.0) if not isinstance(extra, dict) \
-                else float(extra.get("mip_gap", 0.0) or 0.0)  # fmt: skip
-        sol = VVOSolution(q_g, v_milp, obj, status, elapsed, n_bin, gap)
+            raw = (
+                extra.get("mip_gap", 0.0)
+                if isinstance(extra, dict)
+                else getattr(extra, "mip_gap", 0.0)
+            )
+            gap = float(raw or 0.0)
+        q_g = np.asarray(self.qg.value, dtype=np.float64)
+        v = np.asarray(self.v.value, dtype=np.float64).reshape(-1)
+        return q_g, v, float(self.problem.value), status, gap
+
+    def _fast_bounds(self, z0, low, up, times):
+        """Stages 1 and 2: the incumbent's objective (cutoff) and the tightened bounds."""
+        t0 = time.perf_counter()
+        q_inc, ub, q_relax = self.fast.incumbent(z0, low, up)
+        cutoff = ub + BOUND_MARGIN * (1 + ub)
+        times["incumbent"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        low, up = self.fast.tighten(z0, low, up, q_inc, q_relax, cutoff)
+        times["tighten"] = time.perf_counter() - t0
+        z_inc = z0 + self.net.a @ q_inc
+        slack = BOUND_MARGIN * (1 + np.abs(z_inc))
+        if np.any(z_inc < low - slack) or np.any(z_inc > up + slack):
+            raise _FastPathError("the incumbent violates the tightened bounds")
+        return low, up, ub, cutoff
+
+    def solve(self, p, q, *, solver: str = "HIGHS", time_limit: float | None = None,
+              mip_gap: float = 1e-7, verify: bool = True) -> VVOSolution:  # fmt: skip
+        """Solve for one scenario; see [`neogrid_jax.solve_vvo`][]."""
+        p, q = _check_inputs(self.model, self.feeder, p, q)
+        solver = solver.upper()
+        t0 = time.perf_counter()
+        if self.kind == "lp":
+            self.c.value = self._c_fn(p, q)
+            q_g, v, obj, status, gap = self._run(solver, self._options(solver, time_limit, 0, True))
+            sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, 0, gap)
+            if verify:
+                verify_vvo(self.model, self.feeder, p, q, sol)
+            return sol
+        z0 = self.net.z0(p, q)
+        low, up = self.net.interval_bounds(z0, self.lo, self.hi)
+        n_interval = int(np.sum((low < 0) & (up > 0)))
+        times: dict = {}
+        if self.fast is not None:
+            try:
+                return self._solve_fast(p, q, z0, low, up, solver, time_limit, mip_gap, verify,
+                                        t0, n_interval, times)  # fmt: skip
+            except (_FastPathError, VVOError):
+                pass  # fall back to the plain interval-bound MILP below
+        t1 = time.perf_counter()
+        n_bin = self._set_bounds(z0, low, up)
+        q_g, v, obj, status, gap = self._run(
+            solver,
+            self._options(solver, time_limit, mip_gap, self.heuristics or self.fast is not None),
+        )
+        times["milp"] = time.perf_counter() - t1
+        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, n_bin, gap, n_interval,
+                          self.fast is not None, times)  # fmt: skip
+        if verify:
+            verify_vvo(self.model, self.feeder, p, q, sol)
+        return sol
+
+    def _solve_fast(self, p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval,
+                    times) -> VVOSolution:  # fmt: skip
+        low, up, ub, cutoff = self._fast_bounds(z0, low, up, times)
+        t1 = time.perf_counter()
+        n_bin = self._set_bounds(z0, low, up)
+        q_g, v, obj, status, gap = self._run(
+            solver, self._options(solver, time_limit, mip_gap, self.heuristics, cutoff)
+        )
+        times["milp"] = time.perf_counter() - t1
+        if status != "optimal":
+            raise _FastPathError(f"the MILP ended {status!r}")
+        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
+            raise _FastPathError("the MILP's objective exceeds the incumbent's")
+        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, n_bin, gap, n_interval,
+                          False, times)  # fmt: skip
         if verify:
             verify_vvo(self.model, self.feeder, p, q, sol)
         return sol
@@ -281,131 +595,179 @@ def solve_vvo(model, feeder: Feeder, p, q, *, solver: str = "HIGHS",
                                            mip_gap=mip_gap)  # fmt: skip
 
 
-def _ac_objective_and_jacobian(feeder: Feeder):
-    der = jnp.asarray(feeder.der_buses)
+class ExactVVO:
+    """The VVO optimum on the exact AC power flow, built once per feeder.
 
-    @jax.jit
-    def volts(qg, p, q):
-        return power_flow(feeder, p, q.at[der].add(-qg)).v
+    Sequential LPs with a trust region: each step linearises the exact voltages `v(q_g)`
+    (the Jacobian of the differentiable power flow, jitted once), solves the l1 LP within
+    the var limits and a box trust region in HiGHS, accepts the step if the exact
+    objective decreases (else shrinks the region), and stops when the region is below
+    `tol` or the predicted decrease below 1e-13. A second run from a start mirrored through
+    the box's centre checks the optimum: if it finds a better point, `VVOError`.
 
-    jac = jax.jit(jax.jacrev(volts))
-    return volts, jac
+    **Arguments:**
 
-
-def vvo_reference(feeder: Feeder, p, q, *, q0=None, max_iter: int = 200, tol: float = 1e-10):
-    """The VVO optimum on the exact AC power flow (sequential LPs with a trust region).
-
-    Each iteration linearises the exact voltages `v(q_g)` (Jacobian from the differentiable
-    power flow), solves the l1 LP within the var limits and a box trust region, accepts the
-    step if the exact objective decreases (else shrinks the region), and stops when the
-    region is below `tol`. Then a second run from a perturbed start checks the optimum.
-
-    **Returns:**
-
-    A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage; `status` is
-    "optimal" and `gap` the difference of the two runs' objectives.
+    - `feeder`: the feeder (DER buses, var limits).
+    - `max_steps`: LP steps per run; `tol`: the final trust-region radius (MVAr).
     """
-    import cvxpy as cp
 
-    p, q = _check_inputs(None, feeder, p, q)
-    volts, jac = _ac_objective_and_jacobian(feeder)
-    lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
-    d = lo.size
-    n = feeder.n_bus
-    dq = cp.Variable(d)
-    t = cp.Variable(n)
-    vk = cp.Parameter(n)
-    jk = cp.Parameter((n, d))
-    qk = cp.Parameter(d)
-    rad = cp.Parameter(nonneg=True)
-    v_lin = vk + jk @ dq
-    lp = cp.Problem(cp.Minimize(cp.sum(t)), [
-        t >= v_lin - 1, t >= 1 - v_lin, qk + dq >= lo, qk + dq <= hi, dq <= rad, dq >= -rad,
-    ])  # fmt: skip
-    pj, qj = jnp.asarray(p), jnp.asarray(q)
+    def __init__(self, feeder: Feeder, *, max_steps: int = 200, tol: float = 1e-10):
+        der = jnp.asarray(feeder.der_buses)
+        self.feeder, self.max_steps, self.tol = feeder, int(max_steps), float(tol)
+        self.lo, self.hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
 
-    def objective(qg):
-        v = np.asarray(volts(jnp.asarray(qg), pj, qj))
+        def volts(qg, p, q):
+            return power_flow(feeder, p, q.at[der].add(-qg)).v
+
+        self._volts = jax.jit(volts)
+        self._jac = jax.jit(jax.jacrev(volts))  # reverse mode: the power flow is a custom VJP
+
+    def _objective(self, qg, p, q):
+        v = np.asarray(self._volts(jnp.asarray(qg), p, q))
         if not np.all(np.isfinite(v)):
             return np.inf, v
         return float(np.sum(np.abs(v - 1))), v
 
-    def run(start):
-        t0 = time.perf_counter()
+    def _step_lp(self, v, jac, qg, radius):
+        """min sum t, t >= |v + J dq - 1|, dq in the box and the trust region."""
+        n, d = jac.shape
+        a = np.vstack([np.hstack([-jac, np.eye(n)]), np.hstack([jac, np.eye(n)])])
+        rlo = np.concatenate([v - 1, 1 - v])
+        col_lo = np.concatenate([np.maximum(self.lo - qg, -radius), np.zeros(n)])
+        col_hi = np.concatenate([np.minimum(self.hi - qg, radius), np.full(n, np.inf)])
+        lp = DenseLP(a, rlo, np.full(2 * n, np.inf), col_lo, col_hi)
+        out = lp.solve(np.concatenate([np.zeros(d), np.ones(n)]))
+        if out is None:
+            raise VVOError("A trust-region LP of the exact-AC reference has no optimum.")
+        return out[0][:d], out[1]
+
+    def _run(self, start, p, q):
+        lo, hi = self.lo, self.hi
         qg = np.clip(start, lo, hi)
-        f, v = objective(qg)
+        f, v = self._objective(qg, p, q)
+        if not np.isfinite(f):
+            raise VVOError("The AC power flow at the reference's start did not converge.")
         radius = 0.1 * float(np.max(hi - lo))
-        for _ in range(max_iter):
-            vk.value, jk.value, qk.value = v, np.asarray(jac(jnp.asarray(qg), pj, qj)), qg
-            rad.value = radius
-            lp.solve(solver=cp.HIGHS)
-            if dq.value is None:
-                raise VVOError(f"The reference LP failed (status {lp.status}).")
-            cand = np.clip(qg + dq.value, lo, hi)
-            fc, vc = objective(cand)
-            predicted = f - float(lp.value)
+        for _ in range(self.max_steps):
+            jac = np.asarray(self._jac(jnp.asarray(qg), p, q))
+            dq, lp_value = self._step_lp(v, jac, qg, radius)
+            cand = np.clip(qg + dq, lo, hi)
+            fc, vc = self._objective(cand, p, q)
+            predicted = f - lp_value
             if fc < f - 1e-14:
                 ratio = (f - fc) / max(predicted, 1e-300)
                 qg, f, v = cand, fc, vc
-                if ratio > 0.75 and np.max(np.abs(dq.value)) > 0.9 * radius:
+                if ratio > 0.75 and np.max(np.abs(dq)) > 0.9 * radius:
                     radius *= 2.0
             else:
                 radius *= 0.25
-            if radius < tol or predicted < 1e-13:
+            if radius < self.tol or predicted < 1e-13:
                 break
-        return qg, f, v, time.perf_counter() - t0
+        return qg, f, v
 
-    start = np.zeros(d) if q0 is None else np.asarray(q0, dtype=np.float64)
-    qg, f, v, elapsed = run(start)
-    qg2, f2, _, _ = run(0.5 * (lo + hi) - 0.25 * (qg - 0.5 * (lo + hi)))
-    if f2 < f - 1e-9:
-        raise VVOError(
-            f"The exact-AC reference is not reproducible: a second start found {f2:.9f} < {f:.9f}."
-        )
-    return VVOSolution(qg, v, f, "optimal", elapsed, 0, abs(f2 - f))
+    def solve(self, p, q, *, q0=None) -> VVOSolution:
+        """The exact-AC optimum for one scenario (net loads `(N,)`), from `q0` (default 0).
+
+        **Returns:**
+
+        A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage; `status`
+        is "optimal" and `gap` the difference of the two runs' objectives.
+        """
+        p, q = _check_inputs(None, self.feeder, p, q)
+        t0 = time.perf_counter()
+        pj, qj = jnp.asarray(p), jnp.asarray(q)
+        start = np.zeros(self.lo.size) if q0 is None else np.asarray(q0, dtype=np.float64)
+        qg, f, v = self._run(start, pj, qj)
+        mid = 0.5 * (self.lo + self.hi)
+        _, f2, _ = self._run(mid - 0.25 * (qg - mid), pj, qj)
+        if f2 < f - 1e-9:
+            raise VVOError(
+                f"The exact-AC reference is not reproducible: a second start found {f2:.9f} "
+                f"< {f:.9f}."
+            )
+        return VVOSolution(qg, v, f, "optimal", time.perf_counter() - t0, 0, abs(f2 - f))
 
 
-_WORKER: dict = {}
+def vvo_reference(feeder: Feeder, p, q, *, q0=None, max_steps: int = 200,
+                  tol: float = 1e-10) -> VVOSolution:  # fmt: skip
+    """The VVO optimum on the exact AC power flow for one scenario.
+
+    For many scenarios build an [`neogrid_jax.ExactVVO`][] once and call its `solve`.
+
+    **Arguments:**
+
+    - `feeder`: the feeder; `p`, `q`: net loads `(N,)` (MW / MVAr).
+    - `q0`: the starting setpoints (default 0).
+    - `max_steps`, `tol`: as for [`neogrid_jax.ExactVVO`][].
+
+    **Returns:**
+
+    A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage.
+    """
+    return ExactVVO(feeder, max_steps=max_steps, tol=tol).solve(p, q, q0=q0)
+
+
+class _BatchSolver:
+    """What one process solves scenarios with: a VVO problem, or the exact-AC reference."""
+
+    def __init__(self, model, feeder: Feeder, options: dict):
+        self.options = options
+        self.problem = ExactVVO(feeder) if isinstance(model, str) else VVOProblem(model, feeder)
+
+    def __call__(self, scenario) -> VVOSolution:
+        p, q, q0 = scenario
+        if isinstance(self.problem, ExactVVO):
+            return self.problem.solve(p, q, q0=q0)
+        return self.problem.solve(p, q, **self.options)
+
+
+_worker_solver: _BatchSolver | None = None  # the solver of a worker process (see below)
 
 
 def _worker_init(feeder_fields: dict, model_path: str | None, options: dict) -> None:
+    global _worker_solver
     jax.config.update("jax_enable_x64", True)
+    silence_highs_banner()
     from ._serialise import load_model
 
     fields = {
         k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in feeder_fields.items()
     }
     feeder = Feeder(**fields)
-    _WORKER["feeder"] = feeder
-    _WORKER["options"] = options
-    _WORKER["problem"] = None if model_path is None else VVOProblem(load_model(model_path), feeder)
+    model = "ac" if model_path is None else load_model(model_path)
+    _worker_solver = _BatchSolver(model, feeder, options)
 
 
-def _worker_solve(scenario):
-    p, q = scenario
-    if _WORKER["problem"] is None:
-        return vvo_reference(_WORKER["feeder"], p, q)
-    return _WORKER["problem"].solve(p, q, **_WORKER["options"])
+def _worker_solve(scenario) -> VVOSolution:
+    assert _worker_solver is not None, "internal error: a VVO worker without its solver"
+    return _worker_solver(scenario)
 
 
 def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: str = "HIGHS",
-                    time_limit: float | None = None, mip_gap: float = 1e-7,
-                    progress: bool = False) -> list[VVOSolution]:  # fmt: skip
+                    time_limit: float | None = None, mip_gap: float = 1e-7, q0=None,
+                    progress: bool | None = None) -> list[VVOSolution]:  # fmt: skip
     """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
+
+    One problem is built per process and re-solved for every scenario.
 
     **Arguments:**
 
-    - `model`: a surrogate as for [`neogrid_jax.solve_vvo`][], or `"ac"` for
-        [`neogrid_jax.vvo_reference`][].
+    - `model`: a surrogate as for [`neogrid_jax.solve_vvo`][], or `"ac"` for the exact-AC
+        optimum ([`neogrid_jax.ExactVVO`][]).
     - `feeder`: the feeder; `p`, `q`: `(B, N)` scenarios.
     - `workers`: number of worker processes (spawned; each loads the model from a
         temporary `.npz` written by `save_model`, so no model object is pickled).
     - `solver`, `time_limit`, `mip_gap`: as for `solve_vvo`.
-    - `progress`: show a progress bar.
+    - `q0`: `(B, d)` starting setpoints of the exact-AC reference (default 0).
+    - `progress`: show a progress bar (default: only on a terminal).
 
     **Returns:**
 
-    One [`neogrid_jax.VVOSolution`][] per scenario, in order. Raises `VVOError` unless
+    One [`neogrid_jax.VVOSolution`][] per scenario, in order.
+
+    **Raises:**
+
+    `ValueError` for scenarios of the wrong shape or a bad `workers`; `VVOError` unless
     every solve is optimal and verified.
     """
     import concurrent.futures as cf
@@ -413,27 +775,26 @@ def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: st
     import multiprocessing as mp
     import tempfile
 
-    from tqdm.auto import tqdm
-
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     if p.ndim != 2 or p.shape != q.shape or p.shape[1] != feeder.n_bus:
         raise ValueError(f"`p` and `q` must have shape (B, {feeder.n_bus}).")
     if int(workers) != workers or workers < 1:
         raise ValueError(f"`workers` must be a positive integer, got {workers}.")
-    options = dict(solver=solver, time_limit=time_limit, mip_gap=mip_gap)
-    reference = isinstance(model, str)
-    if reference and model != "ac":
+    if isinstance(model, str) and model != "ac":
         raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
-    scenarios = [(p[k], q[k]) for k in range(p.shape[0])]
-    bar = tqdm(total=len(scenarios), desc="solve_vvo", disable=not progress)
+    if q0 is not None and np.shape(q0) != (p.shape[0], feeder.n_der):
+        raise ValueError(f"`q0` must have shape ({p.shape[0]}, {feeder.n_der}).")
+    options = dict(solver=solver, time_limit=time_limit, mip_gap=mip_gap)
+    starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
+    scenarios = list(zip(p, q, starts))
+    bar = progress_bar(total=len(scenarios), progress=progress,
+                       desc=f"solve_vvo[{'ac' if isinstance(model, str) else type(model).__name__}]")  # fmt: skip
+    sols = []
     if workers == 1:
-        prob = None if reference else VVOProblem(model, feeder)
-        sols = []
-        for pk, qk in scenarios:
-            sols.append(
-                vvo_reference(feeder, pk, qk) if reference else prob.solve(pk, qk, **options)
-            )
+        solve = _BatchSolver(model, feeder, options)
+        for scenario in scenarios:
+            sols.append(solve(scenario))
             bar.update()
     else:
         from ._serialise import save_model
@@ -442,13 +803,12 @@ def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: st
         fields = {k: np.asarray(v) if isinstance(v, jax.Array) else v for k, v in fields.items()}
         with tempfile.TemporaryDirectory() as tmp:
             path = None
-            if not reference:
+            if not isinstance(model, str):
                 path = f"{tmp}/model.npz"
                 save_model(path, model)
             ctx = mp.get_context("spawn")
             with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
                                         initargs=(fields, path, options)) as pool:  # fmt: skip
-                sols = []
                 for sol in pool.map(_worker_solve, scenarios):
                     sols.append(sol)
                     bar.update()
@@ -459,8 +819,12 @@ def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: st
     return sols
 
 
+AC_REFERENCE = "Exact AC (reference)"
+
+
 def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
-                 workers: int = 1, progress: bool = True) -> tuple[Table, dict]:  # fmt: skip
+                 workers: int = 1, limits: bool = False,
+                 progress: bool | None = None) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 2: exact AC voltages at each method's VVO setpoints.
 
     **Arguments:**
@@ -468,15 +832,22 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
     - `feeder`: the feeder.
     - `models`: label -> surrogate (`LinDistFlow`, `LeastSquares`, one-hidden-layer `MLP`).
     - `p`, `q`: the test scenarios, `(B, N)`.
-    - `reference`: add the exact-AC optimum row.
+    - `reference`: add the exact-AC optimum row (started from the last model's setpoints).
     - `workers`: worker processes for the solves (see [`neogrid_jax.solve_vvo_batch`][]).
-    - `progress`: show a progress bar.
+    - `limits`: add max v and the shares above 1.03 / 1.05 and below 0.97 / 0.95 p.u.
+    - `progress`: show progress bars (default: only on a terminal).
 
     **Returns:**
 
     `(table, details)`: the [`neogrid_jax.Table`][] (mean deviation %, % of entries above
-    1 %, 3 %, 5 %, median and max solve time per scenario), and per label the setpoints,
-    exact voltages, objectives and solve times.
+    1 %, 3 %, 5 %, the limit columns, median and max solve time per scenario), and per
+    label the setpoints `q_g`, exact voltages `v`, objectives, solve times, free binaries
+    and `fallbacks` (MILPs answered by the plain interval-bound MILP).
+
+    **Raises:**
+
+    `ValueError` for scenarios of the wrong shape; [`neogrid_jax.VVOError`][] (a
+    [`neogrid_jax.SolveError`][]) if a solve or a power flow at its setpoints fails.
     """
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
@@ -484,13 +855,13 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
         raise ValueError(f"`p` and `q` must have shape (B, {feeder.n_bus}).")
     der = np.asarray(feeder.der_buses)
     details = {}
-    labels = list(models) + (["Exact AC (reference)"] if reference else [])
-    for label in labels:
-        model = models.get(label, "ac")
-        if progress:
-            print(f"  VVO with {label} ...", flush=True)
-        sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress)
+    runs = list(models.items()) + ([(AC_REFERENCE, "ac")] if reference else [])
+    q0 = None
+    for label, model in runs:
+        sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
+                               q0=q0 if isinstance(model, str) else None)  # fmt: skip
         qg = np.stack([s.q_g for s in sols])
+        q0 = qg
         qn = q.copy()
         qn[:, der] -= qg
         pf = power_flow(feeder, jnp.asarray(p), jnp.asarray(qn))
@@ -498,17 +869,18 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
             raise VVOError(f"{label}: the AC power flow at the VVO setpoints did not converge.")
         details[label] = dict(q_g=qg, v=np.asarray(pf.v), objective=[s.objective for s in sols],
                               solve_time=[s.solve_time for s in sols],
-                              n_binary=[s.n_binary for s in sols])  # fmt: skip
+                              n_binary=[s.n_binary for s in sols],
+                              fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
     pf0 = power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    if not bool(jnp.all(pf0.converged)):
+        raise VVOError("The uncontrolled AC power flow of a scenario did not converge.")
     details["No correction"] = dict(q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(pf0.v),
-                                    solve_time=[0.0])  # fmt: skip
-    rows = []
-    for label, dd in details.items():
-        s = deviation_stats(dd["v"], thresholds=(0.01, 0.03, 0.05))
-        st = np.asarray(dd["solve_time"])
-        rows.append((label, (s["mean_deviation_pct"], s["pct_above_1"], s["pct_above_3"],
-                             s["pct_above_5"], float(np.median(st)), float(st.max()))))  # fmt: skip
-    table = Table("VVO on the exact AC power flow",
-                  ("mean |v-1| (%)", "> 1 % (%)", "> 3 % (%)", "> 5 % (%)", "median solve (s)",
-                   "max solve (s)"), tuple(rows), (".2f", ".2f", ".2f", ".2f", ".3f", ".3f"))  # fmt: skip
+                                    solve_time=[0.0], fallbacks=0)  # fmt: skip
+    times = {label: (float(np.median(d["solve_time"])), float(np.max(d["solve_time"])))
+             for label, d in details.items()}  # fmt: skip
+    table = deviation_table(
+        "VVO on the exact AC power flow", {label: d["v"] for label, d in details.items()},
+        thresholds=(0.01, 0.03, 0.05), limits=limits,
+        extra=(("median solve (s)", "max solve (s)"), (".3f", ".3f"), times),
+    )  # fmt: skip
     return table, details
