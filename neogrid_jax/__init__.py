@@ -2,7 +2,12 @@
 
 import importlib.metadata
 
-from ._data import Dataset as Dataset, load_dataset as load_dataset, make_dataset as make_dataset
+from ._data import (
+    Dataset as Dataset,
+    load_dataset as load_dataset,
+    make_dataset as make_dataset,
+    profile_dataset as profile_dataset,
+)
 from ._feeder import (
     Feeder as Feeder,
     cigre_lv as cigre_lv,
@@ -12,6 +17,7 @@ from ._feeder import (
     from_pandapower as from_pandapower,
     ieee33 as ieee33,
     load_scaled_limits as load_scaled_limits,
+    pandapower_bus_map as pandapower_bus_map,
     radial_feeder as radial_feeder,
 )
 from ._fixed_point import (
@@ -25,14 +31,22 @@ from ._fixed_point import (
     fixed_point_vjp as fixed_point_vjp,
 )
 from ._metrics import (
+    SolveError as SolveError,
     Table as Table,
     deviation_stats as deviation_stats,
+    deviation_table as deviation_table,
     surrogate_table as surrogate_table,
 )
 from ._powerflow import (
     ExactPowerFlow as ExactPowerFlow,
     PowerFlowSolution as PowerFlowSolution,
     power_flow as power_flow,
+)
+from ._profiles import (
+    Profiles as Profiles,
+    load_profiles as load_profiles,
+    profiles_from_pandapower as profiles_from_pandapower,
+    simbench as simbench,
 )
 from ._rules import (
     VoltVarRule as VoltVarRule,
@@ -65,6 +79,7 @@ from ._vvc import (
     vvc_loss as vvc_loss,
 )
 from ._vvo import (
+    ExactVVO as ExactVVO,
     VVOError as VVOError,
     VVOProblem as VVOProblem,
     VVOSolution as VVOSolution,

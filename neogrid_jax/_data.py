@@ -14,6 +14,7 @@ from jaxtyping import Array, Float
 from ._feeder import Feeder
 from ._io import array_digest, atomic_savez, read_npz
 from ._powerflow import power_flow
+from ._profiles import Profiles
 from ._sharding import gather
 
 FORMAT_VERSION = 1
@@ -239,3 +240,58 @@ def make_dataset(
         jnp.asarray(p), jnp.asarray(q), jnp.asarray(gather(sol.v)), feeder.name, feeder.fingerprint(), int(seed),
         _recipe(recipe),
     )  # fmt: skip
+
+
+def profile_dataset(
+    feeder: Feeder,
+    profiles: Profiles,
+    *,
+    seed: int = 0,
+    random_vars: bool = True,
+    mesh: Mesh | None = None,
+) -> Dataset:
+    """Scenarios from time series: every row of `profiles`, with exact AC voltages.
+
+    With `random_vars` each DER's var injection is drawn uniformly within its VVO limits
+    (`q_g ~ U(q_min, q_max)`, independently per row and DER) and taken off the bus's net
+    reactive load, so a surrogate learns the region VVO and VVC use; otherwise the
+    profiles' own net loads are used. Same seed, same bytes.
+
+    **Arguments:**
+
+    - `feeder`: the feeder the profiles were aggregated for.
+    - `profiles`: a [`neogrid_jax.Profiles`][] (e.g. a `sample` of training weeks).
+    - `seed`: the numpy seed of the var setpoints.
+    - `random_vars`: draw random DER var setpoints.
+    - `mesh`: devices sharing the power flows (default: every local device).
+
+    **Returns:**
+
+    A [`neogrid_jax.Dataset`][] whose `q` is the net reactive load including the DERs'
+    injections.
+
+    **Raises:**
+
+    `ValueError` for profiles of another feeder, or if a power flow does not converge.
+    """
+    if not isinstance(profiles, Profiles):
+        raise ValueError(f"`profiles` must be a Profiles, got {type(profiles).__name__}.")
+    if profiles.n_bus != feeder.n_bus or profiles.feeder_hash != feeder.fingerprint():
+        raise ValueError(
+            f"`profiles` were aggregated for feeder {profiles.feeder_name!r}, not for "
+            f"{feeder.name!r}."
+        )
+    p = np.asarray(profiles.p, dtype=np.float64)
+    q = np.asarray(profiles.q, dtype=np.float64).copy()
+    if random_vars:
+        rng = np.random.default_rng(seed)
+        lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+        q[:, np.asarray(feeder.der_buses)] -= rng.uniform(lo, hi, size=(len(profiles), lo.size))
+    sol = power_flow(feeder, jnp.asarray(p), jnp.asarray(q), mesh=mesh)
+    ok = gather(sol.converged)
+    if not ok.all():
+        raise ValueError(f"{int((~ok).sum())} of {len(profiles)} power flows did not converge.")
+    recipe = dict(source="profiles", random_vars=bool(random_vars), n_samples=len(profiles),
+                  first_step=int(np.asarray(profiles.step)[0]), start=profiles.start)  # fmt: skip
+    return Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(gather(sol.v)), feeder.name,
+                   feeder.fingerprint(), int(seed), _recipe(recipe))  # fmt: skip

@@ -396,6 +396,169 @@ def _pandapower_ppc(net):
     return ppc, net._pd2ppc_lookups["bus"]
 
 
+_VOLTAGE_DEPENDENT = ("const_z_p_percent", "const_i_p_percent", "const_z_q_percent",
+                      "const_i_q_percent", "const_z_percent", "const_i_percent")  # fmt: skip
+
+
+def _check_supported(net) -> None:
+    """Refuse what the radial single-slack constant-power model cannot represent."""
+    n_slack = int(net.ext_grid.in_service.sum())
+    if "slack" in net.gen and len(net.gen):
+        n_slack += int((net.gen.slack & net.gen.in_service).sum())
+    if n_slack != 1:
+        raise ValueError(f"The network must have exactly one slack (ext_grid); found {n_slack}.")
+    if len(net.gen) and bool(net.gen.in_service.any()):
+        raise ValueError(
+            "Voltage-controlled generators (net.gen) are not supported; model DERs as sgen."
+        )
+    if len(net.trafo3w) and bool(net.trafo3w.in_service.any()):
+        raise ValueError("Three-winding transformers (net.trafo3w) are not supported.")
+    for col in _VOLTAGE_DEPENDENT:
+        if (
+            col in net.load
+            and len(net.load)
+            and bool((net.load[col][net.load.in_service] != 0).any())
+        ):
+            raise ValueError(
+                f"Voltage-dependent loads ({col} != 0) are not supported; use constant power."
+            )
+    for col in ("r_ohm_per_km", "x_ohm_per_km"):
+        vals = net.line[col][net.line.in_service].to_numpy(dtype=float)
+        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
+            raise ValueError(f"Line impedances `{col}` must be finite and non-negative.")
+
+
+class _PandapowerImport(NamedTuple):
+    """A radial pandapower network as feeder data, before the DERs are placed."""
+
+    fields: dict  # the Feeder's network fields (see `_make_feeder`) without the DER ones
+    bus_map: dict  # pandapower bus index -> feeder bus (fused buses share one)
+
+
+def _kron_reduce_leaves(ydense, parent_all, aux, bus, used):
+    """Eliminate auxiliary leaf buses (open line ends) exactly onto their neighbours."""
+    from pandapower.pypower.idx_bus import PD, QD
+
+    children_count = np.bincount(parent_all[parent_all >= 0], minlength=len(used))
+    for i in aux:
+        if children_count[i] != 0:
+            raise ValueError(
+                "Internal auxiliary buses with downstream buses are not supported "
+                f"(ppc bus {used[i]})."
+            )
+        if abs(bus[used[i], PD]) + abs(bus[used[i], QD]) > 0:
+            raise ValueError(f"Auxiliary ppc bus {used[i]} carries load; not supported.")
+        p = parent_all[i]
+        ydense[p, p] -= ydense[p, i] * ydense[i, p] / ydense[i, i]
+    return ydense
+
+
+def _series_impedance(y_up, y_down):
+    """Series impedance of each branch for LinDistFlow, referred through any tap.
+
+    For a line `Y[i,p] = Y[p,i] = -y`. A transformer with tap t and phase shift theta has
+    `Y[i,p] Y[p,i] = y^2 / t^2`, and the phase cancels in that product:
+    `z = 1 / sqrt(Y[i,p] Y[p,i])`; `-1 / Y[i,p]` alone would be z rotated by theta.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = 1.0 / np.sqrt(y_up * y_down)
+    if not np.all(np.isfinite(z)):
+        raise ValueError("A branch has zero admittance (infinite impedance).")
+    return np.abs(z.real), np.abs(z.imag)
+
+
+def _import_pandapower(net) -> _PandapowerImport:
+    """Read a radial pandapower network through the ppc pandapower builds for its solve."""
+    from pandapower.pypower.idx_brch import BR_STATUS, F_BUS, T_BUS
+    from pandapower.pypower.idx_bus import BUS_TYPE, NONE, PD, QD, REF, VA, VM
+    from pandapower.pypower.makeYbus import makeYbus
+
+    _check_supported(net)
+    ppc, lookup = _pandapower_ppc(net)
+    bus, branch = ppc["bus"], ppc["branch"]
+    base_mva = float(ppc["baseMVA"])
+    ppc_of_pp = {int(b): int(lookup[b]) for b in net.bus.index[net.bus.in_service].to_numpy()}
+    active = sorted(set(ppc_of_pp.values()))
+    slack_rows = [k for k in active if int(bus[k, BUS_TYPE]) == REF]
+    if len(slack_rows) != 1:
+        raise ValueError(f"Expected one slack bus in the network; found {len(slack_rows)}.")
+    slack = slack_rows[0]
+    pp_names: dict[int, int] = {}
+    for b in sorted(ppc_of_pp):
+        pp_names.setdefault(ppc_of_pp[b], b)
+    names = {k: pp_names.get(k, f"internal-{k}") for k in range(bus.shape[0])}
+    # Live branches: in service, between buses that are in service or auxiliary.
+    f = branch[:, F_BUS].real.astype(np.int64)
+    t = branch[:, T_BUS].real.astype(np.int64)
+    known = set(lookup.tolist())
+    alive = set(active) | {k for k in range(bus.shape[0])
+                           if k not in known and int(bus[k, BUS_TYPE]) != NONE}  # fmt: skip
+    keep = (branch[:, BR_STATUS].real > 0) & np.isin(f, sorted(alive)) & np.isin(t, sorted(alive))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ybus = makeYbus(base_mva, bus, branch[keep])[0].tocsr()
+    if not np.all(np.isfinite(ybus.data)):
+        raise ValueError("Branch impedances must be finite and nonzero.")
+    used = sorted(set(f[keep].tolist()) | set(t[keep].tolist()) | set(active))
+    idx = {k: i for i, k in enumerate(used)}
+    edges = sorted({tuple(sorted((int(a), int(b)))) for a, b in zip(f[keep], t[keep]) if a != b})
+    parent_all = _tree_from_edges(len(used), idx[slack], [(idx[a], idx[b]) for a, b in edges],
+                                  [names[k] for k in used])  # fmt: skip
+    aux = [i for i, k in enumerate(used) if k not in pp_names]
+    ydense = _kron_reduce_leaves(ybus[np.ix_(used, used)].toarray(), parent_all, aux, bus, used)
+    s_idx = idx[slack]
+    real_nodes = [i for i in range(len(used)) if i not in set(aux) and i != s_idx]
+    pos = {i: j for j, i in enumerate(real_nodes)}
+    up_of = [s_idx if parent_all[i] == s_idx else parent_all[i] for i in real_nodes]
+    y_up = np.array([ydense[i, u] for i, u in zip(real_nodes, up_of)])
+    y_down = np.array([ydense[u, i] for i, u in zip(real_nodes, up_of)])
+    r, x = _series_impedance(y_up, y_down)
+    rows = [used[i] for i in real_nodes]
+    fields = dict(
+        bus_names=[pp_names[k] for k in rows],
+        parent=np.array([-1 if u == s_idx else pos[u] for u in up_of], dtype=np.int64),
+        r=r, x=x, y_diag=np.array([ydense[i, i] for i in real_nodes]), y_up=y_up,
+        y_down=y_down, p_nom=bus[rows, PD].real.astype(np.float64),
+        q_nom=bus[rows, QD].real.astype(np.float64), base_mva=base_mva,
+        v0=float(bus[slack, VM].real), v0_angle=float(np.deg2rad(bus[slack, VA].real)),
+    )  # fmt: skip
+    bus_map = {b: pos[idx[k]] for b, k in ppc_of_pp.items() if k in idx and idx[k] in pos}
+    return _PandapowerImport(fields, bus_map)
+
+
+def _place_ders(imp: _PandapowerImport, der_buses) -> list[int]:
+    if der_buses is None:
+        p_nom, q_nom = imp.fields["p_nom"], imp.fields["q_nom"]
+        return [i for i in range(p_nom.size) if p_nom[i] != 0 or q_nom[i] != 0]
+    unknown = [b for b in der_buses if int(b) not in imp.bus_map]
+    if unknown:
+        raise ValueError(
+            f"`der_buses` {unknown} are not non-slack, in-service buses of the network."
+        )
+    return [imp.bus_map[int(b)] for b in der_buses]
+
+
+def _default_name(net) -> str:
+    name = getattr(net, "name", None)
+    return name if isinstance(name, str) and name else "pandapower"
+
+
+def pandapower_bus_map(net, feeder: Feeder) -> dict[int, int]:
+    """pandapower bus index -> feeder bus index, for every bus the feeder holds.
+
+    Buses fused by closed bus-bus switches map to one feeder bus; the slack bus and
+    out-of-service buses are absent.
+
+    **Raises:**
+
+    `ValueError` if `feeder` was not built from `net`.
+    """
+    imp = _import_pandapower(net)
+    if tuple(imp.fields["bus_names"]) != tuple(feeder.bus_names):
+        raise ValueError(f"`feeder` {feeder.name!r} was not built from this network.")
+    return imp.bus_map
+
+
 def from_pandapower(
     net,
     *,
@@ -411,7 +574,7 @@ def from_pandapower(
     (lines with charging, two-winding transformers with taps and magnetising branches,
     shunts, bus-bus switches); out-of-service elements and open switches are left out.
     Nominal net loads are pandapower's aggregated bus demand (loads minus static
-    generators, with their scaling).
+    generators plus storage, with their scaling).
 
     **Arguments:**
 
@@ -432,154 +595,10 @@ def from_pandapower(
     a bus not connected to the slack, unknown DER buses, inverted var limits, non-finite or
     negative impedances.
     """
-    from pandapower.pypower.idx_brch import BR_STATUS, F_BUS, T_BUS
-    from pandapower.pypower.idx_bus import BUS_TYPE, NONE, PD, QD, REF, VA, VM
-    from pandapower.pypower.makeYbus import makeYbus
-
-    n_slack = int(net.ext_grid.in_service.sum())
-    if "slack" in net.gen and len(net.gen):
-        n_slack += int((net.gen.slack & net.gen.in_service).sum())
-    if n_slack != 1:
-        raise ValueError(f"The network must have exactly one slack (ext_grid); found {n_slack}.")
-    if len(net.gen) and bool(net.gen.in_service.any()):
-        raise ValueError(
-            "Voltage-controlled generators (net.gen) are not supported; model DERs as sgen."
-        )
-    if len(net.trafo3w) and bool(net.trafo3w.in_service.any()):
-        raise ValueError("Three-winding transformers (net.trafo3w) are not supported.")
-    for col in (
-        "const_z_p_percent",
-        "const_i_p_percent",
-        "const_z_q_percent",
-        "const_i_q_percent",
-        "const_z_percent",
-        "const_i_percent",
-    ):
-        if (
-            col in net.load
-            and len(net.load)
-            and bool((net.load[col][net.load.in_service] != 0).any())
-        ):
-            raise ValueError(
-                f"Voltage-dependent loads ({col} != 0) are not supported; use constant power."
-            )
-    for col in ("r_ohm_per_km", "x_ohm_per_km"):
-        vals = net.line[col][net.line.in_service].to_numpy(dtype=float)
-        if not np.all(np.isfinite(vals)) or np.any(vals < 0):
-            raise ValueError(f"Line impedances `{col}` must be finite and non-negative.")
-
-    ppc, lookup = _pandapower_ppc(net)
-    bus, branch = ppc["bus"], ppc["branch"]
-    base_mva = float(ppc["baseMVA"])
-    in_service_pp = net.bus.index[net.bus.in_service].to_numpy()
-    ppc_of_pp = {int(b): int(lookup[b]) for b in in_service_pp}
-    active = sorted(set(ppc_of_pp.values()))
-    slack_rows = [k for k in active if int(bus[k, BUS_TYPE]) == REF]
-    if len(slack_rows) != 1:
-        raise ValueError(f"Expected one slack bus in the network; found {len(slack_rows)}.")
-    slack = slack_rows[0]
-    pp_names: dict[int, int] = {}
-    for b in sorted(ppc_of_pp):
-        pp_names.setdefault(ppc_of_pp[b], b)
-    names = {k: pp_names.get(k, f"internal-{k}") for k in range(bus.shape[0])}
-
-    status = branch[:, BR_STATUS].real > 0
-    f = branch[:, F_BUS].real.astype(np.int64)
-    t = branch[:, T_BUS].real.astype(np.int64)
-    mapped = set(active)
-    alive = sorted(
-        mapped
-        | {
-            k
-            for k in range(bus.shape[0])
-            if k not in set(lookup.tolist()) and int(bus[k, BUS_TYPE]) != NONE
-        }
-    )
-    keep = status & np.isin(f, alive) & np.isin(t, alive)
-    br = branch[keep]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ybus, _, _ = makeYbus(base_mva, bus, br)
-    ybus = ybus.tocsr()
-    if not np.all(np.isfinite(ybus.data)):
-        raise ValueError("Branch impedances must be finite and nonzero.")
-    # Auxiliary ppc buses (e.g. open line ends) without a pandapower bus are leaves with
-    # no load; they are eliminated exactly by Kron reduction onto their neighbour.
-    used = sorted(set(f[keep].tolist()) | set(t[keep].tolist()) | set(active))
-    edges = sorted({tuple(sorted((int(a), int(b)))) for a, b in zip(f[keep], t[keep]) if a != b})
-    idx = {k: i for i, k in enumerate(used)}
-    local_edges = [(idx[a], idx[b]) for a, b in edges]
-    parent_all = _tree_from_edges(len(used), idx[slack], local_edges, [names[k] for k in used])
-    ydense = ybus[np.ix_(used, used)].toarray()
-    aux = [i for i, k in enumerate(used) if k not in pp_names]
-    children_count = np.bincount(parent_all[parent_all >= 0], minlength=len(used))
-    for i in aux:
-        if children_count[i] != 0:
-            raise ValueError(
-                "Internal auxiliary buses with downstream buses are not supported "
-                f"(ppc bus {used[i]})."
-            )
-        if abs(bus[used[i], PD]) + abs(bus[used[i], QD]) > 0:
-            raise ValueError(f"Auxiliary ppc bus {used[i]} carries load; not supported.")
-        p = parent_all[i]
-        ydense[p, p] -= ydense[p, i] * ydense[i, p] / ydense[i, i]
-    real_nodes = [i for i in range(len(used)) if i not in set(aux) and i != idx[slack]]
-    pos = {i: j for j, i in enumerate(real_nodes)}
-    n = len(real_nodes)
-    parent = np.array(
-        [-1 if parent_all[i] == idx[slack] else pos[parent_all[i]] for i in real_nodes],
-        dtype=np.int64,
-    )
-    s_idx = idx[slack]
-    y_diag = np.array([ydense[i, i] for i in real_nodes])
-    y_up = np.array(
-        [ydense[i, s_idx if parent_all[i] == s_idx else parent_all[i]] for i in real_nodes]
-    )
-    y_down = np.array(
-        [ydense[s_idx if parent_all[i] == s_idx else parent_all[i], i] for i in real_nodes]
-    )
-    # Series impedance of each branch for LinDistFlow. For a line Y[i,p] = Y[p,i] = -y. A
-    # transformer with tap t and phase shift theta has Y[i,p] Y[p,i] = y^2 / t^2, and the
-    # phase cancels in that product: z = 1 / sqrt(Y[i,p] Y[p,i]) is its series impedance
-    # referred through the tap. -1 / Y[i,p] alone would be z rotated by theta.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = 1.0 / np.sqrt(y_up * y_down)
-    if not np.all(np.isfinite(z)):
-        raise ValueError("A branch has zero admittance (infinite impedance).")
-    rows = [used[i] for i in real_nodes]
-    p_nom = bus[rows, PD].real.astype(np.float64)
-    q_nom = bus[rows, QD].real.astype(np.float64)
-    bus_names = [pp_names[k] for k in rows]
-    pp_to_feeder = {b: pos[idx[k]] for b, k in ppc_of_pp.items() if k in idx and idx[k] in pos}
-    if der_buses is None:
-        der = [i for i in range(n) if p_nom[i] != 0 or q_nom[i] != 0]
-    else:
-        unknown = [b for b in der_buses if int(b) not in pp_to_feeder]
-        if unknown:
-            raise ValueError(
-                f"`der_buses` {unknown} are not non-slack, in-service buses of the network."
-            )
-        der = [pp_to_feeder[int(b)] for b in der_buses]
-    return _make_feeder(
-        name=name
-        or (net.name if isinstance(getattr(net, "name", None), str) and net.name else "pandapower"),
-        bus_names=bus_names,
-        parent=parent,
-        r=np.abs(z.real),
-        x=np.abs(z.imag),
-        y_diag=y_diag,
-        y_up=y_up,
-        y_down=y_down,
-        p_nom=p_nom,
-        q_nom=q_nom,
-        base_mva=base_mva,
-        v0=float(bus[slack, VM].real),
-        v0_angle=float(np.deg2rad(bus[slack, VA].real)),
-        der_buses=der,
-        q_min=q_min,
-        q_max=q_max,
-        q_hat=q_hat,
-    )
+    imp = _import_pandapower(net)
+    return _make_feeder(name=name or _default_name(net), **imp.fields,
+                        der_buses=_place_ders(imp, der_buses), q_min=q_min, q_max=q_max,
+                        q_hat=q_hat)  # fmt: skip
 
 
 def ieee33(
@@ -668,15 +687,15 @@ def load_scaled_limits(
         ok = False
     if not ok:
         raise ValueError(f"`var_ratio` must be a positive number, got {var_ratio!r}.")
-    base = from_pandapower(net, der_buses=der_buses, name=name)
-    der = np.asarray(base.der_buses)
-    s = np.abs(np.asarray(base.p_nom) + 1j * np.asarray(base.q_nom))[der]
+    imp = _import_pandapower(net)
+    der = np.asarray(_place_ders(imp, der_buses), dtype=np.int64)
+    s = np.abs(imp.fields["p_nom"] + 1j * imp.fields["q_nom"])[der]
     if np.any(s == 0):
-        bad = [base.bus_names[i] for i in der[s == 0]]
+        bad = [imp.fields["bus_names"][i] for i in der[s == 0]]
         raise ValueError(f"`der_buses` {bad} carry no load; their var limits would be zero.")
     q_hat = var_ratio * s
-    return from_pandapower(net, der_buses=der_buses, q_min=-q_hat / 6, q_max=q_hat,
-                           q_hat=q_hat, name=name)  # fmt: skip
+    return _make_feeder(name=name, **imp.fields, der_buses=der, q_min=-q_hat / 6, q_max=q_hat,
+                        q_hat=q_hat)  # fmt: skip
 
 
 def cigre_mv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:

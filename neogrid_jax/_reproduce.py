@@ -262,7 +262,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
         rules, histories, seconds = {}, {}, {}
         for label, m in rule_models.items():
             rule, hist = train_vvc(m, feeder, train2, epochs=settings["vvc_epochs"],
-                                   batch_size=settings["vvc_batch"], lr=settings["vvc_lr"],
+                                   batch_size=settings["vvc_batch"], learning_rate=settings["vvc_lr"],
                                    eps=settings["vvc_eps"], key=jax.random.PRNGKey(seed + 2),
                                    progress=progress)  # fmt: skip
             rules[label] = rule
@@ -278,7 +278,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
         for label, s in stats.items():
             if any(s["violations"].values()):
                 raise RuntimeError(f"Rule {label!r} violates its constraints: {s['violations']}")
-        table = evaluate_vvc(feeder, rules, test2, eps=settings["vvc_eps"])
+        table, _ = evaluate_vvc(feeder, rules, test2, eps=settings["vvc_eps"])
         mean = {label: vals[0] for label, vals in table.rows}
         rec = dict(table=table.as_dict(), histories=histories, train_seconds=seconds,
                    rules=stats, gap_nn_to_ac_pct=mean["NEO-Grid (NN)"] - mean[AC_REFERENCE],
