@@ -1,17 +1,30 @@
-"""VVO MILP timing (paper Table 2 setting): the 64-unit ReLU surrogate embedded by big-M.
+"""VVO MILP timing: the stages of the fast path switched on one by one, and the peers.
 
-For the 20 test scenarios of dataset 2 (samples 80..99) and the default 32-DER placement:
-median and max solve time per scenario (cvxpy + HiGHS, exact per-scenario bounds, DPP
-re-solve), model build time, the number of binaries with exact bounds vs a naive uniform
-big-M (M = 10, a binary on every unit), the time ratio of the two, and the same MILP
-through Pyomo + OMLT with CBC or HiGHS (the paper's toolchain) if installed.
+Side by side in one run, on the same ReLU surrogate (64 hidden units) and scenarios, one
+row per method: median and max time per scenario (every stage included), free binaries,
+fallbacks to the plain MILP, and the max relative objective difference to the plain MILP:
 
-    python benchmarks/vvo.py [--steps 20000]
+- plain MILP: cvxpy + HiGHS with exact interval bounds (no incumbent, no tightening);
+- + incumbent: a walk over the network's linear pieces gives HiGHS a cutoff;
+- + cutoff bound tightening: two rounds of LP bound tightening under that cutoff;
+- full default (`ng.VVOProblem(nn, feeder)`): the above with HiGHS's RENS / RINS /
+  root reduced-cost heuristics off;
+- Pyomo + OMLT (`ReluBigMFormulation`) with CBC (the paper's toolchain) and with HiGHS
+  (appsi), model build included.
+
+Feeders: `ieee33` (32 DERs; the 20 test scenarios of dataset 2), `cigre-mv`, or a
+`neogrid reproduce` output folder of a SimBench grid (`--from DIR`: its NN and its 192 VVO
+quarter-hours). The NN is trained as `neogrid reproduce` trains it unless `--from` names
+a run that has one.
+
+    python benchmarks/vvo.py [--feeder ieee33 | cigre-mv] [--from results/mv] [--scenarios 20]
 """
 
 import argparse
+import json
 import shutil
 import time
+from pathlib import Path
 
 import jax
 
@@ -20,10 +33,12 @@ import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
 
-
-def timed_solves(prob, p, q):
-    sols = [prob.solve(p[k], q[k], mip_gap=1e-7) for k in range(p.shape[0])]
-    return sols, np.array([s.solve_time for s in sols])
+STAGES = (
+    ("plain MILP", dict(incumbent=False, tighten_rounds=0)),
+    ("+ incumbent", dict(incumbent=True, tighten_rounds=0, heuristics=True)),
+    ("+ cutoff bound tightening", dict(incumbent=True, tighten_rounds=2, heuristics=True)),
+    ("full default", dict()),
+)
 
 
 def omlt_solve(model, feeder, p, q, solver_name):
@@ -67,53 +82,81 @@ def omlt_solve(model, feeder, p, q, solver_name):
     m.dn = pyo.Constraint(range(n), rule=lambda mm, i: mm.t[i] >= 1 - mm.nn.outputs[i])
     m.obj = pyo.Objective(expr=sum(m.t[i] for i in range(n)))
     solver = pyo.SolverFactory(solver_name)
+    if solver_name == "cbc":
+        solver.options["ratioGap"] = 1e-7
+    else:
+        solver.highs_options = {"mip_rel_gap": 1e-7, "mip_abs_gap": 1e-10}
     solver.solve(m)
     return pyo.value(m.obj), time.perf_counter() - t0
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=20_000)
-    args = ap.parse_args()
-    feeder = ng.ieee33()
-    train, _ = ng.make_dataset(feeder, 20_000, seed=0).split(16_000)
+def setting(args):
+    """(feeder, nn, p, q, description)."""
+    if args.from_dir:
+        out = Path(args.from_dir)
+        res = json.loads((out / "results.json").read_text())
+        feeder = ng.feeder_by_name(res["settings"]["feeder"])
+        nn = ng.load_model(out / "model_nn.npz", feeder)
+        meta, arrays = ng._io.read_npz(out / "selection.npz", "selection")
+        _, year = ng.simbench(res["settings"]["feeder"].split(":", 1)[1])
+        idx = arrays["vvo"][: args.scenarios]
+        return feeder, nn, np.asarray(year.p)[idx], np.asarray(year.q)[idx], res["vvo_scenarios"]
+    feeder = ng.feeder_by_name(args.feeder)
+    spec = ng._feeder.FEEDERS[args.feeder]
+    scale = ng.der_load_scale(feeder) if spec.scaled_perturbation else None
+    train, _ = ng.make_dataset(feeder, 20_000, seed=0, q_scale=scale).split(16_000)
     nn = ng.fit_mlp(train, key=jax.random.PRNGKey(0), steps=args.steps, batch_size=512,
                     learning_rate=1e-3, progress=False)  # fmt: skip
     test = ng.make_dataset(feeder, 100, seed=1, q_perturbation=None).subset(slice(80, 100))
-    p, q = np.asarray(test.p), np.asarray(test.q)
-    rows = []
-    ref_obj = None
-    for label, big_m in (("exact bounds", None), ("naive big-M = 10", 10.0)):
-        prob = ng.VVOProblem(nn, feeder, big_m=big_m)
-        sols, times = timed_solves(prob, p, q)
+    k = args.scenarios
+    return feeder, nn, np.asarray(test.p)[:k], np.asarray(test.q)[:k], f"{k} test scenarios"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--feeder", default="ieee33")
+    ap.add_argument("--from", dest="from_dir", default=None)
+    ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--scenarios", type=int, default=20)
+    args = ap.parse_args()
+    feeder, nn, p, q, desc = setting(args)
+    rows, plain_obj = [], None
+    for label, options in STAGES:
+        prob = ng.VVOProblem(nn, feeder, **options)
+        sols = [prob.solve(p[k], q[k]) for k in range(p.shape[0])]
+        times = np.array([s.solve_time for s in sols])
         objs = np.array([s.objective for s in sols])
-        ref_obj = objs if ref_obj is None else ref_obj
-        rows.append((f"cvxpy + HiGHS, {label}", prob.build_time, np.median(times), times.max(),
-                     np.mean([s.n_binary for s in sols]), np.max(np.abs(objs - ref_obj))))  # fmt: skip
+        plain_obj = objs if plain_obj is None else plain_obj
+        rows.append((label, np.median(times), times.max(), np.mean([s.n_binary for s in sols]),
+                     sum(s.fallback for s in sols),
+                     np.max(np.abs(objs - plain_obj) / np.abs(plain_obj))))  # fmt: skip
     for solver_name in ("cbc", "appsi_highs"):
         try:
             import pyomo.environ as pyo
 
             if solver_name == "cbc" and shutil.which("cbc") is None:
-                raise ImportError("cbc not on PATH")
+                raise ImportError("cbc not on PATH (Debian: apt-get install coinor-cbc)")
             if not pyo.SolverFactory(solver_name).available(exception_flag=False):
                 raise ImportError(f"{solver_name} not available")
             out = [omlt_solve(nn, feeder, p[k], q[k], solver_name) for k in range(p.shape[0])]
-            objs = np.array([o[0] for o in out])
-            times = np.array([o[1] for o in out])
-            rows.append((f"Pyomo + OMLT + {solver_name} (incl. build)", float("nan"),
-                         np.median(times), times.max(), float("nan"),
-                         np.max(np.abs(objs - ref_obj))))  # fmt: skip
+            objs, times = np.array([o[0] for o in out]), np.array([o[1] for o in out])
+            rows.append((f"Pyomo + OMLT + {solver_name} (incl. build)", np.median(times),
+                         times.max(), float("nan"), 0,
+                         np.max(np.abs(objs - plain_obj) / np.abs(plain_obj))))  # fmt: skip
         except ImportError as e:
             print(f"(Pyomo + OMLT + {solver_name} skipped: {e})")
-    print(f"VVO MILP, 64 hidden units, {feeder.n_der} DERs, 20 test scenarios, device cpu")
-    print(
-        "| method | build (s) | median solve (s) | max solve (s) | binaries (mean) | max objective diff |"
-    )
+    print(f"VVO MILP on {feeder.name}: {feeder.n_der} DERs, {nn.hidden[0]} hidden units, {desc}; "
+          f"device cpu")  # fmt: skip
+    print("| method | median solve (s) | max solve (s) | free binaries (mean) | fallbacks | "
+          "max rel. objective diff to plain |")  # fmt: skip
     print("|---|---:|---:|---:|---:|---:|")
-    for label, build, med, mx, nb, diff in rows:
-        print(f"| {label} | {build:.3f} | {med:.3f} | {mx:.3f} | {nb:.1f} | {diff:.1e} |")
-    print(f"naive / exact median time ratio: {rows[1][2] / rows[0][2]:.2f}")
+    for label, med, mx, nb, fb, diff in rows:
+        print(f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {fb} | {diff:.1e} |")
+    med = {r[0]: r[1] for r in rows}
+    default = med["full default"]
+    for label, m in med.items():
+        if label != "full default":
+            print(f"{label} / full default median time: {m / default:.1f}x")
 
 
 if __name__ == "__main__":

@@ -67,28 +67,17 @@ def _cmd_reproduce(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from ._feeder import FEEDERS
-    from ._reproduce import run_reproduce
+    from ._reproduce import OutputError, run_reproduce
 
-    if args.feeder not in FEEDERS:
-        print(f"neogrid: unknown feeder {args.feeder!r}; known: {', '.join(FEEDERS)}",
-              file=sys.stderr)  # fmt: skip
-        return 2
-    out = Path(args.out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        print(f"neogrid: cannot write to output directory {str(out)!r}: {e}", file=sys.stderr)
+        run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
+                      progress=False if args.no_progress else None)  # fmt: skip
+    except (ValueError, ImportError, OutputError) as e:
+        print(f"neogrid: {e}", file=sys.stderr)
         return 2
-    try:
-        run_reproduce(args.feeder, out, seed=args.seed, quick=args.quick, force=args.force,
-                      progress=not args.no_progress)  # fmt: skip
     except KeyboardInterrupt:
         print(
-            f"\nneogrid: interrupted; finished stages are kept in {str(out)!r}. "
+            f"\nneogrid: interrupted; finished stages are kept in {str(args.out)!r}. "
             "Run the same command again to resume.",
             file=sys.stderr,
         )
@@ -102,18 +91,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="neogrid", description="neogrid-jax command line")
     sub = parser.add_subparsers(dest="command", required=True)
     pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")
-    pf.add_argument("--feeder", default="ieee33", choices=list(FEEDERS))
+    pf.add_argument("--feeder", default="ieee33",
+                    help=f"{', '.join(FEEDERS)} or simbench:CODE (default ieee33)")  # fmt: skip
     pf.add_argument("--out", default="results")
     pf.set_defaults(func=_cmd_powerflow)
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")
     rp.add_argument("--feeder", default="ieee33",
                     help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
-                         "cigre-mv or cigre-lv (var limits scaled to load)")  # fmt: skip
+                         "cigre-mv or cigre-lv (var limits scaled to load), or simbench:CODE "
+                         "(a SimBench grid with its year of profiles)")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
-    rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 2 min)")
+    rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 3 min)")
     rp.add_argument("--force", action="store_true", help="recompute every stage")
-    rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rp.add_argument("--no-progress", action="store_true",
+                    help="no progress bars (they show only on a terminal anyway)")  # fmt: skip
     rp.set_defaults(func=_cmd_reproduce)
     args = parser.parse_args(argv)
     return int(args.func(args))

@@ -762,13 +762,24 @@ FEEDERS: dict[str, FeederSpec] = {
 }  # fmt: skip
 
 
+SIMBENCH_PREFIX = "simbench:"
+
+
 def feeder_by_name(name: str) -> Feeder:
-    """Build a named feeder (`"ieee33"`, `"ieee33-paper8"`, `"cigre-mv"`, `"cigre-lv"`).
+    """Build a named feeder: `"ieee33"`, `"ieee33-paper8"`, `"cigre-mv"`, `"cigre-lv"`, or
+    `"simbench:CODE"` for a SimBench grid (see [`neogrid_jax.simbench`][]).
 
     **Raises:**
 
     `ValueError` naming the known feeders for an unknown `name`.
     """
+    if isinstance(name, str) and name.startswith(SIMBENCH_PREFIX):
+        from ._profiles import simbench
+
+        return simbench(name[len(SIMBENCH_PREFIX) :])[0]
     if name not in FEEDERS:
-        raise ValueError(f"Unknown feeder {name!r}; known feeders: {', '.join(FEEDERS)}.")
+        raise ValueError(
+            f"Unknown feeder {name!r}; known feeders: {', '.join(FEEDERS)}, or "
+            f"{SIMBENCH_PREFIX}CODE for a SimBench grid."
+        )
     return FEEDERS[name].build()

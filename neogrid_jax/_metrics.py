@@ -24,21 +24,40 @@ class Table:
     formats: tuple[str, ...]
 
     def as_dict(self) -> dict:
+        """A JSON-ready dict (`title`, `columns`, `formats`, `rows`); see `from_dict`."""
         return {
             "title": self.title,
             "columns": list(self.columns),
+            "formats": list(self.formats),
             "rows": [
                 dict(model=label, **dict(zip(self.columns, vals))) for label, vals in self.rows
             ],
         }
 
-    def markdown(self) -> str:
+    @classmethod
+    def from_dict(cls, d: dict) -> Table:
+        """The table back from [`neogrid_jax.Table.as_dict`][]'s output."""
+        cols = tuple(d["columns"])
+        rows = tuple((r["model"], tuple(float(r[c]) for c in cols)) for r in d["rows"])
+        return cls(d["title"], cols, rows, tuple(d.get("formats", [".4g"] * len(cols))))
+
+    def column(self, name: str) -> dict[str, float]:
+        """label -> value of one column."""
+        k = self.columns.index(name)
+        return {label: vals[k] for label, vals in self.rows}
+
+    def markdown(self, extra: tuple[str, Mapping[str, str]] | None = None) -> str:
+        """The table in Markdown; `extra = (header, label -> text)` adds a last column."""
         head = "| model | " + " | ".join(c.replace("|", "\\|") for c in self.columns) + " |"
         sep = "|---|" + "---:|" * len(self.columns)
-        body = [
-            f"| {label} | " + " | ".join(format(v, f) for v, f in zip(vals, self.formats)) + " |"
-            for label, vals in self.rows
-        ]
+        if extra is not None:
+            head += f" {extra[0]} |"
+            sep += "---|"
+        body = []
+        for label, vals in self.rows:
+            line = f"| {label} | " + " | ".join(format(v, f) for v, f in zip(vals, self.formats))
+            line += " |" if extra is None else f" | {extra[1].get(label, '-')} |"
+            body.append(line)
         return "\n".join([head, sep, *body])
 
 

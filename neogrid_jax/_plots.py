@@ -125,3 +125,55 @@ def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabe
     ax.legend(fontsize=8)
     _save(fig, path)
     plt.close(fig)
+
+
+def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
+                         limits=(1.03, 1.05)):  # fmt: skip
+    """Voltage duration curves: each label's per-step maximum voltage, sorted descending.
+
+    **Arguments:**
+
+    - `curves`: label -> per-step maximum bus voltage (p.u.), shape `(T,)`.
+    - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for label, vmax in curves.items():
+        v = np.sort(np.asarray(vmax))[::-1]
+        ax.plot(100 * np.arange(1, v.size + 1) / v.size, v, label=label, lw=1.2)
+    for y in limits:
+        ax.axhline(y, color="grey", ls="--", lw=0.8)
+    ax.set_xlabel("share of held-out quarter-hours (%)")
+    ax.set_ylabel("max bus voltage (p.u.)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *, title: str,
+              limits=(0.95, 1.05)):  # fmt: skip
+    """One week's maximum and minimum bus voltage against time, one band per label.
+
+    **Arguments:**
+
+    - `times`: the time stamps (`numpy.datetime64`), `(T,)`.
+    - `bands`: label -> `(vmax, vmin)` per step (p.u.).
+    - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for k, (label, (vmax, vmin)) in enumerate(bands.items()):
+        color = f"C{k}"
+        ax.plot(times, vmax, color=color, lw=1.0, label=f"{label} (max)")
+        ax.plot(times, vmin, color=color, lw=1.0, ls=":", label=f"{label} (min)")
+    for y in limits:
+        ax.axhline(y, color="grey", ls="--", lw=0.8)
+    ax.set_ylabel("bus voltage (p.u.)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.autofmt_xdate()
+    _save(fig, path)
+    plt.close(fig)

@@ -2,14 +2,20 @@
 
 Stages: data -> surrogates (Table 1) -> vvo (Table 2) -> vvc (Table 3) -> report. Each
 stage writes its artefacts atomically, then a `stage_<name>.json` record with the hash of
-its settings (chained with the upstream stages) and the digests of its files. A rerun
-reuses a stage only if its record exists, its settings hash matches and every artefact
-loads and matches its digest; otherwise the stage and everything after it are recomputed.
-An interrupted run therefore resumes after the last finished stage.
+its settings (chained with the upstream stages), the SHA-256 digest of every artefact file,
+and a digest of the record itself. A rerun reuses a stage only if its record is intact,
+its settings hash matches and every artefact matches its digest and loads; otherwise the
+stage and everything after it are recomputed. An interrupted run therefore resumes after
+the last finished stage.
+
+Two kinds of target share the stages after `data`: the paper's setting (IEEE 33 and the
+other built-in feeders, with synthetic +-10 % loads) and SimBench grids (`simbench:CODE`,
+a year of real profiles split into training and held-out weeks).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib.metadata
 import json
@@ -21,16 +27,19 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ._data import load_dataset, make_dataset
-from ._feeder import FEEDERS, der_load_scale, feeder_by_name
-from ._io import atomic_savez, atomic_write_text, read_npz
-from ._metrics import surrogate_table
+from ._data import Dataset, load_dataset, make_dataset, profile_dataset
+from ._feeder import FEEDERS, SIMBENCH_PREFIX, Feeder, der_load_scale
+from ._io import atomic_savez, atomic_write_text, file_digest, json_digest, read_npz
+from ._metrics import Table, surrogate_table
+from ._powerflow import power_flow
+from ._profiles import Profiles, simbench
 from ._rules import check_rule, ieee1547_default, spectral_radius
 from ._serialise import load_model, save_model
 from ._surrogates import LinDistFlow, fit_least_squares, fit_mlp
-from ._vvc import closed_loop, evaluate_vvc, train_vvc
-from ._vvo import evaluate_vvo
+from ._vvc import evaluate_vvc, train_vvc
+from ._vvo import AC_REFERENCE, evaluate_vvo
 
+CACHE_FORMAT = 3
 PAPER_TABLE1 = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5, "NEO-Grid (NN)": 1.81e-6}
 PAPER_TABLE2 = {
     "NEO-Grid (NN)": (0.94, 28.13, 5.47, 0.00),
@@ -45,75 +54,462 @@ PAPER_TABLE3 = {
     "Initial weights": (4.76, 53.12, 18.75),
     "No correction": (5.32, 65.31, 43.59),
 }
-SURROGATES = ("LinDistFlow", "Linear Regression (LS)", "NEO-Grid (NN)")
-_FILE_KEYS = {"LinDistFlow": "lin", "Linear Regression (LS)": "ls", "NEO-Grid (NN)": "nn"}
-AC_REFERENCE = "Exact AC (reference)"
+NN, LS, LIN = "NEO-Grid (NN)", "Linear Regression (LS)", "LinDistFlow"
+SURROGATES = (LIN, LS, NN)
+_FILE_KEYS = {LIN: "lin", LS: "ls", NN: "nn"}
 # Trained rules and their file keys (`rule_<key>.npz`): one per surrogate plus the exact AC.
 RULE_KEYS = {**_FILE_KEYS, AC_REFERENCE: "ac"}
+PAPER_DEFAULT = "Initial weights"
+SIMBENCH_DEFAULT = "IEEE 1547 default (initial weights)"
+MSE_COLUMN = "mean (v-1)^2 (p.u.^2)"
+
+
+# ---- targets, settings and the output folder ---------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """What `neogrid reproduce --feeder NAME` runs on.
+
+    **Fields:** `name`, `feeder`, `description`, `paper` (compare with the paper's tables),
+    `scaled_perturbation` (see [`neogrid_jax._feeder.FeederSpec`]), `bus_offset` (added to
+    pandapower bus indices in plots), `profiles` (SimBench: the year, else `None`).
+    """
+
+    name: str
+    feeder: Feeder
+    description: str
+    paper: bool
+    scaled_perturbation: bool
+    bus_offset: int
+    profiles: Profiles | None = None
+
+    @property
+    def default_rule(self) -> str:
+        return PAPER_DEFAULT if self.profiles is None else SIMBENCH_DEFAULT
+
+
+def resolve_target(name: str) -> Target:
+    """A built-in feeder (`ng.feeder_by_name`'s names) or `simbench:CODE`.
+
+    **Raises:**
+
+    `ValueError` naming the known feeders for an unknown name.
+    """
+    if name.startswith(SIMBENCH_PREFIX):
+        code = name[len(SIMBENCH_PREFIX) :]
+        feeder, profiles = simbench(code)
+        desc = (f"SimBench {code} ({feeder.n_bus} buses), a DER at each of the {feeder.n_der} "
+                "buses with generators, q_hat = 0.44 x their sn_mva")  # fmt: skip
+        return Target(name, feeder, desc, False, False, 0, profiles)
+    if name not in FEEDERS:
+        raise ValueError(
+            f"unknown feeder {name!r}; known: {', '.join(FEEDERS)}, or {SIMBENCH_PREFIX}CODE"
+        )
+    spec = FEEDERS[name]
+    return Target(name, spec.build(), spec.description, spec.paper, spec.scaled_perturbation,
+                  spec.bus_offset)  # fmt: skip
 
 
 def settings_for(feeder_name: str, seed: int, quick: bool) -> dict:
     """All settings of a run (what the cache is keyed on)."""
-    return dict(
-        cache_format=2,
-        feeder=feeder_name,
-        seed=int(seed),
-        quick=bool(quick),
-        n_dataset1=3000 if quick else 20_000,
-        n_dataset2=100,
-        mlp_hidden=64,
-        mlp_steps=3000 if quick else 20_000,
-        mlp_batch=512,
-        mlp_lr=1e-3,
-        vvo_scenarios=4 if quick else 20,
-        vvc_epochs=20 if quick else 500,
-        vvc_batch=16,
-        vvc_lr=1e-3,
-        vvc_eps=0.1,
-    )
+    s = dict(
+        cache_format=CACHE_FORMAT, feeder=feeder_name, seed=int(seed), quick=bool(quick),
+        mlp_hidden=64, mlp_steps=3000 if quick else 20_000, mlp_batch=512, mlp_lr=1e-3,
+        vvc_lr=1e-3, vvc_eps=0.1,
+    )  # fmt: skip
+    if feeder_name.startswith(SIMBENCH_PREFIX):
+        s.update(
+            n_train_steps=3000 if quick else 20_000,  # surrogate data, from training weeks
+            n_test_steps=1000 if quick else 4000,  # Table 1, from held-out weeks
+            hold_out_every=4, hold_out_offset=3,
+            vvo_hot_steps=12 if quick else 96, vvo_random_steps=12 if quick else 96,
+            vvo_workers=1 if quick else 2,
+            vvc_train_steps=128 if quick else 512, vvc_epochs=4 if quick else 60, vvc_batch=32,
+        )  # fmt: skip
+    else:
+        s.update(
+            n_dataset1=3000 if quick else 20_000, n_dataset2=100, vvo_scenarios=4 if quick else 20,
+            vvo_workers=1, vvc_epochs=20 if quick else 500, vvc_batch=16,
+        )  # fmt: skip
+    return s
+
+
+class OutputError(OSError):
+    """The output directory cannot be created or written."""
+
+
+def prepare_output(out: str | Path) -> Path:
+    """Create the output directory and check that it is writable (the one probe)."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise OutputError(f"cannot write to output directory {str(out)!r}: {e}") from e
+    return out
+
+
+# ---- the stage driver --------------------------------------------------------------------
 
 
 class StageCache:
-    """Stage records in the output directory."""
+    """Runs the stages in order, reusing a stage's stored results where they are intact.
 
-    def __init__(self, out: Path, settings: dict, force: bool):
-        self.out = out
-        self.force = force
+    Owns the cache state: once a stage is recomputed, every later stage is too.
+    """
+
+    def __init__(self, out: Path, settings: dict, force: bool, log: Callable[[str], None] = print):
+        self.out, self.force, self.log = out, force, log
         self.chain = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
         self.invalidated = False
+        self.timings: dict[str, float] = {}
+        self.cached: dict[str, bool] = {}
 
-    def _record(self, name):
+    def _record_path(self, name: str) -> Path:
         return self.out / f"stage_{name}.json"
 
-    def key(self, name: str) -> str:
-        self.chain = hashlib.sha256((self.chain + name).encode()).hexdigest()
-        return self.chain
-
-    def lookup(self, name: str, key: str, loader: Callable[[dict], object]):
-        """Return (record, loaded) if the stage can be reused, else None."""
-        if self.force or self.invalidated:
-            return None
-        path = self._record(name)
-        if not path.exists():
+    def _lookup(self, name: str, key: str, load: Callable[[dict], object]):
+        path = self._record_path(name)
+        if self.force or self.invalidated or not path.exists():
             return None
         try:
             record = json.loads(path.read_text())
+            digest = record.pop("record_digest", None)
+            if digest != json_digest(record):
+                raise ValueError("the stage record was edited or corrupted")
             if record.get("key") != key:
                 return None
-            return record, loader(record)
-        except (ValueError, KeyError, OSError, json.JSONDecodeError) as e:
-            print(f"  cache for stage {name!r} is unusable ({e}); recomputing it")
+            for file, expected in record.get("files", {}).items():
+                if file_digest(self.out / file) != expected:
+                    raise ValueError(f"{file} does not match its digest")
+            return record, load(record)
+        except (ValueError, KeyError, OSError) as e:
+            self.log(f"[{name}] cache unusable ({e}); recomputing it")
             return None
 
-    def store(self, name: str, key: str, record: dict) -> None:
-        record = dict(record, key=key, stage=name)
-        atomic_write_text(self._record(name), json.dumps(record, indent=2, sort_keys=True))
+    def run(self, name: str, compute: Callable[[], tuple[dict, object]],
+            load: Callable[[dict], object]) -> tuple[dict, object]:  # fmt: skip
+        """`(record, value)` of stage `name`: reused from the cache, or computed and stored.
+
+        `compute()` returns `(record, value)`; the record's `files` (names in the output
+        folder) get their digests, its `summary` is the stage's log line.
+        """
+        self.chain = hashlib.sha256((self.chain + name).encode()).hexdigest()
+        t0 = time.perf_counter()
+        hit = self._lookup(name, self.chain, load)
+        if hit is not None:
+            record, value = hit
+            self.cached[name], self.timings[name] = True, record.get("seconds", float("nan"))
+            self.log(f"[{name}] reused from cache: {record['summary']}")
+            return record, value
+        self.invalidated = True
+        # An interrupted stage must not leave its old record beside half-written files.
+        self._record_path(name).unlink(missing_ok=True)
+        record, value = compute()
+        record = dict(record, key=self.chain, stage=name, seconds=time.perf_counter() - t0)
+        record["files"] = {f: file_digest(self.out / f) for f in record.get("files", ())}
+        record["record_digest"] = json_digest(record)
+        atomic_write_text(self._record_path(name), json.dumps(record, indent=2, sort_keys=True))
+        self.cached[name], self.timings[name] = False, record["seconds"]
+        self.log(f"[{name}] {record['summary']} ({record['seconds']:.1f} s)")
+        return record, value
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """The context every stage reads: target, settings, output folder, progress bars."""
+
+    target: Target
+    settings: dict
+    out: Path
+    progress: bool | None
+
+    @property
+    def feeder(self) -> Feeder:
+        return self.target.feeder
+
+    @property
+    def seed(self) -> int:
+        return self.settings["seed"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenarios:
+    """What the data stage hands on: surrogate data, and the VVO and VVC scenarios.
+
+    `vvc_test_steps` (SimBench) are the held-out rows' time steps; `profile_vvo` and
+    `profile_vvc` index the scenario whose voltage profile is plotted.
+    """
+
+    train1: Dataset
+    test1: Dataset
+    vvo: tuple[np.ndarray, np.ndarray]
+    vvc_train: tuple[np.ndarray, np.ndarray]
+    vvc_test: tuple[np.ndarray, np.ndarray]
+    note: str
+    profile_vvo: int = 0
+    profile_vvc: int = 0
+    vvc_test_steps: np.ndarray | None = None
+
+
+# ---- stage: data ---------------------------------------------------------------------------
+
+
+def _data_paper(run: Run) -> tuple[dict, Scenarios]:
+    s, feeder = run.settings, run.feeder
+    q_scale = der_load_scale(feeder) if run.target.scaled_perturbation else None
+    d1 = make_dataset(feeder, s["n_dataset1"], seed=run.seed, q_scale=q_scale)
+    d2 = make_dataset(feeder, s["n_dataset2"], seed=run.seed + 1, q_perturbation=None)
+    d1.save(run.out / "dataset1.npz")
+    d2.save(run.out / "dataset2.npz")
+    rec = dict(summary=f"dataset 1: {len(d1)} scenarios, dataset 2: {len(d2)} scenarios",
+               files=["dataset1.npz", "dataset2.npz"])  # fmt: skip
+    return rec, _paper_scenarios(run, d1, d2)
+
+
+def _paper_scenarios(run: Run, d1: Dataset, d2: Dataset) -> Scenarios:
+    train1, test1 = d1.split(int(round(0.8 * len(d1))))
+    train2, test2 = d2.split(80)
+    if run.settings["quick"]:
+        test2 = test2.subset(slice(0, run.settings["vvo_scenarios"]))
+    pq = (np.asarray(test2.p), np.asarray(test2.q))
+    note = f"{len(test2)} test scenarios of dataset 2 (samples 80..{79 + len(test2)})"
+    return Scenarios(train1, test1, pq, (np.asarray(train2.p), np.asarray(train2.q)), pq, note)
+
+
+def _load_paper(run: Run, record: dict) -> Scenarios:
+    feeder = run.feeder
+    return _paper_scenarios(run, load_dataset(run.out / "dataset1.npz", feeder),
+                            load_dataset(run.out / "dataset2.npz", feeder))  # fmt: skip
+
+
+def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.ndarray]:
+    """Row indices (into the year) of every scenario set the later stages use."""
+    s, feeder = run.settings, run.feeder
+    rng = np.random.default_rng(run.seed + 3)
+    pick = lambda prof, n: np.sort(rng.choice(np.asarray(prof.step), n, replace=False))  # noqa: E731
+    vmax = np.max(np.asarray(power_flow(feeder, test.p, test.q).v), axis=1)
+    days = test.day()
+    hot_day = days[int(np.argmax(vmax))]
+    in_day = days == hot_day
+    hot = np.asarray(test.step)[in_day]
+    hot = hot[np.argsort(-vmax[in_day])][: s["vvo_hot_steps"]] if s["quick"] else hot
+    others = test.subset(~in_day)
+    return dict(
+        train1=pick(train, s["n_train_steps"]), test1=pick(test, s["n_test_steps"]),
+        vvo=np.concatenate([np.sort(hot), pick(others, s["vvo_random_steps"])]),
+        vvc_train=pick(train, s["vvc_train_steps"]), vvc_test=np.asarray(test.step),
+        hot_day=np.array([hot_day]),
+    )  # fmt: skip
+
+
+def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) -> Scenarios:
+    year = run.target.profiles
+    pq = lambda idx: (np.asarray(year.p)[idx], np.asarray(year.q)[idx])  # noqa: E731
+    vvo_p, _ = pq(sel["vvo"])
+    hot = int(np.argmax(np.max(np.asarray(power_flow(run.feeder, *pq(sel["vvo"])).v), axis=1)))
+    n_hot = len(sel["vvo"]) - run.settings["vvo_random_steps"]
+    note = (f"{len(sel['vvo'])} held-out quarter-hours: {n_hot} of day {int(sel['hot_day'][0])} "
+            f"(the held-out day with the highest uncontrolled voltage) and "
+            f"{run.settings['vvo_random_steps']} random others")  # fmt: skip
+    return Scenarios(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), pq(sel["vvc_test"]),
+                     note, hot, int(np.searchsorted(sel["vvc_test"], sel["vvo"][hot])),
+                     sel["vvc_test"])  # fmt: skip
+
+
+def _data_simbench(run: Run) -> tuple[dict, Scenarios]:
+    s, feeder, year = run.settings, run.feeder, run.target.profiles
+    train, test = year.split_weeks(s["hold_out_every"], s["hold_out_offset"])
+    sel = _select_simbench(run, train, test)
+    d1 = profile_dataset(feeder, year.subset(sel["train1"]), seed=run.seed)
+    t1 = profile_dataset(feeder, year.subset(sel["test1"]), seed=run.seed + 1)
+    d1.save(run.out / "dataset1.npz")
+    t1.save(run.out / "test1.npz")
+    atomic_savez(run.out / "selection.npz", {"kind": "neogrid-selection"}, **sel)
+    summary = (f"{len(train)} training / {len(test)} held-out quarter-hours; surrogate data "
+               f"{len(d1)} + {len(t1)} with random DER vars; VVO {len(sel['vvo'])}, VVC "
+               f"training {len(sel['vvc_train'])}, VVC test {len(sel['vvc_test'])} quarter-hours")  # fmt: skip
+    rec = dict(summary=summary, files=["dataset1.npz", "test1.npz", "selection.npz"])
+    return rec, _simbench_scenarios(run, sel, d1, t1)
+
+
+def _load_simbench(run: Run, record: dict) -> Scenarios:
+    _, sel = read_npz(run.out / "selection.npz", "selection")
+    return _simbench_scenarios(run, sel, load_dataset(run.out / "dataset1.npz", run.feeder),
+                               load_dataset(run.out / "test1.npz", run.feeder))  # fmt: skip
+
+
+# ---- stage: surrogates (Table 1) ---------------------------------------------------------
+
+
+def _surrogates(run: Run, sc: Scenarios) -> tuple[dict, dict]:
+    s = run.settings
+    models = {LIN: LinDistFlow(run.feeder), LS: fit_least_squares(sc.train1)}
+    models[NN], hist = fit_mlp(sc.train1, hidden=s["mlp_hidden"], key=jax.random.PRNGKey(run.seed),
+                               steps=s["mlp_steps"], batch_size=s["mlp_batch"],
+                               learning_rate=s["mlp_lr"], progress=run.progress,
+                               return_history=True)  # fmt: skip
+    for label, m in models.items():
+        save_model(run.out / f"model_{_FILE_KEYS[label]}.npz", m)
+    table = surrogate_table(models, sc.test1)
+    mse = table.column("voltage MSE (p.u.^2)")
+    rec = dict(table=table.as_dict(), nn_history=[float(h) for h in hist],
+               files=[f"model_{k}.npz" for k in _FILE_KEYS.values()],
+               summary="test MSE " + ", ".join(f"{k} {v:.2e}" for k, v in mse.items()))  # fmt: skip
+    return rec, models
+
+
+def _load_surrogates(run: Run, record: dict) -> dict:
+    return {label: load_model(run.out / f"model_{k}.npz", run.feeder)
+            for label, k in _FILE_KEYS.items()}  # fmt: skip
+
+
+# ---- stage: VVO (Table 2) ----------------------------------------------------------------
+
+
+def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
+    simbench_run = run.target.profiles is not None
+    table, details = evaluate_vvo(run.feeder, {LIN: models[LIN], LS: models[LS], NN: models[NN]},
+                                  *sc.vvo, workers=run.settings["vvo_workers"],
+                                  limits=simbench_run, progress=run.progress)  # fmt: skip
+    arrays = {}
+    for i, dd in enumerate(details.values()):
+        arrays[f"q_g_{i}"], arrays[f"v_{i}"] = np.asarray(dd["q_g"]), np.asarray(dd["v"])
+    atomic_savez(run.out / "vvo.npz", {"labels": list(details)}, **arrays)
+    mean = table.column("mean |v-1| (%)")
+    nn = details[NN]
+    rec = dict(table=table.as_dict(), scenarios=sc.note, files=["vvo.npz"],
+               gap_to_reference_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
+               binaries=dict(interval=float(np.mean(nn["n_binary_interval"])),
+                             solved=float(np.mean(nn["n_binary"]))),
+               fallbacks={k: d["fallbacks"] for k, d in details.items()},
+               summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
+    return rec, {label: details[label]["v"] for label in details}
+
+
+def _load_vvo(run: Run, record: dict) -> dict:
+    meta, arrays = read_npz(run.out / "vvo.npz", "VVO results")
+    return {label: arrays[f"v_{i}"] for i, label in enumerate(meta["labels"])}
+
+
+# ---- stage: VVC (Table 3) ----------------------------------------------------------------
+
+
+def _vvc_rules(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict, dict]:
+    s = run.settings
+    rule_models = {NN: models[NN], LS: models[LS], LIN: models[LIN], AC_REFERENCE: "ac"}
+    rules, histories, seconds = {}, {}, {}
+    for label, m in rule_models.items():
+        rules[label], hist = train_vvc(m, run.feeder, sc.vvc_train, epochs=s["vvc_epochs"],
+                                       batch_size=s["vvc_batch"], learning_rate=s["vvc_lr"],
+                                       eps=s["vvc_eps"], key=jax.random.PRNGKey(run.seed + 2),
+                                       progress=run.progress)  # fmt: skip
+        histories[label], seconds[label] = hist["loss"], hist["seconds"]
+        save_model(run.out / f"rule_{RULE_KEYS[label]}.npz", rules[label])
+    rules[run.target.default_rule] = ieee1547_default(run.feeder, s["vvc_eps"])
+    return rules, histories, seconds
+
+
+def _vvc(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
+    eps, simbench_run = run.settings["vvc_eps"], run.target.profiles is not None
+    rules, histories, seconds = _vvc_rules(run, sc, models)
+    stats = {label: dict(spectral_radius=float(spectral_radius(r, run.feeder)),
+                         violations=check_rule(r, run.feeder, eps)) for label, r in rules.items()}  # fmt: skip
+    for label, st in stats.items():
+        if any(st["violations"].values()):
+            raise RuntimeError(f"Rule {label!r} violates its constraints: {st['violations']}")
+    table, volts = evaluate_vvc(run.feeder, rules, sc.vvc_test, eps=eps, limits=simbench_run)
+    if simbench_run:  # the training loss beside the reported metric
+        mse = {k: (float(np.mean((v - 1) ** 2)),) for k, v in volts.items()}
+        table = dataclasses.replace(
+            table, columns=(*table.columns, MSE_COLUMN), formats=(*table.formats, ".3e"),
+            rows=tuple((k, (*vals, *mse[k])) for k, vals in table.rows),
+        )  # fmt: skip
+    bands = {f"vmax_{i}": v.max(axis=1) for i, v in enumerate(volts.values())}
+    bands.update({f"vmin_{i}": v.min(axis=1) for i, v in enumerate(volts.values())})
+    bands.update({f"profile_{i}": v[sc.profile_vvc] for i, v in enumerate(volts.values())})
+    atomic_savez(run.out / "vvc.npz", {"labels": list(volts)}, **bands)
+    mean = table.column("mean |v-1| (%)")
+    rec = dict(table=table.as_dict(), histories=histories, train_seconds=seconds, rules=stats,
+               gap_to_ac_trained_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
+               files=[f"rule_{k}.npz" for k in RULE_KEYS.values()] + ["vvc.npz"],
+               summary="trained in " + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
+               + "; mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
+    return rec, (rules, _bands(volts.keys(), bands))
+
+
+def _bands(labels, arrays) -> dict:
+    return {label: {k: arrays[f"{k}_{i}"] for k in ("vmax", "vmin", "profile")}
+            for i, label in enumerate(labels)}  # fmt: skip
+
+
+def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
+    rules = {label: load_model(run.out / f"rule_{k}.npz") for label, k in RULE_KEYS.items()}
+    rules[run.target.default_rule] = ieee1547_default(run.feeder, run.settings["vvc_eps"])
+    meta, arrays = read_npz(run.out / "vvc.npz", "VVC results")
+    return rules, _bands(meta["labels"], arrays)
+
+
+# ---- the run -------------------------------------------------------------------------------
+
+
+def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, seed: int = 0,
+                  quick: bool = False, force: bool = False, progress: bool | None = None,
+                  log: Callable[[str], None] = print) -> dict:  # fmt: skip
+    """Run the whole pipeline; returns the `results.json` content.
+
+    **Arguments:**
+
+    - `feeder_name`: a built-in feeder (`"ieee33"`, ...) or `"simbench:CODE"`.
+    - `out`: the output directory (cache, `results.json`, `report.md`, PNG plots).
+    - `seed`: the single integer every dataset and key derives from.
+    - `quick`: smaller data and fewer epochs, the same code paths.
+    - `force`: recompute every stage.
+    - `progress`: progress bars (default: only on a terminal).
+    - `log`: where the one line per stage (and the summary) goes.
+
+    **Raises:**
+
+    `ValueError` for an unknown feeder; [`OutputError`][] if `out` is not writable.
+    """
+    t_start = time.perf_counter()
+    target = resolve_target(feeder_name)
+    out = prepare_output(out)
+    settings = settings_for(feeder_name, seed, quick)
+    run = Run(target, settings, out, progress)
+    cache = StageCache(out, dict(settings, feeder_hash=target.feeder.fingerprint()), force, log)
+    paper = target.profiles is None
+    _, sc = cache.run("data", lambda: (_data_paper if paper else _data_simbench)(run),
+                      lambda r: (_load_paper if paper else _load_simbench)(run, r))  # fmt: skip
+    rec1, models = cache.run("surrogates", lambda: _surrogates(run, sc),
+                             lambda r: _load_surrogates(run, r))  # fmt: skip
+    rec2, vvo_v = cache.run("vvo", lambda: _vvo(run, sc, models), lambda r: _load_vvo(run, r))
+    rec3, (rules, bands) = cache.run("vvc", lambda: _vvc(run, sc, models),
+                                     lambda r: _load_vvc(run, r))  # fmt: skip
+    t0 = time.perf_counter()
+    from ._reporting import plots, report, results_json
+
+    plots(run, sc, models, vvo_v, rules, bands, rec1, rec3)
+    results = results_json(run, rec1, rec2, rec3, cache, _versions(), _device())
+    results["timings"]["report"] = time.perf_counter() - t0
+    results["wall_seconds"] = time.perf_counter() - t_start
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True))
+    text = report(results)
+    atomic_write_text(out / "report.md", text)
+    log(f"[report] wrote {out / 'results.json'}, {out / 'report.md'} and the plots "
+        f"({results['wall_seconds']:.1f} s in all)")  # fmt: skip
+    for key in ("table1", "table2", "table3"):
+        log("\n" + Table.from_dict(results["tables"][key]).markdown())
+    return results
 
 
 def _versions() -> dict:
     out = {}
     for pkg in ("neogrid-jax", "jax", "jaxlib", "equinox", "optax", "optimistix", "numpy",
-                "pandapower", "cvxpy", "highspy"):  # fmt: skip
+                "pandapower", "cvxpy", "highspy", "simbench"):  # fmt: skip
         try:
             out[pkg] = importlib.metadata.version(pkg)
         except importlib.metadata.PackageNotFoundError:
@@ -126,308 +522,3 @@ def _device() -> dict:
     d = jax.devices()[0]
     return dict(platform=d.platform, kind=getattr(d, "device_kind", str(d)),
                 count=jax.device_count(), host=platform.node(), cpu=platform.processor())  # fmt: skip
-
-
-def _rule_stats(rules, feeder, eps):
-    return {
-        label: dict(
-            spectral_radius=float(spectral_radius(r, feeder)), violations=check_rule(r, feeder, eps)
-        )  # fmt: skip
-        for label, r in rules.items()
-    }
-
-
-def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, seed: int = 0,
-                  quick: bool = False, force: bool = False, progress: bool = True) -> dict:  # fmt: skip
-    """Run the whole pipeline; returns the `results.json` content.
-
-    **Arguments:**
-
-    - `feeder_name`: a known feeder (`"ieee33"`).
-    - `out`: the output directory (cache, `results.json`, `report.md`, PNG plots).
-    - `seed`: the single integer every dataset and key derives from.
-    - `quick`: smaller data and fewer epochs, the same code paths.
-    - `force`: recompute every stage.
-    - `progress`: progress bars.
-    """
-    feeder = feeder_by_name(feeder_name)  # ValueError naming the known feeders
-    spec = FEEDERS[feeder_name]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    probe = out / ".write_test"
-    probe.write_text("ok")
-    probe.unlink()
-    t_start = time.perf_counter()
-    settings = settings_for(feeder_name, seed, quick)
-    cache = StageCache(out, dict(settings, feeder_hash=feeder.fingerprint()), force)
-    timings, cached = {}, {}
-
-    def stage(name, compute, loader):
-        key = cache.key(name)
-        t0 = time.perf_counter()
-        hit = cache.lookup(name, key, loader)
-        if hit is not None:
-            record, value = hit
-            cached[name] = True
-            timings[name] = record.get("seconds", float("nan"))
-            print(f"[{name}] reused from cache ({record['summary']})")
-            return record, value
-        cache.invalidated = True
-        record, value = compute()
-        record["seconds"] = time.perf_counter() - t0
-        cache.store(name, key, record)
-        timings[name] = record["seconds"]
-        cached[name] = False
-        print(f"[{name}] {record['summary']} ({record['seconds']:.1f} s)")
-        return record, value
-
-    # ---- data ---------------------------------------------------------------------------
-    def data_compute():
-        q_scale = der_load_scale(feeder) if spec.scaled_perturbation else None
-        d1 = make_dataset(feeder, settings["n_dataset1"], seed=seed, q_scale=q_scale)
-        d2 = make_dataset(feeder, settings["n_dataset2"], seed=seed + 1, q_perturbation=None)
-        d1.save(out / "dataset1.npz")
-        d2.save(out / "dataset2.npz")
-        rec = dict(summary=f"dataset 1: {len(d1)} scenarios, dataset 2: {len(d2)} scenarios")
-        return rec, (d1, d2)
-
-    def data_load(_):
-        return load_dataset(out / "dataset1.npz", feeder), load_dataset(
-            out / "dataset2.npz", feeder
-        )
-
-    _, (d1, d2) = stage("data", data_compute, data_load)
-    n_train = int(round(0.8 * len(d1)))
-    train1, test1 = d1.split(n_train)
-    train2, test2 = d2.split(80)
-    test2 = test2.subset(slice(0, settings["vvo_scenarios"])) if quick else test2
-
-    # ---- surrogates (Table 1) ------------------------------------------------------------
-    def surrogates_compute():
-        models = {
-            "LinDistFlow": LinDistFlow(feeder),
-            "Linear Regression (LS)": fit_least_squares(train1),
-        }
-        nn, hist = fit_mlp(train1, hidden=settings["mlp_hidden"], key=jax.random.PRNGKey(seed),
-                           steps=settings["mlp_steps"], batch_size=settings["mlp_batch"],
-                           learning_rate=settings["mlp_lr"], progress=progress,
-                           return_history=True)  # fmt: skip
-        models["NEO-Grid (NN)"] = nn
-        for label, m in models.items():
-            save_model(out / f"model_{_FILE_KEYS[label]}.npz", m)
-        table = surrogate_table(models, test1)
-        mse = dict((label, vals[0]) for label, vals in table.rows)
-        rec = dict(table=table.as_dict(), nn_history=[float(h) for h in hist],
-                   summary="test MSE " + ", ".join(f"{k} {v:.2e}" for k, v in mse.items()))  # fmt: skip
-        return rec, models
-
-    def surrogates_load(_):
-        return {
-            label: load_model(out / f"model_{_FILE_KEYS[label]}.npz", feeder)
-            for label in SURROGATES
-        }
-
-    rec1, models = stage("surrogates", surrogates_compute, surrogates_load)
-
-    # ---- VVO (Table 2) --------------------------------------------------------------------
-    def vvo_compute():
-        table, details = evaluate_vvo(feeder, models, test2.p, test2.q, progress=progress)
-        arrays = {}
-        for i, dd in enumerate(details.values()):
-            arrays[f"q_g_{i}"] = np.asarray(dd["q_g"])
-            arrays[f"v_{i}"] = np.asarray(dd["v"])
-        atomic_savez(out / "vvo.npz", {"labels": list(details)}, **arrays)
-        gaps = {}
-        ref = AC_REFERENCE
-        mean = {label: vals[0] for label, vals in table.rows}
-        for label in models:
-            gaps[label] = mean[label] - mean[ref]
-        rec = dict(table=table.as_dict(), gap_to_reference_pct=gaps,
-                   binaries=[float(np.mean(details["NEO-Grid (NN)"]["n_binary"]))],
-                   summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
-        return rec, {label: details[label]["v"] for label in details}
-
-    def vvo_load(record):
-        meta, arrays = read_npz(out / "vvo.npz", "VVO results")
-        return {label: arrays[f"v_{i}"] for i, label in enumerate(meta["labels"])}
-
-    rec2, vvo_v = stage("vvo", vvo_compute, vvo_load)
-
-    # ---- VVC (Table 3) --------------------------------------------------------------------
-    rule_models = {"NEO-Grid (NN)": models["NEO-Grid (NN)"],
-                   "Linear Regression (LS)": models["Linear Regression (LS)"],
-                   "LinDistFlow": models["LinDistFlow"], AC_REFERENCE: "ac"}  # fmt: skip
-
-    def vvc_compute():
-        rules, histories, seconds = {}, {}, {}
-        for label, m in rule_models.items():
-            rule, hist = train_vvc(m, feeder, train2, epochs=settings["vvc_epochs"],
-                                   batch_size=settings["vvc_batch"], learning_rate=settings["vvc_lr"],
-                                   eps=settings["vvc_eps"], key=jax.random.PRNGKey(seed + 2),
-                                   progress=progress)  # fmt: skip
-            rules[label] = rule
-            histories[label] = hist["loss"]
-            seconds[label] = hist["seconds"]
-            save_model(out / f"rule_{RULE_KEYS[label]}.npz", rule)
-            print(
-                f"  trained the {label} rule: {settings['vvc_epochs']} epochs in "
-                f"{hist['seconds']:.1f} s, final loss {hist['loss'][-1]:.4e}"
-            )
-        rules["Initial weights"] = ieee1547_default(feeder, settings["vvc_eps"])
-        stats = _rule_stats(rules, feeder, settings["vvc_eps"])
-        for label, s in stats.items():
-            if any(s["violations"].values()):
-                raise RuntimeError(f"Rule {label!r} violates its constraints: {s['violations']}")
-        table, _ = evaluate_vvc(feeder, rules, test2, eps=settings["vvc_eps"])
-        mean = {label: vals[0] for label, vals in table.rows}
-        rec = dict(table=table.as_dict(), histories=histories, train_seconds=seconds,
-                   rules=stats, gap_nn_to_ac_pct=mean["NEO-Grid (NN)"] - mean[AC_REFERENCE],
-                   summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
-        return rec, rules
-
-    def vvc_load(_):
-        rules = {label: load_model(out / f"rule_{k}.npz") for label, k in RULE_KEYS.items()}
-        rules["Initial weights"] = ieee1547_default(feeder, settings["vvc_eps"])
-        return rules
-
-    rec3, rules = stage("vvc", vvc_compute, vvc_load)
-
-    # ---- report ---------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    _plots(out, feeder, spec, models, test1, test2, vvo_v, rules, rec1, rec3)
-    results = dict(
-        settings=settings, feeder=dict(name=feeder.name, hash=feeder.fingerprint(),
-                                       n_bus=feeder.n_bus, n_der=feeder.n_der,
-                                       description=spec.description, paper=spec.paper,
-                                       der_buses=[feeder.bus_names[i] for i in
-                                                  np.asarray(feeder.der_buses)],
-                                       q_min=np.asarray(feeder.q_min).tolist(),
-                                       q_max=np.asarray(feeder.q_max).tolist(),
-                                       q_hat=np.asarray(feeder.q_hat).tolist()),  # fmt: skip
-        tables=dict(table1=rec1["table"], table2=rec2["table"], table3=rec3["table"]),
-        vvo_gap_to_reference_pct=rec2["gap_to_reference_pct"],
-        vvc_gap_nn_to_ac_pct=rec3["gap_nn_to_ac_pct"], vvc_rules=rec3["rules"],
-        vvc_train_seconds=rec3["train_seconds"], versions=_versions(), device=_device(),
-        timings=dict(timings, report=time.perf_counter() - t0), cached=cached,
-        wall_seconds=time.perf_counter() - t_start,
-    )  # fmt: skip
-    atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True))
-    atomic_write_text(out / "report.md", _report(results))
-    print(
-        f"[report] wrote {out / 'results.json'}, {out / 'report.md'} and the plots "
-        f"({results['wall_seconds']:.1f} s in all)"
-    )
-    return results
-
-
-def _plots(out, feeder, spec, models, test1, test2, vvo_v, rules, rec1, rec3):
-    from ._plots import plot_curves, plot_parity, plot_rules, plot_voltage_profile
-
-    k = 0
-    profiles = {"No correction": vvo_v["No correction"][k]}
-    for label, v in vvo_v.items():
-        if label != "No correction":
-            profiles[f"VVO {label}"] = v[k]
-    eq = {}
-    for label, rule in rules.items():
-        sol = closed_loop("ac", feeder, rule, test2.p[k], test2.q[k])
-        eq[f"VVC {label}"] = np.asarray(sol.v)
-    profiles.update(eq)
-    numbering = "paper" if spec.bus_offset else "pandapower"
-    plot_voltage_profile(profiles, out / "voltage_profile.png",
-                         bus_labels=[b + spec.bus_offset for b in feeder.bus_names],
-                         title=f"{feeder.name}: exact AC voltages, test scenario 80 "
-                               f"({numbering} bus numbering)")  # fmt: skip
-    plot_rules({"Initial weights": rules["Initial weights"], "NEO-Grid (NN)": rules["NEO-Grid (NN)"],
-                "Exact AC (reference)": rules["Exact AC (reference)"]}, out / "vvc_rules.png",
-               reference="Initial weights")  # fmt: skip
-    nn = models["NEO-Grid (NN)"]
-    plot_parity(test1.v, nn(test1.p, test1.q), out / "nn_parity.png")
-    plot_curves({"NN surrogate (scaled MSE per 1000 steps)": rec1["nn_history"]},
-                out / "nn_training.png", xlabel="thousand steps", ylabel="scaled MSE",
-                title="NN surrogate training")  # fmt: skip
-    plot_curves({f"VVC {k}": v for k, v in rec3["histories"].items()}, out / "vvc_training.png",
-                ylabel="mean ||v* - 1||^2 (model's own equilibrium)", title="VVC rule training")  # fmt: skip
-
-
-def _fmt_table(table: dict, paper: dict | None, fmts, paper_fmt=".2f") -> str:
-    cols = table["columns"]
-    head = "| model | " + " | ".join(c.replace("|", "\\|") for c in cols)
-    head += " | paper |" if paper else " |"
-    sep = "|---|" + "---:|" * len(cols) + ("---|" if paper else "")
-    lines = [head, sep]
-    for row in table["rows"]:
-        label, vals = row["model"], row
-        cells = " | ".join(format(vals[c], f) for c, f in zip(cols, fmts))
-        pap = ""
-        if paper is not None:
-            key = "No correction" if label == "No correction" else label
-            pv = paper.get(key)
-            pap = " | " + (", ".join(format(float(x), paper_fmt) for x in np.atleast_1d(pv))
-                           if pv is not None else "-")  # fmt: skip
-        lines.append(f"| {label} | {cells}{pap} |")
-    return "\n".join(lines)
-
-
-def _feeder_lines(f: dict) -> str:
-    if "der_buses" not in f:
-        return ""
-    qh = np.asarray(f["q_hat"])
-    qmin, qmax = np.asarray(f["q_min"]), np.asarray(f["q_max"])
-    lim = (f"{qmin[0]:g} / {qmax[0]:g} MVAr per DER, VVC capacity {qh[0]:g} MVAr"
-           if np.ptp(qh) == 0 and np.ptp(qmin) == 0 and np.ptp(qmax) == 0
-           else f"scaled to each DER bus's load: q_max = q_hat from {qh.min():.3g} to "
-                f"{qh.max():.3g} MVAr (total {qh.sum():.3g}), q_min = -q_hat / 6")  # fmt: skip
-    return (f"{f.get('description', f['name'])}. DERs at pandapower buses "
-            f"{', '.join(str(b) for b in f['der_buses'])}; VVO limits {lim}.")  # fmt: skip
-
-
-def _report(results: dict) -> str:
-    s = results["settings"]
-    t = results["tables"]
-    dev = results["device"]
-    paper = results["feeder"].get("paper", True)
-    parts = [
-        "# neogrid-jax: NEO-Grid reproduction report",
-        "",
-        f"Feeder `{results['feeder']['name']}` ({results['feeder']['n_bus']} buses, "
-        f"{results['feeder']['n_der']} DERs), seed {s['seed']}, {'quick' if s['quick'] else 'full'} "
-        f"run; device {dev['platform']} ({dev['kind']}); wall time {results['wall_seconds']:.0f} s.",
-        "Every voltage in Tables 2 and 3 is an exact AC power-flow voltage.",
-        "",
-        _feeder_lines(results["feeder"]),
-        "",
-        "## Table 1: surrogate test-set voltage MSE (p.u.^2)",
-        "",
-        _fmt_table(t["table1"], PAPER_TABLE1 if paper else None, (".3e", ".2e"), paper_fmt=".2e"),
-        "",
-        f"## Table 2: VVO ({s['vvo_scenarios']} test scenarios"
-        + ("; paper columns: mean, >1 %, >3 %, >5 %)" if paper else ")"),
-        "",
-        _fmt_table(
-            t["table2"], PAPER_TABLE2 if paper else None, (".2f", ".2f", ".2f", ".2f", ".3f", ".3f")
-        ),
-        "",
-        "Gap of each method's mean deviation to the exact-AC optimum (percentage points): "
-        + ", ".join(f"{k} {v:+.3f}" for k, v in results["vvo_gap_to_reference_pct"].items()),
-        "",
-        f"## Table 3: VVC ({s['vvc_epochs']} epochs"
-        + ("; paper columns: mean, >5 %, >7 %)" if paper else ")"),
-        "",
-        _fmt_table(t["table3"], PAPER_TABLE3 if paper else None, (".2f", ".2f", ".2f")),
-        "",
-        f"NN-trained rule minus AC-trained reference: {results['vvc_gap_nn_to_ac_pct']:+.3f} "
-        "percentage points of mean deviation.",
-        "Spectral radius of diag(alpha) X_DD per rule: "
-        + ", ".join(f"{k} {v['spectral_radius']:.3f}" for k, v in results["vvc_rules"].items()),
-        "",
-        "## Settings",
-        "",
-        "```json",
-        json.dumps(s, indent=2),
-        "```",
-        "",
-        "Plots: `voltage_profile.png`, `vvc_rules.png`, `nn_parity.png`, `nn_training.png`, "
-        "`vvc_training.png`.",
-    ]
-    return "\n".join(parts) + "\n"

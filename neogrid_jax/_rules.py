@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -135,21 +137,90 @@ def _project_delta_sigma(delta, sigma):
     return jnp.where(inside, delta, cd), jnp.where(inside, sigma, cs)
 
 
-def _project_box(delta, sigma, q_bar, q_hat):
-    delta, sigma = _project_delta_sigma(delta, sigma)
-    return delta, sigma, jnp.clip(q_bar, 0.0, q_hat)
+# The faces of the per-DER polytope: the sets of 1, 2 or 3 of its 7 constraints whose
+# normals can be independent (the two bounds of delta, or of q_bar, are parallel).
+_PARALLEL = ({0, 1}, {4, 5})
+_FACES = {
+    k: np.array([f for f in itertools.combinations(range(7), k)
+                 if not any(pair <= set(f) for pair in _PARALLEL)])
+    for k in (1, 2, 3)
+}  # fmt: skip
 
 
-def _project_halfspace(delta, sigma, q_bar, c):
-    """Projection onto {q_bar <= c (sigma - delta)}, normal (c, -c, 1) in (delta, sigma, q_bar)."""
-    viol = q_bar - c * (sigma - delta)
-    t = jnp.maximum(viol, 0.0) / (2 * c * c + 1)
-    return delta - t * c, sigma + t * c, q_bar - t
+def _constraints(q_hat, c):
+    """`A x <= b` per DER for `x = (delta, sigma, q_bar)`: shapes `(d, 7, 3)`, `(d, 7)`."""
+    d = q_hat.shape[0]
+    one, zero = jnp.ones(d), jnp.zeros(d)
+    rows = [
+        (-one, zero, zero), (one, zero, zero),  # 0 <= delta <= 0.03
+        (one, -one, zero), (zero, one, zero),  # delta + 0.02 <= sigma <= 0.18
+        (zero, zero, -one), (zero, zero, one),  # 0 <= q_bar <= q_hat
+        (c, -c, one),  # q_bar <= c (sigma - delta): the stability half-space
+    ]  # fmt: skip
+    a = jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=1)
+    b = jnp.stack([zero, zero + DELTA_MAX, zero - RAMP_MIN, zero + SIGMA_MAX, zero, q_hat, zero],
+                  axis=1)  # fmt: skip
+    return a, b
 
 
-def project_rule(
-    rule: VoltVarRule, feeder: Feeder, eps: float = 0.1, *, iterations: int = 200
-) -> VoltVarRule:
+def _dot(u, v):
+    return jnp.sum(u * v, axis=-1)
+
+
+def _face_points(a, b, x):
+    """Projections of `x` onto the affine hulls of every face, in closed form.
+
+    `a`: `(d, 7, 3)`, `b`: `(d, 7)`, `x`: `(d, 3)`. Returns candidates `(d, F, 3)` and
+    whether each face's normals are independent `(d, F)`.
+    """
+    points, ok = [], []
+    xe = x[:, None, :]
+    a1, b1 = (
+        a[:, _FACES[1][:, 0]],
+        b[:, _FACES[1][:, 0]],
+    )  # one constraint: y = x - a (a.x - b) / |a|^2
+    points.append(xe - a1 * ((_dot(a1, xe) - b1) / _dot(a1, a1))[..., None])
+    ok.append(jnp.ones(a1.shape[:2], bool))
+    f2 = _FACES[2]
+    u, v = a[:, f2[:, 0]], a[:, f2[:, 1]]  # two: y = x - [u v] G^-1 (A x - b)
+    ru, rv = _dot(u, xe) - b[:, f2[:, 0]], _dot(v, xe) - b[:, f2[:, 1]]
+    guu, guv, gvv = _dot(u, u), _dot(u, v), _dot(v, v)
+    det = guu * gvv - guv**2
+    ok.append(det > 1e-12 * guu * gvv)
+    det = jnp.where(ok[-1], det, 1.0)
+    lu, lv = (gvv * ru - guv * rv) / det, (guu * rv - guv * ru) / det
+    points.append(xe - lu[..., None] * u - lv[..., None] * v)
+    f3 = _FACES[3]  # three: the vertex A y = b, by Cramer's rule
+    r0, r1, r2 = (a[:, f3[:, i]] for i in range(3))
+    c12 = jnp.cross(r1, r2)
+    det = _dot(r0, c12)
+    scale = jnp.sqrt(_dot(r0, r0) * _dot(r1, r1) * _dot(r2, r2))
+    ok.append(jnp.abs(det) > 1e-12 * scale)
+    det = jnp.where(ok[-1], det, 1.0)
+    b0, b1_, b2 = (b[:, f3[:, i]][..., None] for i in range(3))
+    points.append((b0 * c12 + b1_ * jnp.cross(r2, r0) + b2 * jnp.cross(r0, r1)) / det[..., None])
+    return jnp.concatenate(points, axis=1), jnp.concatenate(ok, axis=1)
+
+
+def _project_polytope(x, q_hat, c):
+    """The exact Euclidean projection of `x` `(d, 3)` onto each DER's polytope.
+
+    The projection lies in the relative interior of one face, whose affine hull is cut
+    out by at most 3 independent active constraints; so it is the nearest feasible point
+    among `x` itself and its projections onto the affine hulls of all sets of at most 3
+    constraints (52 closed-form candidates per DER, vectorised).
+    """
+    a, b = _constraints(q_hat, c)
+    cand, ok = _face_points(a, b, x)
+    cand = jnp.concatenate([x[:, None, :], cand], axis=1)
+    ok = jnp.concatenate([jnp.ones((x.shape[0], 1), bool), ok], axis=1)
+    slack = jnp.einsum("dij,dfj->dfi", a, cand) - b[:, None, :]
+    feasible = ok & jnp.all(slack <= 1e-12 * (1.0 + jnp.abs(b[:, None, :])), axis=-1)
+    dist = jnp.where(feasible, jnp.sum((cand - x[:, None, :]) ** 2, axis=-1), jnp.inf)
+    return jnp.take_along_axis(cand, jnp.argmin(dist, axis=1)[:, None, None], axis=1)[:, 0]
+
+
+def project_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1) -> VoltVarRule:
     """The Euclidean projection onto the IEEE 1547 bounds and the stability set.
 
     Per DER the constraints on `(delta, sigma, q_bar)` form a convex polytope: the polygon
@@ -157,44 +228,44 @@ def project_rule(
     and the polytopic stability condition `alpha_i sum_{j in D} |X_ij| <= 1 - eps`, which
     with `alpha = q_bar / (sigma - delta)` is the half-space
     `q_bar <= c_i (sigma - delta)`, `c_i = (1 - eps) / sum_{j in D} |X_ij|`. `v_ref` is
-    clipped to `[0.95, 1.05]`. The projection onto the polytope is computed by Dykstra's
-    alternating projections between the polygon-box (closed form: the point itself if
-    inside, else the nearest of its projections onto the polygon's edges) and the
-    half-space (closed form), `iterations` rounds, vectorised over the DERs. A last
-    feasibility step lowers `q_bar` to `c_i (sigma - delta)` where round-off leaves it above,
-    so the result satisfies every constraint exactly; a feasible rule is returned unchanged.
+    clipped to `[0.95, 1.05]`. The projection onto the polytope is exact: the nearest
+    feasible point among the projections onto every face's affine hull (see the concepts
+    page), vectorised over the DERs. A last step lowers `q_bar` to `c_i (sigma - delta)`
+    where round-off leaves it above, so the result satisfies every constraint exactly; a
+    feasible rule is returned unchanged.
 
     **Arguments:**
 
     - `rule`: the rule.
     - `feeder`: supplies `q_hat`, the DER buses and `X`.
     - `eps`: the stability margin.
-    - `iterations`: Dykstra rounds.
 
     **Returns:**
 
     The projected [`neogrid_jax.VoltVarRule`][].
+
+    **Raises:**
+
+    `ValueError` for a rule of another size or `eps` outside [0, 1).
     """
+    # The checks run first; the projection itself is one jitted computation.
+    if not isinstance(rule, VoltVarRule):
+        raise ValueError(f"`rule` must be a VoltVarRule, got {type(rule).__name__}.")
     if rule.n_der != feeder.n_der:
         raise ValueError(f"The rule has {rule.n_der} DERs but the feeder has {feeder.n_der}.")
     if not (0.0 <= eps < 1.0):
         raise ValueError(f"`eps` must lie in [0, 1), got {eps}.")
+    return _project_rule(rule, feeder, float(eps))
+
+
+@eqx.filter_jit
+def _project_rule(rule: VoltVarRule, feeder: Feeder, eps: float) -> VoltVarRule:
     v_ref = jnp.clip(rule.v_ref, *V_REF_BOUNDS)
     c = (1.0 - eps) / stability_row_sums(feeder)
-    q_hat = feeder.q_hat
-    x0 = (rule.delta, rule.sigma, rule.q_bar)
-    zero = tuple(jnp.zeros_like(a) for a in x0)
-
-    def body(_, carry):
-        x, pa, pb = carry
-        y = _project_box(*(xi + pi for xi, pi in zip(x, pa)), q_hat)
-        pa = tuple(xi + pi - yi for xi, pi, yi in zip(x, pa, y))
-        x = _project_halfspace(*(yi + qi for yi, qi in zip(y, pb)), c)
-        pb = tuple(yi + qi - xi for yi, qi, xi in zip(y, pb, x))
-        return x, pa, pb
-
-    x, _, _ = jax.lax.fori_loop(0, iterations, body, (x0, zero, zero))
-    delta, sigma, q_bar = _project_box(*x, q_hat)
+    x = jnp.stack([rule.delta, rule.sigma, rule.q_bar], axis=1)
+    y = _project_polytope(x, feeder.q_hat, c)
+    delta, sigma = _project_delta_sigma(y[:, 0], y[:, 1])
+    q_bar = jnp.clip(y[:, 2], 0.0, feeder.q_hat)
     q_bar = jnp.minimum(q_bar, c * (sigma - delta))
     return VoltVarRule(v_ref, delta, sigma, q_bar)
 

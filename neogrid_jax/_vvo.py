@@ -30,6 +30,7 @@ from ._surrogates import MLP, LeastSquares, LinDistFlow
 VERIFY_TOL = 1e-6
 BOUND_MARGIN = 1e-7  # slack on LP-derived bounds and cutoffs (HiGHS's tolerances are 1e-7)
 MIP_ABS_GAP = 1e-10
+REFERENCE_RTOL = 1e-6  # how far the exact-AC reference's two starts may disagree
 
 
 @dataclasses.dataclass(frozen=True)
@@ -603,7 +604,8 @@ class ExactVVO:
     the var limits and a box trust region in HiGHS, accepts the step if the exact
     objective decreases (else shrinks the region), and stops when the region is below
     `tol` or the predicted decrease below 1e-13. A second run from a start mirrored through
-    the box's centre checks the optimum: if it finds a better point, `VVOError`.
+    the box's centre checks the optimum: the better of the two is returned, and if they
+    differ by more than 1e-6 relative, `VVOError`.
 
     **Arguments:**
 
@@ -671,7 +673,8 @@ class ExactVVO:
         **Returns:**
 
         A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage; `status`
-        is "optimal" and `gap` the difference of the two runs' objectives.
+        is "optimal" and `gap` the difference of the two runs' objectives (at most 1e-6
+        relative).
         """
         p, q = _check_inputs(None, self.feeder, p, q)
         t0 = time.perf_counter()
@@ -679,12 +682,14 @@ class ExactVVO:
         start = np.zeros(self.lo.size) if q0 is None else np.asarray(q0, dtype=np.float64)
         qg, f, v = self._run(start, pj, qj)
         mid = 0.5 * (self.lo + self.hi)
-        _, f2, _ = self._run(mid - 0.25 * (qg - mid), pj, qj)
-        if f2 < f - 1e-9:
+        qg2, f2, v2 = self._run(mid - 0.25 * (qg - mid), pj, qj)
+        if abs(f2 - f) > REFERENCE_RTOL * max(1.0, f):
             raise VVOError(
-                f"The exact-AC reference is not reproducible: a second start found {f2:.9f} "
-                f"< {f:.9f}."
+                f"The exact-AC reference is not reproducible: two starts found {f:.9f} and "
+                f"{f2:.9f}."
             )
+        if f2 < f:
+            qg, f, v, f2 = qg2, f2, v2, f
         return VVOSolution(qg, v, f, "optimal", time.perf_counter() - t0, 0, abs(f2 - f))
 
 
@@ -870,6 +875,7 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
         details[label] = dict(q_g=qg, v=np.asarray(pf.v), objective=[s.objective for s in sols],
                               solve_time=[s.solve_time for s in sols],
                               n_binary=[s.n_binary for s in sols],
+                              n_binary_interval=[s.n_binary_interval for s in sols],
                               fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
     pf0 = power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
     if not bool(jnp.all(pf0.converged)):

@@ -81,6 +81,9 @@ def test_split(feeder):
 def test_bad_arguments(feeder):
     with pytest.raises(ValueError, match="n_samples"):
         ng.make_dataset(feeder, 0)
+    heavy = ng.radial_feeder([-1, 0], [0.05, 0.05], [0.05, 0.05], [20.0, 20.0], [5.0, 5.0])
+    with pytest.raises(ValueError, match="did not converge"):
+        ng.make_dataset(heavy, 3, q_perturbation=None)
     with pytest.raises(ValueError, match="q_perturbation"):
         ng.make_dataset(feeder, 3, q_perturbation=(0.2, -0.8))
 

@@ -134,3 +134,22 @@ def test_phase_shifting_transformer_series_impedance():
     v = np.asarray(ng.power_flow(f, f.p_nom, f.q_nom).v)
     lin = np.asarray(ng.LinDistFlow(f)(f.p_nom, f.q_nom))
     assert np.max(np.abs(v - lin)) < 0.015
+
+
+def test_unsupported_elements_rejected():
+    net = quiet_pandapower_network(pn.case33bw)
+    with_gen = quiet_pandapower_network(pn.case33bw)
+    pp.create_gen(with_gen, 5, p_mw=0.1, vm_pu=1.0)
+    with pytest.raises(ValueError, match="Voltage-controlled generators"):
+        ng.from_pandapower(with_gen)
+    vdep = quiet_pandapower_network(pn.case33bw)
+    vdep.load["const_z_p_percent"] = 0.0
+    vdep.load.loc[vdep.load.index[0], "const_z_p_percent"] = 50.0
+    with pytest.raises(ValueError, match="Voltage-dependent loads"):
+        ng.from_pandapower(vdep)
+    t3 = quiet_pandapower_network(pn.case33bw)
+    hv, mv, lv = (pp.create_bus(t3, vn_kv=v) for v in (110.0, 12.66, 0.4))
+    pp.create_transformer3w(t3, hv, mv, lv, std_type="63/25/38 MVA 110/20/10 kV")
+    with pytest.raises(ValueError, match="Three-winding"):
+        ng.from_pandapower(t3)
+    assert ng.from_pandapower(net).n_bus == 32

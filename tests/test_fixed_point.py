@@ -267,6 +267,12 @@ def test_structural_errors():
         ng.fixed_point(lambda x, a: jnp.zeros(3), jnp.zeros(2), None)
     with pytest.raises(ValueError, match="solver"):
         ng.fixed_point(lambda x, a: x, jnp.zeros(2), None, solver="anderson")
+    with pytest.raises(ValueError, match="adjoint_solver"):
+        ng.fixed_point(lambda x, a: x, jnp.zeros(2), None, adjoint_solver="gmres")
+    with pytest.raises(ValueError, match="floating"):
+        ng.fixed_point(lambda x, a: x, jnp.zeros(2, dtype=jnp.int32), None)
+    with pytest.raises(ValueError, match="divergence"):
+        ng.Anderson(divergence=0.5)
     with pytest.raises(ValueError, match="history"):
         ng.Anderson(history=0)
     with pytest.raises(ValueError, match="damping"):

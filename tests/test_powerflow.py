@@ -101,9 +101,13 @@ def test_bad_shapes(feeder, p_shape, q_shape):
         ng.power_flow(feeder, jnp.zeros(p_shape), jnp.zeros(q_shape))
 
 
-def test_bad_method(feeder):
+def test_bad_method_dtype_and_tol(feeder):
     with pytest.raises(ValueError, match="method"):
         ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, method="newton")
+    with pytest.raises(ValueError, match="floating-point"):
+        ng.power_flow(feeder, jnp.zeros(32, dtype=jnp.int32), feeder.q_nom.astype(jnp.int32))
+    with pytest.raises(ValueError, match="tol"):
+        ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, tol=0.0)
 
 
 def _random_tree_net(parents, r, x, p, q):
@@ -169,3 +173,54 @@ def test_reproduce_feeders_agree_with_pandapower(name):
     assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
     # the perturbation moved the voltages well beyond the nominal profile
     assert np.ptp(ref, axis=0).max() > 0.02
+
+
+@pytest.fixture(scope="module")
+def big_tree():
+    """A random 200-bus radial feeder (above DENSE_MAX_BUSES: `method="auto"` sweeps)."""
+    rng = np.random.default_rng(11)
+    n = 200
+    parents = [-1] + [int(rng.integers(0, i)) for i in range(1, n)]
+    r, x = rng.uniform(2e-4, 1.2e-3, n), rng.uniform(2e-4, 1.2e-3, n)
+    p, q = rng.uniform(-0.01, 0.03, n), rng.uniform(-0.01, 0.015, n)
+    net = _random_tree_net(parents, r, x, p, q)
+    return net, ng.from_pandapower(net)
+
+
+def test_sweep_agrees_with_pandapower_magnitudes_and_angles(big_tree, feeder):
+    net, big = big_tree
+    assert big.n_bus > ng._powerflow.DENSE_MAX_BUSES
+    sol = ng.power_flow(big, big.p_nom, big.q_nom)  # auto: the sweep
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50)
+    ref = net.res_bus.loc[list(big.bus_names)]
+    assert np.max(np.abs(ref.vm_pu.to_numpy() - np.asarray(sol.v))) <= 1e-8
+    assert np.max(np.abs(np.deg2rad(ref.va_degree.to_numpy()) - np.asarray(sol.angle))) <= 1e-8
+    assert float(np.max(np.abs(np.asarray(sol.angle)))) > 1e-3  # the angles are not trivial
+    # IEEE 33 through the sweep explicitly, angles included
+    net33 = quiet_pandapower_network(pn.case33bw)
+    s33 = ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, method="sweep")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net33, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50)
+    ref33 = net33.res_bus.loc[list(feeder.bus_names)]
+    assert np.max(np.abs(ref33.vm_pu.to_numpy() - np.asarray(s33.v))) <= 1e-8
+    assert np.max(np.abs(np.deg2rad(ref33.va_degree.to_numpy()) - np.asarray(s33.angle))) <= 1e-8
+
+
+def test_sweep_gradient_matches_finite_differences(big_tree):
+    _, big = big_tree
+    w = jnp.linspace(0.5, 1.5, big.n_bus)
+
+    @jax.jit
+    def loss(p, q):
+        sol = ng.power_flow(big, p, q, method="sweep")
+        return jnp.sum(w * sol.v**2) + jnp.sum(jnp.sin(sol.angle))
+
+    gp, gq = jax.grad(loss, argnums=(0, 1))(big.p_nom, big.q_nom)
+    for i in (0, 57, 123, 199):
+        fd_p = central_difference(lambda p: loss(p, big.q_nom), big.p_nom, i)
+        fd_q = central_difference(lambda q: loss(big.p_nom, q), big.q_nom, i)
+        assert abs(float(gp[i]) - fd_p) <= 1e-6 * max(abs(fd_p), 1e-3)
+        assert abs(float(gq[i]) - fd_q) <= 1e-6 * max(abs(fd_q), 1e-3)

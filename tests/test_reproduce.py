@@ -12,10 +12,16 @@ PNGS = ("voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.pn
 
 
 def _numbers(results):
-    return json.dumps(results["tables"], sort_keys=True)
+    """The tables without their wall-clock columns (solve times)."""
+    tables = json.loads(json.dumps(results["tables"]))
+    for table in tables.values():
+        for row in table["rows"]:
+            for col in [c for c in row if "solve (s)" in c]:
+                del row[col]
+    return json.dumps(tables, sort_keys=True)
 
 
-def test_reproduce_quick_end_to_end(tmp_path, capsys):
+def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
     t0 = time.perf_counter()
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
@@ -47,17 +53,68 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys):
     assert _numbers(again) == _numbers(res)
     assert second < 0.5 * first
 
-    # a corrupted cache file is detected and its stage recomputed, not trusted
-    path = out / "rule_nn.npz"
-    raw = bytearray(path.read_bytes())
-    raw[len(raw) // 2] ^= 0xFF
-    path.write_bytes(bytes(raw))
+    # a valid .npz with altered arrays and the old metadata is caught by the stage's file
+    # digest, so the stage is recomputed, not trusted; here the run is interrupted in the
+    # next stage, and the rerun resumes there
+    import neogrid_jax._reproduce as rp
+
+    path = out / "vvo.npz"
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["v_0"] = arrays["v_0"] + 1e-9
+    np.savez(path, **arrays)
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
     capsys.readouterr()
+    with monkeypatch.context() as m:
+        m.setattr(rp, "train_vvc", interrupt)
+        assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 130
+    assert "vvo.npz does not match its digest" in capsys.readouterr().out
+    assert (out / "stage_vvo.json").exists() and not (out / "stage_vvc.json").exists()
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
     third = json.loads((out / "results.json").read_text())
-    assert third["cached"]["vvc"] is False and third["cached"]["surrogates"] is True
-    assert "unusable" in capsys.readouterr().out
+    assert third["cached"] == {"data": True, "surrogates": True, "vvo": True, "vvc": False}
     assert _numbers(third) == _numbers(res)
+
+
+def test_stage_cache_trusts_only_intact_records_and_files(tmp_path):
+    from neogrid_jax._io import atomic_savez, read_npz
+    from neogrid_jax._reproduce import StageCache
+
+    lines = []
+    calls = []
+
+    def run_stages(settings):
+        cache = StageCache(tmp_path, settings, False, lines.append)
+        for name in ("a", "b"):
+
+            def compute(name=name):
+                calls.append(name)
+                atomic_savez(tmp_path / f"{name}.npz", {"n": name}, x=np.arange(3.0))
+                return dict(summary=f"stage {name}", files=[f"{name}.npz"]), name
+
+            def load(record, name=name):
+                return read_npz(tmp_path / f"{name}.npz", "stage")[0]["n"]
+
+            cache.run(name, compute, load)
+        return cache
+
+    assert run_stages({"s": 1}).cached == {"a": False, "b": False}
+    assert run_stages({"s": 1}).cached == {"a": True, "b": True} and calls == ["a", "b"]
+    # an edited record is refused, and every later stage is recomputed with it
+    rec = json.loads((tmp_path / "stage_a.json").read_text())
+    rec["summary"] = "edited"
+    (tmp_path / "stage_a.json").write_text(json.dumps(rec))
+    assert run_stages({"s": 1}).cached == {"a": False, "b": False}
+    assert any("edited or corrupted" in ln for ln in lines)
+    # a valid file with other arrays is refused by its digest
+    np.savez(tmp_path / "b.npz", __meta__=np.array(json.dumps({"n": "b"})), x=np.arange(3.0) + 1)
+    assert run_stages({"s": 1}).cached == {"a": True, "b": False}
+    assert any("b.npz does not match its digest" in ln for ln in lines)
+    # other settings: a different key for every stage
+    assert run_stages({"s": 2}).cached == {"a": False, "b": False}
 
 
 def test_reproduce_bad_input(tmp_path, capsys):
@@ -72,19 +129,6 @@ def test_reproduce_bad_input(tmp_path, capsys):
         target.mkdir(mode=0o500)
     assert main(["reproduce", "--quick", "--out", str(target)]) == 2
     assert "cannot write" in capsys.readouterr().err
-
-
-def test_interrupted_stage_keeps_finished_ones(tmp_path, monkeypatch):
-    import neogrid_jax._reproduce as rp
-
-    out = tmp_path / "run"
-
-    def boom(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(rp, "evaluate_vvo", boom)
-    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 130
-    assert (out / "stage_surrogates.json").exists() and not (out / "stage_vvo.json").exists()
 
 
 def test_reproduce_quick_cigre_mv(tmp_path):
@@ -109,3 +153,34 @@ def test_reproduce_quick_cigre_mv(tmp_path):
     for name in PNGS:
         with Image.open(out / name) as im:
             im.verify()
+
+
+def test_reproduce_quick_simbench_lv(tmp_path, capfd):
+    out = tmp_path / "lv"
+    assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
+                 str(out)]) == 0  # fmt: skip
+    log = capfd.readouterr()
+    assert "Running HiGHS" not in log.out + log.err  # no solver banner, no progress redraws
+    assert "\r" not in log.out + log.err and len((log.out + log.err).splitlines()) <= 60
+    res = json.loads((out / "results.json").read_text())
+    assert res["feeder"]["name"] == "simbench:1-LV-rural1--2-sw" and res["feeder"]["n_der"] == 8
+    t2 = {r["model"]: r for r in res["tables"]["table2"]["rows"]}
+    t3 = {r["model"]: r for r in res["tables"]["table3"]["rows"]}
+    assert set(t3) >= {"IEEE 1547 default (initial weights)", "Exact AC (reference)"}
+    for table in (t2, t3):
+        for row in table.values():
+            assert all(np.isfinite(v) for k, v in row.items() if k != "model")
+        assert table["No correction"]["max v (p.u.)"] > 1.05  # real PV over-voltage
+    # every held-out quarter-hour is evaluated in Table 3 (13 weeks)
+    assert (
+        res["settings"]["hold_out_every"] == 4
+        and "8736 quarter-hours" in (out / "stage_data.json").read_text()
+    )
+    for name in PNGS + ("voltage_duration.png", "held_out_week.png"):
+        with Image.open(out / name) as im:
+            im.verify()
+    report = (out / "report.md").read_text()
+    assert (
+        "Order by the reported mean |v-1|" in report
+        and "paper" not in report.split("## Settings")[0]
+    )

@@ -106,6 +106,14 @@ def test_load_model_errors(smooth_data, tmp_path):
         ng.load_model(tmp_path / "t.npz")
     with pytest.raises(ValueError, match="feeder"):
         ng.load_model(path, ng.ieee33())
+    # a valid .npz with altered data and the old metadata: the digest catches it
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["leaves"] = arrays["leaves"].copy()
+    arrays["leaves"][-8:] ^= 1
+    np.savez(tmp_path / "c.npz", **arrays)
+    with pytest.raises(ValueError, match="digest"):
+        ng.load_model(tmp_path / "c.npz")
     with pytest.raises(ValueError, match="save"):
         ng.save_model(tmp_path / "x.npz", object())
 

@@ -178,6 +178,19 @@ def test_bad_inputs(feeder, scenarios):
         ng.train_vvc("ac", feeder, scenarios, learning_rate=-1.0, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="'ac'"):
         ng.closed_loop("dc", feeder, ng.ieee1547_default(feeder), scenarios.p[0], scenarios.q[0])
+    rule = ng.ieee1547_default(feeder)
+    with pytest.raises(ValueError, match="shape"):
+        ng.closed_loop("ac", feeder, rule, scenarios.p[0, :5], scenarios.q[0, :5])
+    with pytest.raises(ValueError, match="DERs"):
+        ng.project_rule(_rule(d=3), feeder)
+    with pytest.raises(ValueError, match="eps"):
+        ng.project_rule(rule, feeder, eps=1.0)
+    with pytest.raises(ValueError, match="positive"):
+        ng.train_vvc("ac", feeder, scenarios, epochs=0, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="DERs"):
+        ng.train_vvc("ac", feeder, scenarios, init=_rule(d=3), epochs=1, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="scenarios"):
+        ng.train_vvc("ac", feeder, (scenarios.p[0], scenarios.q[0]), key=jax.random.PRNGKey(0))
 
 
 def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios):
@@ -231,3 +244,54 @@ def test_closed_loop_without_equilibrium_is_flagged(feeder, scenarios):
                    jnp.concatenate([scenarios.q[:1], 8 * scenarios.q[:1]]))  # fmt: skip
     with pytest.raises(ng.SolveError, match="scenario 1 did not converge"):
         ng.evaluate_vvc(feeder, {"default": rule}, table_input)
+
+
+def test_projection_equals_a_qp_and_satisfies_the_variational_inequality(feeder):
+    """Against cvxpy + Clarabel on random points, to 1e-8, per DER; output feasible."""
+    import cvxpy as cp
+
+    rng = np.random.default_rng(5)
+    d = feeder.n_der
+    c = np.asarray(0.9 / stability_row_sums(feeder))
+    q_hat = np.asarray(feeder.q_hat)
+    for trial in range(4):
+        x = np.stack([rng.normal(0.015, 0.04, d), rng.normal(0.08, 0.1, d),
+                      rng.normal(0.3, 0.5, d)])  # fmt: skip
+        v_ref = rng.normal(1.0, 0.06, d)
+        rule = ng.VoltVarRule(jnp.asarray(v_ref), *(jnp.asarray(a) for a in x))
+        pr = ng.project_rule(rule, feeder)
+        ours = np.stack([np.asarray(pr.delta), np.asarray(pr.sigma), np.asarray(pr.q_bar)])
+        assert not any(ng.check_rule(pr, feeder, tol=1e-12).values())
+        np.testing.assert_allclose(np.asarray(pr.v_ref), np.clip(v_ref, 0.95, 1.05))
+        y = cp.Variable((3, d))
+        cons = [y[0] >= 0, y[0] <= 0.03, y[1] >= y[0] + 0.02, y[1] <= 0.18, y[2] >= 0,
+                y[2] <= q_hat, y[2] <= cp.multiply(c, y[1] - y[0])]  # fmt: skip
+        cp.Problem(cp.Minimize(cp.sum_squares(y - x)), cons).solve(
+            solver="CLARABEL", tol_gap_abs=1e-14, tol_gap_rel=1e-14, tol_feas=1e-14
+        )
+        assert np.max(np.abs(ours - y.value)) <= 1e-8, trial
+        # (x - P x) . (z - P x) <= 0 for feasible z: the polytope's vertices per DER
+        for z in ([0.0, 0.02, 0.0], [0.0, 0.18, 0.0], [0.03, 0.05, 0.0], [0.03, 0.18, 0.0]):
+            z = np.asarray(z)[:, None] + 0 * ours
+            assert np.all(np.sum((x - ours) * (z - ours), axis=0) <= 1e-12)
+        top = np.stack([np.zeros(d), np.full(d, 0.18), np.minimum(q_hat, c * 0.18)])
+        assert np.all(np.sum((x - ours) * (top - ours), axis=0) <= 1e-12)
+
+
+def test_deq_gradient_memory_does_not_grow_with_the_solver_iterations(feeder, scenarios):
+    """The DEQ gradient's compiled memory is the same for 10 or 1000 forward steps; the
+    unrolled loop's grows with T."""
+    model = ng.LinDistFlow(feeder)
+    rule = ng.ieee1547_default(feeder)
+    p, q = scenarios.p[:8], scenarios.q[:8]
+
+    def temp_bytes(method, steps):
+        solver = ng.Anderson(history=3, max_steps=steps, rtol=1e-10, atol=1e-12)
+        f = jax.jit(jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, method=method,
+                                                   unroll_steps=steps, solver=solver)))  # fmt: skip
+        return f.lower(rule).compile().memory_analysis().temp_size_in_bytes
+
+    deq = [temp_bytes("deq", s) for s in (10, 1000)]
+    unroll = [temp_bytes("unroll", s) for s in (10, 100)]
+    assert deq[0] == deq[1]
+    assert unroll[1] > 5 * unroll[0] and unroll[1] > deq[1]

@@ -58,20 +58,139 @@ def _brute_force(model, feeder, p, q):
 
 
 def test_milp_equals_brute_force_over_activation_patterns(feeder, small_nn, scenarios):
-    prob = ng.VVOProblem(small_nn, feeder)
+    fast = ng.VVOProblem(small_nn, feeder)
+    plain = ng.VVOProblem(small_nn, feeder, incumbent=False, tighten_rounds=0)
+    free = []
     for k in range(5):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
-        sol = prob.solve(p, q, mip_gap=1e-9)
-        assert sol.status == "optimal"
-        assert abs(sol.objective - _brute_force(small_nn, feeder, p, q)) <= 1e-6
+        brute = _brute_force(small_nn, feeder, p, q)
+        for prob in (fast, plain):
+            sol = prob.solve(p, q, mip_gap=1e-9)
+            assert sol.status == "optimal" and not sol.fallback
+            assert abs(sol.objective - brute) <= 1e-6
+        free.append(sol.n_binary_interval)
+    assert max(free) > 0  # the MILP really branches: some unit is free over the q_g box
 
 
-def test_lp_models_verified_and_within_limits(feeder, data, scenarios):
+def _random_mlp(key, feeder, hidden):
+    """A random one-hidden-layer network on the feeder's inputs, outputs near 1 p.u."""
+    n = feeder.n_bus
+    k1, k2, k3 = jax.random.split(key, 3)
+    w1 = jax.random.normal(k1, (hidden, 2 * n))
+    b1 = 0.3 * jax.random.normal(k2, (hidden,))
+    w2 = 0.3 * jax.random.normal(k3, (n, hidden)) / hidden
+    x_min = jnp.concatenate([jnp.zeros(n), -jnp.full(n, 0.8)])
+    x_max = jnp.concatenate([jnp.full(n, 0.3), jnp.full(n, 0.4)])
+    return ng.MLP((w1, w2), (b1, jnp.zeros(n)), x_min, x_max, jnp.full(n, 0.9), jnp.full(n, 1.1))
+
+
+def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenarios):
+    pytest.importorskip("pyscipopt")
+    for seed in range(3):
+        nn = _random_mlp(jax.random.PRNGKey(seed), feeder, 10)
+        fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
+                                                                  tighten_rounds=0)  # fmt: skip
+        for k in range(2):
+            p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+            a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
+            c = plain.solve(p, q, solver="SCIP", mip_gap=1e-9)
+            assert not a.fallback
+            assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
+            assert abs(a.objective - c.objective) <= 1e-6 * max(1.0, c.objective)
+            assert a.n_binary <= a.n_binary_interval
+
+
+def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenarios):
+    pytest.importorskip("pyscipopt")
+    feeder = ng.ieee33()  # 32 DERs: the setting where units are free over the q_g box
+    nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
+    fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
+                                                              tighten_rounds=0)  # fmt: skip
+    for k in range(2):
+        p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+        a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
+        c = fast.solve(p, q, solver="SCIP", mip_gap=1e-9)
+        assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
+        assert abs(a.objective - c.objective) <= 1e-6
+        assert a.n_binary < a.n_binary_interval  # the tightening fixed units
+
+
+def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scenarios, monkeypatch):
+    from neogrid_jax import _vvo
+
+    nn = _random_mlp(jax.random.PRNGKey(1), feeder, 10)
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    truth = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
+    honest_tighten, honest_incumbent = _vvo._FastPath.tighten, _vvo._FastPath.incumbent
+
+    def bad_bounds(self, z0, low, up, q_inc, q_relax, cutoff):
+        low, up = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
+        z_inc = z0 + self.net.a @ q_inc
+        return np.where(z_inc < 0, 0.01, low), up  # "proves" inactive units active
+
+    def bad_incumbent(self, z0, low, up):
+        q_inc, ub, q_relax = honest_incumbent(self, z0, low, up)
+        return q_inc, 0.5 * ub, q_relax  # claims a better objective than it has
+
+    for name, patch in (("tighten", bad_bounds), ("incumbent", bad_incumbent)):
+        monkeypatch.setattr(_vvo._FastPath, name, patch)
+        sol = ng.VVOProblem(nn, feeder).solve(p, q, mip_gap=1e-9)
+        assert sol.fallback, name
+        assert abs(sol.objective - truth.objective) <= 1e-9 * max(1.0, truth.objective), name
+        monkeypatch.undo()
+
+
+def test_every_answer_is_verified_end_to_end(feeder, data, scenarios, small_nn, monkeypatch):
+    """A solver interface that returns a wrong point is caught, on the fast path too."""
+    honest = ng.VVOProblem._run
+
+    def perturbed(self, solver, opts):
+        q_g, v, obj, status, gap = honest(self, solver, opts)
+        return np.clip(q_g - 0.05, self.lo, self.hi), v, obj, status, gap
+
+    monkeypatch.setattr(ng.VVOProblem, "_run", perturbed)
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    for model in (ng.LinDistFlow(feeder), ng.fit_least_squares(data), small_nn):
+        with pytest.raises(ng.VVOError, match="Verification failed"):
+            ng.solve_vvo(model, feeder, p, q)
+
+
+def test_solver_failures_give_vvo_errors(feeder, small_nn, scenarios, monkeypatch):
+    import cvxpy as cp
+
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    for status in ("infeasible", "unbounded"):
+
+        def fake_solve(self, *args, status=status, **kwargs):
+            self._status = status
+            return None
+
+        monkeypatch.setattr(cp.Problem, "solve", fake_solve)
+        for model in (ng.LinDistFlow(feeder), small_nn):
+            with pytest.raises(ng.VVOError, match=f"is {status}"):
+                ng.solve_vvo(model, feeder, p, q)
+        monkeypatch.undo()
+
+
+def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios):
+    der = np.asarray(feeder.der_buses)
+    n, d = feeder.n_bus, der.size
     for model in (ng.LinDistFlow(feeder), ng.fit_least_squares(data)):
-        sol = ng.solve_vvo(model, feeder, scenarios.p[0], scenarios.q[0])
-        assert sol.status == "optimal" and sol.n_binary == 0
-        assert np.all(sol.q_g <= np.asarray(feeder.q_max) + 1e-9)
-        assert np.all(sol.q_g >= np.asarray(feeder.q_min) - 1e-9)
+        for k in range(3):
+            p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+            sol = ng.solve_vvo(model, feeder, p, q)
+            assert sol.status == "optimal" and sol.n_binary == 0
+            assert np.all(sol.q_g <= np.asarray(feeder.q_max) + 1e-9)
+            assert np.all(sol.q_g >= np.asarray(feeder.q_min) - 1e-9)
+            # an independent LP: v = c + G q_g from the model itself, solved by scipy
+            c = np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
+            g = np.stack([np.asarray(model(jnp.asarray(p), jnp.asarray(q).at[der[j]].add(-1.0)))
+                          - c for j in range(d)], axis=1)  # fmt: skip
+            a_ub = np.block([[g, -np.eye(n)], [-g, -np.eye(n)]])
+            res = linprog(np.r_[np.zeros(d), np.ones(n)], A_ub=a_ub, b_ub=np.r_[1 - c, c - 1],
+                          bounds=[*zip(np.asarray(feeder.q_min), np.asarray(feeder.q_max)),
+                                  *[(0, None)] * n], method="highs")  # fmt: skip
+            assert res.status == 0 and abs(res.fun - sol.objective) <= 1e-9
 
 
 def test_highs_agrees_with_scip(feeder, data, scenarios):
@@ -161,3 +280,9 @@ def test_parallel_workers_give_the_same_answers(feeder, small_nn, scenarios):
         assert np.allclose(a.q_g, b.q_g, atol=1e-7)
     with pytest.raises(ValueError, match="workers"):
         ng.solve_vvo_batch(small_nn, feeder, p, q, workers=0)
+    with pytest.raises(ValueError, match="shape"):
+        ng.solve_vvo_batch(small_nn, feeder, p[0], q[0])
+    with pytest.raises(ValueError, match="q0"):
+        ng.solve_vvo_batch("ac", feeder, p, q, q0=np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="shape"):
+        ng.evaluate_vvo(feeder, {"nn": small_nn}, p[:, :4], q[:, :4])

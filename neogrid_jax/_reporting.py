@@ -1,0 +1,159 @@
+"""The main job's outputs: plots, `results.json` and `report.md` (see `_reproduce`)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from ._metrics import Table
+from ._reproduce import (
+    AC_REFERENCE,
+    MSE_COLUMN,
+    NN,
+    PAPER_TABLE1,
+    PAPER_TABLE2,
+    PAPER_TABLE3,
+    Run,
+    Scenarios,
+)
+
+MEAN = "mean |v-1| (%)"
+
+
+def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
+    """Write every figure of the run; returns their file names."""
+    from ._plots import (
+        plot_curves,
+        plot_duration_curves,
+        plot_parity,
+        plot_rules,
+        plot_voltage_profile,
+        plot_week,
+    )
+
+    t, out, feeder = run.target, run.out, run.feeder
+    k = sc.profile_vvo
+    profiles = {"No correction": vvo_v["No correction"][k]}
+    profiles.update({f"VVO {lab}": v[k] for lab, v in vvo_v.items() if lab != "No correction"})
+    profiles.update(
+        {f"VVC {lab}": b["profile"] for lab, b in bands.items() if lab != "No correction"}
+    )
+    numbering = "paper" if t.bus_offset else "pandapower"
+    which = "test scenario 80" if t.profiles is None else "the hottest VVO quarter-hour"
+    plot_voltage_profile(profiles, out / "voltage_profile.png",
+                         bus_labels=[b + t.bus_offset for b in feeder.bus_names],
+                         title=f"{feeder.name}: exact AC voltages, {which} ({numbering} bus "
+                               "numbering)")  # fmt: skip
+    plot_rules({t.default_rule: rules[t.default_rule], NN: rules[NN],
+                AC_REFERENCE: rules[AC_REFERENCE]}, out / "vvc_rules.png",
+               reference=t.default_rule)  # fmt: skip
+    plot_parity(sc.test1.v, models[NN](sc.test1.p, sc.test1.q), out / "nn_parity.png")
+    plot_curves({"NN surrogate (scaled MSE per 1000 steps)": rec1["nn_history"]},
+                out / "nn_training.png", xlabel="thousand steps", ylabel="scaled MSE",
+                title="NN surrogate training")  # fmt: skip
+    plot_curves({f"VVC {k}": v for k, v in rec3["histories"].items()}, out / "vvc_training.png",
+                ylabel="mean ||v* - 1||^2 (model's own equilibrium)", title="VVC rule training")  # fmt: skip
+    names = ["voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
+             "vvc_training.png"]  # fmt: skip
+    if t.profiles is not None:
+        plot_duration_curves({lab: b["vmax"] for lab, b in bands.items()},
+                             out / "voltage_duration.png",
+                             title=f"{feeder.name}: max bus voltage per held-out quarter-hour, "
+                                   "sorted (exact AC)")  # fmt: skip
+        steps = sc.vvc_test_steps
+        week = t.profiles.subset(steps).week()
+        rows = week == week[sc.profile_vvc]
+        times = t.profiles.subset(steps[rows]).times()
+        keep = ("No correction", t.default_rule, NN, AC_REFERENCE)
+        plot_week(times, {lab: (bands[lab]["vmax"][rows], bands[lab]["vmin"][rows]) for lab in keep},
+                  out / "held_out_week.png",
+                  title=f"{feeder.name}: held-out week {int(week[sc.profile_vvc])}, max and min "
+                        "bus voltage (exact AC)")  # fmt: skip
+        names += ["voltage_duration.png", "held_out_week.png"]
+    return names
+
+
+def results_json(run: Run, rec1, rec2, rec3, cache, versions, device) -> dict:
+    """The content of `results.json`."""
+    f, t = run.feeder, run.target
+    feeder = dict(name=f.name, hash=f.fingerprint(), n_bus=f.n_bus, n_der=f.n_der,
+                  description=t.description, paper=t.paper,
+                  der_buses=[f.bus_names[i] for i in np.asarray(f.der_buses)],
+                  q_min=np.asarray(f.q_min).tolist(), q_max=np.asarray(f.q_max).tolist(),
+                  q_hat=np.asarray(f.q_hat).tolist())  # fmt: skip
+    return dict(
+        settings=run.settings, feeder=feeder,
+        tables=dict(table1=rec1["table"], table2=rec2["table"], table3=rec3["table"]),
+        vvo_scenarios=rec2["scenarios"], vvo_gap_to_reference_pct=rec2["gap_to_reference_pct"],
+        vvo_binaries=rec2["binaries"], vvo_fallbacks=rec2["fallbacks"],
+        vvc_gap_to_ac_trained_pct=rec3["gap_to_ac_trained_pct"], vvc_rules=rec3["rules"],
+        vvc_train_seconds=rec3["train_seconds"], default_rule=t.default_rule,
+        versions=versions, device=device, timings=dict(cache.timings), cached=dict(cache.cached),
+    )  # fmt: skip
+
+
+def _paper_cells(paper: dict | None, fmt: str) -> tuple[str, dict] | None:
+    if paper is None:
+        return None
+    return "paper", {k: ", ".join(format(float(x), fmt) for x in np.atleast_1d(v))
+                     for k, v in paper.items()}  # fmt: skip
+
+
+def _order(table: Table, column: str) -> tuple[list[str], str]:
+    """The rows sorted by a column, and that order as text."""
+    vals = table.column(column)
+    labels = sorted(vals, key=vals.get)
+    return labels, " < ".join(f"{k} ({vals[k]:.4g})" for k in labels)
+
+
+def _feeder_line(f: dict) -> str:
+    qh = np.asarray(f["q_hat"])
+    qmin, qmax = np.asarray(f["q_min"]), np.asarray(f["q_max"])
+    if np.ptp(qh) == 0 and np.ptp(qmin) == 0 and np.ptp(qmax) == 0:
+        lim = f"{qmin[0]:g} / {qmax[0]:g} MVAr per DER, VVC capacity {qh[0]:g} MVAr"
+    else:
+        lim = (f"per DER, q_hat from {qh.min():.3g} to {qh.max():.3g} MVAr (total {qh.sum():.3g}), "
+               f"q_min from {qmin.min():.3g} to {qmin.max():.3g}, q_max = q_hat")  # fmt: skip
+    buses = ", ".join(str(b) for b in f["der_buses"])
+    return f"{f['description']}. DERs at pandapower buses {buses}; VVO limits {lim}."
+
+
+def report(results: dict) -> str:
+    """`report.md`: the three tables, their notes, and the settings."""
+    s, dev, f = results["settings"], results["device"], results["feeder"]
+    paper = f.get("paper", False)
+    t1, t2, t3 = (Table.from_dict(results["tables"][k]) for k in ("table1", "table2", "table3"))
+    gaps2 = results["vvo_gap_to_reference_pct"]
+    gaps3 = results["vvc_gap_to_ac_trained_pct"]
+    simbench_run = MSE_COLUMN in t3.columns
+    parts = [
+        "# neogrid-jax: NEO-Grid reproduction report", "",
+        f"Feeder `{f['name']}` ({f['n_bus']} buses, {f['n_der']} DERs), seed {s['seed']}, "
+        f"{'quick' if s['quick'] else 'full'} run; device {dev['platform']} ({dev['kind']}); "
+        f"wall time {results['wall_seconds']:.0f} s.",
+        "Every voltage in Tables 2 and 3 is an exact AC power-flow voltage.", "",
+        _feeder_line(f), "",
+        "## Table 1: surrogate test-set voltage MSE (p.u.^2)", "",
+        t1.markdown(_paper_cells(PAPER_TABLE1 if paper else None, ".2e")), "",
+        f"## Table 2: VVO ({results['vvo_scenarios']})", "",
+        t2.markdown(_paper_cells(PAPER_TABLE2 if paper else None, ".2f")), "",
+        "Gap of each row's mean deviation to the exact-AC optimum (percentage points): "
+        + ", ".join(f"{k} {v:+.3f}" for k, v in gaps2.items()) + ".",
+        f"NN MILP: {results['vvo_binaries']['interval']:.1f} binaries free under interval bounds, "
+        f"{results['vvo_binaries']['solved']:.1f} after bound tightening (mean per scenario); "
+        f"fallbacks to the plain MILP: {results['vvo_fallbacks'].get(NN, 0)}.", "",
+        f"## Table 3: VVC ({s['vvc_epochs']} epochs)", "",
+        t3.markdown(_paper_cells(PAPER_TABLE3 if paper else None, ".2f")), "",
+        "Gap of each row's mean deviation to the AC-trained rule (percentage points): "
+        + ", ".join(f"{k} {v:+.3f}" for k, v in gaps3.items()) + ".",
+        "Spectral radius of diag(alpha) X_DD per rule: "
+        + ", ".join(f"{k} {v['spectral_radius']:.3f}" for k, v in results["vvc_rules"].items()) + ".",
+    ]  # fmt: skip
+    if simbench_run:
+        (mean_rows, by_mean), (mse_rows, by_mse) = _order(t3, MEAN), _order(t3, MSE_COLUMN)
+        parts += ["", f"Order by the reported mean |v-1|: {by_mean}."]
+        if mean_rows != mse_rows:
+            parts += [f"The training loss orders the rows differently: {by_mse}."]
+    parts += ["", "## Settings", "", "```json", json.dumps(s, indent=2), "```"]
+    return "\n".join(parts) + "\n"

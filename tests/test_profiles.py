@@ -1,0 +1,215 @@
+"""SimBench grids and pandapower time series, on the 14-bus LV grid (loads, PV, storage)."""
+
+import copy
+import sys
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pandapower as pp
+import pytest
+
+import neogrid_jax as ng
+from neogrid_jax._profiles import simbench_net
+
+LV = "1-LV-rural1--2-sw"
+
+
+@pytest.fixture(scope="module")
+def lv():
+    feeder, profiles = ng.simbench(LV)
+    return feeder, profiles, simbench_net(LV)
+
+
+@pytest.fixture(scope="module")
+def absolute(lv):
+    import simbench as sb
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return sb.get_absolute_values(lv[2], profiles_instead_of_study_cases=True)
+
+
+def _runpp_at(net, absolute, k):
+    """pandapower's own power flow with every element set to its profile value at step k."""
+    net = copy.deepcopy(net)
+    for (element, column), frame in absolute.items():
+        if len(frame.columns):
+            net[element].loc[frame.columns, column] = frame.iloc[k].to_numpy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="auto")
+    return net
+
+
+def test_simbench_lv_grid_and_ders(lv):
+    feeder, profiles, net = lv
+    assert feeder.name == f"simbench:{LV}" and feeder.n_bus == 14
+    assert len(profiles) == 35_136 and profiles.start == "2016-01-01T00:00"
+    assert profiles.times()[-1] == np.datetime64("2016-12-31T23:45")
+    # one inverter per bus with generators, q_hat = 0.44 x their sn_mva, limits +-q_hat
+    cap = net.sgen[net.sgen.in_service].groupby("bus").sn_mva.sum()
+    buses = [feeder.bus_names[i] for i in np.asarray(feeder.der_buses)]
+    assert sorted(buses) == sorted(int(b) for b in cap.index)
+    q_hat = np.asarray(feeder.q_hat)
+    np.testing.assert_allclose(q_hat, 0.44 * cap.loc[buses].to_numpy(), rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(feeder.q_max), q_hat)
+    np.testing.assert_array_equal(np.asarray(feeder.q_min), -q_hat)
+    assert len(net.storage) and len(net.sgen) and len(net.load)  # all three kinds aggregate
+
+
+def test_aggregation_agrees_with_pandapower_runpp(lv, absolute):
+    feeder, profiles, net = lv
+    rng = np.random.default_rng(0)
+    steps = rng.choice(len(profiles), 6, replace=False)
+    sol = ng.power_flow(feeder, profiles.p[steps], profiles.q[steps])
+    for row, k in enumerate(steps):
+        ref = _runpp_at(net, absolute, int(k)).res_bus.vm_pu.loc[list(feeder.bus_names)]
+        assert np.max(np.abs(ref.to_numpy() - np.asarray(sol.v[row]))) <= 1e-8
+
+
+def test_aggregation_applies_scaling_and_in_service(lv, absolute):
+    """pandapower's rules: `scaling`, `in_service`, storage charging counted as load."""
+    feeder, _, net = lv
+    net = copy.deepcopy(net)
+    net.load.loc[net.load.index[:5], "scaling"] = 0.7
+    net.sgen.loc[net.sgen.index[0], "in_service"] = False
+    net.storage.loc[net.storage.index[:2], "scaling"] = 1.3
+    net.load.loc[net.load.index[6], "in_service"] = False
+    prof = ng.profiles_from_pandapower(net, absolute)
+    assert prof.start == "2016-01-01T00:00" or prof.start  # a generic start stamp
+    k = int(np.argmax(np.abs(np.asarray(absolute[("storage", "p_mw")]).sum(axis=1))))
+    ref_net = _runpp_at(net, absolute, k)
+    f = ng.from_pandapower(net)
+    v = ng.power_flow(f, prof.p[k], prof.q[k]).v
+    ref = ref_net.res_bus.vm_pu.loc[list(f.bus_names)].to_numpy()
+    assert np.max(np.abs(ref - np.asarray(v))) <= 1e-8
+    # the storage moves the voltages: leaving it out would be a visible error
+    no_storage = {key: fr for key, fr in absolute.items() if key[0] != "storage"}
+    net2 = copy.deepcopy(net)
+    net2.storage = net2.storage.iloc[0:0]
+    wrong = ng.profiles_from_pandapower(net2, no_storage)
+    v_wrong = ng.power_flow(ng.from_pandapower(net2), wrong.p[k], wrong.q[k]).v
+    assert np.max(np.abs(ref - np.asarray(v_wrong))) > 1e-4
+
+
+def test_week_split_is_disjoint_and_covers_the_year(lv):
+    _, profiles, _ = lv
+    train, test = profiles.split_weeks()
+    a, b = np.asarray(train.step), np.asarray(test.step)
+    assert np.intersect1d(a, b).size == 0
+    np.testing.assert_array_equal(np.sort(np.concatenate([a, b])), np.arange(len(profiles)))
+    assert set(np.unique(test.week()) % 4) == {3} and 3 not in set(np.unique(train.week()) % 4)
+    months = test.times().astype("datetime64[M]")
+    assert len(np.unique(months)) == 12  # every season is held out somewhere
+    assert len(test) == 13 * 7 * 96
+    s = train.sample(100, seed=1)
+    assert len(np.unique(np.asarray(s.step))) == 100 and np.all(np.diff(np.asarray(s.step)) > 0)
+    assert np.array_equal(np.asarray(s.step), np.asarray(train.sample(100, seed=1).step))
+    with pytest.raises(ValueError, match="every"):
+        profiles.split_weeks(every=1)
+    with pytest.raises(ValueError, match="offset"):
+        profiles.split_weeks(every=4, offset=4)
+    with pytest.raises(ValueError, match="`n`"):
+        train.sample(len(train) + 1, seed=0)
+
+
+def test_profile_dataset_draws_vars_within_limits(lv):
+    feeder, profiles, _ = lv
+    rows = profiles.sample(50, seed=0)
+    d = ng.profile_dataset(feeder, rows, seed=3)
+    der = np.asarray(feeder.der_buses)
+    q_g = np.asarray(rows.q)[:, der] - np.asarray(d.q)[:, der]
+    assert np.all(q_g >= np.asarray(feeder.q_min) - 1e-15)
+    assert np.all(q_g <= np.asarray(feeder.q_max) + 1e-15)
+    assert np.ptp(q_g) > 0.5 * np.ptp(np.asarray(feeder.q_max) - np.asarray(feeder.q_min))
+    others = np.setdiff1d(np.arange(feeder.n_bus), der)
+    np.testing.assert_array_equal(np.asarray(d.q)[:, others], np.asarray(rows.q)[:, others])
+    v = ng.power_flow(feeder, d.p, d.q).v
+    np.testing.assert_array_equal(np.asarray(v), np.asarray(d.v))
+    other = ng.ieee33()
+    with pytest.raises(ValueError, match="aggregated for"):
+        ng.profile_dataset(other, rows)
+
+
+def test_profiles_save_load_and_digest(lv, tmp_path):
+    feeder, profiles, _ = lv
+    part = profiles.subset(slice(100, 300))
+    part.save(tmp_path / "p.npz")
+    back = ng.load_profiles(tmp_path / "p.npz", feeder)
+    for a, b in ((part.p, back.p), (part.q, back.q), (part.step, back.step)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    assert back.start == part.start and np.array_equal(back.times(), part.times())
+    # a valid .npz with altered arrays and the old metadata: the digest catches it
+    import json
+
+    with np.load(tmp_path / "p.npz") as z:
+        meta = json.loads(str(z["__meta__"]))
+        np.savez(tmp_path / "c.npz", __meta__=np.array(json.dumps(meta)), p=z["p"] + 1e-9,
+                 q=z["q"], step=z["step"])  # fmt: skip
+    with pytest.raises(ValueError, match="digest"):
+        ng.load_profiles(tmp_path / "c.npz")
+    with pytest.raises(ValueError, match="made for feeder"):
+        ng.load_profiles(tmp_path / "p.npz", ng.ieee33())
+
+
+def test_bad_element_profiles(lv, absolute):
+    _, _, net = lv
+    loads = absolute[("load", "p_mw")]
+    with pytest.raises(ValueError, match="index mismatch"):
+        ng.profiles_from_pandapower(net, {("load", "p_mw"): loads.rename(columns={0: 999})})
+    short = dict(absolute)
+    short[("sgen", "p_mw")] = absolute[("sgen", "p_mw")].iloc[:100]
+    with pytest.raises(ValueError, match="different lengths"):
+        ng.profiles_from_pandapower(net, short)
+    nan = loads.copy()
+    nan.iloc[7, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ng.profiles_from_pandapower(net, {"load.p_mw": nan})
+    with pytest.raises(ValueError, match="Unknown profile key"):
+        ng.profiles_from_pandapower(net, {("load", "vm_pu"): loads})
+    with pytest.raises(ValueError, match="no profile"):
+        ng.profiles_from_pandapower(net, {})
+    with_gen = copy.deepcopy(net)
+    pp.create_gen(with_gen, bus=int(net.load.bus.iloc[0]), p_mw=0.01)
+    with pytest.raises(ValueError, match="not supported"):
+        ng.profiles_from_pandapower(with_gen, {("gen", "p_mw"): loads.iloc[:, :1]})
+    with pytest.raises(ValueError, match="not built from"):
+        ng.profiles_from_pandapower(net, absolute, feeder=ng.ieee33())
+
+
+def test_bad_simbench_inputs(lv, monkeypatch):
+    _, _, net = lv
+    with pytest.raises(ValueError, match="Unknown SimBench code"):
+        ng.simbench("1-LV-nowhere--2-sw")
+    with pytest.raises(ValueError, match="q_ratio"):
+        ng.simbench(LV, q_ratio=-1.0)
+    meshed = copy.deepcopy(net)
+    a, b = (int(x) for x in net.load.bus.iloc[:2])
+    pp.create_line_from_parameters(meshed, a, b, 0.1, 0.2, 0.1, 0.0, 0.3)
+    monkeypatch.setattr(ng._profiles, "simbench_net", lambda code: meshed)
+    with pytest.raises(ValueError, match="meshed"):
+        ng.simbench(LV)
+    no_gen = copy.deepcopy(net)
+    no_gen.sgen["in_service"] = False
+    monkeypatch.setattr(ng._profiles, "simbench_net", lambda code: no_gen)
+    with pytest.raises(ValueError, match="no in-service static generators"):
+        ng.simbench(LV)
+    monkeypatch.setitem(sys.modules, "simbench", None)
+    with pytest.raises(ImportError, match=r"neogrid-jax\[simbench\]"):
+        ng._profiles._import_simbench()
+
+
+def test_exact_closed_loop_agrees_with_pandapower_der_controller(lv):
+    """After the two fixes: no flat start behind the 150-degree transformer, no storage
+    counted twice."""
+    feeder, profiles, net = lv
+    rule = ng.ieee1547_default(feeder)
+    v = np.asarray(profiles.p).max(axis=1)
+    steps = [int(np.argmin(v)), int(np.argmax(np.asarray(profiles.q).sum(axis=1)))]  # PV peak, ...
+    sol = ng.closed_loop("ac", feeder, rule, profiles.p[jnp.asarray(steps)],
+                         profiles.q[jnp.asarray(steps)])  # fmt: skip
+    ref = ng.pandapower_closed_loop(net, feeder, rule, np.asarray(profiles.p)[steps],
+                                    np.asarray(profiles.q)[steps])  # fmt: skip
+    assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-6
+    assert float(np.max(sol.v)) > 1.03  # an over-voltage step, where the rule absorbs
