@@ -5,6 +5,7 @@ nav:
   - Quick start: quickstart.md
   - Conventions: conventions.md
   - Concepts: concepts.md
+  - Real grids (SimBench): simbench.md
   - Devices and sharding: parallel.md
   - API: api.md
   - Results: results.md

@@ -71,6 +71,7 @@ from ._surrogates import (
 )
 from ._vvc import (
     ClosedLoopSolution as ClosedLoopSolution,
+    active_constraints as active_constraints,
     closed_loop as closed_loop,
     evaluate_vvc as evaluate_vvc,
     pandapower_closed_loop as pandapower_closed_loop,

@@ -149,6 +149,9 @@ def report(results: dict) -> str:
         + ", ".join(f"{k} {v:+.3f}" for k, v in gaps3.items()) + ".",
         "Spectral radius of diag(alpha) X_DD per rule: "
         + ", ".join(f"{k} {v['spectral_radius']:.3f}" for k, v in results["vvc_rules"].items()) + ".",
+        "DERs on each kind of bound (v_ref / delta / sigma / q_bar / stability): "
+        + "; ".join(f"{k} " + " / ".join(str(n) for n in v["active"].values())
+                    for k, v in results["vvc_rules"].items()) + ".",
     ]  # fmt: skip
     if simbench_run:
         (mean_rows, by_mean), (mse_rows, by_mse) = _order(t3, MEAN), _order(t3, MSE_COLUMN)

@@ -36,7 +36,7 @@ from ._profiles import Profiles, simbench
 from ._rules import check_rule, ieee1547_default, spectral_radius
 from ._serialise import load_model, save_model
 from ._surrogates import LinDistFlow, fit_least_squares, fit_mlp
-from ._vvc import evaluate_vvc, train_vvc
+from ._vvc import active_constraints, evaluate_vvc, train_vvc
 from ._vvo import AC_REFERENCE, evaluate_vvo
 
 CACHE_FORMAT = 3
@@ -417,7 +417,9 @@ def _vvc(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
     eps, simbench_run = run.settings["vvc_eps"], run.target.profiles is not None
     rules, histories, seconds = _vvc_rules(run, sc, models)
     stats = {label: dict(spectral_radius=float(spectral_radius(r, run.feeder)),
-                         violations=check_rule(r, run.feeder, eps)) for label, r in rules.items()}  # fmt: skip
+                         violations=check_rule(r, run.feeder, eps),
+                         active=active_constraints(r, run.feeder, eps))
+             for label, r in rules.items()}  # fmt: skip
     for label, st in stats.items():
         if any(st["violations"].values()):
             raise RuntimeError(f"Rule {label!r} violates its constraints: {st['violations']}")

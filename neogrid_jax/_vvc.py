@@ -260,17 +260,25 @@ def _scenarios(scenarios):
     return p, q
 
 
-def _active_constraints(rule: VoltVarRule, feeder: Feeder, eps: float, tol=1e-9) -> int:
+def active_constraints(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1,
+                       tol: float = 1e-9) -> dict[str, int]:  # fmt: skip
+    """How many DERs of `rule` sit on each kind of bound of the feasible set.
+
+    **Returns:**
+
+    A dict: `v_ref` (at 0.95 or 1.05), `delta` (at 0 or 0.03), `sigma` (at `delta + 0.02`
+    or 0.18), `q_bar` (at 0 or `q_hat`), `stability` (on `q_bar = c_i (sigma - delta)`).
+    """
     r = jax.tree.map(np.asarray, rule)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))
-    act = (
-        (np.abs(r.v_ref - V_REF_BOUNDS[0]) < tol) | (np.abs(r.v_ref - V_REF_BOUNDS[1]) < tol),
-        (r.delta < tol) | (np.abs(r.delta - DELTA_MAX) < tol),
-        (np.abs(r.sigma - r.delta - RAMP_MIN) < tol) | (np.abs(r.sigma - SIGMA_MAX) < tol),
-        (r.q_bar < tol) | (np.abs(r.q_bar - np.asarray(feeder.q_hat)) < tol),
-        np.abs(stab - (1 - eps)) < 1e-7,
-    )
-    return int(sum(int(a.sum()) for a in act))
+    act = dict(
+        v_ref=(np.abs(r.v_ref - V_REF_BOUNDS[0]) < tol) | (np.abs(r.v_ref - V_REF_BOUNDS[1]) < tol),
+        delta=(r.delta < tol) | (np.abs(r.delta - DELTA_MAX) < tol),
+        sigma=(np.abs(r.sigma - r.delta - RAMP_MIN) < tol) | (np.abs(r.sigma - SIGMA_MAX) < tol),
+        q_bar=(r.q_bar < tol) | (np.abs(r.q_bar - np.asarray(feeder.q_hat)) < tol),
+        stability=np.abs(stab - (1 - eps)) < 1e-7,
+    )  # fmt: skip
+    return {k: int(v.sum()) for k, v in act.items()}
 
 
 def train_vvc(
@@ -370,7 +378,7 @@ def train_vvc(
                 rule, state, loss = step(rule, state, p_all[idx], q_all[idx])
             losses.append(loss)
         history["loss"].append(float(np.mean(jax.device_get(losses))))
-        history["active_constraints"].append(_active_constraints(rule, feeder, eps))
+        history["active_constraints"].append(sum(active_constraints(rule, feeder, eps).values()))
         bar.set_postfix(loss=f"{history['loss'][-1]:.4e}")
     history["seconds"] = time.perf_counter() - t0
     return rule, history
