@@ -52,7 +52,7 @@ def timeseries_loop(net, feeder, rule, p, q):
         warnings.simplefilter("ignore")
         run_timeseries(net, time_steps=range(p.shape[0]), verbose=False, run=pp.runpp,
                        algorithm="nr", tolerance_mva=1e-10, init="auto", max_iteration=50,
-                       max_iter=300)  # fmt: skip
+                       max_iter=300, recycle=False)  # fmt: skip
     vm = writer.output["res_bus.vm_pu"]
     return vm[list(feeder.bus_names)].to_numpy()
 

@@ -22,6 +22,7 @@ a run that has one.
 
 import argparse
 import json
+import logging
 import shutil
 import time
 from pathlib import Path
@@ -42,6 +43,8 @@ STAGES = (
 
 
 def omlt_solve(model, feeder, p, q, solver_name):
+    # Pyomo warns once per fixed input (W1002) when OMLT initialises them; not an error.
+    logging.getLogger("pyomo").setLevel(logging.ERROR)
     import pyomo.environ as pyo
     from omlt import OmltBlock
     from omlt.neuralnet import NetworkDefinition, ReluBigMFormulation

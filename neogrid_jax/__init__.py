@@ -37,6 +37,16 @@ from ._metrics import (
     deviation_table as deviation_table,
     surrogate_table as surrogate_table,
 )
+from ._multiphase import (
+    MultiphaseSolution as MultiphaseSolution,
+    opendss_voltages as opendss_voltages,
+    power_flow_3ph as power_flow_3ph,
+)
+from ._opendss import (
+    MultiphaseFeeder as MultiphaseFeeder,
+    from_opendss as from_opendss,
+    replicate as replicate,
+)
 from ._powerflow import (
     ExactPowerFlow as ExactPowerFlow,
     PowerFlowSolution as PowerFlowSolution,

@@ -6,13 +6,14 @@ import os
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
 from ._feeder import Feeder
-from ._io import array_digest, atomic_savez, read_npz
+from ._io import array_digest, atomic_savez, read_checked
 from ._powerflow import power_flow
 from ._profiles import Profiles
 from ._sharding import gather
@@ -96,6 +97,13 @@ class Dataset(eqx.Module):
         atomic_savez(path, meta, p=p, q=q, v=v)
 
 
+def _local(x):
+    """`x` as an array this process holds whole (gathered only if it spans other hosts)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return jnp.asarray(gather(x))
+    return x
+
+
 def _recipe(d: dict) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
 
@@ -116,20 +124,7 @@ def load_dataset(path: str | os.PathLike, feeder: Feeder | None = None) -> Datas
 
     `ValueError` for a truncated or corrupted file, or one made for another feeder.
     """
-    meta, arrays = read_npz(path, "dataset")
-    if meta.get("kind") != "neogrid-dataset":
-        raise ValueError(f"{str(path)!r} is not a neogrid-jax dataset (kind={meta.get('kind')!r}).")
-    try:
-        p, q, v = arrays["p"], arrays["q"], arrays["v"]
-    except KeyError as e:
-        raise ValueError(f"{str(path)!r} is missing array {e}.") from e
-    if array_digest(p, q, v) != meta.get("digest"):
-        raise ValueError(f"{str(path)!r} is corrupted: its arrays do not match their digest.")
-    if feeder is not None and meta["feeder_hash"] != feeder.fingerprint():
-        raise ValueError(
-            f"{str(path)!r} was made for feeder {meta['feeder_name']!r} "
-            f"(hash {meta['feeder_hash']}), not for {feeder.name!r} (hash {feeder.fingerprint()})."
-        )
+    meta, (p, q, v) = read_checked(path, "dataset", "neogrid-dataset", ("p", "q", "v"), feeder)
     return Dataset(
         jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), meta["feeder_name"],
         meta["feeder_hash"], int(meta["seed"]), _recipe(meta["recipe"]),
@@ -222,7 +217,8 @@ def make_dataset(
         feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation,
         q_scale=q_scale,
     )  # fmt: skip
-    sol = power_flow(feeder, jnp.asarray(p), jnp.asarray(q), mesh=mesh)
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    sol = power_flow(feeder, p, q, mesh=mesh)
     ok = gather(sol.converged)
     if not ok.all():
         raise ValueError(
@@ -237,7 +233,7 @@ def make_dataset(
     if q_scale is not None and q_perturbation is not None:
         recipe["q_scale"] = tuple(float(a) for a in q_scale)
     return Dataset(
-        jnp.asarray(p), jnp.asarray(q), jnp.asarray(gather(sol.v)), feeder.name, feeder.fingerprint(), int(seed),
+        p, q, _local(sol.v), feeder.name, feeder.fingerprint(), int(seed),
         _recipe(recipe),
     )  # fmt: skip
 
@@ -287,11 +283,12 @@ def profile_dataset(
         rng = np.random.default_rng(seed)
         lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
         q[:, np.asarray(feeder.der_buses)] -= rng.uniform(lo, hi, size=(len(profiles), lo.size))
-    sol = power_flow(feeder, jnp.asarray(p), jnp.asarray(q), mesh=mesh)
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    sol = power_flow(feeder, p, q, mesh=mesh)
     ok = gather(sol.converged)
     if not ok.all():
         raise ValueError(f"{int((~ok).sum())} of {len(profiles)} power flows did not converge.")
     recipe = dict(source="profiles", random_vars=bool(random_vars), n_samples=len(profiles),
                   first_step=int(np.asarray(profiles.step)[0]), start=profiles.start)  # fmt: skip
-    return Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(gather(sol.v)), feeder.name,
+    return Dataset(p, q, _local(sol.v), feeder.name,
                    feeder.fingerprint(), int(seed), _recipe(recipe))  # fmt: skip

@@ -195,6 +195,17 @@ def _tree_from_edges(n_total: int, slack: int, edges: list[tuple[int, int]], nam
     return parent
 
 
+def check_positive(value, label: str) -> float:
+    """`value` as a float; `ValueError` naming `label` unless it is a positive number."""
+    try:
+        ok = bool(np.isfinite(value) and value > 0)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"`{label}` must be a positive number, got {value!r}.")
+    return float(value)
+
+
 def _check_der(n: int, der_buses, q_min, q_max, q_hat):
     der = np.asarray(der_buses, dtype=np.int64).reshape(-1)
     if der.size and (der.min() < 0 or der.max() >= n):
@@ -681,12 +692,7 @@ def load_scaled_limits(
 
     A [`neogrid_jax.Feeder`][].
     """
-    try:
-        ok = bool(np.isfinite(var_ratio) and var_ratio > 0)
-    except TypeError:
-        ok = False
-    if not ok:
-        raise ValueError(f"`var_ratio` must be a positive number, got {var_ratio!r}.")
+    check_positive(var_ratio, "var_ratio")
     imp = _import_pandapower(net)
     der = np.asarray(_place_ders(imp, der_buses), dtype=np.int64)
     s = np.abs(imp.fields["p_nom"] + 1j * imp.fields["q_nom"])[der]

@@ -93,3 +93,33 @@ def json_digest(record: dict) -> str:
     import hashlib
 
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+
+def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None):
+    """Read a neogrid-jax `.npz` of `kind`: its arrays `names` must match the metadata's
+    digest, and (if `feeder` is given) it must have been made for that feeder.
+
+    **Returns:**
+
+    `(meta, arrays)`, `arrays` in the order of `names`.
+
+    **Raises:**
+
+    `ValueError` naming the file for a wrong kind, a missing array, a digest mismatch (a
+    truncated, corrupted or altered file) or another feeder.
+    """
+    meta, arrays = read_npz(path, what)
+    if meta.get("kind") != kind:
+        raise ValueError(f"{str(path)!r} is not a neogrid-jax {what} (kind={meta.get('kind')!r}).")
+    try:
+        out = [arrays[k] for k in names]
+    except KeyError as e:
+        raise ValueError(f"{str(path)!r} is missing array {e}.") from e
+    if array_digest(*out) != meta.get("digest"):
+        raise ValueError(f"{str(path)!r} is corrupted: its arrays do not match their digest.")
+    if feeder is not None and meta.get("feeder_hash") != feeder.fingerprint():
+        raise ValueError(
+            f"{str(path)!r} was made for feeder {meta.get('feeder_name')!r} "
+            f"(hash {meta.get('feeder_hash')}), not for {feeder.name!r} (hash {feeder.fingerprint()})."
+        )
+    return meta, out

@@ -26,6 +26,20 @@ def _save(fig, path: str | os.PathLike) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _finish(plt, fig, ax, path, *, xlabel, ylabel, title, guides=(), legend=8):
+    """Guide lines, labels, grid and legend; then save the PNG and close the figure."""
+    for y in guides:
+        ax.axhline(y, color="grey", ls="--", lw=0.8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(fontsize=legend)
+    _save(fig, path)
+    plt.close(fig)
+
+
 def plot_voltage_profile(
     profiles: Mapping[str, np.ndarray],
     path: str | os.PathLike,
@@ -50,17 +64,9 @@ def plot_voltage_profile(
         v = np.asarray(v)
         x = np.arange(1, v.size + 1) if bus_labels is None else np.asarray(bus_labels)
         ax.plot(x, v, marker="o", ms=3, label=label)
-    if limits is not None:
-        for y in limits:
-            ax.axhline(y, color="grey", ls="--", lw=0.8)
     ax.axhline(1.0, color="black", lw=0.6)
-    ax.set_xlabel("bus")
-    ax.set_ylabel("|v| (p.u.)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    _save(fig, path)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, xlabel="bus", ylabel="|v| (p.u.)", title=title,
+            guides=limits or ())  # fmt: skip
 
 
 def plot_parity(v_true, v_pred, path, *, title="NN surrogate vs exact AC voltages", n_max=4000):
@@ -118,13 +124,7 @@ def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabe
         ax.plot(np.arange(1, len(y) + 1), np.asarray(y), label=label)
     if logy:
         ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    _save(fig, path)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
 def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
@@ -141,15 +141,8 @@ def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
     for label, vmax in curves.items():
         v = np.sort(np.asarray(vmax))[::-1]
         ax.plot(100 * np.arange(1, v.size + 1) / v.size, v, label=label, lw=1.2)
-    for y in limits:
-        ax.axhline(y, color="grey", ls="--", lw=0.8)
-    ax.set_xlabel("share of held-out quarter-hours (%)")
-    ax.set_ylabel("max bus voltage (p.u.)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    _save(fig, path)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, xlabel="share of held-out quarter-hours (%)",
+            ylabel="max bus voltage (p.u.)", title=title, guides=limits)  # fmt: skip
 
 
 def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *, title: str,
@@ -168,12 +161,7 @@ def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *
         color = f"C{k}"
         ax.plot(times, vmax, color=color, lw=1.0, label=f"{label} (max)")
         ax.plot(times, vmin, color=color, lw=1.0, ls=":", label=f"{label} (min)")
-    for y in limits:
-        ax.axhline(y, color="grey", ls="--", lw=0.8)
-    ax.set_ylabel("bus voltage (p.u.)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.autofmt_xdate()
-    _save(fig, path)
-    plt.close(fig)
+    _finish(plt, fig, ax, path, xlabel="", ylabel="bus voltage (p.u.)", title=title,
+            guides=limits, legend=0)  # fmt: skip

@@ -22,9 +22,10 @@ from ._feeder import (
     _default_name,
     _import_pandapower,
     _make_feeder,
+    check_positive,
     pandapower_bus_map,
 )
-from ._io import array_digest, atomic_savez, read_npz
+from ._io import array_digest, atomic_savez, read_checked
 
 FORMAT_VERSION = 1
 STEP_SECONDS = 900  # SimBench's quarter-hours
@@ -148,19 +149,8 @@ def load_profiles(path: str | os.PathLike, feeder: Feeder | None = None) -> Prof
 
     `ValueError` for a truncated or corrupted file, or one made for another feeder.
     """
-    meta, arrays = read_npz(path, "profiles")
-    if meta.get("kind") != "neogrid-profiles":
-        raise ValueError(f"{str(path)!r} is not a neogrid-jax profiles file.")
-    try:
-        p, q, step = arrays["p"], arrays["q"], arrays["step"]
-    except KeyError as e:
-        raise ValueError(f"{str(path)!r} is missing array {e}.") from e
-    if array_digest(p, q, step) != meta.get("digest"):
-        raise ValueError(f"{str(path)!r} is corrupted: its arrays do not match their digest.")
-    if feeder is not None and meta["feeder_hash"] != feeder.fingerprint():
-        raise ValueError(
-            f"{str(path)!r} was made for feeder {meta['feeder_name']!r}, not for {feeder.name!r}."
-        )
+    meta, (p, q, step) = read_checked(path, "profiles", "neogrid-profiles", ("p", "q", "step"),
+                                      feeder)  # fmt: skip
     return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.asarray(step), int(meta["step_seconds"]),
                     meta["start"], meta["feeder_name"], meta["feeder_hash"])  # fmt: skip
 
@@ -330,12 +320,7 @@ def simbench(code: str, *, q_ratio: float = 0.44) -> tuple[Feeder, Profiles]:
     `ImportError` without the `simbench` package; `ValueError` for an unknown code, a
     meshed grid, or a grid without generators.
     """
-    try:
-        ok = bool(np.isfinite(q_ratio) and q_ratio > 0)
-    except TypeError:
-        ok = False
-    if not ok:
-        raise ValueError(f"`q_ratio` must be a positive number, got {q_ratio!r}.")
+    check_positive(q_ratio, "q_ratio")
     net = simbench_net(code)
     sb = _import_simbench()
     sgen = net.sgen[net.sgen.in_service]

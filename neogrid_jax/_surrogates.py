@@ -248,12 +248,12 @@ def fit_mlp(
     x_max = np.where(x_max > x_min, x_max, x_min + 1.0)
     y_min, y_max = y.min(0), y.max(0)
     y_max = np.where(y_max > y_min, y_max, y_min + 1.0)
-    zx = jnp.asarray((x - x_min) / (x_max - x_min))
-    zy = jnp.asarray((y - y_min) / (y_max - y_min))
+    zx_np, zy_np = (x - x_min) / (x_max - x_min), (y - y_min) / (y_max - y_min)
     init_key, batch_key = jax.random.split(key)
     weights, biases = _init_mlp((x.shape[1], *hidden, y.shape[1]), init_key)
     if len(hidden) == 1 and ls_units > 0:
-        weights, biases = _affine_start(np.asarray(zx), np.asarray(zy), weights, biases, ls_units)
+        weights, biases = _affine_start(zx_np, zy_np, weights, biases, ls_units)
+    zx, zy = jnp.asarray(zx_np), jnp.asarray(zy_np)  # one transfer of the training data
     model = MLP(weights, biases, jnp.asarray(x_min), jnp.asarray(x_max), jnp.asarray(y_min),
                 jnp.asarray(y_max), train.feeder_hash)  # fmt: skip
     schedule = optax.cosine_decay_schedule(

@@ -97,10 +97,13 @@ def test_closed_loop_equals_direct_iteration(feeder, scenarios, model_kind):
     assert np.allclose(np.asarray(sol.q_g), np.asarray(rule(sol.v[der])))
 
 
-def _fd_check(loss, rule, fields=("v_ref", "delta", "sigma", "q_bar"), idx=(0, 17), h=1e-6,
+def _fd_check(loss, rule, fields=("v_ref", "delta", "sigma", "q_bar"), idx=(5, 25), h=1e-6,
               rtol=1e-6, floor=1e-4):  # fmt: skip
+    """Gradient against central differences at DERs whose rule is active (not in its
+    deadband: a DER there has zero gradient and would make the check vacuous)."""
     loss = jax.jit(loss)
     g = jax.grad(loss)(rule)
+    largest = 0.0
     for field in fields:
         for i in idx:
             arr = getattr(rule, field)
@@ -109,6 +112,8 @@ def _fd_check(loss, rule, fields=("v_ref", "delta", "sigma", "q_bar"), idx=(0, 1
             fd = (float(loss(plus)) - float(loss(minus))) / (2 * h)
             got = float(getattr(g, field)[i])
             assert abs(got - fd) <= rtol * max(abs(fd), floor), (field, i, got, fd)
+            largest = max(largest, abs(fd))
+    assert largest > 10 * floor  # the derivatives checked are not all zero
 
 
 def _off_default(feeder):

@@ -128,14 +128,25 @@ def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scena
         z_inc = z0 + self.net.a @ q_inc
         return np.where(z_inc < 0, 0.01, low), up  # "proves" inactive units active
 
+    def subtle_bounds(self, z0, low, up, q_inc, q_relax, cutoff):
+        # One bound moved just past the incumbent: the MILP stays feasible, but the
+        # optimum (here the incumbent) is cut off, so the answer would be worse.
+        low, up = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
+        z_inc = z0 + self.net.a @ q_inc
+        j = int(np.argmax(np.where(z_inc < 0, up - z_inc, -np.inf)))
+        low = low.copy()
+        low[j] = 0.5 * (z_inc[j] + up[j])  # between the incumbent's value and the upper bound
+        return low, up
+
     def bad_incumbent(self, z0, low, up):
         q_inc, ub, q_relax = honest_incumbent(self, z0, low, up)
         return q_inc, 0.5 * ub, q_relax  # claims a better objective than it has
 
-    for name, patch in (("tighten", bad_bounds), ("incumbent", bad_incumbent)):
+    for name, patch in (("tighten", bad_bounds), ("tighten", subtle_bounds),
+                        ("incumbent", bad_incumbent)):  # fmt: skip
         monkeypatch.setattr(_vvo._FastPath, name, patch)
         sol = ng.VVOProblem(nn, feeder).solve(p, q, mip_gap=1e-9)
-        assert sol.fallback, name
+        assert sol.fallback, patch.__name__
         assert abs(sol.objective - truth.objective) <= 1e-9 * max(1.0, truth.objective), name
         monkeypatch.undo()
 

@@ -1,0 +1,435 @@
+"""Unbalanced multiphase feeders read from OpenDSS circuits (through `dss-python`).
+
+`from_opendss(path)` compiles a circuit in the DSS C-API engine and reads what the exact
+unbalanced power flow needs: the network admittance matrix with every load disabled (lines,
+transformers with their taps, capacitors and the source's impedance, in OpenDSS's own node
+order), the source's Norton current, and each load's branches with OpenDSS's own load
+model. Regulator taps are frozen where OpenDSS's control solve settles them (or at given
+values). Nothing else of OpenDSS runs afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Complex, Float, Int
+
+OPENDSS_INSTALL = 'pip install "neogrid-jax[opendss]"'
+# OpenDSS load models the power flow implements (Load.pas: DoConstantPQLoad, ...).
+LOAD_MODELS = {1: "constant PQ", 2: "constant Z", 4: "CVR (exponential P and Q)", 5: "constant |I|"}
+# Circuit elements the importer understands; anything else with power is refused.
+SUPPORTED = {"vsource", "line", "transformer", "capacitor", "load", "regcontrol", "reactor",
+             "linecode", "loadshape", "wiredata", "linegeometry", "linespacing", "xycurve",
+             "energymeter", "monitor", "growthshape", "tshape", "spectrum"}  # fmt: skip
+
+
+class MultiphaseFeeder(eqx.Module):
+    """An unbalanced multiphase feeder: every node (bus.phase) is an unknown.
+
+    Units: volts, amperes and siemens inside; powers at the public boundary in MW / MVAr
+    (per load branch and per DER), voltages reported in per unit of each node's base.
+
+    **Fields:**
+
+    - `name`; `node_names` (`"bus.phase"`, OpenDSS's `YNodeOrder`); `v_base` (each node's
+        nominal line-to-neutral voltage, V); `distance` (km from the source, for plots).
+    - `y`: the network admittance matrix with loads disabled (S), including the source's
+        series impedance to its EMF; `i_source`: the source's Norton current (A), so the
+        network equations read `y v = i_source + i_loads(v) + i_der(v)`;
+        `v_noload`: the voltages with every load off.
+    - Load branches (one per phase of every load; index `m`): `load_a`, `load_b` (the two
+        nodes; `-1` for ground), `load_s` (nominal W + j var of the branch), `load_vbase`
+        (the branch's base voltage, V), `load_model` (OpenDSS model 1, 2, 4 or 5),
+        `load_vmin`, `load_vmax`, `load_vlow` (per unit), `load_cvr` (CVR exponents for P
+        and Q), `load_element` (which load element: per-load scalings act on these),
+        `load_names` (the elements').
+    - DER sites (single-phase inverters, node to ground): `der_nodes`, `q_hat`, `q_min`,
+        `q_max` (MVAr), `der_names`.
+    - `taps`: the frozen regulator taps `(transformer, tap)`.
+    - `source_nodes`, `y_source`: the source bus's nodes and the source's own admittance
+        there (its series impedance to the EMF), so that `replicate` can copy the network
+        behind it.
+    - `bus_tree`: the buses in breadth-first order from the source, `(slot, parent,
+        levels)` (static), or `None` if the buses do not form a tree (then only the dense
+        power flow applies).
+    """
+
+    name: str = eqx.field(static=True)
+    node_names: tuple[str, ...] = eqx.field(static=True)
+    v_base: Float[Array, " n"]
+    distance: Float[Array, " n"]
+    y: Complex[Array, "n n"]
+    i_source: Complex[Array, " n"]
+    v_noload: Complex[Array, " n"]
+    load_a: Int[Array, " m"]
+    load_b: Int[Array, " m"]
+    load_s: Complex[Array, " m"]
+    load_vbase: Float[Array, " m"]
+    load_model: Int[Array, " m"]
+    load_vmin: Float[Array, " m"]
+    load_vmax: Float[Array, " m"]
+    load_vlow: Float[Array, " m"]
+    load_cvr: Float[Array, "m 2"]
+    load_element: Int[Array, " m"]
+    load_names: tuple[str, ...] = eqx.field(static=True)
+    der_nodes: Int[Array, " d"]
+    q_hat: Float[Array, " d"]
+    q_min: Float[Array, " d"]
+    q_max: Float[Array, " d"]
+    der_names: tuple[str, ...] = eqx.field(static=True)
+    taps: tuple[tuple[str, float], ...] = eqx.field(static=True)
+    source_nodes: Int[Array, " s"]
+    y_source: Complex[Array, "s s"]
+    bus_tree: tuple | None = eqx.field(static=True, default=None)
+
+    @property
+    def n_node(self) -> int:
+        return len(self.node_names)
+
+    @property
+    def n_load(self) -> int:
+        return len(self.load_names)
+
+    @property
+    def n_der(self) -> int:
+        return len(self.der_names)
+
+    def summary(self) -> str:
+        s = np.asarray(self.load_s)
+        return (f"Multiphase feeder {self.name!r}: {self.n_node} nodes, {self.n_load} loads "
+                f"({s.size} branches, {s.real.sum() / 1e6:.3g} MW / {s.imag.sum() / 1e6:.3g} "
+                f"MVAr), {self.n_der} DERs, {len(self.taps)} frozen regulator taps")  # fmt: skip
+
+    def node_index(self, names: Sequence[str]) -> np.ndarray:
+        """Indices of nodes named `"bus.phase"` (case-insensitive)."""
+        pos = {n: i for i, n in enumerate(self.node_names)}
+        missing = [n for n in names if str(n).lower() not in pos]
+        if missing:
+            raise ValueError(f"Unknown nodes {missing[:5]}; nodes are named like "
+                             f"{self.node_names[:3]}.")  # fmt: skip
+        return np.array([pos[str(n).lower()] for n in names], dtype=np.int64)
+
+
+def _engine():
+    try:
+        from dss import DSS
+    except ImportError as e:
+        raise ImportError(f"OpenDSS circuits need `dss-python`: {OPENDSS_INSTALL}") from e
+    return DSS
+
+
+def _compile(dss, path: str) -> None:
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"No OpenDSS circuit file at {path!r}.")
+    dss.Text.Command = "clear"
+    try:
+        dss.Text.Command = f'compile "{os.path.abspath(path)}"'
+    except Exception as e:  # the engine raises its own DSSException
+        raise ValueError(f"OpenDSS could not compile {path!r}: {e}") from e
+    if dss.ActiveCircuit.NumNodes == 0:
+        raise ValueError(f"{path!r} defines no circuit.")
+
+
+def _check_elements(c) -> None:
+    kinds = sorted({n.split(".")[0].lower() for n in c.AllElementNames})
+    bad = [k for k in kinds if k not in SUPPORTED]
+    if bad:
+        raise ValueError(
+            f"Unsupported OpenDSS elements {bad}: the importer reads lines, transformers, "
+            "capacitors, reactors, loads (models 1, 2, 4, 5), one Vsource and regulator "
+            "controls (frozen). Remove them, or model PV and generators as DER sites "
+            "(`ng.from_opendss(..., der=...)`) and loads with negative kW."
+        )
+    if c.Vsources.Count != 1:
+        raise ValueError(f"The circuit must have exactly one Vsource; found {c.Vsources.Count}.")
+
+
+def _freeze_taps(dss, taps) -> tuple[tuple[str, float], ...]:
+    """Settle (or set) the regulator taps, then turn every control off."""
+    c = dss.ActiveCircuit
+    if taps == "solve":
+        c.Solution.Solve()
+        if not c.Solution.Converged:
+            raise ValueError("OpenDSS's control solve did not converge; give `taps=` explicitly.")
+    elif isinstance(taps, Mapping):
+        for name, tap in taps.items():
+            if c.SetActiveElement(f"Transformer.{name}") < 0:
+                raise ValueError(f"`taps` names an unknown transformer {name!r}.")
+            dss.Text.Command = f"Transformer.{name}.wdg=2 tap={float(tap)!r}"
+    elif taps != "as-is":
+        raise ValueError(f"`taps` must be 'solve', 'as-is' or a mapping, got {taps!r}.")
+    dss.Text.Command = "set controlmode=off"
+    out = []
+    r = c.RegControls
+    i = r.First
+    while i:
+        tname = r.Transformer
+        c.Transformers.Name = tname
+        c.Transformers.Wdg = r.Winding
+        out.append((tname.lower(), float(c.Transformers.Tap)))
+        i = r.Next
+    return tuple(out)
+
+
+def _load_branches(c, index: dict[str, int]) -> dict:
+    """One record per load branch, with OpenDSS's connection rules (Load.pas)."""
+    rows = []
+    names = []
+    ld = c.Loads
+    i = ld.First
+    while i:
+        e = c.ActiveCktElement
+        model = int(ld.Model)
+        if model not in LOAD_MODELS:
+            raise ValueError(
+                f"Load {ld.Name!r} uses OpenDSS load model {model}; supported: "
+                + ", ".join(f"{k} ({v})" for k, v in LOAD_MODELS.items())
+                + "."
+            )
+        bus = e.BusNames[0].split(".")[0].lower()
+        nodes, nph, delta = list(e.NodeOrder), e.NumPhases, bool(ld.IsDelta)
+        if delta:
+            pairs = [(nodes[0], nodes[1])] if nph == 1 else [
+                (nodes[k], nodes[(k + 1) % nph]) for k in range(nph)]  # fmt: skip
+            v_base = ld.kV * 1e3
+        else:
+            neutral = nodes[nph] if len(nodes) > nph else 0
+            pairs = [(a, neutral) for a in nodes[:nph]]
+            v_base = ld.kV * 1e3 / (np.sqrt(3.0) if nph > 1 else 1.0)
+        vlow = float(e.Properties("Vlowpu").Val or 0.5)
+        s = (ld.kW + 1j * ld.kvar) * 1e3 / nph
+        for a, b in pairs:
+            rows.append((index[f"{bus}.{a}"], -1 if b == 0 else index[f"{bus}.{b}"], s, v_base,
+                         model, ld.Vminpu, ld.Vmaxpu, vlow, ld.CVRwatts, ld.CVRvars, len(names)))  # fmt: skip
+        names.append(ld.Name.lower())
+        i = ld.Next
+    if not rows:
+        raise ValueError("The circuit has no loads.")
+    cols = list(zip(*rows))
+    return dict(load_a=np.array(cols[0]), load_b=np.array(cols[1]), load_s=np.array(cols[2]),
+                load_vbase=np.array(cols[3]), load_model=np.array(cols[4]),
+                load_vmin=np.array(cols[5]), load_vmax=np.array(cols[6]),
+                load_vlow=np.array(cols[7]), load_cvr=np.stack([cols[8], cols[9]], axis=1),
+                load_element=np.array(cols[10]), load_names=tuple(names))  # fmt: skip
+
+
+def _default_ders(loads: dict, node_names, q_ratio: float):
+    """One inverter at the first node of every load branch (a wye load's phase node, a delta
+    branch's first node), `q_hat = q_ratio x` the apparent power of the branches there."""
+    s = np.abs(loads["load_s"]) / 1e6
+    cap = np.zeros(len(node_names))
+    np.add.at(cap, loads["load_a"], s)
+    nodes = np.nonzero(cap > 0)[0]
+    return nodes, q_ratio * cap[nodes]
+
+
+def from_opendss(
+    path: str | os.PathLike,
+    *,
+    taps: str | Mapping[str, float] = "solve",
+    der: Sequence[str] | None = None,
+    q_hat: float | Sequence[float] | None = None,
+    q_ratio: float = 0.44,
+    name: str | None = None,
+) -> MultiphaseFeeder:
+    """Read an unbalanced multiphase feeder from an OpenDSS circuit.
+
+    **Arguments:**
+
+    - `path`: the circuit's master `.dss` file.
+    - `taps`: `"solve"` (default) freezes every regulator at the tap OpenDSS's own control
+        solve settles on; a mapping `transformer -> tap` (per unit, winding 2) sets them;
+        `"as-is"` keeps the file's taps. Controls are off afterwards, always.
+    - `der`: DER sites, node names like `"675.1"` (single-phase inverters, node to ground);
+        default: the first node of every load branch (a wye load's phase node, a delta
+        branch's first node).
+    - `q_hat`: var capacity per DER (MVAr; scalar or one per site); default
+        `q_ratio x` the apparent power of the load branches at the node. VVO limits are
+        `[-q_hat, +q_hat]`.
+    - `q_ratio`: see `q_hat` (0.44, IEEE 1547 Category B relative to the load).
+    - `name`: a label (default: the circuit's name).
+
+    **Returns:**
+
+    A [`neogrid_jax.MultiphaseFeeder`][].
+
+    **Raises:**
+
+    `ImportError` without `dss-python`; `ValueError` for a missing or broken file, an
+    unsupported element, load model or control, more than one source, or unknown DER nodes.
+    """
+    dss = _engine()
+    _compile(dss, path)
+    c = dss.ActiveCircuit
+    _check_elements(c)
+    frozen = _freeze_taps(dss, taps)
+    c.Solution.Solve()
+    order = [n.lower() for n in c.YNodeOrder]
+    index = {n: k for k, n in enumerate(order)}
+    loads = _load_branches(c, index)
+    base = np.zeros(len(order))
+    dist = np.zeros(len(order))
+    for k, node in enumerate(order):
+        c.SetActiveBus(node.split(".")[0])
+        base[k] = c.ActiveBus.kVBase * 1e3
+        dist[k] = c.ActiveBus.Distance
+    if np.any(base <= 0):
+        raise ValueError("Some buses have no voltage base: add `set voltagebases=...` and "
+                         "`calcvoltagebases` to the circuit.")  # fmt: skip
+    dss.Text.Command = "batchedit load..* enabled=false"
+    c.Solution.Solve()
+    y_order = [n.lower() for n in c.YNodeOrder]
+    perm = np.array([y_order.index(n) for n in order])
+    y = np.asarray(c.SystemY).view(complex).reshape(len(order), len(order))[np.ix_(perm, perm)]
+    v0 = np.asarray(c.YNodeVarray).view(complex)[perm]
+    src_nodes, y_src = _source(c, index)
+    if der is None:
+        nodes, cap = _default_ders(loads, order, q_ratio)
+    else:
+        pos = {n: k for k, n in enumerate(order)}
+        missing = [n for n in der if str(n).lower() not in pos]
+        if missing:
+            raise ValueError(f"`der` names unknown nodes {missing[:5]}.")
+        nodes = np.array([pos[str(n).lower()] for n in der], dtype=np.int64)
+        cap = np.zeros(nodes.size)
+    if q_hat is not None:
+        cap = np.broadcast_to(np.asarray(q_hat, dtype=np.float64), nodes.shape).copy()
+    if np.any(~np.isfinite(cap)) or np.any(cap < 0):
+        raise ValueError("`q_hat` must be finite and non-negative.")
+    return MultiphaseFeeder(
+        name=name or c.Name, node_names=tuple(order), v_base=jnp.asarray(base),
+        distance=jnp.asarray(dist), y=jnp.asarray(y), i_source=jnp.asarray(y @ v0),
+        v_noload=jnp.asarray(v0),
+        **{k: (v if isinstance(v, tuple) else jnp.asarray(v)) for k, v in loads.items()},
+        der_nodes=jnp.asarray(nodes), q_hat=jnp.asarray(cap), q_min=jnp.asarray(-cap),
+        q_max=jnp.asarray(cap), der_names=tuple(order[k] for k in nodes), taps=frozen,
+        source_nodes=jnp.asarray(src_nodes), y_source=jnp.asarray(y_src),
+        bus_tree=bus_tree(order, y, src_nodes),
+    )  # fmt: skip
+
+
+def _bus_key(node: str) -> str:
+    base, _, copy = node.partition("#")
+    return base.split(".")[0] + (f"#{copy}" if copy else "")
+
+
+def bus_tree(node_names, y, source_nodes):
+    """`(slot, parent, levels)`: the buses (up to 3 nodes each, `slot[b]` their nodes or -1)
+    in breadth-first order from the source bus, each bus's parent (-1 for the source), and
+    the offsets of each depth level; `None` if the buses do not form a tree."""
+    keys = [_bus_key(n) for n in node_names]
+    buses = list(dict.fromkeys(keys))
+    pos = {b: i for i, b in enumerate(buses)}
+    members = [[] for _ in buses]
+    for node, key in enumerate(keys):
+        members[pos[key]].append(node)
+    if max(len(m) for m in members) > 3:
+        return None
+    bus_of = np.array([pos[k] for k in keys])
+    nz = np.argwhere(np.abs(np.asarray(y)) > 0)
+    edges = {tuple(sorted((int(bus_of[i]), int(bus_of[j])))) for i, j in nz
+             if bus_of[i] != bus_of[j]}  # fmt: skip
+    if len(edges) != len(buses) - 1:
+        return None
+    adj = [[] for _ in buses]
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    root = int(bus_of[int(np.asarray(source_nodes)[0])])
+    parent = {root: -1}
+    order, levels, frontier = [], [0], [root]
+    while frontier:
+        order += frontier
+        levels.append(len(order))
+        nxt = []
+        for b in frontier:
+            for c in adj[b]:
+                if c not in parent:
+                    parent[c] = b
+                    nxt.append(c)
+        frontier = nxt
+    if len(order) != len(buses):
+        return None
+    rank = {b: k for k, b in enumerate(order)}
+    slot = -np.ones((len(order), 3), dtype=np.int64)
+    for k, b in enumerate(order):
+        slot[k, : len(members[b])] = members[b]
+    par = np.array([rank[parent[b]] if parent[b] >= 0 else -1 for b in order])
+    return (tuple(map(tuple, slot.tolist())), tuple(par.tolist()), tuple(levels))
+
+
+def _source(c, index: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The Vsource's terminal nodes and its admittance block there (from its Yprim)."""
+    c.Vsources.First  # noqa: B018 - the property activates the first source
+    e = c.ActiveCktElement
+    bus = e.BusNames[0].split(".")[0].lower()
+    n_cond = e.NumConductors
+    nodes = list(e.NodeOrder)[:n_cond]
+    yprim = np.asarray(e.Yprim).view(complex).reshape(2 * n_cond, 2 * n_cond)[:n_cond, :n_cond]
+    return np.array([index[f"{bus}.{k}"] for k in nodes], dtype=np.int64), yprim
+
+
+def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
+    """`copies` copies of the network behind the source bus, all fed by one source.
+
+    The source is made `copies` times stiffer (its admittance and Norton current scale),
+    so that each copy sees the voltages of the original: a way to grow a feeder to
+    thousands of nodes with known answers, for the cost of the power flow against size.
+    """
+    if int(copies) != copies or copies < 1:
+        raise ValueError(f"`copies` must be a positive integer, got {copies}.")
+    n = feeder.n_node
+    src = np.asarray(feeder.source_nodes)
+    rest = np.setdiff1d(np.arange(n), src)
+    y = np.asarray(feeder.y)
+    ns, nr = src.size, rest.size
+    big = np.zeros((ns + copies * nr,) * 2, dtype=complex)
+    big[:ns, :ns] = copies * y[np.ix_(src, src)]
+    new = np.empty((copies, n), dtype=np.int64)  # old node -> new node, per copy
+    for k in range(copies):
+        new[k, src] = np.arange(ns)
+        new[k, rest] = ns + k * nr + np.arange(nr)
+        sl = ns + k * nr + np.arange(nr)
+        big[np.ix_(sl, sl)] = y[np.ix_(rest, rest)]
+        big[np.ix_(np.arange(ns), sl)] = y[np.ix_(src, rest)]
+        big[np.ix_(sl, np.arange(ns))] = y[np.ix_(rest, src)]
+    names = [feeder.node_names[i] for i in src] + [
+        f"{feeder.node_names[i]}#{k}" for k in range(copies) for i in rest]  # fmt: skip
+    at = lambda k, idx: np.where(np.asarray(idx) >= 0, new[k, np.maximum(np.asarray(idx), 0)], -1)  # noqa: E731
+    cat = lambda f: np.concatenate([np.asarray(f)] * copies)  # noqa: E731
+    v0 = np.zeros(big.shape[0], complex)
+    i_src = np.zeros(big.shape[0], complex)
+    for k in range(copies):
+        v0[new[k]] = np.asarray(feeder.v_noload)
+    i_src[:ns] = copies * np.asarray(feeder.i_source)[src]
+    base = np.zeros(big.shape[0])
+    dist = np.zeros(big.shape[0])
+    for k in range(copies):
+        base[new[k]] = np.asarray(feeder.v_base)
+        dist[new[k]] = np.asarray(feeder.distance)
+    L = feeder.n_load
+    return MultiphaseFeeder(
+        name=f"{feeder.name} x{copies}", node_names=tuple(names), v_base=jnp.asarray(base),
+        distance=jnp.asarray(dist), y=jnp.asarray(big), i_source=jnp.asarray(i_src),
+        v_noload=jnp.asarray(v0),
+        load_a=jnp.asarray(np.concatenate([at(k, feeder.load_a) for k in range(copies)])),
+        load_b=jnp.asarray(np.concatenate([at(k, feeder.load_b) for k in range(copies)])),
+        load_s=jnp.asarray(cat(feeder.load_s)), load_vbase=jnp.asarray(cat(feeder.load_vbase)),
+        load_model=jnp.asarray(cat(feeder.load_model)), load_vmin=jnp.asarray(cat(feeder.load_vmin)),
+        load_vmax=jnp.asarray(cat(feeder.load_vmax)), load_vlow=jnp.asarray(cat(feeder.load_vlow)),
+        load_cvr=jnp.asarray(np.concatenate([np.asarray(feeder.load_cvr)] * copies)),
+        load_element=jnp.asarray(np.concatenate(
+            [np.asarray(feeder.load_element) + k * L for k in range(copies)])),
+        load_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.load_names),
+        der_nodes=jnp.asarray(np.concatenate([at(k, feeder.der_nodes) for k in range(copies)])),
+        q_hat=jnp.asarray(cat(feeder.q_hat)), q_min=jnp.asarray(cat(feeder.q_min)),
+        q_max=jnp.asarray(cat(feeder.q_max)),
+        der_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.der_names),
+        taps=feeder.taps, source_nodes=jnp.arange(ns),
+        y_source=copies * feeder.y_source, bus_tree=bus_tree(names, big, np.arange(ns)),
+    )  # fmt: skip

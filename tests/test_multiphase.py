@@ -1,0 +1,129 @@
+"""Unbalanced multiphase feeders from OpenDSS: the exact power flow against OpenDSS itself."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import central_difference
+
+import neogrid_jax as ng
+
+FEEDERS = Path(__file__).resolve().parents[2] / "shared" / "feeders" / "opendss"
+IEEE13 = FEEDERS / "13Bus" / "IEEE13Nodeckt.dss"
+IEEE123 = FEEDERS / "123Bus" / "IEEE123Master.dss"
+pytestmark = pytest.mark.skipif(not IEEE13.exists(), reason="../shared/feeders/opendss is absent")
+
+
+@pytest.fixture(scope="module")
+def ieee13():
+    return ng.from_opendss(IEEE13)
+
+
+def _opendss(path, feeder, scale=None, der=None, p=None, q=None):
+    names, v = ng.opendss_voltages(path, taps=feeder.taps, load_scale=scale, der=der, der_p=p,
+                                   der_q=q)  # fmt: skip
+    pos = {n: i for i, n in enumerate(names)}
+    return v[[pos[n] for n in feeder.node_names]]
+
+
+def _scenario(feeder, rng, n_der=5):
+    scale = rng.uniform(0.5, 1.5, feeder.n_load)
+    k = np.sort(rng.choice(feeder.n_der, n_der, replace=False))
+    p, q = np.zeros(feeder.n_der), np.zeros(feeder.n_der)
+    p[k], q[k] = rng.uniform(0.0, 0.05, n_der), rng.uniform(-0.02, 0.02, n_der)
+    return scale, k, p, q
+
+
+@pytest.mark.parametrize("path", [IEEE13, IEEE123], ids=["ieee13", "ieee123"])
+def test_agrees_with_opendss(path):
+    feeder = ng.from_opendss(path)
+    sol = ng.power_flow_3ph(feeder)
+    ref = _opendss(path, feeder)
+    assert bool(sol.converged)
+    assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8
+    rng = np.random.default_rng(1)
+    scenarios = [_scenario(feeder, rng) for _ in range(3)]
+    batch = ng.power_flow_3ph(feeder, np.stack([s[0] for s in scenarios]),
+                              np.stack([s[2] for s in scenarios]),
+                              np.stack([s[3] for s in scenarios]))  # fmt: skip
+    assert bool(jnp.all(batch.converged))
+    for row, (scale, k, p, q) in enumerate(scenarios):
+        ref = _opendss(path, feeder, scale, [feeder.der_names[i] for i in k], p[k], q[k])
+        assert np.max(np.abs(np.asarray(batch.v[row]) - ref) / np.abs(ref)) <= 1e-8
+
+
+def test_feeder_data(ieee13):
+    assert ieee13.n_node == 41 and ieee13.n_load == 15
+    assert dict(ieee13.taps) == {"reg1": pytest.approx(1.05625), "reg2": pytest.approx(1.0375),
+                                 "reg3": pytest.approx(1.05625)}  # fmt: skip
+    # delta loads draw between two nodes, wye loads from a node to ground
+    assert np.sum(np.asarray(ieee13.load_b) >= 0) == 5 and np.all(np.asarray(ieee13.load_a) >= 0)
+    assert set(np.asarray(ieee13.load_model).tolist()) == {1, 2, 5}
+    np.testing.assert_allclose(np.asarray(ieee13.q_min), -np.asarray(ieee13.q_hat))
+    # given taps are used as given
+    other = ng.from_opendss(IEEE13, taps={"reg1": 1.0, "reg2": 1.0, "reg3": 1.0})
+    assert dict(other.taps) == {"reg1": 1.0, "reg2": 1.0, "reg3": 1.0}
+    v_nom = ng.power_flow_3ph(ieee13).v_pu
+    v_one = ng.power_flow_3ph(other).v_pu
+    assert float(jnp.max(v_nom - v_one)) > 0.03  # the regulators raise the voltages
+
+
+def test_gradients_match_finite_differences(ieee13):
+    w = jnp.linspace(0.5, 1.5, ieee13.n_node)
+    scale0 = jnp.full(ieee13.n_load, 1.1)
+    q0 = jnp.zeros(ieee13.n_der).at[3].set(0.05)
+
+    @jax.jit
+    def loss(scale, q):
+        return jnp.sum(w * ng.power_flow_3ph(ieee13, scale, None, q).v_pu ** 2)
+
+    gs, gq = jax.grad(loss, argnums=(0, 1))(scale0, q0)
+    for i in (0, 4, 11):
+        fd = central_difference(lambda s: loss(s, q0), scale0, i, h=1e-5)
+        assert abs(float(gs[i]) - fd) <= 1e-6 * max(abs(fd), 1e-3), (i, float(gs[i]), fd)
+    for i in (0, 3, 9):
+        fd = central_difference(lambda q: loss(scale0, q), q0, i, h=1e-6)
+        assert abs(float(gq[i]) - fd) <= 1e-6 * max(abs(fd), 1e-3), (i, float(gq[i]), fd)
+
+
+def test_non_converging_scenario_is_flagged(ieee13):
+    sol = ng.power_flow_3ph(ieee13, jnp.stack([jnp.ones(15), jnp.full(15, 60.0)]))
+    assert np.asarray(sol.converged).tolist() == [True, False]
+    assert bool(jnp.all(jnp.isnan(sol.v_pu[1]))) and bool(jnp.all(jnp.isfinite(sol.v_pu[0])))
+
+
+def test_replicated_copies_see_the_original_voltages(ieee13):
+    big = ng.replicate(ieee13, 4)
+    assert big.n_node == 3 + 4 * (ieee13.n_node - 3) and big.n_load == 4 * ieee13.n_load
+    a, b = ng.power_flow_3ph(ieee13), ng.power_flow_3ph(big)
+    rest = np.setdiff1d(np.arange(ieee13.n_node), np.asarray(ieee13.source_nodes))
+    for k in range(4):
+        part = np.asarray(b.v_pu)[3 + k * rest.size : 3 + (k + 1) * rest.size]
+        assert np.max(np.abs(part - np.asarray(a.v_pu)[rest])) <= 1e-8
+
+
+def test_bad_inputs(ieee13, tmp_path):
+    with pytest.raises(ValueError, match="No OpenDSS circuit"):
+        ng.from_opendss(tmp_path / "missing.dss")
+    storage = tmp_path / "storage.dss"
+    storage.write_text(f'redirect "{IEEE13}"\nnew storage.s1 bus1=675 kv=4.16 kwrated=100\n')
+    with pytest.raises(ValueError, match="Unsupported OpenDSS elements"):
+        ng.from_opendss(storage)
+    zipv = tmp_path / "zipv.dss"
+    zipv.write_text(f'redirect "{IEEE13}"\nedit load.671 model=3\n')
+    with pytest.raises(ValueError, match="load model 3"):
+        ng.from_opendss(zipv)
+    with pytest.raises(ValueError, match="unknown nodes"):
+        ng.from_opendss(IEEE13, der=["675.1", "999.1"])
+    with pytest.raises(ValueError, match="taps"):
+        ng.from_opendss(IEEE13, taps="newton")
+    with pytest.raises(ValueError, match="load_scale"):
+        ng.power_flow_3ph(ieee13, jnp.ones(3))
+    with pytest.raises(ValueError, match="der_q"):
+        ng.power_flow_3ph(ieee13, None, None, jnp.ones((2, 2)))
+    with pytest.raises(ValueError, match="MultiphaseFeeder"):
+        ng.power_flow_3ph(ng.ieee33())
+    with pytest.raises(ValueError, match="copies"):
+        ng.replicate(ieee13, 0)
