@@ -6,6 +6,7 @@ from ._data import (
     Dataset as Dataset,
     load_dataset as load_dataset,
     make_dataset as make_dataset,
+    multiphase_dataset as multiphase_dataset,
     profile_dataset as profile_dataset,
 )
 from ._feeder import (
@@ -38,7 +39,11 @@ from ._metrics import (
     surrogate_table as surrogate_table,
 )
 from ._multiphase import (
+    ExactMultiphase as ExactMultiphase,
+    MultiphaseLinear as MultiphaseLinear,
     MultiphaseSolution as MultiphaseSolution,
+    exact_voltages as exact_voltages,
+    linear_model_3ph as linear_model_3ph,
     opendss_voltages as opendss_voltages,
     power_flow_3ph as power_flow_3ph,
 )

@@ -292,3 +292,59 @@ def profile_dataset(
                   first_step=int(np.asarray(profiles.step)[0]), start=profiles.start)  # fmt: skip
     return Dataset(p, q, _local(sol.v), feeder.name,
                    feeder.fingerprint(), int(seed), _recipe(recipe))  # fmt: skip
+
+
+def multiphase_dataset(
+    feeder,
+    n_samples: int,
+    *,
+    seed: int = 0,
+    load_spread: float = 0.5,
+    pv_ratio: float = 1.0,
+    random_vars: bool = True,
+    mesh: Mesh | None = None,
+) -> Dataset:
+    """Scenarios of a multiphase feeder on per-node vectors, with exact unbalanced voltages.
+
+    The feeder's own loads stay at nominal (with their OpenDSS models); each scenario adds
+    per-node constant-power net loads: per node and independently, `u P0_n` and `u' Q0_n`
+    with `u, u' ~ U(-load_spread, load_spread)` (`P0_n`, `Q0_n` the nominal power of the
+    load branches drawing from node `n`, so a node's load spans 1 -+ `load_spread` of
+    nominal), minus PV at every DER node, `U(0, pv_ratio) |S0_n|`, and, with
+    `random_vars`, minus each DER's var injection `U(q_min, q_max)`. Same seed, same bytes.
+
+    **Returns:**
+
+    A [`neogrid_jax.Dataset`][] whose `p`, `q` are the per-node net loads (MW / MVAr) and
+    `v` the exact node voltages (p.u.).
+
+    **Raises:**
+
+    `ValueError` for a bad `n_samples` or spreads, or if a power flow does not converge.
+    """
+    from ._multiphase import power_flow_3ph
+
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
+    if not (0 <= load_spread < 1) or not (pv_ratio >= 0):
+        raise ValueError("`load_spread` must lie in [0, 1) and `pv_ratio` be non-negative.")
+    n = feeder.n_node
+    s0 = np.zeros(n, complex)
+    np.add.at(s0, np.asarray(feeder.load_a), np.asarray(feeder.load_s) / 1e6)
+    rng = np.random.default_rng(seed)
+    p = s0.real * rng.uniform(-load_spread, load_spread, (n_samples, n))
+    q = s0.imag * rng.uniform(-load_spread, load_spread, (n_samples, n))
+    der = np.asarray(feeder.der_nodes)
+    p[:, der] -= rng.uniform(0.0, pv_ratio, (n_samples, der.size)) * np.abs(s0[der])
+    if random_vars:
+        lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+        q[:, der] -= rng.uniform(lo, hi, (n_samples, der.size))
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    sol = power_flow_3ph(feeder, net_p=p, net_q=q, mesh=mesh)
+    ok = gather(sol.converged)
+    if not ok.all():
+        raise ValueError(f"{int((~ok).sum())} of {n_samples} power flows did not converge.")
+    recipe = dict(source="multiphase", load_spread=float(load_spread), pv_ratio=float(pv_ratio),
+                  random_vars=bool(random_vars), n_samples=int(n_samples))  # fmt: skip
+    return Dataset(p, q, _local(sol.v_pu), feeder.name, feeder.fingerprint(), int(seed),
+                   _recipe(recipe))  # fmt: skip

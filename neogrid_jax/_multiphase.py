@@ -105,6 +105,13 @@ def der_currents(feeder: MultiphaseFeeder, v, p, q) -> Complex[Array, " n"]:
     return jnp.zeros(v.shape[-1], v.dtype).at[d].add(jnp.conj(s / v[d]))
 
 
+@_standard
+def nodal_currents(v, p, q) -> Complex[Array, " n"]:
+    """The current of constant-power net loads `p + j q` (MW, MVAr, consumption positive)
+    drawn from every node to ground."""
+    return -jnp.conj((p + 1j * q) * 1e6 / v)
+
+
 class _BlockTree(eqx.Module):
     """`Y^{-1} b` for a radial multiphase network: a block LU of 3 x 3 bus blocks.
 
@@ -254,10 +261,12 @@ class ZBus3ph(eqx.Module):
         return jax.lax.complex(x[:n], x[n:]) * self.feeder.v_base
 
     @_standard
-    def __call__(self, x, scale, der_p, der_q):
+    def __call__(self, x, scale, der_p, der_q, net_p=None, net_q=None):
         f = self.feeder
         v = self.voltage(x)
         i = f.i_source + load_currents(f, v, scale) + der_currents(f, v, der_p, der_q)
+        if net_p is not None:
+            i = i + nodal_currents(v, net_p, net_q)
         if self.method == "tree":
             w = self.tree(i) / f.v_base
             return jnp.concatenate([w.real, w.imag])
@@ -283,6 +292,8 @@ def power_flow_3ph(
     load_scale: Float[ArrayLike, "*batch l"] | None = None,
     der_p: Float[ArrayLike, "*batch d"] | None = None,
     der_q: Float[ArrayLike, "*batch d"] | None = None,
+    net_p: Float[ArrayLike, "*batch n"] | None = None,
+    net_q: Float[ArrayLike, "*batch n"] | None = None,
     *,
     method: str = "auto",
     tol: float = 1e-12,
@@ -294,14 +305,17 @@ def power_flow_3ph(
     """The exact unbalanced power flow, batched over scenarios.
 
     A scenario is one multiplier per load element (`load_scale`, applied to its P and
-    Q; default 1) and the DERs' injections (`der_p`, `der_q`, MW / MVAr per DER,
-    injection positive; default 0). Any of them may carry a leading batch axis `B`;
-    the others broadcast.
+    Q; default 1), the DERs' injections (`der_p`, `der_q`, MW / MVAr per DER, injection
+    positive; default 0), and optional constant-power net loads at every node (`net_p`,
+    `net_q`, MW / MVAr per node to ground, consumption positive; the per-node vectors the
+    surrogates and volt-var rules work on). Any of them may carry a leading batch axis
+    `B`; the others broadcast.
 
     **Arguments:**
 
     - `feeder`: a [`neogrid_jax.MultiphaseFeeder`][] (see [`neogrid_jax.from_opendss`][]).
-    - `load_scale`: `(L,)` or `(B, L)`; `der_p`, `der_q`: `(d,)` or `(B, d)`.
+    - `load_scale`: `(L,)` or `(B, L)`; `der_p`, `der_q`: `(d,)` or `(B, d)`;
+        `net_p`, `net_q`: `(N,)` or `(B, N)`.
     - `method`: `"dense"` (`Z = Y^{-1}`, any topology), `"tree"` (block LU over the bus
         tree: radial circuits, linear in size) or `"auto"` (dense up to 600 nodes).
     - `tol`: stop when no node voltage moves by more than `tol` per unit.
@@ -326,24 +340,26 @@ def power_flow_3ph(
     scale = _batch(load_scale, "load_scale", feeder.n_load, 1.0, dtype)
     dp = _batch(der_p, "der_p", feeder.n_der, 0.0, dtype)
     dq = _batch(der_q, "der_q", feeder.n_der, 0.0, dtype)
-    batch = max(a.shape[0] if a.ndim == 2 else 0 for a in (scale, dp, dq))
+    npq = _batch(net_p, "net_p", feeder.n_node, 0.0, dtype)
+    nqq = _batch(net_q, "net_q", feeder.n_node, 0.0, dtype)
+    batch = max(a.shape[0] if a.ndim == 2 else 0 for a in (scale, dp, dq, npq, nqq))
     zmap = ZBus3ph(feeder, method)
     solver = Anderson(history=3, rtol=0.0, atol=tol, max_steps=max_steps) if solver is None \
         else solver  # fmt: skip
 
-    def one(s, p, q):
-        sol = fixed_point(lambda x, args: zmap(x, *args), zmap.start(), (s, p, q), solver=solver,
-                          throw=False)  # fmt: skip
+    def one(s, p, q, np_, nq_):
+        sol = fixed_point(lambda x, args: zmap(x, *args), zmap.start(), (s, p, q, np_, nq_),
+                          solver=solver, throw=False)  # fmt: skip
         v = zmap.voltage(sol.value)
         with jax.numpy_dtype_promotion("standard"):
             v_pu = v / feeder.v_base
         return v, physical_result(sol.result, v_pu), sol.stats
 
     if batch:
-        args = [jnp.broadcast_to(a, (batch, a.shape[-1])) for a in (scale, dp, dq)]
+        args = [jnp.broadcast_to(a, (batch, a.shape[-1])) for a in (scale, dp, dq, npq, nqq)]
         v, result, stats = chunked(one, mesh, chunk_size, *args)
     else:
-        v, result, stats = one(scale, dp, dq)
+        v, result, stats = one(scale, dp, dq, npq, nqq)
     ok = (result == RESULTS.successful)[..., None]
     with jax.numpy_dtype_promotion("standard"):
         v_pu = jnp.where(ok, jnp.abs(v) / feeder.v_base, jnp.nan)
@@ -393,3 +409,90 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     if not c.Solution.Converged:
         raise RuntimeError("OpenDSS did not converge.")
     return [n.lower() for n in c.YNodeOrder], np.asarray(c.YNodeVarray).view(complex)
+
+
+@eqx.filter_jit
+def linear_model_3ph(feeder: MultiphaseFeeder):
+    """`(v0, R, X)` of the fixed-point linearisation around the no-load voltages.
+
+    Bernstein & Dall'Anese, "Linear power-flow models in multiphase distribution networks"
+    (IEEE ISGT Europe 2017): the first Z-bus step from the no-load voltages `w`,
+    `V ~ w + Z (I_loads(w) + I_net(w))`, with the current of a constant-power net load
+    `s` at node `n` linearised as `-conj(s) / conj(w_n)`. Its magnitude, linearised in
+    the net loads, is `|v| = v0 - R p - X q` per unit, `p`, `q` in MW / MVAr
+    (consumption positive) at every node; `v0` includes the feeder's own loads at their
+    nominal power.
+    """
+    with jax.numpy_dtype_promotion("standard"):
+        w = feeder.v_noload
+        z = jnp.linalg.inv(feeder.y)
+        base = w + z @ load_currents(feeder, w, jnp.ones(feeder.n_load))
+        unit = jnp.conj(base) / jnp.abs(base)
+        k = unit[:, None] * z / jnp.conj(w)[None, :]
+        v0 = jnp.abs(base) / feeder.v_base
+        scale = 1e6 / feeder.v_base[:, None]
+        return v0, scale * k.real, scale * k.imag
+
+
+class MultiphaseLinear(eqx.Module):
+    """The multiphase linear model `v = v0 - R p - X q` on per-node net loads (p.u.).
+
+    It stands where LinDistFlow stands for single-phase feeders: built from the feeder
+    alone ([`neogrid_jax.linear_model_3ph`][]: Bernstein & Dall'Anese's fixed-point
+    linearisation).
+    """
+
+    v0: Float[Array, " n"]
+    R: Float[Array, "n n"]
+    X: Float[Array, "n n"]
+    feeder_hash: str = eqx.field(static=True, default="")
+
+    def __init__(self, feeder: MultiphaseFeeder | None = None, *, v0=None, R=None, X=None,
+                 feeder_hash: str = ""):  # fmt: skip
+        if feeder is not None:
+            v0, R, X = linear_model_3ph(feeder)
+            feeder_hash = feeder.fingerprint()
+        if v0 is None or R is None or X is None:
+            raise ValueError("MultiphaseLinear needs a `feeder` (or `v0`, `R` and `X`).")
+        self.v0, self.R, self.X = jnp.asarray(v0), jnp.asarray(R), jnp.asarray(X)
+        self.feeder_hash = feeder_hash
+
+    @property
+    def n_bus(self) -> int:
+        return int(self.v0.shape[0])
+
+    def __call__(self, p, q):
+        p, q = jnp.asarray(p), jnp.asarray(q)
+        if p.shape != q.shape or p.shape[-1] != self.n_bus:
+            raise ValueError(f"`p` and `q` must have one shape (..., {self.n_bus}).")
+        return self.v0 - p @ self.R.T - q @ self.X.T
+
+
+class ExactMultiphase(eqx.Module):
+    """The exact unbalanced power flow as a model `v = model(p, q)` on per-node net loads,
+    like the surrogates (the feeder's own loads stay at nominal, with their models)."""
+
+    feeder: MultiphaseFeeder
+
+    @property
+    def n_bus(self) -> int:
+        return self.feeder.n_node
+
+    def __call__(self, p, q):
+        return power_flow_3ph(self.feeder, net_p=p, net_q=q).v_pu
+
+
+def exact_voltages(feeder, p, q, *, mesh: Mesh | None = None):
+    """`(v, converged)`: exact voltage magnitudes (p.u.) at per-node net loads `p`, `q`.
+
+    The one entry the evaluations use for both kinds of feeder: the radial power flow of
+    a [`neogrid_jax.Feeder`][], or the unbalanced one of a [`neogrid_jax.MultiphaseFeeder`][]
+    (its own loads at nominal, `p`, `q` as constant-power net loads at every node).
+    """
+    from ._powerflow import power_flow
+
+    if isinstance(feeder, MultiphaseFeeder):
+        sol = power_flow_3ph(feeder, net_p=p, net_q=q, mesh=mesh)
+        return sol.v_pu, sol.converged
+    sol = power_flow(feeder, p, q, mesh=mesh)
+    return sol.v, sol.converged

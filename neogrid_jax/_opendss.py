@@ -104,6 +104,40 @@ class MultiphaseFeeder(eqx.Module):
                 f"({s.size} branches, {s.real.sum() / 1e6:.3g} MW / {s.imag.sum() / 1e6:.3g} "
                 f"MVAr), {self.n_der} DERs, {len(self.taps)} frozen regulator taps")  # fmt: skip
 
+    # The single-phase pipeline (datasets, surrogates, VVO, VVC) reads these names.
+    @property
+    def n_bus(self) -> int:
+        """Number of nodes (the surrogates' and rules' per-node vectors)."""
+        return self.n_node
+
+    @property
+    def der_buses(self) -> Int[Array, " d"]:
+        """The DER nodes (the name the single-phase code uses)."""
+        return self.der_nodes
+
+    @property
+    def bus_names(self) -> tuple[str, ...]:
+        return self.node_names
+
+    @property
+    def X(self) -> Float[Array, "n n"]:
+        """Sensitivity of |v| (p.u.) to per-node reactive net load (MVAr), from
+        [`neogrid_jax.MultiphaseLinear`][]."""
+        from ._multiphase import linear_model_3ph
+
+        return linear_model_3ph(self)[2]
+
+    def fingerprint(self) -> str:
+        """A short hash of the feeder's data."""
+        import hashlib
+
+        h = hashlib.sha256(self.name.encode())
+        for a in (self.y, self.i_source, self.load_s, self.load_model, self.der_nodes,
+                  self.q_hat, self.q_min, self.q_max):  # fmt: skip
+            h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
+        h.update(repr(self.taps).encode())
+        return h.hexdigest()[:16]
+
     def node_index(self, names: Sequence[str]) -> np.ndarray:
         """Indices of nodes named `"bus.phase"` (case-insensitive)."""
         pos = {n: i for i, n in enumerate(self.node_names)}

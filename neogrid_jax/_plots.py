@@ -165,3 +165,34 @@ def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *
     fig.autofmt_xdate()
     _finish(plt, fig, ax, path, xlabel="", ylabel="bus voltage (p.u.)", title=title,
             guides=limits, legend=0)  # fmt: skip
+
+
+def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], path, *, title: str,
+                        limits=(0.95, 1.05)):  # fmt: skip
+    """Node voltages against distance from the source, one panel per phase.
+
+    **Arguments:**
+
+    - `distance`: each node's distance from the source (km), `(N,)`.
+    - `phases`: each node's phase (1, 2, 3), `(N,)`.
+    - `profiles`: label -> node voltages (p.u.), `(N,)` each.
+    - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
+    """
+    plt = _pyplot()
+    distance, phases = np.asarray(distance), np.asarray(phases)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharey=True)
+    for ax, ph, name in zip(axes, (1, 2, 3), ("a", "b", "c")):
+        at = np.nonzero(phases == ph)[0]
+        order = at[np.argsort(distance[at])]
+        for k, (label, v) in enumerate(profiles.items()):
+            ax.plot(distance[order], np.asarray(v)[order], ".", ms=3, color=f"C{k}", label=label)
+        for y in limits:
+            ax.axhline(y, color="grey", ls="--", lw=0.8)
+        ax.set_title(f"phase {name}")
+        ax.set_xlabel("distance from the source (km)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("|v| (p.u.)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, y=1.03)
+    _save(fig, path)
+    plt.close(fig)

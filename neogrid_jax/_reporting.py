@@ -27,6 +27,7 @@ def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> l
         plot_curves,
         plot_duration_curves,
         plot_parity,
+        plot_phase_profiles,
         plot_rules,
         plot_voltage_profile,
         plot_week,
@@ -39,12 +40,20 @@ def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> l
     profiles.update(
         {f"VVC {lab}": b["profile"] for lab, b in bands.items() if lab != "No correction"}
     )
-    numbering = "paper" if t.bus_offset else "pandapower"
     which = "test scenario 80" if t.profiles is None else "the hottest VVO quarter-hour"
-    plot_voltage_profile(profiles, out / "voltage_profile.png",
-                         bus_labels=[b + t.bus_offset for b in feeder.bus_names],
-                         title=f"{feeder.name}: exact AC voltages, {which} ({numbering} bus "
-                               "numbering)")  # fmt: skip
+    if t.multiphase:
+        keep = {k: v for k, v in profiles.items()
+                if k in ("No correction", f"VVO {NN}", f"VVC {NN}", f"VVC {AC_REFERENCE}")}  # fmt: skip
+        plot_phase_profiles(feeder.distance, [int(n.split(".")[1]) for n in feeder.node_names],
+                            keep, out / "voltage_profile.png",
+                            title=f"{feeder.name}: exact unbalanced voltages, {which}, before and "
+                                  "after control")  # fmt: skip
+    else:
+        numbering = "paper" if t.bus_offset else "pandapower"
+        plot_voltage_profile(profiles, out / "voltage_profile.png",
+                             bus_labels=[b + t.bus_offset for b in feeder.bus_names],
+                             title=f"{feeder.name}: exact AC voltages, {which} ({numbering} bus "
+                                   "numbering)")  # fmt: skip
     plot_rules({t.default_rule: rules[t.default_rule], NN: rules[NN],
                 AC_REFERENCE: rules[AC_REFERENCE]}, out / "vvc_rules.png",
                reference=t.default_rule)  # fmt: skip

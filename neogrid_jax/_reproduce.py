@@ -27,10 +27,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ._data import Dataset, load_dataset, make_dataset, profile_dataset
+from ._data import Dataset, load_dataset, make_dataset, multiphase_dataset, profile_dataset
 from ._feeder import FEEDERS, SIMBENCH_PREFIX, Feeder, der_load_scale
 from ._io import atomic_savez, atomic_write_text, file_digest, json_digest, read_npz
 from ._metrics import Table, surrogate_table
+from ._multiphase import MultiphaseLinear
+from ._opendss import MultiphaseFeeder
 from ._powerflow import power_flow
 from ._profiles import Profiles, simbench
 from ._rules import check_rule, ieee1547_default, spectral_radius
@@ -61,6 +63,8 @@ _FILE_KEYS = {LIN: "lin", LS: "ls", NN: "nn"}
 RULE_KEYS = {**_FILE_KEYS, AC_REFERENCE: "ac"}
 PAPER_DEFAULT = "Initial weights"
 SIMBENCH_DEFAULT = "IEEE 1547 default (initial weights)"
+MULTIPHASE_LINEAR = "Linear (fixed point)"
+OPENDSS_PREFIX = "opendss:"
 MSE_COLUMN = "mean (v-1)^2 (p.u.^2)"
 
 
@@ -77,7 +81,7 @@ class Target:
     """
 
     name: str
-    feeder: Feeder
+    feeder: Feeder | MultiphaseFeeder
     description: str
     paper: bool
     scaled_perturbation: bool
@@ -86,16 +90,39 @@ class Target:
 
     @property
     def default_rule(self) -> str:
-        return PAPER_DEFAULT if self.profiles is None else SIMBENCH_DEFAULT
+        return PAPER_DEFAULT if self.profiles is None and not self.multiphase else SIMBENCH_DEFAULT
+
+    @property
+    def multiphase(self) -> bool:
+        return isinstance(self.feeder, MultiphaseFeeder)
+
+    @property
+    def linear_label(self) -> str:
+        """The linear model's row: LinDistFlow, or its multiphase counterpart."""
+        return MULTIPHASE_LINEAR if self.multiphase else LIN
+
+
+def _file_key(label: str) -> str:
+    """The file key (`model_<key>.npz`, `rule_<key>.npz`) of a row label."""
+    return {NN: "nn", LS: "ls", AC_REFERENCE: "ac"}.get(label, "lin")
 
 
 def resolve_target(name: str) -> Target:
-    """A built-in feeder (`ng.feeder_by_name`'s names) or `simbench:CODE`.
+    """A built-in feeder (`ng.feeder_by_name`'s names), `simbench:CODE` or
+    `opendss:PATH` (a multiphase OpenDSS circuit).
 
     **Raises:**
 
     `ValueError` naming the known feeders for an unknown name.
     """
+    if name.startswith(OPENDSS_PREFIX):
+        from ._opendss import from_opendss
+
+        feeder = from_opendss(name[len(OPENDSS_PREFIX) :])
+        desc = (f"OpenDSS circuit {feeder.name} ({feeder.n_node} nodes), a single-phase DER at "
+                f"each of the {feeder.n_der} nodes loads draw from, q_hat = 0.44 x their kVA, "
+                "with PV")  # fmt: skip
+        return Target(name, feeder, desc, False, False, 0)
     if name.startswith(SIMBENCH_PREFIX):
         code = name[len(SIMBENCH_PREFIX) :]
         feeder, profiles = simbench(code)
@@ -104,7 +131,8 @@ def resolve_target(name: str) -> Target:
         return Target(name, feeder, desc, False, False, 0, profiles)
     if name not in FEEDERS:
         raise ValueError(
-            f"unknown feeder {name!r}; known: {', '.join(FEEDERS)}, or {SIMBENCH_PREFIX}CODE"
+            f"unknown feeder {name!r}; known: {', '.join(FEEDERS)}, {SIMBENCH_PREFIX}CODE, "
+            f"or {OPENDSS_PREFIX}PATH"
         )
     spec = FEEDERS[name]
     return Target(name, spec.build(), spec.description, spec.paper, spec.scaled_perturbation,
@@ -126,6 +154,12 @@ def settings_for(feeder_name: str, seed: int, quick: bool) -> dict:
             vvo_hot_steps=12 if quick else 96, vvo_random_steps=12 if quick else 96,
             vvo_workers=1 if quick else 2,
             vvc_train_steps=128 if quick else 512, vvc_epochs=4 if quick else 60, vvc_batch=32,
+        )  # fmt: skip
+    elif feeder_name.startswith(OPENDSS_PREFIX):
+        s.update(
+            n_dataset1=3000 if quick else 20_000, n_dataset2=100, load_spread=0.5, pv_ratio=1.0,
+            vvo_scenarios=4 if quick else 20, vvo_workers=1 if quick else 2,
+            vvc_epochs=5 if quick else 60, vvc_batch=16,
         )  # fmt: skip
     else:
         s.update(
@@ -260,9 +294,15 @@ class Scenarios:
 
 def _data_paper(run: Run) -> tuple[dict, Scenarios]:
     s, feeder = run.settings, run.feeder
-    q_scale = der_load_scale(feeder) if run.target.scaled_perturbation else None
-    d1 = make_dataset(feeder, s["n_dataset1"], seed=run.seed, q_scale=q_scale)
-    d2 = make_dataset(feeder, s["n_dataset2"], seed=run.seed + 1, q_perturbation=None)
+    if run.target.multiphase:  # per-node load variation and PV, exact unbalanced voltages
+        kw = dict(load_spread=s["load_spread"], pv_ratio=s["pv_ratio"])
+        d1 = multiphase_dataset(feeder, s["n_dataset1"], seed=run.seed, **kw)
+        d2 = multiphase_dataset(feeder, s["n_dataset2"], seed=run.seed + 1, random_vars=False,
+                                **kw)  # fmt: skip
+    else:
+        q_scale = der_load_scale(feeder) if run.target.scaled_perturbation else None
+        d1 = make_dataset(feeder, s["n_dataset1"], seed=run.seed, q_scale=q_scale)
+        d2 = make_dataset(feeder, s["n_dataset2"], seed=run.seed + 1, q_perturbation=None)
     d1.save(run.out / "dataset1.npz")
     d2.save(run.out / "dataset2.npz")
     rec = dict(summary=f"dataset 1: {len(d1)} scenarios, dataset 2: {len(d2)} scenarios",
@@ -347,13 +387,14 @@ def _load_simbench(run: Run, record: dict) -> Scenarios:
 
 def _surrogates(run: Run, sc: Scenarios) -> tuple[dict, dict]:
     s = run.settings
-    models = {LIN: LinDistFlow(run.feeder), LS: fit_least_squares(sc.train1)}
+    linear = MultiphaseLinear(run.feeder) if run.target.multiphase else LinDistFlow(run.feeder)
+    models = {run.target.linear_label: linear, LS: fit_least_squares(sc.train1)}
     models[NN], hist = fit_mlp(sc.train1, hidden=s["mlp_hidden"], key=jax.random.PRNGKey(run.seed),
                                steps=s["mlp_steps"], batch_size=s["mlp_batch"],
                                learning_rate=s["mlp_lr"], progress=run.progress,
                                return_history=True)  # fmt: skip
     for label, m in models.items():
-        save_model(run.out / f"model_{_FILE_KEYS[label]}.npz", m)
+        save_model(run.out / f"model_{_file_key(label)}.npz", m)
     table = surrogate_table(models, sc.test1)
     mse = table.column("voltage MSE (p.u.^2)")
     rec = dict(table=table.as_dict(), nn_history=[float(h) for h in hist],
@@ -363,8 +404,9 @@ def _surrogates(run: Run, sc: Scenarios) -> tuple[dict, dict]:
 
 
 def _load_surrogates(run: Run, record: dict) -> dict:
-    return {label: load_model(run.out / f"model_{k}.npz", run.feeder)
-            for label, k in _FILE_KEYS.items()}  # fmt: skip
+    labels = (run.target.linear_label, LS, NN)
+    return {label: load_model(run.out / f"model_{_file_key(label)}.npz", run.feeder)
+            for label in labels}  # fmt: skip
 
 
 # ---- stage: VVO (Table 2) ----------------------------------------------------------------
@@ -372,7 +414,8 @@ def _load_surrogates(run: Run, record: dict) -> dict:
 
 def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
     simbench_run = run.target.profiles is not None
-    table, details = evaluate_vvo(run.feeder, {LIN: models[LIN], LS: models[LS], NN: models[NN]},
+    lin = run.target.linear_label
+    table, details = evaluate_vvo(run.feeder, {lin: models[lin], LS: models[LS], NN: models[NN]},
                                   *sc.vvo, workers=run.settings["vvo_workers"],
                                   limits=simbench_run, progress=run.progress)  # fmt: skip
     arrays = {}
@@ -400,7 +443,8 @@ def _load_vvo(run: Run, record: dict) -> dict:
 
 def _vvc_rules(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict, dict]:
     s = run.settings
-    rule_models = {NN: models[NN], LS: models[LS], LIN: models[LIN], AC_REFERENCE: "ac"}
+    lin = run.target.linear_label
+    rule_models = {NN: models[NN], LS: models[LS], lin: models[lin], AC_REFERENCE: "ac"}
     rules, histories, seconds = {}, {}, {}
     for label, m in rule_models.items():
         rules[label], hist = train_vvc(m, run.feeder, sc.vvc_train, epochs=s["vvc_epochs"],
@@ -408,7 +452,7 @@ def _vvc_rules(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict, dict]
                                        eps=s["vvc_eps"], key=jax.random.PRNGKey(run.seed + 2),
                                        progress=run.progress)  # fmt: skip
         histories[label], seconds[label] = hist["loss"], hist["seconds"]
-        save_model(run.out / f"rule_{RULE_KEYS[label]}.npz", rules[label])
+        save_model(run.out / f"rule_{_file_key(label)}.npz", rules[label])
     rules[run.target.default_rule] = ieee1547_default(run.feeder, s["vvc_eps"])
     return rules, histories, seconds
 
@@ -449,7 +493,8 @@ def _bands(labels, arrays) -> dict:
 
 
 def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
-    rules = {label: load_model(run.out / f"rule_{k}.npz") for label, k in RULE_KEYS.items()}
+    labels = (NN, LS, run.target.linear_label, AC_REFERENCE)
+    rules = {label: load_model(run.out / f"rule_{_file_key(label)}.npz") for label in labels}
     rules[run.target.default_rule] = ieee1547_default(run.feeder, run.settings["vvc_eps"])
     meta, arrays = read_npz(run.out / "vvc.npz", "VVC results")
     return rules, _bands(meta["labels"], arrays)

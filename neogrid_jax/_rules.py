@@ -11,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._feeder import Feeder
+from ._opendss import MultiphaseFeeder
 
 V_REF_BOUNDS = (0.95, 1.05)
 DELTA_MAX = 0.03
@@ -90,8 +91,12 @@ def stability_row_sums(feeder: Feeder) -> Float[Array, " d"]:
 
     `X_ij >= 0` is the reactance of the path shared by buses i and j, so the row sum is
     `sum_{branches e on the path of i} x_e * (number of DERs below e) / base_mva`: DER
-    counts are accumulated from the leaves up, then path sums from the root down.
+    counts are accumulated from the leaves up, then path sums from the root down. For a
+    multiphase feeder, the dense row sums of the linear model's `X` at the DER nodes.
     """
+    if isinstance(feeder, MultiphaseFeeder):
+        d = feeder.der_nodes
+        return jnp.sum(jnp.abs(feeder.X[d][:, d]), axis=1)
     parent = np.asarray(feeder.parent_static)
     order = np.asarray(feeder.order)
     levels = feeder.levels

@@ -11,6 +11,7 @@ import numpy as np
 
 from ._feeder import Feeder
 from ._io import array_digest, atomic_savez, read_npz
+from ._multiphase import MultiphaseLinear
 from ._rules import VoltVarRule
 from ._surrogates import MLP, LeastSquares, LinDistFlow
 
@@ -26,6 +27,8 @@ def _describe(model) -> dict:
         return dict(kind="MLP", n_bus=model.n_bus, hidden=list(model.hidden))
     if isinstance(model, VoltVarRule):
         return dict(kind="VoltVarRule", n_der=model.n_der)
+    if isinstance(model, MultiphaseLinear):
+        return dict(kind="MultiphaseLinear", n_bus=model.n_bus)
     raise ValueError(f"save_model does not know how to save a {type(model).__name__}.")
 
 
@@ -38,6 +41,9 @@ def _skeleton(meta: dict):
     kind = meta.get("kind")
     if kind == "LinDistFlow":
         return LinDistFlow(R=jnp.zeros((n, n)), X=jnp.zeros((n, n)), v0=meta["v0"], feeder_hash=h)
+    if kind == "MultiphaseLinear":
+        return MultiphaseLinear(v0=jnp.zeros(n), R=jnp.zeros((n, n)), X=jnp.zeros((n, n)),
+                                feeder_hash=h)  # fmt: skip
     if kind == "LeastSquares":
         return LeastSquares(jnp.zeros((n, 2 * n)), jnp.zeros(n), h)
     if kind == "MLP":

@@ -16,7 +16,9 @@ from ._data import Dataset
 from ._feeder import Feeder
 from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, fixed_point
 from ._metrics import SolveError, Table, deviation_table
-from ._powerflow import ExactPowerFlow, ZBusMap, chunked, physical_result, power_flow
+from ._multiphase import ExactMultiphase, ZBus3ph, exact_voltages
+from ._opendss import MultiphaseFeeder
+from ._powerflow import ExactPowerFlow, ZBusMap, chunked, physical_result
 from ._progress import progress_bar
 from ._rules import (
     DELTA_MAX,
@@ -57,7 +59,7 @@ def _is_exact(model) -> bool:
         if model != "ac":
             raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
         return True
-    if isinstance(model, ExactPowerFlow):
+    if isinstance(model, ExactPowerFlow | ExactMultiphase):
         return True
     if not callable(model):
         raise ValueError("`model` must be callable as `model(p, q) -> v`, or 'ac'.")
@@ -91,6 +93,19 @@ def _loop(model, feeder: Feeder):
     convergence inside every loop step, at a fraction of the cost.
     """
     der = feeder.der_buses
+    if _is_exact(model) and isinstance(feeder, MultiphaseFeeder):
+        zmap3 = ZBus3ph(feeder)
+        zeros_l, zeros_d = jnp.ones(feeder.n_load), jnp.zeros(feeder.n_der)
+
+        def volts3(x):
+            return jnp.abs(zmap3.voltage(x)) / feeder.v_base
+
+        def fn3(x, args):
+            rule, p, q = args
+            q_net = q.at[der].add(-rule(volts3(x)[der]))
+            return zmap3(x, zeros_l, zeros_d, zeros_d, p, q_net)
+
+        return fn3, zmap3.start, volts3, None
     if _is_exact(model):
         zmap = ZBusMap(feeder)
 
@@ -430,10 +445,10 @@ def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1,
                 f"converge: {why}"
             )
         voltages[label] = np.asarray(sol.v)
-    pf = power_flow(feeder, p, q, mesh=mesh)
-    if not bool(jnp.all(pf.converged)):
+    v0, ok = exact_voltages(feeder, p, q, mesh=mesh)
+    if not bool(jnp.all(ok)):
         raise SolveError("The uncontrolled AC power flow of a scenario did not converge.")
-    voltages["No correction"] = np.asarray(pf.v)
+    voltages["No correction"] = np.asarray(v0)
     table = deviation_table("VVC on the exact AC power flow", voltages, thresholds=(0.05, 0.07),
                             limits=limits)  # fmt: skip
     return table, voltages

@@ -23,7 +23,7 @@ import numpy as np
 from ._feeder import Feeder
 from ._highs import DenseLP, silence_highs_banner
 from ._metrics import SolveError, Table, deviation_table
-from ._powerflow import power_flow
+from ._multiphase import MultiphaseLinear, exact_voltages
 from ._progress import progress_bar
 from ._surrogates import MLP, LeastSquares, LinDistFlow
 
@@ -69,7 +69,7 @@ def _affine_in_qg(model, feeder: Feeder):
     """(v = c(p, q) + G q_g): returns (c function, G) for affine models."""
     der = np.asarray(feeder.der_buses)
     n = feeder.n_bus
-    if isinstance(model, LinDistFlow):
+    if isinstance(model, LinDistFlow | MultiphaseLinear):
         g = np.asarray(model.X)[:, der]
     elif isinstance(model, LeastSquares):
         g = -np.asarray(model.W)[:, n + der]
@@ -619,7 +619,7 @@ class ExactVVO:
         self.lo, self.hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
 
         def volts(qg, p, q):
-            return power_flow(feeder, p, q.at[der].add(-qg)).v
+            return exact_voltages(feeder, p, q.at[der].add(-qg))[0]
 
         self._volts = jax.jit(volts)
         self._jac = jax.jit(jax.jacrev(volts))  # reverse mode: the power flow is a custom VJP
@@ -869,18 +869,18 @@ def evaluate_vvo(feeder: Feeder, models: dict, p, q, *, reference: bool = True,
         q0 = qg
         qn = q.copy()
         qn[:, der] -= qg
-        pf = power_flow(feeder, jnp.asarray(p), jnp.asarray(qn))
-        if not bool(jnp.all(pf.converged)):
+        v_exact, ok = exact_voltages(feeder, jnp.asarray(p), jnp.asarray(qn))
+        if not bool(jnp.all(ok)):
             raise VVOError(f"{label}: the AC power flow at the VVO setpoints did not converge.")
-        details[label] = dict(q_g=qg, v=np.asarray(pf.v), objective=[s.objective for s in sols],
+        details[label] = dict(q_g=qg, v=np.asarray(v_exact), objective=[s.objective for s in sols],
                               solve_time=[s.solve_time for s in sols],
                               n_binary=[s.n_binary for s in sols],
                               n_binary_interval=[s.n_binary_interval for s in sols],
                               fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
-    pf0 = power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
-    if not bool(jnp.all(pf0.converged)):
+    v0, ok0 = exact_voltages(feeder, jnp.asarray(p), jnp.asarray(q))
+    if not bool(jnp.all(ok0)):
         raise VVOError("The uncontrolled AC power flow of a scenario did not converge.")
-    details["No correction"] = dict(q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(pf0.v),
+    details["No correction"] = dict(q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(v0),
                                     solve_time=[0.0], fallbacks=0)  # fmt: skip
     times = {label: (float(np.median(d["solve_time"])), float(np.max(d["solve_time"])))
              for label, d in details.items()}  # fmt: skip

@@ -1,0 +1,282 @@
+"""Tests that can fail: break each guarded behaviour on purpose and run its test.
+
+For every entry below, the repository is copied to a scratch folder, one or two lines of
+the package are edited there (the behaviour broken on purpose), and the guarding test is
+run against the copy. A good test fails. Prints a Markdown table; exits non-zero if a
+mutation is not applied or a guarding test still passes.
+
+    python benchmarks/mutations.py [words to select entries by name]
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+SRC = str(Path(__file__).resolve().parents[1])
+DST = os.path.join(tempfile.gettempdir(), "neogrid-mutations")
+
+MUTATIONS = [
+    (
+        "relative-to-iterate convergence, no divergence check",
+        "neogrid_jax/_fixed_point.py",
+        [
+            (
+                "converged = (res <= self.atol + self.rtol * scale) & ~nonfinite",
+                "converged = (res <= self.atol + self.rtol * f_norm) & ~nonfinite",
+            ),
+            (
+                "diverged = ~converged & ((f_norm > bound) | (res > bound))",
+                "diverged = converged & False",
+            ),
+        ],
+        "tests/test_fixed_point.py -k 'no_fixed_point or absolute_terms or per_sample'",
+    ),
+    (
+        "gradient of a failed forward sample returned as a number",
+        "neogrid_jax/_fixed_point.py",
+        [
+            (
+                "grads = _where_leaves(grads, failed | (forward_result != RESULTS.successful))",
+                "grads = _where_leaves(grads, failed)",
+            )
+        ],
+        "tests/test_fixed_point.py -k bad_samples_inside_vmap",
+    ),
+    (
+        "closed loop reports success whatever the solver says",
+        "neogrid_jax/_vvc.py",
+        [
+            (
+                "        return v, result, sol.stats.steps\n",
+                "        return v, RESULTS.where(True, RESULTS.successful, result), sol.stats.steps\n",
+            )
+        ],
+        "tests/test_vvc.py -k without_equilibrium",
+    ),
+    (
+        "sweep voltage angles negated",
+        "neogrid_jax/_powerflow.py",
+        [
+            (
+                "        return jax.lax.complex(x[0], x[1])[np.asarray(self.tree[1])]",
+                "        return jax.lax.complex(x[0], -x[1])[np.asarray(self.tree[1])]",
+            )
+        ],
+        "tests/test_powerflow.py -k 'sweep_agrees'",
+    ),
+    (
+        "sweep gradient cut off at the power flow",
+        "neogrid_jax/_powerflow.py",
+        [
+            (
+                "        s_o = (jax.lax.complex(p, q) / self.base_mva)[order]",
+                "        s_o = jax.lax.stop_gradient(jax.lax.complex(p, q) / self.base_mva)[order]",
+            )
+        ],
+        "tests/test_powerflow.py -k 'sweep_gradient'",
+    ),
+    (
+        "VVO answers not verified",
+        "neogrid_jax/_vvo.py",
+        [("        if verify:\n            verify_vvo(self.model, self.feeder, p, q, sol)\n", "")]
+        * 1,
+        "tests/test_vvo.py -k every_answer_is_verified",
+    ),
+    (
+        "no fallback to the plain MILP when a fast-path check fails",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                "            except (_FastPathError, VVOError):\n                pass  # fall back to the plain interval-bound MILP below",
+                "            except (_FastPathError, VVOError):\n                raise",
+            )
+        ],
+        "tests/test_vvo.py -k corrupted_bounds",
+    ),
+    (
+        "incumbent check and objective check removed, cutoff off",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                "        if np.any(z_inc < low - slack) or np.any(z_inc > up + slack):",
+                "        if False:",
+            ),
+            ("        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):", "        if False:"),
+            (
+                '                    opts["objective_bound"] = float(cutoff)',
+                "                    pass",
+            ),
+        ],
+        "tests/test_vvo.py -k corrupted_bounds",
+    ),
+    (
+        "MILP bounds collapsed (no binary is ever free)",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                "        return z0 + np.minimum(a * lo, a * hi).sum(1), z0 + np.maximum(a * lo, a * hi).sum(1)",
+                "        return z0 + 0 * lo.sum(), z0 + 0 * hi.sum()",
+            )
+        ],
+        "tests/test_vvo.py -k brute_force",
+    ),
+    (
+        "LS LP built with the wrong sensitivity",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                "        g = -np.asarray(model.W)[:, n + der]",
+                "        g = -0.9 * np.asarray(model.W)[:, n + der]",
+            )
+        ],
+        "tests/test_vvo.py -k lp_models_verified_within_limits_and_optimal",
+    ),
+    (
+        "AC closed loop gradient cut at the rule",
+        "neogrid_jax/_vvc.py",
+        [
+            (
+                "            return zmap(x, p, q.at[der].add(-rule(volts(x)[der])))",
+                "            return zmap(x, p, q.at[der].add(-jax.lax.stop_gradient(rule(volts(x)[der]))) + 0 * rule.v_ref.sum())",
+            )
+        ],
+        "tests/test_vvc.py -k exact_ac_deq_gradient",
+    ),
+    (
+        "surrogate closed loop gradient cut at the rule",
+        "neogrid_jax/_vvc.py",
+        [
+            (
+                "        return model(p, q.at[der].add(-rule(v[der])))",
+                "        return model(p, q.at[der].add(-jax.lax.stop_gradient(rule(v[der]))))",
+            )
+        ],
+        "tests/test_vvc.py -k mlp_deq_gradient",
+    ),
+    (
+        "projection without the vertices",
+        "neogrid_jax/_rules.py",
+        [
+            (
+                "    return jnp.concatenate(points, axis=1), jnp.concatenate(ok, axis=1)",
+                "    return jnp.concatenate(points[:2], axis=1), jnp.concatenate(ok[:2], axis=1)",
+            )
+        ],
+        "tests/test_vvc.py -k qp",
+    ),
+    (
+        "DEQ gradient by unrolling the solver's steps",
+        "neogrid_jax/_vvc.py",
+        [
+            (
+                "        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0])",
+                "        v = unrolled_loop(model, feeder, rule, p, q, solver.max_steps)",
+            )
+        ],
+        "tests/test_vvc.py -k memory_does_not_grow",
+    ),
+    (
+        "stage files trusted without their digests",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                "                if file_digest(self.out / file) != expected:",
+                "                if False:",
+            )
+        ],
+        "tests/test_reproduce.py -k stage_cache",
+    ),
+    (
+        "profiles digest not checked",
+        "neogrid_jax/_io.py",
+        [('    if array_digest(*out) != meta.get("digest"):', "    if False:")],
+        "tests/test_profiles.py -k save_load",
+    ),
+    (
+        "interrupted stage keeps its old record",
+        "neogrid_jax/_reproduce.py",
+        [("        self._record_path(name).unlink(missing_ok=True)\n", "")],
+        "tests/test_reproduce.py -k end_to_end",
+    ),
+    (
+        "storage counted twice in the pandapower closed loop",
+        "neogrid_jax/_vvc.py",
+        [
+            (
+                '    for element in ("load", "sgen", "storage"):',
+                '    for element in ("load", "sgen"):',
+            )
+        ],
+        "tests/test_profiles.py -k der_controller",
+    ),
+    (
+        "flat start behind the 150-degree transformer",
+        "neogrid_jax/_vvc.py",
+        [('init="auto", max_iteration=50,', 'init="flat", max_iteration=50,')],
+        "tests/test_profiles.py -k der_controller",
+    ),
+    (
+        "element scaling ignored in the aggregation",
+        "neogrid_jax/_profiles.py",
+        [
+            (
+                "        weight = sign * tab.scaling.to_numpy(float) * active",
+                "        weight = sign * active",
+            )
+        ],
+        "tests/test_profiles.py -k scaling_and_in_service",
+    ),
+    (
+        "no tol check in power_flow",
+        "neogrid_jax/_powerflow.py",
+        [
+            (
+                '    if not (tol > 0):\n        raise ValueError(f"`tol` must be positive, got {tol}.")\n',
+                "",
+            )
+        ],
+        "tests/test_powerflow.py -k bad_method_dtype_and_tol",
+    ),
+]
+
+
+def main():
+    only = sys.argv[1:]
+    env = dict(os.environ, PYTHONPATH=DST)
+    results = []
+    for name, path, edits, tests in MUTATIONS:
+        if only and not any(o in name for o in only):
+            continue
+        shutil.rmtree(DST, ignore_errors=True)
+        shutil.copytree(
+            SRC, DST, ignore=shutil.ignore_patterns(".venv", ".git", "results", "__pycache__")
+        )
+        text = open(f"{DST}/{path}").read()
+        for old, new in edits:
+            if old not in text:
+                results.append((name, "MUTATION NOT APPLIED"))
+                break
+            text = text.replace(old, new)
+        else:
+            open(f"{DST}/{path}", "w").write(text)
+            cmd = f"cd {DST} && {sys.executable} -m pytest -x -q -p no:cacheprovider {tests}"
+            proc = subprocess.run(cmd, shell=True, env=env, capture_output=True, text=True)
+            tail = (
+                proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else proc.stderr[-200:]
+            )
+            results.append(
+                (name, ("FAILS (good)" if proc.returncode != 0 else "PASSES (bad)") + f": {tail}")
+            )
+        print(results[-1], flush=True)
+    print("\n| broken on purpose | the guarding test |\n|---|---|")
+    for name, res in results:
+        print(f"| {name} | {res} |")
+    shutil.rmtree(DST, ignore_errors=True)
+    sys.exit(0 if all(r.startswith("FAILS") for _, r in results) else 1)
+
+
+if __name__ == "__main__":
+    main()
