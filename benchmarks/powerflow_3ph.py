@@ -5,11 +5,13 @@
    and on `--scenarios` random scenarios (each load scaled by U(0.5, 1.5), PV injections
    of U(0, 50) kW and U(-20, 20) kvar at 5 random DER nodes), max relative |dV| per node.
 2. **Speed**, side by side in one run: `--speed` IEEE 123 scenarios (random load scalings)
-   through `ng.power_flow_3ph` (batched, after a compiling warm-up) against OpenDSS snap
-   solves in a loop over the same scenarios (each load's kW/kvar set through the API, then
-   `Solve`), as power flows per second.
+   through `ng.power_flow_3ph` (batched, after a compiling warm-up; at tol 1e-12 and 1e-6)
+   against OpenDSS snap solves in a loop over the same scenarios (each load's kW/kvar set
+   through the API, then `Solve`; at OpenDSS's default tolerance and at 1e-12), as power
+   flows per second.
 3. **Cost against size**: IEEE 123 replicated behind its source (`ng.replicate`) to about
-   3,000 nodes, the dense Z-bus and the block-tree methods, microseconds per scenario.
+   3,000 nodes, the dense Z-bus and the block-tree methods, microseconds per scenario,
+   with the fitted exponent of each.
 
     python benchmarks/powerflow_3ph.py [--scenarios 200] [--speed 10000]
 """
@@ -52,26 +54,38 @@ def validate(n_scenarios):
         sites = [np.sort(rng.choice(feeder.n_der, 5, replace=False)) for _ in range(n_scenarios)]
         for k, s in enumerate(sites):
             p[k, s], q[k, s] = rng.uniform(0, 0.05, 5), rng.uniform(-0.02, 0.02, 5)
-        nominal = ng.power_flow_3ph(feeder)
-        err0 = np.max(np.abs(np.asarray(nominal.v) - reference(path, feeder)) / np.abs(reference(path, feeder)))
-        batch = ng.power_flow_3ph(feeder, scale, p, q)
-        errs, failed = [], 0
+        ref0 = reference(path, feeder)
+        refs, failed = [], 0
         for k, s in enumerate(sites):
             try:
-                ref = reference(path, feeder, scale[k], [feeder.der_names[i] for i in s], p[k, s], q[k, s])
+                refs.append(reference(path, feeder, scale[k], [feeder.der_names[i] for i in s],
+                                      p[k, s], q[k, s]))  # fmt: skip
             except RuntimeError:  # OpenDSS itself did not converge at tolerance 1e-12
+                refs.append(None)
                 failed += 1
-                continue
-            errs.append(np.max(np.abs(np.asarray(batch.v[k]) - ref) / np.abs(ref)))
-        rows.append((name, feeder.n_node, feeder.n_load, err0, max(errs) if errs else float("nan"),
-                     len(errs), failed, bool(np.all(batch.converged))))  # fmt: skip
-    print("| feeder | nodes | loads | nominal: max rel dV | random: max rel dV | scenarios compared | OpenDSS not converged | all ours converged |")
-    print("|---|---:|---:|---:|---:|---:|---:|---|")
-    for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]:.1e} | {r[4]:.1e} | {r[5]} | {r[6]} | {r[7]} |")
+        errs = {}
+        for method in ("dense", "tree"):
+            nominal = ng.power_flow_3ph(feeder, method=method)
+            err0 = np.max(np.abs(np.asarray(nominal.v) - ref0) / np.abs(ref0))
+            batch = ng.power_flow_3ph(feeder, scale, p, q, method=method)
+            e = [np.max(np.abs(np.asarray(batch.v[k]) - r) / np.abs(r))
+                 for k, r in enumerate(refs) if r is not None]  # fmt: skip
+            errs[method] = (err0, max(e), bool(np.all(batch.converged)))
+        rows.append((name, feeder.n_node, feeder.n_load, feeder.n_der,
+                     "line-line" if np.all(np.asarray(feeder.der_b) >= 0) else "node-ground",
+                     errs, n_scenarios - failed))  # fmt: skip
+    print("Max relative |dV| per node against OpenDSS (tolerance 1e-12, same frozen taps, "
+          "controls off), at nominal and on random scenarios:")  # fmt: skip
+    print("| feeder | nodes | loads | DER sites | dense: nominal | dense: random | "
+          "tree: nominal | tree: random | scenarios | all converged |")  # fmt: skip
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---|")
+    for name, n, nl, nd, kind, e, m in rows:
+        print(f"| {name} | {n} | {nl} | {nd} {kind} | {e['dense'][0]:.1e} | {e['dense'][1]:.1e} "
+              f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | "
+              f"{e['dense'][2] and e['tree'][2]} |")  # fmt: skip
 
 
-def opendss_loop(path, feeder, scales):
+def opendss_loop(path, feeder, scales, tolerance=None):
     from neogrid_jax._opendss import _compile, _engine
 
     dss = _engine()
@@ -80,6 +94,9 @@ def opendss_loop(path, feeder, scales):
     for name, tap in feeder.taps:
         dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
     dss.Text.Command = "set controlmode=off"
+    if tolerance is not None:
+        dss.Text.Command = f"set tolerance={tolerance!r}"
+        dss.Text.Command = "set maxiterations=500"
     loads = c.Loads
     base = []
     i = loads.First
@@ -103,21 +120,35 @@ def speed(n):
     path = FEEDERS["IEEE 123"]
     feeder = ng.from_opendss(path)
     scales = np.random.default_rng(1).uniform(0.5, 1.5, (n, feeder.n_load))
-    ng.power_flow_3ph(feeder, scales[:256]).v.block_until_ready()  # compile a chunk shape
-    jax.block_until_ready(ng.power_flow_3ph(feeder, scales).v)
-    t0 = time.perf_counter()
-    sol = ng.power_flow_3ph(feeder, scales)
-    jax.block_until_ready(sol.v)
-    t_ng = time.perf_counter() - t0
-    t_dss, names, v_dss = opendss_loop(path, feeder, scales)
-    pos = [names.index(nm) for nm in feeder.node_names]
-    err = np.max(np.abs(np.asarray(sol.v) - v_dss[:, pos]) / np.abs(v_dss[:, pos]))
-    print(f"\nIEEE 123, {n} scenarios, one run (OpenDSS at its default tolerance 1e-4):")
-    print("| tool | power flows / s | ratio |\n|---|---:|---:|")
-    print(f"| ng.power_flow_3ph (dense, batched) | {n / t_ng:,.0f} | {t_dss / t_ng:.1f} |")
-    print(f"| OpenDSS snap solves in a loop (dss-python) | {n / t_dss:,.0f} | 1.0 |")
-    print(f"max relative |dV| between the two: {err:.1e}; all ours converged: "
-          f"{bool(np.all(sol.converged))}")  # fmt: skip
+    rows = []
+    exact = None
+    for tol in (1e-12, 1e-6):
+        run = lambda t=tol: ng.power_flow_3ph(feeder, scales, tol=t)  # noqa: E731
+        jax.block_until_ready(run().v)  # compile
+        t0 = time.perf_counter()
+        sol = run()
+        jax.block_until_ready(sol.v)
+        t = time.perf_counter() - t0
+        v = np.asarray(sol.v)
+        exact = v if exact is None else exact
+        rows.append((f"ng.power_flow_3ph (dense, batched), tol {tol:g}", t, v,
+                     bool(np.all(sol.converged))))  # fmt: skip
+    for tol, label in ((None, "default tolerance 1e-4"), (1e-12, "tolerance 1e-12")):
+        t, names, v = opendss_loop(path, feeder, scales, tol)
+        pos = [names.index(nm) for nm in feeder.node_names]
+        rows.append((f"OpenDSS snap solves in a loop (dss-python), {label}", t, v[:, pos], True))
+    t_ref = rows[-1][1]
+    print(f"\nIEEE 123, {n:,} scenarios (each load scaled by U(0.5, 1.5)), one run, 2 cores; "
+          "error: max relative |dV| against ng at tol 1e-12:")  # fmt: skip
+    print(
+        "| tool | power flows / s | vs OpenDSS at 1e-12 | vs OpenDSS at 1e-4 | error | converged |"
+    )
+    print("|---|---:|---:|---:|---:|---|")
+    for label, t, v, ok in rows:
+        err = np.max(np.abs(v - exact) / np.abs(exact))
+        print(
+            f"| {label} | {n / t:,.0f} | {t_ref / t:.1f} | {rows[2][1] / t:.1f} | {err:.1e} | {ok} |"
+        )
 
 
 def scaling():
@@ -128,21 +159,22 @@ def scaling():
         feeder = ng.replicate(base, copies)
         scales = rng.uniform(0.5, 1.5, (256, feeder.n_load))
         for method in ("dense", "tree"):
-            if method == "dense" and feeder.n_node > 1200:
-                continue
-            run = lambda m=method, f=feeder: ng.power_flow_3ph(f, scales, method=m).v  # noqa: E731
-            jax.block_until_ready(run())
+            run = lambda m=method, f=feeder, s=scales: ng.power_flow_3ph(f, s, method=m)  # noqa: E731
+            jax.block_until_ready(run().v)
             t0 = time.perf_counter()
-            jax.block_until_ready(run())
+            sol = run()
+            jax.block_until_ready(sol.v)
             us = (time.perf_counter() - t0) / scales.shape[0] * 1e6
-            rows.append((feeder.n_node, method, us))
-    print("\nIEEE 123 replicated behind its source, 256 scenarios:")
-    print("| nodes | method | us per scenario | us per scenario and node |\n|---:|---|---:|---:|")
-    for n, m, us in rows:
-        print(f"| {n} | {m} | {us:.0f} | {us / n:.3f} |")
-    tree = [(n, us) for n, m, us in rows if m == "tree"]
-    k = np.polyfit(np.log([t[0] for t in tree]), np.log([t[1] for t in tree]), 1)[0]
-    print(f"fitted exponent of the block-tree cost (us per scenario ~ nodes^k): k = {k:.2f}")
+            rows.append((feeder.n_node, method, us, float(np.mean(sol.steps))))
+    print("\nIEEE 123 replicated behind its source (ng.replicate), 256 scenarios:")
+    print("| nodes | method | us per scenario | us per scenario and node | mean steps |")
+    print("|---:|---|---:|---:|---:|")
+    for n, m, us, st in rows:
+        print(f"| {n} | {m} | {us:,.0f} | {us / n:.3f} | {st:.1f} |")
+    for method in ("dense", "tree"):
+        pts = [(n, us) for n, m, us, _ in rows if m == method]
+        k = np.polyfit(np.log([p[0] for p in pts]), np.log([p[1] for p in pts]), 1)[0]
+        print(f"fitted exponent, {method} (us per scenario ~ nodes^k): k = {k:.2f}")
 
 
 def main():

@@ -326,6 +326,7 @@ def multiphase_dataset(
 
     if int(n_samples) != n_samples or n_samples < 1:
         raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
+    feeder.check_node_ders("multiphase_dataset")
     if not (0 <= load_spread < 1) or not (pv_ratio >= 0):
         raise ValueError("`load_spread` must lie in [0, 1) and `pv_ratio` be non-negative.")
     n = feeder.n_node

@@ -19,7 +19,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Int
 
-from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, fixed_point
+from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, Picard, fixed_point
 from ._opendss import MultiphaseFeeder
 from ._powerflow import chunked, physical_result
 
@@ -55,61 +55,10 @@ def _standard(fn):
     return wrapped
 
 
-@_standard
-def load_currents(feeder: MultiphaseFeeder, v: Complex[Array, " n"],
-                  scale: Float[Array, " l"]) -> Complex[Array, " n"]:  # fmt: skip
-    """The current the loads inject into every node (A) at node voltages `v`.
-
-    `scale` multiplies each load element's nominal power. The rules are OpenDSS's
-    (`Load.pas`): with `Vm = |V_branch|`, `Vb` the branch's base and
-    `Yeq = conj(S) / Vb^2`: below `vlow Vb` the current is `Yeq V`; up to `vmin Vb` an
-    admittance interpolated so that the current's magnitude is linear in `Vm`; above
-    `vmax Vb` the impedance `Yeq / vmax^2` (`Yeq / vmax` for constant |I|); in between
-    the model itself.
-    """
-    s = feeder.load_s * scale[feeder.load_element]
-    a, b = feeder.load_a, feeder.load_b
-    vb = v[a] - jnp.where(b >= 0, v[jnp.maximum(b, 0)], 0.0)
-    vm = jnp.abs(vb)
-    base, model = feeder.load_vbase, feeder.load_model
-    vmin, vmax, vlow = feeder.load_vmin, feeder.load_vmax, feeder.load_vlow
-    yeq = jnp.conj(s) / base**2
-    lo_v, v95 = vlow * base, vmin * base
-    i_low = yeq * lo_v
-    slope = jnp.where(model == 5, yeq * base - i_low, yeq / vmin**2 * v95 - i_low) / (v95 - lo_v)
-    ratio = vm / base
-    cw, cv = feeder.load_cvr[:, 0], feeder.load_cvr[:, 1]
-    cvr = jnp.conj(s.real * jnp.where(cw != 1, ratio**cw, ratio) / vb) + jnp.where(
-        cv == 2, 1j * yeq.imag * vb, jnp.conj(1j * s.imag * ratio**cv / vb)
-    )
-    inside = jnp.select(
-        [model == 1, model == 4, model == 5],
-        [jnp.conj(s / vb), cvr, jnp.conj(s / (vb / vm * base))],
-        yeq * vb,
-    )
-    high = jnp.where(model == 5, yeq / vmax, yeq / vmax**2) * vb
-    cur = jnp.where(vm <= lo_v, yeq * vb, jnp.where(
-        vm <= v95, (i_low + slope * (vm - lo_v)) / vm * vb,
-        jnp.where(vm > vmax * base, high, inside)))  # fmt: skip
-    cur = jnp.where(model == 2, yeq * vb, cur)
-    n = v.shape[-1]
-    out = jnp.zeros(n, cur.dtype).at[a].add(-cur)
-    return out.at[jnp.maximum(b, 0)].add(jnp.where(b >= 0, cur, 0.0))
-
-
-@_standard
-def der_currents(feeder: MultiphaseFeeder, v, p, q) -> Complex[Array, " n"]:
-    """The current constant-power DER injections `p + j q` (MW, MVAr) put into the nodes."""
-    d = feeder.der_nodes
-    s = (p + 1j * q) * 1e6
-    return jnp.zeros(v.shape[-1], v.dtype).at[d].add(jnp.conj(s / v[d]))
-
-
-@_standard
-def nodal_currents(v, p, q) -> Complex[Array, " n"]:
-    """The current of constant-power net loads `p + j q` (MW, MVAr, consumption positive)
-    drawn from every node to ground."""
-    return -jnp.conj((p + 1j * q) * 1e6 / v)
+def _bmv(a, x):
+    """Batched small matrix-vector products `a[b] @ x[b]`, as a fused multiply-add (XLA's
+    batched dot is slow for 3 x 3 to 9 x 9 blocks on CPU)."""
+    return jnp.sum(a * x[..., None, :], axis=-1)
 
 
 class _BlockTree(eqx.Module):
@@ -186,8 +135,8 @@ class _BlockTree(eqx.Module):
         """`Y x` from the unfactored blocks (exact: the tree holds every nonzero of `Y`)."""
         xb = self._to_buses(x)
         par = self._parents()
-        out = jnp.einsum("bij,bj->bi", self.diag, xb) + jnp.einsum("bij,bj->bi", self.up, xb[par])
-        out = out.at[par].add(jnp.einsum("bij,bj->bi", self.low, xb))
+        out = _bmv(self.diag, xb) + _bmv(self.up, xb[par])
+        out = out.at[par].add(_bmv(self.low, xb))
         return self._to_nodes(out, x.shape[-1])
 
     def __call__(self, rhs: Complex[Array, " n"], refine: int = 0) -> Complex[Array, " n"]:
@@ -204,73 +153,251 @@ class _BlockTree(eqx.Module):
         blocks = [rb[lv[k] : lv[k + 1]] for k in range(len(lv) - 1)]
         for k in reversed(range(1, len(blocks))):
             sl = slice(lv[k], lv[k + 1])
-            contrib = jnp.einsum("bij,bj->bi", self.mult[sl], blocks[k])
+            contrib = _bmv(self.mult[sl], blocks[k])
             blocks[k - 1] = blocks[k - 1] - jax.ops.segment_sum(
                 contrib, np.asarray(self.parent_local[k - 1]), num_segments=lv[k] - lv[k - 1]
             )
-        xs = [jnp.einsum("bij,bj->bi", self.dinv[: lv[1]], blocks[0])]
+        xs = [_bmv(self.dinv[: lv[1]], blocks[0])]
         for k in range(1, len(blocks)):
             sl = slice(lv[k], lv[k + 1])
             par = xs[k - 1][np.asarray(self.parent_local[k - 1])]
-            xs.append(jnp.einsum("bij,bj->bi", self.dinv[sl],
-                                 blocks[k] - jnp.einsum("bij,bj->bi", self.up[sl], par)))  # fmt: skip
+            xs.append(_bmv(self.dinv[sl],
+                                 blocks[k] - _bmv(self.up[sl], par)))  # fmt: skip
         del slot
         return self._to_nodes(jnp.concatenate(xs), rhs.shape[-1])
 
 
-DENSE_MAX_NODES = 600
+DENSE_MAX_NODES = 2000
+
+
+class _Scenario(eqx.Module):
+    """One scenario's injections, as the Z-bus step reads them (W and var, real)."""
+
+    p: Float[Array, " m"]  # each load branch's nominal P and Q at this scenario's scaling
+    q: Float[Array, " m"]
+    der: tuple[Float[Array, " d"], Float[Array, " d"]] | None  # DER injections P, Q
+    net: tuple[Float[Array, " n"], Float[Array, " n"]] | None  # per-node net loads (drawn)
+
+
+def _scenario(feeder: MultiphaseFeeder, scale, der_p=None, der_q=None, net_p=None,
+              net_q=None) -> _Scenario:  # fmt: skip
+    # scale[load_element] as a product with the (static-shaped) incidence: no gather.
+    per_branch = jax.nn.one_hot(feeder.load_element, scale.shape[-1], dtype=scale.dtype) @ scale
+    s = feeder.load_s
+    der = None if der_p is None else (der_p * 1e6, der_q * 1e6)
+    net = None if net_p is None else (net_p * 1e6, net_q * 1e6)
+    return _Scenario(s.real * per_branch, s.imag * per_branch, der, net)
+
+
+def _pq_current(p, q, gp, gq, vr, vi):
+    """`(P gp - j Q gq) (vr + j vi)` in real form: the current of every load law here."""
+    return p * gp * vr + q * gq * vi, p * gp * vi - q * gq * vr
+
+
+def _branch_currents(feeder: MultiphaseFeeder, sc: _Scenario, vr, vi):
+    """The current each load branch draws (A, real and imaginary parts, from its node `a`
+    to `b`) at branch voltage `vr + j vi`.
+
+    OpenDSS's rules (`Load.pas`), each a current `(P gp - j Q gq) V` with real `gp`, `gq`:
+    with `Vm = |V|` and `Vb` the branch's base, below `vlow Vb` the impedance
+    `conj(S) / Vb^2`; up to `vmin Vb` an admittance interpolated so that the current's
+    magnitude is linear in `Vm`; above `vmax Vb` the impedance divided by `vmax^2`
+    (`vmax` for constant |I|); in between the model itself (1 constant PQ: `1 / Vm^2`;
+    2 constant Z: `1 / Vb^2` everywhere; 4 CVR: `(Vm/Vb)^cvrwatts / Vm^2` for P,
+    `(Vm/Vb)^cvrvars / Vm^2` for Q, or the impedance if cvrvars is 2; 5 constant |I|:
+    `1 / (Vb Vm)`). The models are static: only those present are computed.
+    """
+    base, model = feeder.load_vbase, np.asarray(feeder.load_model)
+    vmin, vmax, vlow = feeder.load_vmin, feeder.load_vmax, feeder.load_vlow
+    vm2 = vr * vr + vi * vi
+    imp = 1.0 / base**2
+    if np.all(model == 2):
+        return _pq_current(sc.p, sc.q, imp, imp, vr, vi)
+    vm = jnp.sqrt(vm2)
+    g = jnp.broadcast_to(imp, vm.shape)  # model 2, and the fallback
+    if np.any(model == 1):
+        g = jnp.where(model == 1, 1.0 / vm2, g)
+    if np.any(model == 5):
+        g = jnp.where(model == 5, 1.0 / (base * vm), g)
+    gq = g
+    if np.any(model == 4):
+        ratio = vm / base
+        cw, cv = feeder.load_cvr[:, 0], feeder.load_cvr[:, 1]
+        g = jnp.where(model == 4, jnp.where(cw != 1, ratio**cw, ratio) / vm2, g)
+        gq = jnp.where(model == 4, jnp.where(cv == 2, imp, ratio**cv / vm2), gq)
+    lo_v, v95 = vlow * base, vmin * base
+    knee = jnp.where(model == 5, base, v95 / vmin**2)  # the current scale at vmin, / Yeq
+    interp = (lo_v + (knee - lo_v) * (vm - lo_v) / (v95 - lo_v)) / vm * imp
+    high = jnp.where(model == 5, imp / vmax, imp / vmax**2)
+    region = jnp.where(vm <= lo_v, imp, jnp.where(vm <= v95, interp,
+                                                   jnp.where(vm > vmax * base, high, -1.0)))  # fmt: skip
+    special = (region >= 0) | (model == 2)
+    region = jnp.where(model == 2, imp, region)
+    return _pq_current(sc.p, sc.q, jnp.where(special, region, g),
+                       jnp.where(special, region, gq), vr, vi)  # fmt: skip
+
+
+def _injection(pq, vr, vi, sign):
+    """The current `sign conj(S / V)` of constant powers `pq = (P, Q)` at `V`, real form."""
+    inv = sign / (vr * vr + vi * vi)
+    return _pq_current(pq[0], pq[1], inv, inv, vr, vi)
+
+
+def _node_injections(feeder: MultiphaseFeeder, sc: _Scenario, v):
+    """Every injection's current into the nodes (A) at complex node voltages `v`."""
+    a, b = feeder.load_a, feeder.load_b
+    vb = v[a] - jnp.where(b >= 0, v[jnp.maximum(b, 0)], 0.0)
+    cur = jax.lax.complex(*_branch_currents(feeder, sc, vb.real, vb.imag))
+    out = jnp.zeros(v.shape[-1], v.dtype).at[a].add(-cur)
+    out = out.at[jnp.maximum(b, 0)].add(jnp.where(b >= 0, cur, 0.0))
+    if sc.der is not None:
+        d, e = feeder.der_nodes, feeder.der_b
+        vd = v[d] - jnp.where(e >= 0, v[jnp.maximum(e, 0)], 0.0)
+        cd = jax.lax.complex(*_injection(sc.der, vd.real, vd.imag, 1.0))
+        out = out.at[d].add(cd).at[jnp.maximum(e, 0)].add(jnp.where(e >= 0, -cd, 0.0))
+    if sc.net is not None:
+        out = out + jax.lax.complex(*_injection(sc.net, v.real, v.imag, -1.0))
+    return out
+
+
+@_standard
+def load_currents(feeder: MultiphaseFeeder, v: Complex[Array, " n"],
+                  scale: Float[Array, " l"]) -> Complex[Array, " n"]:  # fmt: skip
+    """The current the loads inject into every node (A) at node voltages `v`.
+
+    `scale` multiplies each load element's nominal power; the load models are OpenDSS's
+    (see `_branch_currents`).
+    """
+    return _node_injections(feeder, _scenario(feeder, scale), v)
+
+
+def _real_form(m):
+    """`B` with `[c.real, c.imag] @ B == [(m @ c).real, (m @ c).imag]`."""
+    return jnp.block([[m.real.T, m.imag.T], [-m.imag.T, m.real.T]])
 
 
 class ZBus3ph(eqx.Module):
-    """One step `V <- Y^{-1} (I_source + I_loads(V) + I_der(V))` on per-unit real iterates.
+    """One Z-bus step `V <- w + Z (I_loads(V) + I_der(V) + I_net(V))` on real iterates.
 
-    `method="dense"` multiplies by `Z = Y^{-1}` (any topology); `"tree"` solves with a
-    block LU over the bus tree (radial circuits; linear in size); `"auto"` is dense up to
-    600 nodes.
+    `w` is the no-load voltage and `Z = Y^{-1}`. Only the voltages the injections see
+    enter the step, so the dense method iterates on them alone: one row per load branch
+    (its branch voltage, node to node or to ground), per DER site if `der=True`, and per
+    node if `net=True`, each in per unit of its own base. One step is then one dense
+    product with `P Z P^T` (`P` those rows' incidence), with no scatter, at any topology;
+    the node voltages follow from the converged injections in one more product. The
+    `"tree"` method iterates on all node voltages and solves with a block LU over the
+    bus tree (radial circuits; linear in size). `"auto"` is dense up to 2,000 nodes (measured crossover on IEEE 123 copies: about 2,100).
     """
 
     feeder: MultiphaseFeeder
     method: str = eqx.field(static=True)
-    zblock: Float[Array, "2n 2n"] | None
+    der: bool = eqx.field(static=True)
+    net: bool = eqx.field(static=True)
+    base: Float[Array, " r"] | None  # each row's base (V)
+    u0: Float[Array, " 2r"] | None  # the rows' no-load voltages (p.u., real form)
+    mblock: Float[Array, "2r 2r"] | None  # P Z P^T in per unit, real form
+    zblock: Float[Array, "2r 2n"] | None  # Z P^T, real form: node voltages from row currents
     tree: _BlockTree | None
 
     @_standard
-    def __init__(self, feeder: MultiphaseFeeder, method: str = "auto"):
+    def __init__(self, feeder: MultiphaseFeeder, method: str = "auto", *, der: bool = True,
+                 net: bool = False):  # fmt: skip
         if method == "auto":
             method = "dense" if feeder.n_node <= DENSE_MAX_NODES else "tree"
         if method not in ("dense", "tree"):
             raise ValueError(f"`method` must be 'auto', 'dense' or 'tree'; got {method!r}.")
-        self.feeder, self.method = feeder, method
-        self.zblock = self.tree = None
+        self.feeder, self.method, self.der, self.net = feeder, method, der, net
+        self.base = self.u0 = self.mblock = self.zblock = self.tree = None
         if method == "tree":
             self.tree = _BlockTree(feeder)
             return
-        # In per unit of each node's base: x = V / v_base, and Z scaled to match.
-        z = jnp.linalg.inv(feeder.y) / feeder.v_base[:, None]
-        zr, zi = z.real, z.imag
-        self.zblock = jnp.block([[zr.T, zi.T], [-zi.T, zr.T]])
+        n = feeder.n_node
+        rows = [jax.nn.one_hot(feeder.load_a, n) - jax.nn.one_hot(feeder.load_b, n)]
+        base = [feeder.load_vbase]
+        if der:
+            rows.append(jax.nn.one_hot(feeder.der_nodes, n) - jax.nn.one_hot(feeder.der_b, n))
+            ln = feeder.v_base[feeder.der_nodes]
+            base.append(jnp.where(feeder.der_b >= 0, np.sqrt(3.0) * ln, ln))
+        if net:
+            rows.append(jnp.eye(n))
+            base.append(feeder.v_base)
+        p = jnp.concatenate(rows).astype(feeder.y.dtype)
+        self.base = jnp.concatenate(base)
+        zpt = jnp.linalg.solve(feeder.y, p.T)
+        self.zblock = _real_form(zpt)
+        self.mblock = _real_form(p @ zpt / self.base[:, None])
+        u0 = p @ feeder.v_noload / self.base
+        self.u0 = jnp.concatenate([u0.real, u0.imag])
+
+    def prepare(self, scale, der_p=None, der_q=None, net_p=None, net_q=None) -> _Scenario:
+        """The step's arguments for one scenario (see [`neogrid_jax.power_flow_3ph`][])."""
+        if (der_p is not None) != self.der or (net_p is not None) != self.net:
+            raise ValueError("The scenario's DER / net-load inputs do not match the map's "
+                             "`der` / `net` rows.")  # fmt: skip
+        with jax.numpy_dtype_promotion("standard"):
+            return _scenario(self.feeder, scale, der_p, der_q, net_p, net_q)
 
     @_standard
-    def start(self) -> Float[Array, " 2n"]:
-        w = self.feeder.v_noload / self.feeder.v_base
-        return jnp.concatenate([w.real, w.imag])
-
-    @_standard
-    def voltage(self, x) -> Complex[Array, " n"]:
-        n = x.shape[0] // 2
-        return jax.lax.complex(x[:n], x[n:]) * self.feeder.v_base
-
-    @_standard
-    def __call__(self, x, scale, der_p, der_q, net_p=None, net_q=None):
-        f = self.feeder
-        v = self.voltage(x)
-        i = f.i_source + load_currents(f, v, scale) + der_currents(f, v, der_p, der_q)
-        if net_p is not None:
-            i = i + nodal_currents(v, net_p, net_q)
+    def start(self) -> Float[Array, " k"]:
         if self.method == "tree":
-            w = self.tree(i) / f.v_base
+            w = self.feeder.v_noload / self.feeder.v_base
             return jnp.concatenate([w.real, w.imag])
-        return jnp.concatenate([i.real, i.imag]) @ self.zblock
+        return self.u0
+
+    def _complex(self, x):
+        k = x.shape[0] // 2
+        return jax.lax.complex(x[:k], x[k:])
+
+    def _row_currents(self, x, sc: _Scenario):
+        """The rows' currents (injections into their first node, A), real form, at the
+        per-unit iterate `x` of the dense method."""
+        r = self.base.shape[0]
+        vr, vi = x[:r] * self.base, x[r:] * self.base
+        nl = self.feeder.load_a.shape[0]
+        cr, ci = _branch_currents(self.feeder, sc, vr[:nl], vi[:nl])
+        parts_r, parts_i = [-cr], [-ci]
+        k = nl
+        if self.der:
+            nd = self.feeder.der_nodes.shape[0]
+            dr, di = _injection(sc.der, vr[k : k + nd], vi[k : k + nd], 1.0)
+            parts_r.append(dr)
+            parts_i.append(di)
+            k += nd
+        if self.net:
+            nr, ni = _injection(sc.net, vr[k:], vi[k:], -1.0)
+            parts_r.append(nr)
+            parts_i.append(ni)
+        return jnp.concatenate(parts_r + parts_i)
+
+    @_standard
+    def __call__(self, x, sc: _Scenario):
+        if self.method == "tree":
+            f = self.feeder
+            v = self.voltage(x, sc)
+            w = self.tree(f.i_source + _node_injections(f, sc, v)) / f.v_base
+            return jnp.concatenate([w.real, w.imag])
+        return self.u0 + self._row_currents(x, sc) @ self.mblock
+
+    @_standard
+    def voltage(self, x, sc: _Scenario | None = None) -> Complex[Array, " n"]:
+        """The node voltages (V) at iterate `x`: directly for the tree method, from the
+        rows' currents at `x` (needs the scenario `sc`) for the dense one."""
+        if self.method == "tree":
+            return self._complex(x) * self.feeder.v_base
+        if sc is None:
+            raise ValueError("The dense map needs the scenario to recover node voltages.")
+        return self.feeder.v_noload + self._complex(self._row_currents(x, sc) @ self.zblock)
+
+    @_standard
+    def node_pu(self, x) -> Float[Array, " n"]:
+        """|V| per unit at every node, read off the iterate (needs `net=True` rows for the
+        dense method)."""
+        if self.method == "tree":
+            return jnp.abs(self._complex(x))
+        if not self.net:
+            raise ValueError("node_pu needs the map built with net=True.")
+        n = self.feeder.n_node
+        return jnp.abs(self._complex(x)[-n:])
 
 
 def _batch(x, name: str, shape_last: int, default: float, dtype):
@@ -317,10 +444,13 @@ def power_flow_3ph(
     - `load_scale`: `(L,)` or `(B, L)`; `der_p`, `der_q`: `(d,)` or `(B, d)`;
         `net_p`, `net_q`: `(N,)` or `(B, N)`.
     - `method`: `"dense"` (`Z = Y^{-1}`, any topology), `"tree"` (block LU over the bus
-        tree: radial circuits, linear in size) or `"auto"` (dense up to 600 nodes).
-    - `tol`: stop when no node voltage moves by more than `tol` per unit.
+        tree: radial circuits, linear in size) or `"auto"` (dense up to 2,000 nodes).
+    - `tol`: stop when no voltage the injections see (load branch, DER node, node with a
+        net load; per unit of its base) moves by more than `tol`.
     - `max_steps`: iterations before a scenario is flagged `max_steps_reached`.
-    - `solver`: the fixed-point solver (default Anderson, history 3).
+    - `solver`: the fixed-point solver (default: plain iteration for `"dense"`, whose
+        steps are so cheap that Anderson's bookkeeping costs more than the steps it saves
+        (40 vs 66 us per IEEE 123 scenario); Anderson with history 3 for `"tree"`).
     - `chunk_size`, `mesh`: scenarios solved together, and devices sharing the batch.
 
     **Returns:**
@@ -338,32 +468,40 @@ def power_flow_3ph(
         raise ValueError(f"`tol` must be positive, got {tol}.")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     scale = _batch(load_scale, "load_scale", feeder.n_load, 1.0, dtype)
-    dp = _batch(der_p, "der_p", feeder.n_der, 0.0, dtype)
-    dq = _batch(der_q, "der_q", feeder.n_der, 0.0, dtype)
-    npq = _batch(net_p, "net_p", feeder.n_node, 0.0, dtype)
-    nqq = _batch(net_q, "net_q", feeder.n_node, 0.0, dtype)
-    batch = max(a.shape[0] if a.ndim == 2 else 0 for a in (scale, dp, dq, npq, nqq))
-    zmap = ZBus3ph(feeder, method)
-    solver = Anderson(history=3, rtol=0.0, atol=tol, max_steps=max_steps) if solver is None \
-        else solver  # fmt: skip
+    has_der = der_p is not None or der_q is not None
+    has_net = net_p is not None or net_q is not None
+    inputs = {"scale": scale}
+    if has_der:
+        inputs["der_p"] = _batch(der_p, "der_p", feeder.n_der, 0.0, dtype)
+        inputs["der_q"] = _batch(der_q, "der_q", feeder.n_der, 0.0, dtype)
+    if has_net:
+        inputs["net_p"] = _batch(net_p, "net_p", feeder.n_node, 0.0, dtype)
+        inputs["net_q"] = _batch(net_q, "net_q", feeder.n_node, 0.0, dtype)
+    batch = max(a.shape[0] if a.ndim == 2 else 0 for a in inputs.values())
+    zmap = ZBus3ph(feeder, method, der=has_der, net=has_net)
+    if solver is None:  # measured: Anderson pays for the costlier tree step only
+        solver = (Anderson(history=3, rtol=0.0, atol=tol, max_steps=max_steps)
+                  if zmap.method == "tree" else Picard(rtol=0.0, atol=tol, max_steps=max_steps))  # fmt: skip
+    names = tuple(inputs)
 
-    def one(s, p, q, np_, nq_):
-        sol = fixed_point(lambda x, args: zmap(x, *args), zmap.start(), (s, p, q, np_, nq_),
-                          solver=solver, throw=False)  # fmt: skip
-        v = zmap.voltage(sol.value)
+    def one(*xs):
+        kw = dict(zip(names, xs))
+        sc = zmap.prepare(kw["scale"], kw.get("der_p"), kw.get("der_q"), kw.get("net_p"),
+                          kw.get("net_q"))  # fmt: skip
+        sol = fixed_point(lambda x, args: zmap(x, args), zmap.start(), sc, solver=solver,
+                          throw=False)  # fmt: skip
+        v = zmap.voltage(sol.value, sc)
         with jax.numpy_dtype_promotion("standard"):
-            v_pu = v / feeder.v_base
-        return v, physical_result(sol.result, v_pu), sol.stats
+            v_pu = jnp.abs(v) / feeder.v_base
+        result = physical_result(sol.result, v_pu)
+        ok = result == RESULTS.successful
+        return jnp.where(ok, v, jnp.nan), jnp.where(ok, v_pu, jnp.nan), result, sol.stats
 
     if batch:
-        args = [jnp.broadcast_to(a, (batch, a.shape[-1])) for a in (scale, dp, dq, npq, nqq)]
-        v, result, stats = chunked(one, mesh, chunk_size, *args)
+        args = [jnp.broadcast_to(a, (batch, a.shape[-1])) for a in inputs.values()]
+        v, v_pu, result, stats = chunked(one, mesh, chunk_size, *args)
     else:
-        v, result, stats = one(scale, dp, dq, npq, nqq)
-    ok = (result == RESULTS.successful)[..., None]
-    with jax.numpy_dtype_promotion("standard"):
-        v_pu = jnp.where(ok, jnp.abs(v) / feeder.v_base, jnp.nan)
-        v = jnp.where(ok, v, jnp.nan)
+        v, v_pu, result, stats = one(*inputs.values())
     return MultiphaseSolution(v, v_pu, result, stats.steps, stats.residual)
 
 
@@ -373,8 +511,9 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
 
     Compiles `path`, sets the regulator `taps` (`(name, tap)` pairs, e.g. a feeder's
     `taps`), turns controls off, scales each load's kW and kvar, adds each DER as a
-    single-phase constant-power load with negative power (Vminpu = Vlowpu = 0, Vmaxpu =
-    1e3, so it never reverts to an impedance), and solves to `tolerance`.
+    single-phase constant-power load with negative power (node to ground for `"bus.p"`,
+    line to line for `"bus.p.q"`; Vminpu = Vlowpu = 0, Vmaxpu = 1e3, so it never reverts
+    to an impedance), and solves to `tolerance`.
 
     **Returns:**
 
@@ -397,11 +536,12 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
             ld.kW, ld.kvar = ld.kW * float(load_scale[k]), ld.kvar * float(load_scale[k])
             i, k = ld.Next, k + 1
     for k, node in enumerate(der or ()):
-        bus, ph = node.split(".")
+        bus, *phases = node.split(".")
         c.SetActiveBus(bus)
-        kv = c.ActiveBus.kVBase
+        kv = float(c.ActiveBus.kVBase * (np.sqrt(3.0) if len(phases) == 2 else 1.0))
+        conn = "delta" if len(phases) == 2 else "wye"
         dss.Text.Command = (
-            f"new load.der_{k} bus1={bus}.{ph} phases=1 conn=wye model=1 kv={kv!r} "
+            f"new load.der_{k} bus1={node} phases=1 conn={conn} model=1 kv={kv!r} "
             f"kw={-1e3 * float(der_p[k])!r} kvar={-1e3 * float(der_q[k])!r} "
             "vminpu=0 vlowpu=0 vmaxpu=1000"
         )

@@ -43,12 +43,13 @@ class MultiphaseFeeder(eqx.Module):
         `v_noload`: the voltages with every load off.
     - Load branches (one per phase of every load; index `m`): `load_a`, `load_b` (the two
         nodes; `-1` for ground), `load_s` (nominal W + j var of the branch), `load_vbase`
-        (the branch's base voltage, V), `load_model` (OpenDSS model 1, 2, 4 or 5),
+        (the branch's base voltage, V), `load_model` (OpenDSS model 1, 2, 4 or 5; static),
         `load_vmin`, `load_vmax`, `load_vlow` (per unit), `load_cvr` (CVR exponents for P
         and Q), `load_element` (which load element: per-load scalings act on these),
         `load_names` (the elements').
-    - DER sites (single-phase inverters, node to ground): `der_nodes`, `q_hat`, `q_min`,
-        `q_max` (MVAr), `der_names`.
+    - DER sites (single-phase inverters): `der_nodes` and `der_b` (the second node of a
+        line-to-line inverter, `-1` for node to ground), `q_hat`, `q_min`, `q_max` (MVAr),
+        `der_names` (`"bus.p"` to ground, `"bus.p.q"` line to line).
     - `taps`: the frozen regulator taps `(transformer, tap)`.
     - `source_nodes`, `y_source`: the source bus's nodes and the source's own admittance
         there (its series impedance to the EMF), so that `replicate` can copy the network
@@ -69,7 +70,7 @@ class MultiphaseFeeder(eqx.Module):
     load_b: Int[Array, " m"]
     load_s: Complex[Array, " m"]
     load_vbase: Float[Array, " m"]
-    load_model: Int[Array, " m"]
+    load_model: tuple[int, ...] = eqx.field(static=True)
     load_vmin: Float[Array, " m"]
     load_vmax: Float[Array, " m"]
     load_vlow: Float[Array, " m"]
@@ -77,6 +78,7 @@ class MultiphaseFeeder(eqx.Module):
     load_element: Int[Array, " m"]
     load_names: tuple[str, ...] = eqx.field(static=True)
     der_nodes: Int[Array, " d"]
+    der_b: Int[Array, " d"]
     q_hat: Float[Array, " d"]
     q_min: Float[Array, " d"]
     q_max: Float[Array, " d"]
@@ -115,6 +117,17 @@ class MultiphaseFeeder(eqx.Module):
         """The DER nodes (the name the single-phase code uses)."""
         return self.der_nodes
 
+    def check_node_ders(self, what: str = "This") -> None:
+        """Raise `ValueError` unless every DER is node to ground (what the per-node
+        pipeline, datasets, surrogates and rules, works on)."""
+        b = np.asarray(self.der_b)
+        if np.any(b >= 0):
+            raise ValueError(
+                f"{what} works on per-node vectors and needs node-to-ground DERs; the feeder "
+                f"has {int(np.sum(b >= 0))} line-to-line DERs (e.g. {self.der_names[int(np.argmax(b >= 0))]!r}). "
+                "Pass `der=` node names ('bus.phase') to `from_opendss`."
+            )
+
     @property
     def bus_names(self) -> tuple[str, ...]:
         return self.node_names
@@ -132,7 +145,7 @@ class MultiphaseFeeder(eqx.Module):
         import hashlib
 
         h = hashlib.sha256(self.name.encode())
-        for a in (self.y, self.i_source, self.load_s, self.load_model, self.der_nodes,
+        for a in (self.y, self.i_source, self.load_s, self.load_model, self.der_nodes, self.der_b,
                   self.q_hat, self.q_min, self.q_max):  # fmt: skip
             h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
         h.update(repr(self.taps).encode())
@@ -161,10 +174,13 @@ def _compile(dss, path: str) -> None:
     if not os.path.isfile(path):
         raise ValueError(f"No OpenDSS circuit file at {path!r}.")
     dss.Text.Command = "clear"
+    cwd = os.getcwd()  # OpenDSS's compile changes the process's working directory
     try:
         dss.Text.Command = f'compile "{os.path.abspath(path)}"'
     except Exception as e:  # the engine raises its own DSSException
         raise ValueError(f"OpenDSS could not compile {path!r}: {e}") from e
+    finally:
+        os.chdir(cwd)
     if dss.ActiveCircuit.NumNodes == 0:
         raise ValueError(f"{path!r} defines no circuit.")
 
@@ -246,20 +262,43 @@ def _load_branches(c, index: dict[str, int]) -> dict:
         raise ValueError("The circuit has no loads.")
     cols = list(zip(*rows))
     return dict(load_a=np.array(cols[0]), load_b=np.array(cols[1]), load_s=np.array(cols[2]),
-                load_vbase=np.array(cols[3]), load_model=np.array(cols[4]),
+                load_vbase=np.array(cols[3]), load_model=tuple(int(x) for x in cols[4]),
                 load_vmin=np.array(cols[5]), load_vmax=np.array(cols[6]),
                 load_vlow=np.array(cols[7]), load_cvr=np.stack([cols[8], cols[9]], axis=1),
                 load_element=np.array(cols[10]), load_names=tuple(names))  # fmt: skip
 
 
-def _default_ders(loads: dict, node_names, q_ratio: float):
-    """One inverter at the first node of every load branch (a wye load's phase node, a delta
-    branch's first node), `q_hat = q_ratio x` the apparent power of the branches there."""
-    s = np.abs(loads["load_s"]) / 1e6
-    cap = np.zeros(len(node_names))
-    np.add.at(cap, loads["load_a"], s)
-    nodes = np.nonzero(cap > 0)[0]
-    return nodes, q_ratio * cap[nodes]
+def _default_ders(loads: dict, q_ratio: float):
+    """`(a, b, q_hat)` of the default DER sites: one inverter at the first node of every
+    load branch, node to ground; on a feeder whose loads are all line to line (an
+    ungrounded three-wire feeder such as IEEE 37, where a node-to-ground injection has no
+    return path) one per delta branch, line to line. `q_hat = q_ratio x` the apparent
+    power of the load branches on the site."""
+    a, b = loads["load_a"], loads["load_b"]
+    pairs = np.stack([a, b if np.all(b >= 0) else np.full_like(b, -1)], axis=1)
+    sites, which = np.unique(pairs, axis=0, return_inverse=True)
+    cap = np.zeros(len(sites))
+    np.add.at(cap, which.reshape(-1), np.abs(loads["load_s"]) / 1e6)
+    return sites[:, 0], sites[:, 1], q_ratio * cap
+
+
+def _der_sites(der, order):
+    """`(a, b)` node indices of DER names `"bus.p"` (to ground) or `"bus.p.q"`."""
+    pos = {n: k for k, n in enumerate(order)}
+    a, b, bad = [], [], []
+    for name in der:
+        parts = str(name).lower().split(".")
+        first = ".".join(parts[:2])
+        second = f"{parts[0]}.{parts[2]}" if len(parts) == 3 else None
+        if len(parts) not in (2, 3) or first not in pos or (second and second not in pos):
+            bad.append(name)
+            continue
+        a.append(pos[first])
+        b.append(pos[second] if second else -1)
+    if bad:
+        raise ValueError(f"`der` names unknown nodes {bad[:5]}: use 'bus.phase' (to ground) "
+                         "or 'bus.phase.phase' (line to line), as in the feeder's node_names.")  # fmt: skip
+    return np.array(a, dtype=np.int64), np.array(b, dtype=np.int64)
 
 
 def from_opendss(
@@ -279,11 +318,13 @@ def from_opendss(
     - `taps`: `"solve"` (default) freezes every regulator at the tap OpenDSS's own control
         solve settles on; a mapping `transformer -> tap` (per unit, winding 2) sets them;
         `"as-is"` keeps the file's taps. Controls are off afterwards, always.
-    - `der`: DER sites, node names like `"675.1"` (single-phase inverters, node to ground);
-        default: the first node of every load branch (a wye load's phase node, a delta
-        branch's first node).
+    - `der`: DER sites, single-phase inverters named `"675.1"` (node to ground) or
+        `"701.1.2"` (line to line); default: one at the first node of every load branch,
+        node to ground, except on a feeder whose loads are all line to line (an ungrounded
+        three-wire feeder such as IEEE 37, where a node-to-ground injection has no return
+        path): there one per delta load branch, line to line.
     - `q_hat`: var capacity per DER (MVAr; scalar or one per site); default
-        `q_ratio x` the apparent power of the load branches at the node. VVO limits are
+        `q_ratio x` the apparent power of the load branches on the site. VVO limits are
         `[-q_hat, +q_hat]`.
     - `q_ratio`: see `q_hat` (0.44, IEEE 1547 Category B relative to the load).
     - `name`: a label (default: the circuit's name).
@@ -323,13 +364,9 @@ def from_opendss(
     v0 = np.asarray(c.YNodeVarray).view(complex)[perm]
     src_nodes, y_src = _source(c, index)
     if der is None:
-        nodes, cap = _default_ders(loads, order, q_ratio)
+        nodes, nodes_b, cap = _default_ders(loads, q_ratio)
     else:
-        pos = {n: k for k, n in enumerate(order)}
-        missing = [n for n in der if str(n).lower() not in pos]
-        if missing:
-            raise ValueError(f"`der` names unknown nodes {missing[:5]}.")
-        nodes = np.array([pos[str(n).lower()] for n in der], dtype=np.int64)
+        nodes, nodes_b = _der_sites(der, order)
         cap = np.zeros(nodes.size)
     if q_hat is not None:
         cap = np.broadcast_to(np.asarray(q_hat, dtype=np.float64), nodes.shape).copy()
@@ -340,8 +377,10 @@ def from_opendss(
         distance=jnp.asarray(dist), y=jnp.asarray(y), i_source=jnp.asarray(y @ v0),
         v_noload=jnp.asarray(v0),
         **{k: (v if isinstance(v, tuple) else jnp.asarray(v)) for k, v in loads.items()},
-        der_nodes=jnp.asarray(nodes), q_hat=jnp.asarray(cap), q_min=jnp.asarray(-cap),
-        q_max=jnp.asarray(cap), der_names=tuple(order[k] for k in nodes), taps=frozen,
+        der_nodes=jnp.asarray(nodes), der_b=jnp.asarray(nodes_b), q_hat=jnp.asarray(cap),
+        q_min=jnp.asarray(-cap), q_max=jnp.asarray(cap),
+        der_names=tuple(order[a] + (f".{order[b].split('.')[1]}" if b >= 0 else "")
+                        for a, b in zip(nodes, nodes_b)), taps=frozen,
         source_nodes=jnp.asarray(src_nodes), y_source=jnp.asarray(y_src),
         bus_tree=bus_tree(order, y, src_nodes),
     )  # fmt: skip
@@ -352,10 +391,39 @@ def _bus_key(node: str) -> str:
     return base.split(".")[0] + (f"#{copy}" if copy else "")
 
 
+STIFF_RATIO = 1e3
+COND_MAX = 1e6
+
+
+def _bfs_parents(n: int, edges, root: int) -> list[int]:
+    adj = [[] for _ in range(n)]
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    parent, frontier = {root: -1}, [root]
+    while frontier:
+        nxt = []
+        for b in frontier:
+            for c in adj[b]:
+                if c not in parent:
+                    parent[c] = b
+                    nxt.append(c)
+        frontier = nxt
+    return [parent.get(b, -1) for b in range(n)]
+
+
 def bus_tree(node_names, y, source_nodes):
-    """`(slot, parent, levels)`: the buses (up to 3 nodes each, `slot[b]` their nodes or -1)
-    in breadth-first order from the source bus, each bus's parent (-1 for the source), and
-    the offsets of each depth level; `None` if the buses do not form a tree."""
+    """`(slot, parent, levels)`: the tree of buses the block-LU power flow eliminates.
+
+    Buses (up to 3 nodes each) joined by a near-zero impedance (a switch: an admittance
+    more than `STIFF_RATIO` times the median branch's) are merged into one block, so that
+    no pivot divides by a switch's admittance (a million siemens against tens would cost
+    six digits), and so is a bus whose own block is near singular (condition number over
+    `COND_MAX`: an ungrounded delta secondary) with its parent; the source's bus stays
+    alone (it is eliminated last). The blocks come in breadth-first order from the source: `slot[b]` their nodes
+    (padded with -1), each block's parent (-1 for the source's) and the offsets of each
+    depth level. `None` if the buses do not form a tree.
+    """
     keys = [_bus_key(n) for n in node_names]
     buses = list(dict.fromkeys(keys))
     pos = {b: i for i, b in enumerate(buses)}
@@ -365,35 +433,74 @@ def bus_tree(node_names, y, source_nodes):
     if max(len(m) for m in members) > 3:
         return None
     bus_of = np.array([pos[k] for k in keys])
-    nz = np.argwhere(np.abs(np.asarray(y)) > 0)
-    edges = {tuple(sorted((int(bus_of[i]), int(bus_of[j])))) for i, j in nz
-             if bus_of[i] != bus_of[j]}  # fmt: skip
-    if len(edges) != len(buses) - 1:
+    ya = np.abs(np.asarray(y))
+    nz = np.argwhere(ya > 0)
+    weight: dict[tuple[int, int], float] = {}
+    for i, j in nz:
+        a, b = int(bus_of[i]), int(bus_of[j])
+        if a != b:
+            e = (min(a, b), max(a, b))
+            weight[e] = max(weight.get(e, 0.0), float(ya[i, j]))
+    if len(weight) != len(buses) - 1:
         return None
-    adj = [[] for _ in buses]
-    for a, b in edges:
-        adj[a].append(b)
-        adj[b].append(a)
-    root = int(bus_of[int(np.asarray(source_nodes)[0])])
+    # Merge the buses a switch joins (union-find over the stiff edges).
+    group = list(range(len(buses)))
+
+    def find(b):
+        while group[b] != b:
+            group[b] = group[group[b]]
+            b = group[b]
+        return b
+
+    source = int(bus_of[int(np.asarray(source_nodes)[0])])
+    cut = STIFF_RATIO * float(np.median(list(weight.values()))) if weight else np.inf
+    up = _bfs_parents(len(buses), weight, source)
+
+    def merge(child, parent):  # never into the source's block: it stays one bus wide
+        if find(parent) != find(source) and find(child) != find(source):
+            group[find(child)] = find(parent)
+
+    for (a, b), w in weight.items():
+        if w > cut:
+            merge(*((a, b) if up[a] == b else (b, a)))
+    # A bus whose own block is near singular (an ungrounded delta secondary: its
+    # zero-sequence voltage hangs on line capacitance alone) joins its parent's block.
+    for b in range(len(buses)):
+        idx = members[b]
+        if up[b] >= 0 and np.linalg.cond(np.asarray(y)[np.ix_(idx, idx)]) > COND_MAX:
+            merge(b, up[b])
+    roots = sorted({find(b) for b in range(len(buses))})
+    gpos = {r: k for k, r in enumerate(roots)}
+    gmembers = [[] for _ in roots]
+    for b in range(len(buses)):
+        gmembers[gpos[find(b)]] += members[b]
+    adj = [set() for _ in roots]
+    for a, b in weight:
+        ga, gb = gpos[find(a)], gpos[find(b)]
+        if ga != gb:
+            adj[ga].add(gb)
+            adj[gb].add(ga)
+    root = gpos[find(source)]
     parent = {root: -1}
     order, levels, frontier = [], [0], [root]
     while frontier:
         order += frontier
         levels.append(len(order))
         nxt = []
-        for b in frontier:
-            for c in adj[b]:
+        for g in frontier:
+            for c in sorted(adj[g]):
                 if c not in parent:
-                    parent[c] = b
+                    parent[c] = g
                     nxt.append(c)
         frontier = nxt
-    if len(order) != len(buses):
+    if len(order) != len(roots):
         return None
-    rank = {b: k for k, b in enumerate(order)}
-    slot = -np.ones((len(order), 3), dtype=np.int64)
-    for k, b in enumerate(order):
-        slot[k, : len(members[b])] = members[b]
-    par = np.array([rank[parent[b]] if parent[b] >= 0 else -1 for b in order])
+    rank = {g: k for k, g in enumerate(order)}
+    width = max(len(m) for m in gmembers)
+    slot = -np.ones((len(order), width), dtype=np.int64)
+    for k, g in enumerate(order):
+        slot[k, : len(gmembers[g])] = sorted(gmembers[g])
+    par = np.array([rank[parent[g]] if parent[g] >= 0 else -1 for g in order])
     return (tuple(map(tuple, slot.tolist())), tuple(par.tolist()), tuple(levels))
 
 
@@ -454,13 +561,14 @@ def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
         load_a=jnp.asarray(np.concatenate([at(k, feeder.load_a) for k in range(copies)])),
         load_b=jnp.asarray(np.concatenate([at(k, feeder.load_b) for k in range(copies)])),
         load_s=jnp.asarray(cat(feeder.load_s)), load_vbase=jnp.asarray(cat(feeder.load_vbase)),
-        load_model=jnp.asarray(cat(feeder.load_model)), load_vmin=jnp.asarray(cat(feeder.load_vmin)),
+        load_model=tuple(feeder.load_model) * copies, load_vmin=jnp.asarray(cat(feeder.load_vmin)),
         load_vmax=jnp.asarray(cat(feeder.load_vmax)), load_vlow=jnp.asarray(cat(feeder.load_vlow)),
         load_cvr=jnp.asarray(np.concatenate([np.asarray(feeder.load_cvr)] * copies)),
         load_element=jnp.asarray(np.concatenate(
             [np.asarray(feeder.load_element) + k * L for k in range(copies)])),
         load_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.load_names),
         der_nodes=jnp.asarray(np.concatenate([at(k, feeder.der_nodes) for k in range(copies)])),
+        der_b=jnp.asarray(np.concatenate([at(k, feeder.der_b) for k in range(copies)])),
         q_hat=jnp.asarray(cat(feeder.q_hat)), q_min=jnp.asarray(cat(feeder.q_min)),
         q_max=jnp.asarray(cat(feeder.q_max)),
         der_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.der_names),

@@ -119,6 +119,7 @@ def resolve_target(name: str) -> Target:
         from ._opendss import from_opendss
 
         feeder = from_opendss(name[len(OPENDSS_PREFIX) :])
+        feeder.check_node_ders("`neogrid reproduce`")
         desc = (f"OpenDSS circuit {feeder.name} ({feeder.n_node} nodes), a single-phase DER at "
                 f"each of the {feeder.n_der} nodes loads draw from, q_hat = 0.44 x their kVA, "
                 "with PV")  # fmt: skip

@@ -94,18 +94,15 @@ def _loop(model, feeder: Feeder):
     """
     der = feeder.der_buses
     if _is_exact(model) and isinstance(feeder, MultiphaseFeeder):
-        zmap3 = ZBus3ph(feeder)
-        zeros_l, zeros_d = jnp.ones(feeder.n_load), jnp.zeros(feeder.n_der)
-
-        def volts3(x):
-            return jnp.abs(zmap3.voltage(x)) / feeder.v_base
+        zmap3 = ZBus3ph(feeder, der=False, net=True)
+        ones = jnp.ones(feeder.n_load)
 
         def fn3(x, args):
             rule, p, q = args
-            q_net = q.at[der].add(-rule(volts3(x)[der]))
-            return zmap3(x, zeros_l, zeros_d, zeros_d, p, q_net)
+            q_net = q.at[der].add(-rule(zmap3.node_pu(x)[der]))
+            return zmap3(x, zmap3.prepare(ones, net_p=p, net_q=q_net))
 
-        return fn3, zmap3.start, volts3, None
+        return fn3, zmap3.start, zmap3.node_pu, None
     if _is_exact(model):
         zmap = ZBusMap(feeder)
 

@@ -127,3 +127,81 @@ def test_bad_inputs(ieee13, tmp_path):
         ng.power_flow_3ph(ng.ieee33())
     with pytest.raises(ValueError, match="copies"):
         ng.replicate(ieee13, 0)
+
+
+def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13, tmp_path):
+    # The block tree (switch-joined and ungrounded buses merged) against the dense Z-bus.
+    rng = np.random.default_rng(3)
+    scale, _, p, q = _scenario(ieee13, rng)
+    dense = ng.power_flow_3ph(ieee13, scale, p, q, method="dense")
+    tree = ng.power_flow_3ph(ieee13, scale, p, q, method="tree")
+    assert bool(dense.converged) and bool(tree.converged)
+    assert np.max(np.abs(np.asarray(tree.v - dense.v)) / np.abs(np.asarray(dense.v))) <= 1e-8
+    # Line-to-line inverters, against OpenDSS with the same injections.
+    sites = ["671.1.2", "675.2.3", "692.3"]
+    feeder = ng.from_opendss(IEEE13, der=sites, q_hat=0.1)
+    assert np.asarray(feeder.der_b).tolist()[2] == -1 and feeder.der_names == tuple(sites)
+    p, q = np.array([0.08, 0.05, 0.03]), np.array([0.02, -0.03, 0.01])
+    for method in ("dense", "tree"):
+        sol = ng.power_flow_3ph(feeder, None, p, q, method=method)
+        ref = _opendss(IEEE13, feeder, None, sites, p, q)
+        assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8, method
+    with pytest.raises(ValueError, match="node-to-ground DERs"):
+        ng.multiphase_dataset(feeder, 4)
+
+
+@pytest.mark.parametrize("edit", ["vminpu=1.02", "vmaxpu=0.97", "model=4 cvrwatts=0.8 cvrvars=3",
+                                  "model=5 vminpu=1.0 vlowpu=0.9"])  # fmt: skip
+def test_load_laws_in_every_voltage_region_match_opendss(tmp_path, edit):
+    # Push every load into the interpolated low-voltage region, the high-voltage impedance,
+    # the CVR law, or constant |I| below vmin: OpenDSS's own answer is the reference.
+    path = tmp_path / "edited.dss"
+    path.write_text(f'redirect "{IEEE13}"\nbatchedit load..* {edit}\n')
+    feeder = ng.from_opendss(path)
+    sol = ng.power_flow_3ph(feeder)
+    ref = _opendss(path, feeder)
+    assert bool(sol.converged)
+    assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8
+
+
+def test_relative_paths_survive_opendss_changing_directory(monkeypatch):
+    monkeypatch.chdir(FEEDERS)
+    a = ng.from_opendss("13Bus/IEEE13Nodeckt.dss")
+    b = ng.from_opendss("13Bus/IEEE13Nodeckt.dss")  # OpenDSS's compile moves the cwd
+    assert Path.cwd() == FEEDERS and a.fingerprint() == b.fingerprint()
+
+
+def test_linear_model_is_the_derivative_at_no_load(ieee13):
+    # With the feeder's own loads off, the linearisation point is the no-load voltage, so
+    # R and X are exactly the derivatives of |v| in the per-node net loads there.
+    import dataclasses
+
+    empty = dataclasses.replace(ieee13, load_s=jnp.zeros_like(ieee13.load_s))
+    v0, r, x = ng.linear_model_3ph(empty)
+    zero = jnp.zeros(ieee13.n_node)
+    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v_pu,
+                               atol=1e-10)  # fmt: skip
+    for i in (5, 20, 33):
+        for mat, which in ((r, 0), (x, 1)):
+            def volts(t, i=i, which=which):
+                pq = [zero, zero]
+                pq[which] = zero.at[i].set(t)
+                return ng.power_flow_3ph(empty, net_p=pq[0], net_q=pq[1]).v_pu
+
+            fd = (volts(1e-4) - volts(-1e-4)) / 2e-4
+            np.testing.assert_allclose(-np.asarray(mat[:, i]), np.asarray(fd), atol=1e-6)
+
+
+def test_closed_loop_on_the_unbalanced_power_flow_is_an_equilibrium(ieee13):
+    # The fused loop (one Z-bus step per loop step) against an independent check: the
+    # exact power flow at the rule's own injections reproduces the equilibrium voltages.
+    data = ng.multiphase_dataset(ieee13, 3, seed=2)
+    rule = ng.ieee1547_default(ieee13)
+    sol = ng.closed_loop("ac", ieee13, rule, data.p, data.q)
+    assert bool(jnp.all(sol.result == ng.RESULTS.successful))
+    der = np.asarray(ieee13.der_nodes)
+    q_net = np.asarray(data.q).copy()
+    q_net[:, der] -= np.asarray(rule(sol.v[:, der]))
+    check = ng.power_flow_3ph(ieee13, net_p=data.p, net_q=q_net)
+    np.testing.assert_allclose(np.asarray(check.v_pu), np.asarray(sol.v), atol=1e-9)
+    assert float(jnp.max(jnp.abs(sol.q_g))) > 1e-4  # the rule acts
