@@ -6,6 +6,7 @@ nav:
   - Conventions: conventions.md
   - Concepts: concepts.md
   - Real grids (SimBench): simbench.md
+  - Multiphase feeders (OpenDSS): multiphase.md
   - Devices and sharding: parallel.md
   - API: api.md
   - Results: results.md

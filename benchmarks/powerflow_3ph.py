@@ -63,26 +63,51 @@ def validate(n_scenarios):
             except RuntimeError:  # OpenDSS itself did not converge at tolerance 1e-12
                 refs.append(None)
                 failed += 1
-        errs = {}
+        errs, second = {}, 0
         for method in ("dense", "tree"):
             nominal = ng.power_flow_3ph(feeder, method=method)
             err0 = np.max(np.abs(np.asarray(nominal.v) - ref0) / np.abs(ref0))
             batch = ng.power_flow_3ph(feeder, scale, p, q, method=method)
-            e = [np.max(np.abs(np.asarray(batch.v[k]) - r) / np.abs(r))
-                 for k, r in enumerate(refs) if r is not None]  # fmt: skip
-            errs[method] = (err0, max(e), bool(np.all(batch.converged)))
+            e, other = [], 0
+            for k, r in enumerate(refs):
+                if r is None:
+                    continue
+                err = np.max(np.abs(np.asarray(batch.v[k]) - r) / np.abs(r))
+                # A different answer that still solves the same equations (OpenDSS's
+                # voltages meet our KCL to 1e-6 A) is a second solution, not an error.
+                if err > 1e-6 and kcl_residual(feeder, scale[k], p[k], q[k], r) <= 1e-6:
+                    other += 1
+                    continue
+                e.append(err)
+            errs[method] = (err0, max(e, default=np.nan), bool(np.all(batch.converged)))
+            second = max(second, other)
         rows.append((name, feeder.n_node, feeder.n_load, feeder.n_der,
                      "line-line" if np.all(np.asarray(feeder.der_b) >= 0) else "node-ground",
-                     errs, n_scenarios - failed))  # fmt: skip
+                     errs, n_scenarios - failed, second))  # fmt: skip
     print("Max relative |dV| per node against OpenDSS (tolerance 1e-12, same frozen taps, "
           "controls off), at nominal and on random scenarios:")  # fmt: skip
     print("| feeder | nodes | loads | DER sites | dense: nominal | dense: random | "
-          "tree: nominal | tree: random | scenarios | all converged |")  # fmt: skip
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---|")
-    for name, n, nl, nd, kind, e, m in rows:
+          "tree: nominal | tree: random | scenarios | second solution | all converged |")  # fmt: skip
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---|")
+    for name, n, nl, nd, kind, e, m, other in rows:
         print(f"| {name} | {n} | {nl} | {nd} {kind} | {e['dense'][0]:.1e} | {e['dense'][1]:.1e} "
-              f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | "
+              f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | {other} | "
               f"{e['dense'][2] and e['tree'][2]} |")  # fmt: skip
+    print("'second solution': scenarios where OpenDSS lands on another solution of the same "
+          "equations (the two differ by more than 1e-6, yet its voltages meet our KCL to 1e-6 A; a load sits at the 0.95 p.u. kink "
+          "of its law, where the current-voltage curve folds), left out of the maxima.")  # fmt: skip
+
+
+def kcl_residual(feeder, scale, p, q, v):
+    """max |Y v - I_source - I_injections(v)| (A) in this library's equations."""
+    import jax.numpy as jnp
+
+    from neogrid_jax._multiphase import ZBus3ph, _node_injections
+
+    z = ZBus3ph(feeder, "dense")
+    sc = z.prepare(jnp.asarray(scale), jnp.asarray(p), jnp.asarray(q))
+    inj = np.asarray(_node_injections(feeder, sc, jnp.asarray(v)))
+    return float(np.max(np.abs(np.asarray(feeder.i_source) + inj - np.asarray(feeder.y) @ v)))
 
 
 def opendss_loop(path, feeder, scales, tolerance=None):
@@ -122,7 +147,7 @@ def speed(n):
     scales = np.random.default_rng(1).uniform(0.5, 1.5, (n, feeder.n_load))
     rows = []
     exact = None
-    for tol in (1e-12, 1e-6):
+    for tol in (1e-12, 1e-6, 1e-4):
         run = lambda t=tol: ng.power_flow_3ph(feeder, scales, tol=t)  # noqa: E731
         jax.block_until_ready(run().v)  # compile
         t0 = time.perf_counter()
@@ -138,6 +163,7 @@ def speed(n):
         pos = [names.index(nm) for nm in feeder.node_names]
         rows.append((f"OpenDSS snap solves in a loop (dss-python), {label}", t, v[:, pos], True))
     t_ref = rows[-1][1]
+    t_default = next(t for label, t, _, _ in rows if "default tolerance" in label)
     print(f"\nIEEE 123, {n:,} scenarios (each load scaled by U(0.5, 1.5)), one run, 2 cores; "
           "error: max relative |dV| against ng at tol 1e-12:")  # fmt: skip
     print(

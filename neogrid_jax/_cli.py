@@ -98,8 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")
     rp.add_argument("--feeder", default="ieee33",
                     help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
-                         "cigre-mv or cigre-lv (var limits scaled to load), or simbench:CODE "
-                         "(a SimBench grid with its year of profiles)")  # fmt: skip
+                         "cigre-mv or cigre-lv (var limits scaled to load), simbench:CODE "
+                         "(a SimBench grid with its year of profiles), or opendss:PATH (an "
+                         "unbalanced multiphase OpenDSS circuit, e.g. IEEE 123)")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 3 min)")

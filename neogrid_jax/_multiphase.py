@@ -510,7 +510,7 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     """OpenDSS's own snap solution of the same scenario, for cross-checks and benchmarks.
 
     Compiles `path`, sets the regulator `taps` (`(name, tap)` pairs, e.g. a feeder's
-    `taps`), turns controls off, scales each load's kW and kvar, adds each DER as a
+    `taps`), turns controls off, disables PVSystems and Generators (DER sites here), scales each load's kW and kvar, adds each DER as a
     single-phase constant-power load with negative power (node to ground for `"bus.p"`,
     line to line for `"bus.p.q"`; Vminpu = Vlowpu = 0, Vmaxpu = 1e3, so it never reverts
     to an impedance), and solves to `tolerance`.
@@ -527,6 +527,9 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     for name, tap in taps or ():
         dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
     dss.Text.Command = "set controlmode=off"
+    if c.PVSystems.Count or c.Generators.Count:  # DER sites: their output is `der_p`, `der_q`
+        dss.Text.Command = "batchedit pvsystem..* enabled=false"
+        dss.Text.Command = "batchedit generator..* enabled=false"
     dss.Text.Command = f"set tolerance={tolerance!r}"
     dss.Text.Command = "set maxiterations=500"
     if load_scale is not None:

@@ -23,6 +23,7 @@ OPENDSS_INSTALL = 'pip install "neogrid-jax[opendss]"'
 LOAD_MODELS = {1: "constant PQ", 2: "constant Z", 4: "CVR (exponential P and Q)", 5: "constant |I|"}
 # Circuit elements the importer understands; anything else with power is refused.
 SUPPORTED = {"vsource", "line", "transformer", "capacitor", "load", "regcontrol", "reactor",
+             "pvsystem", "generator",
              "linecode", "loadshape", "wiredata", "linegeometry", "linespacing", "xycurve",
              "energymeter", "monitor", "growthshape", "tshape", "spectrum"}  # fmt: skip
 
@@ -191,9 +192,9 @@ def _check_elements(c) -> None:
     if bad:
         raise ValueError(
             f"Unsupported OpenDSS elements {bad}: the importer reads lines, transformers, "
-            "capacitors, reactors, loads (models 1, 2, 4, 5), one Vsource and regulator "
-            "controls (frozen). Remove them, or model PV and generators as DER sites "
-            "(`ng.from_opendss(..., der=...)`) and loads with negative kW."
+            "capacitors, reactors, loads (models 1, 2, 4, 5), PVSystems and Generators (as DER "
+            "sites), one Vsource and regulator controls (frozen). Remove them, or model them "
+            "as DER sites (`ng.from_opendss(..., der=...)`) or loads with negative kW."
         )
     if c.Vsources.Count != 1:
         raise ValueError(f"The circuit must have exactly one Vsource; found {c.Vsources.Count}.")
@@ -282,6 +283,37 @@ def _default_ders(loads: dict, q_ratio: float):
     return sites[:, 0], sites[:, 1], q_ratio * cap
 
 
+def _generator_sites(dss, index: dict[str, int], q_ratio: float):
+    """`(a, b, q_hat, names)` of the circuit's PVSystem and Generator elements as DER sites:
+    a wye element gives one node-to-ground site per phase, a delta one a line-to-line site
+    per phase pair, each with `q_hat = q_ratio x` its share of the element's kVA."""
+    c = dss.ActiveCircuit
+    a, b, cap, names = [], [], [], []
+    for kind, coll, kva_of in (("pvsystem", c.PVSystems, lambda x: x.kVArated),
+                               ("generator", c.Generators, lambda x: x.kVArated)):  # fmt: skip
+        i = coll.First
+        while i:
+            e = c.ActiveCktElement
+            bus = e.BusNames[0].split(".")[0].lower()
+            dss.Text.Command = f"? {kind}.{coll.Name}.conn"
+            delta = dss.Text.Result.strip().lower().startswith(("d", "l"))
+            phases = [k for k in list(e.NodeOrder)[: e.NumConductors] if k > 0]
+            phases = list(dict.fromkeys(phases))[: e.NumPhases + (1 if delta else 0)]
+            if delta:
+                pairs = [(phases[0], phases[1])] if e.NumPhases == 1 else [
+                    (phases[k], phases[(k + 1) % len(phases)]) for k in range(len(phases))]  # fmt: skip
+            else:
+                pairs = [(k, None) for k in phases[: e.NumPhases]]
+            for pa, pb in pairs:
+                a.append(index[f"{bus}.{pa}"])
+                b.append(index[f"{bus}.{pb}"] if pb is not None else -1)
+                cap.append(q_ratio * kva_of(coll) / 1e3 / len(pairs))
+                names.append(f"{kind}.{coll.Name.lower()}")
+            i = coll.Next
+    return (np.array(a, dtype=np.int64), np.array(b, dtype=np.int64), np.array(cap),
+            tuple(names))  # fmt: skip
+
+
 def _der_sites(der, order):
     """`(a, b)` node indices of DER names `"bus.p"` (to ground) or `"bus.p.q"`."""
     pos = {n: k for k, n in enumerate(order)}
@@ -319,13 +351,16 @@ def from_opendss(
         solve settles on; a mapping `transformer -> tap` (per unit, winding 2) sets them;
         `"as-is"` keeps the file's taps. Controls are off afterwards, always.
     - `der`: DER sites, single-phase inverters named `"675.1"` (node to ground) or
-        `"701.1.2"` (line to line); default: one at the first node of every load branch,
-        node to ground, except on a feeder whose loads are all line to line (an ungrounded
-        three-wire feeder such as IEEE 37, where a node-to-ground injection has no return
-        path): there one per delta load branch, line to line.
+        `"701.1.2"` (line to line). Default: the circuit's `PVSystem` and `Generator`
+        elements where present (one site per phase of a wye element, per phase pair of a
+        delta one; they leave the network, their output becomes `der_p` / `der_q`);
+        otherwise one at the first node of every load branch, node to ground, except on a
+        feeder whose loads are all line to line (an ungrounded three-wire feeder such as
+        IEEE 37, where a node-to-ground injection has no return path): there one per delta
+        load branch, line to line.
     - `q_hat`: var capacity per DER (MVAr; scalar or one per site); default
-        `q_ratio x` the apparent power of the load branches on the site. VVO limits are
-        `[-q_hat, +q_hat]`.
+        `q_ratio x` the element's kVA share (PVSystem `kVA`, Generator `kVA`), or of the
+        apparent power of the load branches on the site. VVO limits are `[-q_hat, +q_hat]`.
     - `q_ratio`: see `q_hat` (0.44, IEEE 1547 Category B relative to the load).
     - `name`: a label (default: the circuit's name).
 
@@ -356,14 +391,21 @@ def from_opendss(
     if np.any(base <= 0):
         raise ValueError("Some buses have no voltage base: add `set voltagebases=...` and "
                          "`calcvoltagebases` to the circuit.")  # fmt: skip
+    generators = _generator_sites(dss, index, q_ratio)
+    # Loads, PVSystems and Generators leave the network: they are the injections.
     dss.Text.Command = "batchedit load..* enabled=false"
+    if generators[0].size:
+        dss.Text.Command = "batchedit pvsystem..* enabled=false"
+        dss.Text.Command = "batchedit generator..* enabled=false"
     c.Solution.Solve()
     y_order = [n.lower() for n in c.YNodeOrder]
     perm = np.array([y_order.index(n) for n in order])
     y = np.asarray(c.SystemY).view(complex).reshape(len(order), len(order))[np.ix_(perm, perm)]
     v0 = np.asarray(c.YNodeVarray).view(complex)[perm]
     src_nodes, y_src = _source(c, index)
-    if der is None:
+    if der is None and generators[0].size:
+        nodes, nodes_b, cap = generators[:3]
+    elif der is None:
         nodes, nodes_b, cap = _default_ders(loads, q_ratio)
     else:
         nodes, nodes_b = _der_sites(der, order)

@@ -87,7 +87,7 @@ def results_json(run: Run, rec1, rec2, rec3, cache, versions, device) -> dict:
     """The content of `results.json`."""
     f, t = run.feeder, run.target
     feeder = dict(name=f.name, hash=f.fingerprint(), n_bus=f.n_bus, n_der=f.n_der,
-                  description=t.description, paper=t.paper,
+                  description=t.description, paper=t.paper, multiphase=t.multiphase,
                   der_buses=[f.bus_names[i] for i in np.asarray(f.der_buses)],
                   q_min=np.asarray(f.q_min).tolist(), q_max=np.asarray(f.q_max).tolist(),
                   q_hat=np.asarray(f.q_hat).tolist())  # fmt: skip
@@ -125,7 +125,8 @@ def _feeder_line(f: dict) -> str:
         lim = (f"per DER, q_hat from {qh.min():.3g} to {qh.max():.3g} MVAr (total {qh.sum():.3g}), "
                f"q_min from {qmin.min():.3g} to {qmin.max():.3g}, q_max = q_hat")  # fmt: skip
     buses = ", ".join(str(b) for b in f["der_buses"])
-    return f"{f['description']}. DERs at pandapower buses {buses}; VVO limits {lim}."
+    where = "nodes" if f.get("multiphase") else "pandapower buses"
+    return f"{f['description']}. DERs at {where} {buses}; VVO limits {lim}."
 
 
 def report(results: dict) -> str:
@@ -138,10 +139,12 @@ def report(results: dict) -> str:
     simbench_run = MSE_COLUMN in t3.columns
     parts = [
         "# neogrid-jax: NEO-Grid reproduction report", "",
-        f"Feeder `{f['name']}` ({f['n_bus']} buses, {f['n_der']} DERs), seed {s['seed']}, "
+        f"Feeder `{f['name']}` ({f['n_bus']} {'nodes' if f.get('multiphase') else 'buses'}, "
+        f"{f['n_der']} DERs), seed {s['seed']}, "
         f"{'quick' if s['quick'] else 'full'} run; device {dev['platform']} ({dev['kind']}); "
         f"wall time {results['wall_seconds']:.0f} s.",
-        "Every voltage in Tables 2 and 3 is an exact AC power-flow voltage.", "",
+        "Every voltage in Tables 2 and 3 is an exact AC power-flow voltage"
+        + (" (the unbalanced multiphase power flow)." if f.get("multiphase") else "."), "",
         _feeder_line(f), "",
         "## Table 1: surrogate test-set voltage MSE (p.u.^2)", "",
         t1.markdown(_paper_cells(PAPER_TABLE1 if paper else None, ".2e")), "",

@@ -729,16 +729,17 @@ class _BatchSolver:
 _worker_solver: _BatchSolver | None = None  # the solver of a worker process (see below)
 
 
-def _worker_init(feeder_fields: dict, model_path: str | None, options: dict) -> None:
+def _worker_init(kind: str, feeder_fields: dict, model_path: str | None, options: dict) -> None:
     global _worker_solver
     jax.config.update("jax_enable_x64", True)
     silence_highs_banner()
+    from ._opendss import MultiphaseFeeder
     from ._serialise import load_model
 
     fields = {
         k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in feeder_fields.items()
     }
-    feeder = Feeder(**fields)
+    feeder = (MultiphaseFeeder if kind == "multiphase" else Feeder)(**fields)
     model = "ac" if model_path is None else load_model(model_path)
     _worker_solver = _BatchSolver(model, feeder, options)
 
@@ -804,6 +805,9 @@ def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: st
     else:
         from ._serialise import save_model
 
+        from ._opendss import MultiphaseFeeder
+
+        kind = "multiphase" if isinstance(feeder, MultiphaseFeeder) else "radial"
         fields = {f.name: getattr(feeder, f.name) for f in dc.fields(feeder)}
         fields = {k: np.asarray(v) if isinstance(v, jax.Array) else v for k, v in fields.items()}
         with tempfile.TemporaryDirectory() as tmp:
@@ -813,7 +817,7 @@ def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: st
                 save_model(path, model)
             ctx = mp.get_context("spawn")
             with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(fields, path, options)) as pool:  # fmt: skip
+                                        initargs=(kind, fields, path, options)) as pool:  # fmt: skip
                 for sol in pool.map(_worker_solve, scenarios):
                     sols.append(sol)
                     bar.update()

@@ -183,6 +183,7 @@ def test_linear_model_is_the_derivative_at_no_load(ieee13):
                                atol=1e-10)  # fmt: skip
     for i in (5, 20, 33):
         for mat, which in ((r, 0), (x, 1)):
+
             def volts(t, i=i, which=which):
                 pq = [zero, zero]
                 pq[which] = zero.at[i].set(t)
@@ -205,3 +206,39 @@ def test_closed_loop_on_the_unbalanced_power_flow_is_an_equilibrium(ieee13):
     check = ng.power_flow_3ph(ieee13, net_p=data.p, net_q=q_net)
     np.testing.assert_allclose(np.asarray(check.v_pu), np.asarray(sol.v), atol=1e-9)
     assert float(jnp.max(jnp.abs(sol.q_g))) > 1e-4  # the rule acts
+
+
+def test_pvsystems_and_generators_become_der_sites(ieee13, tmp_path):
+    path = tmp_path / "pv.dss"
+    path.write_text(
+        f'redirect "{IEEE13}"\n'
+        "new pvsystem.pv1 phases=1 bus1=675.1 kv=2.4 kva=100 pmpp=80 irradiance=1\n"
+        "new generator.g1 phases=3 bus1=680 kv=4.16 kw=300 kva=350\n"
+        "new generator.g2 phases=1 bus1=671.1.2 conn=delta kv=4.16 kw=50 kva=60\n"
+    )
+    feeder = ng.from_opendss(path, taps=dict(ieee13.taps))
+    assert feeder.der_names == ("675.1", "680.1", "680.2", "680.3", "671.1.2")
+    np.testing.assert_allclose(
+        np.asarray(feeder.q_hat), 0.44 * np.array([100, *[350 / 3] * 3, 60]) / 1e3
+    )
+    # They leave the network (their output is der_p, der_q): the same voltages at zero.
+    np.testing.assert_allclose(np.asarray(ng.power_flow_3ph(feeder).v),
+                               np.asarray(ng.power_flow_3ph(ieee13).v), rtol=1e-12)  # fmt: skip
+    p, q = np.array([0.08, 0.1, 0.1, 0.1, 0.05]), np.array([0.0, 0.02, -0.01, 0.0, 0.01])
+    sol = ng.power_flow_3ph(feeder, None, p, q)
+    ref = _opendss(path, feeder, None, list(feeder.der_names), p, q)
+    assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8
+
+
+def test_vvo_on_a_multiphase_feeder_in_worker_processes(ieee13):
+    # The linear model's VVO is an LP, a surrogate's a MILP; both verified against the
+    # model, and worker processes rebuild the multiphase feeder.
+    data = ng.multiphase_dataset(ieee13, 2, seed=5)
+    linear = ng.MultiphaseLinear(ieee13)
+    serial = ng.solve_vvo_batch(linear, ieee13, data.p, data.q, workers=1)
+    parallel = ng.solve_vvo_batch(linear, ieee13, data.p, data.q, workers=2)
+    for a, b in zip(serial, parallel):
+        assert a.status == b.status == "optimal"
+        np.testing.assert_allclose(np.asarray(a.q_g), np.asarray(b.q_g), atol=1e-9)
+        assert np.all(np.asarray(a.q_g) <= np.asarray(ieee13.q_max) + 1e-9)
+        assert np.all(np.asarray(a.q_g) >= np.asarray(ieee13.q_min) - 1e-9)
