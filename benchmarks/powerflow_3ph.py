@@ -173,7 +173,7 @@ def speed(n):
     for label, t, v, ok in rows:
         err = np.max(np.abs(v - exact) / np.abs(exact))
         print(
-            f"| {label} | {n / t:,.0f} | {t_ref / t:.1f} | {rows[2][1] / t:.1f} | {err:.1e} | {ok} |"
+            f"| {label} | {n / t:,.0f} | {t_ref / t:.1f} | {t_default / t:.1f} | {err:.1e} | {ok} |"
         )
 
 

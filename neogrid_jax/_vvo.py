@@ -803,9 +803,8 @@ def solve_vvo_batch(model, feeder: Feeder, p, q, *, workers: int = 1, solver: st
             sols.append(solve(scenario))
             bar.update()
     else:
-        from ._serialise import save_model
-
         from ._opendss import MultiphaseFeeder
+        from ._serialise import save_model
 
         kind = "multiphase" if isinstance(feeder, MultiphaseFeeder) else "radial"
         fields = {f.name: getattr(feeder, f.name) for f in dc.fields(feeder)}
