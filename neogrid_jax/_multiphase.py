@@ -21,7 +21,7 @@ from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Int
 
 from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, Picard, fixed_point
 from ._opendss import MultiphaseFeeder
-from ._powerflow import chunked, physical_result
+from ._powerflow import check_tol, chunked, physical_result
 
 
 class MultiphaseSolution(eqx.Module):
@@ -286,7 +286,8 @@ class ZBus3ph(eqx.Module):
     product with `P Z P^T` (`P` those rows' incidence), with no scatter, at any topology;
     the node voltages follow from the converged injections in one more product. The
     `"tree"` method iterates on all node voltages and solves with a block LU over the
-    bus tree (radial circuits; linear in size). `"auto"` is dense up to 2,000 nodes (measured crossover on IEEE 123 copies: about 2,100).
+    bus tree (radial circuits; linear in size). `"auto"` is dense up to 2,000 nodes (the
+    measured crossover on IEEE 123 copies is about 2,100).
     """
 
     feeder: MultiphaseFeeder
@@ -464,9 +465,8 @@ def power_flow_3ph(
     """
     if not isinstance(feeder, MultiphaseFeeder):
         raise ValueError(f"`feeder` must be a MultiphaseFeeder, got {type(feeder).__name__}.")
-    if not (tol > 0):
-        raise ValueError(f"`tol` must be positive, got {tol}.")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    check_tol(tol, dtype)
     scale = _batch(load_scale, "load_scale", feeder.n_load, 1.0, dtype)
     has_der = der_p is not None or der_q is not None
     has_net = net_p is not None or net_q is not None

@@ -227,6 +227,51 @@ def _freeze_taps(dss, taps) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
+# OpenDSS length units (`Lines.Units`) in km; 0 ("none") is read as km.
+_KM_PER_UNIT = {0: 1.0, 1: 1.609344, 2: 0.3048, 3: 1.0, 4: 1e-3, 5: 0.3048e-3,
+                6: 0.0254e-3, 7: 1e-5, 8: 1e-6}  # fmt: skip
+
+
+def _bus_distances(c) -> dict[str, float]:
+    """Each bus's distance from the source (km) along lines (transformers, regulators and
+    switches count zero length beyond their line's), by shortest path.
+
+    OpenDSS's own `Bus.Distance` is only set inside an energy meter's zone, and most
+    test circuits define no meter; this needs none.
+    """
+    import heapq
+
+    lengths = {}
+    i = c.Lines.First
+    while i:
+        lengths["line." + c.Lines.Name.lower()] = c.Lines.Length * _KM_PER_UNIT.get(
+            c.Lines.Units, 1.0
+        )
+        i = c.Lines.Next
+    adjacent: dict[str, list[tuple[str, float]]] = {}
+    i = c.PDElements.First
+    while i:
+        name = c.PDElements.Name.lower()
+        buses = {b.split(".")[0].lower() for b in c.ActiveCktElement.BusNames}
+        for a in buses:
+            for b in buses - {a}:
+                adjacent.setdefault(a, []).append((b, lengths.get(name, 0.0)))
+        i = c.PDElements.Next
+    c.SetActiveElement(f"Vsource.{c.Vsources.AllNames[0]}")
+    source = c.ActiveCktElement.BusNames[0].split(".")[0].lower()
+    dist = {source: 0.0}
+    heap = [(0.0, source)]
+    while heap:
+        d, a = heapq.heappop(heap)
+        if d > dist[a]:
+            continue
+        for b, length in adjacent.get(a, ()):
+            if d + length < dist.get(b, np.inf):
+                dist[b] = d + length
+                heapq.heappush(heap, (d + length, b))
+    return dist
+
+
 def _load_branches(c, index: dict[str, int]) -> dict:
     """One record per load branch, with OpenDSS's connection rules (Load.pas)."""
     rows = []
@@ -383,11 +428,12 @@ def from_opendss(
     index = {n: k for k, n in enumerate(order)}
     loads = _load_branches(c, index)
     base = np.zeros(len(order))
+    bus_dist = _bus_distances(c)
     dist = np.zeros(len(order))
     for k, node in enumerate(order):
         c.SetActiveBus(node.split(".")[0])
         base[k] = c.ActiveBus.kVBase * 1e3
-        dist[k] = c.ActiveBus.Distance
+        dist[k] = bus_dist.get(node.split(".")[0], np.nan)
     if np.any(base <= 0):
         raise ValueError("Some buses have no voltage base: add `set voltagebases=...` and "
                          "`calcvoltagebases` to the circuit.")  # fmt: skip

@@ -129,6 +129,25 @@ def _check_loads(feeder: Feeder, p, q):
     return p.astype(dtype), q.astype(dtype)
 
 
+def check_tol(tol: float, dtype) -> None:
+    """Raise `ValueError` unless `tol` is positive and resolvable in `dtype`.
+
+    A tolerance below ten machine epsilons can never be met: in float32 (JAX's default
+    without `jax_enable_x64`) the default `tol` would flag every scenario as not
+    converged, so this says so up front.
+    """
+    if not (tol > 0):
+        raise ValueError(f"`tol` must be positive, got {tol}.")
+    eps = float(jnp.finfo(dtype).eps)
+    if tol < 10 * eps:
+        raise ValueError(
+            f"`tol`={tol:g} cannot be met in {jnp.dtype(dtype).name} (machine epsilon "
+            f"{eps:.1e}). The physics is meant to run in float64: call "
+            "`jax.config.update('jax_enable_x64', True)` at start-up (and pass float64 "
+            f"inputs), or pass `tol` >= {10 * eps:.1e}."
+        )
+
+
 def resolve_method(feeder: Feeder, method: str) -> str:
     """`"dense"` or `"sweep"` for `method` (`"auto"`: dense up to `DENSE_MAX_BUSES` buses)."""
     if method == "auto":
@@ -276,8 +295,7 @@ def power_flow(
     non-positive `tol`.
     """
     p, q = _check_loads(feeder, p, q)
-    if not (tol > 0):
-        raise ValueError(f"`tol` must be positive, got {tol}.")
+    check_tol(tol, p.dtype)
     zmap = ZBusMap(feeder, method)
     solver = Picard(rtol=0.0, atol=tol, max_steps=max_steps)
 

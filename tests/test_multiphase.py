@@ -70,6 +70,29 @@ def test_feeder_data(ieee13):
     assert float(jnp.max(v_nom - v_one)) > 0.03  # the regulators raise the voltages
 
 
+@pytest.mark.parametrize(
+    "path, meter", [(IEEE13, "Transformer.Sub"), (IEEE123, "Line.sw1")], ids=["ieee13", "ieee123"]
+)
+def test_distances_match_opendss_energy_meter(path, meter, monkeypatch):
+    # The circuits define no energy meter, so OpenDSS leaves Bus.Distance at zero; the
+    # importer walks the lines itself. Against OpenDSS with a meter at the source:
+    import dss
+
+    feeder = ng.from_opendss(path)
+    monkeypatch.chdir(Path.cwd())  # OpenDSS's compile moves the working directory
+    engine = dss.DSS
+    engine.Text.Command = f'compile "{path}"'
+    engine.Text.Command = f"new energymeter.m element={meter} terminal=1"
+    c = engine.ActiveCircuit
+    c.Solution.Solve()
+    ref = []
+    for node in feeder.node_names:
+        c.SetActiveBus(node.split(".")[0])
+        ref.append(c.ActiveBus.Distance)
+    assert max(ref) > 1.0  # km
+    np.testing.assert_allclose(np.asarray(feeder.distance), ref, atol=1e-12)
+
+
 def test_gradients_match_finite_differences(ieee13):
     w = jnp.linspace(0.5, 1.5, ieee13.n_node)
     scale0 = jnp.full(ieee13.n_load, 1.1)
@@ -127,6 +150,8 @@ def test_bad_inputs(ieee13, tmp_path):
         ng.power_flow_3ph(ng.ieee33())
     with pytest.raises(ValueError, match="copies"):
         ng.replicate(ieee13, 0)
+    with jax.enable_x64(False), pytest.raises(ValueError, match="jax_enable_x64"):
+        ng.power_flow_3ph(ieee13)
 
 
 def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13, tmp_path):

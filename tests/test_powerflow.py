@@ -108,6 +108,10 @@ def test_bad_method_dtype_and_tol(feeder):
         ng.power_flow(feeder, jnp.zeros(32, dtype=jnp.int32), feeder.q_nom.astype(jnp.int32))
     with pytest.raises(ValueError, match="tol"):
         ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, tol=0.0)
+    # float32 cannot meet the default tolerance: said up front, not as 100 % failures.
+    p32, q32 = feeder.p_nom.astype(jnp.float32), feeder.q_nom.astype(jnp.float32)
+    with pytest.raises(ValueError, match="jax_enable_x64"):
+        ng.power_flow(feeder, p32, q32)
 
 
 def _random_tree_net(parents, r, x, p, q):
