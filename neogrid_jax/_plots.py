@@ -185,7 +185,8 @@ def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], pa
         at = np.nonzero(phases == ph)[0]
         order = at[np.argsort(distance[at])]
         for k, (label, v) in enumerate(profiles.items()):
-            ax.plot(distance[order], np.asarray(v)[order], ".", ms=3, color=f"C{k}", label=label)
+            ax.plot(distance[order], np.asarray(v)[order], "o+x."[k % 4], ms=3.5, mfc="none",
+                    alpha=0.8, color=f"C{k}", label=label)  # fmt: skip
         for y in limits:
             ax.axhline(y, color="grey", ls="--", lw=0.8)
         ax.set_title(f"phase {name}")
