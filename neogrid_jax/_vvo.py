@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -404,7 +405,9 @@ class VVOProblem:
         self.heuristics = (self.fast is None) if heuristics is None else bool(heuristics)
         cons += [t >= v - 1, t >= 1 - v]
         self.v = v
-        self.problem = cp.Problem(cp.Minimize(cp.sum(t)), cons)
+        with warnings.catch_warnings():  # see `_run`
+            warnings.filterwarnings("ignore", "invalid value encountered in reduce", RuntimeWarning)
+            self.problem = cp.Problem(cp.Minimize(cp.sum(t)), cons)
         if not self.problem.is_dcp(dpp=True):  # pragma: no cover - construction guarantees it
             raise RuntimeError("internal error: the VVO problem is not DPP")
         self.build_time = time.perf_counter() - t0
@@ -454,8 +457,13 @@ class VVOProblem:
         if solver == "HIGHS":
             silence_highs_banner()
         try:
-            # No warm start: cvxpy would hand HiGHS the previous scenario's solution.
-            self.problem.solve(solver=solver, warm_start=False, **opts)
+            with warnings.catch_warnings():
+                # cvxpy 1.8 finds a sum's shape by summing `np.empty(shape)`, whose garbage
+                # may hold NaNs: a spurious "invalid value encountered in reduce".
+                warnings.filterwarnings("ignore", "invalid value encountered in reduce",
+                                        RuntimeWarning)  # fmt: skip
+                # No warm start: cvxpy would hand HiGHS the previous scenario's solution.
+                self.problem.solve(solver=solver, warm_start=False, **opts)
         except cp.error.SolverError as e:
             raise VVOError(f"The solver {solver} failed: {e}") from e
         status = self.problem.status
