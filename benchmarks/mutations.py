@@ -16,7 +16,8 @@ import tempfile
 from pathlib import Path
 
 SRC = str(Path(__file__).resolve().parents[1])
-DST = os.path.join(tempfile.gettempdir(), "neogrid-mutations")
+ROOT = os.path.join(tempfile.gettempdir(), "neogrid-mutations")
+DST = os.path.join(ROOT, "repo")  # ROOT/shared links to ../shared (the OpenDSS feeders)
 
 MUTATIONS = [
     (
@@ -240,6 +241,56 @@ MUTATIONS = [
         ],
         "tests/test_powerflow.py -k bad_method_dtype_and_tol",
     ),
+    (
+        "Lagrangian bounds without the column bounds",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                "        cols = np.minimum(r * self.col_lo, r * self.col_hi)",
+                "        cols = r * self.col_lo",
+            )
+        ],
+        "tests/test_vvo.py -k lagrangian",
+    ),
+    (
+        "no float32 tolerance check",
+        "neogrid_jax/_powerflow.py",
+        [("    if tol < 10 * eps:", "    if False:")],
+        "tests/test_powerflow.py -k bad_method_dtype_and_tol",
+    ),
+    (
+        "multiphase loads keep their own law below Vminpu",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "    special = (region >= 0) | (model == 2)",
+                "    special = ((region >= 0) & (vm > v95)) | (model == 2)",
+            )
+        ],
+        "tests/test_multiphase.py -k load_laws",
+    ),
+    (
+        "multiphase distances left at OpenDSS's zeros",
+        "neogrid_jax/_opendss.py",
+        [
+            (
+                '        dist[k] = bus_dist.get(node.split(".")[0], np.nan)',
+                "        dist[k] = c.ActiveBus.Distance",
+            )
+        ],
+        "tests/test_multiphase.py -k distances",
+    ),
+    (
+        "block tree without merging near-singular buses",
+        "neogrid_jax/_opendss.py",
+        [
+            (
+                "        if up[b] >= 0 and np.linalg.cond(np.asarray(y)[np.ix_(idx, idx)]) > COND_MAX:",
+                "        if False:",
+            )
+        ],
+        "tests/test_multiphase.py -k 'agrees_with_opendss or tree_and_dense'",
+    ),
 ]
 
 
@@ -250,10 +301,13 @@ def main():
     for name, path, edits, tests in MUTATIONS:
         if only and not any(o in name for o in only):
             continue
-        shutil.rmtree(DST, ignore_errors=True)
+        shutil.rmtree(ROOT, ignore_errors=True)
         shutil.copytree(
             SRC, DST, ignore=shutil.ignore_patterns(".venv", ".git", "results", "__pycache__")
         )
+        shared = Path(SRC).parent / "shared"
+        if shared.exists():
+            os.symlink(shared, os.path.join(ROOT, "shared"))
         text = open(f"{DST}/{path}").read()
         for old, new in edits:
             if old not in text:
@@ -274,7 +328,7 @@ def main():
     print("\n| broken on purpose | the guarding test |\n|---|---|")
     for name, res in results:
         print(f"| {name} | {res} |")
-    shutil.rmtree(DST, ignore_errors=True)
+    shutil.rmtree(ROOT, ignore_errors=True)
     sys.exit(0 if all(r.startswith("FAILS") for _, r in results) else 1)
 
 

@@ -7,6 +7,8 @@ fallbacks to the plain MILP, and the max relative objective difference to the pl
 - plain MILP: cvxpy + HiGHS with exact interval bounds (no incumbent, no tightening);
 - + incumbent: a walk over the network's linear pieces gives HiGHS a cutoff;
 - + cutoff bound tightening: two rounds of LP bound tightening under that cutoff;
+- + bounds from the LPs' duals: each tightening LP's duals bound the other units' LPs
+  (Lagrangian bounds), settling some units without their own LP;
 - full default (`ng.VVOProblem(nn, feeder)`): the above with HiGHS's RENS / RINS /
   root reduced-cost heuristics off;
 - Pyomo + OMLT (`ReluBigMFormulation`) with CBC (the paper's toolchain) and with HiGHS
@@ -37,7 +39,8 @@ import neogrid_jax as ng  # noqa: E402
 STAGES = (
     ("plain MILP", dict(incumbent=False, tighten_rounds=0)),
     ("+ incumbent", dict(incumbent=True, tighten_rounds=0, heuristics=True)),
-    ("+ cutoff bound tightening", dict(incumbent=True, tighten_rounds=2, heuristics=True)),
+    ("+ cutoff bound tightening", dict(tighten_rounds=2, dual_bounds=False, heuristics=True)),
+    ("+ bounds from the LPs' duals", dict(tighten_rounds=2, heuristics=True)),
     ("full default", dict()),
 )
 
@@ -131,7 +134,7 @@ def main():
         objs = np.array([s.objective for s in sols])
         plain_obj = objs if plain_obj is None else plain_obj
         rows.append((label, np.median(times), times.max(), np.mean([s.n_binary for s in sols]),
-                     sum(s.fallback for s in sols),
+                     np.mean([s.n_bound_lp for s in sols]), sum(s.fallback for s in sols),
                      np.max(np.abs(objs - plain_obj) / np.abs(plain_obj))))  # fmt: skip
     for solver_name in ("cbc", "appsi_highs"):
         try:
@@ -144,17 +147,17 @@ def main():
             out = [omlt_solve(nn, feeder, p[k], q[k], solver_name) for k in range(p.shape[0])]
             objs, times = np.array([o[0] for o in out]), np.array([o[1] for o in out])
             rows.append((f"Pyomo + OMLT + {solver_name} (incl. build)", np.median(times),
-                         times.max(), float("nan"), 0,
+                         times.max(), float("nan"), float("nan"), 0,
                          np.max(np.abs(objs - plain_obj) / np.abs(plain_obj))))  # fmt: skip
         except ImportError as e:
             print(f"(Pyomo + OMLT + {solver_name} skipped: {e})")
     print(f"VVO MILP on {feeder.name}: {feeder.n_der} DERs, {nn.hidden[0]} hidden units, {desc}; "
           f"device cpu")  # fmt: skip
-    print("| method | median solve (s) | max solve (s) | free binaries (mean) | fallbacks | "
-          "max rel. objective diff to plain |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|")
-    for label, med, mx, nb, fb, diff in rows:
-        print(f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {fb} | {diff:.1e} |")
+    print("| method | median solve (s) | max solve (s) | free binaries (mean) | bound LPs (mean) "
+          "| fallbacks | max rel. objective diff to plain |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for label, med, mx, nb, nlp, fb, diff in rows:
+        print(f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {nlp:.1f} | {fb} | {diff:.1e} |")
     med = {r[0]: r[1] for r in rows}
     default = med["full default"]
     for label, m in med.items():

@@ -94,4 +94,5 @@ class DenseLP:
         h.run()
         if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
             return None
-        return np.asarray(h.getSolution().col_value), float(h.getInfo().objective_function_value)
+        self.last_solution = h.getSolution()  # with the duals
+        return np.asarray(self.last_solution.col_value), float(h.getInfo().objective_function_value)

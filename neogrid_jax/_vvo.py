@@ -43,7 +43,8 @@ class VVOSolution:
     `n_binary` (binaries free in the MILP that was solved), `gap` (relative MIP gap),
     `n_binary_interval` (binaries the interval bounds alone would leave free), `fallback`
     (a check of the fast path failed and the plain interval-bound MILP gave the answer),
-    `stage_times` (seconds per stage: `incumbent`, `tighten`, `milp`).
+    `stage_times` (seconds per stage: `incumbent`, `tighten`, `milp`), `n_bound_lp`
+    (bound-tightening LPs solved) and `n_dual_settled` (units their duals settled).
     """
 
     q_g: np.ndarray
@@ -56,6 +57,8 @@ class VVOSolution:
     n_binary_interval: int = 0
     fallback: bool = False
     stage_times: dict = dataclasses.field(default_factory=dict)
+    n_bound_lp: int = 0
+    n_dual_settled: int = 0
 
 
 class VVOError(SolveError):
@@ -127,18 +130,47 @@ class _ReluNet:
 
 
 class _Relaxation(DenseLP):
-    """The LP relaxation, with units fixed in place as bound tightening proves them."""
+    """The LP relaxation, with units fixed in place as bound tightening proves them.
+
+    It keeps its own copy of the rows and bounds, with finite bounds on every column that
+    hold at every feasible point (`h_j <= max(U_j, 0)`, `t_i <= cutoff`), for Lagrangian
+    bounds from any LP's duals (`lagrangian_bounds`).
+    """
 
     unit_row: dict
     h_col: int
+    a: np.ndarray
+    row_lo: np.ndarray
+    row_hi: np.ndarray
+    col_lo: np.ndarray
+    col_hi: np.ndarray  # finite: implied bounds where the LP's own are infinite
 
     def fix_active(self, j: int, z0_j: float) -> None:
         """`h_j = z_j`: the unit's row `h_j - A_j q >= z0_j` becomes an equality."""
-        self.highs.changeRowBounds(self.unit_row[j], z0_j, z0_j)
+        r = self.unit_row[j]
+        self.highs.changeRowBounds(r, z0_j, z0_j)
+        self.row_lo[r] = self.row_hi[r] = z0_j
 
     def fix_inactive(self, j: int) -> None:
         """`h_j = 0`."""
         self.highs.changeColBounds(self.h_col + j, 0.0, 0.0)
+        self.col_lo[self.h_col + j] = self.col_hi[self.h_col + j] = 0.0
+
+    def lagrangian_bounds(self, costs: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Lower bounds on `min c x` over the LP, one per row `c` of `costs`, from row
+        multipliers `y` (any: they are clipped to the signs the row bounds allow).
+
+        Weak duality: for feasible `x`, `c x = (c - A^T y) x + y A x`, and each term is
+        bounded below by the column and row bounds. Valid whatever `y` is; tight when `y`
+        is the optimal dual of a similar objective.
+        """
+        y = np.where(np.isfinite(self.row_lo), y, np.minimum(y, 0.0))
+        y = np.where(np.isfinite(self.row_hi), y, np.maximum(y, 0.0))
+        with np.errstate(invalid="ignore"):  # 0 * inf: a zero multiplier on an open side
+            rows = np.where(y > 0, y * self.row_lo, np.where(y < 0, y * self.row_hi, 0.0))
+        r = costs - self.a.T @ y
+        cols = np.minimum(r * self.col_lo, r * self.col_hi)
+        return rows.sum() + cols.sum(axis=1)
 
 
 class _FastPath:
@@ -150,9 +182,10 @@ class _FastPath:
     activation pattern and optimises over that linear piece of the network, over `[q_g, t]`.
     """
 
-    def __init__(self, net: _ReluNet, lo, hi, *, rounds: int, max_moves: int = 20):
+    def __init__(self, net: _ReluNet, lo, hi, *, rounds: int, max_moves: int = 20,
+                 lagrangian: bool = True):  # fmt: skip
         self.net, self.lo, self.hi = net, lo, hi
-        self.rounds, self.max_moves = rounds, max_moves
+        self.rounds, self.max_moves, self.lagrangian = rounds, max_moves, lagrangian
 
     # ---- the relaxation -------------------------------------------------------------------
     def relaxation(self, z0, low, up, cutoff) -> DenseLP:
@@ -187,6 +220,11 @@ class _FastPath:
         lp = _Relaxation(np.asarray(rows), np.asarray(rlo), np.asarray(rhi), col_lo, col_hi)
         lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
         lp.h_col = d
+        lp.a, lp.row_lo, lp.row_hi = np.asarray(rows), np.asarray(rlo), np.asarray(rhi)
+        h_max = np.maximum(up, 0.0) + BOUND_MARGIN * (1 + np.abs(up))  # h_j <= z_j^+ <= U_j^+
+        t_max = cutoff if np.isfinite(cutoff) else np.inf  # 0 <= t_i <= sum t <= cutoff
+        lp.col_lo = col_lo.copy()
+        lp.col_hi = np.concatenate([self.hi, np.where(inactive, 0.0, h_max), np.full(n, t_max)])
         return lp
 
     # ---- the incumbent -------------------------------------------------------------------
@@ -246,6 +284,25 @@ class _FastPath:
         return q_inc, net.objective(z0, q_inc), q
 
     # ---- bound tightening ------------------------------------------------------------------
+    @staticmethod
+    def _bound(lp, j, objective, z0, low, up, want_active) -> bool:
+        """Record a lower bound `objective` on unit `j`'s LP (`min z_j - z0_j` if the
+        incumbent has it active, else `min z0_j - z_j`); fix the unit if it settles it."""
+        sign = 1.0 if want_active[j] else -1.0
+        val = sign * (objective + sign * z0[j])  # a lower bound on z_j, or an upper one
+        margin = BOUND_MARGIN * (1 + abs(val))
+        if want_active[j]:
+            low[j] = max(low[j], val - margin)
+            if low[j] >= 0:
+                lp.fix_active(j, z0[j])
+                return True
+        else:
+            up[j] = min(up[j], val + margin)
+            if up[j] <= 0:
+                lp.fix_inactive(j)
+                return True
+        return False
+
     def tighten(self, z0, low, up, q_inc, q_relax, cutoff):
         """Optimisation-based bounds over `{relaxation, sum t <= cutoff}`, `rounds` times.
 
@@ -253,16 +310,19 @@ class _FastPath:
         incumbent has `z_j > 0` (it may prove the unit active), else the maximum. A unit
         that some known point of the relaxation (the incumbent, the relaxation's optimum
         `q_relax`, or an earlier LP's optimum) shows on the other side cannot be fixed, so
-        its LP is skipped. Each fixed unit is
-        fixed in the LP at once (warm starts are kept), and the LPs run in an order that
-        keeps consecutive objectives alike. The bounds hold for every point at least as
-        good as the cutoff, so no optimum is lost (a skipped LP only leaves a bound loose).
+        its LP is skipped. With `lagrangian`, each LP's duals give valid lower bounds on
+        every remaining unit's LP (weak duality; see `_Relaxation.lagrangian_bounds`), and
+        a unit they settle is fixed without its own LP. Each fixed unit is fixed in the LP
+        at once (warm starts are kept), and the LPs run in an order that keeps consecutive
+        objectives alike. The bounds hold for every point at least as good as the cutoff,
+        so no optimum is lost (a skipped LP only leaves a bound loose).
         """
         net = self.net
         low, up = low.copy(), up.copy()
         z_inc = z0 + net.a @ q_inc
         want_active = z_inc >= 0  # the side the incumbent is on
         z_relax = z0 + net.a @ q_relax  # a point of the first round's relaxation only
+        n_lp = n_settled = 0
         for rnd in range(self.rounds):
             free = (low < 0) & (up > 0)
             if not free.any():
@@ -294,21 +354,23 @@ class _FastPath:
                 z_seen = z0 + net.a @ out[0][: net.d]
                 seen_pos |= z_seen > 0
                 seen_neg |= z_seen < 0
-                val = sign[j] * (out[1] + sign[j] * z0[j])  # min z_j, or max z_j
-                margin = BOUND_MARGIN * (1 + abs(val))
-                if want_active[j]:
-                    low[j] = max(low[j], val - margin)
-                    if low[j] >= 0:
-                        lp.fix_active(j, z0[j])
-                        changed = True
-                else:
-                    up[j] = min(up[j], val + margin)
-                    if up[j] <= 0:
-                        lp.fix_inactive(j)
-                        changed = True
+                changed |= self._bound(lp, j, out[1], z0, low, up, want_active)
+                if self.lagrangian and todo:
+                    # This LP's duals bound every other unit's LP: those they settle are
+                    # fixed without an LP of their own.
+                    rest = np.asarray(todo)
+                    costs = np.zeros((rest.size, lp.n_col))
+                    costs[:, : net.d] = sign[rest, None] * net.a[rest]
+                    lb = lp.lagrangian_bounds(costs, np.asarray(lp.last_solution.row_dual))
+                    settled = {int(i) for i, b in zip(rest, lb, strict=True)
+                               if self._bound(lp, int(i), b, z0, low, up, want_active)}  # fmt: skip
+                    changed |= bool(settled)
+                    todo = [i for i in todo if int(i) not in settled]
+                    n_settled += len(settled)
+                n_lp += 1
             if not changed:
                 break
-        return low, up
+        return low, up, (n_lp, n_settled)
 
 
 class VVOProblem:
@@ -340,12 +402,15 @@ class VVOProblem:
         uniform big-M with a binary on every hidden unit (for comparison; no fast path).
     - `incumbent`: run stage 1 (the MLP only).
     - `tighten_rounds`: rounds of stage 2 (0 switches it off; it needs the incumbent).
+    - `dual_bounds`: in stage 2, bound the other units from each LP's duals (Lagrangian
+        bounds, after Gleixner et al. 2017) and fix those they settle without an LP of
+        their own (about 15 of 55 LPs saved on IEEE 33).
     - `heuristics`: HiGHS's MIP heuristics on or off (`None`: off when an incumbent is
         known).
     """
 
     def __init__(self, model, feeder: Feeder, *, big_m: float | None = None,
-                 incumbent: bool = True, tighten_rounds: int = 2,
+                 incumbent: bool = True, tighten_rounds: int = 2, dual_bounds: bool = True,
                  heuristics: bool | None = None):  # fmt: skip
         import cvxpy as cp
 
@@ -383,7 +448,8 @@ class VVOProblem:
             self.net = net = _ReluNet(model, feeder)
             k = net.k
             if incumbent and big_m is None:
-                self.fast = _FastPath(net, self.lo, self.hi, rounds=int(tighten_rounds))
+                self.fast = _FastPath(net, self.lo, self.hi, rounds=int(tighten_rounds),
+                                      lagrangian=bool(dual_bounds))  # fmt: skip
             self.z0 = cp.Parameter(k, name="z0")
             self.lpar = cp.Parameter(k, name="L", nonpos=True)
             self.upar = cp.Parameter(k, name="U", nonneg=True)
@@ -491,13 +557,13 @@ class VVOProblem:
         cutoff = ub + BOUND_MARGIN * (1 + ub)
         times["incumbent"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        low, up = self.fast.tighten(z0, low, up, q_inc, q_relax, cutoff)
+        low, up, counts = self.fast.tighten(z0, low, up, q_inc, q_relax, cutoff)
         times["tighten"] = time.perf_counter() - t0
         z_inc = z0 + self.net.a @ q_inc
         slack = BOUND_MARGIN * (1 + np.abs(z_inc))
         if np.any(z_inc < low - slack) or np.any(z_inc > up + slack):
             raise _FastPathError("the incumbent violates the tightened bounds")
-        return low, up, ub, cutoff
+        return low, up, ub, cutoff, counts
 
     def solve(self, p, q, *, solver: str = "HIGHS", time_limit: float | None = None,
               mip_gap: float = 1e-7, verify: bool = True) -> VVOSolution:  # fmt: skip
@@ -537,7 +603,7 @@ class VVOProblem:
 
     def _solve_fast(self, p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval,
                     times) -> VVOSolution:  # fmt: skip
-        low, up, ub, cutoff = self._fast_bounds(z0, low, up, times)
+        low, up, ub, cutoff, counts = self._fast_bounds(z0, low, up, times)
         t1 = time.perf_counter()
         n_bin = self._set_bounds(z0, low, up)
         q_g, v, obj, status, gap = self._run(
@@ -549,7 +615,7 @@ class VVOProblem:
         if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
             raise _FastPathError("the MILP's objective exceeds the incumbent's")
         sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, n_bin, gap, n_interval,
-                          False, times)  # fmt: skip
+                          False, times, *counts)  # fmt: skip
         if verify:
             verify_vvo(self.model, self.feeder, p, q, sol)
         return sol

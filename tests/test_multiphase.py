@@ -39,10 +39,11 @@ def _scenario(feeder, rng, n_der=5):
 @pytest.mark.parametrize("path", [IEEE13, IEEE123], ids=["ieee13", "ieee123"])
 def test_agrees_with_opendss(path):
     feeder = ng.from_opendss(path)
-    sol = ng.power_flow_3ph(feeder)
     ref = _opendss(path, feeder)
-    assert bool(sol.converged)
-    assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8
+    for method in ("dense", "tree"):  # the tree: IEEE 123's ungrounded bus 610 merged
+        sol = ng.power_flow_3ph(feeder, method=method)
+        assert bool(sol.converged), method
+        assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8, method
     rng = np.random.default_rng(1)
     scenarios = [_scenario(feeder, rng) for _ in range(3)]
     batch = ng.power_flow_3ph(feeder, np.stack([s[0] for s in scenarios]),

@@ -115,6 +115,36 @@ def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenari
         assert a.n_binary < a.n_binary_interval  # the tightening fixed units
 
 
+def test_lagrangian_bounds_are_valid_and_tight_at_the_optimal_duals(feeder, scenarios):
+    # The bound-tightening LPs of the free units, solved exactly, against the weak-duality
+    # bounds that stage 2 uses to settle units without their own LP.
+    nn = _random_mlp(jax.random.PRNGKey(2), feeder, 10)
+    prob = ng.VVOProblem(nn, feeder)
+    net, fast = prob.net, prob.fast
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    z0 = net.z0(p, q)
+    low, up = net.interval_bounds(z0, prob.lo, prob.hi)
+    _, ub, _ = fast.incumbent(z0, low, up)
+    lp = fast.relaxation(z0, low, up, 1.01 * ub)
+    free = np.nonzero((low < 0) & (up > 0))[0]
+    assert free.size >= 3
+    costs = np.zeros((2 * free.size, lp.n_col))
+    costs[: free.size, : net.d], costs[free.size :, : net.d] = net.a[free], -net.a[free]
+    exact = np.array([lp.solve(c)[1] for c in costs])  # min and max of each z_j - z0_j
+    rng = np.random.default_rng(0)
+    for k, c in enumerate(costs):
+        lp.solve(c)
+        y = np.asarray(lp.last_solution.row_dual)
+        own = lp.lagrangian_bounds(c[None], y)[0]
+        assert abs(own - exact[k]) <= 1e-7 * (1 + abs(exact[k]))  # tight at its own duals
+        for mult in (y, rng.normal(size=y.size), -y):  # any multipliers: lower bounds
+            lb = lp.lagrangian_bounds(costs, mult)
+            assert np.all(np.isfinite(lb))  # every column is bounded, signs are clipped
+            assert np.all(lb <= exact + 1e-9 * (1 + abs(exact)))
+    sol = prob.solve(p, q)
+    assert sol.n_bound_lp > 0 and not sol.fallback
+
+
 def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scenarios, monkeypatch):
     from neogrid_jax import _vvo
 
@@ -124,19 +154,19 @@ def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scena
     honest_tighten, honest_incumbent = _vvo._FastPath.tighten, _vvo._FastPath.incumbent
 
     def bad_bounds(self, z0, low, up, q_inc, q_relax, cutoff):
-        low, up = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
+        low, up, counts = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
         z_inc = z0 + self.net.a @ q_inc
-        return np.where(z_inc < 0, 0.01, low), up  # "proves" inactive units active
+        return np.where(z_inc < 0, 0.01, low), up, counts  # "proves" inactive units active
 
     def subtle_bounds(self, z0, low, up, q_inc, q_relax, cutoff):
         # One bound moved just past the incumbent: the MILP stays feasible, but the
         # optimum (here the incumbent) is cut off, so the answer would be worse.
-        low, up = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
+        low, up, counts = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
         z_inc = z0 + self.net.a @ q_inc
         j = int(np.argmax(np.where(z_inc < 0, up - z_inc, -np.inf)))
         low = low.copy()
         low[j] = 0.5 * (z_inc[j] + up[j])  # between the incumbent's value and the upper bound
-        return low, up
+        return low, up, counts
 
     def bad_incumbent(self, z0, low, up):
         q_inc, ub, q_relax = honest_incumbent(self, z0, low, up)
