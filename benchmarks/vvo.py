@@ -2,7 +2,9 @@
 
 Side by side in one run, on the same ReLU surrogate (64 hidden units) and scenarios, one
 row per method: median and max time per scenario (every stage included), free binaries,
-fallbacks to the plain MILP, and the max relative objective difference to the plain MILP:
+fallbacks to the plain MILP, the max relative difference of the reported objectives to the
+plain MILP's, and the worst relative excess of the network's objective recomputed at each
+answer over the plain MILP's answer:
 
 - plain MILP: cvxpy + HiGHS with exact interval bounds (no incumbent, no tightening);
 - + incumbent: a walk over the network's linear pieces gives HiGHS a cutoff;
@@ -93,7 +95,8 @@ def omlt_solve(model, feeder, p, q, solver_name):
     else:
         solver.highs_options = {"mip_rel_gap": 1e-7, "mip_abs_gap": 1e-10}
     solver.solve(m)
-    return pyo.value(m.obj), time.perf_counter() - t0
+    q_g = np.array([pyo.value(m.qg[k]) for k in range(der.size)])
+    return pyo.value(m.obj), time.perf_counter() - t0, q_g
 
 
 def setting(args):
@@ -106,7 +109,10 @@ def setting(args):
         meta, arrays = ng._io.read_npz(out / "selection.npz", "selection")
         _, year = ng.simbench(res["settings"]["feeder"].split(":", 1)[1])
         idx = arrays["vvo"][: args.scenarios]
-        return feeder, nn, np.asarray(year.p)[idx], np.asarray(year.q)[idx], res["vvo_scenarios"]
+        desc = res["vvo_scenarios"]
+        if idx.size < len(arrays["vvo"]):
+            desc = f"the first {idx.size} of its {len(arrays['vvo'])} VVO quarter-hours ({desc})"
+        return feeder, nn, np.asarray(year.p)[idx], np.asarray(year.q)[idx], desc
     feeder = ng.feeder_by_name(args.feeder)
     spec = ng._feeder.FEEDERS[args.feeder]
     scale = ng.der_load_scale(feeder) if spec.scaled_perturbation else None
@@ -126,16 +132,24 @@ def main():
     ap.add_argument("--scenarios", type=int, default=20)
     args = ap.parse_args()
     feeder, nn, p, q, desc = setting(args)
-    rows, plain_obj = [], None
+    net = ng._vvo._ReluNet(nn, feeder)
+
+    def at_answer(k, q_g):  # the network's own objective at an answer, recomputed
+        return net.objective(net.z0(p[k], q[k]), np.asarray(q_g))
+
+    rows, plain_obj, plain_true = [], None, None
     for label, options in STAGES:
         prob = ng.VVOProblem(nn, feeder, **options)
         sols = [prob.solve(p[k], q[k]) for k in range(p.shape[0])]
         times = np.array([s.solve_time for s in sols])
         objs = np.array([s.objective for s in sols])
+        true = np.array([at_answer(k, s.q_g) for k, s in enumerate(sols)])
         plain_obj = objs if plain_obj is None else plain_obj
+        plain_true = true if plain_true is None else plain_true
         rows.append((label, np.median(times), times.max(), np.mean([s.n_binary for s in sols]),
                      np.mean([s.n_bound_lp for s in sols]), sum(s.fallback for s in sols),
-                     np.max(np.abs(objs - plain_obj) / np.abs(plain_obj))))  # fmt: skip
+                     np.max(np.abs(objs - plain_obj) / np.abs(plain_obj)),
+                     np.max((true - plain_true) / plain_true)))  # fmt: skip
     for solver_name in ("cbc", "appsi_highs"):
         try:
             import pyomo.environ as pyo
@@ -146,18 +160,25 @@ def main():
                 raise ImportError(f"{solver_name} not available")
             out = [omlt_solve(nn, feeder, p[k], q[k], solver_name) for k in range(p.shape[0])]
             objs, times = np.array([o[0] for o in out]), np.array([o[1] for o in out])
+            true = np.array([at_answer(k, o[2]) for k, o in enumerate(out)])
             rows.append((f"Pyomo + OMLT + {solver_name} (incl. build)", np.median(times),
                          times.max(), float("nan"), float("nan"), 0,
-                         np.max(np.abs(objs - plain_obj) / np.abs(plain_obj))))  # fmt: skip
+                         np.max(np.abs(objs - plain_obj) / np.abs(plain_obj)),
+                         np.max((true - plain_true) / plain_true)))  # fmt: skip
         except ImportError as e:
             print(f"(Pyomo + OMLT + {solver_name} skipped: {e})")
     print(f"VVO MILP on {feeder.name}: {feeder.n_der} DERs, {nn.hidden[0]} hidden units, {desc}; "
           f"device cpu")  # fmt: skip
     print("| method | median solve (s) | max solve (s) | free binaries (mean) | bound LPs (mean) "
-          "| fallbacks | max rel. objective diff to plain |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for label, med, mx, nb, nlp, fb, diff in rows:
-        print(f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {nlp:.1f} | {fb} | {diff:.1e} |")
+          "| fallbacks | max rel. objective diff to plain | worst rel. excess at the answer "
+          "over plain |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for label, med, mx, nb, nlp, fb, diff, excess in rows:
+        print(f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {nlp:.1f} | {fb} | {diff:.1e} | "
+              f"{excess:+.1e} |")  # fmt: skip
+    print("'objective diff': the solvers' reported objectives; 'excess at the answer': the "
+          "network's sum |v - 1| recomputed at each answer's q_g, minus plain's (negative: "
+          "better than the plain MILP's answer).")  # fmt: skip
     med = {r[0]: r[1] for r in rows}
     default = med["full default"]
     for label, m in med.items():

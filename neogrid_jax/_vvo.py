@@ -139,6 +139,7 @@ class _Relaxation(DenseLP):
 
     unit_row: dict
     h_col: int
+    t_col: int
     a: np.ndarray
     row_lo: np.ndarray
     row_hi: np.ndarray
@@ -150,6 +151,15 @@ class _Relaxation(DenseLP):
         r = self.unit_row[j]
         self.highs.changeRowBounds(r, z0_j, z0_j)
         self.row_lo[r] = self.row_hi[r] = z0_j
+
+    def set_cutoff(self, cutoff: float) -> None:
+        """`sum t <= cutoff` (the last row); the basis stays primal feasible if the last
+        optimum meets it."""
+        import highspy
+
+        self.highs.changeRowBounds(self.row_lo.size - 1, -highspy.kHighsInf, cutoff)
+        self.row_hi[-1] = cutoff
+        self.col_hi[self.t_col :] = cutoff  # 0 <= t_i <= sum t
 
     def fix_inactive(self, j: int) -> None:
         """`h_j = 0`."""
@@ -186,6 +196,7 @@ class _FastPath:
                  lagrangian: bool = True):  # fmt: skip
         self.net, self.lo, self.hi = net, lo, hi
         self.rounds, self.max_moves, self.lagrangian = rounds, max_moves, lagrangian
+        self._warm = None  # (relaxation LP, low, up) of the last incumbent search
 
     # ---- the relaxation -------------------------------------------------------------------
     def relaxation(self, z0, low, up, cutoff) -> DenseLP:
@@ -219,7 +230,7 @@ class _FastPath:
         col_hi = np.concatenate([self.hi, h_hi, np.full(n, np.inf)])
         lp = _Relaxation(np.asarray(rows), np.asarray(rlo), np.asarray(rhi), col_lo, col_hi)
         lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
-        lp.h_col = d
+        lp.h_col, lp.t_col = d, d + k
         lp.a, lp.row_lo, lp.row_hi = np.asarray(rows), np.asarray(rlo), np.asarray(rhi)
         h_max = np.maximum(up, 0.0) + BOUND_MARGIN * (1 + np.abs(up))  # h_j <= z_j^+ <= U_j^+
         t_max = cutoff if np.isfinite(cutoff) else np.inf  # 0 <= t_i <= sum t <= cutoff
@@ -257,9 +268,9 @@ class _FastPath:
         """
         net = self.net
         free = (low < 0) & (up > 0)
-        relaxed = self.relaxation(z0, low, up, np.inf).solve(
-            np.concatenate([np.zeros(net.d + net.k), np.ones(net.n)])
-        )
+        lp = self.relaxation(z0, low, up, np.inf)
+        relaxed = lp.solve(np.concatenate([np.zeros(net.d + net.k), np.ones(net.n)]))
+        self._warm = (lp, low.copy(), up.copy())  # the first tightening round goes on from it
         if relaxed is None:
             raise _FastPathError("the LP relaxation has no optimum")
         q = relaxed[0][: net.d]
@@ -303,6 +314,18 @@ class _FastPath:
                 return True
         return False
 
+    def _settle(self, lp, todo, sign, z0, low, up, want_active) -> tuple[list, int]:
+        """Bound the LPs of the units in `todo` from the last LP's duals (Lagrangian
+        bounds); fix those the bounds settle. Returns the units left and the number fixed."""
+        net = self.net
+        rest = np.asarray(todo)
+        costs = np.zeros((rest.size, lp.n_col))
+        costs[:, : net.d] = sign[rest, None] * net.a[rest]
+        lb = lp.lagrangian_bounds(costs, np.asarray(lp.last_solution.row_dual))
+        settled = {int(i) for i, b in zip(rest, lb, strict=True)
+                   if self._bound(lp, int(i), b, z0, low, up, want_active)}  # fmt: skip
+        return [i for i in todo if int(i) not in settled], len(settled)
+
     def tighten(self, z0, low, up, q_inc, q_relax, cutoff):
         """Optimisation-based bounds over `{relaxation, sum t <= cutoff}`, `rounds` times.
 
@@ -327,7 +350,15 @@ class _FastPath:
             free = (low < 0) & (up > 0)
             if not free.any():
                 break
-            lp = self.relaxation(z0, low, up, cutoff)
+            lp = None
+            if rnd == 0 and self._warm is not None:
+                warm, low0, up0 = self._warm
+                if np.array_equal(low0, low) and np.array_equal(up0, up):
+                    lp = warm  # the incumbent's relaxation, at its optimal basis
+                    lp.set_cutoff(cutoff)
+            self._warm = None
+            if lp is None:
+                lp = self.relaxation(z0, low, up, cutoff)
             lp.highs.setOptionValue("presolve", "off")
             lp.highs.setOptionValue("simplex_strategy", 4)  # primal: the basis stays feasible
             seen_pos, seen_neg = z_inc > 0, z_inc < 0
@@ -350,6 +381,7 @@ class _FastPath:
                 out = lp.solve(cost)
                 if out is None:
                     raise _FastPathError(f"a bound-tightening LP of unit {j} failed")
+                n_lp += 1
                 last = j
                 z_seen = z0 + net.a @ out[0][: net.d]
                 seen_pos |= z_seen > 0
@@ -358,16 +390,8 @@ class _FastPath:
                 if self.lagrangian and todo:
                     # This LP's duals bound every other unit's LP: those they settle are
                     # fixed without an LP of their own.
-                    rest = np.asarray(todo)
-                    costs = np.zeros((rest.size, lp.n_col))
-                    costs[:, : net.d] = sign[rest, None] * net.a[rest]
-                    lb = lp.lagrangian_bounds(costs, np.asarray(lp.last_solution.row_dual))
-                    settled = {int(i) for i, b in zip(rest, lb, strict=True)
-                               if self._bound(lp, int(i), b, z0, low, up, want_active)}  # fmt: skip
-                    changed |= bool(settled)
-                    todo = [i for i in todo if int(i) not in settled]
-                    n_settled += len(settled)
-                n_lp += 1
+                    todo, k = self._settle(lp, todo, sign, z0, low, up, want_active)
+                    changed, n_settled = changed or k > 0, n_settled + k
             if not changed:
                 break
         return low, up, (n_lp, n_settled)
