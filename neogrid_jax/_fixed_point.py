@@ -66,7 +66,18 @@ class FixedPointStats(eqx.Module):
     residual: Float[Array, "*batch"]
 
 
-class FixedPointSolution(eqx.Module):
+class ResultCoded:
+    """A solution with a `result` code: `converged` is `result == RESULTS.successful`."""
+
+    result: RESULTS
+
+    @property
+    def converged(self) -> Bool[Array, "*batch"]:
+        """Per sample or scenario: `result == RESULTS.successful`."""
+        return self.result == RESULTS.successful
+
+
+class FixedPointSolution(ResultCoded, eqx.Module):
     """The output of [`neogrid_jax.fixed_point`][].
 
     **Fields:**
@@ -79,11 +90,6 @@ class FixedPointSolution(eqx.Module):
     value: PyTree[Array]
     result: RESULTS
     stats: FixedPointStats
-
-    @property
-    def converged(self) -> Bool[Array, "*batch"]:
-        """`result == RESULTS.successful`."""
-        return self.result == RESULTS.successful
 
 
 class _LoopState(eqx.Module):

@@ -17,14 +17,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
-from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Int
+from jaxtyping import Array, ArrayLike, Complex, Float, Int
 
-from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, Picard, fixed_point
+from ._fixed_point import (
+    RESULTS,
+    AbstractFixedPointSolver,
+    Anderson,
+    Picard,
+    ResultCoded,
+    fixed_point,
+)
 from ._opendss import MultiphaseFeeder
 from ._powerflow import check_tol, chunked, physical_result
 
 
-class MultiphaseSolution(eqx.Module):
+class MultiphaseSolution(ResultCoded, eqx.Module):
     """The output of [`neogrid_jax.power_flow_3ph`][].
 
     **Fields:** `v` (complex node voltages, V), `v_pu` (|v| over each node's base, NaN where
@@ -37,10 +44,6 @@ class MultiphaseSolution(eqx.Module):
     result: RESULTS
     steps: Int[Array, "*batch"]
     residual: Float[Array, "*batch"]
-
-    @property
-    def converged(self) -> Bool[Array, "*batch"]:
-        return self.result == RESULTS.successful
 
 
 def _standard(fn):

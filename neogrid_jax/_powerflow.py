@@ -18,16 +18,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
-from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Int
+from jaxtyping import Array, ArrayLike, Complex, Float, Int
 
 from ._feeder import Feeder
-from ._fixed_point import RESULTS, Picard, fixed_point
+from ._fixed_point import RESULTS, Picard, ResultCoded, fixed_point
 from ._sharding import resolve_mesh, sharded_map
 
 DENSE_MAX_BUSES = 128
 
 
-class PowerFlowSolution(eqx.Module):
+class PowerFlowSolution(ResultCoded, eqx.Module):
     """The output of [`neogrid_jax.power_flow`][].
 
     **Fields:**
@@ -44,11 +44,6 @@ class PowerFlowSolution(eqx.Module):
     result: RESULTS
     steps: Int[Array, "*batch"]
     residual: Float[Array, "*batch"]
-
-    @property
-    def converged(self) -> Bool[Array, "*batch"]:
-        """Per scenario: `result == RESULTS.successful`."""
-        return self.result == RESULTS.successful
 
 
 def _tree_data(feeder: Feeder):

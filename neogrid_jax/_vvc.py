@@ -14,7 +14,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._data import Dataset
 from ._feeder import Feeder
-from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, fixed_point
+from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, ResultCoded, fixed_point
 from ._metrics import SolveError, Table, deviation_table
 from ._multiphase import ExactMultiphase, ZBus3ph, exact_voltages
 from ._opendss import MultiphaseFeeder
@@ -36,7 +36,7 @@ from ._sharding import resolve_mesh, sharded_mean
 CLOSED_LOOP_SOLVER = Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
 
 
-class ClosedLoopSolution(eqx.Module):
+class ClosedLoopSolution(ResultCoded, eqx.Module):
     """Closed-loop equilibrium `v* = f(p, q - g(v*)|_D)`.
 
     **Fields:** `v` (p.u.), `q_g` (DER var injections, MVAr), `result` (a
@@ -47,11 +47,6 @@ class ClosedLoopSolution(eqx.Module):
     q_g: Float[Array, "*batch d"]
     result: RESULTS
     steps: Int[Array, "*batch"]
-
-    @property
-    def converged(self):
-        """Per scenario: `result == RESULTS.successful`."""
-        return self.result == RESULTS.successful
 
 
 def _is_exact(model) -> bool:
