@@ -235,8 +235,8 @@ MUTATIONS = [
         "neogrid_jax/_powerflow.py",
         [
             (
-                '    if not (tol > 0):\n        raise ValueError(f"`tol` must be positive, got {tol}.")\n',
-                "",
+                "    p, q = _check_loads(feeder, p, q)\n    check_tol(tol, p.dtype)\n",
+                "    p, q = _check_loads(feeder, p, q)\n",
             )
         ],
         "tests/test_powerflow.py -k bad_method_dtype_and_tol",
