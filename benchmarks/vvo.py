@@ -11,8 +11,8 @@ answer over the plain MILP's answer:
 - + cutoff bound tightening: two rounds of LP bound tightening under that cutoff;
 - + bounds from the LPs' duals: each tightening LP's duals bound the other units' LPs
   (Lagrangian bounds), settling some units without their own LP;
-- full default (`ng.VVOProblem(nn, feeder)`): the above with HiGHS's RENS / RINS /
-  root reduced-cost heuristics off;
+- full default (`ng.VVOProblem(nn, feeder)`): the above with HiGHS's primal heuristics
+  off (RENS, RINS, root reduced cost, feasibility jump, ZI round, shifting);
 - Pyomo + OMLT (`ReluBigMFormulation`) with CBC (the paper's toolchain) and with HiGHS
   (appsi), model build included.
 

@@ -410,8 +410,9 @@ class VVOProblem:
        units (no binary) and shrinks the big-M of the rest. The bounds are valid for every
        point at least as good as the incumbent, so no optimum is lost.
     3. the big-M MILP through cvxpy + HiGHS with those bounds; with `heuristics=False`
-       (the default when an incumbent is known) HiGHS's RENS / RINS / root reduced-cost
-       heuristics are off, since the incumbent already is the best point they could find.
+       (the default when an incumbent is known) HiGHS's primal heuristics (RENS, RINS,
+       root reduced cost, feasibility jump, ZI round, shifting) are off, since the
+       incumbent already is the best point they could find.
 
     Checks: the incumbent's objective is recomputed from the network, the incumbent must
     satisfy the tightened bounds, the MILP's objective may not exceed the incumbent's, and
@@ -531,9 +532,12 @@ class VVOProblem:
                 opts.update(mip_rel_gap=float(mip_gap), mip_abs_gap=MIP_ABS_GAP)
                 if cutoff is not None:  # prune every node worse than the incumbent
                     opts["objective_bound"] = float(cutoff)
-                if not heuristics:
+                if not heuristics:  # every primal heuristic: the incumbent is known
                     opts.update(mip_heuristic_run_rens=False, mip_heuristic_run_rins=False,
-                                mip_heuristic_run_root_reduced_cost=False)  # fmt: skip
+                                mip_heuristic_run_root_reduced_cost=False,
+                                mip_heuristic_run_feasibility_jump=False,
+                                mip_heuristic_run_zi_round=False,
+                                mip_heuristic_run_shifting=False)  # fmt: skip
         elif solver == "SCIP":
             params = {"limits/gap": float(mip_gap)}
             if time_limit is not None:
