@@ -255,6 +255,7 @@ class _FastPath:
         rlo = np.concatenate([c - 1, 1 - c, -sign * z0[fr]])
         lp = DenseLP(a, rlo, np.full(rlo.size, np.inf), np.concatenate([self.lo, np.zeros(n)]),
                      np.concatenate([self.hi, np.full(n, np.inf)]))  # fmt: skip
+        lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more
         out = lp.solve(np.concatenate([np.zeros(d), np.ones(n)]))
         return None if out is None else (out[0][:d], out[1])
 
