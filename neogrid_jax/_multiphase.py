@@ -464,7 +464,8 @@ def power_flow_3ph(
     **Raises:**
 
     `ValueError` for inputs of the wrong shape or dtype, an unknown `method`, `"tree"` on
-    a circuit that is not radial, or a non-positive `tol`.
+    a circuit that is not radial, or a `tol` that is not positive or that the dtype cannot
+    meet (float32 without `jax_enable_x64`).
     """
     if not isinstance(feeder, MultiphaseFeeder):
         raise ValueError(f"`feeder` must be a MultiphaseFeeder, got {type(feeder).__name__}.")
@@ -513,10 +514,11 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     """OpenDSS's own snap solution of the same scenario, for cross-checks and benchmarks.
 
     Compiles `path`, sets the regulator `taps` (`(name, tap)` pairs, e.g. a feeder's
-    `taps`), turns controls off, disables PVSystems and Generators (DER sites here), scales each load's kW and kvar, adds each DER as a
-    single-phase constant-power load with negative power (node to ground for `"bus.p"`,
-    line to line for `"bus.p.q"`; Vminpu = Vlowpu = 0, Vmaxpu = 1e3, so it never reverts
-    to an impedance), and solves to `tolerance`.
+    `taps`), turns controls off, disables PVSystems and Generators (DER sites here),
+    scales each load's kW and kvar, adds each DER as a single-phase constant-power load
+    with negative power (node to ground for `"bus.p"`, line to line for `"bus.p.q"`;
+    Vminpu = Vlowpu = 0, Vmaxpu = 1e3, so it never reverts to an impedance), and solves
+    to `tolerance`.
 
     **Returns:**
 

@@ -334,8 +334,7 @@ def _generator_sites(dss, index: dict[str, int], q_ratio: float):
     per phase pair, each with `q_hat = q_ratio x` its share of the element's kVA."""
     c = dss.ActiveCircuit
     a, b, cap, names = [], [], [], []
-    for kind, coll, kva_of in (("pvsystem", c.PVSystems, lambda x: x.kVArated),
-                               ("generator", c.Generators, lambda x: x.kVArated)):  # fmt: skip
+    for kind, coll in (("pvsystem", c.PVSystems), ("generator", c.Generators)):
         i = coll.First
         while i:
             e = c.ActiveCktElement
@@ -352,7 +351,7 @@ def _generator_sites(dss, index: dict[str, int], q_ratio: float):
             for pa, pb in pairs:
                 a.append(index[f"{bus}.{pa}"])
                 b.append(index[f"{bus}.{pb}"] if pb is not None else -1)
-                cap.append(q_ratio * kva_of(coll) / 1e3 / len(pairs))
+                cap.append(q_ratio * coll.kVArated / 1e3 / len(pairs))
                 names.append(f"{kind}.{coll.Name.lower()}")
             i = coll.Next
     return (np.array(a, dtype=np.int64), np.array(b, dtype=np.int64), np.array(cap),

@@ -286,8 +286,9 @@ def power_flow(
 
     **Raises:**
 
-    `ValueError` for loads of the wrong shape or dtype, an unknown `method`, or a
-    non-positive `tol`.
+    `ValueError` for loads of the wrong shape or dtype, an unknown `method`, or a `tol`
+    that is not positive or that the loads' dtype cannot meet (float32 without
+    `jax_enable_x64`).
     """
     p, q = _check_loads(feeder, p, q)
     check_tol(tol, p.dtype)
