@@ -13,6 +13,7 @@ surrogate itself.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 import warnings
@@ -59,6 +60,15 @@ class VVOSolution:
     stage_times: dict = dataclasses.field(default_factory=dict)
     n_bound_lp: int = 0
     n_dual_settled: int = 0
+
+
+@contextlib.contextmanager
+def _quiet_cvxpy():
+    """cvxpy 1.8 finds a sum's shape by summing `np.empty(shape)`, whose garbage may hold
+    NaNs: a spurious "invalid value encountered in reduce". Silence that one warning."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "invalid value encountered in reduce", RuntimeWarning)
+        yield
 
 
 class VVOError(SolveError):
@@ -228,10 +238,11 @@ class _FastPath:
         h_hi = np.where(inactive, 0.0, np.inf)
         col_lo = np.concatenate([self.lo, np.zeros(k), np.zeros(n)])
         col_hi = np.concatenate([self.hi, h_hi, np.full(n, np.inf)])
-        lp = _Relaxation(np.asarray(rows), np.asarray(rlo), np.asarray(rhi), col_lo, col_hi)
+        a, rlo, rhi = np.asarray(rows), np.asarray(rlo), np.asarray(rhi)
+        lp = _Relaxation(a, rlo, rhi, col_lo, col_hi)
         lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
         lp.h_col, lp.t_col = d, d + k
-        lp.a, lp.row_lo, lp.row_hi = np.asarray(rows), np.asarray(rlo), np.asarray(rhi)
+        lp.a, lp.row_lo, lp.row_hi = a, rlo.copy(), rhi.copy()
         h_max = np.maximum(up, 0.0) + BOUND_MARGIN * (1 + np.abs(up))  # h_j <= z_j^+ <= U_j^+
         t_max = cutoff if np.isfinite(cutoff) else np.inf  # 0 <= t_i <= sum t <= cutoff
         lp.col_lo = col_lo.copy()
@@ -497,8 +508,7 @@ class VVOProblem:
         self.heuristics = (self.fast is None) if heuristics is None else bool(heuristics)
         cons += [t >= v - 1, t >= 1 - v]
         self.v = v
-        with warnings.catch_warnings():  # see `_run`
-            warnings.filterwarnings("ignore", "invalid value encountered in reduce", RuntimeWarning)
+        with _quiet_cvxpy():
             self.problem = cp.Problem(cp.Minimize(cp.sum(t)), cons)
         if not self.problem.is_dcp(dpp=True):  # pragma: no cover - construction guarantees it
             raise RuntimeError("internal error: the VVO problem is not DPP")
@@ -552,11 +562,7 @@ class VVOProblem:
         if solver == "HIGHS":
             silence_highs_banner()
         try:
-            with warnings.catch_warnings():
-                # cvxpy 1.8 finds a sum's shape by summing `np.empty(shape)`, whose garbage
-                # may hold NaNs: a spurious "invalid value encountered in reduce".
-                warnings.filterwarnings("ignore", "invalid value encountered in reduce",
-                                        RuntimeWarning)  # fmt: skip
+            with _quiet_cvxpy():
                 # No warm start: cvxpy would hand HiGHS the previous scenario's solution.
                 self.problem.solve(solver=solver, warm_start=False, **opts)
         except cp.error.SolverError as e:
