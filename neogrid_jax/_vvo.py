@@ -107,12 +107,19 @@ def _check_inputs(model, feeder, p, q):
         raise ValueError(f"`p` and `q` must have shape ({n},); got {p.shape} and {q.shape}.")
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise ValueError("`p` and `q` must be finite.")
-    lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+    _var_limits(feeder)
+    return p, q
+
+
+def _var_limits(feeder) -> tuple[np.ndarray, np.ndarray]:
+    """The feeder's DER var limits `(q_min, q_max)`, checked."""
+    lo = np.asarray(feeder.q_min, dtype=np.float64)
+    hi = np.asarray(feeder.q_max, dtype=np.float64)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise ValueError("The feeder's var limits `q_min`, `q_max` must be finite.")
     if np.any(lo > hi):
         raise ValueError("The feeder's var limits are inverted (`q_min` > `q_max`).")
-    return p, q
+    return lo, hi
 
 
 class _ReluNet:
@@ -171,26 +178,72 @@ class _Relaxation(DenseLP):
         self.row_hi[-1] = cutoff
         self.col_hi[self.t_col :] = cutoff  # 0 <= t_i <= sum t
 
+    def set_triangle(self, j: int, a_j: np.ndarray, z0_j: float, low_j: float, up_j: float) -> None:
+        """Rewrite unit `j`'s upper triangle row for new bounds `[low_j, up_j]` (in place: the
+        basis is kept)."""
+        r = self.tri_row[j]
+        s = up_j / (up_j - low_j)
+        d = a_j.size
+        for c in range(d):
+            self.highs.changeCoeff(r, c, -s * a_j[c])
+        self.a[r, :d] = -s * a_j
+        rhs = s * (z0_j - low_j)
+        self.highs.changeRowBounds(r, -np.inf, rhs)
+        self.row_hi[r] = rhs
+        self.col_hi[self.h_col + j] = min(self.col_hi[self.h_col + j],
+                                          up_j + BOUND_MARGIN * (1 + abs(up_j)))
+        self.tri_bounds[j] = (low_j, up_j)
+
     def fix_inactive(self, j: int) -> None:
         """`h_j = 0`."""
         self.highs.changeColBounds(self.h_col + j, 0.0, 0.0)
         self.col_lo[self.h_col + j] = self.col_hi[self.h_col + j] = 0.0
 
-    def lagrangian_bounds(self, costs: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def lagrangian_bounds(self, costs: np.ndarray, y: np.ndarray, cols=None, *,
+                          scale: bool = True) -> np.ndarray:  # fmt: skip
         """Lower bounds on `min c x` over the LP, one per row `c` of `costs`, from row
         multipliers `y` (any: they are clipped to the signs the row bounds allow).
 
-        Weak duality: for feasible `x`, `c x = (c - A^T y) x + y A x`, and each term is
-        bounded below by the column and row bounds. Valid whatever `y` is; tight when `y`
-        is the optimal dual of a similar objective.
+        `costs` holds the objectives' entries on the columns `cols` (default: all); the
+        other entries are zero. Weak duality: for feasible `x`,
+        `c x = (c - A^T y) x + y A x`, and each term is bounded below by the column and row
+        bounds. Valid whatever `y` is; tight when `y` is the optimal dual of a similar
+        objective. With `scale`, each bound is the best over the multipliers `beta y`,
+        `beta >= 0`: the bound is concave and piecewise linear in `beta`, with breakpoints
+        where a column's reduced cost `c_k - beta (A^T y)_k` changes sign, so its maximum is
+        at the breakpoint where the slope turns negative. That adapts one objective's dual
+        to an objective of another scale or direction.
         """
         y = np.where(np.isfinite(self.row_lo), y, np.minimum(y, 0.0))
         y = np.where(np.isfinite(self.row_hi), y, np.maximum(y, 0.0))
         with np.errstate(invalid="ignore"):  # 0 * inf: a zero multiplier on an open side
             rows = np.where(y > 0, y * self.row_lo, np.where(y < 0, y * self.row_hi, 0.0))
-        r = costs - self.a.T @ y
-        cols = np.minimum(r * self.col_lo, r * self.col_hi)
-        return rows.sum() + cols.sum(axis=1)
+        g = self.a.T @ y
+        used = np.zeros(g.size, dtype=bool)
+        used[slice(None) if cols is None else cols] = True
+        lo, hi = self.col_lo, self.col_hi
+        # The bound at beta: beta * slope + sum over the used columns (linear elsewhere).
+        slope = rows.sum() + np.minimum(-g[~used] * lo[~used], -g[~used] * hi[~used]).sum()
+        gu, lu, hu = g[used], lo[used], hi[used]
+
+        def at(beta):
+            r = costs - beta[:, None] * gu
+            return beta * slope + np.minimum(r * lu, r * hu).sum(axis=1)
+
+        best = at(np.ones(costs.shape[0]))
+        if not scale:
+            return best
+        with np.errstate(divide="ignore", invalid="ignore"):
+            beta = costs / gu  # column k's breakpoint (units, columns)
+        beta = np.where(np.isfinite(beta) & (beta > 0), beta, np.inf)
+        # The slope just above beta = 0, and its drop at each breakpoint (concavity).
+        d0 = slope - np.where((costs > 0) | ((costs == 0) & (gu < 0)), lu, hu) @ gu
+        order = np.argsort(beta, axis=1)
+        rows_i = np.arange(costs.shape[0])[:, None]
+        drop = np.where(np.isfinite(beta), np.abs(gu) * (hu - lu), 0.0)[rows_i, order]
+        k = np.argmax(d0[:, None] - np.cumsum(drop, axis=1) <= 0, axis=1)  # slope <= 0 there
+        b_star = np.where(d0 > 0, beta[rows_i[:, 0], order[rows_i[:, 0], k]], 0.0)
+        return np.maximum(best, at(np.where(np.isfinite(b_star), b_star, 1.0)))
 
 
 class _FastPath:
@@ -217,36 +270,36 @@ class _FastPath:
         rows, rlo, rhi = [], [], []
         eye_k = np.eye(k)
         for j in np.nonzero(~inactive)[0]:  # h_j - A_j q >= z0_j (= for active units)
-            rows.append(np.concatenate([-net.a[j], eye_k[j], np.zeros(n)]))
+            rows.append(np.concatenate([-net.a[j], eye_k[j], np.zeros(2 * n)]))
             rlo.append(z0[j])
             rhi.append(z0[j] if active[j] else np.inf)
         for j in np.nonzero(free)[0]:  # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
             s = up[j] / (up[j] - low[j])
-            rows.append(np.concatenate([-s * net.a[j], eye_k[j], np.zeros(n)]))
+            rows.append(np.concatenate([-s * net.a[j], eye_k[j], np.zeros(2 * n)]))
             rlo.append(-np.inf)
             rhi.append(s * (z0[j] - low[j]))
-        w2 = net.w2
-        rows += list(np.hstack([np.zeros((n, d)), -w2, np.eye(n)]))  # t - v >= -1 (v = W2 h + b2)
-        rlo += list(net.b2 - 1)
-        rhi += [np.inf] * n
-        rows += list(np.hstack([np.zeros((n, d)), w2, np.eye(n)]))  # t + v >= 1
+        eye_n = np.eye(n)
+        rows += list(np.hstack([np.zeros((n, d)), net.w2, -eye_n, eye_n]))  # v - 1 = t+ - t-
         rlo += list(1 - net.b2)
-        rhi += [np.inf] * n
-        rows.append(np.concatenate([np.zeros(d + k), np.ones(n)]))  # sum t <= cutoff
+        rhi += list(1 - net.b2)
+        rows.append(np.concatenate([np.zeros(d + k), np.ones(2 * n)]))  # sum t <= cutoff
         rlo.append(-np.inf)
         rhi.append(cutoff)
         h_hi = np.where(inactive, 0.0, np.inf)
-        col_lo = np.concatenate([self.lo, np.zeros(k), np.zeros(n)])
-        col_hi = np.concatenate([self.hi, h_hi, np.full(n, np.inf)])
+        col_lo = np.concatenate([self.lo, np.zeros(k), np.zeros(2 * n)])
+        col_hi = np.concatenate([self.hi, h_hi, np.full(2 * n, np.inf)])
         a, rlo, rhi = np.asarray(rows), np.asarray(rlo), np.asarray(rhi)
         lp = _Relaxation(a, rlo, rhi, col_lo, col_hi)
         lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
+        n_unit = len(lp.unit_row)
+        lp.tri_row = {int(j): n_unit + r for r, j in enumerate(np.nonzero(free)[0])}
+        lp.tri_bounds = {int(j): (low[j], up[j]) for j in np.nonzero(free)[0]}
         lp.h_col, lp.t_col = d, d + k
         lp.a, lp.row_lo, lp.row_hi = a, rlo.copy(), rhi.copy()
         h_max = np.maximum(up, 0.0) + BOUND_MARGIN * (1 + np.abs(up))  # h_j <= z_j^+ <= U_j^+
         t_max = cutoff if np.isfinite(cutoff) else np.inf  # 0 <= t_i <= sum t <= cutoff
         lp.col_lo = col_lo.copy()
-        lp.col_hi = np.concatenate([self.hi, np.where(inactive, 0.0, h_max), np.full(n, t_max)])
+        lp.col_hi = np.concatenate([self.hi, np.where(inactive, 0.0, h_max), np.full(2 * n, t_max)])
         return lp
 
     # ---- the incumbent -------------------------------------------------------------------
@@ -259,15 +312,17 @@ class _FastPath:
         g = net.w2 @ (s[:, None] * net.a)
         fr = np.nonzero(free)[0]
         sign = np.where(pattern[fr], 1.0, -1.0)  # active: A q >= -z0; inactive: -A q >= z0
+        eye_n = np.eye(n)
         a = np.vstack([
-            np.hstack([-g, np.eye(n)]), np.hstack([g, np.eye(n)]),
-            np.hstack([sign[:, None] * net.a[fr], np.zeros((fr.size, n))]),
+            np.hstack([g, -eye_n, eye_n]),  # v - 1 = t+ - t-
+            np.hstack([sign[:, None] * net.a[fr], np.zeros((fr.size, 2 * n))]),
         ])  # fmt: skip
-        rlo = np.concatenate([c - 1, 1 - c, -sign * z0[fr]])
-        lp = DenseLP(a, rlo, np.full(rlo.size, np.inf), np.concatenate([self.lo, np.zeros(n)]),
-                     np.concatenate([self.hi, np.full(n, np.inf)]))  # fmt: skip
+        rlo = np.concatenate([1 - c, -sign * z0[fr]])
+        rhi = np.concatenate([1 - c, np.full(fr.size, np.inf)])
+        lp = DenseLP(a, rlo, rhi, np.concatenate([self.lo, np.zeros(2 * n)]),
+                     np.concatenate([self.hi, np.full(2 * n, np.inf)]))  # fmt: skip
         lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more
-        out = lp.solve(np.concatenate([np.zeros(d), np.ones(n)]))
+        out = lp.solve(np.concatenate([np.zeros(d), np.ones(2 * n)]))
         return None if out is None else (out[0][:d], out[1])
 
     def incumbent(self, z0, low, up):
@@ -281,7 +336,7 @@ class _FastPath:
         net = self.net
         free = (low < 0) & (up > 0)
         lp = self.relaxation(z0, low, up, np.inf)
-        relaxed = lp.solve(np.concatenate([np.zeros(net.d + net.k), np.ones(net.n)]))
+        relaxed = lp.solve(np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)]))
         self._warm = (lp, low.copy(), up.copy())  # the first tightening round goes on from it
         if relaxed is None:
             raise _FastPathError("the LP relaxation has no optimum")
@@ -326,14 +381,16 @@ class _FastPath:
                 return True
         return False
 
-    def _settle(self, lp, todo, sign, z0, low, up, want_active) -> tuple[list, int]:
-        """Bound the LPs of the units in `todo` from the last LP's duals (Lagrangian
-        bounds); fix those the bounds settle. Returns the units left and the number fixed."""
+    def _settle(self, lp, todo, sign, z0, low, up, want_active, y=None) -> tuple[list, int]:
+        """Bound the LPs of the units in `todo` from row multipliers `y` (default: the last
+        LP's duals) by Lagrangian bounds; fix those the bounds settle. Returns the units left
+        and the number fixed."""
         net = self.net
         rest = np.asarray(todo)
-        costs = np.zeros((rest.size, lp.n_col))
-        costs[:, : net.d] = sign[rest, None] * net.a[rest]
-        lb = lp.lagrangian_bounds(costs, np.asarray(lp.last_solution.row_dual))
+        costs = sign[rest, None] * net.a[rest]  # on the q columns
+        if y is None:
+            y = np.asarray(lp.last_solution.row_dual)
+        lb = lp.lagrangian_bounds(costs, y, slice(0, net.d))
         settled = {int(i) for i, b in zip(rest, lb, strict=True)
                    if self._bound(lp, int(i), b, z0, low, up, want_active)}  # fmt: skip
         return [i for i in todo if int(i) not in settled], len(settled)
@@ -362,15 +419,21 @@ class _FastPath:
             free = (low < 0) & (up > 0)
             if not free.any():
                 break
-            lp = None
-            if rnd == 0 and self._warm is not None:
-                warm, low0, up0 = self._warm
-                if np.array_equal(low0, low) and np.array_equal(up0, up):
-                    lp = warm  # the incumbent's relaxation, at its optimal basis
-                    lp.set_cutoff(cutoff)
-            self._warm = None
-            if lp is None:
-                lp = self.relaxation(z0, low, up, cutoff)
+            if rnd == 0:
+                lp = warm_duals = None
+                if self._warm is not None:
+                    warm, low0, up0 = self._warm
+                    if np.array_equal(low0, low) and np.array_equal(up0, up):
+                        lp = warm  # the incumbent's relaxation, at its optimal basis
+                        warm_duals = np.array(lp.last_solution.row_dual)
+                        lp.set_cutoff(cutoff)
+                self._warm = None
+                if lp is None:
+                    lp = self.relaxation(z0, low, up, cutoff)
+            else:  # the last round's LP with the free units' triangles tightened
+                for j in np.nonzero(free)[0]:
+                    if lp.tri_bounds[int(j)] != (low[j], up[j]):
+                        lp.set_triangle(int(j), net.a[j], z0[j], low[j], up[j])
             lp.highs.setOptionValue("presolve", "off")
             lp.highs.setOptionValue("simplex_strategy", 4)  # primal: the basis stays feasible
             seen_pos, seen_neg = z_inc > 0, z_inc < 0
@@ -382,6 +445,14 @@ class _FastPath:
             todo = list(np.nonzero(free)[0])
             last = None
             changed = False
+            if self.lagrangian and warm_duals is not None and rnd == 0:
+                # The relaxation's duals, less one on the cutoff row: their reduced costs
+                # `r` give `r (x - x*) <= cutoff - relaxation optimum`, a budget that
+                # already settles a few units before any LP.
+                y = warm_duals.copy()
+                y[-1] -= 1.0
+                todo, k = self._settle(lp, todo, sign, z0, low, up, want_active, y)
+                changed, n_settled = changed or k > 0, n_settled + k
             while todo:
                 if last is None:
                     j = todo.pop(int(np.argmax(np.abs(z_inc[todo]))))
@@ -389,7 +460,7 @@ class _FastPath:
                     j = todo.pop(int(np.argmax(direction[todo] @ direction[last])))
                 if seen_neg[j] if want_active[j] else seen_pos[j]:
                     continue  # a known point of the relaxation is on the other side
-                cost = np.concatenate([sign[j] * net.a[j], np.zeros(net.k + net.n)])
+                cost = np.concatenate([sign[j] * net.a[j], np.zeros(net.k + 2 * net.n)])
                 out = lp.solve(cost)
                 if out is None:
                     raise _FastPathError(f"a bound-tightening LP of unit {j} failed")
@@ -464,10 +535,11 @@ class VVOProblem:
         self.model, self.feeder, self.big_m = model, feeder, big_m
         der = np.asarray(feeder.der_buses)
         n, d = feeder.n_bus, der.size
-        self.lo, self.hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
-        self.qg = cp.Variable(d, name="q_g")
-        t = cp.Variable(n, name="t")
-        cons = [self.qg >= self.lo, self.qg <= self.hi]
+        self.lo, self.hi = _var_limits(feeder)
+        self.qg = cp.Variable(d, name="q_g", bounds=[self.lo, self.hi])  # column bounds
+        t_up = cp.Variable(n, nonneg=True, name="t_up")
+        t_dn = cp.Variable(n, nonneg=True, name="t_dn")
+        cons = []
         affine = _affine_in_qg(model, feeder)
         self.fast = None
         if affine is not None:
@@ -492,11 +564,11 @@ class VVOProblem:
             self.upar = cp.Parameter(k, name="U", nonneg=True)
             self.blo = cp.Parameter(k, name="b_lo")
             self.bhi = cp.Parameter(k, name="b_hi")
-            h = cp.Variable(k, name="h")
+            h = cp.Variable(k, nonneg=True, name="h")
             b = cp.Variable(k, boolean=True, name="b")
             z = self.z0 + net.a @ self.qg
             cons += [
-                h >= 0, h >= z, h <= z - self.lpar + cp.multiply(self.lpar, b),
+                h >= z, h <= z - self.lpar + cp.multiply(self.lpar, b),
                 h <= cp.multiply(self.upar, b), b >= self.blo, b <= self.bhi,
             ]  # fmt: skip
             v = net.w2 @ h + net.b2
@@ -506,10 +578,10 @@ class VVOProblem:
                 f"models; got {type(model).__name__}."
             )
         self.heuristics = (self.fast is None) if heuristics is None else bool(heuristics)
-        cons += [t >= v - 1, t >= 1 - v]
+        cons += [v - 1 == t_up - t_dn]
         self.v = v
         with _quiet_cvxpy():
-            self.problem = cp.Problem(cp.Minimize(cp.sum(t)), cons)
+            self.problem = cp.Problem(cp.Minimize(cp.sum(t_up) + cp.sum(t_dn)), cons)
         if not self.problem.is_dcp(dpp=True):  # pragma: no cover - construction guarantees it
             raise RuntimeError("internal error: the VVO problem is not DPP")
         self.build_time = time.perf_counter() - t0

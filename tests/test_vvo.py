@@ -138,9 +138,16 @@ def test_lagrangian_bounds_are_valid_and_tight_at_the_optimal_duals(feeder, scen
         own = lp.lagrangian_bounds(c[None], y)[0]
         assert abs(own - exact[k]) <= 1e-7 * (1 + abs(exact[k]))  # tight at its own duals
         for mult in (y, rng.normal(size=y.size), -y):  # any multipliers: lower bounds
-            lb = lp.lagrangian_bounds(costs, mult)
+            plain = lp.lagrangian_bounds(costs, mult, scale=False)
+            lb = lp.lagrangian_bounds(costs[:, : net.d], mult, slice(0, net.d))  # best beta
             assert np.all(np.isfinite(lb))  # every column is bounded, signs are clipped
             assert np.all(lb <= exact + 1e-9 * (1 + abs(exact)))
+            # The best scaling beta >= 0 of the multipliers: never below beta = 1, and at
+            # least the best of a fine grid of betas.
+            grid = [lp.lagrangian_bounds(costs, b * mult, scale=False)
+                    for b in np.linspace(0.0, 4.0, 401)]  # fmt: skip
+            assert np.all(lb >= plain - 1e-12)
+            assert np.all(lb >= np.max(grid, axis=0) - 1e-9 * (1 + abs(lb)))
     sol = prob.solve(p, q)
     assert sol.n_bound_lp > 0 and not sol.fallback
 
