@@ -190,8 +190,9 @@ class _Relaxation(DenseLP):
         rhs = s * (z0_j - low_j)
         self.highs.changeRowBounds(r, -np.inf, rhs)
         self.row_hi[r] = rhs
-        self.col_hi[self.h_col + j] = min(self.col_hi[self.h_col + j],
-                                          up_j + BOUND_MARGIN * (1 + abs(up_j)))
+        self.col_hi[self.h_col + j] = min(
+            self.col_hi[self.h_col + j], up_j + BOUND_MARGIN * (1 + abs(up_j))
+        )
         self.tri_bounds[j] = (low_j, up_j)
 
     def fix_inactive(self, j: int) -> None:
