@@ -83,7 +83,12 @@ class DenseLP:
         self._all = np.arange(self.n_col, dtype=np.int32)
 
     def solve(self, cost, *, maximise: bool = False):
-        """`(x, objective)` at the optimum, or `None` if the LP has no optimum."""
+        """`(x, objective)` at the optimum, or `None` if the LP has no optimum.
+
+        A warm start that ends without a verdict (HiGHS's status `Unknown`: a numerical
+        failure from the previous basis, seen once on SimBench MV) is retried once from
+        scratch.
+        """
         import highspy
 
         h = self.highs
@@ -92,7 +97,14 @@ class DenseLP:
         )
         h.changeColsCost(self.n_col, self._all, np.asarray(cost, dtype=np.float64))
         h.run()
-        if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+        status = h.getModelStatus()
+        verdicts = (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kInfeasible,
+                     highspy.HighsModelStatus.kUnbounded)  # fmt: skip
+        if status not in verdicts:
+            h.clearSolver()  # drop the basis and factorisation, keep the model
+            h.run()
+            status = h.getModelStatus()
+        if status != highspy.HighsModelStatus.kOptimal:
             return None
         self.last_solution = h.getSolution()  # with the duals
         return np.asarray(self.last_solution.col_value), float(h.getInfo().objective_function_value)

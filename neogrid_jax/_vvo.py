@@ -6,9 +6,9 @@ For LinDistFlow and least squares `f` is affine in `q_g` (an LP). For the one-hi
 ReLU network each hidden unit `h = relu(z)`, `z` affine in `q_g`, gets exact pre-activation
 bounds `[L, U]` over the `q_g` box (interval arithmetic is exact for one layer); units with
 `L >= 0` or `U <= 0` are linear there and get no binary, the others the big-M constraints
-`h >= z, h >= 0, h <= z - L (1 - b), h <= U b`. Each problem is built once with cvxpy
-Parameters (DPP) and re-solved per scenario; every answer is verified against the
-surrogate itself.
+`h >= z, h >= 0, h <= z - L (1 - b), h <= U b`. The objective is `sum (t+ + t-)` with
+`v - 1 = t+ - t-`, `t+, t- >= 0`. Each problem is built once with cvxpy Parameters (DPP)
+and re-solved per scenario; every answer is verified against the surrogate itself.
 """
 
 from __future__ import annotations
@@ -252,8 +252,10 @@ class _FastPath:
 
     All LPs are dense and small and are solved directly in HiGHS. The relaxation is the
     big-M MILP with binaries relaxed (per free unit the triangle `h >= 0, h >= z,
-    h <= U (z - L) / (U - L)`), over variables `[q_g, h, t]`; a region LP fixes an
-    activation pattern and optimises over that linear piece of the network, over `[q_g, t]`.
+    h <= U (z - L) / (U - L)`), over variables `[q_g, h, t+, t-]` with `v - 1 = t+ - t-`
+    (one dense row per bus: with `t >= v - 1, t >= 1 - v` instead, each bound LP takes about
+    40 % more simplex iterations); a region LP fixes an activation pattern and optimises
+    over that linear piece of the network, over `[q_g, t+, t-]`.
     """
 
     def __init__(self, net: _ReluNet, lo, hi, *, rounds: int, max_moves: int = 20,
@@ -511,9 +513,10 @@ class VVOProblem:
         uniform big-M with a binary on every hidden unit (for comparison; no fast path).
     - `incumbent`: run stage 1 (the MLP only).
     - `tighten_rounds`: rounds of stage 2 (0 switches it off; it needs the incumbent).
-    - `dual_bounds`: in stage 2, bound the other units from each LP's duals (Lagrangian
-        bounds, after Gleixner et al. 2017) and fix those they settle without an LP of
-        their own (about 15 of 55 LPs saved on IEEE 33).
+    - `dual_bounds`: in stage 2, bound the other units from each LP's duals, and first
+        from the relaxation's reduced costs under the cutoff (Lagrangian bounds at the
+        best scaling of the duals, after Gleixner et al. 2017), and fix those they settle
+        without an LP of their own (on IEEE 33, 33 bound LPs per scenario instead of 56).
     - `heuristics`: HiGHS's MIP heuristics on or off (`None`: off when an incumbent is
         known).
     """

@@ -334,3 +334,48 @@ def test_parallel_workers_give_the_same_answers(feeder, small_nn, scenarios):
         ng.solve_vvo_batch("ac", feeder, p, q, q0=np.zeros((2, 2)))
     with pytest.raises(ValueError, match="shape"):
         ng.evaluate_vvo(feeder, {"nn": small_nn}, p[:, :4], q[:, :4])
+
+
+def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
+    # HiGHS once ended a warm-started bound LP with status Unknown on SimBench MV (a
+    # numerical failure from the previous basis; the LP was feasible and a fresh solve
+    # found its optimum). DenseLP retries such a solve once from scratch.
+    import highspy
+
+    from neogrid_jax._highs import DenseLP
+
+    lp = DenseLP(np.array([[1.0, 1.0]]), np.array([1.0]), np.array([np.inf]),
+                 np.zeros(2), np.full(2, 10.0))  # fmt: skip
+
+    class Flaky:  # the first verdict after a run is "Unknown"
+        def __init__(self, h):
+            self.h, self.runs, self.cleared, self.flaky = h, 0, 0, True
+
+        def __getattr__(self, name):
+            return getattr(self.h, name)
+
+        def run(self):
+            self.runs += 1
+            return self.h.run()
+
+        def clearSolver(self):
+            self.cleared += 1
+            return self.h.clearSolver()
+
+        def getModelStatus(self):
+            if self.flaky:
+                self.flaky = False
+                return highspy.HighsModelStatus.kUnknown
+            return self.h.getModelStatus()
+
+    lp.highs = Flaky(lp.highs)
+    x, obj = lp.solve(np.array([1.0, 2.0]))
+    assert (lp.highs.runs, lp.highs.cleared) == (2, 1)
+    np.testing.assert_allclose(x, [1.0, 0.0], atol=1e-12)
+    assert abs(obj - 1.0) <= 1e-12
+    # An infeasible LP is a verdict: no retry, no answer.
+    bad = DenseLP(np.array([[1.0, 1.0]]), np.array([30.0]), np.array([np.inf]),
+                  np.zeros(2), np.full(2, 10.0))  # fmt: skip
+    bad.highs = Flaky(bad.highs)
+    bad.highs.flaky = False
+    assert bad.solve(np.array([1.0, 2.0])) is None and bad.highs.runs == 1
