@@ -291,6 +291,23 @@ MUTATIONS = [
         ],
         "tests/test_multiphase.py -k 'agrees_with_opendss or tree_and_dense'",
     ),
+    (
+        "Lagrangian bounds at the duals' own scale only",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                "        return np.maximum(best, at(np.where(np.isfinite(b_star), b_star, 1.0)))",
+                "        return best",
+            )
+        ],
+        "tests/test_vvo.py -k lagrangian_bounds_are_valid_and_tight",
+    ),
+    (
+        "no cold retry of an undecided warm LP",
+        "neogrid_jax/_highs.py",
+        [("        if status not in verdicts:", "        if False:")],
+        "tests/test_vvo.py -k retries_a_warm_start",
+    ),
 ]
 
 
