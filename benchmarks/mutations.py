@@ -246,8 +246,8 @@ MUTATIONS = [
         "neogrid_jax/_vvo.py",
         [
             (
-                "        cols = np.minimum(r * self.col_lo, r * self.col_hi)",
-                "        cols = r * self.col_lo",
+                "            return beta * slope + np.minimum(r * lu, r * hu).sum(axis=1)",
+                "            return beta * slope + (r * lu).sum(axis=1)",
             )
         ],
         "tests/test_vvo.py -k lagrangian",
