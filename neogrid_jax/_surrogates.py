@@ -199,6 +199,17 @@ def _affine_start(zx, zy, weights, biases, r):
     )
 
 
+def _box_bounds(w1, b1, x, cols, box_lo, box_hi):
+    """Interval bounds `(L, U)`, each `(batch, hidden)`, of the first layer's pre-activations
+    `W1 x' + b1` over `x'` equal to `x` but for the entries `cols`, which move by a
+    `delta` in `[box_lo, box_hi]` (exact for one layer)."""
+    z0 = x @ w1.T + b1
+    w = w1[:, cols]
+    low = z0 + jnp.sum(jnp.minimum(w * box_lo, w * box_hi), axis=1)
+    up = z0 + jnp.sum(jnp.maximum(w * box_lo, w * box_hi), axis=1)
+    return low, up
+
+
 def fit_mlp(
     train: Dataset,
     *,
@@ -212,6 +223,8 @@ def fit_mlp(
     progress: bool = True,
     return_history: bool = False,
     mesh: Mesh | None = None,
+    stability: float = 0.0,
+    feeder: Feeder | None = None,
 ):
     """Train the ReLU network surrogate with Adam on min-max scaled data.
 
@@ -233,10 +246,22 @@ def fit_mlp(
     - `return_history`: also return the loss history (mean scaled MSE per chunk).
     - `mesh`: a `jax.sharding.Mesh` whose devices share each mini-batch (data parallel,
         parameters replicated; default: every local device).
+    - `stability`: weight of a ReLU-stability penalty for faster VVO MILPs (Xiao et al.,
+        ICLR 2019, "Training for faster adversarial robustness verification via inducing
+        ReLU stability"): for each training sample, the interval bounds `[L_j, U_j]` of
+        every hidden pre-activation over the VVO box (the DERs' var setpoints over
+        `[q_min, q_max]`) add `stability * mean_j(-tanh(1 + L_j U_j))` to the loss, which
+        pushes units to be stably active or inactive over the box, and each such unit is
+        a binary fewer in the MILP. One hidden layer only; needs `feeder`. 0 (default):
+        off. `benchmarks/vvo_stability.py` measures its accuracy against free binaries and
+        solve time.
+    - `feeder`: the feeder whose DER buses and var limits span the VVO box (only with
+        `stability`).
 
     **Returns:**
 
-    An [`neogrid_jax.MLP`][], or `(mlp, history)` with `return_history=True`.
+    An [`neogrid_jax.MLP`][], or `(mlp, history)` with `return_history=True` (the history
+    is the scaled MSE, without the penalty).
     """
     x, y = _training_arrays(train)
     hidden = (hidden,) if isinstance(hidden, int) else tuple(int(h) for h in hidden)
@@ -244,6 +269,17 @@ def fit_mlp(
         raise ValueError(f"`hidden` must be positive widths, got {hidden}.")
     if steps < 1 or batch_size < 1:
         raise ValueError("`steps` and `batch_size` must be positive.")
+    if not (np.isfinite(stability) and stability >= 0):
+        raise ValueError(f"`stability` must be a non-negative number, got {stability}.")
+    if stability > 0:
+        if len(hidden) != 1:
+            raise ValueError(f"`stability` needs one hidden layer, got hidden={hidden}.")
+        if feeder is None:
+            raise ValueError("`stability` needs the `feeder` whose DERs span the VVO box.")
+        if 2 * feeder.n_bus != x.shape[1]:
+            raise ValueError(
+                f"`feeder` has {feeder.n_bus} buses but `train` has {x.shape[1] // 2}."
+            )
     x_min, x_max = x.min(0), x.max(0)
     x_max = np.where(x_max > x_min, x_max, x_min + 1.0)
     y_min, y_max = y.min(0), y.max(0)
@@ -270,16 +306,31 @@ def fit_mlp(
         m = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, tr)
         return (m.scaled(x_batch) - y_batch) ** 2
 
+    if stability > 0:
+        # The VVO box in scaled inputs: q at a DER bus moves by -q_g, q_g in [q_min, q_max].
+        cols = feeder.n_bus + np.asarray(feeder.der_buses)
+        span = (x_max - x_min)[cols]
+        box_lo = jnp.asarray(-np.asarray(feeder.q_max) / span)
+        box_hi = jnp.asarray(-np.asarray(feeder.q_min) / span)
+
+    def instability(tr, x_batch):
+        (w1, _), (b1, _) = tr
+        low, up = _box_bounds(w1, b1, x_batch, cols, box_lo, box_hi)
+        return -jnp.tanh(1.0 + low * up)
+
     def loss_fn(tr, idx):
         # The mini-batch is split across the mesh's devices; gradients are all-reduced.
-        return sharded_mean(squared_errors, mesh, tr, zx[idx], zy[idx])
+        mse = sharded_mean(squared_errors, mesh, tr, zx[idx], zy[idx])
+        if stability == 0:
+            return mse, mse
+        return mse + stability * sharded_mean(instability, mesh, tr, zx[idx]), mse
 
     @eqx.filter_jit
     def run_chunk(tr, state, keys):
         def step(carry, k):
             tr, state = carry
             idx = jax.random.randint(k, (batch_size,), 0, n)
-            loss, g = jax.value_and_grad(loss_fn)(tr, idx)
+            (_, loss), g = jax.value_and_grad(loss_fn, has_aux=True)(tr, idx)
             updates, state = opt.update(g, state, tr)
             return (optax.apply_updates(tr, updates), state), loss
 

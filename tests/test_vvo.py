@@ -379,3 +379,47 @@ def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
     bad.highs = Flaky(bad.highs)
     bad.highs.flaky = False
     assert bad.solve(np.array([1.0, 2.0])) is None and bad.highs.runs == 1
+
+
+def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios):
+    from neogrid_jax._surrogates import _box_bounds
+
+    feeder = ng.ieee33()  # 32 DERs: a box wide enough to leave units unstable
+    train = ng.make_dataset(feeder, 600, seed=0)
+    fit = dict(hidden=16, key=jax.random.PRNGKey(4), steps=600, ls_units=0, progress=False)
+    nets = {w: ng.fit_mlp(train, stability=w, feeder=feeder, **fit) for w in (0.0, 1e-2)}
+    n, der = feeder.n_bus, np.asarray(feeder.der_buses)
+    lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+    x = np.concatenate([np.asarray(train.p), np.asarray(train.q)], axis=1)
+    unstable = {}
+    for w, nn in nets.items():
+        span = np.asarray(nn.x_max - nn.x_min)
+        cols = n + der
+        low, up = _box_bounds(nn.weights[0], nn.biases[0],
+                              jnp.asarray((x - np.asarray(nn.x_min)) / span), cols,
+                              -hi / span[cols], -lo / span[cols])  # fmt: skip
+        # The penalty's bounds (scaled inputs) are the VVO problem's interval bounds.
+        net = ng._vvo._ReluNet(nn, feeder)
+        for k in range(3):
+            ref_lo, ref_up = net.interval_bounds(net.z0(x[k, :n], x[k, n:]), lo, hi)
+            np.testing.assert_allclose(low[k], ref_lo, rtol=1e-10, atol=1e-10)
+            np.testing.assert_allclose(up[k], ref_up, rtol=1e-10, atol=1e-10)
+        unstable[w] = float(jnp.mean(jnp.sum((low < 0) & (up > 0), axis=1)))
+    assert unstable[0.0] >= 1.0 and unstable[1e-2] < 0.5 * unstable[0.0], unstable
+    # The fast path on the penalised network still equals the plain MILP.
+    stable = nets[1e-2]
+    fast = ng.VVOProblem(stable, feeder)
+    plain = ng.VVOProblem(stable, feeder, incumbent=False, tighten_rounds=0)
+    for k in range(2):
+        p, q = np.asarray(train.p[k]), np.asarray(train.q[k])
+        a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
+        assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
+    with pytest.raises(ValueError, match="feeder"):
+        ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0,
+                   progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="one hidden layer"):
+        ng.fit_mlp(data, hidden=(4, 4), key=jax.random.PRNGKey(0), steps=1, stability=1.0,
+                   feeder=feeder, progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="non-negative"):
+        ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=-1.0,
+                   feeder=feeder, progress=False)  # fmt: skip
