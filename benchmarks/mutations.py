@@ -308,6 +308,12 @@ MUTATIONS = [
         [("        if status not in verdicts:", "        if False:")],
         "tests/test_vvo.py -k retries_a_warm_start",
     ),
+    (
+        "stability penalty rewards unstable units",
+        "neogrid_jax/_surrogates.py",
+        [("        return -jnp.tanh(1.0 + low * up)", "        return jnp.tanh(1.0 + low * up)")],
+        "tests/test_vvo.py -k stability_penalty",
+    ),
 ]
 
 
