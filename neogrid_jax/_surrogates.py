@@ -280,6 +280,11 @@ def fit_mlp(
             raise ValueError(
                 f"`feeder` has {feeder.n_bus} buses but `train` has {x.shape[1] // 2}."
             )
+        if train.feeder_hash and feeder.fingerprint() != train.feeder_hash:
+            raise ValueError(
+                "`feeder` is not the feeder `train` was made for (its fingerprint differs): "
+                "its DERs and var limits would span another VVO box."
+            )
     x_min, x_max = x.min(0), x.max(0)
     x_max = np.where(x_max > x_min, x_max, x_min + 1.0)
     y_min, y_max = y.min(0), y.max(0)

@@ -107,7 +107,6 @@ def _check_inputs(model, feeder, p, q):
         raise ValueError(f"`p` and `q` must have shape ({n},); got {p.shape} and {q.shape}.")
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise ValueError("`p` and `q` must be finite.")
-    _var_limits(feeder)
     return p, q
 
 
@@ -801,7 +800,7 @@ class ExactVVO:
     def __init__(self, feeder: Feeder, *, max_steps: int = 200, tol: float = 1e-10):
         der = jnp.asarray(feeder.der_buses)
         self.feeder, self.max_steps, self.tol = feeder, int(max_steps), float(tol)
-        self.lo, self.hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+        self.lo, self.hi = _var_limits(feeder)
 
         def volts(qg, p, q):
             return exact_voltages(feeder, p, q.at[der].add(-qg))[0]

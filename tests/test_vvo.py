@@ -292,6 +292,8 @@ def test_bad_inputs(feeder, data, scenarios, small_nn):
     inverted = eqx.tree_at(lambda f: f.q_min, feeder, feeder.q_max + 0.1)
     with pytest.raises(ValueError, match="inverted"):
         ng.solve_vvo(ng.LinDistFlow(feeder), inverted, p, q)
+    with pytest.raises(ValueError, match="inverted"):
+        ng.ExactVVO(inverted)
     nonfinite = eqx.tree_at(lambda f: f.q_max, feeder, feeder.q_max.at[0].set(jnp.inf))
     with pytest.raises(ValueError, match="finite"):
         ng.solve_vvo(ng.LinDistFlow(feeder), nonfinite, p, q)
@@ -422,4 +424,7 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
                    feeder=feeder, progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="non-negative"):
         ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=-1.0,
+                   feeder=feeder, progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="fingerprint"):  # data is the 8-DER feeder's
+        ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0,
                    feeder=feeder, progress=False)  # fmt: skip
