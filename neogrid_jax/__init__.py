@@ -49,7 +49,12 @@ from ._multiphase import (
 )
 from ._opendss import (
     MultiphaseFeeder as MultiphaseFeeder,
+    circuit_path as circuit_path,
     from_opendss as from_opendss,
+    ieee13 as ieee13,
+    ieee34 as ieee34,
+    ieee37 as ieee37,
+    ieee123 as ieee123,
     replicate as replicate,
 )
 from ._powerflow import (

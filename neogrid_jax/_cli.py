@@ -16,16 +16,67 @@ def _feeder(name: str):
         raise SystemExit(f"neogrid: {e}") from None
 
 
+def _write_plot(out: Path, draw) -> Path | None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return draw(out)
+    except OSError as e:
+        print(f"neogrid: cannot write to {str(out)!r}: {e}", file=sys.stderr)
+        return None
+
+
+def _powerflow_multiphase(feeder, out: Path) -> int:
+    import numpy as np
+
+    from ._multiphase import power_flow_3ph
+    from ._plots import plot_phase_profiles
+
+    sol = power_flow_3ph(feeder)
+    if not bool(sol.converged):
+        print("neogrid: the nominal power flow did not converge", file=sys.stderr)
+        return 1
+    v, vport = np.asarray(sol.v_pu), np.asarray(sol.v_port)
+    print(feeder.summary())
+    print(f"power flow: converged in {int(sol.steps)} steps, residual {float(sol.residual):.1e}")
+    print(f"ports: mean |v - 1| = {100 * np.mean(np.abs(vport - 1)):.2f} %, min v = "
+          f"{vport.min():.4f} p.u. at {feeder.port_names[int(vport.argmin())]}, max v = "
+          f"{vport.max():.4f} p.u. at {feeder.port_names[int(vport.argmax())]}")  # fmt: skip
+    print()
+    print("| node | v (p.u.) | angle (deg) | distance (km) |")
+    print("|---|---:|---:|---:|")
+    ang = np.degrees(np.angle(np.asarray(sol.v)))
+    dist = np.asarray(feeder.distance)
+    for i, name in enumerate(feeder.node_names):
+        print(f"| {name} | {v[i]:.5f} | {ang[i]:.3f} | {dist[i]:.3f} |")
+
+    def draw(folder):
+        png = folder / f"{feeder.name}_nominal_profile.png"
+        plot_phase_profiles(feeder.port_distance, feeder.port_phases, {"nominal load": vport},
+                            png,
+                            title=f"{feeder.name}: exact unbalanced port voltages at nominal "
+                                  "load")  # fmt: skip
+        return png
+
+    png = _write_plot(out, draw)
+    if png is None:
+        return 1
+    print(f"\nwrote {png}")
+    return 0
+
+
 def _cmd_powerflow(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
+    from ._feeder import Feeder
     from ._plots import plot_voltage_profile
     from ._powerflow import power_flow
 
     feeder = _feeder(args.feeder)
+    if not isinstance(feeder, Feeder):
+        return _powerflow_multiphase(feeder, Path(args.out))
     sol = power_flow(feeder, feeder.p_nom, feeder.q_nom)
     if not bool(sol.converged):
         print("neogrid: the nominal power flow did not converge", file=sys.stderr)
@@ -46,18 +97,15 @@ def _cmd_powerflow(args) -> int:
             f"| {feeder.bus_names[i]} | {v[i]:.5f} | {ang[i]:.3f} | "
             f"{float(feeder.p_nom[i]):.4f} | {float(feeder.q_nom[i]):.4f} |"
         )
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        png = out / f"{feeder.name}_nominal_profile.png"
-        plot_voltage_profile(
-            {"nominal load": v},
-            png,
-            bus_labels=list(feeder.bus_names),
-            title=f"{feeder.name}: exact AC voltage profile at nominal load",
-        )
-    except OSError as e:
-        print(f"neogrid: cannot write to {str(out)!r}: {e}", file=sys.stderr)
+
+    def draw(folder):
+        png = folder / f"{feeder.name}_nominal_profile.png"
+        plot_voltage_profile({"nominal load": v}, png, bus_labels=list(feeder.bus_names),
+                             title=f"{feeder.name}: exact AC voltage profile at nominal load")  # fmt: skip
+        return png
+
+    png = _write_plot(Path(args.out), draw)
+    if png is None:
         return 1
     print(f"\nwrote {png}")
     return 0
@@ -86,21 +134,23 @@ def _cmd_reproduce(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ._feeder import FEEDERS
+    from ._feeder import FEEDERS, MULTIPHASE_NAMES
 
     parser = argparse.ArgumentParser(prog="neogrid", description="neogrid-jax command line")
     sub = parser.add_subparsers(dest="command", required=True)
     pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")
     pf.add_argument("--feeder", default="ieee33",
-                    help=f"{', '.join(FEEDERS)} or simbench:CODE (default ieee33)")  # fmt: skip
+                    help=f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)} (multiphase, "
+                         "OpenDSS), simbench:CODE or opendss:PATH (default ieee33)")  # fmt: skip
     pf.add_argument("--out", default="results")
     pf.set_defaults(func=_cmd_powerflow)
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")
     rp.add_argument("--feeder", default="ieee33",
                     help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
                          "cigre-mv or cigre-lv (var limits scaled to load), simbench:CODE "
-                         "(a SimBench grid with its year of profiles), or opendss:PATH (an "
-                         "unbalanced multiphase OpenDSS circuit, e.g. IEEE 123)")  # fmt: skip
+                         "(a SimBench grid with its year of profiles), ieee13, ieee34, ieee37 "
+                         "or ieee123 (the packaged unbalanced IEEE feeders, OpenDSS), or "
+                         "opendss:PATH (any unbalanced OpenDSS circuit)")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 3 min)")

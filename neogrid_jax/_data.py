@@ -304,38 +304,41 @@ def multiphase_dataset(
     random_vars: bool = True,
     mesh: Mesh | None = None,
 ) -> Dataset:
-    """Scenarios of a multiphase feeder on per-node vectors, with exact unbalanced voltages.
+    """Scenarios of a multiphase feeder on per-port vectors, with exact unbalanced voltages.
 
     The feeder's own loads stay at nominal (with their OpenDSS models); each scenario adds
-    per-node constant-power net loads: per node and independently, `u P0_n` and `u' Q0_n`
-    with `u, u' ~ U(-load_spread, load_spread)` (`P0_n`, `Q0_n` the nominal power of the
-    load branches drawing from node `n`, so a node's load spans 1 -+ `load_spread` of
-    nominal), minus PV at every DER node, `U(0, pv_ratio) |S0_n|`, and, with
-    `random_vars`, minus each DER's var injection `U(q_min, q_max)`. Same seed, same bytes.
+    per-port constant-power net loads: per port and independently, `u P0_k` and `u' Q0_k`
+    with `u, u' ~ U(-load_spread, load_spread)` (`P0_k`, `Q0_k` the nominal power of the
+    load branches drawing from port `k`, so a port's load spans 1 -+ `load_spread` of
+    nominal), minus PV at every DER port, `U(0, pv_ratio) |S0_k|`, and, with
+    `random_vars`, minus each DER's var injection `U(q_min, q_max)`. A load branch draws
+    from the port across its two nodes if there is one, else from the port of its first
+    node to ground (`feeder.port_names`). Same seed, same bytes.
 
     **Returns:**
 
-    A [`neogrid_jax.Dataset`][] whose `p`, `q` are the per-node net loads (MW / MVAr) and
-    `v` the exact node voltages (p.u.).
+    A [`neogrid_jax.Dataset`][] whose `p`, `q` are the per-port net loads (MW / MVAr) and
+    `v` the exact port voltages (p.u.).
 
     **Raises:**
 
     `ValueError` for a bad `n_samples` or spreads, or if a power flow does not converge.
     """
     from ._multiphase import power_flow_3ph
+    from ._opendss import branch_sites
 
     if int(n_samples) != n_samples or n_samples < 1:
         raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
-    feeder.check_node_ders("multiphase_dataset")
     if not (0 <= load_spread < 1) or not (pv_ratio >= 0):
         raise ValueError("`load_spread` must lie in [0, 1) and `pv_ratio` be non-negative.")
-    n = feeder.n_node
+    n = feeder.n_port
+    which = branch_sites(feeder.load_a, feeder.load_b, feeder.port_a, feeder.port_b)
     s0 = np.zeros(n, complex)
-    np.add.at(s0, np.asarray(feeder.load_a), np.asarray(feeder.load_s) / 1e6)
+    np.add.at(s0, which[which >= 0], np.asarray(feeder.load_s)[which >= 0] / 1e6)
     rng = np.random.default_rng(seed)
     p = s0.real * rng.uniform(-load_spread, load_spread, (n_samples, n))
     q = s0.imag * rng.uniform(-load_spread, load_spread, (n_samples, n))
-    der = np.asarray(feeder.der_nodes)
+    der = np.asarray(feeder.der_port)
     p[:, der] -= rng.uniform(0.0, pv_ratio, (n_samples, der.size)) * np.abs(s0[der])
     if random_vars:
         lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
@@ -347,5 +350,5 @@ def multiphase_dataset(
         raise ValueError(f"{int((~ok).sum())} of {n_samples} power flows did not converge.")
     recipe = dict(source="multiphase", load_spread=float(load_spread), pv_ratio=float(pv_ratio),
                   random_vars=bool(random_vars), n_samples=int(n_samples))  # fmt: skip
-    return Dataset(p, q, _local(sol.v_pu), feeder.name, feeder.fingerprint(), int(seed),
+    return Dataset(p, q, _local(sol.v_port), feeder.name, feeder.fingerprint(), int(seed),
                    _recipe(recipe))  # fmt: skip

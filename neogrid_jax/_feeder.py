@@ -769,11 +769,15 @@ FEEDERS: dict[str, FeederSpec] = {
 
 
 SIMBENCH_PREFIX = "simbench:"
+OPENDSS_PREFIX = "opendss:"
+MULTIPHASE_NAMES = ("ieee13", "ieee34", "ieee37", "ieee123")  # packaged OpenDSS circuits
 
 
-def feeder_by_name(name: str) -> Feeder:
-    """Build a named feeder: `"ieee33"`, `"ieee33-paper8"`, `"cigre-mv"`, `"cigre-lv"`, or
-    `"simbench:CODE"` for a SimBench grid (see [`neogrid_jax.simbench`][]).
+def feeder_by_name(name: str):
+    """Build a named feeder: `"ieee33"`, `"ieee33-paper8"`, `"cigre-mv"`, `"cigre-lv"`,
+    `"simbench:CODE"` for a SimBench grid (see [`neogrid_jax.simbench`][]), one of the
+    packaged multiphase IEEE feeders `"ieee13"`, `"ieee34"`, `"ieee37"`, `"ieee123"`, or
+    `"opendss:PATH"` for any OpenDSS circuit (see [`neogrid_jax.from_opendss`][]).
 
     **Raises:**
 
@@ -783,9 +787,16 @@ def feeder_by_name(name: str) -> Feeder:
         from ._profiles import simbench
 
         return simbench(name[len(SIMBENCH_PREFIX) :])[0]
+    if isinstance(name, str) and (name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX)):
+        from ._opendss import circuit_path, from_opendss
+
+        if name in MULTIPHASE_NAMES:
+            return from_opendss(circuit_path(name), name=name)
+        return from_opendss(name[len(OPENDSS_PREFIX) :])
     if name not in FEEDERS:
         raise ValueError(
-            f"Unknown feeder {name!r}; known feeders: {', '.join(FEEDERS)}, or "
-            f"{SIMBENCH_PREFIX}CODE for a SimBench grid."
+            f"Unknown feeder {name!r}; known feeders: {', '.join(FEEDERS)}, "
+            f"{', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE for a SimBench grid or "
+            f"{OPENDSS_PREFIX}PATH for an OpenDSS circuit."
         )
     return FEEDERS[name].build()

@@ -88,6 +88,29 @@ def file_digest(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def fields_digest(module) -> str:
+    """A SHA-256 digest of every field of a dataclass (an `eqx.Module`): each field's name,
+    then its array's dtype, shape and bytes, or its static value's `repr`.
+
+    Any field added later is covered without a change here, so a cache keyed on it can
+    never miss a field that changes a result.
+    """
+    import dataclasses
+    import hashlib
+
+    h = hashlib.sha256(type(module).__name__.encode())
+    for f in dataclasses.fields(module):
+        value = getattr(module, f.name)
+        h.update(f"\0{f.name}\0".encode())
+        if hasattr(value, "dtype") and hasattr(value, "shape"):
+            a = np.ascontiguousarray(np.asarray(value))
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.tobytes())
+        else:
+            h.update(repr(value).encode())
+    return h.hexdigest()
+
+
 def json_digest(record: dict) -> str:
     """The SHA-256 digest of a JSON record (keys sorted), to detect edits and corruption."""
     import hashlib

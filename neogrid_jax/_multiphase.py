@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
-from jaxtyping import Array, ArrayLike, Complex, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Int
 
 from ._fixed_point import (
     RESULTS,
@@ -34,16 +34,21 @@ from ._powerflow import check_tol, chunked, physical_result
 class MultiphaseSolution(ResultCoded, eqx.Module):
     """The output of [`neogrid_jax.power_flow_3ph`][].
 
-    **Fields:** `v` (complex node voltages, V), `v_pu` (|v| over each node's base, NaN where
-    the scenario failed), `result` (a [`neogrid_jax.RESULTS`][] code per scenario),
-    `steps`, `residual` (the last update, per unit).
+    **Fields:** `v` (complex node voltages, V), `v_pu` (|v| over each node's base),
+    `v_port` (each port's voltage magnitude over its base: the per-port vector the
+    surrogates and rules work on), all NaN where the scenario failed; `result` (a
+    [`neogrid_jax.RESULTS`][] code per scenario), `steps`, `residual` (the last update,
+    per unit), and `ambiguous` (with `check_unique=True`: a second start landed on another
+    solution of the same equations; always False otherwise).
     """
 
     v: Complex[Array, "*batch n"]
     v_pu: Float[Array, "*batch n"]
+    v_port: Float[Array, "*batch k"]
     result: RESULTS
     steps: Int[Array, "*batch"]
     residual: Float[Array, "*batch"]
+    ambiguous: Bool[Array, "*batch"]
 
 
 def _standard(fn):
@@ -171,6 +176,7 @@ class _BlockTree(eqx.Module):
 
 
 DENSE_MAX_NODES = 2000
+UNIQUE_RTOL = 1e-8  # port voltages further apart than this are another solution
 
 
 class _Scenario(eqx.Module):
@@ -258,9 +264,22 @@ def _node_injections(feeder: MultiphaseFeeder, sc: _Scenario, v):
         vd = v[d] - jnp.where(e >= 0, v[jnp.maximum(e, 0)], 0.0)
         cd = jax.lax.complex(*_injection(sc.der, vd.real, vd.imag, 1.0))
         out = out.at[d].add(cd).at[jnp.maximum(e, 0)].add(jnp.where(e >= 0, -cd, 0.0))
-    if sc.net is not None:
-        out = out + jax.lax.complex(*_injection(sc.net, v.real, v.imag, -1.0))
+    if sc.net is not None:  # constant-power net loads at the ports (consumption +)
+        pa, pb = feeder.port_a, feeder.port_b
+        vp = v[pa] - jnp.where(pb >= 0, v[jnp.maximum(pb, 0)], 0.0)
+        cn = jax.lax.complex(*_injection(sc.net, vp.real, vp.imag, -1.0))
+        out = out.at[pa].add(cn).at[jnp.maximum(pb, 0)].add(jnp.where(pb >= 0, -cn, 0.0))
     return out
+
+
+def port_voltages(
+    feeder: MultiphaseFeeder, v: Complex[Array, "*batch n"]
+) -> Float[Array, "*batch k"]:
+    """Each port's voltage magnitude over its base (p.u.) from the node voltages `v` (V)."""
+    pa, pb = feeder.port_a, feeder.port_b
+    with jax.numpy_dtype_promotion("standard"):
+        vp = v[..., pa] - jnp.where(pb >= 0, v[..., jnp.maximum(pb, 0)], 0.0)
+        return jnp.abs(vp) / feeder.port_base
 
 
 @_standard
@@ -285,7 +304,7 @@ class ZBus3ph(eqx.Module):
     `w` is the no-load voltage and `Z = Y^{-1}`. Only the voltages the injections see
     enter the step, so the dense method iterates on them alone: one row per load branch
     (its branch voltage, node to node or to ground), per DER site if `der=True`, and per
-    node if `net=True`, each in per unit of its own base. One step is then one dense
+    port if `net=True`, each in per unit of its own base. One step is then one dense
     product with `P Z P^T` (`P` those rows' incidence), with no scatter, at any topology;
     the node voltages follow from the converged injections in one more product. The
     `"tree"` method iterates on all node voltages and solves with a block LU over the
@@ -323,8 +342,8 @@ class ZBus3ph(eqx.Module):
             ln = feeder.v_base[feeder.der_nodes]
             base.append(jnp.where(feeder.der_b >= 0, np.sqrt(3.0) * ln, ln))
         if net:
-            rows.append(jnp.eye(n))
-            base.append(feeder.v_base)
+            rows.append(jax.nn.one_hot(feeder.port_a, n) - jax.nn.one_hot(feeder.port_b, n))
+            base.append(feeder.port_base)
         p = jnp.concatenate(rows).astype(feeder.y.dtype)
         self.base = jnp.concatenate(base)
         zpt = jnp.linalg.solve(feeder.y, p.T)
@@ -393,15 +412,14 @@ class ZBus3ph(eqx.Module):
         return self.feeder.v_noload + self._complex(self._row_currents(x, sc) @ self.zblock)
 
     @_standard
-    def node_pu(self, x) -> Float[Array, " n"]:
-        """|V| per unit at every node, read off the iterate (needs `net=True` rows for the
+    def port_pu(self, x) -> Float[Array, " k"]:
+        """|V| per unit at every port, read off the iterate (needs `net=True` rows for the
         dense method)."""
         if self.method == "tree":
-            return jnp.abs(self._complex(x))
+            return port_voltages(self.feeder, self._complex(x) * self.feeder.v_base)
         if not self.net:
-            raise ValueError("node_pu needs the map built with net=True.")
-        n = self.feeder.n_node
-        return jnp.abs(self._complex(x)[-n:])
+            raise ValueError("port_pu needs the map built with net=True.")
+        return jnp.abs(self._complex(x)[-self.feeder.n_port :])
 
 
 def _batch(x, name: str, shape_last: int, default: float, dtype):
@@ -414,7 +432,17 @@ def _batch(x, name: str, shape_last: int, default: float, dtype):
         )
     if not jnp.issubdtype(x.dtype, jnp.floating):
         raise ValueError(f"`{name}` must be floating point, got {x.dtype}.")
+    if x.ndim == 2 and x.shape[0] == 0:
+        raise ValueError(f"`{name}` has an empty batch: shape {x.shape}.")
     return x.astype(dtype)
+
+
+def _batch_size(inputs: dict) -> int:
+    """The common batch size of the batched inputs (0 if none is batched)."""
+    sizes = {k: a.shape[0] for k, a in inputs.items() if a.ndim == 2}
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"The batched inputs must share one batch size; got {sizes}.")
+    return next(iter(sizes.values()), 0)
 
 
 @eqx.filter_jit
@@ -430,6 +458,7 @@ def power_flow_3ph(
     tol: float = 1e-12,
     max_steps: int = 100,
     solver: AbstractFixedPointSolver | None = None,
+    check_unique: bool = False,
     chunk_size: int = 128,
     mesh: Mesh | None = None,
 ) -> MultiphaseSolution:
@@ -437,16 +466,17 @@ def power_flow_3ph(
 
     A scenario is one multiplier per load element (`load_scale`, applied to its P and
     Q; default 1), the DERs' injections (`der_p`, `der_q`, MW / MVAr per DER, injection
-    positive; default 0), and optional constant-power net loads at every node (`net_p`,
-    `net_q`, MW / MVAr per node to ground, consumption positive; the per-node vectors the
-    surrogates and volt-var rules work on). Any of them may carry a leading batch axis
-    `B`; the others broadcast.
+    positive; default 0), and optional constant-power net loads at every port (`net_p`,
+    `net_q`, MW / MVAr per port, consumption positive: drawn from a node to ground, or
+    between two phases on a delta feeder; the per-port vectors the surrogates and
+    volt-var rules work on). Any of them may carry a leading batch axis `B`; the others
+    broadcast. A non-finite input gives a scenario flagged `nonfinite`, never numbers.
 
     **Arguments:**
 
     - `feeder`: a [`neogrid_jax.MultiphaseFeeder`][] (see [`neogrid_jax.from_opendss`][]).
     - `load_scale`: `(L,)` or `(B, L)`; `der_p`, `der_q`: `(d,)` or `(B, d)`;
-        `net_p`, `net_q`: `(N,)` or `(B, N)`.
+        `net_p`, `net_q`: `(K,)` or `(B, K)`, one per port (`feeder.port_names`).
     - `method`: `"dense"` (`Z = Y^{-1}`, any topology), `"tree"` (block LU over the bus
         tree: radial circuits, linear in size) or `"auto"` (dense up to 2,000 nodes).
     - `tol`: stop when no voltage the injections see (load branch, DER node, node with a
@@ -455,6 +485,12 @@ def power_flow_3ph(
     - `solver`: the fixed-point solver (default: plain iteration for `"dense"`, whose
         steps are so cheap that Anderson's bookkeeping costs more than the steps it saves
         (40 vs 66 us per IEEE 123 scenario); Anderson with history 3 for `"tree"`).
+    - `check_unique`: solve every scenario twice more, from its solution scaled by 1.02
+        and by 0.98, and flag it `ambiguous` where either start lands on another solution
+        (port voltages more than 1e-8 apart). Below `Vminpu` OpenDSS's load laws can
+        jump (a CVR load's current carries `vmin^cvrwatts` above the switch and reverts
+        to an impedance below it), and then the equations can have two solutions, one on
+        each side; OpenDSS may land on the other one. Triples the cost.
     - `chunk_size`, `mesh`: scenarios solved together, and devices sharing the batch.
 
     **Returns:**
@@ -463,9 +499,10 @@ def power_flow_3ph(
 
     **Raises:**
 
-    `ValueError` for inputs of the wrong shape or dtype, an unknown `method`, `"tree"` on
-    a circuit that is not radial, or a `tol` that is not positive or that the dtype cannot
-    meet (float32 without `jax_enable_x64`).
+    `ValueError` for inputs of the wrong shape or dtype, an empty batch, batches of
+    different sizes, an unknown `method`, `"tree"` on a circuit that is not radial, or a
+    `tol` that is not positive or that the dtype cannot meet (float32 without
+    `jax_enable_x64`).
     """
     if not isinstance(feeder, MultiphaseFeeder):
         raise ValueError(f"`feeder` must be a MultiphaseFeeder, got {type(feeder).__name__}.")
@@ -479,9 +516,9 @@ def power_flow_3ph(
         inputs["der_p"] = _batch(der_p, "der_p", feeder.n_der, 0.0, dtype)
         inputs["der_q"] = _batch(der_q, "der_q", feeder.n_der, 0.0, dtype)
     if has_net:
-        inputs["net_p"] = _batch(net_p, "net_p", feeder.n_node, 0.0, dtype)
-        inputs["net_q"] = _batch(net_q, "net_q", feeder.n_node, 0.0, dtype)
-    batch = max(a.shape[0] if a.ndim == 2 else 0 for a in inputs.values())
+        inputs["net_p"] = _batch(net_p, "net_p", feeder.n_port, 0.0, dtype)
+        inputs["net_q"] = _batch(net_q, "net_q", feeder.n_port, 0.0, dtype)
+    batch = _batch_size(inputs)
     zmap = ZBus3ph(feeder, method, der=has_der, net=has_net)
     if solver is None:  # measured: Anderson pays for the costlier tree step only
         solver = (Anderson(history=3, rtol=0.0, atol=tol, max_steps=max_steps)
@@ -499,14 +536,26 @@ def power_flow_3ph(
             v_pu = jnp.abs(v) / feeder.v_base
         result = physical_result(sol.result, v_pu)
         ok = result == RESULTS.successful
-        return jnp.where(ok, v, jnp.nan), jnp.where(ok, v_pu, jnp.nan), result, sol.stats
+        v_port = port_voltages(feeder, v)
+        ambiguous = jnp.zeros((), bool)
+        if check_unique:
+            for factor in (1.02, 0.98):
+                other = fixed_point(lambda x, args: zmap(x, args),
+                                    jax.lax.stop_gradient(sol.value) * factor,
+                                    jax.lax.stop_gradient(sc), solver=solver, throw=False)  # fmt: skip
+                w = jax.lax.stop_gradient(port_voltages(feeder, zmap.voltage(other.value, sc)))
+                apart = jnp.max(jnp.abs(w - v_port) / v_port) > UNIQUE_RTOL
+                ambiguous = ambiguous | (ok & (other.result == RESULTS.successful) & apart)
+        v_port = jnp.where(ok, v_port, jnp.nan)
+        return (jnp.where(ok, v, jnp.nan), jnp.where(ok, v_pu, jnp.nan), v_port, result,
+                sol.stats, ambiguous)  # fmt: skip
 
     if batch:
         args = [jnp.broadcast_to(a, (batch, a.shape[-1])) for a in inputs.values()]
-        v, v_pu, result, stats = chunked(one, mesh, chunk_size, *args)
+        v, v_pu, v_port, result, stats, ambiguous = chunked(one, mesh, chunk_size, *args)
     else:
-        v, v_pu, result, stats = one(*inputs.values())
-    return MultiphaseSolution(v, v_pu, result, stats.steps, stats.residual)
+        v, v_pu, v_port, result, stats, ambiguous = one(*inputs.values())
+    return MultiphaseSolution(v, v_pu, v_port, result, stats.steps, stats.residual, ambiguous)
 
 
 def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, der_q=None,
@@ -566,19 +615,22 @@ def linear_model_3ph(feeder: MultiphaseFeeder):
     Bernstein & Dall'Anese, "Linear power-flow models in multiphase distribution networks"
     (IEEE ISGT Europe 2017): the first Z-bus step from the no-load voltages `w`,
     `V ~ w + Z (I_loads(w) + I_net(w))`, with the current of a constant-power net load
-    `s` at node `n` linearised as `-conj(s) / conj(w_n)`. Its magnitude, linearised in
-    the net loads, is `|v| = v0 - R p - X q` per unit, `p`, `q` in MW / MVAr
-    (consumption positive) at every node; `v0` includes the feeder's own loads at their
+    `s` at port `k` (nodes `a`, `b`) linearised as `-conj(s) / conj(u_k)`, `u = P w` the
+    ports' no-load voltages (`P` their incidence). Its magnitude at every port, linearised
+    in the net loads, is `|v| = v0 - R p - X q` per unit, `p`, `q` in MW / MVAr
+    (consumption positive) per port; `v0` includes the feeder's own loads at their
     nominal power.
     """
     with jax.numpy_dtype_promotion("standard"):
         w = feeder.v_noload
+        n = feeder.n_node
+        inc = jax.nn.one_hot(feeder.port_a, n) - jax.nn.one_hot(feeder.port_b, n)  # P (k, n)
         z = jnp.linalg.inv(feeder.y)
-        base = w + z @ load_currents(feeder, w, jnp.ones(feeder.n_load))
+        base = inc @ (w + z @ load_currents(feeder, w, jnp.ones(feeder.n_load)))
         unit = jnp.conj(base) / jnp.abs(base)
-        k = unit[:, None] * z / jnp.conj(w)[None, :]
-        v0 = jnp.abs(base) / feeder.v_base
-        scale = 1e6 / feeder.v_base[:, None]
+        k = unit[:, None] * (inc @ z @ inc.T) / jnp.conj(inc @ w)[None, :]
+        v0 = jnp.abs(base) / feeder.port_base
+        scale = 1e6 / feeder.port_base[:, None]
         return v0, scale * k.real, scale * k.imag
 
 
@@ -617,30 +669,31 @@ class MultiphaseLinear(eqx.Module):
 
 
 class ExactMultiphase(eqx.Module):
-    """The exact unbalanced power flow as a model `v = model(p, q)` on per-node net loads,
+    """The exact unbalanced power flow as a model `v = model(p, q)` on per-port net loads,
     like the surrogates (the feeder's own loads stay at nominal, with their models)."""
 
     feeder: MultiphaseFeeder
 
     @property
     def n_bus(self) -> int:
-        return self.feeder.n_node
+        return self.feeder.n_port
 
     def __call__(self, p, q):
-        return power_flow_3ph(self.feeder, net_p=p, net_q=q).v_pu
+        return power_flow_3ph(self.feeder, net_p=p, net_q=q).v_port
 
 
 def exact_voltages(feeder, p, q, *, mesh: Mesh | None = None):
-    """`(v, converged)`: exact voltage magnitudes (p.u.) at per-node net loads `p`, `q`.
+    """`(v, converged)`: exact voltage magnitudes (p.u.) at per-bus net loads `p`, `q`.
 
     The one entry the evaluations use for both kinds of feeder: the radial power flow of
     a [`neogrid_jax.Feeder`][], or the unbalanced one of a [`neogrid_jax.MultiphaseFeeder`][]
-    (its own loads at nominal, `p`, `q` as constant-power net loads at every node).
+    (its own loads at nominal, `p`, `q` as constant-power net loads at every port, `v`
+    the port voltages).
     """
     from ._powerflow import power_flow
 
     if isinstance(feeder, MultiphaseFeeder):
         sol = power_flow_3ph(feeder, net_p=p, net_q=q, mesh=mesh)
-        return sol.v_pu, sol.converged
+        return sol.v_port, sol.converged
     sol = power_flow(feeder, p, q, mesh=mesh)
     return sol.v, sol.converged

@@ -12,13 +12,25 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float, Int
 
+from ._io import fields_digest
+
 OPENDSS_INSTALL = 'pip install "neogrid-jax[opendss]"'
+CIRCUITS_DIR = Path(__file__).resolve().parent / "circuits"
+# The packaged IEEE test feeders: name -> (master file, what it is).
+CIRCUITS = {
+    "ieee13": ("13Bus/IEEE13Nodeckt.dss", "IEEE 13-node test feeder (4.16 kV, 41 nodes)"),
+    "ieee34": ("34Bus/ieee34Mod1.dss", "IEEE 34-node test feeder (24.9 kV, 95 nodes)"),
+    "ieee37": ("37Bus/ieee37.dss", "IEEE 37-node test feeder (4.8 kV three-wire delta, "
+                                   "line-to-line loads and DERs, 117 ports)"),
+    "ieee123": ("123Bus/IEEE123Master.dss", "IEEE 123-node test feeder (4.16 kV, 278 nodes)"),
+}  # fmt: skip
 # OpenDSS load models the power flow implements (Load.pas: DoConstantPQLoad, ...).
 LOAD_MODELS = {1: "constant PQ", 2: "constant Z", 4: "CVR (exponential P and Q)", 5: "constant |I|"}
 # Circuit elements the importer understands; anything else with power is refused.
@@ -32,7 +44,7 @@ class MultiphaseFeeder(eqx.Module):
     """An unbalanced multiphase feeder: every node (bus.phase) is an unknown.
 
     Units: volts, amperes and siemens inside; powers at the public boundary in MW / MVAr
-    (per load branch and per DER), voltages reported in per unit of each node's base.
+    (per load branch, per DER and per port), voltages reported in per unit.
 
     **Fields:**
 
@@ -48,9 +60,17 @@ class MultiphaseFeeder(eqx.Module):
         `load_vmin`, `load_vmax`, `load_vlow` (per unit), `load_cvr` (CVR exponents for P
         and Q), `load_element` (which load element: per-load scalings act on these),
         `load_names` (the elements').
+    - Ports (index `k`): where the per-port vectors of the surrogates, rules, datasets and
+        metrics live, each a pair of nodes whose voltage difference is the port's voltage:
+        `port_a`, `port_b` (`-1` for ground), `port_base` (the port's nominal voltage, V:
+        line to neutral to ground, line to line between two phases), `port_names`
+        (`"bus.p"` or `"bus.p.q"`). On a grounded feeder the ports are the nodes, to
+        ground; on a three-wire delta feeder (every load line to line, as IEEE 37) they
+        are the phase pairs of every bus; a DER site that is neither is a port too.
     - DER sites (single-phase inverters): `der_nodes` and `der_b` (the second node of a
-        line-to-line inverter, `-1` for node to ground), `q_hat`, `q_min`, `q_max` (MVAr),
-        `der_names` (`"bus.p"` to ground, `"bus.p.q"` line to line).
+        line-to-line inverter, `-1` for node to ground), `der_port` (the site's port),
+        `q_hat`, `q_min`, `q_max` (MVAr), `der_names` (`"bus.p"` to ground, `"bus.p.q"`
+        line to line).
     - `taps`: the frozen regulator taps `(transformer, tap)`.
     - `source_nodes`, `y_source`: the source bus's nodes and the source's own admittance
         there (its series impedance to the EMF), so that `replicate` can copy the network
@@ -78,8 +98,13 @@ class MultiphaseFeeder(eqx.Module):
     load_cvr: Float[Array, "m 2"]
     load_element: Int[Array, " m"]
     load_names: tuple[str, ...] = eqx.field(static=True)
+    port_a: Int[Array, " k"]
+    port_b: Int[Array, " k"]
+    port_base: Float[Array, " k"]
+    port_names: tuple[str, ...] = eqx.field(static=True)
     der_nodes: Int[Array, " d"]
     der_b: Int[Array, " d"]
+    der_port: Int[Array, " d"]
     q_hat: Float[Array, " d"]
     q_min: Float[Array, " d"]
     q_max: Float[Array, " d"]
@@ -101,56 +126,58 @@ class MultiphaseFeeder(eqx.Module):
     def n_der(self) -> int:
         return len(self.der_names)
 
+    @property
+    def n_port(self) -> int:
+        return len(self.port_names)
+
     def summary(self) -> str:
         s = np.asarray(self.load_s)
-        return (f"Multiphase feeder {self.name!r}: {self.n_node} nodes, {self.n_load} loads "
+        n_ll = int(np.sum(np.asarray(self.port_b) >= 0))
+        ports = f", {n_ll} of {self.n_port} ports line to line" if n_ll else ""
+        return (f"Multiphase feeder {self.name!r}: {self.n_node} nodes{ports}, {self.n_load} loads "
                 f"({s.size} branches, {s.real.sum() / 1e6:.3g} MW / {s.imag.sum() / 1e6:.3g} "
                 f"MVAr), {self.n_der} DERs, {len(self.taps)} frozen regulator taps")  # fmt: skip
 
-    # The single-phase pipeline (datasets, surrogates, VVO, VVC) reads these names.
+    @property
+    def port_phases(self) -> tuple[str, ...]:
+        """Each port's phases: `"a"`, `"b"`, `"c"` to ground, `"ab"`, `"bc"`, `"ca"` between
+        two phases (for per-phase plots)."""
+        letters = {"1": "a", "2": "b", "3": "c"}
+        return tuple("".join(letters.get(x, x) for x in name.split("#")[0].split(".")[1:])
+                     for name in self.port_names)  # fmt: skip
+
+    @property
+    def port_distance(self) -> np.ndarray:
+        """Each port's distance from the source (km): its first node's."""
+        return np.asarray(self.distance)[np.asarray(self.port_a)]
+
+    # The per-bus pipeline (datasets, surrogates, VVO, VVC) reads these names.
     @property
     def n_bus(self) -> int:
-        """Number of nodes (the surrogates' and rules' per-node vectors)."""
-        return self.n_node
+        """Number of ports (the surrogates' and rules' per-port vectors)."""
+        return self.n_port
 
     @property
     def der_buses(self) -> Int[Array, " d"]:
-        """The DER nodes (the name the single-phase code uses)."""
-        return self.der_nodes
-
-    def check_node_ders(self, what: str = "This") -> None:
-        """Raise `ValueError` unless every DER is node to ground (what the per-node
-        pipeline, datasets, surrogates and rules, works on)."""
-        b = np.asarray(self.der_b)
-        if np.any(b >= 0):
-            raise ValueError(
-                f"{what} works on per-node vectors and needs node-to-ground DERs; the feeder "
-                f"has {int(np.sum(b >= 0))} line-to-line DERs (e.g. {self.der_names[int(np.argmax(b >= 0))]!r}). "
-                "Pass `der=` node names ('bus.phase') to `from_opendss`."
-            )
+        """The DERs' ports (the name the single-phase code uses)."""
+        return self.der_port
 
     @property
     def bus_names(self) -> tuple[str, ...]:
-        return self.node_names
+        return self.port_names
 
     @property
-    def X(self) -> Float[Array, "n n"]:
-        """Sensitivity of |v| (p.u.) to per-node reactive net load (MVAr), from
-        [`neogrid_jax.MultiphaseLinear`][]."""
+    def X(self) -> Float[Array, "k k"]:
+        """Sensitivity of the port voltages |v| (p.u.) to per-port reactive net load
+        (MVAr), from [`neogrid_jax.MultiphaseLinear`][]."""
         from ._multiphase import linear_model_3ph
 
         return linear_model_3ph(self)[2]
 
     def fingerprint(self) -> str:
-        """A short hash of the feeder's data."""
-        import hashlib
-
-        h = hashlib.sha256(self.name.encode())
-        for a in (self.y, self.i_source, self.load_s, self.load_model, self.der_nodes, self.der_b,
-                  self.q_hat, self.q_min, self.q_max):  # fmt: skip
-            h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
-        h.update(repr(self.taps).encode())
-        return h.hexdigest()[:16]
+        """A short hash of every field of the feeder (network, loads and their laws, bases,
+        ports, DERs, taps, tree)."""
+        return fields_digest(self)[:16]
 
     def node_index(self, names: Sequence[str]) -> np.ndarray:
         """Indices of nodes named `"bus.phase"` (case-insensitive)."""
@@ -173,17 +200,36 @@ def _engine():
 def _compile(dss, path: str) -> None:
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise ValueError(f"No OpenDSS circuit file at {path!r}.")
+        raise ValueError(f"`path`: no OpenDSS circuit file at {path!r}.")
     dss.Text.Command = "clear"
     cwd = os.getcwd()  # OpenDSS's compile changes the process's working directory
     try:
         dss.Text.Command = f'compile "{os.path.abspath(path)}"'
     except Exception as e:  # the engine raises its own DSSException
-        raise ValueError(f"OpenDSS could not compile {path!r}: {e}") from e
+        raise ValueError(f"`path`: OpenDSS could not compile {path!r}: {e}") from e
     finally:
         os.chdir(cwd)
-    if dss.ActiveCircuit.NumNodes == 0:
-        raise ValueError(f"{path!r} defines no circuit.")
+    try:
+        nodes = dss.ActiveCircuit.NumNodes
+    except Exception:  # "There is no active circuit!"
+        nodes = 0
+    if nodes == 0:
+        raise ValueError(f"`path`: {path!r} defines no circuit.")
+
+
+def _solve(dss, what: str) -> None:
+    """One OpenDSS solve; a failed or non-converged one is a `ValueError` naming `what`.
+
+    dss-python raises error 485 when `MaxControlIter` is hit, while `Solution.Converged`
+    would still read True: both are caught here.
+    """
+    c = dss.ActiveCircuit
+    try:
+        c.Solution.Solve()
+    except Exception as e:  # DSSException, e.g. (#485) Max Control Iterations Exceeded
+        raise ValueError(f"{what} failed in OpenDSS: {e}") from e
+    if not c.Solution.Converged:
+        raise ValueError(f"{what} did not converge in OpenDSS.")
 
 
 def _check_elements(c) -> None:
@@ -196,23 +242,47 @@ def _check_elements(c) -> None:
             "sites), one Vsource and regulator controls (frozen). Remove them, or model them "
             "as DER sites (`ng.from_opendss(..., der=...)`) or loads with negative kW."
         )
-    if c.Vsources.Count != 1:
-        raise ValueError(f"The circuit must have exactly one Vsource; found {c.Vsources.Count}.")
+    names, enabled = [], 0
+    i = c.Vsources.First
+    while i:
+        names.append(c.Vsources.Name)
+        enabled += bool(c.ActiveCktElement.Enabled)
+        i = c.Vsources.Next
+    if enabled != 1:
+        raise ValueError(
+            f"The circuit must have exactly one enabled Vsource (the substation); found "
+            f"{enabled} of {names}."
+        )
+    ld = c.Loads
+    i = ld.First
+    while i:  # before any solve: OpenDSS itself may not solve a model it lacks data for
+        if int(ld.Model) not in LOAD_MODELS:
+            raise ValueError(
+                f"Load {ld.Name!r} uses OpenDSS load model {int(ld.Model)}; supported: "
+                + ", ".join(f"{k} ({v})" for k, v in LOAD_MODELS.items())
+                + "."
+            )
+        i = ld.Next
 
 
 def _freeze_taps(dss, taps) -> tuple[tuple[str, float], ...]:
     """Settle (or set) the regulator taps, then turn every control off."""
     c = dss.ActiveCircuit
-    if taps == "solve":
-        c.Solution.Solve()
-        if not c.Solution.Converged:
-            raise ValueError("OpenDSS's control solve did not converge; give `taps=` explicitly.")
+    if isinstance(taps, str) and taps == "solve":
+        _solve(dss, "`taps='solve'`: the control solve that settles the regulator taps "
+                    "(give `taps=` explicitly)")  # fmt: skip
     elif isinstance(taps, Mapping):
         for name, tap in taps.items():
             if c.SetActiveElement(f"Transformer.{name}") < 0:
                 raise ValueError(f"`taps` names an unknown transformer {name!r}.")
-            dss.Text.Command = f"Transformer.{name}.wdg=2 tap={float(tap)!r}"
-    elif taps != "as-is":
+            try:
+                tap = float(tap)
+            except (TypeError, ValueError):
+                tap = float("nan")
+            if not (np.isfinite(tap) and tap > 0):
+                raise ValueError(f"`taps`: the tap of {name!r} must be a positive number.")
+            dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
+    elif not (isinstance(taps, str) and taps == "as-is"):
         raise ValueError(f"`taps` must be 'solve', 'as-is' or a mapping, got {taps!r}.")
     dss.Text.Command = "set controlmode=off"
     out = []
@@ -314,18 +384,86 @@ def _load_branches(c, index: dict[str, int]) -> dict:
                 load_element=np.array(cols[10]), load_names=tuple(names))  # fmt: skip
 
 
-def _default_ders(loads: dict, q_ratio: float):
-    """`(a, b, q_hat)` of the default DER sites: one inverter at the first node of every
-    load branch, node to ground; on a feeder whose loads are all line to line (an
-    ungrounded three-wire feeder such as IEEE 37, where a node-to-ground injection has no
-    return path) one per delta branch, line to line. `q_hat = q_ratio x` the apparent
-    power of the load branches on the site."""
+def _default_ders(loads: dict) -> tuple[np.ndarray, np.ndarray]:
+    """`(a, b)` of the default DER sites: one inverter at the first node of every load
+    branch, node to ground; on a feeder whose loads are all line to line (an ungrounded
+    three-wire feeder such as IEEE 37, where a node-to-ground injection has no return
+    path) one per delta branch, line to line."""
     a, b = loads["load_a"], loads["load_b"]
     pairs = np.stack([a, b if np.all(b >= 0) else np.full_like(b, -1)], axis=1)
-    sites, which = np.unique(pairs, axis=0, return_inverse=True)
-    cap = np.zeros(len(sites))
-    np.add.at(cap, which.reshape(-1), np.abs(loads["load_s"]) / 1e6)
-    return sites[:, 0], sites[:, 1], q_ratio * cap
+    sites = np.unique(pairs, axis=0)
+    return sites[:, 0], sites[:, 1]
+
+
+def branch_sites(load_a, load_b, site_a, site_b) -> np.ndarray:
+    """For every load branch, the site (port or DER site) it draws from: the site across
+    the same two nodes (either order) if there is one, else the site from its first node
+    to ground; `-1` if neither exists.
+    """
+    pair = {}
+    for k, (a, b) in enumerate(zip(np.asarray(site_a).tolist(), np.asarray(site_b).tolist())):
+        pair.setdefault((a, b), k)
+        if b >= 0:
+            pair.setdefault((b, a), k)
+    return np.array([pair.get((a, b), pair.get((a, -1), -1))
+                     for a, b in zip(np.asarray(load_a).tolist(), np.asarray(load_b).tolist())],
+                    dtype=np.int64)  # fmt: skip
+
+
+def _site_capacity(loads: dict, a, b, q_ratio: float) -> np.ndarray:
+    """`q_ratio x` the apparent power (MVA) of the load branches on each site."""
+    which = branch_sites(loads["load_a"], loads["load_b"], a, b)
+    cap = np.zeros(len(a))
+    keep = which >= 0
+    np.add.at(cap, which[keep], np.abs(loads["load_s"][keep]) / 1e6)
+    return q_ratio * cap
+
+
+def _port_base(v_base, v0, a, b) -> np.ndarray:
+    """The nominal voltage of each port (V): the node's base to ground; between two phases
+    the base times `|u_a - u_b|`, `u` unit phasors at the no-load angles rounded to 30
+    degrees (sqrt 3 for two phases of a three-phase bus, 2 for the halves of a split-phase
+    secondary)."""
+    a, b = np.asarray(a), np.asarray(b)
+    step = np.pi / 6
+    unit = np.exp(1j * step * np.round(np.angle(v0) / step))
+    ratio = np.where(b >= 0, np.abs(unit[a] - unit[np.maximum(b, 0)]), 1.0)
+    return np.asarray(v_base)[a] * ratio
+
+
+def _ports(order, delta: bool, der_a, der_b):
+    """`(a, b)` of the ports: every node to ground on a grounded feeder; on a three-wire
+    delta feeder the phase pairs (1-2, 2-3, 3-1, or the one pair of a two-phase bus) of
+    every bus; then every DER site that is not a port yet."""
+    if delta:
+        phases: dict[str, list[tuple[int, int]]] = {}
+        for k, node in enumerate(order):
+            bus, _, ph = node.rpartition(".")
+            if ph in ("1", "2", "3"):
+                phases.setdefault(bus, []).append((int(ph), k))
+        pairs = []
+        for nodes in phases.values():
+            idx = [k for _, k in sorted(nodes)]
+            if len(idx) == 3:
+                pairs += [(idx[0], idx[1]), (idx[1], idx[2]), (idx[2], idx[0])]
+            elif len(idx) == 2:
+                pairs.append((idx[0], idx[1]))
+    else:
+        pairs = [(k, -1) for k in range(len(order))]
+    known = {frozenset((a, b)) if b >= 0 else (a, -1) for a, b in pairs}
+    for a, b in zip(np.asarray(der_a).tolist(), np.asarray(der_b).tolist()):
+        key = frozenset((a, b)) if b >= 0 else (a, -1)
+        if key not in known:
+            known.add(key)
+            pairs.append((a, b))
+    a, b = (np.array(x, dtype=np.int64) for x in zip(*pairs))
+    return a, b
+
+
+def site_names(order, a, b) -> tuple[str, ...]:
+    """`"bus.p"` to ground, `"bus.p.q"` between two phases of a bus."""
+    return tuple(order[i] + (f".{order[j].split('.')[-1]}" if j >= 0 else "")
+                 for i, j in zip(np.asarray(a).tolist(), np.asarray(b).tolist()))  # fmt: skip
 
 
 def _generator_sites(dss, index: dict[str, int], q_ratio: float):
@@ -402,27 +540,38 @@ def from_opendss(
         feeder whose loads are all line to line (an ungrounded three-wire feeder such as
         IEEE 37, where a node-to-ground injection has no return path): there one per delta
         load branch, line to line.
-    - `q_hat`: var capacity per DER (MVAr; scalar or one per site); default
-        `q_ratio x` the element's kVA share (PVSystem `kVA`, Generator `kVA`), or of the
-        apparent power of the load branches on the site. VVO limits are `[-q_hat, +q_hat]`.
+    - `q_hat`: var capacity per DER (MVAr; a scalar or one per site). Default `q_ratio x`
+        the element's kVA share (PVSystem `kVA`, Generator `kVA`), or, for sites on loads
+        (the default sites or those named in `der`), the apparent power of the load
+        branches on the site. VVO limits are `[-q_hat, +q_hat]`.
     - `q_ratio`: see `q_hat` (0.44, IEEE 1547 Category B relative to the load).
     - `name`: a label (default: the circuit's name).
 
     **Returns:**
 
-    A [`neogrid_jax.MultiphaseFeeder`][].
+    A [`neogrid_jax.MultiphaseFeeder`][]; its ports (the per-port vectors of datasets,
+    surrogates, rules and metrics) are the nodes to ground, or the phase pairs of every
+    bus on a three-wire delta feeder, plus any DER site that is neither.
 
     **Raises:**
 
-    `ImportError` without `dss-python`; `ValueError` for a missing or broken file, an
-    unsupported element, load model or control, more than one source, or unknown DER nodes.
+    `ImportError` without `dss-python`; `ValueError` naming the argument for a missing or
+    broken file, a circuit without exactly one enabled source, an unsupported element or
+    load model, buses without a voltage base, an unknown transformer or a bad tap in
+    `taps`, a control solve that does not converge, unknown DER nodes, a `der` site on no
+    load without `q_hat`, or a `q_hat` that is not finite, non-negative and one per site.
     """
+    if not (isinstance(q_ratio, int | float) and np.isfinite(q_ratio) and q_ratio >= 0):
+        raise ValueError(f"`q_ratio` must be a non-negative number, got {q_ratio!r}.")
     dss = _engine()
     _compile(dss, path)
     c = dss.ActiveCircuit
     _check_elements(c)
     frozen = _freeze_taps(dss, taps)
-    c.Solution.Solve()
+    try:  # builds the node order; OpenDSS's own loaded solve need not converge for that
+        c.Solution.Solve()
+    except Exception:  # noqa: S110 - the no-load solve below is checked
+        pass
     order = [n.lower() for n in c.YNodeOrder]
     index = {n: k for k, n in enumerate(order)}
     loads = _load_branches(c, index)
@@ -434,15 +583,16 @@ def from_opendss(
         base[k] = c.ActiveBus.kVBase * 1e3
         dist[k] = bus_dist.get(node.split(".")[0], np.nan)
     if np.any(base <= 0):
-        raise ValueError("Some buses have no voltage base: add `set voltagebases=...` and "
-                         "`calcvoltagebases` to the circuit.")  # fmt: skip
+        missing = sorted({order[k].split(".")[0] for k in np.nonzero(base <= 0)[0]})
+        raise ValueError(f"`path`: buses {missing[:5]} have no voltage base: add `set "
+                         "voltagebases=...` and `calcvoltagebases` to the circuit.")  # fmt: skip
     generators = _generator_sites(dss, index, q_ratio)
     # Loads, PVSystems and Generators leave the network: they are the injections.
     dss.Text.Command = "batchedit load..* enabled=false"
     if generators[0].size:
         dss.Text.Command = "batchedit pvsystem..* enabled=false"
         dss.Text.Command = "batchedit generator..* enabled=false"
-    c.Solution.Solve()
+    _solve(dss, "The circuit's no-load power flow")
     y_order = [n.lower() for n in c.YNodeOrder]
     perm = np.array([y_order.index(n) for n in order])
     y = np.asarray(c.SystemY).view(complex).reshape(len(order), len(order))[np.ix_(perm, perm)]
@@ -450,27 +600,96 @@ def from_opendss(
     src_nodes, y_src = _source(c, index)
     if der is None and generators[0].size:
         nodes, nodes_b, cap = generators[:3]
-    elif der is None:
-        nodes, nodes_b, cap = _default_ders(loads, q_ratio)
     else:
-        nodes, nodes_b = _der_sites(der, order)
-        cap = np.zeros(nodes.size)
+        nodes, nodes_b = _default_ders(loads) if der is None else _der_sites(der, order)
+        cap = _site_capacity(loads, nodes, nodes_b, q_ratio)
+    names = site_names(order, nodes, nodes_b)
     if q_hat is not None:
-        cap = np.broadcast_to(np.asarray(q_hat, dtype=np.float64), nodes.shape).copy()
-    if np.any(~np.isfinite(cap)) or np.any(cap < 0):
-        raise ValueError("`q_hat` must be finite and non-negative.")
+        cap = _per_site(q_hat, nodes.size)
+    elif np.any(cap <= 0) and der is not None:
+        empty = [n for n, x in zip(names, cap) if x <= 0]
+        raise ValueError(f"`der` sites {empty[:5]} carry no load, so their default capacity "
+                         f"(q_ratio x the kVA of their loads) is zero: give `q_hat`.")  # fmt: skip
+    delta = bool(np.all(loads["load_b"] >= 0))
+    port_a, port_b = _ports(order, delta, nodes, nodes_b)
     return MultiphaseFeeder(
         name=name or c.Name, node_names=tuple(order), v_base=jnp.asarray(base),
         distance=jnp.asarray(dist), y=jnp.asarray(y), i_source=jnp.asarray(y @ v0),
         v_noload=jnp.asarray(v0),
         **{k: (v if isinstance(v, tuple) else jnp.asarray(v)) for k, v in loads.items()},
-        der_nodes=jnp.asarray(nodes), der_b=jnp.asarray(nodes_b), q_hat=jnp.asarray(cap),
-        q_min=jnp.asarray(-cap), q_max=jnp.asarray(cap),
-        der_names=tuple(order[a] + (f".{order[b].split('.')[1]}" if b >= 0 else "")
-                        for a, b in zip(nodes, nodes_b)), taps=frozen,
-        source_nodes=jnp.asarray(src_nodes), y_source=jnp.asarray(y_src),
-        bus_tree=bus_tree(order, y, src_nodes),
+        port_a=jnp.asarray(port_a), port_b=jnp.asarray(port_b),
+        port_base=jnp.asarray(_port_base(base, v0, port_a, port_b)),
+        port_names=site_names(order, port_a, port_b),
+        der_nodes=jnp.asarray(nodes), der_b=jnp.asarray(nodes_b),
+        der_port=jnp.asarray(branch_sites(nodes, nodes_b, port_a, port_b)),
+        q_hat=jnp.asarray(cap), q_min=jnp.asarray(-cap), q_max=jnp.asarray(cap),
+        der_names=names, taps=frozen, source_nodes=jnp.asarray(src_nodes),
+        y_source=jnp.asarray(y_src), bus_tree=bus_tree(order, y, src_nodes),
     )  # fmt: skip
+
+
+def _per_site(q_hat, n: int) -> np.ndarray:
+    """`q_hat` as one finite non-negative value per DER site; `ValueError` otherwise."""
+    try:
+        qh = np.asarray(q_hat, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"`q_hat` must be a number or one number per DER site, got "
+                         f"{q_hat!r}.") from None  # fmt: skip
+    if qh.ndim > 1 or (qh.ndim == 1 and qh.size != n):
+        raise ValueError(f"`q_hat` must be a scalar or one value per DER site ({n}); got "
+                         f"shape {qh.shape}.")  # fmt: skip
+    qh = np.broadcast_to(qh, (n,)).copy()
+    if not np.all(np.isfinite(qh)) or np.any(qh < 0):
+        raise ValueError(f"`q_hat` must be finite and non-negative, got {qh.tolist()[:5]}.")
+    return qh
+
+
+def circuit_path(name: str) -> Path:
+    """The master `.dss` file of a packaged IEEE test feeder.
+
+    **Arguments:**
+
+    - `name`: `"ieee13"`, `"ieee34"`, `"ieee37"` or `"ieee123"`.
+
+    **Returns:**
+
+    The file's path inside the installed package (for [`neogrid_jax.from_opendss`][] with
+    other options, or for OpenDSS itself).
+    """
+    if name not in CIRCUITS:
+        raise ValueError(f"`name`: unknown circuit {name!r}; packaged: {', '.join(CIRCUITS)}.")
+    return CIRCUITS_DIR / CIRCUITS[name][0]
+
+
+def _packaged(name: str, options: dict) -> MultiphaseFeeder:
+    return from_opendss(circuit_path(name), **{"name": name, **options})
+
+
+def ieee13(**options) -> MultiphaseFeeder:
+    """The IEEE 13-node test feeder, shipped with the package (41 nodes, 15 loads, three
+    regulators frozen at OpenDSS's taps; a DER at every node loads draw from, node to
+    ground). `options` go to [`neogrid_jax.from_opendss`][] (`taps`, `der`, `q_hat`,
+    `q_ratio`, `name`)."""
+    return _packaged("ieee13", options)
+
+
+def ieee34(**options) -> MultiphaseFeeder:
+    """The IEEE 34-node test feeder (`ieee34Mod1.dss`: 95 nodes, two regulator banks), shipped
+    with the package. `options` go to [`neogrid_jax.from_opendss`][]."""
+    return _packaged("ieee34", options)
+
+
+def ieee37(**options) -> MultiphaseFeeder:
+    """The IEEE 37-node test feeder, shipped with the package: a three-wire delta system
+    whose loads, DERs and ports are all line to line (117 phase pairs). `options` go to
+    [`neogrid_jax.from_opendss`][]."""
+    return _packaged("ieee37", options)
+
+
+def ieee123(**options) -> MultiphaseFeeder:
+    """The IEEE 123-node test feeder, shipped with the package (278 nodes, 91 loads, seven
+    regulators frozen at OpenDSS's taps). `options` go to [`neogrid_jax.from_opendss`][]."""
+    return _packaged("ieee123", options)
 
 
 def _bus_key(node: str) -> str:
@@ -641,6 +860,17 @@ def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
         base[new[k]] = np.asarray(feeder.v_base)
         dist[new[k]] = np.asarray(feeder.distance)
     L = feeder.n_load
+    # Ports: those on source nodes alone are shared, the others copied with their network.
+    pa, pb = np.asarray(feeder.port_a), np.asarray(feeder.port_b)
+    on_source = np.isin(pa, src) & ((pb < 0) | np.isin(pb, src))
+    shared, copied = np.nonzero(on_source)[0], np.nonzero(~on_source)[0]
+    port_of = np.empty((copies, feeder.n_port), dtype=np.int64)  # old port -> new, per copy
+    port_of[:, shared] = np.arange(shared.size)
+    for k in range(copies):
+        port_of[k, copied] = shared.size + k * copied.size + np.arange(copied.size)
+    order = [(0, i) for i in shared] + [(k, i) for k in range(copies) for i in copied]
+    port_names = [feeder.port_names[i] + (f"#{k}" if on_source[i] == 0 else "")
+                  for k, i in order]  # fmt: skip
     return MultiphaseFeeder(
         name=f"{feeder.name} x{copies}", node_names=tuple(names), v_base=jnp.asarray(base),
         distance=jnp.asarray(dist), y=jnp.asarray(big), i_source=jnp.asarray(i_src),
@@ -654,8 +884,14 @@ def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
         load_element=jnp.asarray(np.concatenate(
             [np.asarray(feeder.load_element) + k * L for k in range(copies)])),
         load_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.load_names),
+        port_a=jnp.asarray([at(k, pa[[i]])[0] for k, i in order]),
+        port_b=jnp.asarray([at(k, pb[[i]])[0] for k, i in order]),
+        port_base=jnp.asarray(np.asarray(feeder.port_base)[[i for _, i in order]]),
+        port_names=tuple(port_names),
         der_nodes=jnp.asarray(np.concatenate([at(k, feeder.der_nodes) for k in range(copies)])),
         der_b=jnp.asarray(np.concatenate([at(k, feeder.der_b) for k in range(copies)])),
+        der_port=jnp.asarray(np.concatenate([port_of[k, np.asarray(feeder.der_port)]
+                                             for k in range(copies)])),
         q_hat=jnp.asarray(cat(feeder.q_hat)), q_min=jnp.asarray(cat(feeder.q_min)),
         q_max=jnp.asarray(cat(feeder.q_max)),
         der_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.der_names),

@@ -169,19 +169,24 @@ def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *
 
 def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], path, *, title: str,
                         limits=(0.95, 1.05)):  # fmt: skip
-    """Node voltages against distance from the source, one panel per phase.
+    """Port voltages against distance from the source, one panel per phase (or phase pair).
 
     **Arguments:**
 
-    - `distance`: each node's distance from the source (km), `(N,)`.
-    - `phases`: each node's phase (1, 2, 3), `(N,)`.
-    - `profiles`: label -> node voltages (p.u.), `(N,)` each.
+    - `distance`: each port's distance from the source (km), `(K,)`.
+    - `phases`: each port's phase label (`"a"`, `"b"`, `"c"`, or `"ab"`, `"bc"`, `"ca"`
+        between two phases), `(K,)`.
+    - `profiles`: label -> port voltages (p.u.), `(K,)` each.
     - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
     """
     plt = _pyplot()
     distance, phases = np.asarray(distance), np.asarray(phases)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharey=True)
-    for ax, ph, name in zip(axes, (1, 2, 3), ("a", "b", "c")):
+    canon = ["a", "b", "c", "ab", "bc", "ca"]
+    panels = sorted(set(phases.tolist()), key=lambda x: (canon.index(x) if x in canon else 99, x))
+    fig, axes = plt.subplots(1, len(panels), figsize=(13 * len(panels) / 3, 4), sharey=True,
+                             squeeze=False)  # fmt: skip
+    axes = axes[0]
+    for ax, ph in zip(axes, panels):
         at = np.nonzero(phases == ph)[0]
         order = at[np.argsort(distance[at])]
         for k, (label, v) in enumerate(profiles.items()):
@@ -189,7 +194,7 @@ def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], pa
                     alpha=0.8, color=f"C{k}", label=label)  # fmt: skip
         for y in limits:
             ax.axhline(y, color="grey", ls="--", lw=0.8)
-        ax.set_title(f"phase {name}")
+        ax.set_title(f"phase {ph}" if len(ph) == 1 else f"phases {ph[0]}-{ph[1:]}")
         ax.set_xlabel("distance from the source (km)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("|v| (p.u.)")

@@ -44,8 +44,8 @@ def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> l
     if t.multiphase:
         keep = {k: v for k, v in profiles.items()
                 if k in ("No correction", f"VVO {NN}", f"VVC {NN}", f"VVC {AC_REFERENCE}")}  # fmt: skip
-        plot_phase_profiles(feeder.distance, [int(n.split(".")[1]) for n in feeder.node_names],
-                            keep, out / "voltage_profile.png",
+        plot_phase_profiles(feeder.port_distance, feeder.port_phases, keep,
+                            out / "voltage_profile.png",
                             title=f"{feeder.name}: exact unbalanced voltages, {which}, before and "
                                   "after control")  # fmt: skip
     else:
@@ -125,7 +125,7 @@ def _feeder_line(f: dict) -> str:
         lim = (f"per DER, q_hat from {qh.min():.3g} to {qh.max():.3g} MVAr (total {qh.sum():.3g}), "
                f"q_min from {qmin.min():.3g} to {qmin.max():.3g}, q_max = q_hat")  # fmt: skip
     buses = ", ".join(str(b) for b in f["der_buses"])
-    where = "nodes" if f.get("multiphase") else "pandapower buses"
+    where = "ports" if f.get("multiphase") else "pandapower buses"
     return f"{f['description']}. DERs at {where} {buses}; VVO limits {lim}."
 
 
@@ -139,7 +139,7 @@ def report(results: dict) -> str:
     simbench_run = MSE_COLUMN in t3.columns
     parts = [
         "# neogrid-jax: NEO-Grid reproduction report", "",
-        f"Feeder `{f['name']}` ({f['n_bus']} {'nodes' if f.get('multiphase') else 'buses'}, "
+        f"Feeder `{f['name']}` ({f['n_bus']} {'ports' if f.get('multiphase') else 'buses'}, "
         f"{f['n_der']} DERs), seed {s['seed']}, "
         f"{'quick' if s['quick'] else 'full'} run; device {dev['platform']} ({dev['kind']}); "
         f"wall time {results['wall_seconds']:.0f} s.",

@@ -28,7 +28,15 @@ import jax
 import numpy as np
 
 from ._data import Dataset, load_dataset, make_dataset, multiphase_dataset, profile_dataset
-from ._feeder import FEEDERS, SIMBENCH_PREFIX, Feeder, der_load_scale
+from ._feeder import (
+    FEEDERS,
+    MULTIPHASE_NAMES,
+    OPENDSS_PREFIX,
+    SIMBENCH_PREFIX,
+    Feeder,
+    der_load_scale,
+    feeder_by_name,
+)
 from ._io import atomic_savez, atomic_write_text, file_digest, json_digest, read_npz
 from ._metrics import Table, surrogate_table
 from ._multiphase import MultiphaseLinear
@@ -64,7 +72,6 @@ RULE_KEYS = {**_FILE_KEYS, AC_REFERENCE: "ac"}
 PAPER_DEFAULT = "Initial weights"
 SIMBENCH_DEFAULT = "IEEE 1547 default (initial weights)"
 MULTIPHASE_LINEAR = "Linear (fixed point)"
-OPENDSS_PREFIX = "opendss:"
 MSE_COLUMN = "mean (v-1)^2 (p.u.^2)"
 
 
@@ -108,22 +115,16 @@ def _file_key(label: str) -> str:
 
 
 def resolve_target(name: str) -> Target:
-    """A built-in feeder (`ng.feeder_by_name`'s names), `simbench:CODE` or
-    `opendss:PATH` (a multiphase OpenDSS circuit).
+    """A built-in feeder (`ng.feeder_by_name`'s names: the radial ones, the packaged
+    multiphase IEEE feeders), `simbench:CODE` or `opendss:PATH` (any OpenDSS circuit).
 
     **Raises:**
 
     `ValueError` naming the known feeders for an unknown name.
     """
-    if name.startswith(OPENDSS_PREFIX):
-        from ._opendss import from_opendss
-
-        feeder = from_opendss(name[len(OPENDSS_PREFIX) :])
-        feeder.check_node_ders("`neogrid reproduce`")
-        desc = (f"OpenDSS circuit {feeder.name} ({feeder.n_node} nodes), a single-phase DER at "
-                f"each of the {feeder.n_der} nodes loads draw from, q_hat = 0.44 x their kVA, "
-                "with PV")  # fmt: skip
-        return Target(name, feeder, desc, False, False, 0)
+    if name.startswith(OPENDSS_PREFIX) or name in MULTIPHASE_NAMES:
+        feeder = feeder_by_name(name)
+        return Target(name, feeder, _multiphase_description(feeder), False, False, 0)
     if name.startswith(SIMBENCH_PREFIX):
         code = name[len(SIMBENCH_PREFIX) :]
         feeder, profiles = simbench(code)
@@ -132,12 +133,23 @@ def resolve_target(name: str) -> Target:
         return Target(name, feeder, desc, False, False, 0, profiles)
     if name not in FEEDERS:
         raise ValueError(
-            f"unknown feeder {name!r}; known: {', '.join(FEEDERS)}, {SIMBENCH_PREFIX}CODE, "
-            f"or {OPENDSS_PREFIX}PATH"
+            f"unknown feeder {name!r}; known: {', '.join(FEEDERS)}, "
+            f"{', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE, or {OPENDSS_PREFIX}PATH"
         )
     spec = FEEDERS[name]
     return Target(name, spec.build(), spec.description, spec.paper, spec.scaled_perturbation,
                   spec.bus_offset)  # fmt: skip
+
+
+def _multiphase_description(feeder: MultiphaseFeeder) -> str:
+    ports = (f"{feeder.n_node} nodes" if feeder.n_port == feeder.n_node else
+             f"{feeder.n_node} nodes, {feeder.n_port} line-to-line ports")  # fmt: skip
+    sites = ("node to ground" if np.all(np.asarray(feeder.der_b) < 0) else "line to line"
+             if np.all(np.asarray(feeder.der_b) >= 0) else "node to ground or line to line")  # fmt: skip
+    return (
+        f"OpenDSS circuit {feeder.name} ({ports}), {feeder.n_der} single-phase DERs "
+        f"({sites}) where the loads connect, q_hat = 0.44 x their kVA, with PV"
+    )
 
 
 def settings_for(feeder_name: str, seed: int, quick: bool) -> dict:
@@ -156,7 +168,7 @@ def settings_for(feeder_name: str, seed: int, quick: bool) -> dict:
             vvo_workers=1 if quick else 2,
             vvc_train_steps=128 if quick else 512, vvc_epochs=4 if quick else 60, vvc_batch=32,
         )  # fmt: skip
-    elif feeder_name.startswith(OPENDSS_PREFIX):
+    elif feeder_name.startswith(OPENDSS_PREFIX) or feeder_name in MULTIPHASE_NAMES:
         s.update(
             n_dataset1=3000 if quick else 20_000, n_dataset2=100, load_spread=0.5, pv_ratio=1.0,
             vvo_scenarios=4 if quick else 20, vvo_workers=1 if quick else 2,

@@ -92,10 +92,10 @@ def stability_row_sums(feeder: Feeder) -> Float[Array, " d"]:
     `X_ij >= 0` is the reactance of the path shared by buses i and j, so the row sum is
     `sum_{branches e on the path of i} x_e * (number of DERs below e) / base_mva`: DER
     counts are accumulated from the leaves up, then path sums from the root down. For a
-    multiphase feeder, the dense row sums of the linear model's `X` at the DER nodes.
+    multiphase feeder, the dense row sums of the linear model's `X` at the DER ports.
     """
     if isinstance(feeder, MultiphaseFeeder):
-        d = feeder.der_nodes
+        d = feeder.der_port
         return jnp.sum(jnp.abs(feeder.X[d][:, d]), axis=1)
     parent = np.asarray(feeder.parent_static)
     order = np.asarray(feeder.order)

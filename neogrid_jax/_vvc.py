@@ -94,10 +94,10 @@ def _loop(model, feeder: Feeder):
 
         def fn3(x, args):
             rule, p, q = args
-            q_net = q.at[der].add(-rule(zmap3.node_pu(x)[der]))
+            q_net = q.at[der].add(-rule(zmap3.port_pu(x)[der]))
             return zmap3(x, zmap3.prepare(ones, net_p=p, net_q=q_net))
 
-        return fn3, zmap3.start, zmap3.node_pu, None
+        return fn3, zmap3.start, zmap3.port_pu, None
     if _is_exact(model):
         zmap = ZBusMap(feeder)
 

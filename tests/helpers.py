@@ -36,3 +36,15 @@ def quiet_pandapower_network(factory, *args, **kwargs):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return factory(*args, **kwargs)
+
+
+def opendss_ports(path, feeder, **scenario):
+    """OpenDSS's own complex voltages (V) at the feeder's ports, node to ground or between
+    two phases, for one scenario of `ng.opendss_voltages` (frozen taps, tolerance 1e-12)."""
+    import neogrid_jax as ng
+
+    names, v = ng.opendss_voltages(path, taps=feeder.taps, **scenario)
+    pos = {n: i for i, n in enumerate(names)}
+    v = v[[pos[n] for n in feeder.node_names]]
+    a, b = np.asarray(feeder.port_a), np.asarray(feeder.port_b)
+    return v[a] - np.where(b >= 0, v[np.maximum(b, 0)], 0.0)

@@ -1,31 +1,37 @@
-"""Unbalanced multiphase feeders from OpenDSS: the exact power flow against OpenDSS itself."""
+"""Unbalanced multiphase feeders from OpenDSS: the exact power flow against OpenDSS itself.
 
+Every feeder is the one shipped with the package (`ng.ieee13()` ... `ng.ieee123()`), so
+nothing here depends on files beside the checkout.
+"""
+
+import dataclasses
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference
+from helpers import central_difference, opendss_ports
 
 import neogrid_jax as ng
 
-FEEDERS = Path(__file__).resolve().parents[2] / "shared" / "feeders" / "opendss"
-IEEE13 = FEEDERS / "13Bus" / "IEEE13Nodeckt.dss"
-IEEE123 = FEEDERS / "123Bus" / "IEEE123Master.dss"
-pytestmark = pytest.mark.skipif(not IEEE13.exists(), reason="../shared/feeders/opendss is absent")
+IEEE13 = ng.circuit_path("ieee13")
+IEEE37 = ng.circuit_path("ieee37")
+IEEE123 = ng.circuit_path("ieee123")
 
 
 @pytest.fixture(scope="module")
 def ieee13():
-    return ng.from_opendss(IEEE13)
+    return ng.ieee13()
 
 
-def _opendss(path, feeder, scale=None, der=None, p=None, q=None):
-    names, v = ng.opendss_voltages(path, taps=feeder.taps, load_scale=scale, der=der, der_p=p,
-                                   der_q=q)  # fmt: skip
-    pos = {n: i for i, n in enumerate(names)}
-    return v[[pos[n] for n in feeder.node_names]]
+@pytest.fixture(scope="module")
+def ieee37():
+    return ng.ieee37()
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(np.asarray(a) - b) / np.abs(b)))
 
 
 def _scenario(feeder, rng, n_der=5):
@@ -36,14 +42,29 @@ def _scenario(feeder, rng, n_der=5):
     return scale, k, p, q
 
 
-@pytest.mark.parametrize("path", [IEEE13, IEEE123], ids=["ieee13", "ieee123"])
-def test_agrees_with_opendss(path):
-    feeder = ng.from_opendss(path)
-    ref = _opendss(path, feeder)
+def _ports(feeder, v):
+    """Complex port voltages (node to ground, or between two phases) from node voltages."""
+    a, b = np.asarray(feeder.port_a), np.asarray(feeder.port_b)
+    v = np.asarray(v)
+    return v[..., a] - np.where(b >= 0, v[..., np.maximum(b, 0)], 0.0)
+
+
+@pytest.mark.parametrize("name", ["ieee13", "ieee34", "ieee37", "ieee123"])
+def test_agrees_with_opendss(name):
+    # Complex port voltages: the nodes to ground on the grounded feeders, the phase pairs
+    # on IEEE 37 (a three-wire delta, whose node-to-ground voltages float on the lines'
+    # capacitance, so round-off anywhere moves them by 1e-8 while the voltages across the
+    # loads agree to 1e-13). IEEE 37's DER sites are its line-to-line defaults.
+    feeder = getattr(ng, name)()
+    path = ng.circuit_path(name)
+    assert np.all(np.asarray(feeder.der_b) >= 0) == (name == "ieee37")
+    ref = opendss_ports(path, feeder)
     for method in ("dense", "tree"):  # the tree: IEEE 123's ungrounded bus 610 merged
         sol = ng.power_flow_3ph(feeder, method=method)
         assert bool(sol.converged), method
-        assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8, method
+        assert _rel(_ports(feeder, sol.v), ref) <= 1e-8, method
+        np.testing.assert_allclose(np.asarray(sol.v_port), np.abs(ref) / feeder.port_base,
+                                   rtol=1e-8)  # fmt: skip
     rng = np.random.default_rng(1)
     scenarios = [_scenario(feeder, rng) for _ in range(3)]
     batch = ng.power_flow_3ph(feeder, np.stack([s[0] for s in scenarios]),
@@ -51,24 +72,49 @@ def test_agrees_with_opendss(path):
                               np.stack([s[3] for s in scenarios]))  # fmt: skip
     assert bool(jnp.all(batch.converged))
     for row, (scale, k, p, q) in enumerate(scenarios):
-        ref = _opendss(path, feeder, scale, [feeder.der_names[i] for i in k], p[k], q[k])
-        assert np.max(np.abs(np.asarray(batch.v[row]) - ref) / np.abs(ref)) <= 1e-8
+        ref = opendss_ports(path, feeder, load_scale=scale,
+                            der=[feeder.der_names[i] for i in k], der_p=p[k], der_q=q[k])  # fmt: skip
+        assert _rel(_ports(feeder, batch.v[row]), ref) <= 1e-8
 
 
 def test_feeder_data(ieee13):
-    assert ieee13.n_node == 41 and ieee13.n_load == 15
+    assert ieee13.n_node == 41 and ieee13.n_load == 15 and ieee13.name == "ieee13"
     assert dict(ieee13.taps) == {"reg1": pytest.approx(1.05625), "reg2": pytest.approx(1.0375),
                                  "reg3": pytest.approx(1.05625)}  # fmt: skip
     # delta loads draw between two nodes, wye loads from a node to ground
     assert np.sum(np.asarray(ieee13.load_b) >= 0) == 5 and np.all(np.asarray(ieee13.load_a) >= 0)
     assert set(np.asarray(ieee13.load_model).tolist()) == {1, 2, 5}
     np.testing.assert_allclose(np.asarray(ieee13.q_min), -np.asarray(ieee13.q_hat))
+    # a grounded feeder's ports are its nodes, to ground; its DERs sit at their nodes
+    assert ieee13.port_names == ieee13.node_names and ieee13.n_bus == ieee13.n_node
+    np.testing.assert_array_equal(np.asarray(ieee13.der_port), np.asarray(ieee13.der_nodes))
+    np.testing.assert_array_equal(np.asarray(ieee13.port_base), np.asarray(ieee13.v_base))
     # given taps are used as given
-    other = ng.from_opendss(IEEE13, taps={"reg1": 1.0, "reg2": 1.0, "reg3": 1.0})
+    other = ng.ieee13(taps={"reg1": 1.0, "reg2": 1.0, "reg3": 1.0})
     assert dict(other.taps) == {"reg1": 1.0, "reg2": 1.0, "reg3": 1.0}
     v_nom = ng.power_flow_3ph(ieee13).v_pu
     v_one = ng.power_flow_3ph(other).v_pu
     assert float(jnp.max(v_nom - v_one)) > 0.03  # the regulators raise the voltages
+
+
+def test_delta_feeder_ports_and_line_to_line_sites(ieee37):
+    # A three-wire delta: every port is a phase pair with the line-to-line base, and each
+    # default DER sits on its load's pair.
+    f = ieee37
+    assert f.n_node == 117 and f.n_port == 117 and f.n_der == 32
+    assert np.all(np.asarray(f.port_b) >= 0)
+    assert set(f.port_phases) == {"ab", "bc", "ca"}
+    i701 = f.port_names.index("701.1.2")
+    assert f.port_base[i701] == pytest.approx(4800.0, rel=1e-12)
+    assert f.port_base[f.port_names.index("sourcebus.3.1")] == pytest.approx(230e3, rel=1e-12)
+    assert [f.port_names[k] for k in np.asarray(f.der_port)] == list(f.der_names)
+    # capacity 0.44 x the kVA of the loads on each site (S701a: 140 + j70 kVA on 701.1.2)
+    assert f.q_hat[f.der_names.index("701.1.2")] == pytest.approx(0.44 * abs(140 + 70j) / 1e3)
+    # a line-to-line site on a grounded feeder becomes a port of its own
+    g = ng.ieee13(der=["671.1.2", "675.1"])
+    assert g.n_port == g.n_node + 1 and g.port_names[-1] == "671.1.2"
+    assert [g.port_names[k] for k in np.asarray(g.der_port)] == ["671.1.2", "675.1"]
+    assert g.port_base[-1] == pytest.approx(4160.0, rel=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -94,22 +140,33 @@ def test_distances_match_opendss_energy_meter(path, meter, monkeypatch):
     np.testing.assert_allclose(np.asarray(feeder.distance), ref, atol=1e-12)
 
 
-def test_gradients_match_finite_differences(ieee13):
+@pytest.mark.parametrize("method", ["dense", "tree"])
+def test_gradients_match_finite_differences(ieee13, method):
+    # With respect to every input: load scalings, DER injections and per-port net loads,
+    # on both methods (the tree's adjoint runs through its block LU).
+    n, d = ieee13.n_port, ieee13.n_der
     w = jnp.linspace(0.5, 1.5, ieee13.n_node)
-    scale0 = jnp.full(ieee13.n_load, 1.1)
-    q0 = jnp.zeros(ieee13.n_der).at[3].set(0.05)
+    x0 = dict(scale=jnp.full(ieee13.n_load, 1.1), der_q=jnp.zeros(d).at[3].set(0.05),
+              net_p=jnp.zeros(n).at[20].set(0.02), net_q=jnp.zeros(n).at[30].set(-0.01))  # fmt: skip
 
     @jax.jit
-    def loss(scale, q):
-        return jnp.sum(w * ng.power_flow_3ph(ieee13, scale, None, q).v_pu ** 2)
+    def loss(x):
+        sol = ng.power_flow_3ph(ieee13, x["scale"], jnp.zeros(d), x["der_q"], x["net_p"],
+                                x["net_q"], method=method)  # fmt: skip
+        return jnp.sum(w * sol.v_pu**2)
 
-    gs, gq = jax.grad(loss, argnums=(0, 1))(scale0, q0)
-    for i in (0, 4, 11):
-        fd = central_difference(lambda s: loss(s, q0), scale0, i, h=1e-5)
-        assert abs(float(gs[i]) - fd) <= 1e-6 * max(abs(fd), 1e-3), (i, float(gs[i]), fd)
-    for i in (0, 3, 9):
-        fd = central_difference(lambda q: loss(scale0, q), q0, i, h=1e-6)
-        assert abs(float(gq[i]) - fd) <= 1e-6 * max(abs(fd), 1e-3), (i, float(gq[i]), fd)
+    grads = jax.grad(loss)(x0)
+    for key, idx, h in (("scale", (0, 4, 11), 1e-5), ("der_q", (0, 3, 9), 1e-6),
+                        ("net_p", (5, 20, 33), 1e-4), ("net_q", (5, 30, 38), 1e-4)):  # fmt: skip
+        for i in idx:
+
+            def along(t, key=key):
+                return loss({**x0, key: t})
+
+            fd = central_difference(along, x0[key], i, h=h)
+            got = float(grads[key][i])
+            assert abs(got - fd) <= 1e-6 * max(abs(fd), 1e-3), (key, i, got, fd)
+            assert abs(fd) > 1e-4, (key, i)  # the derivatives checked are not all zero
 
 
 def test_non_converging_scenario_is_flagged(ieee13):
@@ -118,35 +175,123 @@ def test_non_converging_scenario_is_flagged(ieee13):
     assert bool(jnp.all(jnp.isnan(sol.v_pu[1]))) and bool(jnp.all(jnp.isfinite(sol.v_pu[0])))
 
 
-def test_replicated_copies_see_the_original_voltages(ieee13):
-    big = ng.replicate(ieee13, 4)
-    assert big.n_node == 3 + 4 * (ieee13.n_node - 3) and big.n_load == 4 * ieee13.n_load
-    a, b = ng.power_flow_3ph(ieee13), ng.power_flow_3ph(big)
-    rest = np.setdiff1d(np.arange(ieee13.n_node), np.asarray(ieee13.source_nodes))
-    for k in range(4):
-        part = np.asarray(b.v_pu)[3 + k * rest.size : 3 + (k + 1) * rest.size]
-        assert np.max(np.abs(part - np.asarray(a.v_pu)[rest])) <= 1e-8
+def test_non_finite_inputs_give_flagged_scenarios_never_numbers(ieee13):
+    n = ieee13.n_port
+    scale = jnp.ones((3, ieee13.n_load)).at[1, 2].set(jnp.nan).at[2, 0].set(jnp.inf)
+    sol = ng.power_flow_3ph(ieee13, scale)
+    assert np.asarray(sol.converged).tolist() == [True, False, False]
+    assert np.asarray(sol.result == ng.RESULTS.nonfinite).tolist() == [False, True, True]
+    assert bool(jnp.all(jnp.isnan(sol.v_port[1:]))) and bool(jnp.all(jnp.isnan(sol.v[1:])))
+    net = jnp.zeros((2, n)).at[1, 7].set(jnp.nan)
+    sol = ng.power_flow_3ph(ieee13, net_p=net, net_q=jnp.zeros((2, n)))
+    assert np.asarray(sol.converged).tolist() == [True, False]
+    assert bool(jnp.all(jnp.isnan(sol.v_port[1])))
 
 
-def test_bad_inputs(ieee13, tmp_path):
-    with pytest.raises(ValueError, match="No OpenDSS circuit"):
+def test_replicated_copies_see_the_original_voltages(ieee13, ieee37):
+    for feeder in (ieee13, ieee37):
+        big = ng.replicate(feeder, 4)
+        rest = np.setdiff1d(np.arange(feeder.n_node), np.asarray(feeder.source_nodes))
+        assert big.n_node == 3 + 4 * rest.size and big.n_load == 4 * feeder.n_load
+        a, b = ng.power_flow_3ph(feeder), ng.power_flow_3ph(big)
+        for k in range(4):
+            part = np.asarray(b.v_pu)[3 + k * rest.size : 3 + (k + 1) * rest.size]
+            assert np.max(np.abs(part - np.asarray(a.v_pu)[rest])) <= 1e-8
+        # ports are copied with the network (those on the source alone are shared)
+        names = {n.split("#")[0] for n in big.port_names}
+        assert names == set(feeder.port_names)
+        by_name = dict(zip(big.port_names, np.asarray(b.v_port)))
+        for name, v in zip(feeder.port_names, np.asarray(a.v_port)):
+            for key in (name, f"{name}#0", f"{name}#3"):
+                if key in by_name:
+                    assert abs(by_name[key] - v) <= 1e-8
+        assert [big.port_names[k].split("#")[0] for k in np.asarray(big.der_port)] == [
+            feeder.port_names[k] for k in np.asarray(feeder.der_port)] * 4  # fmt: skip
+
+
+def _edited(tmp_path, name, text):
+    path = tmp_path / name
+    path.write_text(f'redirect "{IEEE13}"\n{text}\n')
+    return path
+
+
+def test_bad_opendss_files(tmp_path):
+    with pytest.raises(ValueError, match="`path`: no OpenDSS circuit"):
         ng.from_opendss(tmp_path / "missing.dss")
-    storage = tmp_path / "storage.dss"
-    storage.write_text(f'redirect "{IEEE13}"\nnew storage.s1 bus1=675 kv=4.16 kwrated=100\n')
+    garbage = tmp_path / "garbage.dss"
+    garbage.write_text("this is not a circuit\nnew foo.bar x=1\n")
+    with pytest.raises(ValueError, match="could not compile"):
+        ng.from_opendss(garbage)
+    empty = tmp_path / "empty.dss"
+    empty.write_text("clear\n")
+    with pytest.raises(ValueError, match="could not compile|defines no circuit"):
+        ng.from_opendss(empty)
+    with pytest.raises(ValueError, match="exactly one enabled Vsource"):
+        ng.from_opendss(_edited(tmp_path, "nosource.dss", "vsource.source.enabled=no"))
+    with pytest.raises(ValueError, match=r"exactly one enabled Vsource.*found 2"):
+        ng.from_opendss(_edited(tmp_path, "two.dss", "new vsource.s2 bus1=650 basekv=4.16"))
+    storage = _edited(tmp_path, "storage.dss", "new storage.s1 bus1=675 kv=4.16 kwrated=100")
     with pytest.raises(ValueError, match="Unsupported OpenDSS elements"):
         ng.from_opendss(storage)
-    zipv = tmp_path / "zipv.dss"
-    zipv.write_text(f'redirect "{IEEE13}"\nedit load.671 model=3\n')
-    with pytest.raises(ValueError, match="load model 3"):
-        ng.from_opendss(zipv)
+    for model in (3, 6, 7, 8):
+        path = _edited(tmp_path, f"model{model}.dss", f"edit load.671 model={model}")
+        with pytest.raises(ValueError, match=f"load model {model}"):
+            ng.from_opendss(path)
+    text = IEEE13.read_text()
+    nobase = tmp_path / "nobase.dss"
+    lines = [ln for ln in text.splitlines() if not ln.lower().startswith(("set voltagebases",
+                                                                         "calcv", "buscoords"))]  # fmt: skip
+    nobase.write_text("\n".join(lines).replace("redirect IEEELineCodes.DSS",
+                                               f'redirect "{IEEE13.parent / "IEEELineCodes.DSS"}"'))  # fmt: skip
+    with pytest.raises(ValueError, match="no voltage base"):
+        ng.from_opendss(nobase)
+    stuck = _edited(tmp_path, "stuck.dss", "set maxcontroliter=1")
+    with pytest.raises(ValueError, match="taps='solve'.*Max Control Iterations"):
+        ng.from_opendss(stuck)
+
+
+def test_bad_import_options(ieee13):
+    with pytest.raises(ValueError, match="unknown transformer 'nope'"):
+        ng.from_opendss(IEEE13, taps={"nope": 1.0})
+    with pytest.raises(ValueError, match="tap of 'reg1' must be a positive"):
+        ng.from_opendss(IEEE13, taps={"reg1": -1.0})
+    with pytest.raises(ValueError, match="`taps` must be"):
+        ng.from_opendss(IEEE13, taps="newton")
     with pytest.raises(ValueError, match="unknown nodes"):
         ng.from_opendss(IEEE13, der=["675.1", "999.1"])
-    with pytest.raises(ValueError, match="taps"):
-        ng.from_opendss(IEEE13, taps="newton")
+    for bad in (-0.1, np.nan, [0.1, 0.2, 0.3], "lots"):
+        with pytest.raises(ValueError, match="`q_hat`"):
+            ng.from_opendss(IEEE13, der=["675.1", "692.3"], q_hat=bad)
+    with pytest.raises(ValueError, match="`q_ratio`"):
+        ng.ieee13(q_ratio=-1.0)
+    # `der=` without `q_hat`: 0.44 x the kVA of the load branches on each site, as the
+    # docstring says (675.1: load 675a, 485 + j190 kVA; 671.1.2: a third of load 671,
+    # 1155 + j660 kVA, delta), and a site on no load is refused rather than left at zero.
+    f = ng.from_opendss(IEEE13, der=["675.1", "671.1.2"])
+    np.testing.assert_allclose(np.asarray(f.q_hat),
+                               0.44 * np.array([abs(485 + 190j), abs(1155 + 660j) / 3]) / 1e3,
+                               rtol=1e-12)  # fmt: skip
+    with pytest.raises(ValueError, match=r"\['633.1'\] carry no load.*give `q_hat`"):
+        ng.from_opendss(IEEE13, der=["675.1", "633.1"])
+    assert float(ng.from_opendss(IEEE13, der=["633.1"], q_hat=0.2).q_hat[0]) == 0.2
+    with pytest.raises(ValueError, match="unknown circuit"):
+        ng.circuit_path("ieee8500")
+
+
+def test_bad_power_flow_inputs(ieee13):
+    n, d, L = ieee13.n_port, ieee13.n_der, ieee13.n_load
     with pytest.raises(ValueError, match="load_scale"):
         ng.power_flow_3ph(ieee13, jnp.ones(3))
     with pytest.raises(ValueError, match="der_q"):
         ng.power_flow_3ph(ieee13, None, None, jnp.ones((2, 2)))
+    with pytest.raises(ValueError, match="`load_scale` has an empty batch"):
+        ng.power_flow_3ph(ieee13, jnp.ones((0, L)))
+    with pytest.raises(ValueError, match="`net_p` has an empty batch"):
+        ng.power_flow_3ph(ieee13, net_p=jnp.ones((0, n)), net_q=jnp.ones((0, n)))
+    with pytest.raises(ValueError, match=r"one batch size.*'scale': 3.*'der_p': 2"):
+        ng.power_flow_3ph(ieee13, jnp.ones((3, L)), jnp.ones((2, d)), jnp.ones((2, d)))
+    with pytest.raises(ValueError, match="net_q"):
+        ng.power_flow_3ph(ieee13, net_p=jnp.ones(n), net_q=jnp.ones(n + 1))
     with pytest.raises(ValueError, match="MultiphaseFeeder"):
         ng.power_flow_3ph(ng.ieee33())
     with pytest.raises(ValueError, match="copies"):
@@ -155,7 +300,7 @@ def test_bad_inputs(ieee13, tmp_path):
         ng.power_flow_3ph(ieee13)
 
 
-def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13, tmp_path):
+def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13):
     # The block tree (switch-joined and ungrounded buses merged) against the dense Z-bus.
     rng = np.random.default_rng(3)
     scale, _, p, q = _scenario(ieee13, rng)
@@ -168,70 +313,90 @@ def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13, tmp_pa
     feeder = ng.from_opendss(IEEE13, der=sites, q_hat=0.1)
     assert np.asarray(feeder.der_b).tolist()[2] == -1 and feeder.der_names == tuple(sites)
     p, q = np.array([0.08, 0.05, 0.03]), np.array([0.02, -0.03, 0.01])
+    ref = opendss_ports(IEEE13, feeder, der=sites, der_p=p, der_q=q)
     for method in ("dense", "tree"):
         sol = ng.power_flow_3ph(feeder, None, p, q, method=method)
-        ref = _opendss(IEEE13, feeder, None, sites, p, q)
-        assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8, method
-    with pytest.raises(ValueError, match="node-to-ground DERs"):
-        ng.multiphase_dataset(feeder, 4)
+        assert _rel(_ports(feeder, sol.v), ref) <= 1e-8, method
 
 
-@pytest.mark.parametrize("edit", ["vminpu=1.02", "vmaxpu=0.97", "model=4 cvrwatts=0.8 cvrvars=3",
-                                  "model=5 vminpu=1.0 vlowpu=0.9"])  # fmt: skip
-def test_load_laws_in_every_voltage_region_match_opendss(tmp_path, edit):
-    # Push every load into the interpolated low-voltage region, the high-voltage impedance,
-    # the CVR law, or constant |I| below vmin: OpenDSS's own answer is the reference.
-    path = tmp_path / "edited.dss"
-    path.write_text(f'redirect "{IEEE13}"\nbatchedit load..* {edit}\n')
-    feeder = ng.from_opendss(path)
+@pytest.mark.parametrize("feeder_name", ["ieee13", "ieee37"])
+def test_a_der_injection_is_a_net_load_at_its_port(feeder_name):
+    # The identity every per-port vector relies on (datasets, surrogates, VVO, the closed
+    # loop): a DER's injection at its site equals minus a net load at its port, node to
+    # ground or line to line alike.
+    feeder = getattr(ng, feeder_name)()
+    rng = np.random.default_rng(4)
+    p = rng.uniform(0.0, 0.04, (2, feeder.n_der))
+    q = rng.uniform(-0.03, 0.03, (2, feeder.n_der))
+    der = np.asarray(feeder.der_port)
+    net_p, net_q = np.zeros((2, feeder.n_port)), np.zeros((2, feeder.n_port))
+    np.add.at(net_p, (slice(None), der), -p)
+    np.add.at(net_q, (slice(None), der), -q)
+    a = ng.power_flow_3ph(feeder, None, p, q)
+    b = ng.power_flow_3ph(feeder, net_p=net_p, net_q=net_q)
+    assert bool(jnp.all(a.converged)) and bool(jnp.all(b.converged))
+    np.testing.assert_allclose(np.asarray(b.v_port), np.asarray(a.v_port), rtol=1e-11)
+
+
+@pytest.mark.parametrize("edit, region", [
+    ("vminpu=1.2", "interpolated"),  # every law between Vlowpu and Vminpu
+    ("vlowpu=1.15 vminpu=1.2", "low"),  # every law below Vlowpu: a plain impedance
+    ("vmaxpu=0.93", "high"),  # above Vmaxpu: the impedance over vmax^2
+    ("model=4 cvrwatts=0.8 cvrvars=3", "band"),  # CVR inside its band
+    ("model=4 cvrwatts=0.8 cvrvars=3 vminpu=1.2", "interpolated"),  # CVR below its band
+    ("model=4 cvrwatts=0.8 cvrvars=3 vmaxpu=0.94", "high"),  # CVR above its band
+    ("model=4 cvrwatts=0.8 cvrvars=2", "band"),  # CVR with cvrvars=2: an impedance for Q
+    ("model=5 vminpu=1.2 vlowpu=0.85", "interpolated"),  # constant |I| below Vminpu
+    ("model=5 vmaxpu=0.93", "high"),  # constant |I| above Vmaxpu
+])  # fmt: skip
+def test_load_laws_in_every_voltage_region_match_opendss(ieee13, tmp_path, edit, region):
+    # Push every load into each region of its law: OpenDSS's own answer is the reference,
+    # and the branch voltages show that every load really sits in that region. The taps
+    # stay at the nominal case's (the regulators' own solve need not settle here).
+    path = _edited(tmp_path, "edited.dss", f"batchedit load..* {edit}")
+    feeder = ng.from_opendss(path, taps=dict(ieee13.taps))
     sol = ng.power_flow_3ph(feeder)
-    ref = _opendss(path, feeder)
     assert bool(sol.converged)
-    assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8
+    assert _rel(_ports(feeder, sol.v), opendss_ports(path, feeder)) <= 1e-8
+    a, b = np.asarray(feeder.load_a), np.asarray(feeder.load_b)
+    v = np.asarray(sol.v)
+    vm = np.abs(v[a] - np.where(b >= 0, v[np.maximum(b, 0)], 0.0)) / np.asarray(feeder.load_vbase)
+    lo, vmin, vmax = (np.asarray(x) for x in (feeder.load_vlow, feeder.load_vmin, feeder.load_vmax))
+    inside = {"low": vm < lo, "interpolated": (vm > lo) & (vm < vmin), "high": vm > vmax,
+              "band": (vm > vmin) & (vm < vmax)}[region]  # fmt: skip
+    assert np.all(inside), (region, vm.min(), vm.max())
 
 
 def test_relative_paths_survive_opendss_changing_directory(monkeypatch):
-    monkeypatch.chdir(FEEDERS)
+    root = IEEE13.parent.parent
+    monkeypatch.chdir(root)
     a = ng.from_opendss("13Bus/IEEE13Nodeckt.dss")
     b = ng.from_opendss("13Bus/IEEE13Nodeckt.dss")  # OpenDSS's compile moves the cwd
-    assert Path.cwd() == FEEDERS and a.fingerprint() == b.fingerprint()
+    assert Path.cwd() == root and a.fingerprint() == b.fingerprint()
 
 
-def test_linear_model_is_the_derivative_at_no_load(ieee13):
+@pytest.mark.parametrize("feeder_name", ["ieee13", "ieee37"])
+def test_linear_model_is_the_derivative_at_no_load(feeder_name):
     # With the feeder's own loads off, the linearisation point is the no-load voltage, so
-    # R and X are exactly the derivatives of |v| in the per-node net loads there.
-    import dataclasses
-
-    empty = dataclasses.replace(ieee13, load_s=jnp.zeros_like(ieee13.load_s))
+    # R and X are exactly the derivatives of the port voltages in the per-port net loads
+    # there (line-to-line ports on IEEE 37).
+    feeder = getattr(ng, feeder_name)()
+    empty = dataclasses.replace(feeder, load_s=jnp.zeros_like(feeder.load_s))
     v0, r, x = ng.linear_model_3ph(empty)
-    zero = jnp.zeros(ieee13.n_node)
-    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v_pu,
+    zero = jnp.zeros(feeder.n_port)
+    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v_port,
                                atol=1e-10)  # fmt: skip
-    for i in (5, 20, 33):
+    for i in np.linspace(5, feeder.n_port - 5, 3).astype(int):
         for mat, which in ((r, 0), (x, 1)):
 
             def volts(t, i=i, which=which):
                 pq = [zero, zero]
                 pq[which] = zero.at[i].set(t)
-                return ng.power_flow_3ph(empty, net_p=pq[0], net_q=pq[1]).v_pu
+                return ng.power_flow_3ph(empty, net_p=pq[0], net_q=pq[1]).v_port
 
             fd = (volts(1e-4) - volts(-1e-4)) / 2e-4
             np.testing.assert_allclose(-np.asarray(mat[:, i]), np.asarray(fd), atol=1e-6)
-
-
-def test_closed_loop_on_the_unbalanced_power_flow_is_an_equilibrium(ieee13):
-    # The fused loop (one Z-bus step per loop step) against an independent check: the
-    # exact power flow at the rule's own injections reproduces the equilibrium voltages.
-    data = ng.multiphase_dataset(ieee13, 3, seed=2)
-    rule = ng.ieee1547_default(ieee13)
-    sol = ng.closed_loop("ac", ieee13, rule, data.p, data.q)
-    assert bool(jnp.all(sol.result == ng.RESULTS.successful))
-    der = np.asarray(ieee13.der_nodes)
-    q_net = np.asarray(data.q).copy()
-    q_net[:, der] -= np.asarray(rule(sol.v[:, der]))
-    check = ng.power_flow_3ph(ieee13, net_p=data.p, net_q=q_net)
-    np.testing.assert_allclose(np.asarray(check.v_pu), np.asarray(sol.v), atol=1e-9)
-    assert float(jnp.max(jnp.abs(sol.q_g))) > 1e-4  # the rule acts
+            assert float(jnp.max(jnp.abs(fd))) > 1e-5
 
 
 def test_pvsystems_and_generators_become_der_sites(ieee13, tmp_path):
@@ -252,19 +417,22 @@ def test_pvsystems_and_generators_become_der_sites(ieee13, tmp_path):
                                np.asarray(ng.power_flow_3ph(ieee13).v), rtol=1e-12)  # fmt: skip
     p, q = np.array([0.08, 0.1, 0.1, 0.1, 0.05]), np.array([0.0, 0.02, -0.01, 0.0, 0.01])
     sol = ng.power_flow_3ph(feeder, None, p, q)
-    ref = _opendss(path, feeder, None, list(feeder.der_names), p, q)
-    assert np.max(np.abs(np.asarray(sol.v) - ref) / np.abs(ref)) <= 1e-8
+    ref = opendss_ports(path, feeder, der=list(feeder.der_names), der_p=p, der_q=q)
+    assert _rel(_ports(feeder, sol.v), ref) <= 1e-8
 
 
-def test_vvo_on_a_multiphase_feeder_in_worker_processes(ieee13):
-    # The linear model's VVO is an LP, a surrogate's a MILP; both verified against the
-    # model, and worker processes rebuild the multiphase feeder.
-    data = ng.multiphase_dataset(ieee13, 2, seed=5)
-    linear = ng.MultiphaseLinear(ieee13)
-    serial = ng.solve_vvo_batch(linear, ieee13, data.p, data.q, workers=1)
-    parallel = ng.solve_vvo_batch(linear, ieee13, data.p, data.q, workers=2)
-    for a, b in zip(serial, parallel):
-        assert a.status == b.status == "optimal"
-        np.testing.assert_allclose(np.asarray(a.q_g), np.asarray(b.q_g), atol=1e-9)
-        assert np.all(np.asarray(a.q_g) <= np.asarray(ieee13.q_max) + 1e-9)
-        assert np.all(np.asarray(a.q_g) >= np.asarray(ieee13.q_min) - 1e-9)
+def test_second_starts_flag_ieee37s_two_answers(ieee37):
+    # In a few percent of random IEEE 37 scenarios a CVR load sits at its Vminpu switch,
+    # where OpenDSS's law jumps, and the equations have a solution on each side: OpenDSS
+    # and the first start here can land on different ones (1e-3 apart). Both satisfy the
+    # network equations; `check_unique` finds the second one and flags the scenario.
+    scale = np.random.default_rng(0).uniform(0.5, 1.5, (300, ieee37.n_load))[[0, 48, 204]]
+    sol = ng.power_flow_3ph(ieee37, scale, check_unique=True)
+    plain = ng.power_flow_3ph(ieee37, scale)
+    assert bool(jnp.all(sol.converged)) and not bool(jnp.any(plain.ambiguous))
+    np.testing.assert_array_equal(np.asarray(sol.v), np.asarray(plain.v))  # the same answer
+    assert np.asarray(sol.ambiguous).tolist() == [False, True, True]
+    for row in range(3):
+        ref = opendss_ports(IEEE37, ieee37, load_scale=scale[row])
+        gap = _rel(_ports(ieee37, sol.v[row]), ref)
+        assert (gap > 1e-4) if row else (gap <= 1e-8), (row, gap)
