@@ -1,9 +1,15 @@
 """Tests that can fail: break each guarded behaviour on purpose and run its test.
 
 For every entry below, the repository is copied to a scratch folder, one or two lines of
-the package are edited there (the behaviour broken on purpose), and the guarding test is
-run against the copy. A good test fails. Prints a Markdown table; exits non-zero if a
-mutation is not applied or a guarding test still passes.
+the package are edited there (the behaviour broken on purpose), and the guarding tests are
+run against the copy. A mutation counts as caught only when a guarding test ran and
+failed (pytest's JUnit report shows a failure): a selection that collects no test, a
+collection error, an error in a fixture, or tests that fail on the clean tree too are
+harness errors, reported as such and never as caught. Before any mutation, every entry's
+selection is collected (it must hold at least one test) and run once on the clean copy
+(it must pass).
+
+Prints a Markdown table; exits non-zero unless every entry is caught.
 
     python benchmarks/mutations.py [words to select entries by name]
 """
@@ -13,11 +19,14 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 SRC = str(Path(__file__).resolve().parents[1])
 ROOT = os.path.join(tempfile.gettempdir(), "neogrid-mutations")
-DST = os.path.join(ROOT, "repo")  # ROOT/shared links to ../shared (the OpenDSS feeders)
+DST = os.path.join(ROOT, "repo")
+IGNORE = shutil.ignore_patterns(".venv", ".ci-venv", ".git", "results", "__pycache__",
+                                ".pytest_cache", ".ruff_cache", ".hypothesis")  # fmt: skip
 
 MUTATIONS = [
     (
@@ -317,42 +326,97 @@ MUTATIONS = [
 ]
 
 
+def _copy() -> None:
+    shutil.rmtree(ROOT, ignore_errors=True)
+    shutil.copytree(SRC, DST, ignore=IGNORE)
+
+
+def _pytest(args: str, report: str, *, workers: int = 0) -> tuple[int, dict]:
+    """Run pytest in the copy; `(exit code, counts)` from its JUnit report."""
+    env = dict(os.environ, PYTHONPATH=DST)
+    xdist = f"-n {workers}" if workers else ""
+    cmd = (f"cd {DST} && {sys.executable} -m pytest -q -p no:cacheprovider {xdist} "
+           f"--junitxml={report} {args}")  # fmt: skip
+    proc = subprocess.run(cmd, shell=True, env=env, capture_output=True, text=True)
+    counts = dict(tests=0, failures=0, errors=0, skipped=0)
+    try:
+        for suite in ET.parse(report).getroot().iter("testsuite"):
+            for key in counts:
+                counts[key] += int(suite.get(key, 0))
+    except (ET.ParseError, FileNotFoundError):
+        pass
+    counts["tail"] = (proc.stdout.strip().splitlines() or [proc.stderr[-200:]])[-1]
+    return proc.returncode, counts
+
+
+def _collect(tests: str) -> list[str]:
+    env = dict(os.environ, PYTHONPATH=DST)
+    cmd = f"cd {DST} && {sys.executable} -m pytest -q -p no:cacheprovider --collect-only {tests}"
+    out = subprocess.run(cmd, shell=True, env=env, capture_output=True, text=True).stdout
+    return [ln.strip() for ln in out.splitlines() if "::" in ln and not ln.startswith(" ")]
+
+
+def verdict(code: int, counts: dict) -> str:
+    """Caught only if a guarding test ran and failed; every other outcome says what it was."""
+    if code == 1 and counts["failures"] > 0:
+        return f"caught: {counts['failures']} of {counts['tests']} failed"
+    if code == 0:
+        return f"MISSED: {counts['tests'] - counts['skipped']} ran and passed"
+    if code == 5:
+        return "HARNESS ERROR: no test selected"
+    if code == 1:
+        return f"HARNESS ERROR: errors, no failure ({counts['errors']} errors)"
+    return f"HARNESS ERROR: pytest exit {code} ({counts['tail']})"
+
+
 def main():
     only = sys.argv[1:]
-    env = dict(os.environ, PYTHONPATH=DST)
+    entries = [m for m in MUTATIONS if not only or any(o in m[0] for o in only)]
+    _copy()
+    report = os.path.join(ROOT, "report.xml")
+    selections, problems = {}, {}
+    for name, _, _, tests in entries:
+        ids = _collect(tests)
+        selections[name] = ids
+        if not ids:
+            problems[name] = f"HARNESS ERROR: `{tests}` selects no test"
+    ids = sorted({i for v in selections.values() for i in v})
+    code, counts = _pytest(" ".join(f"'{i}'" for i in ids), report, workers=2)
+    if code != 0:
+        tree = ET.parse(report).getroot() if os.path.exists(report) else None
+        bad = set()
+        for case in [] if tree is None else tree.iter("testcase"):
+            if case.find("failure") is not None or case.find("error") is not None:
+                bad.add(f"{case.get('classname').replace('.', '/')}.py::{case.get('name')}")
+        for name, sel in selections.items():
+            if name not in problems and (not bad or any(i in bad for i in sel)):
+                problems[name] = f"HARNESS ERROR: fails on the clean tree ({counts['tail']})"
+    print(f"clean run of {len(ids)} guarding tests: exit {code} ({counts['tail']})", flush=True)
     results = []
-    for name, path, edits, tests in MUTATIONS:
-        if only and not any(o in name for o in only):
+    for name, path, edits, _ in entries:
+        if name in problems:
+            results.append((name, problems[name]))
+            print(results[-1], flush=True)
             continue
-        shutil.rmtree(ROOT, ignore_errors=True)
-        shutil.copytree(
-            SRC, DST, ignore=shutil.ignore_patterns(".venv", ".git", "results", "__pycache__")
-        )
-        shared = Path(SRC).parent / "shared"
-        if shared.exists():
-            os.symlink(shared, os.path.join(ROOT, "shared"))
+        _copy()
         text = open(f"{DST}/{path}").read()
         for old, new in edits:
             if old not in text:
-                results.append((name, "MUTATION NOT APPLIED"))
+                results.append((name, "HARNESS ERROR: mutation not applied"))
                 break
             text = text.replace(old, new)
         else:
             open(f"{DST}/{path}", "w").write(text)
-            cmd = f"cd {DST} && {sys.executable} -m pytest -x -q -p no:cacheprovider {tests}"
-            proc = subprocess.run(cmd, shell=True, env=env, capture_output=True, text=True)
-            tail = (
-                proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else proc.stderr[-200:]
-            )
-            results.append(
-                (name, ("FAILS (good)" if proc.returncode != 0 else "PASSES (bad)") + f": {tail}")
-            )
+            args = "-x " + " ".join(f"'{i}'" for i in selections[name])
+            results.append((name, verdict(*_pytest(args, report))))
         print(results[-1], flush=True)
-    print("\n| broken on purpose | the guarding test |\n|---|---|")
+    caught = sum(r.startswith("caught") for _, r in results)
+    print(f"\n{caught} of {len(results)} caught\n")
+    print("| broken on purpose | the guarding tests |\n|---|---|")
     for name, res in results:
         print(f"| {name} | {res} |")
     shutil.rmtree(ROOT, ignore_errors=True)
-    sys.exit(0 if all(r.startswith("FAILS") for _, r in results) else 1)
+    sys.exit(0 if caught == len(results) else 1)
 
 
 if __name__ == "__main__":

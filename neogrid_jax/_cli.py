@@ -115,12 +115,13 @@ def _cmd_reproduce(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from ._metrics import SolveError
     from ._reproduce import OutputError, run_reproduce
 
     try:
         run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
                       progress=False if args.no_progress else None)  # fmt: skip
-    except (ValueError, ImportError, OutputError) as e:
+    except (ValueError, ImportError, OutputError, SolveError) as e:
         print(f"neogrid: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -69,6 +69,11 @@ class Profiles(eqx.Module):
             raise ValueError(f"`step` must have shape ({np.shape(self.p)[0]},); got {t}.")
         if not (int(self.step_seconds) == self.step_seconds and self.step_seconds > 0):
             raise ValueError(f"`step_seconds` must be a positive integer, got {self.step_seconds}.")
+        for label in ("p", "q"):
+            bad = ~np.isfinite(np.asarray(getattr(self, label)))
+            if bad.any():
+                row, col = np.argwhere(bad)[0]
+                raise ValueError(f"`{label}` holds NaN or inf (row {row}, bus {col}).")
 
     def __len__(self) -> int:
         return int(np.shape(self.p)[0])
@@ -181,6 +186,8 @@ def _element_frames(net, element_profiles: Mapping) -> dict[tuple[str, str], Any
                 f"The profile {key!r} has columns {unknown[:5]} that are not indices of "
                 f"net.{kind} (index mismatch)."
             )
+        if len(frame) == 0:
+            raise ValueError(f"The profile {key!r} has no rows (time steps).")
         values = frame.to_numpy(dtype=np.float64)
         if not np.all(np.isfinite(values)):
             row, c = np.argwhere(~np.isfinite(values))[0]
@@ -242,6 +249,41 @@ def profiles_from_pandapower(
     return _aggregate(net, frames, feeder, bus_of, start, step_seconds)
 
 
+def _check_elements(net, frames, kind: str, tab, target, in_service_bus) -> None:
+    """Refuse what would silently drop or poison a profile: an element with a profile at
+    the slack bus or at an out-of-service bus, and NaN in an active element's static
+    value or `scaling`."""
+    on = tab.in_service.to_numpy(bool)
+    bus_on = tab.bus.isin(in_service_bus).to_numpy()
+    profiled = np.zeros(len(tab), dtype=bool)
+    for (k, _), frame in frames.items():
+        if k == kind:
+            profiled |= tab.index.isin(frame.columns)
+
+    def names(mask):
+        idx = tab.index[mask].tolist()
+        return f"{idx[:5]}{' ...' if len(idx) > 5 else ''}"
+
+    dark = on & ~bus_on & profiled
+    if dark.any():
+        raise ValueError(
+            f"`net.{kind}` {names(dark)} have profiles but sit at out-of-service buses, so "
+            "pandapower (and this aggregation) would ignore them: take them out of service "
+            "or bring their buses back."
+        )
+    at_slack = on & bus_on & (target < 0) & profiled
+    if at_slack.any():
+        raise ValueError(
+            f"`net.{kind}` {names(at_slack)} have profiles but sit at the slack bus, whose "
+            "voltage is fixed: their power changes no voltage and would be dropped. Move them "
+            "to a feeder bus or leave them out of the profiles."
+        )
+    for col in ("scaling", *COLUMNS):
+        bad = on & bus_on & ~np.isfinite(tab[col].to_numpy(float))
+        if bad.any():
+            raise ValueError(f"`net.{kind}.{col}` is NaN or infinite for {names(bad)}.")
+
+
 def _aggregate(net, frames, feeder: Feeder, bus_of: dict, start, step_seconds) -> Profiles:
     """Sum the element profiles per feeder bus (see `profiles_from_pandapower`)."""
     n_t = next(iter(frames.values())).shape[0]
@@ -252,16 +294,18 @@ def _aggregate(net, frames, feeder: Feeder, bus_of: dict, start, step_seconds) -
         tab = net[kind]
         if len(tab) == 0:
             continue
-        active = tab.in_service.to_numpy(bool) & tab.bus.isin(in_service_bus).to_numpy()
-        weight = sign * tab.scaling.to_numpy(float) * active
         target = np.array([bus_of.get(int(b), -1) for b in tab.bus])
+        _check_elements(net, frames, kind, tab, target, in_service_bus)
+        active = tab.in_service.to_numpy(bool) & tab.bus.isin(in_service_bus).to_numpy()
+        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)
         keep = (target >= 0) & (weight != 0)
         for col, out in (("p_mw", p), ("q_mvar", q)):
-            values = np.broadcast_to(tab[col].to_numpy(float), (n_t, len(tab))).copy()
+            static = np.where(keep, tab[col].to_numpy(float), 0.0)  # no NaN * 0 from the rest
+            values = np.broadcast_to(static, (n_t, len(tab))).copy()
             if (kind, col) in frames:
                 frame = frames[(kind, col)]
                 pos = tab.index.get_indexer(frame.columns)
-                values[:, pos] = frame.to_numpy(dtype=np.float64)
+                values[:, pos] = np.where(keep[pos], frame.to_numpy(dtype=np.float64), 0.0)
             incidence = np.zeros((len(tab), feeder.n_bus))
             incidence[np.nonzero(keep)[0], target[keep]] = weight[keep]
             out += values @ incidence

@@ -1,12 +1,16 @@
 """The main job: regenerate the paper's three tables (and plots) from scratch, with a cache.
 
 Stages: data -> surrogates (Table 1) -> vvo (Table 2) -> vvc (Table 3) -> report. Each
-stage writes its artefacts atomically, then a `stage_<name>.json` record with the hash of
-its settings (chained with the upstream stages), the SHA-256 digest of every artefact file,
-and a digest of the record itself. A rerun reuses a stage only if its record is intact,
-its settings hash matches and every artefact matches its digest and loads; otherwise the
-stage and everything after it are recomputed. An interrupted run therefore resumes after
-the last finished stage.
+stage writes its artefacts atomically, then a `stage_<name>.json` record with its key, the
+SHA-256 digest of every artefact file, and a digest of the record itself. The key of the
+first stage covers everything that changes a result ([`cache_key`][]): the settings, the
+feeder's complete fingerprint, a digest of the profiles, the library's version and a
+digest of its own files, and the versions of its numerical dependencies; every later
+stage's key chains the one before it with the digests of the files the stages before it
+wrote. A rerun reuses a stage only if its record is intact, its key matches and every
+artefact matches its digest and loads; otherwise the stage and everything after it are
+recomputed. An interrupted (even killed) run therefore resumes after the last finished
+stage, and can never pair a later stage's old record with an earlier stage's new files.
 
 Two kinds of target share the stages after `data`: the paper's setting (IEEE 33 and the
 other built-in feeders, with synthetic +-10 % loads) and SimBench grids (`simbench:CODE`,
@@ -16,6 +20,7 @@ a year of real profiles split into training and held-out weeks).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -37,8 +42,15 @@ from ._feeder import (
     der_load_scale,
     feeder_by_name,
 )
-from ._io import atomic_savez, atomic_write_text, file_digest, json_digest, read_npz
-from ._metrics import Table, surrogate_table
+from ._io import (
+    array_digest,
+    atomic_savez,
+    atomic_write_text,
+    file_digest,
+    json_digest,
+    read_npz,
+)
+from ._metrics import SolveError, Table, surrogate_table
 from ._multiphase import MultiphaseLinear
 from ._opendss import MultiphaseFeeder
 from ._powerflow import power_flow
@@ -49,7 +61,7 @@ from ._surrogates import LinDistFlow, fit_least_squares, fit_mlp
 from ._vvc import active_constraints, evaluate_vvc, train_vvc
 from ._vvo import AC_REFERENCE, evaluate_vvo
 
-CACHE_FORMAT = 3
+CACHE_FORMAT = 4
 PAPER_TABLE1 = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5, "NEO-Grid (NN)": 1.81e-6}
 PAPER_TABLE2 = {
     "NEO-Grid (NN)": (0.94, 28.13, 5.47, 0.00),
@@ -142,8 +154,9 @@ def resolve_target(name: str) -> Target:
 
 
 def _multiphase_description(feeder: MultiphaseFeeder) -> str:
-    ports = (f"{feeder.n_node} nodes" if feeder.n_port == feeder.n_node else
-             f"{feeder.n_node} nodes, {feeder.n_port} line-to-line ports")  # fmt: skip
+    n_ll = int(np.sum(np.asarray(feeder.port_b) >= 0))
+    ports = f"{feeder.n_node} nodes" + (f", {n_ll} of its {feeder.n_port} ports line to line"
+                                        if n_ll else "")  # fmt: skip
     sites = ("node to ground" if np.all(np.asarray(feeder.der_b) < 0) else "line to line"
              if np.all(np.asarray(feeder.der_b) >= 0) else "node to ground or line to line")  # fmt: skip
     return (
@@ -202,18 +215,94 @@ def prepare_output(out: str | Path) -> Path:
 # ---- the stage driver --------------------------------------------------------------------
 
 
+# Packages whose versions can change a result (the library itself first).
+VERSIONED = ("neogrid-jax", "jax", "jaxlib", "equinox", "optax", "optimistix", "lineax",
+             "numpy", "pandapower", "cvxpy", "highspy", "simbench", "dss-python")  # fmt: skip
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _versions() -> dict:
+    out = {pkg: _version(pkg) for pkg in VERSIONED}
+    out["python"] = platform.python_version()
+    return out
+
+
+@functools.cache
+def _code_digest() -> str:
+    """A SHA-256 digest of the package's own files (its code and packaged circuits), so
+    that an edited checkout never reuses results of other code under the same version."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.suffix != ".pyc"):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(file_digest(path).encode())
+    return h.hexdigest()
+
+
+def _profiles_digest(profiles: Profiles | None) -> str | None:
+    if profiles is None:
+        return None
+    arrays = (np.asarray(profiles.p), np.asarray(profiles.q), np.asarray(profiles.step))
+    return json_digest(dict(arrays=array_digest(*arrays), start=profiles.start,
+                            step_seconds=int(profiles.step_seconds)))  # fmt: skip
+
+
+def cache_key(target: Target, settings: dict) -> dict:
+    """Everything a run's results depend on, as the first stage's cache key.
+
+    **Returns:**
+
+    A JSON-ready dict: `settings`, `feeder` (the feeder's complete fingerprint), `profiles`
+    (a digest of the year's arrays and time axis, `None` without profiles), `code` (a
+    digest of the package's files) and `versions` (the library's and its numerical
+    dependencies').
+    """
+    return dict(settings=settings, feeder=target.feeder.fingerprint(),
+                profiles=_profiles_digest(target.profiles), code=_code_digest(),
+                versions=_versions())  # fmt: skip
+
+
+def _changed(old: dict, new: dict) -> list[str]:
+    """The fields (and settings) in which two cache keys differ."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        if old.get(k) != new.get(k):
+            a, b = old.get(k), new.get(k)
+            if isinstance(a, dict) and isinstance(b, dict):
+                out += [f"{k}.{sub}" for sub in sorted(set(a) | set(b)) if a.get(sub) != b.get(sub)]
+            else:
+                out.append(k)
+    return out
+
+
 class StageCache:
     """Runs the stages in order, reusing a stage's stored results where they are intact.
 
-    Owns the cache state: once a stage is recomputed, every later stage is too.
+    Owns the cache state: once a stage is recomputed, every later stage is too. Each
+    stage's key chains the previous key, the stage's name and the digests of every file
+    the earlier stages wrote (their inputs). Temporary files that a killed run left behind
+    are removed when the cache opens.
     """
 
-    def __init__(self, out: Path, settings: dict, force: bool, log: Callable[[str], None] = print):
+    def __init__(self, out: Path, key: dict, force: bool, log: Callable[[str], None] = print):
         self.out, self.force, self.log = out, force, log
-        self.chain = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+        self.key = json.loads(json.dumps(key, sort_keys=True))  # as stored in the records
+        self.chain = json_digest(self.key)
         self.invalidated = False
         self.timings: dict[str, float] = {}
         self.cached: dict[str, bool] = {}
+        self.files: dict[str, str] = {}  # every file the stages so far wrote, with digests
+        stale = [p for p in out.glob(".*.tmp") if p.is_file()]
+        for p in stale:
+            p.unlink(missing_ok=True)
+        if stale:
+            log(f"[cache] removed {len(stale)} temporary file(s) a killed run left behind")
 
     def _record_path(self, name: str) -> Path:
         return self.out / f"stage_{name}.json"
@@ -224,16 +313,22 @@ class StageCache:
             return None
         try:
             record = json.loads(path.read_text())
+            if not isinstance(record, dict):
+                raise ValueError("the stage record is not a JSON object")
             digest = record.pop("record_digest", None)
             if digest != json_digest(record):
                 raise ValueError("the stage record was edited or corrupted")
             if record.get("key") != key:
+                old = record.get("cache_key")
+                changed = _changed(old, self.key) if isinstance(old, dict) else []
+                self.log(f"[{name}] inputs changed ({', '.join(changed) or 'earlier stages'}); "
+                         "recomputing it")  # fmt: skip
                 return None
             for file, expected in record.get("files", {}).items():
                 if file_digest(self.out / file) != expected:
                     raise ValueError(f"{file} does not match its digest")
             return record, load(record)
-        except (ValueError, KeyError, OSError) as e:
+        except (ValueError, KeyError, OSError, TypeError, AttributeError) as e:
             self.log(f"[{name}] cache unusable ({e}); recomputing it")
             return None
 
@@ -244,11 +339,14 @@ class StageCache:
         `compute()` returns `(record, value)`; the record's `files` (names in the output
         folder) get their digests, its `summary` is the stage's log line.
         """
-        self.chain = hashlib.sha256((self.chain + name).encode()).hexdigest()
+        self.chain = hashlib.sha256(
+            json.dumps([self.chain, name, self.files], sort_keys=True).encode()
+        ).hexdigest()
         t0 = time.perf_counter()
         hit = self._lookup(name, self.chain, load)
         if hit is not None:
             record, value = hit
+            self.files.update(record.get("files", {}))
             self.cached[name], self.timings[name] = True, record.get("seconds", float("nan"))
             self.log(f"[{name}] reused from cache: {record['summary']}")
             return record, value
@@ -256,10 +354,12 @@ class StageCache:
         # An interrupted stage must not leave its old record beside half-written files.
         self._record_path(name).unlink(missing_ok=True)
         record, value = compute()
-        record = dict(record, key=self.chain, stage=name, seconds=time.perf_counter() - t0)
+        record = dict(record, key=self.chain, cache_key=self.key, stage=name,
+                      seconds=time.perf_counter() - t0)  # fmt: skip
         record["files"] = {f: file_digest(self.out / f) for f in record.get("files", ())}
         record["record_digest"] = json_digest(record)
         atomic_write_text(self._record_path(name), json.dumps(record, indent=2, sort_keys=True))
+        self.files.update(record["files"])
         self.cached[name], self.timings[name] = False, record["seconds"]
         self.log(f"[{name}] {record['summary']} ({record['seconds']:.1f} s)")
         return record, value
@@ -339,12 +439,27 @@ def _load_paper(run: Run, record: dict) -> Scenarios:
                             load_dataset(run.out / "dataset2.npz", feeder))  # fmt: skip
 
 
+def _uncontrolled_vmax(feeder, rows: Profiles, what: str) -> np.ndarray:
+    """The highest uncontrolled bus voltage of every row; a `SolveError` naming the steps
+    whose power flow fails (a NaN must never be taken for the hottest step)."""
+    sol = power_flow(feeder, rows.p, rows.q)
+    ok = np.asarray(sol.converged)
+    if not ok.all():
+        bad = np.asarray(rows.step)[~ok]
+        raise SolveError(
+            f"The uncontrolled power flow of {bad.size} {what} quarter-hours does not converge "
+            f"(steps {bad[:5].tolist()}{' ...' if bad.size > 5 else ''}); every held-out "
+            "step is evaluated, so the year cannot be used as it is."
+        )
+    return np.max(np.asarray(sol.v), axis=1)
+
+
 def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.ndarray]:
     """Row indices (into the year) of every scenario set the later stages use."""
     s, feeder = run.settings, run.feeder
     rng = np.random.default_rng(run.seed + 3)
     pick = lambda prof, n: np.sort(rng.choice(np.asarray(prof.step), n, replace=False))  # noqa: E731
-    vmax = np.max(np.asarray(power_flow(feeder, test.p, test.q).v), axis=1)
+    vmax = _uncontrolled_vmax(feeder, test, "held-out")
     days = test.day()
     hot_day = days[int(np.argmax(vmax))]
     in_day = days == hot_day
@@ -362,8 +477,7 @@ def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.
 def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) -> Scenarios:
     year = run.target.profiles
     pq = lambda idx: (np.asarray(year.p)[idx], np.asarray(year.q)[idx])  # noqa: E731
-    vvo_p, _ = pq(sel["vvo"])
-    hot = int(np.argmax(np.max(np.asarray(power_flow(run.feeder, *pq(sel["vvo"])).v), axis=1)))
+    hot = int(np.argmax(_uncontrolled_vmax(run.feeder, year.subset(sel["vvo"]), "VVO")))
     n_hot = len(sel["vvo"]) - run.settings["vvo_random_steps"]
     note = (f"{len(sel['vvo'])} held-out quarter-hours: {n_hot} of day {int(sel['hot_day'][0])} "
             f"(the held-out day with the highest uncontrolled voltage) and "
@@ -540,7 +654,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     out = prepare_output(out)
     settings = settings_for(feeder_name, seed, quick)
     run = Run(target, settings, out, progress)
-    cache = StageCache(out, dict(settings, feeder_hash=target.feeder.fingerprint()), force, log)
+    cache = StageCache(out, cache_key(target, settings), force, log)
     paper = target.profiles is None
     _, sc = cache.run("data", lambda: (_data_paper if paper else _data_simbench)(run),
                       lambda r: (_load_paper if paper else _load_simbench)(run, r))  # fmt: skip
@@ -564,18 +678,6 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     for key in ("table1", "table2", "table3"):
         log("\n" + Table.from_dict(results["tables"][key]).markdown())
     return results
-
-
-def _versions() -> dict:
-    out = {}
-    for pkg in ("neogrid-jax", "jax", "jaxlib", "equinox", "optax", "optimistix", "numpy",
-                "pandapower", "cvxpy", "highspy", "simbench"):  # fmt: skip
-        try:
-            out[pkg] = importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            out[pkg] = None
-    out["python"] = platform.python_version()
-    return out
 
 
 def _device() -> dict:

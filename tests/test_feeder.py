@@ -98,7 +98,7 @@ def test_load_scaled_feeders():
         assert np.all(scale[np.setdiff1d(np.arange(n_bus), d)] == 0)
         np.testing.assert_allclose(scale[d], s / ng._feeder.IEEE33_MEAN_BUS_MVA)
     with pytest.raises(ValueError, match="known feeders"):
-        ng.feeder_by_name("ieee13")
+        ng.feeder_by_name("ieee8500")
 
 
 def test_load_scaled_limits_rejects_unloaded_der_bus():

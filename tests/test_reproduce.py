@@ -2,9 +2,12 @@ import json
 import os
 import time
 
+import jax.numpy as jnp
 import numpy as np
+import pytest
 from PIL import Image
 
+import neogrid_jax as ng
 from neogrid_jax._cli import main
 
 PNGS = ("voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
@@ -21,7 +24,50 @@ def _numbers(results):
     return json.dumps(tables, sort_keys=True)
 
 
+# A `neogrid` process that SIGKILLs itself right after its n-th atomic file write.
+KILLER = """
+import os, signal, sys
+import neogrid_jax._io as io
+limit, writes, honest = int(sys.argv[1]), [0], io.atomic_write_bytes
+def write(path, data):
+    out = honest(path, data)
+    writes[0] += 1
+    if writes[0] == limit:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
+io.atomic_write_bytes = write
+from neogrid_jax._cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def _killed_runs(out, kills):
+    """`reproduce --quick` into `out`, SIGKILLed after the given numbers of file writes
+    (each run resuming the last), then once more to the end. The runs share JAX's
+    persistent compilation cache (the same executables, so the same numbers, compiled
+    once)."""
+    import signal
+    import subprocess
+    import sys
+
+    args = ["reproduce", "--quick", "--out", str(out), "--no-progress"]
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(out.parent / "jax-cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # fmt: skip
+    for k in [*kills, 0]:
+        proc = subprocess.run([sys.executable, "-c", KILLER, str(k), *args],
+                              capture_output=True, text=True, env=env)  # fmt: skip
+        assert proc.returncode == (-signal.SIGKILL if k else 0), (k, proc.stderr[-2000:])
+        if k:
+            assert not (out / "results.json").exists()
+    return json.loads((out / "results.json").read_text())
+
+
 def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
+    # Killed runs first (in a folder of their own): after dataset1.npz but before
+    # dataset2.npz; then right after the data stage's record, before the next stage
+    # begins; then after two of the three surrogate models. The run that finishes must
+    # give the clean run's tables.
+    killed = _killed_runs(tmp_path / "killed", kills=(1, 3, 2))
     out = tmp_path / "run"
     t0 = time.perf_counter()
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
@@ -43,6 +89,8 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
         with Image.open(out / name) as im:
             im.verify()
     assert "Table 3" in (out / "report.md").read_text()
+    assert _numbers(killed) == _numbers(res)
+    assert killed["cached"] == {"data": True, "surrogates": False, "vvo": False, "vvc": False}
 
     # a second run reuses the cache: much faster, identical numbers
     t0 = time.perf_counter()
@@ -184,3 +232,182 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd):
         "Order by the reported mean |v-1|" in report
         and "paper" not in report.split("## Settings")[0]
     )
+
+
+def test_reproduce_quick_ieee13_multiphase(tmp_path):
+    # The packaged IEEE 13 through the whole job: per-port datasets on the unbalanced power
+    # flow, per-phase surrogates, the NN MILP and the LPs of Table 2, DEQ-trained rules.
+    out = tmp_path / "ieee13"
+    assert main(["reproduce", "--feeder", "ieee13", "--quick", "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    f = res["feeder"]
+    assert f["name"] == "ieee13" and f["multiphase"] and f["n_bus"] == 41 and f["n_der"] == 17
+    tables = {k: {r["model"]: r for r in res["tables"][k]["rows"]}
+              for k in ("table1", "table2", "table3")}  # fmt: skip
+    assert set(tables["table1"]) == {"Linear (fixed point)", "Linear Regression (LS)",
+                                     "NEO-Grid (NN)"}  # fmt: skip
+    for table in tables.values():
+        for row in table.values():
+            assert all(np.isfinite(v) for k, v in row.items() if k != "model")
+    assert res["vvo_fallbacks"]["NEO-Grid (NN)"] == 0
+    assert res["vvo_binaries"]["interval"] >= res["vvo_binaries"]["solved"]
+    for k in ("table2", "table3"):
+        mean = {m: r["mean |v-1| (%)"] for m, r in tables[k].items()}
+        assert max(mean, key=mean.get) == "No correction"
+    gaps = res["vvo_gap_to_reference_pct"]
+    assert all(v >= -1e-6 for k, v in gaps.items())  # nothing beats the exact-AC optimum
+    report = (out / "report.md").read_text()
+    assert (
+        "DERs at ports 634.1, 634.2, 634.3, 671.1" in report and "unbalanced multiphase" in report
+    )
+    for name in PNGS:
+        with Image.open(out / name) as im:
+            im.verify()
+
+
+def _fake_stages(monkeypatch, content):
+    """Stand-in stages that write one small file each (their text from `content`) and record
+    which stages ran, so that the cache keys can be exercised in seconds."""
+    import neogrid_jax._reporting as reporting
+    import neogrid_jax._reproduce as rp
+    from neogrid_jax._io import atomic_write_text
+    from neogrid_jax._metrics import Table
+
+    calls = []
+
+    def stage(name, value=None):
+        def compute(run, *args):
+            calls.append(name)
+            atomic_write_text(run.out / f"{name}.txt", content.get(name, name))
+            return dict(summary=name, files=[f"{name}.txt"]), value
+
+        def load(run, record):
+            return value
+
+        return compute, load
+
+    for name, (compute, load) in {
+        ("_data_paper", "_load_paper"): stage("data"),
+        ("_data_simbench", "_load_simbench"): stage("data"),
+        ("_surrogates", "_load_surrogates"): stage("surrogates"),
+        ("_vvo", "_load_vvo"): stage("vvo"),
+        ("_vvc", "_load_vvc"): stage("vvc", (None, None)),
+    }.items():
+        monkeypatch.setattr(rp, name[0], compute)
+        monkeypatch.setattr(rp, name[1], load)
+    table = Table("t", ("x",), (("row", (1.0,)),), (".1f",)).as_dict()
+    monkeypatch.setattr(reporting, "plots", lambda *a: [])
+    monkeypatch.setattr(reporting, "report", lambda results: "report")
+    monkeypatch.setattr(
+        reporting,
+        "results_json",
+        lambda run, r1, r2, r3, cache, v, d: dict(
+            timings={}, cached=dict(cache.cached), tables={f"table{i}": table for i in (1, 2, 3)}
+        ),
+    )
+    return calls
+
+
+def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
+    import dataclasses
+
+    import neogrid_jax._reproduce as rp
+
+    content = {}
+    calls = _fake_stages(monkeypatch, content)
+    stages = ["data", "surrogates", "vvo", "vvc"]
+    out = tmp_path / "run"
+
+    def rerun(feeder="ieee33", **kw):
+        calls.clear()
+        rp.run_reproduce(feeder, out, log=lambda line: None, **kw)
+        return list(calls)
+
+    assert rerun() == stages and rerun() == []  # a second run reuses everything
+    # settings: the seed and --quick; and the feeder itself
+    assert rerun(seed=1) == stages and rerun(seed=1) == []
+    assert rerun(seed=1, quick=True) == stages
+    assert rerun(feeder="ieee33-paper8", seed=1, quick=True) == stages
+    assert rerun(seed=1, quick=True) == stages  # back: the old records were replaced
+    # the library's version and code, and a dependency's version
+    real = rp._version
+    monkeypatch.setattr(rp, "_version", lambda pkg: "9.9.9" if pkg == "neogrid-jax" else real(pkg))
+    assert rerun(seed=1, quick=True) == stages
+    monkeypatch.setattr(rp, "_version", lambda pkg: "0.0.1" if pkg == "cvxpy" else real(pkg))
+    assert rerun(seed=1, quick=True) == stages
+    monkeypatch.setattr(rp, "_version", real)
+    assert rerun(seed=1, quick=True) == stages
+    monkeypatch.setattr(rp, "_code_digest", lambda: "other code")
+    assert rerun(seed=1, quick=True) == stages
+    # the profiles: the same feeder with one value of its year changed
+    feeder = ng.ieee33()
+    year = ng.Profiles(jnp.tile(feeder.p_nom, (8, 1)), jnp.tile(feeder.q_nom, (8, 1)),
+                       jnp.arange(8), 900, "2016-01-01T00:00", feeder.name, feeder.fingerprint())  # fmt: skip
+    target = rp.Target("simbench:fake", feeder, "fake", False, False, 0, year)
+    monkeypatch.setattr(rp, "resolve_target", lambda name: target)
+    assert rerun("simbench:fake") == stages and rerun("simbench:fake") == []
+    target = dataclasses.replace(target, profiles=year.subset(slice(None)))  # same bytes
+    assert rerun("simbench:fake") == []
+    other = ng.Profiles(year.p.at[3, 5].add(1e-9), year.q, year.step, 900, year.start,
+                        year.feeder_name, year.feeder_hash)  # fmt: skip
+    target = dataclasses.replace(target, profiles=other)
+    assert rerun("simbench:fake") == stages
+    # a multiphase feeder's load fields (laws, connections, bases, CVR exponents)
+    ieee13 = ng.ieee13()
+    target = rp.Target("ieee13", ieee13, "ieee13", False, False, 0)
+    assert rerun("ieee13") == stages and rerun("ieee13") == []
+    for field, value in (("load_vmin", ieee13.load_vmin * 0.99), ("load_b", ieee13.load_b[::-1]),
+                         ("load_vbase", ieee13.load_vbase * 1.01),
+                         ("load_cvr", ieee13.load_cvr + 0.1),
+                         ("load_element", ieee13.load_element[::-1])):  # fmt: skip
+        target = rp.Target("ieee13", dataclasses.replace(ieee13, **{field: value}), "ieee13",
+                           False, False, 0)  # fmt: skip
+        assert rerun("ieee13") == stages, field
+
+
+def test_cache_chains_file_digests_and_survives_bad_records(tmp_path, monkeypatch):
+    # A kill after the data stage rewrote its files and record, but before the next
+    # stage's record: the next run must not pair the old surrogates with the new data.
+    import neogrid_jax._reproduce as rp
+
+    content = {"data": "first data"}
+    calls = _fake_stages(monkeypatch, content)
+    out = tmp_path / "run"
+    lines = []
+
+    def rerun(**kw):
+        calls.clear()
+        rp.run_reproduce("ieee33", out, log=lines.append, **kw)
+        return list(calls)
+
+    assert rerun() == ["data", "surrogates", "vvo", "vvc"]
+    content["data"] = "other data"
+    real = rp.StageCache.run
+
+    def killed_between(self, name, compute, load):
+        if name == "surrogates":  # the data stage's new record is written by now
+            raise KeyboardInterrupt
+        return real(self, name, compute, load)
+
+    monkeypatch.setattr(rp.StageCache, "run", killed_between)
+    (out / "stage_data.json").unlink()  # the data stage reruns, and writes other bytes
+    with pytest.raises(KeyboardInterrupt):
+        rerun()
+    monkeypatch.setattr(rp.StageCache, "run", real)
+    assert (out / "stage_surrogates.json").exists()  # the old record is still there ...
+    assert rerun() == ["surrogates", "vvo", "vvc"]  # ... but its key no longer matches
+    # a record that is valid JSON but not an object counts as missing
+    for text in ("null", "[]", '"text"', "3"):
+        (out / "stage_vvo.json").write_text(text)
+        lines.clear()
+        assert rerun() == ["vvo", "vvc"]
+        assert any("not a JSON object" in ln for ln in lines)
+    # temporary files a killed run left behind are removed at the next start
+    stale = [out / ".dataset1.npz.abc123.tmp", out / ".stage_vvc.json.x.tmp"]
+    for p in stale:
+        p.write_bytes(b"half a file")
+    lines.clear()
+    assert rerun() == []
+    assert not any(p.exists() for p in stale)
+    assert any("removed 2 temporary" in ln for ln in lines)
