@@ -106,21 +106,314 @@ MUTATIONS = [
         ],
         "tests/test_vvo.py -k corrupted_bounds",
     ),
+    # ---- each check of the VVO fast path on its own ----------------------------------
     (
-        "incumbent check and objective check removed, cutoff off",
+        "fast path: incumbent outside the tightened bounds not checked",
         "neogrid_jax/_vvo.py",
         [
             (
                 "        if np.any(z_inc < low - slack) or np.any(z_inc > up + slack):",
                 "        if False:",
-            ),
-            ("        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):", "        if False:"),
+            )
+        ],
+        "tests/test_vvo.py -k alone",
+    ),
+    (
+        "fast path: a MILP objective above the incumbent's not checked",
+        "neogrid_jax/_vvo.py",
+        [("        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):", "        if False:")],
+        "tests/test_vvo.py -k alone",
+    ),
+    (
+        "fast path: a MILP that is not optimal accepted",
+        "neogrid_jax/_vvo.py",
+        [
+            (
+                '        if status != "optimal":\n            raise _FastPathError',
+                "        if False:\n            raise _FastPathError",
+            )
+        ],
+        "tests/test_vvo.py -k alone",
+    ),
+    (
+        "fast path: the incumbent's cutoff never reaches HiGHS",
+        "neogrid_jax/_vvo.py",
+        [
             (
                 '                    opts["objective_bound"] = float(cutoff)',
                 "                    pass",
-            ),
+            )
         ],
-        "tests/test_vvo.py -k corrupted_bounds",
+        "tests/test_vvo.py -k alone",
+    ),
+    # ---- every field of the main job's cache key ---------------------------------------
+    (
+        "cache key without the settings",
+        "neogrid_jax/_reproduce.py",
+        [("    return dict(settings=settings, feeder=", "    return dict(settings=None, feeder=")],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache key without the seed",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                "cache_format=CACHE_FORMAT, feeder=feeder_name, seed=int(seed),",
+                "cache_format=CACHE_FORMAT, feeder=feeder_name, seed=0,",
+            )
+        ],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache key without the feeder's fingerprint",
+        "neogrid_jax/_reproduce.py",
+        [("feeder=target.feeder.fingerprint(),\n", "feeder=None,\n")],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "feeder fingerprint without the load fields",
+        "neogrid_jax/_io.py",
+        [
+            (
+                "    for f in dataclasses.fields(module):",
+                "    for f in [f for f in dataclasses.fields(module) if not f.name.startswith('load_')]:",
+            )
+        ],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache key without the profiles' digest",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                "                profiles=_profiles_digest(target.profiles), code=",
+                "                profiles=None, code=",
+            )
+        ],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache key without the code's digest",
+        "neogrid_jax/_reproduce.py",
+        [("code=_code_digest(),\n", "code=None,\n")],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache key without the library's version",
+        "neogrid_jax/_reproduce.py",
+        [('VERSIONED = ("neogrid-jax", "jax",', 'VERSIONED = ("jax",')],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache key without cvxpy's version",
+        "neogrid_jax/_reproduce.py",
+        [('"numpy", "pandapower", "cvxpy", "highspy",', '"numpy", "pandapower", "highspy",')],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "stage keys without the earlier stages' file digests",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                "            json.dumps([self.chain, name, self.files], sort_keys=True).encode()",
+                "            json.dumps([self.chain, name], sort_keys=True).encode()",
+            )
+        ],
+        "tests/test_reproduce.py -k chains_file_digests",
+    ),
+    (
+        "a stage record that is not an object is read as one",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                '            if not isinstance(record, dict):\n                raise ValueError("the stage record is not a JSON object")\n',
+                "",
+            )
+        ],
+        "tests/test_reproduce.py -k chains_file_digests",
+    ),
+    (
+        "temporary files of a killed run left behind",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                "        for p in stale:\n            p.unlink(missing_ok=True)",
+                "        for p in stale:\n            pass",
+            )
+        ],
+        "tests/test_reproduce.py -k chains_file_digests",
+    ),
+    # ---- held-out weeks ------------------------------------------------------------------
+    (
+        "surrogate training rows drawn from held-out weeks",
+        "neogrid_jax/_reproduce.py",
+        [('train1=pick(train, s["n_train_steps"])', 'train1=pick(test, s["n_train_steps"])')],
+        "tests/test_profiles.py -k held_out_selection",
+    ),
+    (
+        "VVC training rows drawn from held-out weeks",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                'vvc_train=pick(train, s["vvc_train_steps"])',
+                'vvc_train=pick(test, s["vvc_train_steps"])',
+            )
+        ],
+        "tests/test_profiles.py -k held_out_selection",
+    ),
+    (
+        "a step whose power flow fails taken for the hot day",
+        "neogrid_jax/_reproduce.py",
+        [
+            (
+                "    ok = np.asarray(sol.converged)\n    if not ok.all():",
+                "    ok = np.asarray(sol.converged)\n    if False:",
+            )
+        ],
+        "tests/test_profiles.py -k held_out_selection",
+    ),
+    # ---- line-to-line inverters and ports ----------------------------------------------
+    (
+        "closed-loop net loads at ports drawn to ground",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "            rows.append(jax.nn.one_hot(feeder.port_a, n) - jax.nn.one_hot(feeder.port_b, n))",
+                "            rows.append(jax.nn.one_hot(feeder.port_a, n))",
+            )
+        ],
+        "tests/test_multiphase_pipeline.py -k closed_loop_is_the_power_flow",
+    ),
+    (
+        "port voltages read node to ground",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "        vp = v[..., pa] - jnp.where(pb >= 0, v[..., jnp.maximum(pb, 0)], 0.0)",
+                "        vp = v[..., pa]",
+            )
+        ],
+        "tests/test_multiphase.py -k agrees_with_opendss",
+    ),
+    (
+        "linear model on node-to-ground ports",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "        inc = jax.nn.one_hot(feeder.port_a, n) - jax.nn.one_hot(feeder.port_b, n)  # P (k, n)",
+                "        inc = jax.nn.one_hot(feeder.port_a, n)  # P (k, n)",
+            )
+        ],
+        "tests/test_multiphase.py -k linear_model",
+    ),
+    (
+        "line-to-line DERs mapped to node-to-ground ports",
+        "neogrid_jax/_opendss.py",
+        [
+            (
+                "        der_port=jnp.asarray(branch_sites(nodes, nodes_b, port_a, port_b)),",
+                "        der_port=jnp.asarray(branch_sites(nodes, np.full_like(nodes_b, -1), port_a, port_b)),",
+            )
+        ],
+        "tests/test_multiphase.py -k delta_feeder_ports",
+    ),
+    (
+        "der= sites get zero capacity without q_hat",
+        "neogrid_jax/_opendss.py",
+        [
+            (
+                "        cap = _site_capacity(loads, nodes, nodes_b, q_ratio)",
+                "        cap = _site_capacity(loads, nodes, nodes_b, q_ratio) * (der is None)",
+            )
+        ],
+        "tests/test_multiphase.py -k bad_import_options",
+    ),
+    (
+        "a second solution never flagged",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "                ambiguous = ambiguous | (ok & (other.result == RESULTS.successful) & apart)",
+                "                ambiguous = ambiguous & apart",
+            )
+        ],
+        "tests/test_multiphase.py -k second_starts",
+    ),
+    # ---- multiphase gradients --------------------------------------------------------------
+    (
+        "multiphase gradient cut at the net loads",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "    net = None if net_p is None else (net_p * 1e6, net_q * 1e6)",
+                "    net = None if net_p is None else (jax.lax.stop_gradient(net_p) * 1e6, jax.lax.stop_gradient(net_q) * 1e6)",
+            )
+        ],
+        "tests/test_multiphase.py -k gradients",
+    ),
+    (
+        "multiphase tree gradient cut at the injections",
+        "neogrid_jax/_multiphase.py",
+        [
+            (
+                "            w = self.tree(f.i_source + _node_injections(f, sc, v)) / f.v_base",
+                "            w = self.tree(f.i_source + _node_injections(f, jax.lax.stop_gradient(sc), v)) / f.v_base",
+            )
+        ],
+        "tests/test_multiphase.py -k 'gradients and tree'",
+    ),
+    # ---- result codes ------------------------------------------------------------------------
+    (
+        "Anderson never reports divergence",
+        "neogrid_jax/_fixed_point.py",
+        [
+            (
+                "    divergence: float = 1e8\n    norm: Callable[[PyTree], Array] = _max_norm\n\n    def __check_init__(self):\n        if self.history < 1:",
+                "    divergence: float = 1e300\n    norm: Callable[[PyTree], Array] = _max_norm\n\n    def __check_init__(self):\n        if self.history < 1:",
+            )
+        ],
+        "tests/test_fixed_point.py -k no_fixed_point",
+    ),
+    (
+        "a collapsed voltage reported as a solution",
+        "neogrid_jax/_powerflow.py",
+        [
+            (
+                "        RESULTS.where(ok & collapsed, RESULTS.nonphysical, result),",
+                "        result,",
+            )
+        ],
+        "tests/test_powerflow.py -k collapsed",
+    ),
+    # ---- bad inputs --------------------------------------------------------------------------
+    (
+        "an empty multiphase batch accepted",
+        "neogrid_jax/_multiphase.py",
+        [("    if x.ndim == 2 and x.shape[0] == 0:", "    if False:")],
+        "tests/test_multiphase.py -k bad_power_flow_inputs",
+    ),
+    (
+        "multiphase batches of different sizes broadcast",
+        "neogrid_jax/_multiphase.py",
+        [("    if len(set(sizes.values())) > 1:", "    if False:")],
+        "tests/test_multiphase.py -k bad_power_flow_inputs",
+    ),
+    (
+        "a profiled element at the slack bus dropped silently",
+        "neogrid_jax/_profiles.py",
+        [("    if at_slack.any():", "    if False:")],
+        "tests/test_profiles.py -k bad_profiles",
+    ),
+    (
+        "NaN in a static value or scaling let through",
+        "neogrid_jax/_profiles.py",
+        [
+            (
+                "            bad = active & ~np.isfinite(tab[col].to_numpy(float))",
+                "            bad = active & False",
+            )
+        ],
+        "tests/test_profiles.py -k bad_profiles",
     ),
     (
         "MILP bounds collapsed (no binary is ever free)",
@@ -233,8 +526,8 @@ MUTATIONS = [
         "neogrid_jax/_profiles.py",
         [
             (
-                "        weight = sign * tab.scaling.to_numpy(float) * active",
-                "        weight = sign * active",
+                "        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)",
+                "        weight = np.where(active, sign, 0.0)",
             )
         ],
         "tests/test_profiles.py -k scaling_and_in_service",

@@ -117,6 +117,8 @@ def _check_loads(feeder: Feeder, p, q):
             f"`p` and `q` must have shape ({n},) or (batch, {n}) for feeder "
             f"{feeder.name!r}; got {p.shape}."
         )
+    if p.ndim == 2 and p.shape[0] == 0:
+        raise ValueError(f"`p` and `q` have an empty batch: shape {p.shape}.")
     for label, a in (("p", p), ("q", q)):
         if not jnp.issubdtype(a.dtype, jnp.floating):
             raise ValueError(f"`{label}` must be a floating-point array, got {a.dtype}.")

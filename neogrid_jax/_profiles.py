@@ -236,9 +236,13 @@ def profiles_from_pandapower(
     **Raises:**
 
     `ValueError` for an unknown or unsupported element or column, columns that are not
-    element indices of `net`, frames of different lengths, or NaN values.
+    element indices of `net`, empty frames or frames of different lengths, NaN or inf in
+    a frame or in an active element's static value or `scaling`, or an element with a
+    profile at the slack bus (its power changes no voltage) or at an out-of-service bus
+    (pandapower ignores it).
     """
     frames = _element_frames(net, element_profiles)
+    _check_statics(net)
     if feeder is None:
         imp = _import_pandapower(net)
         feeder = _make_feeder(name=_default_name(net), **imp.fields,
@@ -250,9 +254,8 @@ def profiles_from_pandapower(
 
 
 def _check_elements(net, frames, kind: str, tab, target, in_service_bus) -> None:
-    """Refuse what would silently drop or poison a profile: an element with a profile at
-    the slack bus or at an out-of-service bus, and NaN in an active element's static
-    value or `scaling`."""
+    """Refuse what would silently drop a profile: an element with a profile at the slack
+    bus or at an out-of-service bus."""
     on = tab.in_service.to_numpy(bool)
     bus_on = tab.bus.isin(in_service_bus).to_numpy()
     profiled = np.zeros(len(tab), dtype=bool)
@@ -278,10 +281,23 @@ def _check_elements(net, frames, kind: str, tab, target, in_service_bus) -> None
             "voltage is fixed: their power changes no voltage and would be dropped. Move them "
             "to a feeder bus or leave them out of the profiles."
         )
-    for col in ("scaling", *COLUMNS):
-        bad = on & bus_on & ~np.isfinite(tab[col].to_numpy(float))
-        if bad.any():
-            raise ValueError(f"`net.{kind}.{col}` is NaN or infinite for {names(bad)}.")
+
+
+def _check_statics(net) -> None:
+    """NaN or inf in an active element's static value or `scaling`: named, before anything
+    (the feeder's import would only see a NaN bus total)."""
+    in_service_bus = net.bus.index[net.bus.in_service]
+    for kind in ELEMENTS:
+        tab = net[kind]
+        if len(tab) == 0:
+            continue
+        active = tab.in_service.to_numpy(bool) & tab.bus.isin(in_service_bus).to_numpy()
+        for col in ("scaling", *COLUMNS):
+            bad = active & ~np.isfinite(tab[col].to_numpy(float))
+            if bad.any():
+                idx = tab.index[bad].tolist()
+                raise ValueError(f"`net.{kind}.{col}` is NaN or infinite for {idx[:5]}"
+                                 f"{' ...' if len(idx) > 5 else ''}.")  # fmt: skip
 
 
 def _aggregate(net, frames, feeder: Feeder, bus_of: dict, start, step_seconds) -> Profiles:
@@ -395,4 +411,5 @@ def simbench(code: str, *, q_ratio: float = 0.44) -> tuple[Feeder, Profiles]:
         year, clock = rest.split(" ")
         start = f"{year}-{month}-{day}T{clock}"
     frames = _element_frames(net, absolute)
+    _check_statics(net)
     return feeder, _aggregate(net, frames, feeder, imp.bus_map, start, STEP_SECONDS)

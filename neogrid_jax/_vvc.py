@@ -75,6 +75,8 @@ def _check_pq(feeder: Feeder, p, q):
         raise ValueError(
             f"`p` and `q` must have shape ({n},) or (B, {n}); got {p.shape}, {q.shape}."
         )
+    if p.ndim == 2 and p.shape[0] == 0:
+        raise ValueError(f"`p` and `q` have an empty batch: shape {p.shape}.")
     return p, q
 
 

@@ -155,15 +155,23 @@ NO_FIXED_POINT = [
 ]
 
 
+# The code each solver reports: Anderson's extrapolation runs off on the drifts (diverged,
+# within a few dozen steps); Picard only creeps, so it runs out of steps.
+DIVERGES = {("Anderson", "drift"), ("Anderson", "drift-vector")}
+
+
 @pytest.mark.parametrize("solver", [ng.Anderson(), ng.Picard(max_steps=500)])
 @pytest.mark.parametrize("name, fn, x0", NO_FIXED_POINT, ids=[c[0] for c in NO_FIXED_POINT])
 def test_no_fixed_point_is_never_successful(solver, name, fn, x0):
     w, u = _problem()
     args = (w, u, A0)
     sol = ng.fixed_point(fn, x0, args, solver=solver, throw=False)
-    assert bool(sol.result == ng.RESULTS.diverged) or bool(
-        sol.result == ng.RESULTS.max_steps_reached
-    ), name
+    if (type(solver).__name__, name) in DIVERGES:
+        assert bool(sol.result == ng.RESULTS.diverged), name
+        assert int(sol.stats.steps) < 100  # said early, not at max_steps
+    else:
+        assert bool(sol.result == ng.RESULTS.max_steps_reached), name
+        assert int(sol.stats.steps) == solver.max_steps
     # the last residual, measured independently, is far from the tolerance
     x = sol.value
     assert float(jnp.max(jnp.abs(fn(x, args) - x))) > 0.1

@@ -112,6 +112,30 @@ def test_bad_method_dtype_and_tol(feeder):
     p32, q32 = feeder.p_nom.astype(jnp.float32), feeder.q_nom.astype(jnp.float32)
     with pytest.raises(ValueError, match="jax_enable_x64"):
         ng.power_flow(feeder, p32, q32)
+    with pytest.raises(ValueError, match="empty batch"):
+        ng.power_flow(feeder, jnp.zeros((0, 32)), jnp.zeros((0, 32)))
+    with pytest.raises(ValueError, match="same shape"):
+        ng.power_flow(feeder, jnp.zeros((3, 32)), jnp.zeros((2, 32)))
+
+
+def test_non_finite_loads_and_collapsed_voltages_are_flagged(feeder):
+    # NaN or inf loads: a `nonfinite` scenario, NaN voltages, never numbers; the others of
+    # the batch are solved as usual.
+    p = jnp.tile(feeder.p_nom, (3, 1)).at[1, 4].set(jnp.nan).at[2, 0].set(jnp.inf)
+    q = jnp.tile(feeder.q_nom, (3, 1))
+    sol = ng.power_flow(feeder, p, q)
+    assert np.asarray(sol.result == ng.RESULTS.nonfinite).tolist() == [False, True, True]
+    assert bool(jnp.all(jnp.isnan(sol.v[1:]))) and bool(jnp.all(jnp.isfinite(sol.v[0])))
+    loop = ng.closed_loop("ac", feeder, ng.ieee1547_default(feeder), p, q, throw=False)
+    assert np.asarray(loop.result == ng.RESULTS.nonfinite).tolist() == [False, True, True]
+    # A solution that converges to a collapsed voltage (at or below 1e-3 p.u.) is
+    # `nonphysical`, never a successful answer: here a source held at 1e-4 p.u.
+    low = ng.radial_feeder([-1, 0, 1], [0.01] * 3, [0.02] * 3, [0.0] * 3, [0.0] * 3, v0=1e-4)
+    sol = ng.power_flow(low, low.p_nom, low.q_nom)
+    assert bool(sol.result == ng.RESULTS.nonphysical) and not bool(sol.converged)
+    assert bool(jnp.all(jnp.isnan(sol.v)))
+    fine = ng.radial_feeder([-1, 0, 1], [0.01] * 3, [0.02] * 3, [0.0] * 3, [0.0] * 3, v0=2e-3)
+    assert bool(ng.power_flow(fine, fine.p_nom, fine.q_nom).converged)
 
 
 def _random_tree_net(parents, r, x, p, q):

@@ -77,7 +77,7 @@ def test_aggregation_applies_scaling_and_in_service(lv, absolute):
     net.storage.loc[net.storage.index[:2], "scaling"] = 1.3
     net.load.loc[net.load.index[6], "in_service"] = False
     prof = ng.profiles_from_pandapower(net, absolute)
-    assert prof.start == "2016-01-01T00:00" or prof.start  # a generic start stamp
+    assert prof.start == "2016-01-01T00:00"  # the frames' index holds no time: the default
     k = int(np.argmax(np.abs(np.asarray(absolute[("storage", "p_mw")]).sum(axis=1))))
     ref_net = _runpp_at(net, absolute, k)
     f = ng.from_pandapower(net)
@@ -213,3 +213,80 @@ def test_exact_closed_loop_agrees_with_pandapower_der_controller(lv):
                                     np.asarray(profiles.q)[steps])  # fmt: skip
     assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-6
     assert float(np.max(sol.v)) > 1.03  # an over-voltage step, where the rule absorbs
+
+
+def test_profile_start_comes_from_a_time_index(lv, absolute):
+    _, _, net = lv
+    frame = absolute[("load", "p_mw")].iloc[:96].copy()
+    import pandas as pd
+
+    frame.index = pd.date_range("2020-06-01 12:00", periods=96, freq="15min")
+    prof = ng.profiles_from_pandapower(net, {"load.p_mw": frame})
+    assert prof.start == "2020-06-01T12:00" and len(prof) == 96
+    assert prof.times()[1] == np.datetime64("2020-06-01T12:15")
+    assert ng.profiles_from_pandapower(net, {"load.p_mw": frame}, start="2021-01-01T00:00").start \
+        == "2021-01-01T00:00"  # fmt: skip
+
+
+def test_bad_profiles_refused_with_the_element_named(lv, absolute):
+    _, _, net = lv
+    loads = absolute[("load", "p_mw")]
+    with pytest.raises(ValueError, match="no rows"):
+        ng.profiles_from_pandapower(net, {"load.p_mw": loads.iloc[:0]})
+    # an element with a profile at the slack bus: its power would be dropped
+    at_slack = copy.deepcopy(net)
+    i = int(loads.columns[0])
+    at_slack.load.loc[i, "bus"] = int(net.ext_grid.bus.iloc[0])
+    with pytest.raises(ValueError, match=rf"net.load` \[{i}\] have profiles but sit at the slack"):
+        ng.profiles_from_pandapower(at_slack, {"load.p_mw": loads})
+    ng.profiles_from_pandapower(at_slack, {"load.p_mw": loads.drop(columns=[i])})  # no profile
+    # an element with a profile at an out-of-service bus (a leaf, so the feeder stays whole)
+    dark = copy.deepcopy(net)
+    parents = set(net.line.from_bus) | set(net.trafo.hv_bus)
+    leaf = next(int(b) for b in net.load.bus if int(b) not in parents)
+    dark.bus.loc[leaf, "in_service"] = False
+    dark.line = dark.line[(dark.line.to_bus != leaf) & (dark.line.from_bus != leaf)]
+    with pytest.raises(ValueError, match="out-of-service buses"):
+        ng.profiles_from_pandapower(dark, {"load.p_mw": loads})
+    # NaN in an active element's static value or scaling
+    for col in ("q_mvar", "scaling"):
+        bad = copy.deepcopy(net)
+        bad.load.loc[i, col] = np.nan
+        with pytest.raises(ValueError, match=rf"net.load.{col}` is NaN or infinite for \[{i}\]"):
+            ng.profiles_from_pandapower(bad, {"load.p_mw": loads})
+    # Profiles themselves refuse NaN and inf
+    prof = ng.profiles_from_pandapower(net, {"load.p_mw": loads})
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ng.Profiles(prof.p.at[3, 1].set(jnp.nan), prof.q, prof.step, 900, prof.start,
+                    prof.feeder_name, prof.feeder_hash)  # fmt: skip
+
+
+def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
+    # The main job's SimBench scenario sets: surrogate and VVC training rows come from
+    # training weeks only, every test set from held-out weeks; the hot day is the held-out
+    # day with the highest uncontrolled voltage, and a step whose power flow fails is
+    # refused rather than taken for it.
+    import neogrid_jax._reproduce as rp
+
+    feeder, year, _ = lv
+    name = f"simbench:{LV}"
+    settings = rp.settings_for(name, 0, True)
+    run = rp.Run(rp.Target(name, feeder, "", False, False, 0, year), settings, tmp_path, False)
+    train, test = year.split_weeks(settings["hold_out_every"], settings["hold_out_offset"])
+    sel = rp._select_simbench(run, train, test)
+    week = year.week()
+    for key in ("train1", "vvc_train"):
+        assert np.all(week[sel[key]] % 4 != 3), key
+        assert len(np.unique(sel[key])) == len(sel[key]) > 0
+    for key in ("test1", "vvo", "vvc_test"):
+        assert np.all(week[sel[key]] % 4 == 3), key
+    vmax = np.max(np.asarray(ng.power_flow(feeder, test.p, test.q).v), axis=1)
+    assert int(sel["hot_day"][0]) == int(test.day()[np.argmax(vmax)])
+    broken = np.asarray(year.p).copy()
+    step = int(np.asarray(test.step)[100])
+    broken[step] *= 200.0  # far beyond voltage collapse
+    bad_year = ng.Profiles(jnp.asarray(broken), year.q, year.step, 900, year.start,
+                           year.feeder_name, year.feeder_hash)  # fmt: skip
+    train, test = bad_year.split_weeks()
+    with pytest.raises(ng.SolveError, match=rf"held-out quarter-hours does not converge \(steps \[{step}\]"):
+        rp._select_simbench(run, train, test)

@@ -51,7 +51,9 @@ def _brute_force(model, feeder, p, q):
         a_ub = np.vstack([a_ub, np.hstack([sign[:, None] * a, np.zeros((k, n))])])
         b_ub = np.concatenate([b_ub, -sign * z0])
         res = linprog(np.r_[np.zeros(d), np.ones(n)], A_ub=a_ub, b_ub=b_ub,
-                      bounds=[*zip(lo, hi), *[(0, None)] * n], method="highs")  # fmt: skip
+                      bounds=[*zip(lo, hi), *[(0, None)] * n], method="highs",
+                      options=dict(primal_feasibility_tolerance=1e-10,
+                                   dual_feasibility_tolerance=1e-10))  # fmt: skip
         if res.status == 0:
             best = min(best, res.fun)
     return best
@@ -67,7 +69,7 @@ def test_milp_equals_brute_force_over_activation_patterns(feeder, small_nn, scen
         for prob in (fast, plain):
             sol = prob.solve(p, q, mip_gap=1e-9)
             assert sol.status == "optimal" and not sol.fallback
-            assert abs(sol.objective - brute) <= 1e-6
+            assert abs(sol.objective - brute) <= 1e-9 * max(1.0, brute), (k, sol.objective, brute)
         free.append(sol.n_binary_interval)
     assert max(free) > 0  # the MILP really branches: some unit is free over the q_g box
 
@@ -110,6 +112,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenari
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
         a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
         c = fast.solve(p, q, solver="SCIP", mip_gap=1e-9)
+        assert not a.fallback and a.n_bound_lp > 0  # the fast path answered, not the plain MILP
         assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
         assert abs(a.objective - c.objective) <= 1e-6
         assert a.n_binary < a.n_binary_interval  # the tightening fixed units
@@ -415,6 +418,7 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
     for k in range(2):
         p, q = np.asarray(train.p[k]), np.asarray(train.q[k])
         a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
+        assert not a.fallback
         assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
     with pytest.raises(ValueError, match="feeder"):
         ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0,
@@ -428,3 +432,66 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
     with pytest.raises(ValueError, match="fingerprint"):  # data is the 8-DER feeder's
         ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0,
                    feeder=feeder, progress=False)  # fmt: skip
+
+
+def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monkeypatch):
+    # Each check of the fast path, with everything else consistent: the MILP stage returns
+    # an answer that passes verification and every other check, so only the check under
+    # test can send the scenario to the plain MILP (`fallback=True`). The cutoff reaches
+    # HiGHS as `objective_bound`.
+    from neogrid_jax import _vvo
+
+    nn = _random_mlp(jax.random.PRNGKey(1), feeder, 10)
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    prob = ng.VVOProblem(nn, feeder)
+    net = prob.net
+    truth = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
+    z0 = net.z0(p, q)
+    low, up = net.interval_bounds(z0, prob.lo, prob.hi)
+    q_inc, ub, _ = prob.fast.incumbent(z0, low, up)
+
+    def answer(q_g, status="optimal"):
+        v = net.w2 @ np.maximum(z0 + net.a @ q_g, 0.0) + net.b2
+        return lambda self, solver, opts: (q_g, v, float(np.sum(np.abs(v - 1))), status, 0.0)
+
+    honest = ng.VVOProblem.solve(prob, p, q, mip_gap=1e-9)
+    assert not honest.fallback and abs(honest.objective - truth.objective) <= 1e-9
+
+    # 1. the incumbent outside the tightened bounds (the MILP's answer itself is right)
+    honest_tighten = _vvo._FastPath.tighten
+
+    def excluding(self, z0, low, up, q_inc, q_relax, cutoff):
+        low, up, counts = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
+        z_inc = z0 + self.net.a @ q_inc
+        j = int(np.argmax(z_inc))
+        up = up.copy()
+        up[j] = z_inc[j] - 1e-3  # one bound moved just past the incumbent
+        return low, up, counts
+
+    with monkeypatch.context() as m:
+        m.setattr(_vvo._FastPath, "tighten", excluding)
+        m.setattr(ng.VVOProblem, "_run", answer(truth.q_g))
+        assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
+    # 2. a MILP objective above the incumbent's (a feasible, consistent, worse point)
+    worse = np.clip(truth.q_g + 0.3 * (prob.hi - prob.lo), prob.lo, prob.hi)
+    assert answer(worse)(None, None, None)[2] > ub + 1e-3
+    with monkeypatch.context() as m:
+        m.setattr(ng.VVOProblem, "_run", answer(worse))
+        assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
+    # 3. a MILP that does not end "optimal"
+    with monkeypatch.context() as m:
+        m.setattr(ng.VVOProblem, "_run", answer(truth.q_g, "optimal_inaccurate"))
+        assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
+    # 4. the cutoff: the incumbent's objective (plus a margin) is HiGHS's objective bound
+    seen = []
+    honest_run = ng.VVOProblem._run
+
+    def spy(self, solver, opts):
+        seen.append(dict(opts))
+        return honest_run(self, solver, opts)
+
+    with monkeypatch.context() as m:
+        m.setattr(ng.VVOProblem, "_run", spy)
+        assert not ng.VVOProblem(nn, feeder).solve(p, q).fallback
+    assert len(seen) == 1 and seen[0]["objective_bound"] == pytest.approx(ub, rel=1e-6)
+    assert seen[0]["objective_bound"] >= ub
