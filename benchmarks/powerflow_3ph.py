@@ -1,9 +1,11 @@
 """The exact unbalanced power flow against OpenDSS: validation, speed and cost against size.
 
-1. **Validation** on the IEEE 13, 34, 37 and 123-bus feeders (`../shared/feeders/opendss`),
-   with OpenDSS's tolerance at 1e-12 and the same frozen regulator taps: at nominal load,
-   and on `--scenarios` random scenarios (each load scaled by U(0.5, 1.5), PV injections
-   of U(0, 50) kW and U(-20, 20) kvar at 5 random DER nodes), max relative |dV| per node.
+1. **Validation** on the IEEE 13, 34, 37 and 123-bus feeders shipped with the package
+   (`ng.ieee13()` ...), with OpenDSS's tolerance at 1e-12 and the same frozen regulator
+   taps: at nominal load, and on `--scenarios` random scenarios (each load scaled by
+   U(0.5, 1.5), PV injections of U(0, 50) kW and U(-20, 20) kvar at 5 random DER sites),
+   max relative |dV| per port (node to ground; on IEEE 37, a three-wire delta, between
+   phases), and how many scenarios `check_unique` flags as having a second solution.
 2. **Speed**, side by side in one run: `--speed` IEEE 123 scenarios (random load scalings)
    through `ng.power_flow_3ph` (batched, after a compiling warm-up; at tol 1e-12 and 1e-6)
    against OpenDSS snap solves in a loop over the same scenarios (each load's kW/kvar set
@@ -18,7 +20,6 @@
 
 import argparse
 import time
-from pathlib import Path
 
 import jax
 
@@ -27,26 +28,29 @@ import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2] / "shared" / "feeders" / "opendss"
-FEEDERS = {
-    "IEEE 13": ROOT / "13Bus" / "IEEE13Nodeckt.dss",
-    "IEEE 34": ROOT / "34Bus" / "ieee34Mod1.dss",
-    "IEEE 37": ROOT / "37Bus" / "ieee37.dss",
-    "IEEE 123": ROOT / "123Bus" / "IEEE123Master.dss",
-}
+FEEDERS = {"IEEE 13": "ieee13", "IEEE 34": "ieee34", "IEEE 37": "ieee37", "IEEE 123": "ieee123"}
 
 
 def reference(path, feeder, scale=None, der=None, p=None, q=None):
+    """OpenDSS's node voltages (V), in the feeder's node order."""
     names, v = ng.opendss_voltages(path, taps=feeder.taps, load_scale=scale, der=der, der_p=p,
                                    der_q=q)  # fmt: skip
     pos = {n: i for i, n in enumerate(names)}
     return v[[pos[n] for n in feeder.node_names]]
 
 
+def ports(feeder, v):
+    """Complex port voltages from node voltages (`..., n`)."""
+    a, b = np.asarray(feeder.port_a), np.asarray(feeder.port_b)
+    v = np.asarray(v)
+    return v[..., a] - np.where(b >= 0, v[..., np.maximum(b, 0)], 0.0)
+
+
 def validate(n_scenarios):
     rows = []
-    for name, path in FEEDERS.items():
-        feeder = ng.from_opendss(path)
+    for name, key in FEEDERS.items():
+        path = ng.circuit_path(key)
+        feeder = getattr(ng, key)()
         rng = np.random.default_rng(0)
         scale = rng.uniform(0.5, 1.5, (n_scenarios, feeder.n_load))
         p = np.zeros((n_scenarios, feeder.n_der))
@@ -64,15 +68,18 @@ def validate(n_scenarios):
                 refs.append(None)
                 failed += 1
         errs, second = {}, 0
+        flagged = int(np.sum(ng.power_flow_3ph(feeder, scale, p, q, check_unique=True).ambiguous))
         for method in ("dense", "tree"):
             nominal = ng.power_flow_3ph(feeder, method=method)
-            err0 = np.max(np.abs(np.asarray(nominal.v) - ref0) / np.abs(ref0))
+            r0 = ports(feeder, ref0)
+            err0 = np.max(np.abs(ports(feeder, nominal.v) - r0) / np.abs(r0))
             batch = ng.power_flow_3ph(feeder, scale, p, q, method=method)
             e, other = [], 0
             for k, r in enumerate(refs):
                 if r is None:
                     continue
-                err = np.max(np.abs(np.asarray(batch.v[k]) - r) / np.abs(r))
+                rp = ports(feeder, r)
+                err = np.max(np.abs(ports(feeder, batch.v[k]) - rp) / np.abs(rp))
                 # A different answer that still solves the same equations (OpenDSS's
                 # voltages meet our KCL to 1e-6 A) is a second solution, not an error.
                 if err > 1e-6 and kcl_residual(feeder, scale[k], p[k], q[k], r) <= 1e-6:
@@ -83,19 +90,22 @@ def validate(n_scenarios):
             second = max(second, other)
         rows.append((name, feeder.n_node, feeder.n_load, feeder.n_der,
                      "line-line" if np.all(np.asarray(feeder.der_b) >= 0) else "node-ground",
-                     errs, n_scenarios - failed, second))  # fmt: skip
-    print("Max relative |dV| per node against OpenDSS (tolerance 1e-12, same frozen taps, "
+                     errs, n_scenarios - failed, second, flagged))  # fmt: skip
+    print("Max relative |dV| per port against OpenDSS (tolerance 1e-12, same frozen taps, "
           "controls off), at nominal and on random scenarios:")  # fmt: skip
     print("| feeder | nodes | loads | DER sites | dense: nominal | dense: random | "
-          "tree: nominal | tree: random | scenarios | second solution | all converged |")  # fmt: skip
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---|")
-    for name, n, nl, nd, kind, e, m, other in rows:
+          "tree: nominal | tree: random | scenarios | OpenDSS elsewhere | flagged by "
+          "check_unique | all converged |")  # fmt: skip
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|")
+    for name, n, nl, nd, kind, e, m, other, flagged in rows:
         print(f"| {name} | {n} | {nl} | {nd} {kind} | {e['dense'][0]:.1e} | {e['dense'][1]:.1e} "
-              f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | {other} | "
+              f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | {other} | {flagged} | "
               f"{e['dense'][2] and e['tree'][2]} |")  # fmt: skip
-    print("'second solution': scenarios where OpenDSS lands on another solution of the same "
-          "equations (the two differ by more than 1e-6, yet its voltages meet our KCL to 1e-6 A; a load sits at the 0.95 p.u. kink "
-          "of its law, where the current-voltage curve folds), left out of the maxima.")  # fmt: skip
+    print("'OpenDSS elsewhere': scenarios where OpenDSS lands on another solution of the same "
+          "equations (the two differ by more than 1e-6, yet its voltages meet our KCL to "
+          "1e-6 A: a load sits at the Vminpu switch of its law, where the law jumps), left "
+          "out of the maxima; 'flagged': those where a second start from the solution "
+          "scaled by 1.02 or 0.98 finds another solution.")  # fmt: skip
 
 
 def kcl_residual(feeder, scale, p, q, v):
@@ -142,7 +152,7 @@ def opendss_loop(path, feeder, scales, tolerance=None):
 
 
 def speed(n):
-    path = FEEDERS["IEEE 123"]
+    path = ng.circuit_path("ieee123")
     feeder = ng.from_opendss(path)
     scales = np.random.default_rng(1).uniform(0.5, 1.5, (n, feeder.n_load))
     rows = []
@@ -178,7 +188,7 @@ def speed(n):
 
 
 def scaling():
-    base = ng.from_opendss(FEEDERS["IEEE 123"])
+    base = ng.ieee123()
     rng = np.random.default_rng(2)
     rows = []
     for copies in (1, 2, 4, 11):

@@ -436,3 +436,18 @@ def test_second_starts_flag_ieee37s_two_answers(ieee37):
         ref = opendss_ports(IEEE37, ieee37, load_scale=scale[row])
         gap = _rel(_ports(ieee37, sol.v[row]), ref)
         assert (gap > 1e-4) if row else (gap <= 1e-8), (row, gap)
+
+
+def test_cli_powerflow_on_a_packaged_feeder(tmp_path, capsys):
+    from PIL import Image
+
+    from neogrid_jax._cli import main
+
+    assert main(["powerflow", "--feeder", "ieee37", "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "117 of 117 ports line to line" in text and "| 701.1 |" in text
+    assert "min v = 0.9232 p.u. at 799.3.1" in text  # OpenDSS's own puVLL there: 0.9232
+    with Image.open(tmp_path / "ieee37_nominal_profile.png") as im:
+        im.verify()
+    assert main(["powerflow", "--feeder", "opendss:" + str(IEEE13), "--out", str(tmp_path)]) == 0
+    assert "41 nodes" in capsys.readouterr().out

@@ -87,7 +87,7 @@ def _random_mlp(key, feeder, hidden):
 
 
 def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenarios):
-    pytest.importorskip("pyscipopt")
+    import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
     for seed in range(3):
         nn = _random_mlp(jax.random.PRNGKey(seed), feeder, 10)
         fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
@@ -103,7 +103,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenari
 
 
 def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenarios):
-    pytest.importorskip("pyscipopt")
+    import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
     feeder = ng.ieee33()  # 32 DERs: the setting where units are free over the q_g box
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
     fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
@@ -245,7 +245,7 @@ def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios):
 
 
 def test_highs_agrees_with_scip(feeder, data, scenarios):
-    pytest.importorskip("pyscipopt")
+    import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
     prob = ng.VVOProblem(nn, feeder)
     for k in range(2):
