@@ -20,16 +20,6 @@ IEEE37 = ng.circuit_path("ieee37")
 IEEE123 = ng.circuit_path("ieee123")
 
 
-@pytest.fixture(scope="module")
-def ieee13():
-    return ng.ieee13()
-
-
-@pytest.fixture(scope="module")
-def ieee37():
-    return ng.ieee37()
-
-
 def _rel(a, b):
     return float(np.max(np.abs(np.asarray(a) - b) / np.abs(b)))
 

@@ -13,16 +13,6 @@ from helpers import opendss_ports
 import neogrid_jax as ng
 
 
-@pytest.fixture(scope="module")
-def ieee13():
-    return ng.ieee13()
-
-
-@pytest.fixture(scope="module")
-def ieee37():
-    return ng.ieee37()
-
-
 def _recipe(feeder, n, seed, load_spread=0.5, pv_ratio=1.0, random_vars=True):
     """`multiphase_dataset`'s recipe, written out from its docstring: each load branch
     draws from the port across its two nodes if there is one, else from its first node's
