@@ -29,8 +29,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-from neogrid_jax._io import atomic_write_text  # noqa: E402
-from neogrid_jax._plots import _pyplot, _save  # noqa: E402
+from neogrid_jax.internal import (  # noqa: E402
+    atomic_write_text,  # noqa: E402
+    new_figure,
+    save_figure,
+)
 
 TS = (10, 25, 50, 100, 200)
 BATCHES = (16, 256)
@@ -133,8 +136,7 @@ def main():
         equinox=eqx.__version__,
     )
     atomic_write_text(out / "deq_vs_unroll.json", json.dumps(meta, indent=2))
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = new_figure(figsize=(10, 4), nrows=1, ncols=2)
     for b in BATCHES:
         for method, ls in (("deq", "-"), ("unroll", "--")):
             sel = [r for r in rows if r["batch"] == b and r["method"] == method]
@@ -149,7 +151,7 @@ def main():
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"DEQ vs unrolled VVC training step ({jax.devices()[0]})")
-    _save(fig, out / "deq_vs_unroll.png")
+    save_figure(fig, out / "deq_vs_unroll.png")
     print(f"wrote {out / 'deq_vs_unroll.json'} and {out / 'deq_vs_unroll.png'}")
 
 

@@ -29,7 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-from neogrid_jax._io import atomic_write_text  # noqa: E402
+from neogrid_jax.internal import atomic_write_text  # noqa: E402
 
 
 def best_time(fn, repeats):

@@ -30,17 +30,18 @@ def worker(process_id: int, port: int, out_path: str) -> None:
     import numpy as np
 
     import neogrid_jax as ng
+    from neogrid_jax import internal
 
     mesh = jax.make_mesh((jax.device_count(),), ("batch",))
     feeder = ng.ieee33()
-    p, q = ng._data.sample_loads(feeder, N_SCENARIOS, seed=0)
+    p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     sol = ng.power_flow(feeder, p, q, mesh=mesh)
     v = ng.gather(sol.v)
     data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
     meta = dict(process=jax.process_index(), processes=jax.process_count(),
                 devices=jax.device_count(), local_devices=jax.local_device_count(),
                 fully_addressable=bool(sol.v.is_fully_addressable))  # fmt: skip
-    from neogrid_jax._io import atomic_savez
+    from neogrid_jax.internal import atomic_savez
 
     atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v))
     jax.distributed.shutdown()
@@ -64,7 +65,7 @@ def main() -> None:
         )  # fmt: skip
         for i in range(2)
     ]
-    from neogrid_jax._io import read_npz
+    from neogrid_jax.internal import read_npz
 
     results = []
     for i, pr in enumerate(procs):
@@ -82,9 +83,10 @@ def main() -> None:
     import numpy as np
 
     import neogrid_jax as ng
+    from neogrid_jax import internal
 
     feeder = ng.ieee33()
-    p, q = ng._data.sample_loads(feeder, N_SCENARIOS, seed=0)
+    p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     ref = np.asarray(ng.power_flow(feeder, p, q).v)
     ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
     for r in results:

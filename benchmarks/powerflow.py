@@ -30,6 +30,7 @@ import pandapower as pp  # noqa: E402
 import pandapower.networks as pn  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
+from neogrid_jax import internal  # noqa: E402
 
 warnings.simplefilter("ignore")
 
@@ -149,14 +150,14 @@ def main():
     args = ap.parse_args()
     feeder = ng.ieee33()
     net = pn.case33bw()
-    p, q = ng._data.sample_loads(feeder, args.scenarios, seed=0)
+    p, q = internal.sample_loads(feeder, args.scenarios, seed=0)
     rows = []
     v_ng, dt = run_neogrid(feeder, p, q)
     rows.append(("neogrid_jax power_flow (auto = dense)", args.scenarios / dt, v_ng))
     v_loose, dt = run_neogrid_method(feeder, p, q, "dense", tol=1e-9)
     rows.append(("neogrid_jax power_flow (dense, tol=1e-9)", args.scenarios / dt, v_loose))
-    v_sw, dt = run_neogrid_method(feeder, p, q, "sweep")
-    rows.append(("neogrid_jax power_flow (sweep)", args.scenarios / dt, v_sw))
+    v_sw, dt = run_neogrid_method(feeder, p, q, "tree")
+    rows.append(("neogrid_jax power_flow (tree)", args.scenarios / dt, v_sw))
     n_pp = min(200, args.scenarios)
     v_pp, dt = run_pandapower(net, p[:n_pp], q[:n_pp])
     rows.append(("pandapower runpp loop (Newton)", n_pp / dt, v_pp))
@@ -183,8 +184,8 @@ def main():
     print("|---:|---|---:|---:|")
     for copies in (1, 10, 103):
         f = synthetic(copies)
-        ps, qs = ng._data.sample_loads(f, 1000, seed=0, q_perturbation=None)
-        methods = ("dense", "sweep") if f.n_bus <= 512 else ("sweep",)
+        ps, qs = internal.sample_loads(f, 1000, seed=0, q_perturbation=None)
+        methods = ("dense", "tree") if f.n_bus <= 512 else ("tree",)
         for m in methods:
             _, dt = run_neogrid_method(f, ps, qs, m)
             print(f"| {f.n_bus} | {m} | {1e3 * dt:.1f} | {1e6 * dt / 1000 / f.n_bus:.3f} |")

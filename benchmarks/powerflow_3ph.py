@@ -72,14 +72,14 @@ def validate(n_scenarios):
         for method in ("dense", "tree"):
             nominal = ng.power_flow_3ph(feeder, method=method)
             r0 = ports(feeder, ref0)
-            err0 = np.max(np.abs(ports(feeder, nominal.v) - r0) / np.abs(r0))
+            err0 = np.max(np.abs(ports(feeder, nominal.voltage) - r0) / np.abs(r0))
             batch = ng.power_flow_3ph(feeder, scale, p, q, method=method)
             e, other = [], 0
             for k, r in enumerate(refs):
                 if r is None:
                     continue
                 rp = ports(feeder, r)
-                err = np.max(np.abs(ports(feeder, batch.v[k]) - rp) / np.abs(rp))
+                err = np.max(np.abs(ports(feeder, batch.voltage[k]) - rp) / np.abs(rp))
                 # A different answer that still solves the same equations (OpenDSS's
                 # voltages meet our KCL to 1e-6 A) is a second solution, not an error.
                 if err > 1e-6 and kcl_residual(feeder, scale[k], p[k], q[k], r) <= 1e-6:
@@ -112,16 +112,18 @@ def kcl_residual(feeder, scale, p, q, v):
     """max |Y v - I_source - I_injections(v)| (A) in this library's equations."""
     import jax.numpy as jnp
 
-    from neogrid_jax._multiphase import ZBus3ph, _node_injections
+    from neogrid_jax import internal
 
-    z = ZBus3ph(feeder, "dense")
+    z = internal.zbus_3ph(feeder, "dense")
     sc = z.prepare(jnp.asarray(scale), jnp.asarray(p), jnp.asarray(q))
-    inj = np.asarray(_node_injections(feeder, sc, jnp.asarray(v)))
+    inj = np.asarray(internal.node_injections(feeder, sc, jnp.asarray(v)))
     return float(np.max(np.abs(np.asarray(feeder.i_source) + inj - np.asarray(feeder.y) @ v)))
 
 
 def opendss_loop(path, feeder, scales, tolerance=None):
-    from neogrid_jax._opendss import _compile, _engine
+    from neogrid_jax.internal import opendss
+
+    _compile, _engine = opendss._compile, opendss._engine
 
     dss = _engine()
     _compile(dss, path)
@@ -162,9 +164,9 @@ def speed(n):
         jax.block_until_ready(run().v)  # compile
         t0 = time.perf_counter()
         sol = run()
-        jax.block_until_ready(sol.v)
+        jax.block_until_ready(sol.voltage)
         t = time.perf_counter() - t0
-        v = np.asarray(sol.v)
+        v = np.asarray(sol.voltage)
         exact = v if exact is None else exact
         rows.append((f"ng.power_flow_3ph (dense, batched), tol {tol:g}", t, v,
                      bool(np.all(sol.converged))))  # fmt: skip

@@ -10,7 +10,7 @@ load (`ng.load_scaled_limits`' rule).
 Measured per size (2 CPU cores unless a GPU is present; timings are medians after a
 warm-up, compile excluded):
 
-- power flow: 1024 scenarios, `method="sweep"` (O(N) tree sweeps) and `"auto"`;
+- power flow: 1024 scenarios, `method="tree"` (O(N) sweeps over the tree) and `"auto"`;
   memory = XLA's compiled buffer sizes (arguments + outputs + temporaries) / batch;
 - one NN training epoch: 31 Adam steps of batch 512 (16,000 scenarios) on the 64-unit
   ReLU surrogate (fitted by `fit_mlp` for 1000 steps on 2048 scenarios), the arithmetic of
@@ -40,9 +40,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-from neogrid_jax._data import sample_loads  # noqa: E402
-from neogrid_jax._feeder import VAR_PER_LOAD_MVA  # noqa: E402
-from neogrid_jax._io import atomic_write_text  # noqa: E402
+from neogrid_jax.internal import (  # noqa: E402
+    VAR_PER_LOAD_MVA,
+    atomic_write_text,
+    sample_loads,
+)
 
 PF_BATCH = 1024
 NN_BATCH = 512
@@ -89,7 +91,7 @@ def _bytes(compiled) -> float:
 
 def bench_power_flow(f, p, q):
     out = {}
-    for method in ("sweep", "auto"):
+    for method in ("tree", "auto"):
         t = _median_time(lambda m=method: ng.power_flow(f, p, q, method=m).v)
         sol = ng.power_flow(f, p, q, method=method)
         assert bool(np.all(sol.converged)), "a benchmark power flow did not converge"
@@ -196,8 +198,8 @@ def main():
         rows.append(row)
         pf = row["power_flow"]
         print(
-            f"N={n:5d} depth={f.depth:3d} | PF sweep {pf['sweep']['us_per_scenario']:9.2f} us "
-            f"{pf['sweep']['bytes_per_scenario'] / 1e3:8.1f} kB | PF auto "
+            f"N={n:5d} depth={f.depth:3d} | PF tree {pf['tree']['us_per_scenario']:9.2f} us "
+            f"{pf['tree']['bytes_per_scenario'] / 1e3:8.1f} kB | PF auto "
             f"{pf['auto']['us_per_scenario']:9.2f} us | NN epoch {row['nn_epoch']['epoch_seconds']:7.3f} s"
             f" | DEQ step {row['deq_step']['seconds'] * 1e3:8.1f} ms | MILP "
             f"{row['milp']['seconds']:7.2f} s ({row['milp']['status']}, {row['milp']['binaries']} bin)",
@@ -205,25 +207,25 @@ def main():
         )  # fmt: skip
     ns = [r["n_bus"] for r in rows]
     series = {
-        "power flow (sweep), us/scenario": [r["power_flow"]["sweep"]["us_per_scenario"] for r in rows],
+        "power flow (tree), us/scenario": [r["power_flow"]["tree"]["us_per_scenario"] for r in rows],
         "power flow (auto), us/scenario": [r["power_flow"]["auto"]["us_per_scenario"] for r in rows],
         "NN epoch, us/scenario": [r["nn_epoch"]["us_per_scenario"] for r in rows],
         "DEQ step, us/scenario": [r["deq_step"]["us_per_scenario"] for r in rows],
         "VVO MILP, s/scenario": [r["milp"]["seconds"] for r in rows],
-        "power flow (sweep), bytes/scenario": [r["power_flow"]["sweep"]["bytes_per_scenario"] for r in rows],
+        "power flow (tree), bytes/scenario": [r["power_flow"]["tree"]["bytes_per_scenario"] for r in rows],
         "NN epoch, bytes/scenario": [r["nn_epoch"]["bytes_per_scenario"] for r in rows],
         "DEQ step, bytes/scenario": [r["deq_step"]["bytes_per_scenario"] for r in rows],
         "VVO MILP, constraint nonzeros": [r["milp"]["nonzeros"] for r in rows],
     }  # fmt: skip
     exponents = {k: fit_exponent(ns, v) for k, v in series.items() if len(ns) > 1 and all(v)}
-    print("\n| N | depth | PF sweep (us) | PF auto (us) | PF sweep (kB) | NN epoch (s) | NN (kB) | "
+    print("\n| N | depth | PF tree (us) | PF auto (us) | PF tree (kB) | NN epoch (s) | NN (kB) | "
           "DEQ step (ms) | DEQ (kB) | MILP (s) | MILP binaries | MILP nonzeros |")  # fmt: skip
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         pf = r["power_flow"]
         print(
-            f"| {r['n_bus']} | {r['depth']} | {pf['sweep']['us_per_scenario']:.2f} | "
-            f"{pf['auto']['us_per_scenario']:.2f} | {pf['sweep']['bytes_per_scenario'] / 1e3:.1f} | "
+            f"| {r['n_bus']} | {r['depth']} | {pf['tree']['us_per_scenario']:.2f} | "
+            f"{pf['auto']['us_per_scenario']:.2f} | {pf['tree']['bytes_per_scenario'] / 1e3:.1f} | "
             f"{r['nn_epoch']['epoch_seconds']:.3f} | {r['nn_epoch']['bytes_per_scenario'] / 1e3:.1f} | "
             f"{r['deq_step']['seconds'] * 1e3:.1f} | {r['deq_step']['bytes_per_scenario'] / 1e3:.1f} | "
             f"{r['milp']['seconds']:.2f} | {r['milp']['binaries']} | {r['milp']['nonzeros']} |"
@@ -244,7 +246,7 @@ def _plot(ns, series, exponents, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from neogrid_jax._io import atomic_write_bytes
+    from neogrid_jax.internal import atomic_write_bytes
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, unit in zip(axes, ("us/scenario", "bytes/scenario")):
@@ -253,7 +255,7 @@ def _plot(ns, series, exponents, path):
                 y = np.asarray(v, float) * (1e6 if k.startswith("VVO MILP, s") else 1.0)
                 label = k.replace(", s/scenario", ", us/scenario")
                 ax.loglog(ns, y, "o-", label=f"{label} (k={exponents.get(k, float('nan')):.2f})")
-        first = next(k for k in series if k.startswith("power flow (sweep)") and k.endswith(unit))
+        first = next(k for k in series if k.startswith("power flow (tree)") and k.endswith(unit))
         ref = np.asarray(ns, float)
         ax.loglog(ref, ref / ref[0] * series[first][0] / 3, "k:", label="slope 1 (linear in N)")
         ax.set_xlabel("buses N")

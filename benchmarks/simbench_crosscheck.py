@@ -5,7 +5,7 @@ IEEE 1547 rule when no run is given), takes one held-out day (the hottest, as Ta
 and solves its 96 quarter-hours three ways, side by side:
 
 1. `ng.closed_loop("ac", ...)`, the library's exact closed loop (all 96 at once);
-2. `ng.pandapower_closed_loop`: pandapower's `DERController` with a `QVCurve`, one
+2. `ng.pandapower_loop`: pandapower's `DERController` with a `QVCurve`, one
    `runpp(run_control=True)` per quarter-hour;
 3. `pandapower.timeseries.run_timeseries` with `ConstControl`s writing the per-bus net
    loads and the same `DERController`s, logging `res_bus.vm_pu`.
@@ -28,8 +28,11 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-from neogrid_jax._profiles import simbench_net  # noqa: E402
-from neogrid_jax._vvc import _pandapower_der_net  # noqa: E402
+from neogrid_jax import internal  # noqa: E402
+from neogrid_jax.internal import (  # noqa: E402
+    pandapower_der_net as _pandapower_der_net,
+    simbench_net,
+)
 
 
 def timeseries_loop(net, feeder, rule, p, q):
@@ -67,7 +70,7 @@ def main():
     if args.out is not None:
         out = Path(args.out)
         rule = ng.load_model(out / "rule_nn.npz")
-        _, sel = ng._io.read_npz(out / "selection.npz", "selection")
+        _, sel = internal.read_npz(out / "selection.npz", "selection")
         day = int(sel["hot_day"][0])
         label = f"NN-trained rule of {out}"
     else:
@@ -84,7 +87,7 @@ def main():
     v = np.asarray(jax.block_until_ready(sol.v))
     t_ng = (time.perf_counter() - t0) / len(rows)
     t0 = time.perf_counter()
-    ref = ng.pandapower_closed_loop(net, feeder, rule, p, q)
+    ref = ng.pandapower_loop(net, feeder, rule, p, q).v
     t_pp = (time.perf_counter() - t0) / len(rows)
     t0 = time.perf_counter()
     ts = timeseries_loop(net, feeder, rule, p, q)

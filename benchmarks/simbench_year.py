@@ -5,7 +5,7 @@ Side by side in one run, on the same quarter-hours and the same volt-var rule (t
 
 - the whole year (35,136 quarter-hours) through `ng.closed_loop("ac", ...)`: wall time
   after a compiling warm-up, and per quarter-hour;
-- pandapower's own `DERController` / `QVCurve` loop (`ng.pandapower_closed_loop`) on
+- pandapower's own `DERController` / `QVCurve` loop (`ng.pandapower_loop`) on
   `--pandapower-steps` quarter-hours spread over the year: time per quarter-hour, and the
   largest voltage difference to the library's equilibria there;
 - the ratio of the two per-quarter-hour times.
@@ -23,7 +23,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-from neogrid_jax._profiles import simbench_net  # noqa: E402
+from neogrid_jax.internal import simbench_net  # noqa: E402
 
 
 def main():
@@ -48,8 +48,8 @@ def main():
     # the hottest quarter-hour too, where the rule works hardest
     steps = np.unique(np.append(steps, int(np.argmax(v.max(axis=1)))))
     t0 = time.perf_counter()
-    ref = ng.pandapower_closed_loop(net, feeder, rule, np.asarray(year.p)[steps],
-                                    np.asarray(year.q)[steps])  # fmt: skip
+    ref = ng.pandapower_loop(net, feeder, rule, np.asarray(year.p)[steps],
+                             np.asarray(year.q)[steps]).v  # fmt: skip
     t_pp = (time.perf_counter() - t0) / len(steps)
     per_qh = warm / len(year)
     print(f"SimBench {args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, {len(year)} "

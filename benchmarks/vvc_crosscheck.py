@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 import pandapower.networks as pn  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
-from neogrid_jax._reproduce import RULE_KEYS  # noqa: E402
+from neogrid_jax.internal import RULE_KEYS  # noqa: E402
 
 
 def main():
@@ -43,7 +43,7 @@ def main():
     for label, rule in rules.items():
         t0 = time.perf_counter()
         sol = ng.closed_loop("ac", feeder, rule, test.p, test.q, throw=False)
-        diffs = [np.max(np.abs(ng.pandapower_closed_loop(net, feeder, rule, test.p[k], test.q[k])
+        diffs = [np.max(np.abs(ng.pandapower_loop(net, feeder, rule, test.p[k], test.q[k]).v
                                - np.asarray(sol.v[k]))) for k in range(len(test))]  # fmt: skip
         worst = max(worst, max(diffs))
         print(

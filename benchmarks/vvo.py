@@ -37,6 +37,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
+from neogrid_jax import internal  # noqa: E402
 
 STAGES = (
     ("plain MILP", dict(incumbent=False, tighten_rounds=0)),
@@ -106,7 +107,7 @@ def setting(args):
         res = json.loads((out / "results.json").read_text())
         feeder = ng.feeder_by_name(res["settings"]["feeder"])
         nn = ng.load_model(out / "model_nn.npz", feeder)
-        meta, arrays = ng._io.read_npz(out / "selection.npz", "selection")
+        meta, arrays = internal.read_npz(out / "selection.npz", "selection")
         _, year = ng.simbench(res["settings"]["feeder"].split(":", 1)[1])
         idx = arrays["vvo"][: args.scenarios]
         desc = res["vvo_scenarios"]
@@ -114,7 +115,7 @@ def setting(args):
             desc = f"the first {idx.size} of its {len(arrays['vvo'])} VVO quarter-hours ({desc})"
         return feeder, nn, np.asarray(year.p)[idx], np.asarray(year.q)[idx], desc
     feeder = ng.feeder_by_name(args.feeder)
-    spec = ng._feeder.FEEDERS[args.feeder]
+    spec = internal.FEEDERS[args.feeder]
     scale = ng.der_load_scale(feeder) if spec.scaled_perturbation else None
     train, _ = ng.make_dataset(feeder, 20_000, seed=0, q_scale=scale).split(16_000)
     nn = ng.fit_mlp(train, key=jax.random.PRNGKey(0), steps=args.steps, batch_size=512,
@@ -132,7 +133,7 @@ def main():
     ap.add_argument("--scenarios", type=int, default=20)
     args = ap.parse_args()
     feeder, nn, p, q, desc = setting(args)
-    net = ng._vvo._ReluNet(nn, feeder)
+    net = internal.ReluNet(nn, feeder)
 
     def at_answer(k, q_g):  # the network's own objective at an answer, recomputed
         return net.objective(net.z0(p[k], q[k]), np.asarray(q_g))

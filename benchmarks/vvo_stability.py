@@ -23,6 +23,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
+from neogrid_jax import internal  # noqa: E402
 
 
 def main():
@@ -32,7 +33,7 @@ def main():
     ap.add_argument("--steps", type=int, default=20_000)
     args = ap.parse_args()
     feeder = ng.feeder_by_name(args.feeder)
-    spec = ng._feeder.FEEDERS[args.feeder]
+    spec = internal.FEEDERS[args.feeder]
     scale = ng.der_load_scale(feeder) if spec.scaled_perturbation else None
     train, test = ng.make_dataset(feeder, 20_000, seed=0, q_scale=scale).split(16_000)
     vvo = ng.make_dataset(feeder, 100, seed=1, q_perturbation=None).subset(slice(80, 100))
@@ -52,7 +53,8 @@ def main():
         diff = max(abs(a.objective - b.objective) / b.objective for a, b in zip(f, g))
         qn = q.copy()
         qn[:, np.asarray(feeder.der_buses)] -= np.stack([s.q_g for s in f])
-        v_ac, ok = ng._vvo.exact_voltages(feeder, jnp.asarray(p), jnp.asarray(qn))
+        ac = ng.exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(qn))
+        v_ac, ok = ac.v, ac.converged
         assert bool(jnp.all(ok)), "the AC power flow at the VVO setpoints did not converge"
         ac_dev = 100 * float(np.mean(np.abs(np.asarray(v_ac) - 1)))
         rows.append((weight, np.mean(err**2), np.abs(err).max(), train_s,

@@ -8,19 +8,9 @@ from ._data import (
     make_dataset as make_dataset,
     multiphase_dataset as multiphase_dataset,
     profile_dataset as profile_dataset,
+    scenario_dataset as scenario_dataset,
 )
-from ._feeder import (
-    Feeder as Feeder,
-    cigre_lv as cigre_lv,
-    cigre_mv as cigre_mv,
-    der_load_scale as der_load_scale,
-    feeder_by_name as feeder_by_name,
-    from_pandapower as from_pandapower,
-    ieee33 as ieee33,
-    load_scaled_limits as load_scaled_limits,
-    pandapower_bus_map as pandapower_bus_map,
-    radial_feeder as radial_feeder,
-)
+from ._errors import OutputError as OutputError, SolveError as SolveError, VVOError as VVOError
 from ._fixed_point import (
     RESULTS as RESULTS,
     AbstractFixedPointSolver as AbstractFixedPointSolver,
@@ -31,43 +21,60 @@ from ._fixed_point import (
     fixed_point as fixed_point,
     fixed_point_vjp as fixed_point_vjp,
 )
-from ._metrics import (
-    SolveError as SolveError,
-    Table as Table,
-    deviation_stats as deviation_stats,
-    deviation_table as deviation_table,
-    surrogate_table as surrogate_table,
+from ._grids.base import AbstractFeeder as AbstractFeeder
+from ._grids.catalogue import (
+    Grid as Grid,
+    feeder_by_name as feeder_by_name,
+    grid_by_name as grid_by_name,
 )
-from ._multiphase import (
-    ExactMultiphase as ExactMultiphase,
-    MultiphaseLinear as MultiphaseLinear,
-    MultiphaseSolution as MultiphaseSolution,
-    exact_voltages as exact_voltages,
-    linear_model_3ph as linear_model_3ph,
-    opendss_voltages as opendss_voltages,
-    power_flow_3ph as power_flow_3ph,
-)
-from ._opendss import (
-    MultiphaseFeeder as MultiphaseFeeder,
+from ._grids.multiphase import MultiphaseFeeder as MultiphaseFeeder, replicate as replicate
+from ._grids.opendss import (
     circuit_path as circuit_path,
     from_opendss as from_opendss,
     ieee13 as ieee13,
     ieee34 as ieee34,
     ieee37 as ieee37,
     ieee123 as ieee123,
-    replicate as replicate,
+    opendss_voltages as opendss_voltages,
 )
-from ._powerflow import (
-    ExactPowerFlow as ExactPowerFlow,
-    PowerFlowSolution as PowerFlowSolution,
-    power_flow as power_flow,
-)
-from ._profiles import (
-    Profiles as Profiles,
-    load_profiles as load_profiles,
+from ._grids.pandapower import (
+    cigre_lv as cigre_lv,
+    cigre_mv as cigre_mv,
+    der_load_scale as der_load_scale,
+    from_pandapower as from_pandapower,
+    ieee33 as ieee33,
+    load_scaled_limits as load_scaled_limits,
+    pandapower_bus_map as pandapower_bus_map,
     profiles_from_pandapower as profiles_from_pandapower,
-    simbench as simbench,
 )
+from ._grids.radial import Feeder as Feeder, radial_feeder as radial_feeder
+from ._grids.simbench import simbench as simbench
+from ._metrics import (
+    Table as Table,
+    deviation_stats as deviation_stats,
+    deviation_table as deviation_table,
+    surrogate_table as surrogate_table,
+)
+from ._powerflow.base import (
+    ExactPowerFlow as ExactPowerFlow,
+    exact_power_flow as exact_power_flow,
+    exact_voltages as exact_voltages,
+    power_flow_map as power_flow_map,
+)
+from ._powerflow.linear import (
+    LinDistFlow as LinDistFlow,
+    LinearModel as LinearModel,
+    MultiphaseLinear as MultiphaseLinear,
+    linear_model as linear_model,
+    linear_model_3ph as linear_model_3ph,
+)
+from ._powerflow.multiphase import (
+    ExactMultiphase as ExactMultiphase,
+    MultiphaseSolution as MultiphaseSolution,
+    power_flow_3ph as power_flow_3ph,
+)
+from ._powerflow.radial import PowerFlowSolution as PowerFlowSolution, power_flow as power_flow
+from ._profiles import Profiles as Profiles, load_profiles as load_profiles
 from ._rules import (
     VoltVarRule as VoltVarRule,
     check_rule as check_rule,
@@ -85,7 +92,6 @@ from ._sharding import (
 from ._surrogates import (
     MLP as MLP,
     LeastSquares as LeastSquares,
-    LinDistFlow as LinDistFlow,
     fit_least_squares as fit_least_squares,
     fit_mlp as fit_mlp,
 )
@@ -95,21 +101,15 @@ from ._vvc import (
     closed_loop as closed_loop,
     evaluate_vvc as evaluate_vvc,
     pandapower_closed_loop as pandapower_closed_loop,
+    pandapower_loop as pandapower_loop,
     train_vvc as train_vvc,
     unrolled_loop as unrolled_loop,
     vvc_loss as vvc_loss,
 )
-from ._vvo import (
-    ExactVVO as ExactVVO,
-    VVOError as VVOError,
-    VVOProblem as VVOProblem,
-    VVOSolution as VVOSolution,
-    evaluate_vvo as evaluate_vvo,
-    solve_vvo as solve_vvo,
-    solve_vvo_batch as solve_vvo_batch,
-    verify_vvo as verify_vvo,
-    vvo_reference as vvo_reference,
-)
+from ._vvo.batch import evaluate_vvo as evaluate_vvo, solve_vvo_batch as solve_vvo_batch
+from ._vvo.exact import ExactVVO as ExactVVO, vvo_reference as vvo_reference
+from ._vvo.milp import VVOProblem as VVOProblem, solve_vvo as solve_vvo
+from ._vvo.solution import VVOSolution as VVOSolution, verify_vvo as verify_vvo
 
 try:
     __version__ = importlib.metadata.version("neogrid-jax")

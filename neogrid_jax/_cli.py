@@ -3,13 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
+
+from ._errors import OutputError, SolveError
+from ._grids.base import AbstractFeeder
+from ._grids.catalogue import FEEDERS, MULTIPHASE_NAMES, feeder_by_name
+from ._grids.multiphase import MultiphaseFeeder
+from ._grids.radial import Feeder
+from ._job.plots import plot_phase_profiles, plot_voltage_profile
+from ._job.reproduce import run_reproduce
+from ._powerflow.multiphase import power_flow_3ph
+from ._powerflow.radial import power_flow
+
 
 def _feeder(name: str):
-    from ._feeder import feeder_by_name
-
     try:
         return feeder_by_name(name)
     except ValueError as e:
@@ -25,17 +37,19 @@ def _write_plot(out: Path, draw) -> Path | None:
         return None
 
 
-def _powerflow_multiphase(feeder, out: Path) -> int:
-    import numpy as np
+@functools.singledispatch
+def _powerflow(feeder: AbstractFeeder, out: Path) -> int:
+    """Print the nominal power flow of `feeder` and plot its profile (per kind)."""
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
 
-    from ._multiphase import power_flow_3ph
-    from ._plots import plot_phase_profiles
 
+@_powerflow.register
+def _(feeder: MultiphaseFeeder, out: Path) -> int:
     sol = power_flow_3ph(feeder)
     if not bool(sol.converged):
         print("neogrid: the nominal power flow did not converge", file=sys.stderr)
         return 1
-    v, vport = np.asarray(sol.v_pu), np.asarray(sol.v_port)
+    v, vport = np.asarray(sol.v_node), np.asarray(sol.v)
     print(feeder.summary())
     print(f"power flow: converged in {int(sol.steps)} steps, residual {float(sol.residual):.1e}")
     print(f"ports: mean |v - 1| = {100 * np.mean(np.abs(vport - 1)):.2f} %, min v = "
@@ -44,7 +58,7 @@ def _powerflow_multiphase(feeder, out: Path) -> int:
     print()
     print("| node | v (p.u.) | angle (deg) | distance (km) |")
     print("|---|---:|---:|---:|")
-    ang = np.degrees(np.angle(np.asarray(sol.v)))
+    ang = np.degrees(np.angle(np.asarray(sol.voltage)))
     dist = np.asarray(feeder.distance)
     for i, name in enumerate(feeder.node_names):
         print(f"| {name} | {v[i]:.5f} | {ang[i]:.3f} | {dist[i]:.3f} |")
@@ -52,31 +66,15 @@ def _powerflow_multiphase(feeder, out: Path) -> int:
     def draw(folder):
         png = folder / f"{feeder.name}_nominal_profile.png"
         plot_phase_profiles(feeder.port_distance, feeder.port_phases, {"nominal load": vport},
-                            png,
-                            title=f"{feeder.name}: exact unbalanced port voltages at nominal "
-                                  "load")  # fmt: skip
+                            png, title=f"{feeder.name}: exact unbalanced port voltages at "
+                                       "nominal load")  # fmt: skip
         return png
 
-    png = _write_plot(out, draw)
-    if png is None:
-        return 1
-    print(f"\nwrote {png}")
-    return 0
+    return _wrote(_write_plot(out, draw))
 
 
-def _cmd_powerflow(args) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
-    from ._feeder import Feeder
-    from ._plots import plot_voltage_profile
-    from ._powerflow import power_flow
-
-    feeder = _feeder(args.feeder)
-    if not isinstance(feeder, Feeder):
-        return _powerflow_multiphase(feeder, Path(args.out))
+@_powerflow.register
+def _(feeder: Feeder, out: Path) -> int:
     sol = power_flow(feeder, feeder.p_nom, feeder.q_nom)
     if not bool(sol.converged):
         print("neogrid: the nominal power flow did not converge", file=sys.stderr)
@@ -104,20 +102,23 @@ def _cmd_powerflow(args) -> int:
                              title=f"{feeder.name}: exact AC voltage profile at nominal load")  # fmt: skip
         return png
 
-    png = _write_plot(Path(args.out), draw)
+    return _wrote(_write_plot(out, draw))
+
+
+def _wrote(png: Path | None) -> int:
     if png is None:
         return 1
     print(f"\nwrote {png}")
     return 0
 
 
-def _cmd_reproduce(args) -> int:
-    import jax
-
+def _cmd_powerflow(args) -> int:
     jax.config.update("jax_enable_x64", True)
-    from ._metrics import SolveError
-    from ._reproduce import OutputError, run_reproduce
+    return _powerflow(_feeder(args.feeder), Path(args.out))
 
+
+def _cmd_reproduce(args) -> int:
+    jax.config.update("jax_enable_x64", True)
     try:
         run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
                       progress=False if args.no_progress else None)  # fmt: skip
@@ -135,8 +136,6 @@ def _cmd_reproduce(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ._feeder import FEEDERS, MULTIPHASE_NAMES
-
     parser = argparse.ArgumentParser(prog="neogrid", description="neogrid-jax command line")
     sub = parser.add_subparsers(dest="command", required=True)
     pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Any
 
@@ -12,9 +13,11 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
-from ._feeder import Feeder
+from ._grids.base import AbstractFeeder
+from ._grids.multiphase import MultiphaseFeeder, branch_sites
+from ._grids.radial import Feeder
 from ._io import array_digest, atomic_savez, read_checked
-from ._powerflow import power_flow
+from ._powerflow.base import exact_power_flow
 from ._profiles import Profiles
 from ._sharding import gather
 
@@ -108,7 +111,20 @@ def _recipe(d: dict) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
 
 
-def load_dataset(path: str | os.PathLike, feeder: Feeder | None = None) -> Dataset:
+def _solved(feeder: AbstractFeeder, p, q, *, seed: int, recipe: dict, mesh, what: str,
+            hint: str = "") -> Dataset:  # fmt: skip
+    """The exact voltages of every scenario, checked, packed with the recipe: the one tail
+    of every dataset builder."""
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    sol = exact_power_flow(feeder, p, q, mesh=mesh)
+    ok = gather(sol.converged)
+    if not ok.all():
+        raise ValueError(f"{int((~ok).sum())} of {p.shape[0]} {what} did not converge{hint}.")
+    return Dataset(p, q, _local(sol.v), feeder.name, feeder.fingerprint(), int(seed),
+                   _recipe(recipe))  # fmt: skip
+
+
+def load_dataset(path: str | os.PathLike, feeder: AbstractFeeder | None = None) -> Dataset:
     """Load a dataset saved by [`neogrid_jax.Dataset.save`][].
 
     **Arguments:**
@@ -217,14 +233,6 @@ def make_dataset(
         feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation,
         q_scale=q_scale,
     )  # fmt: skip
-    p, q = jnp.asarray(p), jnp.asarray(q)
-    sol = power_flow(feeder, p, q, mesh=mesh)
-    ok = gather(sol.converged)
-    if not ok.all():
-        raise ValueError(
-            f"{int((~ok).sum())} of {n_samples} scenarios did not converge; reduce the "
-            "perturbation or check the feeder."
-        )
     recipe = dict(
         load_spread=float(load_spread),
         q_perturbation=None if q_perturbation is None else tuple(float(a) for a in q_perturbation),
@@ -232,10 +240,8 @@ def make_dataset(
     )
     if q_scale is not None and q_perturbation is not None:
         recipe["q_scale"] = tuple(float(a) for a in q_scale)
-    return Dataset(
-        p, q, _local(sol.v), feeder.name, feeder.fingerprint(), int(seed),
-        _recipe(recipe),
-    )  # fmt: skip
+    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="scenarios",
+                   hint="; reduce the perturbation or check the feeder")  # fmt: skip
 
 
 def profile_dataset(
@@ -272,7 +278,7 @@ def profile_dataset(
     """
     if not isinstance(profiles, Profiles):
         raise ValueError(f"`profiles` must be a Profiles, got {type(profiles).__name__}.")
-    if profiles.n_bus != feeder.n_bus or profiles.feeder_hash != feeder.fingerprint():
+    if profiles.n_bus != feeder.n_bus or not feeder.made_for(profiles.feeder_hash):
         raise ValueError(
             f"`profiles` were aggregated for feeder {profiles.feeder_name!r}, not for "
             f"{feeder.name!r}."
@@ -283,19 +289,13 @@ def profile_dataset(
         rng = np.random.default_rng(seed)
         lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
         q[:, np.asarray(feeder.der_buses)] -= rng.uniform(lo, hi, size=(len(profiles), lo.size))
-    p, q = jnp.asarray(p), jnp.asarray(q)
-    sol = power_flow(feeder, p, q, mesh=mesh)
-    ok = gather(sol.converged)
-    if not ok.all():
-        raise ValueError(f"{int((~ok).sum())} of {len(profiles)} power flows did not converge.")
     recipe = dict(source="profiles", random_vars=bool(random_vars), n_samples=len(profiles),
                   first_step=int(np.asarray(profiles.step)[0]), start=profiles.start)  # fmt: skip
-    return Dataset(p, q, _local(sol.v), feeder.name,
-                   feeder.fingerprint(), int(seed), _recipe(recipe))  # fmt: skip
+    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="power flows")
 
 
 def multiphase_dataset(
-    feeder,
+    feeder: MultiphaseFeeder,
     n_samples: int,
     *,
     seed: int = 0,
@@ -324,9 +324,6 @@ def multiphase_dataset(
 
     `ValueError` for a bad `n_samples` or spreads, or if a power flow does not converge.
     """
-    from ._multiphase import power_flow_3ph
-    from ._opendss import branch_sites
-
     if int(n_samples) != n_samples or n_samples < 1:
         raise ValueError(f"`n_samples` must be a positive integer, got {n_samples}.")
     if not (0 <= load_spread < 1) or not (pv_ratio >= 0):
@@ -343,12 +340,30 @@ def multiphase_dataset(
     if random_vars:
         lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
         q[:, der] -= rng.uniform(lo, hi, (n_samples, der.size))
-    p, q = jnp.asarray(p), jnp.asarray(q)
-    sol = power_flow_3ph(feeder, net_p=p, net_q=q, mesh=mesh)
-    ok = gather(sol.converged)
-    if not ok.all():
-        raise ValueError(f"{int((~ok).sum())} of {n_samples} power flows did not converge.")
     recipe = dict(source="multiphase", load_spread=float(load_spread), pv_ratio=float(pv_ratio),
                   random_vars=bool(random_vars), n_samples=int(n_samples))  # fmt: skip
-    return Dataset(p, q, _local(sol.v_port), feeder.name, feeder.fingerprint(), int(seed),
-                   _recipe(recipe))  # fmt: skip
+    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="power flows")
+
+
+@functools.singledispatch
+def scenario_dataset(feeder: AbstractFeeder, n_samples: int, *, seed: int, surrogate: bool,
+                     recipe: dict) -> Dataset:  # fmt: skip
+    """The feeder kind's own dataset recipe: what the main job trains surrogates on
+    (`surrogate=True`: with the reactive perturbation, or random DER vars) or controls
+    (`surrogate=False`: loads alone). `recipe` holds the kind's options (`q_scale` for a
+    radial feeder, `load_spread` and `pv_ratio` for a multiphase one)."""
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
+
+
+@scenario_dataset.register
+def _(feeder: Feeder, n_samples: int, *, seed: int, surrogate: bool, recipe: dict) -> Dataset:
+    if surrogate:
+        return make_dataset(feeder, n_samples, seed=seed, q_scale=recipe.get("q_scale"))
+    return make_dataset(feeder, n_samples, seed=seed, q_perturbation=None)
+
+
+@scenario_dataset.register
+def _(feeder: MultiphaseFeeder, n_samples: int, *, seed: int, surrogate: bool,
+      recipe: dict) -> Dataset:  # fmt: skip
+    return multiphase_dataset(feeder, n_samples, seed=seed, random_vars=surrogate,
+                              load_spread=recipe["load_spread"], pv_ratio=recipe["pv_ratio"])  # fmt: skip

@@ -28,7 +28,8 @@ from jaxtyping import Array, Bool, Float, Int, PyTree
 
 
 class RESULTS(eqx.Enumeration):
-    """Result codes of [`neogrid_jax.fixed_point`][] (and of the solvers built on it)."""
+    """Result codes of [`neogrid_jax.fixed_point`][], of the solvers built on it, and of
+    VVO's optimisation (`not_optimal`)."""
 
     successful = ""
     max_steps_reached = (
@@ -50,6 +51,9 @@ class RESULTS(eqx.Enumeration):
     linear_solve_failed = (
         "The adjoint's linear solve (lineax) failed: (I - J^T) may be singular or the "
         "iterative linear solver did not converge."
+    )
+    not_optimal = (
+        "The optimisation solver ended without a proven optimum (see the solution's `status`)."
     )
 
 

@@ -10,7 +10,10 @@ import contextlib
 import os
 import sys
 
+import highspy
 import numpy as np
+
+INF = highspy.kHighsInf  # HiGHS's infinity, for row and column bounds
 
 _QUIET = {"done": False}
 
@@ -33,7 +36,6 @@ def silence_highs_banner() -> None:
     """Print HiGHS's once-per-process banner to /dev/null, so that no solve shows it."""
     if _QUIET["done"]:
         return
-    import highspy
 
     try:
         with _stdout_to_devnull():
@@ -45,8 +47,6 @@ def silence_highs_banner() -> None:
 
 def new_highs():
     """A `highspy.Highs` with all output off."""
-    import highspy
-
     silence_highs_banner()
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
@@ -60,7 +60,6 @@ class DenseLP:
     """
 
     def __init__(self, a, row_lo, row_hi, col_lo, col_hi):
-        import highspy
 
         a = np.asarray(a, dtype=np.float64)
         self.n_col = a.shape[1]
@@ -89,7 +88,6 @@ class DenseLP:
         failure from the previous basis, seen once on SimBench MV) is retried once from
         scratch.
         """
-        import highspy
 
         h = self.highs
         h.changeObjectiveSense(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -66,7 +68,6 @@ def read_npz(path: str | os.PathLike, what: str) -> tuple[dict[str, Any], dict[s
 
 def array_digest(*arrays: np.ndarray) -> str:
     """A SHA-256 digest of array bytes (to detect silent corruption)."""
-    import hashlib
 
     h = hashlib.sha256()
     for a in arrays:
@@ -79,7 +80,6 @@ def array_digest(*arrays: np.ndarray) -> str:
 
 def file_digest(path: str | os.PathLike) -> str:
     """The SHA-256 digest of a file's bytes."""
-    import hashlib
 
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -95,8 +95,6 @@ def fields_digest(module) -> str:
     Any field added later is covered without a change here, so a cache keyed on it can
     never miss a field that changes a result.
     """
-    import dataclasses
-    import hashlib
 
     h = hashlib.sha256(type(module).__name__.encode())
     for f in dataclasses.fields(module):
@@ -113,7 +111,6 @@ def fields_digest(module) -> str:
 
 def json_digest(record: dict) -> str:
     """The SHA-256 digest of a JSON record (keys sorted), to detect edits and corruption."""
-    import hashlib
 
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
@@ -140,9 +137,12 @@ def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None
         raise ValueError(f"{str(path)!r} is missing array {e}.") from e
     if array_digest(*out) != meta.get("digest"):
         raise ValueError(f"{str(path)!r} is corrupted: its arrays do not match their digest.")
-    if feeder is not None and meta.get("feeder_hash") != feeder.fingerprint():
-        raise ValueError(
-            f"{str(path)!r} was made for feeder {meta.get('feeder_name')!r} "
-            f"(hash {meta.get('feeder_hash')}), not for {feeder.name!r} (hash {feeder.fingerprint()})."
-        )
+    if feeder is not None:
+        if not feeder.made_for(meta.get("feeder_hash")):
+            raise ValueError(
+                f"{str(path)!r} was made for feeder {meta.get('feeder_name')!r} "
+                f"(hash {meta.get('feeder_hash')}), not for {feeder.name!r} "
+                f"(hash {feeder.fingerprint()})."
+            )
+        meta["feeder_hash"] = feeder.fingerprint()  # an earlier release's stamp: today's
     return meta, out

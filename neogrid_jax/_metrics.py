@@ -10,10 +10,6 @@ import numpy as np
 from ._data import Dataset
 
 
-class SolveError(RuntimeError):
-    """A solve that an evaluation relies on failed (no equilibrium, no optimum, ...)."""
-
-
 @dataclasses.dataclass(frozen=True)
 class Table:
     """A results table: `columns`, and `rows` of (label, values)."""

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sys
 
+from tqdm.auto import tqdm
+
 
 def progress_enabled(progress: bool | None) -> bool:
     """`progress`, or (for `None`) whether standard error is a terminal."""
@@ -14,6 +16,5 @@ def progress_enabled(progress: bool | None) -> bool:
 
 def progress_bar(iterable=None, *, progress: bool | None, **kwargs):
     """A tqdm bar, disabled off a terminal unless `progress=True`."""
-    from tqdm.auto import tqdm
 
     return tqdm(iterable, disable=not progress_enabled(progress), **kwargs)

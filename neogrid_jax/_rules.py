@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._feeder import Feeder
-from ._opendss import MultiphaseFeeder
+from ._errors import renamed
+from ._grids.base import AbstractFeeder
+from ._powerflow.linear import der_row_sums, linear_model
 
 V_REF_BOUNDS = (0.95, 1.05)
 DELTA_MAX = 0.03
@@ -85,36 +86,17 @@ class VoltVarRule(eqx.Module):
         return cls(v_ref, delta, sigma, q[..., 0])
 
 
-@eqx.filter_jit
-def stability_row_sums(feeder: Feeder) -> Float[Array, " d"]:
-    """`sum_{j in D} |X_ij|` for each DER i (p.u. per MVAr), in O(N) tree passes.
-
-    `X_ij >= 0` is the reactance of the path shared by buses i and j, so the row sum is
-    `sum_{branches e on the path of i} x_e * (number of DERs below e) / base_mva`: DER
-    counts are accumulated from the leaves up, then path sums from the root down. For a
-    multiphase feeder, the dense row sums of the linear model's `X` at the DER ports.
-    """
-    if isinstance(feeder, MultiphaseFeeder):
-        d = feeder.der_port
-        return jnp.sum(jnp.abs(feeder.X[d][:, d]), axis=1)
-    parent = np.asarray(feeder.parent_static)
-    order = np.asarray(feeder.order)
-    levels = feeder.levels
-    cnt = jnp.zeros(feeder.n_bus, feeder.x.dtype).at[feeder.der_buses].add(1.0)
-    for k in reversed(range(1, len(levels) - 1)):
-        idx = order[levels[k] : levels[k + 1]]
-        cnt = cnt.at[parent[idx]].add(cnt[idx])
-    acc = feeder.x * cnt / feeder.base_mva
-    for k in range(1, len(levels) - 1):
-        idx = order[levels[k] : levels[k + 1]]
-        acc = acc.at[idx].add(acc[parent[idx]])
-    return acc[feeder.der_buses]
+def stability_row_sums(feeder: AbstractFeeder) -> Float[Array, " d"]:
+    """`sum_{j in D} |X_ij|` for each DER i (p.u. per MVAr), `X` the feeder's linear
+    model's reactive sensitivities ([`neogrid_jax.linear_model`][]): O(N) tree passes on a
+    radial feeder, the dense row sums on a multiphase one."""
+    return der_row_sums(feeder)
 
 
-def spectral_radius(rule: VoltVarRule, feeder: Feeder) -> Float[Array, ""]:
-    """Spectral radius of `diag(alpha) X_DD` (< 1 means a contractive LinDistFlow loop)."""
+def spectral_radius(rule: VoltVarRule, feeder: AbstractFeeder) -> Float[Array, ""]:
+    """Spectral radius of `diag(alpha) X_DD` (< 1 means a contractive linear-model loop)."""
     d = feeder.der_buses
-    m = rule.alpha[:, None] * feeder.X[d][:, d]
+    m = rule.alpha[:, None] * linear_model(feeder).X[d][:, d]
     return jnp.max(jnp.abs(jnp.linalg.eigvals(m)))
 
 
@@ -225,7 +207,7 @@ def _project_polytope(x, q_hat, c):
     return jnp.take_along_axis(cand, jnp.argmin(dist, axis=1)[:, None, None], axis=1)[:, 0]
 
 
-def project_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1) -> VoltVarRule:
+def project_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1) -> VoltVarRule:
     """The Euclidean projection onto the IEEE 1547 bounds and the stability set.
 
     Per DER the constraints on `(delta, sigma, q_bar)` form a convex polytope: the polygon
@@ -264,7 +246,7 @@ def project_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1) -> VoltVar
 
 
 @eqx.filter_jit
-def _project_rule(rule: VoltVarRule, feeder: Feeder, eps: float) -> VoltVarRule:
+def _project_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float) -> VoltVarRule:
     v_ref = jnp.clip(rule.v_ref, *V_REF_BOUNDS)
     c = (1.0 - eps) / stability_row_sums(feeder)
     x = jnp.stack([rule.delta, rule.sigma, rule.q_bar], axis=1)
@@ -275,13 +257,16 @@ def _project_rule(rule: VoltVarRule, feeder: Feeder, eps: float) -> VoltVarRule:
     return VoltVarRule(v_ref, delta, sigma, q_bar)
 
 
-def check_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1, tol: float = 1e-9) -> dict:
-    """Which IEEE 1547 bounds and stability constraints a rule violates (by more than `tol`).
+def check_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1, slack: float = 1e-9,
+               *, tol: float | None = None) -> dict:  # fmt: skip
+    """Which IEEE 1547 bounds and stability constraints a rule violates (by more than
+    `slack`, in the constraint's own unit; `tol` is its deprecated old name).
 
     **Returns:**
 
     A dict `name -> number of DERs violating it`; all zero for a feasible rule.
     """
+    tol = renamed(slack, tol, "check_rule(tol=...)", "check_rule(slack=...)", 1e-9)
     r = jax.tree.map(np.asarray, rule)
     qh = np.asarray(feeder.q_hat)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))
@@ -294,7 +279,7 @@ def check_rule(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1, tol: float =
     }
 
 
-def ieee1547_default(feeder: Feeder, eps: float = 0.1) -> VoltVarRule:
+def ieee1547_default(feeder: AbstractFeeder, eps: float = 0.1) -> VoltVarRule:
     """The "Initial weights" rule: IEEE 1547-2018 Category B shape, projected.
 
     V1..V4 = 0.92, 0.98, 1.02, 1.08 p.u. (`v_ref = 1`, `delta = 0.02`, `sigma = 0.08`),

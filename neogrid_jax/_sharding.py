@@ -23,6 +23,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 BATCH_AXIS = "batch"
@@ -116,6 +117,20 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched):
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
+def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched):
+    """Map `fn` over the leading axis in chunks of `chunk_size`, split across `mesh`.
+
+    Each chunk is one vectorised solve that stops when its own scenarios are done.
+    """
+    mesh = resolve_mesh(mesh)
+    chunk = max(1, min(chunk_size, -(-batched[0].shape[0] // mesh.size)))
+
+    def local(*xs):
+        return jax.lax.map(lambda args: fn(*args), xs, batch_size=chunk)
+
+    return sharded_map(local, mesh, *batched)
+
+
 def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):
     """The mean of every entry of `fn(params, *batch) -> per-example values (B, ...)`.
 
@@ -179,7 +194,5 @@ def gather(x):
     (`jax.experimental.multihost_utils.process_allgather`); others are copied.
     """
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        from jax.experimental import multihost_utils
-
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)

@@ -1,12 +1,15 @@
-"""Power-flow surrogates `v = f(p, q)`: LinDistFlow, least squares and a ReLU network.
+"""Power-flow surrogates fitted to data `v = f(p, q)`: least squares and a ReLU network.
 
 Every surrogate is an `eqx.Module` called as `model(p, q)` on net loads (MW / MVAr) with
-any leading batch dimensions; pure, jittable, vmappable and differentiable.
+any leading batch dimensions; pure, jittable, vmappable and differentiable. (The linear
+models built from the feeder alone, LinDistFlow and its multiphase counterpart, are in
+[`neogrid_jax._powerflow.linear`][].)
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -16,51 +19,12 @@ import optax
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._checks import check_pq
 from ._data import Dataset
-from ._feeder import Feeder
+from ._errors import deprecated
+from ._grids.base import AbstractFeeder
+from ._progress import progress_bar
 from ._sharding import resolve_mesh, sharded_mean
-
-
-def _check_pq(n: int, p, q):
-    p = jnp.asarray(p)
-    q = jnp.asarray(q)
-    if p.shape != q.shape or p.ndim < 1 or p.shape[-1] != n:
-        raise ValueError(
-            f"`p` and `q` must have one shape (..., {n}); got {p.shape} and {q.shape}."
-        )
-    return p, q
-
-
-class LinDistFlow(eqx.Module):
-    """The LinDistFlow model `v = v0 - R p - X q` built from the feeder alone.
-
-    **Arguments:**
-
-    - `feeder`: the [`neogrid_jax.Feeder`][]; `R`, `X` are its common-path sensitivities.
-    """
-
-    R: Float[Array, "n n"]
-    X: Float[Array, "n n"]
-    v0: float = eqx.field(static=True)
-    feeder_hash: str = eqx.field(static=True)
-
-    def __init__(self, feeder: Feeder | None = None, *, R=None, X=None, v0=1.0, feeder_hash=""):
-        if feeder is not None:
-            R, X, v0, feeder_hash = feeder.R, feeder.X, feeder.v0, feeder.fingerprint()
-        if R is None or X is None:
-            raise ValueError("LinDistFlow needs a `feeder` (or `R` and `X`).")
-        self.R = jnp.asarray(R)
-        self.X = jnp.asarray(X)
-        self.v0 = float(v0)
-        self.feeder_hash = feeder_hash
-
-    @property
-    def n_bus(self) -> int:
-        return int(self.R.shape[0])
-
-    def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
-        p, q = _check_pq(self.n_bus, p, q)
-        return self.v0 - p @ self.R.T - q @ self.X.T
 
 
 class LeastSquares(eqx.Module):
@@ -75,7 +39,7 @@ class LeastSquares(eqx.Module):
         return int(self.b.shape[0])
 
     def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
-        p, q = _check_pq(self.n_bus, p, q)
+        p, q = check_pq(p, q, self.n_bus, leading=True)
         return jnp.concatenate([p, q], axis=-1) @ self.W.T + self.b
 
 
@@ -110,7 +74,7 @@ class MLP(eqx.Module):
         return h @ self.weights[-1].T + self.biases[-1]
 
     def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
-        p, q = _check_pq(self.n_bus, p, q)
+        p, q = check_pq(p, q, self.n_bus, leading=True)
         x = jnp.concatenate([p, q], axis=-1)
         z = (x - self.x_min) / (self.x_max - self.x_min)
         return self.y_min + (self.y_max - self.y_min) * self.scaled(z)
@@ -220,12 +184,13 @@ def fit_mlp(
     learning_rate: float = 3e-3,
     final_learning_rate: float = 1e-5,
     ls_units: int = 16,
-    progress: bool = True,
-    return_history: bool = False,
+    progress: bool | None = None,
+    callback: Callable[[int, float], None] | None = None,
     mesh: Mesh | None = None,
     stability: float = 0.0,
-    feeder: Feeder | None = None,
-):
+    feeder: AbstractFeeder | None = None,
+    return_history: bool | None = None,
+) -> MLP:
     """Train the ReLU network surrogate with Adam on min-max scaled data.
 
     Mini-batches are drawn uniformly with replacement; the learning rate follows a cosine
@@ -242,8 +207,10 @@ def fit_mlp(
         rank-`ls_units` copy of the least-squares map (its leading singular directions),
         with the other units' output weights at zero: training starts from the affine fit
         and learns the nonlinear correction. 0 for a plain random start.
-    - `progress`: show a progress bar.
-    - `return_history`: also return the loss history (mean scaled MSE per chunk).
+    - `progress`: show a progress bar (default: only on a terminal).
+    - `callback`: called as `callback(step, loss)` after every chunk of 1,000 steps (or
+        fewer, the last), with the chunk's mean scaled MSE (without the penalty): the
+        loss history, without changing what `fit_mlp` returns.
     - `mesh`: a `jax.sharding.Mesh` whose devices share each mini-batch (data parallel,
         parameters replicated; default: every local device).
     - `stability`: weight of a ReLU-stability penalty for faster VVO MILPs (Xiao et al.,
@@ -257,11 +224,12 @@ def fit_mlp(
         solve time.
     - `feeder`: the feeder whose DER buses and var limits span the VVO box (only with
         `stability`).
+    - `return_history`: deprecated; pass a `callback` instead (with `True`, the old
+        `(mlp, history)` pair is still returned for one release).
 
     **Returns:**
 
-    An [`neogrid_jax.MLP`][], or `(mlp, history)` with `return_history=True` (the history
-    is the scaled MSE, without the penalty).
+    An [`neogrid_jax.MLP`][].
     """
     x, y = _training_arrays(train)
     hidden = (hidden,) if isinstance(hidden, int) else tuple(int(h) for h in hidden)
@@ -280,7 +248,7 @@ def fit_mlp(
             raise ValueError(
                 f"`feeder` has {feeder.n_bus} buses but `train` has {x.shape[1] // 2}."
             )
-        if train.feeder_hash and feeder.fingerprint() != train.feeder_hash:
+        if train.feeder_hash and not feeder.made_for(train.feeder_hash):
             raise ValueError(
                 "`feeder` is not the feeder `train` was made for (its fingerprint differs): "
                 "its DERs and var limits would span another VVO box."
@@ -342,19 +310,23 @@ def fit_mlp(
         (tr, state), losses = jax.lax.scan(step, (tr, state), keys)
         return tr, state, jnp.mean(losses)
 
-    from tqdm.auto import tqdm
-
     chunk = min(1000, steps)
     n_chunks = -(-steps // chunk)
     keys = jax.random.split(batch_key, n_chunks * chunk)
     keys = keys.reshape((n_chunks, chunk) + keys.shape[1:])
     history = []
-    bar = tqdm(range(n_chunks), desc="fit_mlp", disable=not progress, unit="kstep")
+    bar = progress_bar(range(n_chunks), progress=progress, desc="fit_mlp", unit="kstep")
     for c in bar:
         # optax's schedules mix integer step counts with floats internally.
         with jax.numpy_dtype_promotion("standard"):
             trainable, state, loss = run_chunk(trainable, state, keys[c])
         history.append(float(loss))
         bar.set_postfix(scaled_mse=f"{history[-1]:.2e}")
+        if callback is not None:
+            callback(min((c + 1) * chunk, steps), history[-1])
     model = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, trainable)
-    return (model, np.asarray(history)) if return_history else model
+    if return_history is not None:
+        deprecated("fit_mlp(return_history=...)", "fit_mlp(callback=...)")
+        if return_history:
+            return model, np.asarray(history)
+    return model

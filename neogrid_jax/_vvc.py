@@ -2,23 +2,29 @@
 
 from __future__ import annotations
 
+import copy
 import time
+import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pandapower as pp
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray
+from pandapower.control import DERController
+from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 
+from ._checks import check_pq
 from ._data import Dataset
-from ._feeder import Feeder
+from ._errors import SolveError, deprecated, renamed
 from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, ResultCoded, fixed_point
-from ._metrics import SolveError, Table, deviation_table
-from ._multiphase import ExactMultiphase, ZBus3ph, exact_voltages
-from ._opendss import MultiphaseFeeder
-from ._powerflow import ExactPowerFlow, ZBusMap, chunked, physical_result
+from ._grids.base import AbstractFeeder
+from ._grids.radial import Feeder
+from ._metrics import Table, deviation_table
+from ._powerflow.base import ExactPowerFlow, exact_power_flow, power_flow_map
 from ._progress import progress_bar
 from ._rules import (
     DELTA_MAX,
@@ -31,7 +37,7 @@ from ._rules import (
     project_rule,
     stability_row_sums,
 )
-from ._sharding import resolve_mesh, sharded_mean
+from ._sharding import chunked, resolve_mesh, sharded_mean
 
 CLOSED_LOOP_SOLVER = Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
 
@@ -54,80 +60,57 @@ def _is_exact(model) -> bool:
         if model != "ac":
             raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
         return True
-    if isinstance(model, ExactPowerFlow | ExactMultiphase):
+    if isinstance(model, ExactPowerFlow):
         return True
     if not callable(model):
         raise ValueError("`model` must be callable as `model(p, q) -> v`, or 'ac'.")
     return False
 
 
-def _check_rule_feeder(rule: VoltVarRule, feeder: Feeder):
+def _check_rule_feeder(rule: VoltVarRule, feeder: AbstractFeeder):
     if not isinstance(rule, VoltVarRule):
         raise ValueError(f"`rule` must be a VoltVarRule, got {type(rule).__name__}.")
     if rule.n_der != feeder.n_der:
         raise ValueError(f"The rule has {rule.n_der} DERs but the feeder has {feeder.n_der}.")
 
 
-def _check_pq(feeder: Feeder, p, q):
-    p, q = jnp.asarray(p), jnp.asarray(q)
-    n = feeder.n_bus
-    if p.shape != q.shape or p.shape[-1:] != (n,) or p.ndim > 2:
-        raise ValueError(
-            f"`p` and `q` must have shape ({n},) or (B, {n}); got {p.shape}, {q.shape}."
-        )
-    if p.ndim == 2 and p.shape[0] == 0:
-        raise ValueError(f"`p` and `q` have an empty batch: shape {p.shape}.")
-    return p, q
-
-
-def _loop(model, feeder: Feeder):
-    """`(fn, x0, volts)`: the closed-loop map on its iterate, its start, and |V| of it.
+def _loop(model, feeder: AbstractFeeder):
+    """`(fn, start, volts, check)`: the closed-loop map on its iterate, its start, |V| per
+    bus of an iterate, and the check of a solve's result there.
 
     With a surrogate the iterate is the voltage vector and one step evaluates the model.
-    With the exact power flow the iterate is the complex voltage (as a real vector) and
-    one step is a single power-flow sweep at the rule's current injections: the loop and
-    the power flow converge together, to the same equilibrium as a power flow solved to
-    convergence inside every loop step, at a fraction of the cost.
+    With the exact power flow the iterate is the power flow's own (complex voltages as a
+    real vector) and one step is a single power-flow step at the rule's current
+    injections (the feeder kind's [`power_flow_map`][]): the loop and the power flow
+    converge together, to the same equilibrium as a power flow solved to convergence
+    inside every loop step, at a fraction of the cost.
     """
     der = feeder.der_buses
-    if _is_exact(model) and isinstance(feeder, MultiphaseFeeder):
-        zmap3 = ZBus3ph(feeder, der=False, net=True)
-        ones = jnp.ones(feeder.n_load)
-
-        def fn3(x, args):
-            rule, p, q = args
-            q_net = q.at[der].add(-rule(zmap3.port_pu(x)[der]))
-            return zmap3(x, zmap3.prepare(ones, net_p=p, net_q=q_net))
-
-        return fn3, zmap3.start, zmap3.port_pu, None
     if _is_exact(model):
-        zmap = ZBusMap(feeder)
-
-        def volts(x):
-            return jnp.abs(zmap.voltage(x))
+        pmap = power_flow_map(feeder)
 
         def fn(x, args):
             rule, p, q = args
-            return zmap(x, p, q.at[der].add(-rule(volts(x)[der])))
+            return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])))
 
-        return fn, zmap.start, volts, zmap.voltage
+        return fn, pmap.start, pmap.volts, pmap.result
 
     def fn_model(v, args):
         rule, p, q = args
         return model(p, q.at[der].add(-rule(v[der])))
 
-    return fn_model, lambda: jnp.ones(feeder.n_bus), lambda v: v, None
+    return fn_model, lambda: jnp.ones(feeder.n_bus), lambda v: v, lambda result, v: result
 
 
 def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size):
     """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device."""
-    fn, start, volts, voltage = _loop(model, feeder)
+    fn, start, volts, check = _loop(model, feeder)
 
     def one(p1, q1):
         x0 = start().astype(p1.dtype)
         sol = fixed_point(fn, x0, (rule, p1, q1), solver=solver, throw=throw)
         v = volts(sol.value)
-        result = sol.result if voltage is None else physical_result(sol.result, voltage(sol.value))
+        result = check(sol.result, sol.value)
         result = RESULTS.where(
             (result == RESULTS.successful) & ~jnp.all(jnp.isfinite(v)), RESULTS.nonfinite, result
         )
@@ -141,7 +124,7 @@ def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size):
 @eqx.filter_jit
 def closed_loop(
     model,
-    feeder: Feeder,
+    feeder: AbstractFeeder,
     rule: VoltVarRule,
     p: Float[Array, "*batch n"],
     q: Float[Array, "*batch n"],
@@ -181,7 +164,7 @@ def closed_loop(
     """
     _is_exact(model)
     _check_rule_feeder(rule, feeder)
-    p, q = _check_pq(feeder, p, q)
+    p, q = check_pq(p, q, feeder.n_bus)
     solver = CLOSED_LOOP_SOLVER if solver is None else solver
 
     def one(pp, qq):
@@ -194,7 +177,7 @@ def closed_loop(
     return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 
-def unrolled_loop(model, feeder: Feeder, rule: VoltVarRule, p, q, steps: int):
+def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps: int):
     """`steps` iterations of the closed loop from a flat start (the RNN-style baseline).
 
     With `model="ac"` each iteration is one power-flow sweep of the joint iteration that
@@ -238,7 +221,7 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
     A scalar.
     """
     _is_exact(model)
-    p, q = _check_pq(feeder, p, q)
+    p, q = check_pq(p, q, feeder.n_bus)
     solver = CLOSED_LOOP_SOLVER if solver is None else solver
     if p.ndim != 2:
         return jnp.mean(
@@ -269,15 +252,18 @@ def _scenarios(scenarios):
     return p, q
 
 
-def active_constraints(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1,
-                       tol: float = 1e-9) -> dict[str, int]:  # fmt: skip
-    """How many DERs of `rule` sit on each kind of bound of the feasible set.
+def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1,
+                       slack: float = 1e-9, *, tol: float | None = None) -> dict[str, int]:  # fmt: skip
+    """How many DERs of `rule` sit on each kind of bound of the feasible set (within
+    `slack`; `tol` is its deprecated old name).
 
     **Returns:**
 
     A dict: `v_ref` (at 0.95 or 1.05), `delta` (at 0 or 0.03), `sigma` (at `delta + 0.02`
     or 0.18), `q_bar` (at 0 or `q_hat`), `stability` (on `q_bar = c_i (sigma - delta)`).
     """
+    tol = renamed(slack, tol, "active_constraints(tol=...)", "active_constraints(slack=...)",
+                  1e-9)  # fmt: skip
     r = jax.tree.map(np.asarray, rule)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))
     act = dict(
@@ -292,7 +278,7 @@ def active_constraints(rule: VoltVarRule, feeder: Feeder, eps: float = 0.1,
 
 def train_vvc(
     model,
-    feeder: Feeder,
+    feeder: AbstractFeeder,
     scenarios,
     *,
     method: str = "deq",
@@ -393,7 +379,7 @@ def train_vvc(
     return rule, history
 
 
-def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1,
+def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float = 0.1,
                  limits: bool = False, mesh: Mesh | None = None) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 3: closed-loop equilibria of each rule on the exact AC power flow.
 
@@ -439,7 +425,8 @@ def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1,
                 f"converge: {why}"
             )
         voltages[label] = np.asarray(sol.v)
-    v0, ok = exact_voltages(feeder, p, q, mesh=mesh)
+    none = exact_power_flow(feeder, p, q, mesh=mesh)
+    v0, ok = none.v, none.converged
     if not bool(jnp.all(ok)):
         raise SolveError("The uncontrolled AC power flow of a scenario did not converge.")
     voltages["No correction"] = np.asarray(v0)
@@ -450,12 +437,6 @@ def evaluate_vvc(feeder: Feeder, rules: dict, scenarios, *, eps: float = 0.1,
 
 def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):
     """A copy of `net` with one load per feeder bus and a `DERController` per DER."""
-    import copy
-
-    import pandapower as pp
-    from pandapower.control import DERController
-    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
-
     net = copy.deepcopy(net)
     # Every element that injects or draws power is replaced by the per-bus net loads:
     # loads, static generators and storage (a storage unit left in place would count
@@ -476,8 +457,13 @@ def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: floa
     return net, loads, sgens
 
 
-def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
-                           damping: float = 1.5, max_steps: int = 300) -> np.ndarray:  # fmt: skip
+def _controllers_converged(net) -> bool:
+    """Whether every controller of `net` reports convergence after `run_control`."""
+    return all(bool(ctrl.is_converged(net)) for ctrl in net.controller.object)
+
+
+def pandapower_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *, damping: float = 1.5,
+                    max_steps: int = 300) -> ClosedLoopSolution:  # fmt: skip
     """The same closed loop run by pandapower's own `DERController` with a `QVCurve`.
 
     An independent cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"`: DERs
@@ -489,7 +475,7 @@ def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
 
     **Arguments:**
 
-    - `net`: the pandapower network the feeder was built from.
+    - `net`: the pandapower network the (radial) feeder was built from.
     - `feeder`, `rule`: as for `closed_loop`.
     - `p`, `q`: net loads (MW / MVAr), `(N,)` for one scenario or `(T, N)` for several,
         each solved from pandapower's own start.
@@ -497,18 +483,15 @@ def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
 
     **Returns:**
 
-    The equilibrium voltage magnitudes in feeder order, `(N,)` or `(T, N)`.
+    A [`neogrid_jax.ClosedLoopSolution`][]: pandapower's equilibrium voltages in feeder
+    order and its DERs' vars, `(N,)` or `(T, N)`; `result` `successful` where pandapower's
+    controllers converged, `max_steps_reached` where they did not (with `steps` pandapower's
+    own count, not kept: zero).
     """
-    import warnings
-
-    import pandapower as pp
-
     _check_rule_feeder(rule, feeder)
-    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-    if p.shape != q.shape or p.shape[-1] != feeder.n_bus or p.ndim > 2:
-        raise ValueError(f"`p` and `q` must have shape (N,) or (T, N) with N = {feeder.n_bus}.")
-    net, loads, _ = _pandapower_der_net(net, feeder, rule, damping=damping)
-    out = []
+    p, q = check_pq(p, q, feeder.n_bus, numpy=True, what=f"feeder {feeder.name!r}")
+    net, loads, sgens = _pandapower_der_net(net, feeder, rule, damping=damping)
+    volts, vars_, ok = [], [], []
     for pk, qk in zip(np.atleast_2d(p), np.atleast_2d(q)):
         net.load.loc[loads, "p_mw"] = pk
         net.load.loc[loads, "q_mvar"] = qk
@@ -516,5 +499,24 @@ def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
             warnings.simplefilter("ignore")
             pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="auto", max_iteration=50,
                      run_control=True, max_iter=max_steps)  # fmt: skip
-        out.append(net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy())
-    return np.stack(out) if p.ndim == 2 else out[0]
+        volts.append(net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy())
+        vars_.append(net.res_sgen.q_mvar.loc[sgens].to_numpy())
+        ok.append(bool(net.converged) and _controllers_converged(net))
+    one = p.ndim == 1
+    pick = (lambda a: a[0]) if one else np.stack
+
+    def code(good):
+        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
+
+    result = code(jnp.asarray(ok[0])) if one else jax.vmap(code)(jnp.asarray(ok))
+    return ClosedLoopSolution(jnp.asarray(pick(volts)), jnp.asarray(pick(vars_)), result,
+                              jnp.zeros(() if one else (len(ok),), jnp.int32))  # fmt: skip
+
+
+def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
+                           damping: float = 1.5, max_steps: int = 300) -> np.ndarray:  # fmt: skip
+    """Deprecated: [`neogrid_jax.pandapower_loop`][] returns a `ClosedLoopSolution`; this
+    returns only its voltages, as an array."""
+    deprecated("pandapower_closed_loop", "pandapower_loop")
+    return np.asarray(pandapower_loop(net, feeder, rule, p, q, damping=damping,
+                                      max_steps=max_steps).v)  # fmt: skip

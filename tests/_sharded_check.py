@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
+from neogrid_jax import internal  # noqa: E402
 
 
 def maxdiff(a, b):
@@ -34,8 +35,8 @@ def main():
     two = ng.default_mesh()
     out = {"devices": len(devices), "default_mesh_size": int(two.size)}
     feeder = ng.ieee33()
-    p, q = ng._data.sample_loads(feeder, 301, seed=3)
-    for method, n in (("dense", 300), ("sweep", 301)):  # 301: exercises the padding
+    p, q = internal.sample_loads(feeder, 301, seed=3)
+    for method, n in (("dense", 300), ("tree", 301)):  # 301: exercises the padding
         a = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=one)
         b = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=two)
         out[f"pf_{method}"] = maxdiff(a.v, b.v)

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 import neogrid_jax as ng
+from neogrid_jax import internal
 
 
 @pytest.fixture(scope="module")
@@ -93,12 +94,12 @@ def test_q_scale_errors_and_effect():
     n = feeder.n_bus
     for bad in (np.ones(n - 1), -np.ones(n), np.full(n, np.nan)):
         with pytest.raises(ValueError, match="q_scale"):
-            ng._data.sample_loads(feeder, 2, seed=0, q_scale=bad)
+            internal.sample_loads(feeder, 2, seed=0, q_scale=bad)
     with pytest.raises(ValueError, match="q_scale"):  # checked even without a perturbation
-        ng._data.sample_loads(feeder, 2, seed=0, q_perturbation=None, q_scale=np.ones(3))
-    _, q1 = ng._data.sample_loads(feeder, 4, seed=0)
-    _, q0 = ng._data.sample_loads(feeder, 4, seed=0, q_scale=np.zeros(n))
-    _, q2 = ng._data.sample_loads(feeder, 4, seed=0, q_scale=np.full(n, 2.0))
+        internal.sample_loads(feeder, 2, seed=0, q_perturbation=None, q_scale=np.ones(3))
+    _, q1 = internal.sample_loads(feeder, 4, seed=0)
+    _, q0 = internal.sample_loads(feeder, 4, seed=0, q_scale=np.zeros(n))
+    _, q2 = internal.sample_loads(feeder, 4, seed=0, q_scale=np.full(n, 2.0))
     np.testing.assert_allclose(q2 - q0, 2 * (q1 - q0))  # the perturbation scales linearly
 
 

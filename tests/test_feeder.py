@@ -5,6 +5,7 @@ import pytest
 from helpers import quiet_pandapower_network
 
 import neogrid_jax as ng
+from neogrid_jax import internal
 
 
 def test_ieee33_defaults():
@@ -85,18 +86,18 @@ def test_fingerprint_changes_with_data():
 def test_load_scaled_feeders():
     base = ng.ieee33()
     s33 = np.abs(np.asarray(base.p_nom) + 1j * np.asarray(base.q_nom))
-    assert np.isclose(s33.mean(), ng._feeder.IEEE33_MEAN_BUS_MVA, rtol=1e-12)
+    assert np.isclose(s33.mean(), internal.IEEE33_MEAN_BUS_MVA, rtol=1e-12)
     for name, n_bus, n_der in (("cigre-mv", 14, 11), ("cigre-lv", 40, 13)):
         f = ng.feeder_by_name(name)
         assert (f.n_bus, f.n_der) == (n_bus, n_der)
         d = np.asarray(f.der_buses)
         s = np.abs(np.asarray(f.p_nom) + 1j * np.asarray(f.q_nom))[d]
-        np.testing.assert_allclose(np.asarray(f.q_hat), ng._feeder.VAR_PER_LOAD_MVA * s)
+        np.testing.assert_allclose(np.asarray(f.q_hat), internal.VAR_PER_LOAD_MVA * s)
         np.testing.assert_allclose(np.asarray(f.q_max), np.asarray(f.q_hat))
         np.testing.assert_allclose(np.asarray(f.q_min), -np.asarray(f.q_hat) / 6)
         scale = ng.der_load_scale(f)
         assert np.all(scale[np.setdiff1d(np.arange(n_bus), d)] == 0)
-        np.testing.assert_allclose(scale[d], s / ng._feeder.IEEE33_MEAN_BUS_MVA)
+        np.testing.assert_allclose(scale[d], s / internal.IEEE33_MEAN_BUS_MVA)
     with pytest.raises(ValueError, match="known feeders"):
         ng.feeder_by_name("ieee8500")
 
@@ -110,7 +111,7 @@ def test_load_scaled_limits_rejects_unloaded_der_bus():
 
 
 def test_stability_row_sums_match_dense():
-    from neogrid_jax._rules import stability_row_sums
+    from neogrid_jax.internal import stability_row_sums
 
     for f in (ng.ieee33(), ng.ieee33(der_buses="paper8"), ng.cigre_lv()):
         d = np.asarray(f.der_buses)

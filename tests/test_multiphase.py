@@ -52,8 +52,8 @@ def test_agrees_with_opendss(name):
     for method in ("dense", "tree"):  # the tree: IEEE 123's ungrounded bus 610 merged
         sol = ng.power_flow_3ph(feeder, method=method)
         assert bool(sol.converged), method
-        assert _rel(_ports(feeder, sol.v), ref) <= 1e-8, method
-        np.testing.assert_allclose(np.asarray(sol.v_port), np.abs(ref) / feeder.port_base,
+        assert _rel(_ports(feeder, sol.voltage), ref) <= 1e-8, method
+        np.testing.assert_allclose(np.asarray(sol.v), np.abs(ref) / feeder.port_base,
                                    rtol=1e-8)  # fmt: skip
     rng = np.random.default_rng(1)
     scenarios = [_scenario(feeder, rng) for _ in range(3)]
@@ -64,7 +64,7 @@ def test_agrees_with_opendss(name):
     for row, (scale, k, p, q) in enumerate(scenarios):
         ref = opendss_ports(path, feeder, load_scale=scale,
                             der=[feeder.der_names[i] for i in k], der_p=p[k], der_q=q[k])  # fmt: skip
-        assert _rel(_ports(feeder, batch.v[row]), ref) <= 1e-8
+        assert _rel(_ports(feeder, batch.voltage[row]), ref) <= 1e-8
 
 
 def test_feeder_data(ieee13):
@@ -82,8 +82,8 @@ def test_feeder_data(ieee13):
     # given taps are used as given
     other = ng.ieee13(taps={"reg1": 1.0, "reg2": 1.0, "reg3": 1.0})
     assert dict(other.taps) == {"reg1": 1.0, "reg2": 1.0, "reg3": 1.0}
-    v_nom = ng.power_flow_3ph(ieee13).v_pu
-    v_one = ng.power_flow_3ph(other).v_pu
+    v_nom = ng.power_flow_3ph(ieee13).v_node
+    v_one = ng.power_flow_3ph(other).v_node
     assert float(jnp.max(v_nom - v_one)) > 0.03  # the regulators raise the voltages
 
 
@@ -143,7 +143,7 @@ def test_gradients_match_finite_differences(ieee13, method):
     def loss(x):
         sol = ng.power_flow_3ph(ieee13, x["scale"], jnp.zeros(d), x["der_q"], x["net_p"],
                                 x["net_q"], method=method)  # fmt: skip
-        return jnp.sum(w * sol.v_pu**2)
+        return jnp.sum(w * sol.v_node**2)
 
     grads = jax.grad(loss)(x0)
     for key, idx, h in (("scale", (0, 4, 11), 1e-5), ("der_q", (0, 3, 9), 1e-6),
@@ -162,7 +162,7 @@ def test_gradients_match_finite_differences(ieee13, method):
 def test_non_converging_scenario_is_flagged(ieee13):
     sol = ng.power_flow_3ph(ieee13, jnp.stack([jnp.ones(15), jnp.full(15, 60.0)]))
     assert np.asarray(sol.converged).tolist() == [True, False]
-    assert bool(jnp.all(jnp.isnan(sol.v_pu[1]))) and bool(jnp.all(jnp.isfinite(sol.v_pu[0])))
+    assert bool(jnp.all(jnp.isnan(sol.v_node[1]))) and bool(jnp.all(jnp.isfinite(sol.v_node[0])))
 
 
 def test_non_finite_inputs_give_flagged_scenarios_never_numbers(ieee13):
@@ -171,11 +171,11 @@ def test_non_finite_inputs_give_flagged_scenarios_never_numbers(ieee13):
     sol = ng.power_flow_3ph(ieee13, scale)
     assert np.asarray(sol.converged).tolist() == [True, False, False]
     assert np.asarray(sol.result == ng.RESULTS.nonfinite).tolist() == [False, True, True]
-    assert bool(jnp.all(jnp.isnan(sol.v_port[1:]))) and bool(jnp.all(jnp.isnan(sol.v[1:])))
+    assert bool(jnp.all(jnp.isnan(sol.voltage[1:]))) and bool(jnp.all(jnp.isnan(sol.voltage[1:])))
     net = jnp.zeros((2, n)).at[1, 7].set(jnp.nan)
     sol = ng.power_flow_3ph(ieee13, net_p=net, net_q=jnp.zeros((2, n)))
     assert np.asarray(sol.converged).tolist() == [True, False]
-    assert bool(jnp.all(jnp.isnan(sol.v_port[1])))
+    assert bool(jnp.all(jnp.isnan(sol.v[1])))
 
 
 def test_replicated_copies_see_the_original_voltages(ieee13, ieee37):
@@ -185,13 +185,13 @@ def test_replicated_copies_see_the_original_voltages(ieee13, ieee37):
         assert big.n_node == 3 + 4 * rest.size and big.n_load == 4 * feeder.n_load
         a, b = ng.power_flow_3ph(feeder), ng.power_flow_3ph(big)
         for k in range(4):
-            part = np.asarray(b.v_pu)[3 + k * rest.size : 3 + (k + 1) * rest.size]
-            assert np.max(np.abs(part - np.asarray(a.v_pu)[rest])) <= 1e-8
+            part = np.asarray(b.v_node)[3 + k * rest.size : 3 + (k + 1) * rest.size]
+            assert np.max(np.abs(part - np.asarray(a.v_node)[rest])) <= 1e-8
         # ports are copied with the network (those on the source alone are shared)
         names = {n.split("#")[0] for n in big.port_names}
         assert names == set(feeder.port_names)
-        by_name = dict(zip(big.port_names, np.asarray(b.v_port)))
-        for name, v in zip(feeder.port_names, np.asarray(a.v_port)):
+        by_name = dict(zip(big.port_names, np.asarray(b.v)))
+        for name, v in zip(feeder.port_names, np.asarray(a.v)):
             for key in (name, f"{name}#0", f"{name}#3"):
                 if key in by_name:
                     assert abs(by_name[key] - v) <= 1e-8
@@ -252,8 +252,8 @@ def test_bad_import_options(ieee13):
     for bad in (-0.1, np.nan, [0.1, 0.2, 0.3], "lots"):
         with pytest.raises(ValueError, match="`q_hat`"):
             ng.from_opendss(IEEE13, der=["675.1", "692.3"], q_hat=bad)
-    with pytest.raises(ValueError, match="`q_ratio`"):
-        ng.ieee13(q_ratio=-1.0)
+    with pytest.raises(ValueError, match="`var_ratio`"):
+        ng.ieee13(var_ratio=-1.0)
     # `der=` without `q_hat`: 0.44 x the kVA of the load branches on each site, as the
     # docstring says (675.1: load 675a, 485 + j190 kVA; 671.1.2: a third of load 671,
     # 1155 + j660 kVA, delta), and a site on no load is refused rather than left at zero.
@@ -297,7 +297,10 @@ def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13):
     dense = ng.power_flow_3ph(ieee13, scale, p, q, method="dense")
     tree = ng.power_flow_3ph(ieee13, scale, p, q, method="tree")
     assert bool(dense.converged) and bool(tree.converged)
-    assert np.max(np.abs(np.asarray(tree.v - dense.v)) / np.abs(np.asarray(dense.v))) <= 1e-8
+    assert (
+        np.max(np.abs(np.asarray(tree.voltage - dense.voltage)) / np.abs(np.asarray(dense.voltage)))
+        <= 1e-8
+    )
     # Line-to-line inverters, against OpenDSS with the same injections.
     sites = ["671.1.2", "675.2.3", "692.3"]
     feeder = ng.from_opendss(IEEE13, der=sites, q_hat=0.1)
@@ -306,7 +309,7 @@ def test_tree_and_dense_agree_and_line_to_line_ders_match_opendss(ieee13):
     ref = opendss_ports(IEEE13, feeder, der=sites, der_p=p, der_q=q)
     for method in ("dense", "tree"):
         sol = ng.power_flow_3ph(feeder, None, p, q, method=method)
-        assert _rel(_ports(feeder, sol.v), ref) <= 1e-8, method
+        assert _rel(_ports(feeder, sol.voltage), ref) <= 1e-8, method
 
 
 @pytest.mark.parametrize("feeder_name", ["ieee13", "ieee37"])
@@ -325,7 +328,7 @@ def test_a_der_injection_is_a_net_load_at_its_port(feeder_name):
     a = ng.power_flow_3ph(feeder, None, p, q)
     b = ng.power_flow_3ph(feeder, net_p=net_p, net_q=net_q)
     assert bool(jnp.all(a.converged)) and bool(jnp.all(b.converged))
-    np.testing.assert_allclose(np.asarray(b.v_port), np.asarray(a.v_port), rtol=1e-11)
+    np.testing.assert_allclose(np.asarray(b.v), np.asarray(a.v), rtol=1e-11)
 
 
 @pytest.mark.parametrize("edit, region", [
@@ -347,9 +350,9 @@ def test_load_laws_in_every_voltage_region_match_opendss(ieee13, tmp_path, edit,
     feeder = ng.from_opendss(path, taps=dict(ieee13.taps))
     sol = ng.power_flow_3ph(feeder)
     assert bool(sol.converged)
-    assert _rel(_ports(feeder, sol.v), opendss_ports(path, feeder)) <= 1e-8
+    assert _rel(_ports(feeder, sol.voltage), opendss_ports(path, feeder)) <= 1e-8
     a, b = np.asarray(feeder.load_a), np.asarray(feeder.load_b)
-    v = np.asarray(sol.v)
+    v = np.asarray(sol.voltage)
     vm = np.abs(v[a] - np.where(b >= 0, v[np.maximum(b, 0)], 0.0)) / np.asarray(feeder.load_vbase)
     lo, vmin, vmax = (np.asarray(x) for x in (feeder.load_vlow, feeder.load_vmin, feeder.load_vmax))
     inside = {"low": vm < lo, "interpolated": (vm > lo) & (vm < vmin), "high": vm > vmax,
@@ -374,7 +377,7 @@ def test_linear_model_is_the_derivative_at_no_load(feeder_name):
     empty = dataclasses.replace(feeder, load_s=jnp.zeros_like(feeder.load_s))
     v0, r, x = ng.linear_model_3ph(empty)
     zero = jnp.zeros(feeder.n_port)
-    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v_port,
+    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v,
                                atol=1e-10)  # fmt: skip
     for i in np.linspace(5, feeder.n_port - 5, 3).astype(int):
         for mat, which in ((r, 0), (x, 1)):
@@ -382,7 +385,7 @@ def test_linear_model_is_the_derivative_at_no_load(feeder_name):
             def volts(t, i=i, which=which):
                 pq = [zero, zero]
                 pq[which] = zero.at[i].set(t)
-                return ng.power_flow_3ph(empty, net_p=pq[0], net_q=pq[1]).v_port
+                return ng.power_flow_3ph(empty, net_p=pq[0], net_q=pq[1]).v
 
             fd = (volts(1e-4) - volts(-1e-4)) / 2e-4
             np.testing.assert_allclose(-np.asarray(mat[:, i]), np.asarray(fd), atol=1e-6)
@@ -403,12 +406,12 @@ def test_pvsystems_and_generators_become_der_sites(ieee13, tmp_path):
         np.asarray(feeder.q_hat), 0.44 * np.array([100, *[350 / 3] * 3, 60]) / 1e3
     )
     # They leave the network (their output is der_p, der_q): the same voltages at zero.
-    np.testing.assert_allclose(np.asarray(ng.power_flow_3ph(feeder).v),
-                               np.asarray(ng.power_flow_3ph(ieee13).v), rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(ng.power_flow_3ph(feeder).voltage),
+                               np.asarray(ng.power_flow_3ph(ieee13).voltage), rtol=1e-12)  # fmt: skip
     p, q = np.array([0.08, 0.1, 0.1, 0.1, 0.05]), np.array([0.0, 0.02, -0.01, 0.0, 0.01])
     sol = ng.power_flow_3ph(feeder, None, p, q)
     ref = opendss_ports(path, feeder, der=list(feeder.der_names), der_p=p, der_q=q)
-    assert _rel(_ports(feeder, sol.v), ref) <= 1e-8
+    assert _rel(_ports(feeder, sol.voltage), ref) <= 1e-8
 
 
 def test_second_starts_flag_ieee37s_two_answers(ieee37):
@@ -420,18 +423,20 @@ def test_second_starts_flag_ieee37s_two_answers(ieee37):
     sol = ng.power_flow_3ph(ieee37, scale, check_unique=True)
     plain = ng.power_flow_3ph(ieee37, scale)
     assert bool(jnp.all(sol.converged)) and not bool(jnp.any(plain.ambiguous))
-    np.testing.assert_array_equal(np.asarray(sol.v), np.asarray(plain.v))  # the same answer
+    np.testing.assert_array_equal(
+        np.asarray(sol.voltage), np.asarray(plain.voltage)
+    )  # the same answer
     assert np.asarray(sol.ambiguous).tolist() == [False, True, True]
     for row in range(3):
         ref = opendss_ports(IEEE37, ieee37, load_scale=scale[row])
-        gap = _rel(_ports(ieee37, sol.v[row]), ref)
+        gap = _rel(_ports(ieee37, sol.voltage[row]), ref)
         assert (gap > 1e-4) if row else (gap <= 1e-8), (row, gap)
 
 
 def test_cli_powerflow_on_a_packaged_feeder(tmp_path, capsys):
     from PIL import Image
 
-    from neogrid_jax._cli import main
+    from neogrid_jax.internal import main
 
     assert main(["powerflow", "--feeder", "ieee37", "--out", str(tmp_path)]) == 0
     text = capsys.readouterr().out

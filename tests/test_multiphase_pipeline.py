@@ -82,7 +82,7 @@ def test_closed_loop_is_the_power_flow_at_its_own_vars(name):
     np.testing.assert_allclose(np.asarray(sol.q_g), np.asarray(rule(sol.v[:, ieee37.der_port])),
                                atol=1e-14)  # fmt: skip
     check = ng.power_flow_3ph(ieee37, None, jnp.zeros_like(sol.q_g), sol.q_g, data.p, data.q)
-    np.testing.assert_allclose(np.asarray(check.v_port), np.asarray(sol.v), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(check.v), np.asarray(sol.v), atol=1e-9)
     ref = opendss_ports(ng.circuit_path(name), ieee37,
                         **_net_as_opendss_injections(ieee37, data.p[0], data.q[0], sol.q_g[0]))  # fmt: skip
     np.testing.assert_allclose(np.asarray(sol.v[0]), np.abs(ref) / ieee37.port_base, atol=1e-9)
@@ -106,7 +106,7 @@ def test_line_to_line_vvo_setpoints_are_evaluated_at_their_sites(ieee37):
     assert np.all(q_g >= np.asarray(ieee37.q_min) - 1e-9)
     assert float(np.max(np.abs(q_g))) > 1e-3  # the DERs act
     direct = ng.power_flow_3ph(ieee37, None, np.zeros_like(q_g), q_g, data.p, data.q)
-    np.testing.assert_allclose(details["lin"]["v"], np.asarray(direct.v_port), atol=1e-10)
+    np.testing.assert_allclose(details["lin"]["v"], np.asarray(direct.v), atol=1e-10)
     mean = table.column("mean |v-1| (%)")
     assert mean["lin"] < mean["No correction"]
 
@@ -142,7 +142,7 @@ def test_line_to_line_training_and_evaluation(ieee37):
     loop = ng.closed_loop("ac", ieee37, trained, data.p, data.q)
     np.testing.assert_array_equal(volts["trained"], np.asarray(loop.v))
     none = ng.power_flow_3ph(ieee37, net_p=data.p, net_q=data.q)
-    np.testing.assert_array_equal(volts["No correction"], np.asarray(none.v_port))
+    np.testing.assert_array_equal(volts["No correction"], np.asarray(none.v))
 
 
 def test_vvo_on_a_multiphase_feeder_in_worker_processes(ieee13):

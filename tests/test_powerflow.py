@@ -11,6 +11,7 @@ from helpers import central_difference, pandapower_voltages, quiet_pandapower_ne
 from hypothesis import given, settings
 
 import neogrid_jax as ng
+from neogrid_jax import internal
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def test_nominal_check_values(feeder):
 
 def test_agrees_with_pandapower_on_dataset1_scenarios(feeder):
     net = quiet_pandapower_network(pn.case33bw)
-    p, q = ng._data.sample_loads(feeder, 200, seed=7)
+    p, q = internal.sample_loads(feeder, 200, seed=7)
     sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
     assert bool(jnp.all(sol.converged))
     ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(200)])
@@ -42,17 +43,17 @@ def test_agrees_with_pandapower_on_dataset1_scenarios(feeder):
 def test_agrees_with_pandapower_on_other_feeders(factory):
     net = quiet_pandapower_network(factory)
     feeder = ng.from_pandapower(net)
-    p, q = ng._data.sample_loads(feeder, 20, seed=1, q_perturbation=None)
+    p, q = internal.sample_loads(feeder, 20, seed=1, q_perturbation=None)
     sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
     assert bool(jnp.all(sol.converged))
     ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(20)])
     assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
 
 
-def test_dense_and_sweep_agree(feeder):
-    p, q = ng._data.sample_loads(feeder, 50, seed=3)
+def test_dense_and_tree_agree(feeder):
+    p, q = internal.sample_loads(feeder, 50, seed=3)
     a = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q), method="dense")
-    b = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q), method="sweep")
+    b = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q), method="tree")
     assert np.max(np.abs(np.asarray(a.v - b.v))) <= 1e-10
 
 
@@ -71,7 +72,7 @@ def test_gradient_matches_finite_differences(feeder):
 
 
 def test_batched_gradient_matches_single(feeder):
-    p, q = ng._data.sample_loads(feeder, 3, seed=0)
+    p, q = internal.sample_loads(feeder, 3, seed=0)
     p, q = jnp.asarray(p), jnp.asarray(q)
     g = jax.grad(lambda p: jnp.sum(ng.power_flow(feeder, p, q).v))(p)
     g1 = jax.grad(lambda p1: jnp.sum(ng.power_flow(feeder, p1, q[1]).v))(p[1])
@@ -114,7 +115,7 @@ def test_bad_method_dtype_and_tol(feeder):
         ng.power_flow(feeder, p32, q32)
     with pytest.raises(ValueError, match="empty batch"):
         ng.power_flow(feeder, jnp.zeros((0, 32)), jnp.zeros((0, 32)))
-    with pytest.raises(ValueError, match="same shape"):
+    with pytest.raises(ValueError, match="one shape"):
         ng.power_flow(feeder, jnp.zeros((3, 32)), jnp.zeros((2, 32)))
 
 
@@ -194,7 +195,7 @@ def test_reproduce_feeders_agree_with_pandapower(name):
         "cigre-lv": pn.create_cigre_network_lv,
     }[name]
     net = quiet_pandapower_network(factory)
-    p, q = ng._data.sample_loads(feeder, 30, seed=4, q_scale=ng.der_load_scale(feeder))
+    p, q = internal.sample_loads(feeder, 30, seed=4, q_scale=ng.der_load_scale(feeder))
     sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
     assert bool(jnp.all(sol.converged))
     ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(30)])
@@ -205,7 +206,7 @@ def test_reproduce_feeders_agree_with_pandapower(name):
 
 @pytest.fixture(scope="module")
 def big_tree():
-    """A random 200-bus radial feeder (above DENSE_MAX_BUSES: `method="auto"` sweeps)."""
+    """A random 200-bus radial feeder (above DENSE_MAX_BUSES: `method="auto"` takes the tree method)."""
     rng = np.random.default_rng(11)
     n = 200
     parents = [-1] + [int(rng.integers(0, i)) for i in range(1, n)]
@@ -215,10 +216,10 @@ def big_tree():
     return net, ng.from_pandapower(net)
 
 
-def test_sweep_agrees_with_pandapower_magnitudes_and_angles(big_tree, feeder):
+def test_tree_agrees_with_pandapower_magnitudes_and_angles(big_tree, feeder):
     net, big = big_tree
-    assert big.n_bus > ng._powerflow.DENSE_MAX_BUSES
-    sol = ng.power_flow(big, big.p_nom, big.q_nom)  # auto: the sweep
+    assert big.n_bus > internal.DENSE_MAX_BUSES
+    sol = ng.power_flow(big, big.p_nom, big.q_nom)  # auto: the tree method
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50)
@@ -226,9 +227,9 @@ def test_sweep_agrees_with_pandapower_magnitudes_and_angles(big_tree, feeder):
     assert np.max(np.abs(ref.vm_pu.to_numpy() - np.asarray(sol.v))) <= 1e-8
     assert np.max(np.abs(np.deg2rad(ref.va_degree.to_numpy()) - np.asarray(sol.angle))) <= 1e-8
     assert float(np.max(np.abs(np.asarray(sol.angle)))) > 1e-3  # the angles are not trivial
-    # IEEE 33 through the sweep explicitly, angles included
+    # IEEE 33 through the tree method explicitly, angles included
     net33 = quiet_pandapower_network(pn.case33bw)
-    s33 = ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, method="sweep")
+    s33 = ng.power_flow(feeder, feeder.p_nom, feeder.q_nom, method="tree")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         pp.runpp(net33, algorithm="nr", tolerance_mva=1e-10, init="flat", max_iteration=50)
@@ -237,13 +238,13 @@ def test_sweep_agrees_with_pandapower_magnitudes_and_angles(big_tree, feeder):
     assert np.max(np.abs(np.deg2rad(ref33.va_degree.to_numpy()) - np.asarray(s33.angle))) <= 1e-8
 
 
-def test_sweep_gradient_matches_finite_differences(big_tree):
+def test_tree_gradient_matches_finite_differences(big_tree):
     _, big = big_tree
     w = jnp.linspace(0.5, 1.5, big.n_bus)
 
     @jax.jit
     def loss(p, q):
-        sol = ng.power_flow(big, p, q, method="sweep")
+        sol = ng.power_flow(big, p, q, method="tree")
         return jnp.sum(w * sol.v**2) + jnp.sum(jnp.sin(sol.angle))
 
     gp, gq = jax.grad(loss, argnums=(0, 1))(big.p_nom, big.q_nom)

@@ -10,7 +10,8 @@ import pandapower as pp
 import pytest
 
 import neogrid_jax as ng
-from neogrid_jax._profiles import simbench_net
+from neogrid_jax import internal
+from neogrid_jax.internal import simbench_net
 
 LV = "1-LV-rural1--2-sw"
 
@@ -182,22 +183,22 @@ def test_bad_simbench_inputs(lv, monkeypatch):
     _, _, net = lv
     with pytest.raises(ValueError, match="Unknown SimBench code"):
         ng.simbench("1-LV-nowhere--2-sw")
-    with pytest.raises(ValueError, match="q_ratio"):
-        ng.simbench(LV, q_ratio=-1.0)
+    with pytest.raises(ValueError, match="var_ratio"):
+        ng.simbench(LV, var_ratio=-1.0)
     meshed = copy.deepcopy(net)
     a, b = (int(x) for x in net.load.bus.iloc[:2])
     pp.create_line_from_parameters(meshed, a, b, 0.1, 0.2, 0.1, 0.0, 0.3)
-    monkeypatch.setattr(ng._profiles, "simbench_net", lambda code: meshed)
+    monkeypatch.setattr(internal.simbench, "simbench_net", lambda code: meshed)
     with pytest.raises(ValueError, match="meshed"):
         ng.simbench(LV)
     no_gen = copy.deepcopy(net)
     no_gen.sgen["in_service"] = False
-    monkeypatch.setattr(ng._profiles, "simbench_net", lambda code: no_gen)
+    monkeypatch.setattr(internal.simbench, "simbench_net", lambda code: no_gen)
     with pytest.raises(ValueError, match="no in-service static generators"):
         ng.simbench(LV)
     monkeypatch.setitem(sys.modules, "simbench", None)
     with pytest.raises(ImportError, match=r"neogrid-jax\[simbench\]"):
-        ng._profiles._import_simbench()
+        internal.simbench._import_simbench()
 
 
 def test_exact_closed_loop_agrees_with_pandapower_der_controller(lv):
@@ -209,8 +210,8 @@ def test_exact_closed_loop_agrees_with_pandapower_der_controller(lv):
     steps = [int(np.argmin(v)), int(np.argmax(np.asarray(profiles.q).sum(axis=1)))]  # PV peak, ...
     sol = ng.closed_loop("ac", feeder, rule, profiles.p[jnp.asarray(steps)],
                          profiles.q[jnp.asarray(steps)])  # fmt: skip
-    ref = ng.pandapower_closed_loop(net, feeder, rule, np.asarray(profiles.p)[steps],
-                                    np.asarray(profiles.q)[steps])  # fmt: skip
+    ref = ng.pandapower_loop(net, feeder, rule, np.asarray(profiles.p)[steps],
+                             np.asarray(profiles.q)[steps]).v  # fmt: skip
     assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-6
     assert float(np.max(sol.v)) > 1.03  # an over-voltage step, where the rule absorbs
 
@@ -266,12 +267,12 @@ def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
     # training weeks only, every test set from held-out weeks; the hot day is the held-out
     # day with the highest uncontrolled voltage, and a step whose power flow fails is
     # refused rather than taken for it.
-    import neogrid_jax._reproduce as rp
-
+    rp = internal.reproduce
     feeder, year, _ = lv
     name = f"simbench:{LV}"
-    settings = rp.settings_for(name, 0, True)
-    run = rp.Run(rp.Target(name, feeder, "", False, False, 0, year), settings, tmp_path, False)
+    settings = internal.settings_for(name, 0, True, "year")
+    run = rp.Run(internal.Target(name, feeder, "", False, False, 0, year, "year"), settings,
+                 tmp_path, False)  # fmt: skip
     train, test = year.split_weeks(settings["hold_out_every"], settings["hold_out_offset"])
     sel = rp._select_simbench(run, train, test)
     week = year.week()
@@ -288,5 +289,7 @@ def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
     bad_year = ng.Profiles(jnp.asarray(broken), year.q, year.step, 900, year.start,
                            year.feeder_name, year.feeder_hash)  # fmt: skip
     train, test = bad_year.split_weeks()
-    with pytest.raises(ng.SolveError, match=rf"held-out quarter-hours does not converge \(steps \[{step}\]"):
+    with pytest.raises(
+        ng.SolveError, match=rf"held-out quarter-hours does not converge \(steps \[{step}\]"
+    ):
         rp._select_simbench(run, train, test)

@@ -8,7 +8,8 @@ import pytest
 from PIL import Image
 
 import neogrid_jax as ng
-from neogrid_jax._cli import main
+from neogrid_jax import internal
+from neogrid_jax.internal import main
 
 PNGS = ("voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
         "vvc_training.png")  # fmt: skip
@@ -27,7 +28,8 @@ def _numbers(results):
 # A `neogrid` process that SIGKILLs itself right after its n-th atomic file write.
 KILLER = """
 import os, signal, sys
-import neogrid_jax._io as io
+from neogrid_jax import internal
+io = internal.io
 limit, writes, honest = int(sys.argv[1]), [0], io.atomic_write_bytes
 def write(path, data):
     out = honest(path, data)
@@ -36,8 +38,7 @@ def write(path, data):
         os.kill(os.getpid(), signal.SIGKILL)
     return out
 io.atomic_write_bytes = write
-from neogrid_jax._cli import main
-sys.exit(main(sys.argv[2:]))
+sys.exit(internal.main(sys.argv[2:]))
 """
 
 
@@ -104,7 +105,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     # a valid .npz with altered arrays and the old metadata is caught by the stage's file
     # digest, so the stage is recomputed, not trusted; here the run is interrupted in the
     # next stage, and the rerun resumes there
-    import neogrid_jax._reproduce as rp
+    rp = internal.reproduce
 
     path = out / "vvo.npz"
     with np.load(path) as z:
@@ -128,8 +129,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
 
 
 def test_stage_cache_trusts_only_intact_records_and_files(tmp_path):
-    from neogrid_jax._io import atomic_savez, read_npz
-    from neogrid_jax._reproduce import StageCache
+    from neogrid_jax.internal import StageCache, atomic_savez, read_npz
 
     lines = []
     calls = []
@@ -167,7 +167,7 @@ def test_stage_cache_trusts_only_intact_records_and_files(tmp_path):
 
 def test_reproduce_bad_input(tmp_path, capsys):
     assert main(["reproduce", "--quick", "--feeder", "nowhere", "--out", str(tmp_path)]) == 2
-    assert "unknown feeder" in capsys.readouterr().err
+    assert "unknown feeder" in capsys.readouterr().err.lower()
     if os.geteuid() == 0:
         blocker = tmp_path / "file"
         blocker.write_text("x")
@@ -269,10 +269,9 @@ def test_reproduce_quick_ieee13_multiphase(tmp_path):
 def _fake_stages(monkeypatch, content):
     """Stand-in stages that write one small file each (their text from `content`) and record
     which stages ran, so that the cache keys can be exercised in seconds."""
-    import neogrid_jax._reporting as reporting
-    import neogrid_jax._reproduce as rp
-    from neogrid_jax._io import atomic_write_text
-    from neogrid_jax._metrics import Table
+    from neogrid_jax.internal import atomic_write_text
+
+    reporting, rp = internal.reporting, internal.reproduce
 
     calls = []
 
@@ -296,7 +295,7 @@ def _fake_stages(monkeypatch, content):
     }.items():
         monkeypatch.setattr(rp, name[0], compute)
         monkeypatch.setattr(rp, name[1], load)
-    table = Table("t", ("x",), (("row", (1.0,)),), (".1f",)).as_dict()
+    table = ng.Table("t", ("x",), (("row", (1.0,)),), (".1f",)).as_dict()
     monkeypatch.setattr(reporting, "plots", lambda *a: [])
     monkeypatch.setattr(reporting, "report", lambda results: "report")
     monkeypatch.setattr(
@@ -312,7 +311,7 @@ def _fake_stages(monkeypatch, content):
 def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     import dataclasses
 
-    import neogrid_jax._reproduce as rp
+    rp, cache = internal.reproduce, internal.cache
 
     content = {}
     calls = _fake_stages(monkeypatch, content)
@@ -331,20 +330,22 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     assert rerun(feeder="ieee33-paper8", seed=1, quick=True) == stages
     assert rerun(seed=1, quick=True) == stages  # back: the old records were replaced
     # the library's version and code, and a dependency's version
-    real = rp._version
-    monkeypatch.setattr(rp, "_version", lambda pkg: "9.9.9" if pkg == "neogrid-jax" else real(pkg))
+    real = cache._version
+    monkeypatch.setattr(
+        cache, "_version", lambda pkg: "9.9.9" if pkg == "neogrid-jax" else real(pkg)
+    )
     assert rerun(seed=1, quick=True) == stages
-    monkeypatch.setattr(rp, "_version", lambda pkg: "0.0.1" if pkg == "cvxpy" else real(pkg))
+    monkeypatch.setattr(cache, "_version", lambda pkg: "0.0.1" if pkg == "cvxpy" else real(pkg))
     assert rerun(seed=1, quick=True) == stages
-    monkeypatch.setattr(rp, "_version", real)
+    monkeypatch.setattr(cache, "_version", real)
     assert rerun(seed=1, quick=True) == stages
-    monkeypatch.setattr(rp, "_code_digest", lambda: "other code")
+    monkeypatch.setattr(cache, "_code_digest", lambda: "other code")
     assert rerun(seed=1, quick=True) == stages
     # the profiles: the same feeder with one value of its year changed
     feeder = ng.ieee33()
     year = ng.Profiles(jnp.tile(feeder.p_nom, (8, 1)), jnp.tile(feeder.q_nom, (8, 1)),
                        jnp.arange(8), 900, "2016-01-01T00:00", feeder.name, feeder.fingerprint())  # fmt: skip
-    target = rp.Target("simbench:fake", feeder, "fake", False, False, 0, year)
+    target = internal.Target("simbench:fake", feeder, "fake", False, False, 0, year, "year")
     monkeypatch.setattr(rp, "resolve_target", lambda name: target)
     assert rerun("simbench:fake") == stages and rerun("simbench:fake") == []
     target = dataclasses.replace(target, profiles=year.subset(slice(None)))  # same bytes
@@ -355,21 +356,21 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     assert rerun("simbench:fake") == stages
     # a multiphase feeder's load fields (laws, connections, bases, CVR exponents)
     ieee13 = ng.ieee13()
-    target = rp.Target("ieee13", ieee13, "ieee13", False, False, 0)
+    target = internal.Target("ieee13", ieee13, "ieee13", False, False, 0, None, "multiphase")
     assert rerun("ieee13") == stages and rerun("ieee13") == []
     for field, value in (("load_vmin", ieee13.load_vmin * 0.99), ("load_b", ieee13.load_b[::-1]),
                          ("load_vbase", ieee13.load_vbase * 1.01),
                          ("load_cvr", ieee13.load_cvr + 0.1),
                          ("load_element", ieee13.load_element[::-1])):  # fmt: skip
-        target = rp.Target("ieee13", dataclasses.replace(ieee13, **{field: value}), "ieee13",
-                           False, False, 0)  # fmt: skip
+        target = internal.Target("ieee13", dataclasses.replace(ieee13, **{field: value}),
+                                 "ieee13", False, False, 0, None, "multiphase")  # fmt: skip
         assert rerun("ieee13") == stages, field
 
 
 def test_cache_chains_file_digests_and_survives_bad_records(tmp_path, monkeypatch):
     # A kill after the data stage rewrote its files and record, but before the next
     # stage's record: the next run must not pair the old surrogates with the new data.
-    import neogrid_jax._reproduce as rp
+    rp = internal.reproduce
 
     content = {"data": "first data"}
     calls = _fake_stages(monkeypatch, content)
@@ -383,18 +384,18 @@ def test_cache_chains_file_digests_and_survives_bad_records(tmp_path, monkeypatc
 
     assert rerun() == ["data", "surrogates", "vvo", "vvc"]
     content["data"] = "other data"
-    real = rp.StageCache.run
+    real = internal.StageCache.run
 
     def killed_between(self, name, compute, load):
         if name == "surrogates":  # the data stage's new record is written by now
             raise KeyboardInterrupt
         return real(self, name, compute, load)
 
-    monkeypatch.setattr(rp.StageCache, "run", killed_between)
+    monkeypatch.setattr(internal.StageCache, "run", killed_between)
     (out / "stage_data.json").unlink()  # the data stage reruns, and writes other bytes
     with pytest.raises(KeyboardInterrupt):
         rerun()
-    monkeypatch.setattr(rp.StageCache, "run", real)
+    monkeypatch.setattr(internal.StageCache, "run", real)
     assert (out / "stage_surrogates.json").exists()  # the old record is still there ...
     assert rerun() == ["surrogates", "vvo", "vvc"]  # ... but its key no longer matches
     # a record that is valid JSON but not an object counts as missing

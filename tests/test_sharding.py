@@ -13,6 +13,7 @@ import pytest
 from jax.sharding import Mesh
 
 import neogrid_jax as ng
+from neogrid_jax import internal
 
 TOL = 1e-12
 
@@ -32,7 +33,7 @@ def test_sharded_equals_unsharded_on_two_devices():
     """One subprocess (about a minute) checks everything, so xdist cannot run it twice."""
     r = _two_device_run()
     assert r["devices"] == 2 and r["default_mesh_size"] == 2
-    for method in ("dense", "sweep"):  # power flow
+    for method in ("dense", "tree"):  # power flow
         assert r[f"pf_{method}_converged"], method
         assert r[f"pf_{method}"] <= TOL, (method, r[f"pf_{method}"])
         assert r[f"pf_{method}_angle"] <= TOL, method
@@ -65,7 +66,7 @@ def test_two_processes_with_jax_distributed():
 
 def test_one_device_mesh_is_plain_path():
     feeder = ng.ieee33()
-    p, q = ng._data.sample_loads(feeder, 5, seed=0)
+    p, q = internal.sample_loads(feeder, 5, seed=0)
     one = Mesh(np.asarray(jax.devices()[:1]), ("batch",))
     a = ng.power_flow(feeder, p, q, mesh=one)
     b = ng.power_flow(feeder, p, q)
@@ -74,7 +75,7 @@ def test_one_device_mesh_is_plain_path():
 
 def test_bad_mesh_and_shard_batch_errors():
     feeder = ng.ieee33()
-    p, q = ng._data.sample_loads(feeder, 2, seed=0)
+    p, q = internal.sample_loads(feeder, 2, seed=0)
     with pytest.raises(ValueError, match="mesh"):
         ng.power_flow(feeder, p, q, mesh="gpu")
     mesh = ng.default_mesh()

@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 
 import neogrid_jax as ng
-from neogrid_jax._data import Dataset
 
 
 def _dataset(p, q, v, name="toy"):
-    return Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), name, "h", 0, ())
+    return ng.Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), name, "h", 0, ())
 
 
 def test_lindistflow_three_bus_by_hand():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import neogrid_jax as ng
-from neogrid_jax._rules import _project_delta_sigma, stability_row_sums
+from neogrid_jax.internal import project_delta_sigma as _project_delta_sigma, stability_row_sums
 
 
 @pytest.fixture(scope="module")
@@ -210,8 +210,8 @@ def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios)
     )
     for rule, k in ((base, 0), (other, 1)):
         v = ng.closed_loop("ac", feeder, rule, scenarios.p[k], scenarios.q[k]).v
-        ref = ng.pandapower_closed_loop(net, feeder, rule, np.asarray(scenarios.p[k]),
-                                  np.asarray(scenarios.q[k]))  # fmt: skip
+        ref = ng.pandapower_loop(net, feeder, rule, np.asarray(scenarios.p[k]),
+                                 np.asarray(scenarios.q[k])).v  # fmt: skip
         assert np.max(np.abs(ref - np.asarray(v))) <= 1e-6
 
 

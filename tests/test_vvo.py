@@ -8,6 +8,7 @@ import pytest
 from scipy.optimize import linprog
 
 import neogrid_jax as ng
+from neogrid_jax import internal
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +89,7 @@ def _random_mlp(key, feeder, hidden):
 
 def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenarios):
     import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
+
     for seed in range(3):
         nn = _random_mlp(jax.random.PRNGKey(seed), feeder, 10)
         fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
@@ -95,7 +97,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenari
         for k in range(2):
             p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
             a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
-            c = plain.solve(p, q, solver="SCIP", mip_gap=1e-9)
+            c = plain.solve(p, q, cvxpy_solver="SCIP", mip_gap=1e-9)
             assert not a.fallback
             assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
             assert abs(a.objective - c.objective) <= 1e-6 * max(1.0, c.objective)
@@ -104,6 +106,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenari
 
 def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenarios):
     import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
+
     feeder = ng.ieee33()  # 32 DERs: the setting where units are free over the q_g box
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
     fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
@@ -111,7 +114,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenari
     for k in range(2):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
         a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
-        c = fast.solve(p, q, solver="SCIP", mip_gap=1e-9)
+        c = fast.solve(p, q, cvxpy_solver="SCIP", mip_gap=1e-9)
         assert not a.fallback and a.n_bound_lp > 0  # the fast path answered, not the plain MILP
         assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
         assert abs(a.objective - c.objective) <= 1e-6
@@ -123,12 +126,12 @@ def test_lagrangian_bounds_are_valid_and_tight_at_the_optimal_duals(feeder, scen
     # bounds that stage 2 uses to settle units without their own LP.
     nn = _random_mlp(jax.random.PRNGKey(2), feeder, 10)
     prob = ng.VVOProblem(nn, feeder)
-    net, fast = prob.net, prob.fast
+    net = prob.net
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
     z0 = net.z0(p, q)
     low, up = net.interval_bounds(z0, prob.lo, prob.hi)
-    _, ub, _ = fast.incumbent(z0, low, up)
-    lp = fast.relaxation(z0, low, up, 1.01 * ub)
+    ub = prob.search.find(z0, low, up).objective
+    lp = internal.fast_path.relaxation(net, prob.lo, prob.hi, z0, low, up, 1.01 * ub)
     free = np.nonzero((low < 0) & (up > 0))[0]
     assert free.size >= 3
     costs = np.zeros((2 * free.size, lp.n_col))
@@ -156,35 +159,36 @@ def test_lagrangian_bounds_are_valid_and_tight_at_the_optimal_duals(feeder, scen
 
 
 def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scenarios, monkeypatch):
-    from neogrid_jax import _vvo
-
+    fp = internal.fast_path
     nn = _random_mlp(jax.random.PRNGKey(1), feeder, 10)
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
     truth = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
-    honest_tighten, honest_incumbent = _vvo._FastPath.tighten, _vvo._FastPath.incumbent
+    honest_tighten, honest_find = fp.BoundTightening.tighten, fp.IncumbentSearch.find
 
-    def bad_bounds(self, z0, low, up, q_inc, q_relax, cutoff):
-        low, up, counts = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
-        z_inc = z0 + self.net.a @ q_inc
+    def bad_bounds(self, z0, low, up, incumbent, cutoff):
+        low, up, counts = honest_tighten(self, z0, low, up, incumbent, cutoff)
+        z_inc = z0 + self.net.a @ incumbent.q
         return np.where(z_inc < 0, 0.01, low), up, counts  # "proves" inactive units active
 
-    def subtle_bounds(self, z0, low, up, q_inc, q_relax, cutoff):
+    def subtle_bounds(self, z0, low, up, incumbent, cutoff):
         # One bound moved just past the incumbent: the MILP stays feasible, but the
         # optimum (here the incumbent) is cut off, so the answer would be worse.
-        low, up, counts = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
-        z_inc = z0 + self.net.a @ q_inc
+        low, up, counts = honest_tighten(self, z0, low, up, incumbent, cutoff)
+        z_inc = z0 + self.net.a @ incumbent.q
         j = int(np.argmax(np.where(z_inc < 0, up - z_inc, -np.inf)))
         low = low.copy()
         low[j] = 0.5 * (z_inc[j] + up[j])  # between the incumbent's value and the upper bound
         return low, up, counts
 
     def bad_incumbent(self, z0, low, up):
-        q_inc, ub, q_relax = honest_incumbent(self, z0, low, up)
-        return q_inc, 0.5 * ub, q_relax  # claims a better objective than it has
+        inc = honest_find(self, z0, low, up)
+        inc.objective = 0.5 * inc.objective  # claims a better objective than it has
+        return inc
 
-    for name, patch in (("tighten", bad_bounds), ("tighten", subtle_bounds),
-                        ("incumbent", bad_incumbent)):  # fmt: skip
-        monkeypatch.setattr(_vvo._FastPath, name, patch)
+    for cls, name, patch in ((fp.BoundTightening, "tighten", bad_bounds),
+                             (fp.BoundTightening, "tighten", subtle_bounds),
+                             (fp.IncumbentSearch, "find", bad_incumbent)):  # fmt: skip
+        monkeypatch.setattr(cls, name, patch)
         sol = ng.VVOProblem(nn, feeder).solve(p, q, mip_gap=1e-9)
         assert sol.fallback, patch.__name__
         assert abs(sol.objective - truth.objective) <= 1e-9 * max(1.0, truth.objective), name
@@ -246,12 +250,13 @@ def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios):
 
 def test_highs_agrees_with_scip(feeder, data, scenarios):
     import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
+
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
     prob = ng.VVOProblem(nn, feeder)
     for k in range(2):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
         a = prob.solve(p, q, mip_gap=1e-9)
-        b = prob.solve(p, q, solver="SCIP", mip_gap=1e-9)
+        b = prob.solve(p, q, cvxpy_solver="SCIP", mip_gap=1e-9)
         assert abs(a.objective - b.objective) <= 1e-6
 
 
@@ -293,9 +298,9 @@ def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
 def test_bad_inputs(feeder, data, scenarios, small_nn):
     p, q = scenarios.p[0], scenarios.q[0]
     inverted = eqx.tree_at(lambda f: f.q_min, feeder, feeder.q_max + 0.1)
-    with pytest.raises(ValueError, match="inverted"):
+    with pytest.raises(ValueError, match="(?i)inverted"):
         ng.solve_vvo(ng.LinDistFlow(feeder), inverted, p, q)
-    with pytest.raises(ValueError, match="inverted"):
+    with pytest.raises(ValueError, match="(?i)inverted"):
         ng.ExactVVO(inverted)
     nonfinite = eqx.tree_at(lambda f: f.q_max, feeder, feeder.q_max.at[0].set(jnp.inf))
     with pytest.raises(ValueError, match="finite"):
@@ -347,7 +352,7 @@ def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
     # found its optimum). DenseLP retries such a solve once from scratch.
     import highspy
 
-    from neogrid_jax._highs import DenseLP
+    from neogrid_jax.internal import DenseLP
 
     lp = DenseLP(np.array([[1.0, 1.0]]), np.array([1.0]), np.array([np.inf]),
                  np.zeros(2), np.full(2, 10.0))  # fmt: skip
@@ -387,7 +392,7 @@ def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
 
 
 def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios):
-    from neogrid_jax._surrogates import _box_bounds
+    from neogrid_jax.internal import box_bounds as _box_bounds
 
     feeder = ng.ieee33()  # 32 DERs: a box wide enough to leave units unstable
     train = ng.make_dataset(feeder, 600, seed=0)
@@ -404,7 +409,7 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
                               jnp.asarray((x - np.asarray(nn.x_min)) / span), cols,
                               -hi / span[cols], -lo / span[cols])  # fmt: skip
         # The penalty's bounds (scaled inputs) are the VVO problem's interval bounds.
-        net = ng._vvo._ReluNet(nn, feeder)
+        net = internal.ReluNet(nn, feeder)
         for k in range(3):
             ref_lo, ref_up = net.interval_bounds(net.z0(x[k, :n], x[k, n:]), lo, hi)
             np.testing.assert_allclose(low[k], ref_lo, rtol=1e-10, atol=1e-10)
@@ -439,8 +444,7 @@ def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monke
     # an answer that passes verification and every other check, so only the check under
     # test can send the scenario to the plain MILP (`fallback=True`). The cutoff reaches
     # HiGHS as `objective_bound`.
-    from neogrid_jax import _vvo
-
+    fp = internal.fast_path
     nn = _random_mlp(jax.random.PRNGKey(1), feeder, 10)
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
     prob = ng.VVOProblem(nn, feeder)
@@ -448,28 +452,28 @@ def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monke
     truth = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
     z0 = net.z0(p, q)
     low, up = net.interval_bounds(z0, prob.lo, prob.hi)
-    q_inc, ub, _ = prob.fast.incumbent(z0, low, up)
+    ub = prob.search.find(z0, low, up).objective
 
     def answer(q_g, status="optimal"):
         v = net.w2 @ np.maximum(z0 + net.a @ q_g, 0.0) + net.b2
         return lambda self, solver, opts: (q_g, v, float(np.sum(np.abs(v - 1))), status, 0.0)
 
-    honest = ng.VVOProblem.solve(prob, p, q, mip_gap=1e-9)
+    honest = prob.solve(p, q, mip_gap=1e-9)
     assert not honest.fallback and abs(honest.objective - truth.objective) <= 1e-9
 
     # 1. the incumbent outside the tightened bounds (the MILP's answer itself is right)
-    honest_tighten = _vvo._FastPath.tighten
+    honest_tighten = fp.BoundTightening.tighten
 
-    def excluding(self, z0, low, up, q_inc, q_relax, cutoff):
-        low, up, counts = honest_tighten(self, z0, low, up, q_inc, q_relax, cutoff)
-        z_inc = z0 + self.net.a @ q_inc
+    def excluding(self, z0, low, up, incumbent, cutoff):
+        low, up, counts = honest_tighten(self, z0, low, up, incumbent, cutoff)
+        z_inc = z0 + self.net.a @ incumbent.q
         j = int(np.argmax(z_inc))
         up = up.copy()
         up[j] = z_inc[j] - 1e-3  # one bound moved just past the incumbent
         return low, up, counts
 
     with monkeypatch.context() as m:
-        m.setattr(_vvo._FastPath, "tighten", excluding)
+        m.setattr(fp.BoundTightening, "tighten", excluding)
         m.setattr(ng.VVOProblem, "_run", answer(truth.q_g))
         assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
     # 2. a MILP objective above the incumbent's (a feasible, consistent, worse point)

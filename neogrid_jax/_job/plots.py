@@ -1,32 +1,39 @@
-"""Figures (matplotlib, headless)."""
+"""Figures, headless: matplotlib's figure API, no pyplot and no global backend.
+
+[`plot_profile`][] draws a feeder's voltages the way its kind reads best (along the buses,
+or per phase against the distance from the source); each kind registers its own.
+"""
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 from collections.abc import Mapping
 
 import numpy as np
+from matplotlib.figure import Figure
 
-from ._io import atomic_write_bytes
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+from .._grids.base import AbstractFeeder
+from .._grids.multiphase import MultiphaseFeeder
+from .._grids.radial import Feeder
+from .._io import atomic_write_bytes
 
 
-def _save(fig, path: str | os.PathLike) -> None:
+def new_figure(*, figsize, **subplots):
+    """`(fig, axes)` of a new figure (no pyplot: nothing global is touched)."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(**subplots)
+
+
+def save_figure(fig, path: str | os.PathLike) -> None:
+    """Save `fig` as a PNG, atomically."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _finish(plt, fig, ax, path, *, xlabel, ylabel, title, guides=(), legend=8):
+def _finish(fig, ax, path, *, xlabel, ylabel, title, guides=(), legend=8):
     """Guide lines, labels, grid and legend; then save the PNG and close the figure."""
     for y in guides:
         ax.axhline(y, color="grey", ls="--", lw=0.8)
@@ -36,8 +43,7 @@ def _finish(plt, fig, ax, path, *, xlabel, ylabel, title, guides=(), legend=8):
     ax.grid(alpha=0.3)
     if legend:
         ax.legend(fontsize=legend)
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_voltage_profile(
@@ -58,26 +64,24 @@ def plot_voltage_profile(
     - `bus_labels`: the x-axis labels (default 1..N).
     - `limits`: horizontal guide lines, or `None`.
     """
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = new_figure(figsize=(8, 4))
     for label, v in profiles.items():
         v = np.asarray(v)
         x = np.arange(1, v.size + 1) if bus_labels is None else np.asarray(bus_labels)
         ax.plot(x, v, marker="o", ms=3, label=label)
     ax.axhline(1.0, color="black", lw=0.6)
-    _finish(plt, fig, ax, path, xlabel="bus", ylabel="|v| (p.u.)", title=title,
+    _finish(fig, ax, path, xlabel="bus", ylabel="|v| (p.u.)", title=title,
             guides=limits or ())  # fmt: skip
 
 
 def plot_parity(v_true, v_pred, path, *, title="NN surrogate vs exact AC voltages", n_max=4000):
     """Scatter of predicted against exact voltages (p.u.)."""
-    plt = _pyplot()
     t = np.asarray(v_true).ravel()
     p = np.asarray(v_pred).ravel()
     if t.size > n_max * 32:
         idx = np.random.default_rng(0).choice(t.size, n_max * 32, replace=False)
         t, p = t[idx], p[idx]
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig, ax = new_figure(figsize=(5, 5))
     ax.scatter(t, p, s=1, alpha=0.3)
     lo, hi = float(min(t.min(), p.min())), float(max(t.max(), p.max()))
     ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
@@ -85,17 +89,15 @@ def plot_parity(v_true, v_pred, path, *, title="NN surrogate vs exact AC voltage
     ax.set_ylabel("predicted |v| (p.u.)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_rules(rules: Mapping[str, object], path, *, reference: str | None = None,
                title="Volt-var curves per DER"):  # fmt: skip
     """The rules' q(v) curves for every DER (thin lines), one panel per rule."""
-    plt = _pyplot()
     labels = list(rules)
-    fig, axes = plt.subplots(1, len(labels), figsize=(4 * len(labels), 3.5), sharey=True,
-                             squeeze=False)  # fmt: skip
+    fig, axes = new_figure(figsize=(4 * len(labels), 3.5), nrows=1, ncols=len(labels),
+                           sharey=True, squeeze=False)  # fmt: skip
     v = np.linspace(0.85, 1.15, 301)
     for ax, label in zip(axes[0], labels):
         rule = rules[label]
@@ -111,20 +113,18 @@ def plot_rules(rules: Mapping[str, object], path, *, reference: str | None = Non
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("q_g (MVAr, injection +)")
     fig.suptitle(title, y=1.04)
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabel="loss",
                 title="Training curves", logy=True):  # fmt: skip
     """Loss curves, one line per label."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = new_figure(figsize=(7, 4))
     for label, y in curves.items():
         ax.plot(np.arange(1, len(y) + 1), np.asarray(y), label=label)
     if logy:
         ax.set_yscale("log")
-    _finish(plt, fig, ax, path, xlabel=xlabel, ylabel=ylabel, title=title)
+    _finish(fig, ax, path, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
 def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
@@ -136,12 +136,11 @@ def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
     - `curves`: label -> per-step maximum bus voltage (p.u.), shape `(T,)`.
     - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
     """
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = new_figure(figsize=(8, 4))
     for label, vmax in curves.items():
         v = np.sort(np.asarray(vmax))[::-1]
         ax.plot(100 * np.arange(1, v.size + 1) / v.size, v, label=label, lw=1.2)
-    _finish(plt, fig, ax, path, xlabel="share of held-out quarter-hours (%)",
+    _finish(fig, ax, path, xlabel="share of held-out quarter-hours (%)",
             ylabel="max bus voltage (p.u.)", title=title, guides=limits)  # fmt: skip
 
 
@@ -155,15 +154,14 @@ def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *
     - `bands`: label -> `(vmax, vmin)` per step (p.u.).
     - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
     """
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig, ax = new_figure(figsize=(10, 4))
     for k, (label, (vmax, vmin)) in enumerate(bands.items()):
         color = f"C{k}"
         ax.plot(times, vmax, color=color, lw=1.0, label=f"{label} (max)")
         ax.plot(times, vmin, color=color, lw=1.0, ls=":", label=f"{label} (min)")
     ax.legend(fontsize=7, ncol=2)
     fig.autofmt_xdate()
-    _finish(plt, fig, ax, path, xlabel="", ylabel="bus voltage (p.u.)", title=title,
+    _finish(fig, ax, path, xlabel="", ylabel="bus voltage (p.u.)", title=title,
             guides=limits, legend=0)  # fmt: skip
 
 
@@ -179,12 +177,11 @@ def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], pa
     - `profiles`: label -> port voltages (p.u.), `(K,)` each.
     - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
     """
-    plt = _pyplot()
     distance, phases = np.asarray(distance), np.asarray(phases)
     canon = ["a", "b", "c", "ab", "bc", "ca"]
     panels = sorted(set(phases.tolist()), key=lambda x: (canon.index(x) if x in canon else 99, x))
-    fig, axes = plt.subplots(1, len(panels), figsize=(13 * len(panels) / 3, 4), sharey=True,
-                             squeeze=False)  # fmt: skip
+    fig, axes = new_figure(figsize=(13 * len(panels) / 3, 4), nrows=1, ncols=len(panels),
+                           sharey=True, squeeze=False)  # fmt: skip
     axes = axes[0]
     for ax, ph in zip(axes, panels):
         at = np.nonzero(phases == ph)[0]
@@ -200,5 +197,30 @@ def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], pa
     axes[0].set_ylabel("|v| (p.u.)")
     axes[0].legend(fontsize=7)
     fig.suptitle(title, y=1.03)
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path)
+
+
+@functools.singledispatch
+def plot_profile(feeder: AbstractFeeder, profiles: Mapping[str, np.ndarray], path, *,
+                 title: str, bus_offset: int = 0) -> None:  # fmt: skip
+    """Per-bus (per-port) voltage profiles of `feeder`, one line per label, as its kind
+    reads best; saved as PNG.
+
+    **Arguments:**
+
+    - `feeder`: the feeder; `profiles`: label -> voltages (p.u.), `(N,)` each.
+    - `path`: the PNG file; `title`: its title.
+    - `bus_offset`: added to a radial feeder's bus names (1 gives the paper's numbering).
+    """
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
+
+
+@plot_profile.register
+def _(feeder: Feeder, profiles, path, *, title: str, bus_offset: int = 0) -> None:
+    plot_voltage_profile(profiles, path, bus_labels=[b + bus_offset for b in feeder.bus_names],
+                         title=title)  # fmt: skip
+
+
+@plot_profile.register
+def _(feeder: MultiphaseFeeder, profiles, path, *, title: str, bus_offset: int = 0) -> None:
+    plot_phase_profiles(feeder.port_distance, feeder.port_phases, profiles, path, title=title)

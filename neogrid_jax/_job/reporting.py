@@ -1,4 +1,4 @@
-"""The main job's outputs: plots, `results.json` and `report.md` (see `_reproduce`)."""
+"""The main job's outputs: plots, `results.json` and `report.md` (see `reproduce`)."""
 
 from __future__ import annotations
 
@@ -6,33 +6,22 @@ import json
 
 import numpy as np
 
-from ._metrics import Table
-from ._reproduce import (
-    AC_REFERENCE,
-    MSE_COLUMN,
-    NN,
-    PAPER_TABLE1,
-    PAPER_TABLE2,
-    PAPER_TABLE3,
-    Run,
-    Scenarios,
+from .._metrics import Table
+from .plots import (
+    plot_curves,
+    plot_duration_curves,
+    plot_parity,
+    plot_profile,
+    plot_rules,
+    plot_week,
 )
+from .spec import AC_REFERENCE, MSE_COLUMN, NN, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE3
 
 MEAN = "mean |v-1| (%)"
 
 
-def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
+def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
     """Write every figure of the run; returns their file names."""
-    from ._plots import (
-        plot_curves,
-        plot_duration_curves,
-        plot_parity,
-        plot_phase_profiles,
-        plot_rules,
-        plot_voltage_profile,
-        plot_week,
-    )
-
     t, out, feeder = run.target, run.out, run.feeder
     k = sc.profile_vvo
     profiles = {"No correction": vvo_v["No correction"][k]}
@@ -41,19 +30,16 @@ def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> l
         {f"VVC {lab}": b["profile"] for lab, b in bands.items() if lab != "No correction"}
     )
     which = "test scenario 80" if t.profiles is None else "the hottest VVO quarter-hour"
-    if t.multiphase:
+    if t.multiphase:  # wording, and fewer lines: a panel per phase holds them all
         keep = {k: v for k, v in profiles.items()
                 if k in ("No correction", f"VVO {NN}", f"VVC {NN}", f"VVC {AC_REFERENCE}")}  # fmt: skip
-        plot_phase_profiles(feeder.port_distance, feeder.port_phases, keep,
-                            out / "voltage_profile.png",
-                            title=f"{feeder.name}: exact unbalanced voltages, {which}, before and "
-                                  "after control")  # fmt: skip
+        title = (f"{feeder.name}: exact unbalanced voltages, {which}, before and after "
+                 "control")  # fmt: skip
     else:
+        keep = profiles
         numbering = "paper" if t.bus_offset else "pandapower"
-        plot_voltage_profile(profiles, out / "voltage_profile.png",
-                             bus_labels=[b + t.bus_offset for b in feeder.bus_names],
-                             title=f"{feeder.name}: exact AC voltages, {which} ({numbering} bus "
-                                   "numbering)")  # fmt: skip
+        title = f"{feeder.name}: exact AC voltages, {which} ({numbering} bus numbering)"
+    plot_profile(feeder, keep, out / "voltage_profile.png", title=title, bus_offset=t.bus_offset)
     plot_rules({t.default_rule: rules[t.default_rule], NN: rules[NN],
                 AC_REFERENCE: rules[AC_REFERENCE]}, out / "vvc_rules.png",
                reference=t.default_rule)  # fmt: skip
@@ -83,7 +69,7 @@ def plots(run: Run, sc: Scenarios, models, vvo_v, rules, bands, rec1, rec3) -> l
     return names
 
 
-def results_json(run: Run, rec1, rec2, rec3, cache, versions, device) -> dict:
+def results_json(run, rec1, rec2, rec3, cache, versions, device) -> dict:
     """The content of `results.json`."""
     f, t = run.feeder, run.target
     feeder = dict(name=f.name, hash=f.fingerprint(), n_bus=f.n_bus, n_der=f.n_der,

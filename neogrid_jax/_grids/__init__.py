@@ -1,0 +1,1 @@
+"""Grids: the feeder protocol, the two feeder kinds, their sources and the catalogue."""

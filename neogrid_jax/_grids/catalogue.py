@@ -1,0 +1,143 @@
+"""The named grids and every prefix: what `--feeder NAME` can mean, in one place.
+
+| name | grid |
+|---|---|
+| `ieee33`, `ieee33-paper8` | pandapower `case33bw` (all 32 load buses, or the paper's 8) |
+| `cigre-mv`, `cigre-lv` | pandapower's CIGRE benchmark feeders |
+| `ieee13`, `ieee34`, `ieee37`, `ieee123` | the packaged OpenDSS IEEE test feeders |
+| `simbench:CODE` | a SimBench grid with its year of profiles |
+| `opendss:PATH` | any OpenDSS circuit |
+
+A new grid source adds its prefix or names here, and nothing else changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+from .._profiles import Profiles
+from .base import AbstractFeeder
+from .multiphase import MultiphaseFeeder
+from .opendss import CIRCUITS, circuit_path, from_opendss
+from .pandapower import cigre_lv, cigre_mv, ieee33
+from .simbench import simbench
+
+SIMBENCH_PREFIX = "simbench:"
+OPENDSS_PREFIX = "opendss:"
+MULTIPHASE_NAMES = tuple(CIRCUITS)  # the packaged OpenDSS circuits
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """A named grid: the feeder, and what the main job needs to know about it.
+
+    **Fields:** `name` (as asked for), `feeder`, `description`, `paper` (compare the tables
+    with the paper's), `scaled_perturbation` (dataset 1's reactive perturbation is scaled
+    per DER bus by [`neogrid_jax.der_load_scale`][] and zero elsewhere, instead of the
+    paper's uniform -0.8..0.2 MVAr on every bus), `bus_offset` (added to pandapower bus
+    indices in plots: 1 gives the paper's numbering), `profiles` (a year of time series,
+    or `None`), `recipe` (how the main job makes its scenarios: `"paper"`, the paper's
+    synthetic +-10 % loads; `"multiphase"`, per-port load variation and PV; `"year"`,
+    training and held-out weeks of `profiles`).
+    """
+
+    name: str
+    feeder: AbstractFeeder
+    description: str
+    paper: bool = False
+    scaled_perturbation: bool = False
+    bus_offset: int = 0
+    profiles: Profiles | None = None
+    recipe: str = "paper"
+
+
+class _Named:
+    """A named radial feeder: its builder and the job's facts about it."""
+
+    def __init__(self, build: Callable[[], AbstractFeeder], description: str, paper: bool,
+                 scaled_perturbation: bool, bus_offset: int):  # fmt: skip
+        self.build, self.description = build, description
+        self.paper, self.scaled_perturbation, self.bus_offset = (
+            paper,
+            scaled_perturbation,
+            bus_offset,
+        )
+
+    def grid(self, name: str) -> Grid:
+        return Grid(name, self.build(), self.description, self.paper, self.scaled_perturbation,
+                    self.bus_offset)  # fmt: skip
+
+
+FEEDERS: dict[str, _Named] = {
+    "ieee33": _Named(ieee33, "IEEE 33-bus (case33bw), a DER at each of the 32 load buses",
+                     True, False, 1),
+    "ieee33-paper8": _Named(lambda: ieee33(der_buses="paper8"),
+                            "IEEE 33-bus with 8 DERs at paper buses 5, 9, 13, 17, 19, 23, 26, 33",
+                            True, False, 1),
+    "cigre-mv": _Named(cigre_mv, "CIGRE MV (14 buses, 20 kV), 11 DERs at the customer load "
+                       "buses, var limits scaled to load", False, True, 0),
+    "cigre-lv": _Named(cigre_lv, "CIGRE LV (40 buses, 0.4 kV, three transformers), 13 DERs at "
+                       "the customer buses, var limits scaled to load", False, True, 0),
+}  # fmt: skip
+
+
+def multiphase_description(feeder: MultiphaseFeeder) -> str:
+    """One line on a multiphase feeder, its ports and its DER sites."""
+    n_ll = int(np.sum(np.asarray(feeder.port_b) >= 0))
+    ports = f"{feeder.n_node} nodes" + (f", {n_ll} of its {feeder.n_port} ports line to line"
+                                        if n_ll else "")  # fmt: skip
+    b = np.asarray(feeder.der_b)
+    sites = ("node to ground" if np.all(b < 0) else "line to line" if np.all(b >= 0)
+             else "node to ground or line to line")  # fmt: skip
+    return (
+        f"OpenDSS circuit {feeder.name} ({ports}), {feeder.n_der} single-phase DERs "
+        f"({sites}) where the loads connect, q_hat = 0.44 x their kVA, with PV"
+    )
+
+
+def known_names() -> str:
+    """Every name and prefix, for messages and `--help`."""
+    return (f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE or "
+            f"{OPENDSS_PREFIX}PATH")  # fmt: skip
+
+
+def grid_by_name(name: str) -> Grid:
+    """The [`Grid`][] of a name or prefix (see the module's table).
+
+    **Raises:**
+
+    `ValueError` naming the known grids for an unknown `name`.
+    """
+    if not isinstance(name, str):
+        raise ValueError(f"`name` must be a feeder name, got {name!r}.")
+    if name.startswith(SIMBENCH_PREFIX):
+        code = name[len(SIMBENCH_PREFIX) :]
+        feeder, profiles = simbench(code)
+        desc = (f"SimBench {code} ({feeder.n_bus} buses), a DER at each of the {feeder.n_der} "
+                "buses with generators, q_hat = 0.44 x their sn_mva")  # fmt: skip
+        return Grid(name, feeder, desc, profiles=profiles, recipe="year")
+    if name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX):
+        if name in MULTIPHASE_NAMES:
+            feeder = from_opendss(circuit_path(name), name=name)
+        else:
+            feeder = from_opendss(name[len(OPENDSS_PREFIX) :])
+        return Grid(name, feeder, multiphase_description(feeder), recipe="multiphase")
+    if name not in FEEDERS:
+        raise ValueError(f"Unknown feeder {name!r}; known feeders: {known_names()}.")
+    return FEEDERS[name].grid(name)
+
+
+def feeder_by_name(name: str) -> AbstractFeeder:
+    """Build a named feeder: `"ieee33"`, `"ieee33-paper8"`, `"cigre-mv"`, `"cigre-lv"`,
+    `"simbench:CODE"` for a SimBench grid (see [`neogrid_jax.simbench`][]), one of the
+    packaged multiphase IEEE feeders `"ieee13"`, `"ieee34"`, `"ieee37"`, `"ieee123"`, or
+    `"opendss:PATH"` for any OpenDSS circuit (see [`neogrid_jax.from_opendss`][]).
+
+    **Raises:**
+
+    `ValueError` naming the known feeders for an unknown `name`.
+    """
+    return grid_by_name(name).feeder

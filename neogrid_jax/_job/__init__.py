@@ -1,0 +1,1 @@
+"""The main job, `neogrid reproduce`: its specification, cache, stages, report and plots."""

@@ -1,0 +1,1 @@
+"""Power flows: the exact radial and unbalanced ones, and the linear models."""

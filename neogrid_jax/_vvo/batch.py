@@ -1,0 +1,196 @@
+"""VVO over many scenarios: in worker processes, and Table 2 on the exact AC power flow."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import multiprocessing as mp
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import check_pq
+from .._errors import VVOError, renamed
+from .._grids.base import FEEDER_KINDS, AbstractFeeder
+from .._highs import silence_highs_banner
+from .._metrics import Table, deviation_table
+from .._powerflow.base import exact_power_flow
+from .._progress import progress_bar
+from .._serialise import load_model, save_model
+from .exact import ExactVVO
+from .milp import VVOProblem
+from .solution import VVOSolution
+
+
+class _BatchSolver:
+    """What one process solves scenarios with: a VVO problem, or the exact-AC reference."""
+
+    def __init__(self, model, feeder: AbstractFeeder, options: dict):
+        self.options = options
+        self.problem = ExactVVO(feeder) if isinstance(model, str) else VVOProblem(model, feeder)
+
+    def __call__(self, scenario) -> VVOSolution:
+        p, q, q0 = scenario
+        if isinstance(self.problem, ExactVVO):
+            return self.problem.solve(p, q, q0=q0)
+        return self.problem.solve(p, q, **self.options)
+
+
+_worker_solver: _BatchSolver | None = None  # the solver of a worker process (see below)
+
+
+def _worker_init(kind: str, feeder_fields: dict, model_path: str | None, options: dict) -> None:
+    global _worker_solver
+    jax.config.update("jax_enable_x64", True)
+    silence_highs_banner()
+    fields = {
+        k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in feeder_fields.items()
+    }
+    feeder = FEEDER_KINDS[kind](**fields)  # the feeder's own class, by name
+    model = "ac" if model_path is None else load_model(model_path)
+    _worker_solver = _BatchSolver(model, feeder, options)
+
+
+def _worker_solve(scenario) -> VVOSolution:
+    assert _worker_solver is not None, "internal error: a VVO worker without its solver"
+    return _worker_solver(scenario)
+
+
+def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
+                    cvxpy_solver: str = "HIGHS", time_limit: float | None = None,
+                    mip_gap: float = 1e-7, q0=None, progress: bool | None = None,
+                    solver: str | None = None) -> list[VVOSolution]:  # fmt: skip
+    """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
+
+    One problem is built per process and re-solved for every scenario.
+
+    **Arguments:**
+
+    - `model`: a surrogate as for [`neogrid_jax.solve_vvo`][], or `"ac"` for the exact-AC
+        optimum ([`neogrid_jax.ExactVVO`][]).
+    - `feeder`: the feeder; `p`, `q`: `(B, N)` scenarios.
+    - `workers`: number of worker processes (spawned; each loads the model from a
+        temporary `.npz` written by `save_model`, so no model object is pickled).
+    - `cvxpy_solver`, `time_limit`, `mip_gap`: as for `solve_vvo`.
+    - `q0`: `(B, d)` starting setpoints of the exact-AC reference (default 0).
+    - `progress`: show a progress bar (default: only on a terminal).
+    - `solver`: the deprecated old name of `cvxpy_solver`.
+
+    **Returns:**
+
+    One [`neogrid_jax.VVOSolution`][] per scenario, in order.
+
+    **Raises:**
+
+    `ValueError` for scenarios of the wrong shape or a bad `workers`; `VVOError` unless
+    every solve is optimal and verified.
+    """
+    cvxpy_solver = renamed(cvxpy_solver, solver, "solve_vvo_batch(solver=...)",
+                           "solve_vvo_batch(cvxpy_solver=...)", "HIGHS")  # fmt: skip
+    p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"`workers` must be a positive integer, got {workers}.")
+    if isinstance(model, str) and model != "ac":
+        raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
+    if q0 is not None and np.shape(q0) != (p.shape[0], feeder.n_der):
+        raise ValueError(f"`q0` must have shape ({p.shape[0]}, {feeder.n_der}).")
+    options = dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap)
+    starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
+    scenarios = list(zip(p, q, starts))
+    bar = progress_bar(total=len(scenarios), progress=progress,
+                       desc=f"solve_vvo[{'ac' if isinstance(model, str) else type(model).__name__}]")  # fmt: skip
+    sols = []
+    if workers == 1:
+        solve = _BatchSolver(model, feeder, options)
+        for scenario in scenarios:
+            sols.append(solve(scenario))
+            bar.update()
+    else:
+        kind = type(feeder).__name__
+        fields = {f.name: getattr(feeder, f.name) for f in dataclasses.fields(feeder)}
+        fields = {k: np.asarray(v) if isinstance(v, jax.Array) else v for k, v in fields.items()}
+        with tempfile.TemporaryDirectory() as tmp:
+            path = None
+            if not isinstance(model, str):
+                path = f"{tmp}/model.npz"
+                save_model(path, model)
+            ctx = mp.get_context("spawn")
+            with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                        initargs=(kind, fields, path, options)) as pool:  # fmt: skip
+                for sol in pool.map(_worker_solve, scenarios):
+                    sols.append(sol)
+                    bar.update()
+    bar.close()
+    for k, sol in enumerate(sols):
+        if sol.status != "optimal":
+            raise VVOError(f"Scenario {k} ended with status {sol.status!r}.")
+    return sols
+
+
+AC_REFERENCE = "Exact AC (reference)"
+
+
+def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool = True,
+                 workers: int = 1, limits: bool = False,
+                 progress: bool | None = None) -> tuple[Table, dict]:  # fmt: skip
+    """Paper Table 2: exact AC voltages at each method's VVO setpoints.
+
+    **Arguments:**
+
+    - `feeder`: the feeder.
+    - `models`: label -> surrogate (`LinDistFlow`, `LeastSquares`, one-hidden-layer `MLP`).
+    - `p`, `q`: the test scenarios, `(B, N)`.
+    - `reference`: add the exact-AC optimum row (started from the last model's setpoints).
+    - `workers`: worker processes for the solves (see [`neogrid_jax.solve_vvo_batch`][]).
+    - `limits`: add max v and the shares above 1.03 / 1.05 and below 0.97 / 0.95 p.u.
+    - `progress`: show progress bars (default: only on a terminal).
+
+    **Returns:**
+
+    `(table, details)`: the [`neogrid_jax.Table`][] (mean deviation %, % of entries above
+    1 %, 3 %, 5 %, the limit columns, median and max solve time per scenario), and per
+    label the setpoints `q_g`, exact voltages `v`, objectives, solve times, free binaries
+    and `fallbacks` (MILPs answered by the plain interval-bound MILP).
+
+    **Raises:**
+
+    `ValueError` for scenarios of the wrong shape; [`neogrid_jax.VVOError`][] (a
+    [`neogrid_jax.SolveError`][]) if a solve or a power flow at its setpoints fails.
+    """
+    p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
+    der = np.asarray(feeder.der_buses)
+    details = {}
+    runs = list(models.items()) + ([(AC_REFERENCE, "ac")] if reference else [])
+    q0 = None
+    for label, model in runs:
+        sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
+                               q0=q0 if isinstance(model, str) else None)  # fmt: skip
+        qg = np.stack([s.q_g for s in sols])
+        q0 = qg
+        qn = q.copy()
+        qn[:, der] -= qg
+        sol_ac = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(qn))
+        v_exact, ok = sol_ac.v, sol_ac.converged
+        if not bool(jnp.all(ok)):
+            raise VVOError(f"{label}: the AC power flow at the VVO setpoints did not converge.")
+        details[label] = dict(q_g=qg, v=np.asarray(v_exact), objective=[s.objective for s in sols],
+                              solve_time=[s.solve_time for s in sols],
+                              n_binary=[s.n_binary for s in sols],
+                              n_binary_interval=[s.n_binary_interval for s in sols],
+                              fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
+    none = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    v0, ok0 = none.v, none.converged
+    if not bool(jnp.all(ok0)):
+        raise VVOError("The uncontrolled AC power flow of a scenario did not converge.")
+    details["No correction"] = dict(q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(v0),
+                                    solve_time=[0.0], fallbacks=0)  # fmt: skip
+    times = {label: (float(np.median(d["solve_time"])), float(np.max(d["solve_time"])))
+             for label, d in details.items()}  # fmt: skip
+    table = deviation_table(
+        "VVO on the exact AC power flow", {label: d["v"] for label, d in details.items()},
+        thresholds=(0.01, 0.03, 0.05), limits=limits,
+        extra=(("median solve (s)", "max solve (s)"), (".3f", ".3f"), times),
+    )  # fmt: skip
+    return table, details

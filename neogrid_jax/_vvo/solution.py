@@ -1,0 +1,91 @@
+"""A VVO answer, its verification against the surrogate, and the checks every solve shares."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import check_pq, check_var_limits
+from .._errors import VVOError, renamed
+from .._fixed_point import RESULTS, ResultCoded
+from .._grids.base import AbstractFeeder
+
+VERIFY_TOL = 1e-6
+
+
+class VVOSolution(ResultCoded, eqx.Module):
+    """One VVO solve.
+
+    **Fields:** `q_g` (MVAr per DER), `v_model` (the surrogate's voltages at `q_g`),
+    `objective` (sum |v_model - 1|), `status` (the solver's word: `"optimal"` ...),
+    `solve_time` (s, every stage included), `n_binary` (binaries free in the MILP that was
+    solved), `gap` (relative MIP gap), `n_binary_interval` (binaries the interval bounds
+    alone would leave free), `fallback` (a check of the fast path failed and the plain
+    interval-bound MILP gave the answer), `stage_times` (seconds per stage: `incumbent`,
+    `tighten`, `milp`), `n_bound_lp` (bound-tightening LPs solved) and `n_dual_settled`
+    (units their duals settled).
+
+    **Properties:** `result` ([`neogrid_jax.RESULTS`][]: `successful` for a proven optimum,
+    `not_optimal` otherwise) and `converged`, as every solution has.
+    """
+
+    q_g: np.ndarray
+    v_model: np.ndarray
+    objective: float
+    status: str = eqx.field(static=True)
+    solve_time: float
+    n_binary: int
+    gap: float
+    n_binary_interval: int = 0
+    fallback: bool = False
+    stage_times: dict = eqx.field(default_factory=dict)
+    n_bound_lp: int = 0
+    n_dual_settled: int = 0
+
+    @property
+    def result(self) -> RESULTS:
+        return RESULTS.successful if self.status == "optimal" else RESULTS.not_optimal
+
+
+def var_limits(feeder: AbstractFeeder) -> tuple[np.ndarray, np.ndarray]:
+    """The feeder's DER var limits `(q_min, q_max)`, checked (the shared var-limit check)."""
+    lo, hi, _ = check_var_limits(feeder.q_min, feeder.q_max, feeder.q_hat, feeder.n_der)
+    return lo, hi
+
+
+def check_inputs(model, feeder: AbstractFeeder, p, q):
+    """One scenario's net loads as float64 numpy `(N,)`, finite; the model on the feeder."""
+    n = feeder.n_bus
+    model_n = getattr(model, "n_bus", None)
+    if model_n is not None and model_n != n:
+        raise ValueError(f"The model has {model_n} buses but the feeder has {n}.")
+    return check_pq(p, q, n, batch=False, finite=True, numpy=True)
+
+
+def verify_vvo(model, feeder: AbstractFeeder, p, q, sol: VVOSolution,
+               slack: float = VERIFY_TOL, *, tol: float | None = None) -> None:  # fmt: skip
+    """Re-evaluate the surrogate at `sol.q_g`; raise `VVOError` unless it matches.
+
+    Checks the var limits, that the optimiser's voltages equal the model's at `q_g` (to
+    `slack` p.u.), and that the reported objective equals `sum |v - 1|` of the model's
+    voltages to `slack` per bus (`N slack` in all: each of the N absolute-value terms may
+    sit within the solver's feasibility tolerance). `tol` is the deprecated old name of
+    `slack`.
+    """
+    tol = renamed(slack, tol, "verify_vvo(tol=...)", "verify_vvo(slack=...)", VERIFY_TOL)
+    der = np.asarray(feeder.der_buses)
+    lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+    if np.any(sol.q_g < lo - tol) or np.any(sol.q_g > hi + tol):
+        raise VVOError("Verification failed: the returned q_g violates the var limits.")
+    qn = np.asarray(q, dtype=np.float64).copy()
+    qn[der] -= sol.q_g
+    v = np.asarray(model(jnp.asarray(p), jnp.asarray(qn)))
+    err_v = float(np.max(np.abs(v - sol.v_model)))
+    err_obj = abs(float(np.sum(np.abs(v - 1))) - sol.objective)
+    if err_v > tol or err_obj > tol * max(1, v.size):
+        raise VVOError(
+            f"Verification failed: at the returned q_g the model gives voltages differing by "
+            f"{err_v:.2e} p.u. and an objective differing by {err_obj:.2e} from the solver's "
+            "answer (a wrong 'optimal' from the solver interface?)."
+        )
