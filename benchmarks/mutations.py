@@ -51,7 +51,7 @@ MUTATIONS = [
             (
                 "grads = _where_leaves(grads, failed | (forward_result != RESULTS.successful))",
                 "grads = _where_leaves(grads, failed)",
-            )
+            ),
         ],
         "tests/test_fixed_point.py -k bad_samples_inside_vmap",
     ),
@@ -62,112 +62,129 @@ MUTATIONS = [
             (
                 "        return v, result, sol.stats.steps\n",
                 "        return v, RESULTS.where(True, RESULTS.successful, result), sol.stats.steps\n",
-            )
+            ),
         ],
         "tests/test_vvc.py -k without_equilibrium",
     ),
     (
-        "sweep voltage angles negated",
-        "neogrid_jax/_powerflow.py",
+        "radial tree method: voltage angles negated",
+        "neogrid_jax/_powerflow/radial.py",
         [
             (
-                "        return jax.lax.complex(x[0], x[1])[np.asarray(self.tree[1])]",
-                "        return jax.lax.complex(x[0], -x[1])[np.asarray(self.tree[1])]",
-            )
+                "        return jax.lax.complex(x[0], x[1])[np.asarray(self.inv)]",
+                "        return jax.lax.complex(x[0], -x[1])[np.asarray(self.inv)]",
+            ),
         ],
-        "tests/test_powerflow.py -k 'sweep_agrees'",
+        "tests/test_powerflow.py -k 'tree_agrees'",
     ),
     (
-        "sweep gradient cut off at the power flow",
-        "neogrid_jax/_powerflow.py",
+        "radial tree method: gradient cut off at the power flow",
+        "neogrid_jax/_powerflow/radial.py",
         [
             (
-                "        s_o = (jax.lax.complex(p, q) / self.base_mva)[order]",
-                "        s_o = jax.lax.stop_gradient(jax.lax.complex(p, q) / self.base_mva)[order]",
-            )
+                "        s_o = (jax.lax.complex(p, q) / self.base_mva)[np.asarray(self.order)]",
+                "        s_o = jax.lax.stop_gradient(jax.lax.complex(p, q) / self.base_mva)[np.asarray(self.order)]",
+            ),
         ],
-        "tests/test_powerflow.py -k 'sweep_gradient'",
+        "tests/test_powerflow.py -k 'tree_gradient'",
     ),
     (
         "VVO answers not verified",
-        "neogrid_jax/_vvo.py",
-        [("        if verify:\n            verify_vvo(self.model, self.feeder, p, q, sol)\n", "")]
-        * 1,
+        "neogrid_jax/_vvo/milp.py",
+        [
+            (
+                "            verify_vvo(self.model, self.feeder, p, q, sol)\n        return sol",
+                "            pass\n        return sol",
+            ),
+        ],
         "tests/test_vvo.py -k every_answer_is_verified",
     ),
     (
         "no fallback to the plain MILP when a fast-path check fails",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/milp.py",
         [
             (
-                "            except (_FastPathError, VVOError):\n                pass  # fall back to the plain interval-bound MILP below",
-                "            except (_FastPathError, VVOError):\n                raise",
-            )
+                "            except (FastPathError, VVOError):\n                pass  # fall back to the plain interval-bound MILP below",
+                "            except (FastPathError, VVOError):\n                raise",
+            ),
         ],
         "tests/test_vvo.py -k corrupted_bounds",
     ),
-    # ---- each check of the VVO fast path on its own ----------------------------------
     (
         "fast path: incumbent outside the tightened bounds not checked",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/milp.py",
         [
             (
                 "        if np.any(z_inc < low - slack) or np.any(z_inc > up + slack):",
                 "        if False:",
-            )
+            ),
         ],
         "tests/test_vvo.py -k alone",
     ),
     (
         "fast path: a MILP objective above the incumbent's not checked",
-        "neogrid_jax/_vvo.py",
-        [("        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):", "        if False:")],
+        "neogrid_jax/_vvo/milp.py",
+        [
+            (
+                "        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):",
+                "        if False:",
+            ),
+        ],
         "tests/test_vvo.py -k alone",
     ),
     (
         "fast path: a MILP that is not optimal accepted",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/milp.py",
         [
             (
-                '        if status != "optimal":\n            raise _FastPathError',
-                "        if False:\n            raise _FastPathError",
-            )
+                '        if status != "optimal":\n            raise FastPathError(f"the MILP ended {status!r}")',
+                '        if False:\n            raise FastPathError(f"the MILP ended {status!r}")',
+            ),
         ],
         "tests/test_vvo.py -k alone",
     ),
     (
         "fast path: the incumbent's cutoff never reaches HiGHS",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/milp.py",
         [
             (
-                '                    opts["objective_bound"] = float(cutoff)',
-                "                    pass",
-            )
+                '                opts["objective_bound"] = float(cutoff)',
+                "                pass",
+            ),
         ],
         "tests/test_vvo.py -k alone",
     ),
-    # ---- every field of the main job's cache key ---------------------------------------
     (
         "cache key without the settings",
-        "neogrid_jax/_reproduce.py",
-        [("    return dict(settings=settings, feeder=", "    return dict(settings=None, feeder=")],
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                "    return dict(settings=settings, feeder=",
+                "    return dict(settings=None, feeder=",
+            ),
+        ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "cache key without the seed",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/spec.py",
         [
             (
                 "cache_format=CACHE_FORMAT, feeder=feeder_name, seed=int(seed),",
                 "cache_format=CACHE_FORMAT, feeder=feeder_name, seed=0,",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "cache key without the feeder's fingerprint",
-        "neogrid_jax/_reproduce.py",
-        [("feeder=target.feeder.fingerprint(),\n", "feeder=None,\n")],
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                "feeder=target.feeder.fingerprint(),\n",
+                "feeder=None,\n",
+            ),
+        ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
@@ -177,192 +194,208 @@ MUTATIONS = [
             (
                 "    for f in dataclasses.fields(module):",
                 "    for f in [f for f in dataclasses.fields(module) if not f.name.startswith('load_')]:",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "cache key without the profiles' digest",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/cache.py",
         [
             (
                 "                profiles=_profiles_digest(target.profiles), code=",
                 "                profiles=None, code=",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "cache key without the code's digest",
-        "neogrid_jax/_reproduce.py",
-        [("code=_code_digest(),\n", "code=None,\n")],
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                "code=_code_digest(),\n",
+                "code=None,\n",
+            ),
+        ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "cache key without the library's version",
-        "neogrid_jax/_reproduce.py",
-        [('VERSIONED = ("neogrid-jax", "jax",', 'VERSIONED = ("jax",')],
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                'VERSIONED = ("neogrid-jax", "jax",',
+                'VERSIONED = ("jax",',
+            ),
+        ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "cache key without cvxpy's version",
-        "neogrid_jax/_reproduce.py",
-        [('"numpy", "pandapower", "cvxpy", "highspy",', '"numpy", "pandapower", "highspy",')],
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                '"numpy", "pandapower", "cvxpy", "highspy",',
+                '"numpy", "pandapower", "highspy",',
+            ),
+        ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
         "stage keys without the earlier stages' file digests",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/cache.py",
         [
             (
                 "            json.dumps([self.chain, name, self.files], sort_keys=True).encode()",
                 "            json.dumps([self.chain, name], sort_keys=True).encode()",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k chains_file_digests",
     ),
     (
         "a stage record that is not an object is read as one",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/cache.py",
         [
             (
                 '            if not isinstance(record, dict):\n                raise ValueError("the stage record is not a JSON object")\n',
                 "",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k chains_file_digests",
     ),
     (
         "temporary files of a killed run left behind",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/cache.py",
         [
             (
                 "        for p in stale:\n            p.unlink(missing_ok=True)",
                 "        for p in stale:\n            pass",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k chains_file_digests",
     ),
-    # ---- held-out weeks ------------------------------------------------------------------
     (
         "surrogate training rows drawn from held-out weeks",
-        "neogrid_jax/_reproduce.py",
-        [('train1=pick(train, s["n_train_steps"])', 'train1=pick(test, s["n_train_steps"])')],
+        "neogrid_jax/_job/reproduce.py",
+        [
+            (
+                'train1=pick(train, s["n_train_steps"])',
+                'train1=pick(test, s["n_train_steps"])',
+            ),
+        ],
         "tests/test_profiles.py -k held_out_selection",
     ),
     (
         "VVC training rows drawn from held-out weeks",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/reproduce.py",
         [
             (
                 'vvc_train=pick(train, s["vvc_train_steps"])',
                 'vvc_train=pick(test, s["vvc_train_steps"])',
-            )
+            ),
         ],
         "tests/test_profiles.py -k held_out_selection",
     ),
     (
         "a step whose power flow fails taken for the hot day",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/reproduce.py",
         [
             (
                 "    ok = np.asarray(sol.converged)\n    if not ok.all():",
                 "    ok = np.asarray(sol.converged)\n    if False:",
-            )
+            ),
         ],
         "tests/test_profiles.py -k held_out_selection",
     ),
-    # ---- line-to-line inverters and ports ----------------------------------------------
     (
         "closed-loop net loads at ports drawn to ground",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_powerflow/multiphase.py",
         [
             (
                 "            rows.append(jax.nn.one_hot(feeder.port_a, n) - jax.nn.one_hot(feeder.port_b, n))",
                 "            rows.append(jax.nn.one_hot(feeder.port_a, n))",
-            )
+            ),
         ],
         "tests/test_multiphase_pipeline.py -k closed_loop_is_the_power_flow",
     ),
     (
         "port voltages read node to ground",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_grids/multiphase.py",
         [
             (
                 "        vp = v[..., pa] - jnp.where(pb >= 0, v[..., jnp.maximum(pb, 0)], 0.0)",
                 "        vp = v[..., pa]",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k agrees_with_opendss",
     ),
     (
         "linear model on node-to-ground ports",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_powerflow/linear.py",
         [
             (
                 "        inc = jax.nn.one_hot(feeder.port_a, n) - jax.nn.one_hot(feeder.port_b, n)  # P (k, n)",
                 "        inc = jax.nn.one_hot(feeder.port_a, n)  # P (k, n)",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k linear_model",
     ),
     (
         "line-to-line DERs mapped to node-to-ground ports",
-        "neogrid_jax/_opendss.py",
+        "neogrid_jax/_grids/opendss.py",
         [
             (
                 "        der_port=jnp.asarray(branch_sites(nodes, nodes_b, port_a, port_b)),",
                 "        der_port=jnp.asarray(branch_sites(nodes, np.full_like(nodes_b, -1), port_a, port_b)),",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k delta_feeder_ports",
     ),
     (
         "der= sites get zero capacity without q_hat",
-        "neogrid_jax/_opendss.py",
+        "neogrid_jax/_grids/opendss.py",
         [
             (
-                "        cap = _site_capacity(loads, nodes, nodes_b, q_ratio)",
-                "        cap = _site_capacity(loads, nodes, nodes_b, q_ratio) * (der is None)",
-            )
+                "        cap = _site_capacity(loads, nodes, nodes_b, var_ratio)",
+                "        cap = _site_capacity(loads, nodes, nodes_b, var_ratio) * (der is None)",
+            ),
         ],
         "tests/test_multiphase.py -k bad_import_options",
     ),
     (
         "a second solution never flagged",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_powerflow/multiphase.py",
         [
             (
                 "                ambiguous = ambiguous | (ok & (other.result == RESULTS.successful) & apart)",
                 "                ambiguous = ambiguous & apart",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k second_starts",
     ),
-    # ---- multiphase gradients --------------------------------------------------------------
     (
         "multiphase gradient cut at the net loads",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_powerflow/multiphase.py",
         [
             (
                 "    net = None if net_p is None else (net_p * 1e6, net_q * 1e6)",
                 "    net = None if net_p is None else (jax.lax.stop_gradient(net_p) * 1e6, jax.lax.stop_gradient(net_q) * 1e6)",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k gradients",
     ),
     (
         "multiphase tree gradient cut at the injections",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_powerflow/multiphase.py",
         [
             (
-                "            w = self.tree(f.i_source + _node_injections(f, sc, v)) / f.v_base",
-                "            w = self.tree(f.i_source + _node_injections(f, jax.lax.stop_gradient(sc), v)) / f.v_base",
-            )
+                "        return self._to_nodes(self.tree.solve(self._to_buses(rhs)), rhs.shape[-1])",
+                "        return self._to_nodes(self.tree.solve(self._to_buses(jax.lax.stop_gradient(rhs))), rhs.shape[-1])",
+            ),
         ],
         "tests/test_multiphase.py -k 'gradients and tree'",
     ),
-    # ---- result codes ------------------------------------------------------------------------
     (
         "Anderson never reports divergence",
         "neogrid_jax/_fixed_point.py",
@@ -370,70 +403,84 @@ MUTATIONS = [
             (
                 "    divergence: float = 1e8\n    norm: Callable[[PyTree], Array] = _max_norm\n\n    def __check_init__(self):\n        if self.history < 1:",
                 "    divergence: float = 1e300\n    norm: Callable[[PyTree], Array] = _max_norm\n\n    def __check_init__(self):\n        if self.history < 1:",
-            )
+            ),
         ],
         "tests/test_fixed_point.py -k no_fixed_point",
     ),
     (
         "a collapsed voltage reported as a solution",
-        "neogrid_jax/_powerflow.py",
+        "neogrid_jax/_powerflow/base.py",
         [
             (
                 "        RESULTS.where(ok & collapsed, RESULTS.nonphysical, result),",
                 "        result,",
-            )
+            ),
         ],
         "tests/test_powerflow.py -k collapsed",
     ),
-    # ---- bad inputs --------------------------------------------------------------------------
     (
         "an empty multiphase batch accepted",
-        "neogrid_jax/_multiphase.py",
-        [("    if x.ndim == 2 and x.shape[0] == 0:", "    if False:")],
+        "neogrid_jax/_checks.py",
+        [
+            (
+                "    if x.ndim == 2 and x.shape[0] == 0:",
+                "    if False:",
+            ),
+        ],
         "tests/test_multiphase.py -k bad_power_flow_inputs",
     ),
     (
         "multiphase batches of different sizes broadcast",
-        "neogrid_jax/_multiphase.py",
-        [("    if len(set(sizes.values())) > 1:", "    if False:")],
+        "neogrid_jax/_checks.py",
+        [
+            (
+                "    if len(set(sizes.values())) > 1:",
+                "    if False:",
+            ),
+        ],
         "tests/test_multiphase.py -k bad_power_flow_inputs",
     ),
     (
         "a profiled element at the slack bus dropped silently",
-        "neogrid_jax/_profiles.py",
-        [("    if at_slack.any():", "    if False:")],
+        "neogrid_jax/_grids/pandapower.py",
+        [
+            (
+                "    if at_slack.any():",
+                "    if False:",
+            ),
+        ],
         "tests/test_profiles.py -k bad_profiles",
     ),
     (
         "NaN in a static value or scaling let through",
-        "neogrid_jax/_profiles.py",
+        "neogrid_jax/_grids/pandapower.py",
         [
             (
                 "            bad = active & ~np.isfinite(tab[col].to_numpy(float))",
                 "            bad = active & False",
-            )
+            ),
         ],
         "tests/test_profiles.py -k bad_profiles",
     ),
     (
         "MILP bounds collapsed (no binary is ever free)",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/relu.py",
         [
             (
                 "        return z0 + np.minimum(a * lo, a * hi).sum(1), z0 + np.maximum(a * lo, a * hi).sum(1)",
                 "        return z0 + 0 * lo.sum(), z0 + 0 * hi.sum()",
-            )
+            ),
         ],
         "tests/test_vvo.py -k brute_force",
     ),
     (
         "LS LP built with the wrong sensitivity",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/milp.py",
         [
             (
-                "        g = -np.asarray(model.W)[:, n + der]",
-                "        g = -0.9 * np.asarray(model.W)[:, n + der]",
-            )
+                "    return _affine(model, -np.asarray(model.W)[:, feeder.n_bus + der])",
+                "    return _affine(model, -0.9 * np.asarray(model.W)[:, feeder.n_bus + der])",
+            ),
         ],
         "tests/test_vvo.py -k lp_models_verified_within_limits_and_optimal",
     ),
@@ -442,9 +489,9 @@ MUTATIONS = [
         "neogrid_jax/_vvc.py",
         [
             (
-                "            return zmap(x, p, q.at[der].add(-rule(volts(x)[der])))",
-                "            return zmap(x, p, q.at[der].add(-jax.lax.stop_gradient(rule(volts(x)[der]))) + 0 * rule.v_ref.sum())",
-            )
+                "            return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])))",
+                "            return pmap.step(x, p, q.at[der].add(-jax.lax.stop_gradient(rule(pmap.volts(x)[der]))) + 0 * rule.v_ref.sum())",
+            ),
         ],
         "tests/test_vvc.py -k exact_ac_deq_gradient",
     ),
@@ -455,7 +502,7 @@ MUTATIONS = [
             (
                 "        return model(p, q.at[der].add(-rule(v[der])))",
                 "        return model(p, q.at[der].add(-jax.lax.stop_gradient(rule(v[der]))))",
-            )
+            ),
         ],
         "tests/test_vvc.py -k mlp_deq_gradient",
     ),
@@ -466,7 +513,7 @@ MUTATIONS = [
             (
                 "    return jnp.concatenate(points, axis=1), jnp.concatenate(ok, axis=1)",
                 "    return jnp.concatenate(points[:2], axis=1), jnp.concatenate(ok[:2], axis=1)",
-            )
+            ),
         ],
         "tests/test_vvc.py -k qp",
     ),
@@ -477,31 +524,41 @@ MUTATIONS = [
             (
                 "        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0])",
                 "        v = unrolled_loop(model, feeder, rule, p, q, solver.max_steps)",
-            )
+            ),
         ],
         "tests/test_vvc.py -k memory_does_not_grow",
     ),
     (
         "stage files trusted without their digests",
-        "neogrid_jax/_reproduce.py",
+        "neogrid_jax/_job/cache.py",
         [
             (
                 "                if file_digest(self.out / file) != expected:",
                 "                if False:",
-            )
+            ),
         ],
         "tests/test_reproduce.py -k stage_cache",
     ),
     (
         "profiles digest not checked",
         "neogrid_jax/_io.py",
-        [('    if array_digest(*out) != meta.get("digest"):', "    if False:")],
+        [
+            (
+                '    if array_digest(*out) != meta.get("digest"):',
+                "    if False:",
+            ),
+        ],
         "tests/test_profiles.py -k save_load",
     ),
     (
         "interrupted stage keeps its old record",
-        "neogrid_jax/_reproduce.py",
-        [("        self._record_path(name).unlink(missing_ok=True)\n", "")],
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                "        self._record_path(name).unlink(missing_ok=True)\n",
+                "",
+            ),
+        ],
         "tests/test_reproduce.py -k end_to_end",
     ),
     (
@@ -511,110 +568,163 @@ MUTATIONS = [
             (
                 '    for element in ("load", "sgen", "storage"):',
                 '    for element in ("load", "sgen"):',
-            )
+            ),
         ],
         "tests/test_profiles.py -k der_controller",
     ),
     (
         "flat start behind the 150-degree transformer",
         "neogrid_jax/_vvc.py",
-        [('init="auto", max_iteration=50,', 'init="flat", max_iteration=50,')],
+        [
+            (
+                'init="auto", max_iteration=50,',
+                'init="flat", max_iteration=50,',
+            ),
+        ],
         "tests/test_profiles.py -k der_controller",
     ),
     (
         "element scaling ignored in the aggregation",
-        "neogrid_jax/_profiles.py",
+        "neogrid_jax/_grids/pandapower.py",
         [
             (
                 "        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)",
                 "        weight = np.where(active, sign, 0.0)",
-            )
+            ),
         ],
         "tests/test_profiles.py -k scaling_and_in_service",
     ),
     (
         "no tol check in power_flow",
-        "neogrid_jax/_powerflow.py",
+        "neogrid_jax/_powerflow/radial.py",
         [
             (
-                "    p, q = _check_loads(feeder, p, q)\n    check_tol(tol, p.dtype)\n",
-                "    p, q = _check_loads(feeder, p, q)\n",
-            )
+                '    p, q = check_pq(p, q, feeder.n_bus, what=f"feeder {feeder.name!r}")\n    check_tol(tol, p.dtype)\n',
+                '    p, q = check_pq(p, q, feeder.n_bus, what=f"feeder {feeder.name!r}")\n',
+            ),
         ],
         "tests/test_powerflow.py -k bad_method_dtype_and_tol",
     ),
     (
         "Lagrangian bounds without the column bounds",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/fast_path.py",
         [
             (
                 "            return beta * slope + np.minimum(r * lu, r * hu).sum(axis=1)",
                 "            return beta * slope + (r * lu).sum(axis=1)",
-            )
+            ),
         ],
         "tests/test_vvo.py -k lagrangian",
     ),
     (
         "no float32 tolerance check",
-        "neogrid_jax/_powerflow.py",
-        [("    if tol < 10 * eps:", "    if False:")],
+        "neogrid_jax/_checks.py",
+        [
+            (
+                "    if tol < 10 * eps:",
+                "    if False:",
+            ),
+        ],
         "tests/test_powerflow.py -k bad_method_dtype_and_tol",
     ),
     (
         "multiphase loads keep their own law below Vminpu",
-        "neogrid_jax/_multiphase.py",
+        "neogrid_jax/_powerflow/multiphase.py",
         [
             (
                 "    special = (region >= 0) | (model == 2)",
                 "    special = ((region >= 0) & (vm > v95)) | (model == 2)",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k load_laws",
     ),
     (
         "multiphase distances left at OpenDSS's zeros",
-        "neogrid_jax/_opendss.py",
+        "neogrid_jax/_grids/opendss.py",
         [
             (
                 '        dist[k] = bus_dist.get(node.split(".")[0], np.nan)',
                 "        dist[k] = c.ActiveBus.Distance",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k distances",
     ),
     (
         "block tree without merging near-singular buses",
-        "neogrid_jax/_opendss.py",
+        "neogrid_jax/_grids/multiphase.py",
         [
             (
                 "        if up[b] >= 0 and np.linalg.cond(np.asarray(y)[np.ix_(idx, idx)]) > COND_MAX:",
                 "        if False:",
-            )
+            ),
         ],
         "tests/test_multiphase.py -k 'agrees_with_opendss or tree_and_dense'",
     ),
     (
         "Lagrangian bounds at the duals' own scale only",
-        "neogrid_jax/_vvo.py",
+        "neogrid_jax/_vvo/fast_path.py",
         [
             (
                 "        return np.maximum(best, at(np.where(np.isfinite(b_star), b_star, 1.0)))",
                 "        return best",
-            )
+            ),
         ],
         "tests/test_vvo.py -k lagrangian_bounds_are_valid_and_tight",
     ),
     (
         "no cold retry of an undecided warm LP",
         "neogrid_jax/_highs.py",
-        [("        if status not in verdicts:", "        if False:")],
+        [
+            (
+                "        if status not in verdicts:",
+                "        if False:",
+            ),
+        ],
         "tests/test_vvo.py -k retries_a_warm_start",
     ),
     (
         "stability penalty rewards unstable units",
         "neogrid_jax/_surrogates.py",
-        [("        return -jnp.tanh(1.0 + low * up)", "        return jnp.tanh(1.0 + low * up)")],
+        [
+            (
+                "        return -jnp.tanh(1.0 + low * up)",
+                "        return jnp.tanh(1.0 + low * up)",
+            ),
+        ],
         "tests/test_vvo.py -k stability_penalty",
+    ),
+    (
+        "a grid module importing the job (an upward import)",
+        "neogrid_jax/_grids/tree.py",
+        [
+            (
+                "from jaxtyping import Array, Complex\n",
+                "from jaxtyping import Array, Complex\n\nfrom .._job import spec  # noqa: F401\n",
+            ),
+        ],
+        "tests/test_layers.py -k down_or_sideways",
+    ),
+    (
+        "a circle held together by an import inside a function",
+        "neogrid_jax/_grids/radial.py",
+        [
+            (
+                "from .tree import levels, spanning_tree\n",
+                "from .tree import levels, spanning_tree\n\n\ndef _late():\n    from .. import _vvc  # noqa: F401\n",
+            ),
+        ],
+        "tests/test_layers.py -k down_or_sideways",
+    ),
+    (
+        "cvxpy imported outside its one module",
+        "neogrid_jax/_vvo/exact.py",
+        [
+            (
+                "import jax\nimport jax.numpy as jnp\n",
+                "import cvxpy  # noqa: F401\nimport jax\nimport jax.numpy as jnp\n",
+            ),
+        ],
+        "tests/test_layers.py -k optional_packages",
     ),
 ]
 
