@@ -109,7 +109,9 @@ def test_multiphase_names(ieee13):
         np.testing.assert_array_equal(np.asarray(sol.v_port), np.asarray(sol.v))
     with _warns("ExactPowerFlow"):
         old = ng.ExactMultiphase(feeder)
-    np.testing.assert_array_equal(np.asarray(old(p, p)), np.asarray(ng.ExactPowerFlow(feeder)(p, p)))
+    np.testing.assert_array_equal(
+        np.asarray(old(p, p)), np.asarray(ng.ExactPowerFlow(feeder)(p, p))
+    )
     path = ng.circuit_path("ieee13")
     with _warns("var_ratio"):
         a = ng.from_opendss(path, q_ratio=0.3)

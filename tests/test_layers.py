@@ -71,7 +71,11 @@ def _imports(modules):
                     if target in modules or target == "":
                         internal.append((name, target or "__init__", level))
             elif isinstance(node, ast.ImportFrom | ast.Import):
-                mods = [node.module] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
+                mods = (
+                    [node.module]
+                    if isinstance(node, ast.ImportFrom)
+                    else [a.name for a in node.names]
+                )
                 for mod in mods:
                     external.append((name, mod.split(".")[0], level))
     return internal, external
