@@ -1,4 +1,7 @@
 import os
+import shutil
+import tempfile
+import uuid
 import warnings
 
 os.environ.setdefault(
@@ -10,6 +13,31 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+
+# One compilation cache for this session's workers (xdist gives them one run id; a run
+# without xdist gets its own): the same computation compiled in several test modules and
+# workers is compiled once. Fresh per session, so no run reuses another's executables.
+def _cache_dir(run: str) -> str:
+    return os.path.join(tempfile.gettempdir(), f"neogrid-jax-tests-{run}")
+
+
+jax.config.update("jax_compilation_cache_dir",
+                  _cache_dir(os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"))  # fmt: skip
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def pytest_configure(config):
+    # The controller names the run, so that it can remove the workers' cache at the end.
+    if not hasattr(config, "workerinput") and getattr(config.option, "numprocesses", None):
+        config.option.testrunuid = config.option.testrunuid or uuid.uuid4().hex
+
+
+def pytest_unconfigure(config):
+    if not hasattr(config, "workerinput"):
+        run = getattr(config.option, "testrunuid", None) or f"pid{os.getpid()}"
+        shutil.rmtree(_cache_dir(run), ignore_errors=True)
+
 
 warnings.filterwarnings("ignore", message=".*numba.*")
 
