@@ -8,5 +8,6 @@ nav:
   - Real grids (SimBench): simbench.md
   - Multiphase feeders (OpenDSS): multiphase.md
   - Devices and sharding: parallel.md
+  - Design: design.md
   - API: api.md
   - Results: results.md
