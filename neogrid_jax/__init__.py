@@ -11,6 +11,13 @@ from ._data import (
     scenario_dataset as scenario_dataset,
 )
 from ._errors import OutputError as OutputError, SolveError as SolveError, VVOError as VVOError
+from ._field import (
+    export_settings as export_settings,
+    invcontrol_script as invcontrol_script,
+    opendss_loop as opendss_loop,
+    settings_table as settings_table,
+    to_pandapower as to_pandapower,
+)
 from ._fixed_point import (
     RESULTS as RESULTS,
     AbstractFixedPointSolver as AbstractFixedPointSolver,

@@ -16,7 +16,7 @@ LAYERS = [
     ["_grids", "_profiles"],
     ["_powerflow"],
     ["_data", "_surrogates", "_rules", "_metrics", "_serialise"],
-    ["_vvo", "_vvc"],
+    ["_vvo", "_vvc", "_field"],
     ["_job"],
     ["_cli"],
     ["__init__", "internal"],

@@ -1,3 +1,4 @@
+import csv
 import json
 import os
 import time
@@ -12,7 +13,7 @@ from neogrid_jax import internal
 from neogrid_jax.internal import main
 
 PNGS = ("voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
-        "vvc_training.png")  # fmt: skip
+        "vvc_training.png", "settings_curves.png")  # fmt: skip
 
 
 def _numbers(results):
@@ -89,7 +90,15 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     for name in PNGS:
         with Image.open(out / name) as im:
             im.verify()
-    assert "Table 3" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "Table 3" in report and "## Inverter settings" in report
+    for key in ("nn", "ls", "lin", "ac", "default"):  # every rule's settings, one row per DER
+        rows = (out / "settings" / f"settings_{key}.csv").read_text().splitlines()
+        assert len(rows) == 1 + res["feeder"]["n_der"]
+    nn = ng.load_model(out / "rule_nn.npz")
+    with open(out / "settings" / "settings_nn.csv") as fh:
+        row0 = next(csv.DictReader(fh))
+    assert float(row0["V1_pu"]) == float(nn.v_ref[0] - nn.sigma[0])
     assert _numbers(killed) == _numbers(res)
     assert killed["cached"] == {"data": True, "surrogates": False, "vvo": False, "vvc": False}
 

@@ -15,6 +15,7 @@ import heapq
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -543,3 +544,91 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     if not c.Solution.Converged:
         raise RuntimeError("OpenDSS did not converge.")
     return [n.lower() for n in c.YNodeOrder], np.asarray(c.YNodeVarray).view(complex)
+
+
+class ControlRun(NamedTuple):
+    """What OpenDSS's own control loop settled on (see [`opendss_control`][]).
+
+    `node_names` and `v` (complex node voltages, V) in OpenDSS's node order per step;
+    `kw`, `kvar` the named elements' output per step (generation positive, kW / kvar);
+    `converged` per step, False where the power flow or the control loop did not settle
+    (dss-python's error 485, "Max Control Iterations Exceeded", included); `iterations`
+    the control iterations OpenDSS took per step; `message` the first error, if any.
+    """
+
+    node_names: list[str]
+    v: np.ndarray
+    kw: np.ndarray
+    kvar: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    message: str
+
+
+def opendss_control(path, setup: Sequence[str], *, read: Sequence[str],
+                    steps: Sequence[Sequence[str]] = ((),), taps=(), tol: float = 1e-12,
+                    max_control_iter: int = 1000) -> ControlRun:  # fmt: skip
+    """Run a circuit through OpenDSS's own solution and control loop (`ControlMode=STATIC`).
+
+    Compiles `path`, sets the regulator `taps` (`(name, tap)` pairs) and disables every
+    `RegControl` (taps frozen), disables the circuit's own PVSystems and Generators (DER
+    sites, whose output the setup re-creates), runs the `setup` commands (for example a
+    `redirect` of an exported settings script), then for each step runs its commands and
+    solves with OpenDSS's control loop, `MaxControlIter=max_control_iter`, its power flow
+    to `tol` (per unit).
+
+    **Arguments:**
+
+    - `path`: the circuit's master file.
+    - `setup`: OpenDSS commands run once, after the circuit.
+    - `read`: full names of elements (`"pvsystem.x"`) whose output is read per step.
+    - `steps`: per step, the commands that set it up (a one-step snapshot by default).
+    - `taps`, `tol`, `max_control_iter`: as above.
+
+    **Returns:**
+
+    A [`ControlRun`][].
+    """
+    dss = _engine()
+    _compile(dss, path)
+    c = dss.ActiveCircuit
+    for name, tap in taps or ():
+        dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
+    dss.Text.Command = "batchedit regcontrol..* enabled=false"
+    if c.PVSystems.Count or c.Generators.Count:
+        dss.Text.Command = "batchedit pvsystem..* enabled=false"
+        dss.Text.Command = "batchedit generator..* enabled=false"
+    dss.Text.Command = f"set tolerance={tol!r}"
+    dss.Text.Command = "set maxiterations=500"
+    cwd = os.getcwd()
+    try:
+        for command in setup:
+            dss.Text.Command = command
+    except Exception as e:
+        raise ValueError(f"`setup`: OpenDSS refused a command: {e}") from e
+    finally:
+        os.chdir(cwd)
+    dss.Text.Command = "set controlmode=static"
+    dss.Text.Command = f"set maxcontroliter={int(max_control_iter)}"
+    volts, kw, kvar, ok, iters, message = [], [], [], [], [], ""
+    for commands in steps:
+        for command in commands:
+            dss.Text.Command = command
+        try:
+            c.Solution.Solve()
+            good = bool(c.Solution.Converged)
+        except Exception as e:  # DSSException (#485) when MaxControlIter is hit
+            good, message = False, message or str(e)
+        ok.append(good)
+        iters.append(int(c.Solution.ControlIterations))
+        volts.append(np.asarray(c.YNodeVarray).view(complex).copy())
+        p_row, q_row = [], []
+        for element in read:
+            c.SetActiveElement(element)
+            s = np.asarray(c.ActiveCktElement.Powers).reshape(-1, 2)
+            p_row.append(-float(s[:, 0].sum()))
+            q_row.append(-float(s[:, 1].sum()))
+        kw.append(p_row)
+        kvar.append(q_row)
+    return ControlRun([n.lower() for n in c.YNodeOrder], np.array(volts), np.array(kw),
+                      np.array(kvar), np.array(ok), np.array(iters), message)  # fmt: skip

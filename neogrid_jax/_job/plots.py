@@ -12,6 +12,7 @@ import os
 from collections.abc import Mapping
 
 import numpy as np
+from matplotlib import cm, colormaps, colors
 from matplotlib.figure import Figure
 
 from .._grids.base import AbstractFeeder
@@ -224,3 +225,28 @@ def _(feeder: Feeder, profiles, path, *, title: str, bus_offset: int = 0) -> Non
 @plot_profile.register
 def _(feeder: MultiphaseFeeder, profiles, path, *, title: str, bus_offset: int = 0) -> None:
     plot_phase_profiles(feeder.port_distance, feeder.port_phases, profiles, path, title=title)
+
+
+def plot_settings(table: Mapping[str, list], path, *, title: str, distance_unit: str) -> None:
+    """Every inverter's volt-var curve (Q in % of its capability against V), coloured by
+    its distance from the source."""
+    fig, ax = new_figure(figsize=(6.5, 4))
+    dist = np.asarray(table["distance"], float)
+    span = (float(dist.min()), float(dist.max()) if dist.max() > dist.min() else dist.min() + 1)
+    norm = colors.Normalize(*span)
+    cmap = colormaps["viridis"]
+    for k in range(len(dist)):
+        v = [0.85] + [table[f"V{j}_pu"][k] for j in range(1, 5)] + [1.15]
+        q = [table["Q1_pct"][k]] + [table[f"Q{j}_pct"][k] for j in range(1, 5)]
+        ax.plot(v, q + [q[-1]], color=cmap(norm(dist[k])), lw=0.9, alpha=0.8)
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
+                 label=f"distance from the source ({distance_unit})")  # fmt: skip
+    _finish(
+        fig,
+        ax,
+        path,
+        xlabel="v (p.u. of the inverter's nominal voltage)",
+        ylabel="Q (% of the inverter's var capability, injection +)",
+        title=title,
+        legend=0,
+    )

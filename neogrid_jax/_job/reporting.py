@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 
+from .._field import COLUMNS, distance_unit, export_settings, settings_table
 from .._metrics import Table
 from .plots import (
     plot_curves,
@@ -13,9 +14,18 @@ from .plots import (
     plot_parity,
     plot_profile,
     plot_rules,
+    plot_settings,
     plot_week,
 )
-from .spec import AC_REFERENCE, MSE_COLUMN, NN, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE3
+from .spec import (
+    AC_REFERENCE,
+    MSE_COLUMN,
+    NN,
+    PAPER_TABLE1,
+    PAPER_TABLE2,
+    PAPER_TABLE3,
+    file_key,
+)
 
 MEAN = "mean |v-1| (%)"
 
@@ -69,7 +79,45 @@ def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
     return names
 
 
-def results_json(run, rec1, rec2, rec3, cache, versions, device) -> dict:
+SETTINGS_HEAD = 5  # rows of the NN rule's settings table in the report
+HEAD_COLUMNS = ("inverter", "phases", "q_hat_kvar", "V1_pu", "V2_pu", "V3_pu", "V4_pu",
+                "Q1_kvar", "Q4_kvar", "stability_margin")  # fmt: skip
+
+
+def settings(run, rules) -> dict:
+    """Write every rule's per-inverter settings into `settings/` (CSV, JSON and, for an
+    OpenDSS feeder, an InvControl script) and the NN rule's curves as a figure; returns
+    the files per rule and the first rows of the NN rule's table."""
+    folder = run.out / "settings"
+    files, head = {}, {}
+    for label, rule in rules.items():
+        key = "default" if label == run.target.default_rule else file_key(label)
+        written = export_settings(rule, run.feeder, folder, label=key)
+        files[label] = [f"settings/{p.name}" for p in written.values()]
+        if label == NN:
+            table = settings_table(rule, run.feeder)
+            head = {k: table[k][:SETTINGS_HEAD] for k in COLUMNS}
+            plot_settings(table, run.out / "settings_curves.png",
+                          distance_unit=distance_unit(run.feeder),
+                          title=f"{run.feeder.name}: {NN} rule, every inverter's curve")  # fmt: skip
+    return dict(files=files, head=head, n=run.feeder.n_der)
+
+
+def _settings_lines(st: dict) -> list[str]:
+    head = st["head"]
+    rows = list(zip(*(head[k] for k in HEAD_COLUMNS)))
+    fmt = lambda x: f"{x:.4g}" if isinstance(x, float) else str(x)  # noqa: E731
+    lines = ["## Inverter settings (IEEE 1547-2018 volt-var)", "",
+             f"Every rule's settings for all {st['n']} inverters are in `settings/`: "
+             + "; ".join(f"{k}: " + ", ".join(f"`{p}`" for p in v) for k, v in st["files"].items())
+             + ". The first rows of the NN rule's (V in p.u. of the inverter's nominal voltage, "
+             "Q in kvar, injection positive; the curve is flat beyond V1 and V4):", "",
+             "| " + " | ".join(HEAD_COLUMNS) + " |", "|" + "---|" * len(HEAD_COLUMNS)]  # fmt: skip
+    lines += ["| " + " | ".join(fmt(x) for x in row) + " |" for row in rows]
+    return [*lines, "", "![every inverter's curve](settings_curves.png)", ""]
+
+
+def results_json(run, rec1, rec2, rec3, cache, versions, device, field=None) -> dict:
     """The content of `results.json`."""
     f, t = run.feeder, run.target
     feeder = dict(name=f.name, hash=f.fingerprint(), n_bus=f.n_bus, n_der=f.n_der,
@@ -85,6 +133,7 @@ def results_json(run, rec1, rec2, rec3, cache, versions, device) -> dict:
         vvc_gap_to_ac_trained_pct=rec3["gap_to_ac_trained_pct"], vvc_rules=rec3["rules"],
         vvc_train_seconds=rec3["train_seconds"], default_rule=t.default_rule,
         versions=versions, device=device, timings=dict(cache.timings), cached=dict(cache.cached),
+        inverter_settings=field,
     )  # fmt: skip
 
 
@@ -156,5 +205,7 @@ def report(results: dict) -> str:
         parts += ["", f"Order by the reported mean |v-1|: {by_mean}."]
         if mean_rows != mse_rows:
             parts += [f"The training loss orders the rows differently: {by_mse}."]
+    if results.get("inverter_settings"):
+        parts += ["", *_settings_lines(results["inverter_settings"])]
     parts += ["", "## Settings", "", "```json", json.dumps(s, indent=2), "```"]
     return "\n".join(parts) + "\n"

@@ -349,7 +349,8 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
                                      lambda r: _load_vvc(run, r))  # fmt: skip
     t0 = time.perf_counter()
     reporting.plots(run, sc, models, vvo_v, rules, bands, rec1, rec3)
-    results = reporting.results_json(run, rec1, rec2, rec3, cache, _versions(), _device())
+    field = reporting.settings(run, rules)
+    results = reporting.results_json(run, rec1, rec2, rec3, cache, _versions(), _device(), field)
     results["timings"]["report"] = time.perf_counter() - t0
     results["wall_seconds"] = time.perf_counter() - t_start
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True))

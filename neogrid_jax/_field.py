@@ -1,0 +1,475 @@
+"""From study to field: per-inverter IEEE 1547 settings out, in the forms the field uses.
+
+A trained [`neogrid_jax.VoltVarRule`][] leaves the library as a settings table (CSV and
+JSON, one row per inverter), as an OpenDSS script of `XYCurve`s and `InvControl`s to
+`redirect` after the user's circuit, or as pandapower `DERController`s added to the
+user's own network. [`opendss_loop`][] and [`neogrid_jax.to_pandapower`][] then let those
+tools' own control loops show what the settings do.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import io
+import json
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandapower as pp
+from jaxtyping import Array, Float
+from pandapower.control import DERController
+from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
+
+from ._checks import check_pq
+from ._errors import OutputError
+from ._fixed_point import RESULTS
+from ._grids.base import AbstractFeeder
+from ._grids.multiphase import MultiphaseFeeder
+from ._grids.opendss import CIRCUITS, circuit_path, opendss_control
+from ._grids.pandapower import pandapower_bus_map
+from ._grids.radial import Feeder
+from ._io import atomic_write_text
+from ._rules import VoltVarRule, stability_row_sums
+from ._vvc import ClosedLoopSolution, _check_rule_feeder
+
+SETTINGS_FORMAT = "neogrid-jax inverter settings"
+# OpenDSS InvControl settings under which its loop settles on the library's equilibrium.
+DSS_CURVE_ENDS = (0.5, 1.5)  # flat ends: an XYCurve extrapolates linearly past its points
+DSS_DELTA_Q = 0.5
+DSS_VAR_TOL = 1e-9
+DSS_VOLT_TOL = 1e-10
+DSS_MAX_CONTROL_ITER = 1000
+PMPP_PER_VAR = 1 / 0.44  # default PV rating per var of capacity (Category B, 0.44 var/VA)
+COLUMNS = (
+    "inverter", "bus", "phases", "distance", "q_hat_kvar",
+    "V1_pu", "V2_pu", "V3_pu", "V4_pu",
+    "Q1_kvar", "Q2_kvar", "Q3_kvar", "Q4_kvar",
+    "Q1_pct", "Q2_pct", "Q3_pct", "Q4_pct",
+    "v_ref", "delta", "sigma", "q_bar_kvar", "stability_margin",
+)  # fmt: skip
+
+
+@functools.singledispatch
+def inverter_sites(feeder: AbstractFeeder) -> dict[str, list]:
+    """Each inverter's `inverter` name, `bus`, `phases` and `distance` from the source, per
+    feeder kind (the distance in km on a multiphase feeder, as the path's series
+    impedance in p.u. on a radial one)."""
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
+
+
+@functools.singledispatch
+def distance_unit(feeder: AbstractFeeder) -> str:
+    """The unit of the settings table's `distance` column for this kind of feeder."""
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
+
+
+@distance_unit.register
+def _(feeder: Feeder) -> str:
+    return "p.u. impedance"
+
+
+@distance_unit.register
+def _(feeder: MultiphaseFeeder) -> str:
+    return "km"
+
+
+@inverter_sites.register
+def _(feeder: Feeder) -> dict[str, list]:
+    parent = np.asarray(feeder.parent)
+    z = np.abs(np.asarray(feeder.r) + 1j * np.asarray(feeder.x))
+    dist = np.zeros(feeder.n_bus)
+    for i in feeder.order:  # breadth first: a parent comes before its children
+        if parent[i] >= 0:
+            dist[i] = dist[parent[i]] + z[i]
+    buses = [feeder.bus_names[int(i)] for i in np.asarray(feeder.der_buses)]
+    return {"inverter": [f"der_{b}" for b in buses], "bus": buses, "phases": ["abc"] * len(buses),
+            "distance": [float(dist[int(i)]) for i in np.asarray(feeder.der_buses)]}  # fmt: skip
+
+
+@inverter_sites.register
+def _(feeder: MultiphaseFeeder) -> dict[str, list]:
+    letters = {"1": "a", "2": "b", "3": "c"}
+    names = list(feeder.der_names)
+    dist = np.asarray(feeder.distance)[np.asarray(feeder.der_nodes)]
+    return {
+        "inverter": names,
+        "bus": [n.split(".")[0] for n in names],
+        "phases": ["".join(letters.get(x, x) for x in n.split(".")[1:]) for n in names],
+        "distance": [float(d) for d in dist],
+    }
+
+
+def settings_table(rule: VoltVarRule, feeder: AbstractFeeder) -> dict[str, list]:
+    """The per-inverter IEEE 1547-2018 volt-var settings of a rule, as columns.
+
+    **Arguments:**
+
+    - `rule`: the [`neogrid_jax.VoltVarRule`][].
+    - `feeder`: the feeder it was trained for.
+
+    **Returns:**
+
+    A dict of equal-length lists keyed by `COLUMNS`: the inverter's name, bus, phases and
+    distance from the source; its var capability `q_hat_kvar`; the curve points V1..V4
+    (p.u. of the node's nominal voltage: the port's, line to neutral or line to line) and
+    Q1..Q4 (kvar, injection positive, and in % of `q_hat`); the paper's `v_ref`, `delta`,
+    `sigma` (p.u.) and `q_bar_kvar`; and the stability margin `1 - alpha_i sum_j |X_ij|`
+    (positive for a contractive linear-model loop; the projection keeps it at least `eps`).
+    """
+    _check_rule_feeder(rule, feeder)
+    r = jax.tree.map(np.asarray, rule)
+    v_pts, q_pts = (np.asarray(a) for a in rule.curve())
+    q_hat = np.asarray(feeder.q_hat) * 1e3
+    margin = 1.0 - np.asarray(rule.alpha * stability_row_sums(feeder))
+    pct = np.divide(1e3 * q_pts * 100.0, q_hat[:, None], out=np.zeros_like(q_pts),
+                    where=q_hat[:, None] > 0)  # fmt: skip
+    cols = {**inverter_sites(feeder), "q_hat_kvar": q_hat.tolist()}
+    for k in range(4):
+        cols[f"V{k + 1}_pu"] = v_pts[:, k].tolist()
+    for k in range(4):
+        cols[f"Q{k + 1}_kvar"] = (1e3 * q_pts[:, k]).tolist()
+    for k in range(4):
+        cols[f"Q{k + 1}_pct"] = pct[:, k].tolist()
+    cols |= {"v_ref": r.v_ref.tolist(), "delta": r.delta.tolist(), "sigma": r.sigma.tolist(),
+             "q_bar_kvar": (1e3 * r.q_bar).tolist(), "stability_margin": margin.tolist()}  # fmt: skip
+    return {k: cols[k] for k in COLUMNS}
+
+
+def settings_csv(table: dict[str, list]) -> str:
+    """The settings table as CSV text (full precision, one row per inverter)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for row in zip(*(table[k] for k in COLUMNS)):
+        w.writerow([repr(x) if isinstance(x, float) else x for x in row])
+    return buf.getvalue()
+
+
+@functools.singledispatch
+def _pv_rating(feeder: AbstractFeeder) -> np.ndarray:
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
+
+
+@_pv_rating.register
+def _(feeder: MultiphaseFeeder) -> np.ndarray:
+    return np.asarray(feeder.q_hat) * 1e3 * PMPP_PER_VAR
+
+
+def _dss_names(feeder: MultiphaseFeeder) -> list[str]:
+    return [f"ng_{n.replace('.', '_')}" for n in feeder.der_names]
+
+
+def _check_dss_feeder(feeder) -> MultiphaseFeeder:
+    if not isinstance(feeder, MultiphaseFeeder):
+        raise ValueError("An InvControl script needs a feeder read from OpenDSS "
+                         f"(a MultiphaseFeeder), got {type(feeder).__name__}.")  # fmt: skip
+    if any(n.startswith(("pvsystem.", "generator.")) for n in feeder.der_names):
+        raise ValueError("`feeder`: its DERs are the circuit's own PVSystem or Generator "
+                         "elements (several sites per element); export settings for sites "
+                         "named by node instead (`ng.from_opendss(path, der=[...])`).")  # fmt: skip
+    return feeder
+
+
+def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
+                      pmpp_kw: float | Sequence[float] | None = None,
+                      label: str = "rule") -> str:  # fmt: skip
+    """An OpenDSS script of the rule's volt-var settings, to `redirect` after the circuit.
+
+    Per inverter: an `XYCurve` with the curve points and flat ends
+    (`Xarray = [0.5, V1, V2, V3, V4, 1.5]`, `Yarray = [1, 1, 0, 0, -1, -1]`), a
+    single-phase `PVSystem` at the site (node to ground, or line to line; `kV` its port's
+    nominal voltage exactly; `Pmpp` the PV rating; `kVA` at least `hypot(Pmpp, kvarMax)`,
+    so nothing is curtailed; `kvarMax = kvarMaxAbs = 1000 q_bar`), and an `InvControl`
+    in `VOLTVAR` mode with `RefReactivePower=VARMAX`, `voltage_curvex_ref=rated`,
+    `deltaQ_factor=0.5`, `VarChangeTolerance=1e-9`, `VoltageChangeTolerance=1e-10` and
+    `hysteresis_offset=0` (a line-to-line inverter also monitors its phase pair itself,
+    `monBus=[bus.p.q]` with `MonBusesVbase` the pair's base in volts: without it the
+    DSS C-API engine's InvControl reads a delta element's first node to ground); then
+    `MaxControlIter=1000`. Under these settings OpenDSS's
+    loop settles on the library's closed-loop equilibrium (see docs/field.md).
+
+    **Arguments:**
+
+    - `rule`: the rule; `feeder`: the feeder read from the circuit, whose DER sites are
+        nodes (`"675.1"`) or phase pairs (`"701.1.2"`).
+    - `pmpp_kw`: each PV's rating (kW; default `q_hat / 0.44`).
+    - `label`: the rule's name, for the header.
+
+    **Returns:**
+
+    The script's text.
+    """
+    feeder = _check_dss_feeder(feeder)
+    _check_rule_feeder(rule, feeder)
+    d = feeder.n_der
+    pmpp = _pv_rating(feeder) if pmpp_kw is None else np.broadcast_to(
+        np.asarray(pmpp_kw, float), (d,))  # fmt: skip
+    if not np.all(np.isfinite(pmpp) & (pmpp >= 0)):
+        raise ValueError("`pmpp_kw` must be finite and non-negative.")
+    v_pts = np.asarray(rule.curve()[0])
+    q_bar = np.asarray(rule.q_bar) * 1e3
+    kv = np.asarray(feeder.port_base)[np.asarray(feeder.der_port)] / 1e3
+    lines = [
+        f"! neogrid-jax volt-var settings: {label} on {feeder.name} ({d} inverters).",
+        "! Redirect after the circuit. Regulator taps are the library's frozen ones: "
+        + ", ".join(f"{n}={t!r}" for n, t in feeder.taps),
+        "! IEEE 1547-2018 curve per inverter; kvar = 1000 q_bar at V1 and below, -kvarMax at "
+        "V4 and above.",
+    ]
+    for k, name in enumerate(_dss_names(feeder)):
+        site = feeder.der_names[k]
+        ll = site.count(".") == 2
+        kva = 1.0001 * math.hypot(pmpp[k], q_bar[k]) + 1e-6
+        xs = " ".join(repr(float(x)) for x in (DSS_CURVE_ENDS[0], *v_pts[k], DSS_CURVE_ENDS[1]))
+        lines += [
+            f"! {site}",
+            f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
+            f"New PVSystem.{name} phases=1 bus1={site} conn={'delta' if ll else 'wye'} "
+            f"kV={float(kv[k])!r} Pmpp={float(pmpp[k])!r} irradiance=1 kVA={kva!r} "
+            f"kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} %cutin=0 %cutout=0 "
+            "Vminpu=0.5 Vmaxpu=1.5",
+            f"New InvControl.{name} DERList=[PVSystem.{name}] Mode=VOLTVAR "
+            f"vvc_curve1={name}_vv RefReactivePower=VARMAX voltage_curvex_ref=rated "
+            f"deltaQ_factor={DSS_DELTA_Q} VarChangeTolerance={DSS_VAR_TOL} "
+            f"VoltageChangeTolerance={DSS_VOLT_TOL} hysteresis_offset=0"
+            # A delta PVSystem's InvControl reads its first node to ground in this engine;
+            # monitoring the phase pair itself (its base in volts) gives the port voltage.
+            + (f" monBus=[{site}] MonBusesVbase=[{1e3 * float(kv[k])!r}]" if ll else ""),
+        ]
+    lines.append(f"Set MaxControlIter={DSS_MAX_CONTROL_ITER}")
+    return "\n".join(lines) + "\n"
+
+
+def _writable(folder: Path) -> Path:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"`path`: cannot create the folder {str(folder)!r}: {e}") from e
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"`path`: the folder {str(folder)!r} is not writable.")
+    return folder
+
+
+def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.PathLike, *,
+                    label: str = "rule", pmpp_kw=None) -> dict[str, Path]:  # fmt: skip
+    """Write a rule's per-inverter settings in the forms the field uses.
+
+    Writes, atomically, into the folder `path`: `settings_<label>.csv` and `.json` (one
+    row per inverter, [`settings_table`][]'s columns) and, for a feeder read from OpenDSS
+    whose DERs are sites by node, `invcontrol_<label>.dss` ([`invcontrol_script`][]). For
+    pandapower, add the rule to your own network with [`neogrid_jax.to_pandapower`][].
+
+    **Arguments:**
+
+    - `rule`, `feeder`: the rule and its feeder.
+    - `path`: the output folder (created if missing).
+    - `label`: a file-name-safe name of the rule.
+    - `pmpp_kw`: PV ratings for the OpenDSS script.
+
+    **Returns:**
+
+    `{"csv": ..., "json": ..., "dss": ...}` the written files (`"dss"` only where written).
+
+    **Raises:**
+
+    `ValueError` for a rule of another size or a label that is not a plain name;
+    [`neogrid_jax.OutputError`][] if the folder cannot be created or written.
+    """
+    if not label or not all(ch.isalnum() or ch in "-_" for ch in label):
+        raise ValueError(f"`label` must be letters, digits, '-' or '_', got {label!r}.")
+    table = settings_table(rule, feeder)
+    folder = _writable(Path(path))
+    meta = {"format": SETTINGS_FORMAT, "version": 1, "feeder": feeder.name, "rule": label,
+            "standard": "IEEE 1547-2018 volt-var (Q(V)), injection positive",
+            "voltage": "p.u. of each inverter's nominal voltage at its terminals",
+            "distance_unit": distance_unit(feeder),
+            "fingerprint": feeder.fingerprint(), "columns": list(COLUMNS)}  # fmt: skip
+    rows = [dict(zip(COLUMNS, row)) for row in zip(*(table[k] for k in COLUMNS))]
+    out = {}
+    try:
+        out["csv"] = atomic_write_text(folder / f"settings_{label}.csv", settings_csv(table))
+        out["json"] = atomic_write_text(folder / f"settings_{label}.json",
+                                        json.dumps({**meta, "inverters": rows}, indent=1))  # fmt: skip
+        if isinstance(feeder, MultiphaseFeeder) and not any(
+            n.startswith(("pvsystem.", "generator.")) for n in feeder.der_names
+        ):
+            out["dss"] = atomic_write_text(
+                folder / f"invcontrol_{label}.dss",
+                invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw, label=label),
+            )
+    except OSError as e:
+        raise OutputError(f"`path`: cannot write the settings into {str(folder)!r}: {e}") from e
+    return out
+
+
+def _circuit(feeder: MultiphaseFeeder, path) -> Path:
+    if path is not None:
+        return Path(path)
+    if feeder.name in CIRCUITS:
+        return circuit_path(feeder.name)
+    raise ValueError(f"`path`: give the circuit file of feeder {feeder.name!r}.")
+
+
+def _net_load_commands(feeder: MultiphaseFeeder, p, q) -> list[str]:
+    """Constant-power loads carrying per-port net loads (MW / MVAr, drawn positive)."""
+    out = []
+    base = np.asarray(feeder.port_base) / 1e3
+    for k, port in enumerate(feeder.port_names):
+        if p[k] == 0 and q[k] == 0:
+            continue
+        conn = "delta" if port.count(".") == 2 else "wye"
+        out.append(f"new load.ng_net_{k} bus1={port} phases=1 conn={conn} model=1 "
+                   f"kv={float(base[k])!r} kw={1e3 * float(p[k])!r} kvar={1e3 * float(q[k])!r} "
+                   "vminpu=0 vlowpu=0 vmaxpu=1000")  # fmt: skip
+    return out
+
+
+def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
+                 p: Float[Array, "*batch k"], q: Float[Array, "*batch k"], *,
+                 der_p: Float[Array, "*batch d"] | None = None, path=None,
+                 pmpp_kw=None) -> ClosedLoopSolution:  # fmt: skip
+    """The closed loop run by OpenDSS's own control loop with the exported settings.
+
+    The cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"` in the tool that
+    runs the user's studies: the circuit (its regulators frozen at the feeder's taps, its
+    loads at nominal with their own models), plus constant-power loads carrying each
+    port's net load, plus the [`invcontrol_script`][] of the rule (one PVSystem per DER
+    producing `der_p`, one InvControl each), solved with `ControlMode=STATIC`.
+
+    **Arguments:**
+
+    - `feeder`, `rule`: as for `closed_loop`.
+    - `p`, `q`: per-port net loads (MW / MVAr), `(K,)` or `(B, K)`, as `closed_loop` takes
+        them: `der_p` already subtracted at the DER's port.
+    - `der_p`: each DER's active power (MW), which its PVSystem produces (default zero);
+        it is added back to the net load at its port, so the scenario is the same.
+    - `path`: the circuit file (default: the packaged circuit of that name).
+    - `pmpp_kw`: PV ratings, as for the script.
+
+    **Returns:**
+
+    A [`neogrid_jax.ClosedLoopSolution`][]: OpenDSS's port voltages (p.u.) and its
+    inverters' vars (MVAr, injection positive); `result` `successful` where OpenDSS's
+    loop settled within `MaxControlIter`, `max_steps_reached` where not; `steps` OpenDSS's
+    control iterations.
+    """
+    feeder = _check_dss_feeder(feeder)
+    _check_rule_feeder(rule, feeder)
+    p, q = check_pq(p, q, feeder.n_port, numpy=True, what=f"feeder {feeder.name!r}")
+    one = p.ndim == 1
+    p, q = np.atleast_2d(p), np.atleast_2d(q)
+    dp = np.zeros((p.shape[0], feeder.n_der)) if der_p is None else np.atleast_2d(
+        np.asarray(der_p, float))  # fmt: skip
+    if dp.shape != (p.shape[0], feeder.n_der) or not np.all(np.isfinite(dp) & (dp >= 0)):
+        raise ValueError(f"`der_p` must be finite, non-negative and of shape "
+                         f"({p.shape[0]}, {feeder.n_der}), got {dp.shape}.")  # fmt: skip
+    pmpp = _pv_rating(feeder) if pmpp_kw is None else np.broadcast_to(
+        np.asarray(pmpp_kw, float), (feeder.n_der,))  # fmt: skip
+    if np.any((1e3 * dp > pmpp + 1e-9) & (pmpp >= 0)):
+        pmpp = np.maximum(pmpp, 1e3 * dp.max(axis=0))
+    names = _dss_names(feeder)
+    script = invcontrol_script(rule, feeder, pmpp_kw=pmpp)
+    circuit = _circuit(feeder, path)
+    port = np.asarray(feeder.der_port)
+    vs, qs, ok, iters = [], [], [], []
+    for k in range(p.shape[0]):  # each scenario from the circuit's own start
+        pk = p[k].copy()
+        np.add.at(pk, port, dp[k])
+        steps = [_net_load_commands(feeder, pk, q[k])
+                 + [f"PVSystem.{n}.irradiance={float(1e3 * dp[k, i] / pmpp[i]) if pmpp[i] else 0.0!r}"
+                    for i, n in enumerate(names)]]  # fmt: skip
+        run = opendss_control(circuit, script.splitlines(), read=[f"pvsystem.{n}" for n in names],
+                              steps=steps, taps=feeder.taps)  # fmt: skip
+        pos = {n: i for i, n in enumerate(run.node_names)}
+        v = run.v[0][[pos[n] for n in feeder.node_names]]
+        vs.append(np.asarray(feeder.port_voltages(jnp.asarray(v))))
+        qs.append(run.kvar[0] / 1e3)
+        ok.append(bool(run.converged[0]))
+        iters.append(int(run.iterations[0]))
+    def code(good):
+        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
+
+    if one:
+        return ClosedLoopSolution(jnp.asarray(vs[0]), jnp.asarray(qs[0]), code(jnp.asarray(ok[0])),
+                                  jnp.asarray(iters[0], jnp.int32))  # fmt: skip
+    return ClosedLoopSolution(jnp.asarray(np.array(vs)), jnp.asarray(np.array(qs)),
+                              jax.vmap(code)(jnp.asarray(ok)), jnp.asarray(iters, jnp.int32))  # fmt: skip
+
+
+def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.5,
+                  max_q_error: float = 1e-10):  # fmt: skip
+    """Add a rule's volt-var controllers to the user's own pandapower network.
+
+    Per DER: one `DERController` with a `QModelQVCurve` (the rule's curve, flat beyond V1
+    and V4) over the network's in-service static generators at the DER's bus (buses
+    fused by closed bus-bus switches count as one), the curve's vars shared in proportion
+    to their `sn_mva`; a DER bus without a static generator gets a new var-only one
+    (`p_mw = 0`, named `neogrid var source`). A `ConstControl` that drives those
+    generators' `p_mw` from a data source (as SimBench's `apply_const_controllers` makes)
+    stays, and the new controller reads the same profile, so that both write the active
+    power of the step `run_timeseries` solves (a `DERController` without a profile would
+    carry the previous step's).
+
+    **Arguments:**
+
+    - `net`: the pandapower network the (radial) feeder was built from; changed in place.
+    - `feeder`, `rule`: the feeder and its rule.
+    - `damping`: the controllers' damping coefficient (pandapower's `damping_coef`).
+    - `max_q_error`: their convergence tolerance (MVAr).
+
+    **Returns:**
+
+    `net`, ready for `pandapower.runpp(net, run_control=True)` or `run_timeseries`.
+
+    **Raises:**
+
+    `ValueError` if the feeder was not built from `net`, or for a rule of another size.
+    """
+    _check_rule_feeder(rule, feeder)
+    bus_map = pandapower_bus_map(net, feeder)
+    v_pts, q_pts = (np.asarray(a) for a in rule.curve())
+    sgen = net.sgen[net.sgen.in_service.astype(bool)]
+    at = sgen.bus.map(lambda b: bus_map.get(int(b), -1))
+    drivers = _p_drivers(net)
+    for k, i in enumerate(np.asarray(feeder.der_buses).tolist()):
+        idx = [int(g) for g in sgen.index[at.to_numpy() == i]]
+        if not idx:
+            bus = next(b for b, j in bus_map.items() if j == i)
+            idx = [int(pp.create_sgen(net, bus=bus, p_mw=0.0, q_mvar=0.0, sn_mva=1.0,
+                                      name="neogrid var source"))]  # fmt: skip
+        sn = net.sgen.sn_mva.loc[idx].to_numpy(float)
+        if not np.all(np.isfinite(sn) & (sn > 0)):
+            raise ValueError(f"`net`: static generators {idx} at DER bus "
+                             f"{feeder.bus_names[i]} need a positive sn_mva.")  # fmt: skip
+        curve = QVCurve(vm_points_pu=list(v_pts[k]), q_points_pu=list(q_pts[k] / sn.sum()))
+        source, profiles, scale = _take_profiles(net, drivers, idx)
+        DERController(net, idx, q_model=QModelQVCurve(curve), damping_coef=damping,
+                      max_q_error=max_q_error, max_p_error=1e-10, data_source=source,
+                      p_profile=profiles, profile_scale=scale, order=1)  # fmt: skip
+    return net
+
+
+def _p_drivers(net) -> list:
+    """The ConstControls that set static generators' `p_mw` from a data source."""
+    if "controller" not in net or len(net.controller) == 0:
+        return []
+    return [c for c in net.controller.object
+            if type(c).__name__ == "ConstControl" and getattr(c, "element", None) == "sgen"
+            and getattr(c, "variable", None) == "p_mw" and c.data_source is not None]  # fmt: skip
+
+
+def _take_profiles(net, drivers, idx):
+    """The data source, profile names and scale that drive `idx`'s `p_mw`, if one
+    ConstControl drives them all (it stays: both write the same active power)."""
+    for c in drivers:
+        elements = [int(g) for g in np.atleast_1d(c.element_index)]
+        if all(g in elements for g in idx):
+            names = list(np.atleast_1d(c.profile_name))
+            return c.data_source, [names[elements.index(g)] for g in idx], c.scale_factor
+    return None, None, 1.0

@@ -1,0 +1,134 @@
+"""From study to field: the exported settings, and what OpenDSS's and pandapower's own
+control loops make of them, against the library's closed loop."""
+
+import csv
+import json
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import port_scenarios
+
+import neogrid_jax as ng
+import neogrid_jax.internal as ngi
+
+# (load x nominal, PV x the port's load kVA): sagging, mid-day export, heavy load at
+# night (no PV: the inverters still give vars), and saturated export (IEEE 37 at PV 3x,
+# 1.18 p.u., has several power-flow solutions: see docs/field.md).
+LEVELS = ((0.3, 1.5), (1.0, 0.5), (1.4, 0.0), (0.5, 2.5))
+
+
+def _varied_rule(feeder, seed=0):
+    """A projected rule whose settings differ per inverter (as a trained one does)."""
+    rng = np.random.default_rng(seed)
+    d = feeder.n_der
+    rule = ng.VoltVarRule(
+        jnp.asarray(rng.uniform(0.97, 1.03, d)),
+        jnp.asarray(rng.uniform(0.0, 0.03, d)),
+        jnp.asarray(rng.uniform(0.05, 0.12, d)),
+        jnp.asarray(np.asarray(feeder.q_hat) * rng.uniform(0.5, 1.0, d)),
+    )
+    return ng.project_rule(rule, feeder)
+
+
+def test_settings_table_holds_the_rule(ieee13, tmp_path):
+    rule = _varied_rule(ieee13)
+    table = ng.settings_table(rule, ieee13)
+    v_pts, q_pts = (np.asarray(a) for a in rule.curve())
+    np.testing.assert_array_equal(np.array([table[f"V{k}_pu"] for k in range(1, 5)]).T, v_pts)
+    np.testing.assert_allclose(np.array([table[f"Q{k}_kvar"] for k in range(1, 5)]).T,
+                               1e3 * q_pts, rtol=1e-15)  # fmt: skip
+    q_hat = 1e3 * np.asarray(ieee13.q_hat)
+    np.testing.assert_allclose(table["Q1_pct"], 100 * 1e3 * np.asarray(rule.q_bar) / q_hat)
+    margin = 1 - np.asarray(rule.alpha * ngi.stability_row_sums(ieee13))
+    np.testing.assert_allclose(table["stability_margin"], margin, rtol=1e-14)
+    assert min(table["stability_margin"]) >= 0.1 - 1e-12  # the projection's eps
+    assert table["inverter"] == list(ieee13.der_names)
+    assert table["phases"][0] in ("a", "b", "c")
+
+    files = ng.export_settings(rule, ieee13, tmp_path / "out", label="nn")
+    assert sorted(files) == ["csv", "dss", "json"]
+    with open(files["csv"]) as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == ieee13.n_der
+    v = np.array([[float(r[f"V{k}_pu"]) for k in range(1, 5)] for r in rows])
+    q = np.array([[float(r[f"Q{k}_kvar"]) / 1e3 for k in range(1, 5)] for r in rows])
+    back = ng.VoltVarRule.from_curve(v, q)  # the CSV gives the rule back, to the bit
+    for a, b in zip((back.v_ref, back.delta, back.sigma, back.q_bar),
+                    (rule.v_ref, rule.delta, rule.sigma, rule.q_bar)):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-15)
+    meta = json.loads(files["json"].read_text())
+    assert meta["feeder"] == "ieee13" and len(meta["inverters"]) == ieee13.n_der
+    assert meta["fingerprint"] == ieee13.fingerprint()
+    assert meta["inverters"][3]["V2_pu"] == table["V2_pu"][3]
+    script = files["dss"].read_text()
+    assert script.count("New InvControl.") == ieee13.n_der
+    assert "RefReactivePower=VARMAX" in script and "voltage_curvex_ref=rated" in script
+
+
+def test_export_refuses_bad_targets(ieee13, tmp_path):
+    rule = ng.ieee1547_default(ieee13)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(ng.OutputError, match="cannot create"):
+        ng.export_settings(rule, ieee13, blocker / "settings")
+    with pytest.raises(ValueError, match="label"):
+        ng.export_settings(rule, ieee13, tmp_path, label="../x")
+    with pytest.raises(ValueError, match="DERs"):
+        ng.export_settings(ng.ieee1547_default(ng.ieee33()), ieee13, tmp_path)
+    radial = ng.ieee33()
+    files = ng.export_settings(ng.ieee1547_default(radial), radial, tmp_path / "r")
+    assert sorted(files) == ["csv", "json"]  # no OpenDSS script for a pandapower feeder
+    with pytest.raises(ValueError, match="OpenDSS"):
+        ng.invcontrol_script(ng.ieee1547_default(radial), radial)
+
+
+@pytest.mark.parametrize("name", ["ieee13", "ieee37", "ieee123"])
+def test_opendss_invcontrol_settles_on_the_library_equilibrium(name, request):
+    """OpenDSS's own loop (ControlMode=STATIC) with the exported script: every node to
+    1e-8 p.u. and every inverter to 1e-5 kvar of `ng.closed_loop("ac")`, from sagging to
+    saturated, by night and by day; node-to-ground sites (IEEE 13, 123) and line-to-line
+    ones (IEEE 37)."""
+    feeder = request.getfixturevalue(name) if name != "ieee123" else ng.ieee123()
+    rule = _varied_rule(feeder)
+    p, q, der_p = port_scenarios(feeder, LEVELS)
+    ours = ng.closed_loop("ac", feeder, rule, p, q)
+    theirs = ng.opendss_loop(feeder, rule, p, q, der_p=der_p)
+    assert np.all(np.asarray(theirs.result._value) == 0)
+    assert np.abs(np.asarray(ours.v) - np.asarray(theirs.v)).max() <= 1e-8
+    assert 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g)).max() <= 1e-5
+    frac = np.asarray(ours.q_g) / np.asarray(rule.q_bar)
+    assert frac.max() > 0.2 and frac.min() < -0.999  # the curves' ramps and ends both act
+
+
+def test_to_pandapower_runs_in_pandapowers_own_time_series():
+    """The exported controllers on the user's own SimBench net, in `run_timeseries` over
+    held-out mid-day steps: every bus to 1e-7 p.u. of the library's closed loop."""
+    import simbench as sb
+    from pandapower.timeseries import OutputWriter, run_timeseries
+
+    code = "1-LV-rural1--2-sw"
+    feeder, profiles = ng.simbench(code)
+    _, test = profiles.split_weeks()
+    steps = np.asarray(test.step)
+    noon = steps[(steps % 96 >= 46) & (steps % 96 < 50)][:4]  # 11:30-12:30 of a held-out day
+    rule = _varied_rule(feeder, seed=3)
+    ours = ng.closed_loop("ac", feeder, rule, profiles.p[noon], profiles.q[noon])
+    net = ngi.simbench_net(code)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
+        sb.apply_const_controllers(net, absolute)
+    n_ctrl = len(net.controller)
+    assert ng.to_pandapower(net, feeder, rule) is net  # the user's own net, changed in place
+    assert len(net.controller) == n_ctrl + feeder.n_der
+    writer = OutputWriter(net, time_steps=[int(s) for s in noon], output_path=None,
+                          log_variables=[("res_bus", "vm_pu")])  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run_timeseries(net, time_steps=[int(s) for s in noon], recycle=False, verbose=False,
+                       tolerance_mva=1e-10, max_iter=300)  # fmt: skip
+    vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
+    assert np.abs(vm - np.asarray(ours.v)).max() <= 1e-7
+    assert np.asarray(ours.v).max() > 1.0  # the PV raises the voltages at noon
