@@ -392,6 +392,7 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
         qs.append(run.kvar[0] / 1e3)
         ok.append(bool(run.converged[0]))
         iters.append(int(run.iterations[0]))
+
     def code(good):
         return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
 
