@@ -53,6 +53,9 @@ from ._grids.pandapower import (
     load_scaled_limits as load_scaled_limits,
     pandapower_bus_map as pandapower_bus_map,
     profiles_from_pandapower as profiles_from_pandapower,
+    read_profile_table as read_profile_table,
+    save_profile_table as save_profile_table,
+    sgen_feeder as sgen_feeder,
 )
 from ._grids.radial import Feeder as Feeder, radial_feeder as radial_feeder
 from ._grids.simbench import simbench as simbench

@@ -121,7 +121,8 @@ def _cmd_reproduce(args) -> int:
     jax.config.update("jax_enable_x64", True)
     try:
         run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
-                      progress=False if args.no_progress else None)  # fmt: skip
+                      progress=False if args.no_progress else None,
+                      profiles=args.profiles)  # fmt: skip
     except (ValueError, ImportError, OutputError, SolveError) as e:
         print(f"neogrid: {e}", file=sys.stderr)
         return 2
@@ -149,8 +150,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
                          "cigre-mv or cigre-lv (var limits scaled to load), simbench:CODE "
                          "(a SimBench grid with its year of profiles), ieee13, ieee34, ieee37 "
-                         "or ieee123 (the packaged unbalanced IEEE feeders, OpenDSS), or "
-                         "opendss:PATH (any unbalanced OpenDSS circuit)")  # fmt: skip
+                         "or ieee123 (the packaged unbalanced IEEE feeders, OpenDSS), "
+                         "pandapower:PATH (a network saved by pandapower.to_json; with "
+                         "--profiles, its year), or opendss:PATH (any unbalanced OpenDSS "
+                         "circuit)")  # fmt: skip
+    rp.add_argument("--profiles", default=None,
+                    help="with --feeder pandapower:PATH: a CSV or Parquet table, a 'time' "
+                         "column and one column per element and quantity named like "
+                         "load.p_mw.3 (MW / MVAr)")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 3 min)")

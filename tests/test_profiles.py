@@ -293,3 +293,74 @@ def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
         ng.SolveError, match=rf"held-out quarter-hours does not converge \(steps \[{step}\]"
     ):
         rp._select_simbench(run, train, test)
+
+
+def _table(absolute, rows=200):
+    return {k: f.iloc[:rows] for k, f in absolute.items() if len(f.columns)}
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_profile_table_round_trip(lv, absolute, tmp_path, suffix):
+    """A profile table (time column, `element.quantity.index` columns) gives the same
+    profiles as the frames it was written from, to the bit."""
+    feeder, profiles, net = lv
+    path = ng.save_profile_table(_table(absolute), tmp_path / f"year{suffix}",
+                                 start="2016-01-01T00:00", step_seconds=900)  # fmt: skip
+    year = ng.profiles_from_pandapower(net, path, feeder=feeder)
+    assert year.start == "2016-01-01T00:00" and year.step_seconds == 900 and len(year) == 200
+    np.testing.assert_array_equal(np.asarray(year.p), np.asarray(profiles.p[:200]))
+    np.testing.assert_array_equal(np.asarray(year.q), np.asarray(profiles.q[:200]))
+    frames, start, step = ng.read_profile_table(path)
+    assert step == 900 and start == "2016-01-01T00:00"
+    assert set(frames[("sgen", "p_mw")].columns) == set(net.sgen.index)
+
+
+def test_bad_profile_tables(lv, absolute, tmp_path):
+    import pandas as pd
+
+    feeder, _, net = lv
+    path = ng.save_profile_table(_table(absolute, 20), tmp_path / "ok.csv")
+    good = pd.read_csv(path)
+
+    def refused(frame, match, name="bad.csv"):
+        frame.to_csv(tmp_path / name, index=False)
+        with pytest.raises(ValueError, match=match):
+            ng.profiles_from_pandapower(net, tmp_path / name, feeder=feeder)
+
+    refused(good.rename(columns={"load.p_mw.0": "load.p_mw.9999"}), "not indices of net.load")
+    refused(good.rename(columns={"load.p_mw.0": "load_p_mw_0"}), "<element>.<quantity>.<index>")
+    refused(good.drop(columns="time"), "no 'time' column")
+    dup = good.copy()
+    dup.loc[5, "time"] = dup.loc[4, "time"]
+    refused(dup, "duplicate time stamp")
+    gap = good.drop(index=7)
+    refused(gap, "gap or jump at row 7")
+    nan = good.copy()
+    nan.loc[3, "load.q_mvar.1"] = np.nan
+    refused(nan, "NaN")
+    text = good.astype({"load.p_mw.2": object})
+    text.loc[2, "load.p_mw.2"] = "n/a"
+    refused(text, "NaN")
+    neg = good.copy()
+    neg.loc[4, "sgen.p_mw.0"] = -0.5
+    refused(neg, "negative value")
+    refused(good.assign(time="yesterday"), "ISO 8601")
+    with pytest.raises(ValueError, match="no profile table"):
+        ng.profiles_from_pandapower(net, tmp_path / "missing.csv", feeder=feeder)
+    with pytest.raises(ValueError, match=".csv or .parquet"):
+        ng.profiles_from_pandapower(net, tmp_path / "year.xlsx", feeder=feeder)
+
+
+def test_pandapower_path_feeder_and_its_bad_inputs(lv, tmp_path):
+    feeder, _, net = lv
+    pp.to_json(net, str(tmp_path / "net.json"))
+    grid = ng.grid_by_name(f"pandapower:{tmp_path / 'net.json'}")
+    assert grid.profiles is None and grid.feeder.n_der == feeder.n_der
+    np.testing.assert_array_equal(np.asarray(grid.feeder.q_hat), np.asarray(feeder.q_hat))
+    with pytest.raises(ValueError, match="no pandapower network file"):
+        ng.grid_by_name(f"pandapower:{tmp_path / 'nowhere.json'}")
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a pandapower network"):
+        ng.grid_by_name(f"pandapower:{tmp_path / 'junk.json'}")
+    with pytest.raises(ValueError, match="`profiles` goes with"):
+        ng.grid_by_name("ieee33", profiles=tmp_path / "year.csv")

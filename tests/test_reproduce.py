@@ -242,6 +242,24 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd):
         and "paper" not in report.split("## Settings")[0]
     )
 
+    # The same grid as a utility brings it: the network saved by pandapower.to_json and
+    # its year as a profile table; the same seed gives the same tables.
+    import pandapower as pp
+    import simbench as sb
+
+    net = internal.simbench_net("1-LV-rural1--2-sw")
+    absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
+    pp.to_json(net, str(tmp_path / "net.json"))
+    ng.save_profile_table(absolute, tmp_path / "year.csv", start="2016-01-01T00:00",
+                          step_seconds=900)  # fmt: skip
+    mine = tmp_path / "mine"
+    assert main(["reproduce", "--feeder", f"pandapower:{tmp_path / 'net.json'}", "--profiles",
+                 str(tmp_path / "year.csv"), "--quick", "--out", str(mine),
+                 "--no-progress"]) == 0  # fmt: skip
+    again = json.loads((mine / "results.json").read_text())
+    assert again["feeder"]["n_der"] == 8 and again["feeder"]["hash"] != res["feeder"]["hash"]
+    assert _numbers(again) == _numbers(res)
+
 
 def test_reproduce_quick_ieee13_multiphase(tmp_path):
     # The packaged IEEE 13 through the whole job: per-port datasets on the unbalanced power

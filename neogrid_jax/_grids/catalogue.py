@@ -6,6 +6,7 @@
 | `cigre-mv`, `cigre-lv` | pandapower's CIGRE benchmark feeders |
 | `ieee13`, `ieee34`, `ieee37`, `ieee123` | the packaged OpenDSS IEEE test feeders |
 | `simbench:CODE` | a SimBench grid with its year of profiles |
+| `pandapower:PATH` | a network saved by `pandapower.to_json` (with `profiles`: its year) |
 | `opendss:PATH` | any OpenDSS circuit |
 
 A new grid source adds its prefix or names here, and nothing else changes.
@@ -14,6 +15,7 @@ A new grid source adds its prefix or names here, and nothing else changes.
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Callable
 
 import numpy as np
@@ -22,11 +24,19 @@ from .._profiles import Profiles
 from .base import AbstractFeeder
 from .multiphase import MultiphaseFeeder
 from .opendss import CIRCUITS, circuit_path, from_opendss
-from .pandapower import cigre_lv, cigre_mv, ieee33
+from .pandapower import (
+    cigre_lv,
+    cigre_mv,
+    ieee33,
+    profiles_from_pandapower,
+    read_pandapower,
+    sgen_feeder,
+)
 from .simbench import simbench
 
 SIMBENCH_PREFIX = "simbench:"
 OPENDSS_PREFIX = "opendss:"
+PANDAPOWER_PREFIX = "pandapower:"
 MULTIPHASE_NAMES = tuple(CIRCUITS)  # the packaged OpenDSS circuits
 
 
@@ -100,19 +110,32 @@ def multiphase_description(feeder: MultiphaseFeeder) -> str:
 
 def known_names() -> str:
     """Every name and prefix, for messages and `--help`."""
-    return (f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE or "
-            f"{OPENDSS_PREFIX}PATH")  # fmt: skip
+    return (f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE, "
+            f"{PANDAPOWER_PREFIX}PATH or {OPENDSS_PREFIX}PATH")  # fmt: skip
 
 
-def grid_by_name(name: str) -> Grid:
+def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None) -> Grid:
     """The [`Grid`][] of a name or prefix (see the module's table).
+
+    **Arguments:**
+
+    - `name`: a name or `prefix:...`.
+    - `profiles`: with `pandapower:PATH`, a profile table (CSV or Parquet, see
+        [`neogrid_jax.profiles_from_pandapower`][]) of the network's elements: the grid
+        then runs on its year, as a SimBench grid does.
 
     **Raises:**
 
-    `ValueError` naming the known grids for an unknown `name`.
+    `ValueError` naming the known grids for an unknown `name`, for `profiles` with any
+    other grid, or for what the network's or the table's reader refuses.
     """
     if not isinstance(name, str):
         raise ValueError(f"`name` must be a feeder name, got {name!r}.")
+    if profiles is not None and not name.startswith(PANDAPOWER_PREFIX):
+        raise ValueError(f"`profiles` goes with a {PANDAPOWER_PREFIX}PATH network, not {name!r} "
+                         f"({SIMBENCH_PREFIX}CODE brings its own year).")  # fmt: skip
+    if name.startswith(PANDAPOWER_PREFIX):
+        return _pandapower_grid(name, profiles)
     if name.startswith(SIMBENCH_PREFIX):
         code = name[len(SIMBENCH_PREFIX) :]
         feeder, profiles = simbench(code)
@@ -128,6 +151,19 @@ def grid_by_name(name: str) -> Grid:
     if name not in FEEDERS:
         raise ValueError(f"Unknown feeder {name!r}; known feeders: {known_names()}.")
     return FEEDERS[name].grid(name)
+
+
+def _pandapower_grid(name: str, profiles) -> Grid:
+    path = name[len(PANDAPOWER_PREFIX) :]
+    net = read_pandapower(path)
+    feeder = sgen_feeder(net, name=name)
+    desc = (f"pandapower network {os.path.basename(path)} ({feeder.n_bus} buses), a DER at each "
+            f"of the {feeder.n_der} buses with generators, q_hat = 0.44 x their sn_mva")  # fmt: skip
+    if profiles is None:
+        return Grid(name, feeder, desc, scaled_perturbation=True)
+    year = profiles_from_pandapower(net, profiles, feeder=feeder)
+    return Grid(name, feeder, desc + f", with its {len(year)}-step profile table",
+                profiles=year, recipe="year")  # fmt: skip
 
 
 def feeder_by_name(name: str) -> AbstractFeeder:

@@ -10,12 +10,16 @@ pandapower aggregates its elements for a power flow.
 from __future__ import annotations
 
 import copy
+import io
+import os
 import warnings
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+import pandapower as pp
 import pandapower.networks as pn
 from pandapower.auxiliary import _add_ppc_options
 from pandapower.pd2ppc import _pd2ppc
@@ -24,10 +28,12 @@ from pandapower.pypower.idx_bus import BUS_TYPE, NONE, PD, QD, REF, VA, VM
 from pandapower.pypower.makeYbus import makeYbus
 
 from .._checks import check_positive
+from .._io import atomic_write_bytes, atomic_write_text
 from .._profiles import STEP_SECONDS, Profiles
 from .radial import IEEE33_Q_HAT, IEEE33_Q_MAX, IEEE33_Q_MIN, Feeder, _make_feeder, radial_parents
 
 IEEE33_ALT_DER_BUSES = (4, 8, 12, 16, 18, 22, 25, 32)  # pandapower indices
+PARQUET_INSTALL = 'pip install "neogrid-jax[parquet]"'
 
 
 def _pandapower_ppc(net):
@@ -413,6 +419,13 @@ def _element_frames(net, element_profiles: Mapping) -> dict[tuple[str, str], Any
                 f"The profile {key!r} has a NaN or infinite value (row {row}, element "
                 f"{frame.columns[c]!r})."
             )
+        if kind == "sgen" and col == "p_mw" and np.any(values < 0):
+            row, c = np.argwhere(values < 0)[0]
+            raise ValueError(
+                f"The profile {key!r} has a negative value (row {row}, element "
+                f"{frame.columns[c]!r}): a static generator's active power is generation, "
+                "non-negative; model a consumer as a load."
+            )
         frames[(kind, col)] = frame
     lengths = {k: len(f) for k, f in frames.items()}
     if len(set(lengths.values())) > 1:
@@ -424,7 +437,7 @@ def _element_frames(net, element_profiles: Mapping) -> dict[tuple[str, str], Any
 
 def profiles_from_pandapower(
     net,
-    element_profiles: Mapping,
+    element_profiles: Mapping | str | os.PathLike,
     *,
     feeder: Feeder | None = None,
     start: str | None = None,
@@ -438,7 +451,9 @@ def profiles_from_pandapower(
     - `element_profiles`: `(element, column)` (or `"element.column"`) -> a DataFrame with
         one row per time step and one column per element index, in MW / MVAr, as
         `simbench.get_absolute_values(net, True)` returns them or `ConstControl` reads
-        them. Elements: `load`, `sgen`, `storage` (charging positive); columns `p_mw`,
+        them; or the path of a profile table (CSV or Parquet, see
+        [`read_profile_table`][]), whose time column gives `start` and `step_seconds`.
+        Elements: `load`, `sgen`, `storage` (charging positive); columns `p_mw`,
         `q_mvar`. Elements or columns without a profile keep their value in `net`.
     - `feeder`: the feeder of `net` (default: [`neogrid_jax.from_pandapower`][]`(net)`).
     - `start`: the time stamp of the first row (ISO 8601; default: the frames' first
@@ -454,11 +469,15 @@ def profiles_from_pandapower(
     **Raises:**
 
     `ValueError` for an unknown or unsupported element or column, columns that are not
-    element indices of `net`, empty frames or frames of different lengths, NaN or inf in
+    element indices of `net`, empty frames or frames of different lengths, a table that
+    [`read_profile_table`][] refuses, a negative static-generator power, NaN or inf in
     a frame or in an active element's static value or `scaling`, or an element with a
     profile at the slack bus (its power changes no voltage) or at an out-of-service bus
     (pandapower ignores it).
     """
+    if isinstance(element_profiles, str | os.PathLike):
+        element_profiles, table_start, step_seconds = read_profile_table(element_profiles)
+        start = table_start if start is None else start
     frames = _element_frames(net, element_profiles)
     _check_statics(net)
     if feeder is None:
@@ -548,3 +567,166 @@ def _aggregate(net, frames, feeder: Feeder, bus_of: dict, start, step_seconds) -
         start = str(np.datetime64(first, "m")) if hasattr(first, "year") else "2016-01-01T00:00"
     return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.arange(n_t), int(step_seconds),
                     str(start), feeder.name, feeder.fingerprint())  # fmt: skip
+
+
+# ---- profile tables: one column per element and quantity, and a time column ----------------
+
+TIME_COLUMN = "time"
+
+
+def _table_format(path) -> str:
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".csv", ".parquet"):
+        raise ValueError(f"`path`: a profile table is a .csv or .parquet file, got {str(path)!r}.")
+    return suffix[1:]
+
+
+def read_profile_table(path: str | os.PathLike) -> tuple[dict, str, int]:
+    """Read a profile table: a `time` column and one column per element and quantity,
+    named as pandapower's time-series data sources name them, `<element>.<quantity>.<index>`
+    (for example `load.p_mw.3`, `sgen.p_mw.0`, `storage.q_mvar.1`), in MW / MVAr.
+
+    **Returns:**
+
+    `(element_profiles, start, step_seconds)`: `(element, quantity) -> DataFrame` (time x
+    element index) for [`neogrid_jax.profiles_from_pandapower`][], the first time stamp
+    (ISO 8601) and the step length.
+
+    **Raises:**
+
+    `ValueError` naming the problem for a missing or unreadable file, a missing time
+    column, time stamps that do not parse, duplicate time stamps, gaps or an uneven step,
+    a column not named `<element>.<quantity>.<index>`, or a value that is not a number;
+    `ImportError` for Parquet without `pyarrow`.
+    """
+    import pandas as pd
+
+    fmt = _table_format(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"`path`: no profile table at {str(path)!r}.")
+    try:
+        frame = (pd.read_csv(path, float_precision="round_trip") if fmt == "csv"
+                 else pd.read_parquet(path))  # fmt: skip
+    except ImportError as e:
+        raise ImportError(f"Parquet profile tables need pyarrow: {PARQUET_INSTALL}") from e
+    except Exception as e:  # pandas' parser errors
+        raise ValueError(f"`path`: cannot read the profile table {str(path)!r}: {e}") from e
+    if TIME_COLUMN not in frame.columns:
+        raise ValueError(f"`path`: the profile table has no {TIME_COLUMN!r} column; its columns "
+                         f"are {list(frame.columns)[:5]}.")  # fmt: skip
+    try:
+        times = pd.to_datetime(frame[TIME_COLUMN], format="ISO8601").to_numpy("datetime64[s]")
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"`path`: the {TIME_COLUMN!r} column must hold ISO 8601 time stamps "
+                         f"(e.g. 2016-01-01T00:15): {e}") from e  # fmt: skip
+    if len(times) < 2:
+        raise ValueError("`path`: the profile table needs at least two time steps.")
+    step = np.diff(times).astype(np.int64)
+    if np.any(step == 0):
+        row = int(np.argmax(step == 0)) + 1
+        raise ValueError(f"`path`: duplicate time stamp {times[row]} (rows {row - 1} and {row}).")
+    if np.any(step <= 0) or np.any(step != step[0]):
+        row = int(np.argmax((step <= 0) | (step != step[0]))) + 1
+        raise ValueError(f"`path`: the time axis must advance by one even step ({int(step[0])} s); "
+                         f"a gap or jump at row {row} ({times[row - 1]} -> {times[row]}).")  # fmt: skip
+    groups: dict[tuple[str, str], dict[int, Any]] = {}
+    for col in frame.columns:
+        if col == TIME_COLUMN:
+            continue
+        parts = str(col).split(".")
+        if len(parts) != 3 or not parts[2].lstrip("-").isdigit():
+            raise ValueError(f"`path`: column {col!r} is not named <element>.<quantity>.<index> "
+                             "(for example load.p_mw.3).")  # fmt: skip
+        values = pd.to_numeric(frame[col], errors="coerce").to_numpy(float)
+        groups.setdefault((parts[0], parts[1]), {})[int(parts[2])] = values
+    if not groups:
+        raise ValueError("`path`: the profile table has no element columns.")
+    index = pd.RangeIndex(len(times))
+    profiles = {key: pd.DataFrame(cols, index=index) for key, cols in groups.items()}
+    return profiles, str(np.datetime64(times[0], "m")), int(step[0])
+
+
+def save_profile_table(element_profiles: Mapping, path: str | os.PathLike, *,
+                       start: str = "2016-01-01T00:00",
+                       step_seconds: int = STEP_SECONDS) -> Path:  # fmt: skip
+    """Write element time series as a profile table ([`read_profile_table`][]'s format),
+    atomically; CSV or Parquet by the file's suffix.
+
+    **Arguments:**
+
+    - `element_profiles`: `(element, quantity)` (or `"element.quantity"`) -> a DataFrame,
+        time x element index (as `simbench.get_absolute_values(net, True)` returns them).
+    - `path`: a `.csv` or `.parquet` file.
+    - `start`, `step_seconds`: the time axis.
+    """
+    import pandas as pd
+
+    fmt = _table_format(path)
+    n_t = {len(f) for f in element_profiles.values()}
+    if len(n_t) != 1:
+        raise ValueError(f"`element_profiles` have different lengths: {sorted(n_t)}.")
+    n = n_t.pop()
+    times = np.datetime64(start, "s") + np.arange(n) * np.timedelta64(int(step_seconds), "s")
+    cols = {TIME_COLUMN: np.datetime_as_string(times, unit="m")}
+    for key, frame in element_profiles.items():
+        kind, quantity = key.split(".", 1) if isinstance(key, str) else key
+        for c in frame.columns:
+            cols[f"{kind}.{quantity}.{int(c)}"] = frame[c].to_numpy(float)
+    table = pd.DataFrame(cols)
+    if fmt == "csv":
+        return atomic_write_text(path, table.to_csv(index=False))
+    buf = io.BytesIO()
+    try:
+        table.to_parquet(buf, index=False)
+    except ImportError as e:
+        raise ImportError(f"Parquet profile tables need pyarrow: {PARQUET_INSTALL}") from e
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def sgen_feeder(net, *, name: str, var_ratio: float = 0.44) -> Feeder:
+    """A feeder with one inverter at every bus with in-service static generators (buses
+    fused by closed bus-bus switches share one), `q_hat = var_ratio x` their `sn_mva`, VVO
+    limits `[-q_hat, +q_hat]`: SimBench's and a user network's DERs.
+
+    **Raises:**
+
+    `ValueError` for a network without in-service static generators, a generator at the
+    slack bus or outside the feeder, or what [`neogrid_jax.from_pandapower`][] refuses.
+    """
+    return _sgen_feeder(net, name, var_ratio)[0]
+
+
+def _sgen_feeder(net, name: str, var_ratio: float) -> tuple[Feeder, dict]:
+    """`sgen_feeder` and the network's bus map (pandapower bus -> feeder bus)."""
+    var_ratio = check_positive(var_ratio, "var_ratio")
+    sgen = net.sgen[net.sgen.in_service.astype(bool)]
+    if len(sgen) == 0:
+        raise ValueError(f"{name!r} has no in-service static generators (DERs).")
+    imp = _import_pandapower(net)
+    at = sgen.bus.map(lambda b: imp.bus_map.get(int(b), -1))
+    if bool((at < 0).any()):
+        raise ValueError("a static generator sits at the slack bus or outside the feeder")
+    capacity = sgen.sn_mva.groupby(at).sum()
+    if not np.all(np.isfinite(capacity.to_numpy(float))) or bool((capacity <= 0).any()):
+        raise ValueError("every static generator needs a positive, finite sn_mva (its rating)")
+    q_hat = var_ratio * capacity.to_numpy(float)
+    feeder = _make_feeder(name=name, **imp.fields, der_buses=[int(i) for i in capacity.index],
+                          q_min=-q_hat, q_max=q_hat, q_hat=q_hat)  # fmt: skip
+    return feeder, imp.bus_map
+
+
+def read_pandapower(path: str | os.PathLike):
+    """A pandapower network saved by `pandapower.to_json`; `ValueError` naming the file if it
+    is missing or not such a network."""
+    if not os.path.isfile(path):
+        raise ValueError(f"`path`: no pandapower network file at {str(path)!r}.")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            net = pp.from_json(os.fspath(path))
+    except Exception as e:  # pandapower raises many kinds on a bad file
+        raise ValueError(f"`path`: {str(path)!r} is not a pandapower network saved by "
+                         f"pandapower.to_json: {e}") from e  # fmt: skip
+    if not hasattr(net, "bus") or len(net.bus) == 0:
+        raise ValueError(f"`path`: the pandapower network in {str(path)!r} has no buses.")
+    return net

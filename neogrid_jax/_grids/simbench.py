@@ -7,8 +7,8 @@ import warnings
 from .._checks import check_positive
 from .._errors import renamed
 from .._profiles import STEP_SECONDS, Profiles
-from .pandapower import _aggregate, _check_statics, _element_frames, _import_pandapower
-from .radial import Feeder, _make_feeder
+from .pandapower import _aggregate, _check_statics, _element_frames, _sgen_feeder
+from .radial import Feeder
 
 SIMBENCH_INSTALL = 'pip install "neogrid-jax[simbench]"'
 
@@ -65,20 +65,8 @@ def simbench(code: str, *, var_ratio: float = 0.44,
                                "var_ratio")  # fmt: skip
     net = simbench_net(code)
     sb = _import_simbench()
-    sgen = net.sgen[net.sgen.in_service]
-    if len(sgen) == 0:
-        raise ValueError(f"SimBench grid {code!r} has no in-service static generators (DERs).")
     try:
-        imp = _import_pandapower(net)
-        # Generators on buses fused by closed bus-bus switches share one inverter.
-        at = sgen.bus.map(lambda b: imp.bus_map.get(int(b), -1))
-        if bool((at < 0).any()):
-            raise ValueError("a static generator sits at the slack bus or outside the feeder")
-        capacity = sgen.sn_mva.groupby(at).sum()
-        der = [int(i) for i in capacity.index]
-        q_hat = var_ratio * capacity.to_numpy(float)
-        feeder = _make_feeder(name=f"simbench:{code}", **imp.fields, der_buses=der,
-                              q_min=-q_hat, q_max=q_hat, q_hat=q_hat)  # fmt: skip
+        feeder, bus_map = _sgen_feeder(net, f"simbench:{code}", var_ratio)
     except (ValueError, KeyError) as e:
         raise ValueError(f"SimBench grid {code!r} cannot be used: {e}") from e
     with warnings.catch_warnings():
@@ -92,4 +80,4 @@ def simbench(code: str, *, var_ratio: float = 0.44,
         start = f"{year}-{month}-{day}T{clock}"
     frames = _element_frames(net, absolute)
     _check_statics(net)
-    return feeder, _aggregate(net, frames, feeder, imp.bus_map, start, STEP_SECONDS)
+    return feeder, _aggregate(net, frames, feeder, bus_map, start, STEP_SECONDS)

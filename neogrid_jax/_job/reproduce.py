@@ -316,25 +316,27 @@ def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
 
 def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, seed: int = 0,
                   quick: bool = False, force: bool = False, progress: bool | None = None,
-                  log: Callable[[str], None] = print) -> dict:  # fmt: skip
+                  log: Callable[[str], None] = print, profiles=None) -> dict:  # fmt: skip
     """Run the whole pipeline; returns the `results.json` content.
 
     **Arguments:**
 
-    - `feeder_name`: a built-in feeder (`"ieee33"`, ...) or `"simbench:CODE"`.
+    - `feeder_name`: a built-in feeder (`"ieee33"`, ...), `"simbench:CODE"`,
+        `"pandapower:PATH"` or `"opendss:PATH"`.
     - `out`: the output directory (cache, `results.json`, `report.md`, PNG plots).
     - `seed`: the single integer every dataset and key derives from.
     - `quick`: smaller data and fewer epochs, the same code paths.
     - `force`: recompute every stage.
     - `progress`: progress bars (default: only on a terminal).
     - `log`: where the one line per stage (and the summary) goes.
+    - `profiles`: a profile table (CSV or Parquet) for a `pandapower:PATH` network.
 
     **Raises:**
 
     `ValueError` for an unknown feeder; [`OutputError`][] if `out` is not writable.
     """
     t_start = time.perf_counter()
-    target = resolve_target(feeder_name)
+    target = resolve_target(feeder_name, profiles)
     out = prepare_output(out)
     settings = settings_for(feeder_name, seed, quick, target.recipe)
     run = Run(target, settings, out, progress)
