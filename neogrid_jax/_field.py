@@ -30,7 +30,7 @@ from ._checks import check_pq
 from ._errors import OutputError
 from ._fixed_point import RESULTS
 from ._grids.base import AbstractFeeder
-from ._grids.multiphase import MultiphaseFeeder
+from ._grids.multiphase import MultiphaseFeeder, branch_sites
 from ._grids.opendss import CIRCUITS, circuit_path, opendss_control
 from ._grids.pandapower import pandapower_bus_map
 from ._grids.radial import Feeder
@@ -330,10 +330,28 @@ def _net_load_commands(feeder: MultiphaseFeeder, p, q) -> list[str]:
     return out
 
 
+def level_scenarios(feeder: MultiphaseFeeder, levels) -> tuple[np.ndarray, ...]:
+    """Per-port snapshots `(p, q, der_p)` of a multiphase feeder, one row per `(load, pv)`
+    level: every port's load at `load` x its nominal (as a constant-power change on top of
+    the feeder's own loads), each DER producing `pv` x the apparent power of its port's
+    loads (`pv = 0`: night), `der_p` already subtracted from `p` at the DER's port."""
+    which = branch_sites(feeder.load_a, feeder.load_b, feeder.port_a, feeder.port_b)
+    s0 = np.zeros(feeder.n_port, complex)
+    np.add.at(s0, which[which >= 0], np.asarray(feeder.load_s)[which >= 0] / 1e6)
+    port = np.asarray(feeder.der_port)
+    rows = []
+    for load, pv in levels:
+        der_p = pv * np.abs(s0[port])
+        p, q = (load - 1) * s0.real, (load - 1) * s0.imag
+        np.add.at(p, port, -der_p)
+        rows.append((p, q, der_p))
+    return tuple(np.array(x) for x in zip(*rows))
+
+
 def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
                  p: Float[Array, "*batch k"], q: Float[Array, "*batch k"], *,
                  der_p: Float[Array, "*batch d"] | None = None, path=None,
-                 pmpp_kw=None) -> ClosedLoopSolution:  # fmt: skip
+                 pmpp_kw=None, script: str | None = None) -> ClosedLoopSolution:  # fmt: skip
     """The closed loop run by OpenDSS's own control loop with the exported settings.
 
     The cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"` in the tool that
@@ -351,6 +369,9 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
         it is added back to the net load at its port, so the scenario is the same.
     - `path`: the circuit file (default: the packaged circuit of that name).
     - `pmpp_kw`: PV ratings, as for the script.
+    - `script`: the settings script to redirect (default: [`invcontrol_script`][] of the
+        rule), for trying other InvControl settings; its PVSystems must keep the names
+        and ratings of the default one.
 
     **Returns:**
 
@@ -374,7 +395,8 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
     if np.any((1e3 * dp > pmpp + 1e-9) & (pmpp >= 0)):
         pmpp = np.maximum(pmpp, 1e3 * dp.max(axis=0))
     names = _dss_names(feeder)
-    script = invcontrol_script(rule, feeder, pmpp_kw=pmpp)
+    if script is None:
+        script = invcontrol_script(rule, feeder, pmpp_kw=pmpp)
     circuit = _circuit(feeder, path)
     port = np.asarray(feeder.der_port)
     vs, qs, ok, iters = [], [], [], []

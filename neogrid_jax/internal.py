@@ -10,6 +10,7 @@ from . import (
 )
 from ._cli import main as main
 from ._data import sample_loads as sample_loads
+from ._field import level_scenarios as level_scenarios
 from ._grids import opendss as opendss, pandapower as pandapower, simbench as simbench  # noqa: F401
 from ._grids.catalogue import FEEDERS as FEEDERS
 from ._grids.multiphase import branch_sites as branch_sites, bus_tree as bus_tree

@@ -48,22 +48,3 @@ def opendss_ports(path, feeder, **scenario):
     v = v[[pos[n] for n in feeder.node_names]]
     a, b = np.asarray(feeder.port_a), np.asarray(feeder.port_b)
     return v[a] - np.where(b >= 0, v[np.maximum(b, 0)], 0.0)
-
-
-def port_scenarios(feeder, levels):
-    """Per-port net loads `(p, q, der_p)` of a multiphase feeder, one row per
-    `(load, pv)` level: every port's load at `load` x its nominal (constant power), each
-    DER producing `pv` x the apparent power of its port's loads (`pv = 0`: night)."""
-    import neogrid_jax.internal as ngi
-
-    which = ngi.branch_sites(feeder.load_a, feeder.load_b, feeder.port_a, feeder.port_b)
-    s0 = np.zeros(feeder.n_port, complex)
-    np.add.at(s0, which[which >= 0], np.asarray(feeder.load_s)[which >= 0] / 1e6)
-    port = np.asarray(feeder.der_port)
-    rows = []
-    for load, pv in levels:
-        der_p = pv * np.abs(s0[port])
-        p, q = (load - 1) * s0.real, (load - 1) * s0.imag
-        np.add.at(p, port, -der_p)
-        rows.append((p, q, der_p))
-    return tuple(np.array(x) for x in zip(*rows))

@@ -8,7 +8,6 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import port_scenarios
 
 import neogrid_jax as ng
 import neogrid_jax.internal as ngi
@@ -92,7 +91,7 @@ def test_opendss_invcontrol_settles_on_the_library_equilibrium(name, request):
     ones (IEEE 37)."""
     feeder = request.getfixturevalue(name) if name != "ieee123" else ng.ieee123()
     rule = _varied_rule(feeder)
-    p, q, der_p = port_scenarios(feeder, LEVELS)
+    p, q, der_p = ngi.level_scenarios(feeder, LEVELS)
     ours = ng.closed_loop("ac", feeder, rule, p, q)
     theirs = ng.opendss_loop(feeder, rule, p, q, der_p=der_p)
     assert np.all(np.asarray(theirs.result._value) == 0)

@@ -324,11 +324,12 @@ def _fake_stages(monkeypatch, content):
         monkeypatch.setattr(rp, name[1], load)
     table = ng.Table("t", ("x",), (("row", (1.0,)),), (".1f",)).as_dict()
     monkeypatch.setattr(reporting, "plots", lambda *a: [])
+    monkeypatch.setattr(reporting, "settings", lambda *a: {})
     monkeypatch.setattr(reporting, "report", lambda results: "report")
     monkeypatch.setattr(
         reporting,
         "results_json",
-        lambda run, r1, r2, r3, cache, v, d: dict(
+        lambda run, r1, r2, r3, cache, v, d, field: dict(
             timings={}, cached=dict(cache.cached), tables={f"table{i}": table for i in (1, 2, 3)}
         ),
     )
@@ -373,7 +374,7 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     year = ng.Profiles(jnp.tile(feeder.p_nom, (8, 1)), jnp.tile(feeder.q_nom, (8, 1)),
                        jnp.arange(8), 900, "2016-01-01T00:00", feeder.name, feeder.fingerprint())  # fmt: skip
     target = internal.Target("simbench:fake", feeder, "fake", False, False, 0, year, "year")
-    monkeypatch.setattr(rp, "resolve_target", lambda name: target)
+    monkeypatch.setattr(rp, "resolve_target", lambda name, profiles=None: target)
     assert rerun("simbench:fake") == stages and rerun("simbench:fake") == []
     target = dataclasses.replace(target, profiles=year.subset(slice(None)))  # same bytes
     assert rerun("simbench:fake") == []

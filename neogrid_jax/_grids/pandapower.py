@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandapower as pp
 import pandapower.networks as pn
+import pandas as pd
 from pandapower.auxiliary import _add_ppc_options
 from pandapower.pd2ppc import _pd2ppc
 from pandapower.pypower.idx_brch import BR_STATUS, F_BUS, T_BUS
@@ -599,8 +600,6 @@ def read_profile_table(path: str | os.PathLike) -> tuple[dict, str, int]:
     a column not named `<element>.<quantity>.<index>`, or a value that is not a number;
     `ImportError` for Parquet without `pyarrow`.
     """
-    import pandas as pd
-
     fmt = _table_format(path)
     if not os.path.isfile(path):
         raise ValueError(f"`path`: no profile table at {str(path)!r}.")
@@ -659,8 +658,6 @@ def save_profile_table(element_profiles: Mapping, path: str | os.PathLike, *,
     - `path`: a `.csv` or `.parquet` file.
     - `start`, `step_seconds`: the time axis.
     """
-    import pandas as pd
-
     fmt = _table_format(path)
     n_t = {len(f) for f in element_profiles.values()}
     if len(n_t) != 1:

@@ -1,0 +1,166 @@
+"""The exported settings in the tools that run the user's studies, against the library.
+
+1. OpenDSS snapshots: the rule's `invcontrol_<model>.dss` redirected after the circuit,
+   OpenDSS's own control loop (`ControlMode=STATIC`, taps frozen), against
+   `ng.closed_loop("ac")` on the same scenario, on IEEE 13, 37 and 123 at a grid of load
+   and PV levels (night included). Bars: 1e-8 p.u. on every node, 1e-5 kvar on every
+   inverter. The same with OpenDSS's default InvControl settings (VARAVAL, its own
+   tolerances and damping, no flat curve ends), for comparison.
+2. pandapower: `ng.to_pandapower` on the original SimBench net (its ConstControls kept),
+   `run_timeseries(recycle=False)` over a held-out day, against the library's closed loop
+   over the same steps. Bar: 1e-7 p.u. at every step.
+
+    python benchmarks/field_check.py [--rules DIR] [--codes 1-LV-rural1--2-sw,...]
+
+`--rules DIR` takes the trained rules of a `neogrid reproduce --feeder ieee13` (or 37,
+123) run from `DIR/<feeder>/rule_*.npz` where present; otherwise each feeder uses the
+IEEE 1547 default rule and a projected rule whose settings differ per inverter.
+"""
+
+import argparse
+import re
+import time
+import warnings
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import neogrid_jax as ng  # noqa: E402
+import neogrid_jax.internal as ngi  # noqa: E402
+
+LEVELS = [(load, pv) for load in (0.3, 0.7, 1.0, 1.4) for pv in (0.0, 0.5, 1.5, 2.5)]
+# OpenDSS's defaults: the settings the export tunes, taken out again.
+TUNED = re.compile(r" (RefReactivePower|voltage_curvex_ref|deltaQ_factor|VarChangeTolerance|"
+                   r"VoltageChangeTolerance|hysteresis_offset)=\S+")  # fmt: skip
+
+
+def varied_rule(feeder, seed=0):
+    rng = np.random.default_rng(seed)
+    d = feeder.n_der
+    rule = ng.VoltVarRule(jnp.asarray(rng.uniform(0.97, 1.03, d)),
+                          jnp.asarray(rng.uniform(0.0, 0.03, d)),
+                          jnp.asarray(rng.uniform(0.05, 0.12, d)),
+                          jnp.asarray(np.asarray(feeder.q_hat) * rng.uniform(0.5, 1.0, d)))  # fmt: skip
+    return ng.project_rule(rule, feeder)
+
+
+def rules_for(feeder, name, rules_dir):
+    rules = {"IEEE 1547 default": ng.ieee1547_default(feeder), "varied": varied_rule(feeder)}
+    if rules_dir is not None:
+        for key in ("nn", "ac"):
+            path = Path(rules_dir) / name / f"rule_{key}.npz"
+            if path.exists():
+                rules[f"trained ({key})"] = ng.load_model(path)
+    return rules
+
+
+def defaults_script(feeder, rule):
+    """The exported script with OpenDSS's own InvControl defaults (VARAVAL, its tolerances
+    and damping, the curve without flat ends) in place of the tuned settings."""
+    lines = []
+    for line in ng.invcontrol_script(rule, feeder).splitlines():
+        if line.startswith("New InvControl."):
+            line = TUNED.sub("", line)
+        if line.startswith("New XYCurve."):
+            xs = line.split("Xarray=[")[1].rstrip("]").split()[1:-1]
+            line = (line.split(" npts=")[0] + " npts=4 Yarray=[1 0 0 -1] Xarray=["
+                    + " ".join(xs) + "]")  # fmt: skip
+        lines.append(line.replace("Set MaxControlIter=1000", "Set MaxControlIter=100"))
+    return "\n".join(lines) + "\n"
+
+
+def opendss_snapshots(rules_dir):
+    print("## OpenDSS snapshots: InvControl in OpenDSS's own loop vs ng.closed_loop('ac')\n")
+    print(f"{len(LEVELS)} scenarios per rule: load x {{0.3, 0.7, 1.0, 1.4}} of nominal, PV x "
+          "{0, 0.5, 1.5, 2.5} of each site's load kVA (0 = night).\n")  # fmt: skip
+    print("| feeder | rule | max abs dv (p.u.) | max abs dq (kvar) | OpenDSS control iterations "
+          "(mean) | ours (s) | OpenDSS (s) | defaults: max abs dq (kvar) |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    worst_v = worst_q = 0.0
+    for name in ("ieee13", "ieee37", "ieee123"):
+        feeder = getattr(ng, name)()
+        p, q, der_p = ngi.level_scenarios(feeder, LEVELS)
+        for label, rule in rules_for(feeder, name, rules_dir).items():
+            t0 = time.perf_counter()
+            ours = ng.closed_loop("ac", feeder, rule, p, q)
+            jax.block_until_ready(ours.v)
+            t1 = time.perf_counter()
+            theirs = ng.opendss_loop(feeder, rule, p, q, der_p=der_p)
+            t2 = time.perf_counter()
+            dv = np.abs(np.asarray(ours.v) - np.asarray(theirs.v))
+            dq = 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g))
+            dflt = ng.opendss_loop(feeder, rule, p, q, der_p=der_p,
+                                   script=defaults_script(feeder, rule))  # fmt: skip
+            dflt = 1e3 * np.abs(np.asarray(dflt.q_g) - np.asarray(ours.q_g))
+            worst_v, worst_q = max(worst_v, dv.max()), max(worst_q, dq.max())
+            ok = bool(np.all(np.asarray(theirs.result._value) == 0))
+            print(f"| {name} | {label} | {dv.max():.1e} | {dq.max():.1e} | "
+                  f"{np.mean(np.asarray(theirs.steps)):.0f}{'' if ok else ' (not all settled)'} | "
+                  f"{t1 - t0:.2f} | {t2 - t1:.2f} | {dflt.max():.2g} |")  # fmt: skip
+    print(f"\nworst: {worst_v:.1e} p.u. (bar 1e-8), {worst_q:.1e} kvar (bar 1e-5)\n")
+
+
+def pandapower_day(codes):
+    import simbench as sb
+    from pandapower.timeseries import OutputWriter, run_timeseries
+
+    print("## pandapower: DERControllers from ng.to_pandapower in run_timeseries, a held-out "
+          "day\n")  # fmt: skip
+    print("| grid | DERs | steps | max abs dv (p.u.) | vmax ours (p.u.) | pandapower (s per "
+          "step) | ours (ms per step) | ratio |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for code in codes:
+        feeder, profiles = ng.simbench(code)
+        _, test = profiles.split_weeks()
+        steps = np.asarray(test.step)
+        days = steps // 96
+        hottest = None
+        v0 = ng.exact_voltages(feeder, profiles.p[steps], profiles.q[steps])
+        hottest = days[int(np.argmax(np.asarray(v0).max(axis=1)))]
+        day = steps[days == hottest]
+        rule = varied_rule(feeder, seed=3)
+        t0 = time.perf_counter()
+        ours = ng.closed_loop("ac", feeder, rule, profiles.p[day], profiles.q[day])
+        jax.block_until_ready(ours.v)
+        t1 = time.perf_counter()
+        ours = ng.closed_loop("ac", feeder, rule, profiles.p[day], profiles.q[day])
+        jax.block_until_ready(ours.v)
+        ours_s = time.perf_counter() - t1
+        net = ngi.simbench_net(code)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
+            sb.apply_const_controllers(net, absolute)
+        ng.to_pandapower(net, feeder, rule)
+        writer = OutputWriter(net, time_steps=[int(s) for s in day], output_path=None,
+                              log_variables=[("res_bus", "vm_pu")])  # fmt: skip
+        t2 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run_timeseries(net, time_steps=[int(s) for s in day], recycle=False, verbose=False,
+                           tolerance_mva=1e-10, max_iter=300)  # fmt: skip
+        pp_s = time.perf_counter() - t2
+        vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
+        dv = np.abs(vm - np.asarray(ours.v))
+        print(f"| {code} (day {int(hottest)}) | {feeder.n_der} | {len(day)} | {dv.max():.1e} | "
+              f"{np.asarray(ours.v).max():.4f} | {pp_s / len(day):.3f} | "
+              f"{1e3 * ours_s / len(day):.2f} | {pp_s / ours_s:,.0f}x |")  # fmt: skip
+    print("\n(bar 1e-7 p.u.; ours timed on a second, compiled call; the first call took "
+          f"{t1 - t0:.1f} s on the last grid)")  # fmt: skip
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rules", default=None, help="a folder of reproduce runs, per feeder")
+    ap.add_argument("--codes", default="1-LV-rural1--2-sw,1-MV-rural--2-sw")
+    args = ap.parse_args()
+    opendss_snapshots(args.rules)
+    pandapower_day([c for c in args.codes.split(",") if c])
+
+
+if __name__ == "__main__":
+    main()
