@@ -78,7 +78,7 @@ def opendss_snapshots(rules_dir):
     print(f"{len(LEVELS)} scenarios per rule: load x {{0.3, 0.7, 1.0, 1.4}} of nominal, PV x "
           "{0, 0.5, 1.5, 2.5} of each site's load kVA (0 = night).\n")  # fmt: skip
     print("| feeder | rule | max abs dv (p.u.) | max abs dq (kvar) | OpenDSS control iterations "
-          "(mean) | ours (s) | OpenDSS (s) | defaults: max abs dq (kvar) |")  # fmt: skip
+          "(mean) | ours (s; the first row compiles) | OpenDSS (s) | defaults: max abs dq (kvar) |")  # fmt: skip
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     worst_v = worst_q = 0.0
     for name in ("ieee13", "ieee37", "ieee123"):
@@ -118,8 +118,7 @@ def pandapower_day(codes):
         _, test = profiles.split_weeks()
         steps = np.asarray(test.step)
         days = steps // 96
-        hottest = None
-        v0 = ng.exact_voltages(feeder, profiles.p[steps], profiles.q[steps])
+        v0 = ng.exact_power_flow(feeder, profiles.p[steps], profiles.q[steps]).v
         hottest = days[int(np.argmax(np.asarray(v0).max(axis=1)))]
         day = steps[days == hottest]
         rule = varied_rule(feeder, seed=3)
@@ -157,9 +156,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rules", default=None, help="a folder of reproduce runs, per feeder")
     ap.add_argument("--codes", default="1-LV-rural1--2-sw,1-MV-rural--2-sw")
+    ap.add_argument("--only", choices=("opendss", "pandapower"), default=None)
     args = ap.parse_args()
-    opendss_snapshots(args.rules)
-    pandapower_day([c for c in args.codes.split(",") if c])
+    if args.only != "pandapower":
+        opendss_snapshots(args.rules)
+    if args.only != "opendss":
+        pandapower_day([c for c in args.codes.split(",") if c])
 
 
 if __name__ == "__main__":

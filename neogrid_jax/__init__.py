@@ -15,6 +15,7 @@ from ._field import (
     export_settings as export_settings,
     invcontrol_script as invcontrol_script,
     opendss_loop as opendss_loop,
+    opendss_year_loop as opendss_year_loop,
     settings_table as settings_table,
     to_pandapower as to_pandapower,
 )
@@ -43,6 +44,7 @@ from ._grids.opendss import (
     ieee37 as ieee37,
     ieee123 as ieee123,
     opendss_voltages as opendss_voltages,
+    profiles_from_opendss as profiles_from_opendss,
 )
 from ._grids.pandapower import (
     cigre_lv as cigre_lv,

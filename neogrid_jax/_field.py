@@ -31,7 +31,14 @@ from ._errors import OutputError
 from ._fixed_point import RESULTS
 from ._grids.base import AbstractFeeder
 from ._grids.multiphase import MultiphaseFeeder, branch_sites
-from ._grids.opendss import CIRCUITS, circuit_path, opendss_control
+from ._grids.opendss import (
+    CIRCUIT_YEARS,
+    CIRCUITS,
+    PMPP_PER_VAR,
+    circuit_path,
+    opendss_control,
+    year_script,
+)
 from ._grids.pandapower import pandapower_bus_map
 from ._grids.radial import Feeder
 from ._io import atomic_write_text
@@ -45,7 +52,6 @@ DSS_DELTA_Q = 0.5
 DSS_VAR_TOL = 1e-9
 DSS_VOLT_TOL = 1e-10
 DSS_MAX_CONTROL_ITER = 1000
-PMPP_PER_VAR = 1 / 0.44  # default PV rating per var of capacity (Category B, 0.44 var/VA)
 COLUMNS = (
     "inverter", "bus", "phases", "distance", "q_hat_kvar",
     "V1_pu", "V2_pu", "V3_pu", "V4_pu",
@@ -423,6 +429,62 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
                                   jnp.asarray(iters[0], jnp.int32))  # fmt: skip
     return ClosedLoopSolution(jnp.asarray(np.array(vs)), jnp.asarray(np.array(qs)),
                               jax.vmap(code)(jnp.asarray(ok)), jnp.asarray(iters, jnp.int32))  # fmt: skip
+
+
+def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, path=None,
+                      setup: Sequence[str] | None = None, pv_shape: str | None = None,
+                      pmpp_kw=None, script: str | None = None) -> ClosedLoopSolution:  # fmt: skip
+    """OpenDSS's own `yearly` solution with the exported settings, over steps of the
+    circuit's year: the cross-check of `ng.closed_loop("ac", ..., load_scale=...)` on
+    [`neogrid_jax.profiles_from_opendss`][]`(feeder)`.
+
+    The circuit (regulators frozen at the feeder's taps), its year's `setup` (for the
+    packaged IEEE 123: `IEEE123Year.dss`), the [`invcontrol_script`][] of the rule with
+    every PVSystem following `pv_shape`, in `yearly` mode with the circuit's step; each
+    step is solved in OpenDSS's control loop (`ControlMode=STATIC`) from the time before it.
+
+    **Arguments:**
+
+    - `feeder`, `rule`: the feeder read from the circuit and the rule.
+    - `steps`: indices into the year (`Profiles.step` of `profiles_from_opendss`).
+    - `path`, `setup`, `pv_shape`, `pmpp_kw`: as for `profiles_from_opendss` (the same
+        defaults).
+    - `script`: another settings script (default: the rule's).
+
+    **Returns:**
+
+    A [`neogrid_jax.ClosedLoopSolution`][] over the steps: OpenDSS's port voltages (p.u.)
+    and inverter vars (MVAr); `result` `max_steps_reached` where OpenDSS's loop did not
+    settle; `steps` OpenDSS's control iterations.
+    """
+    feeder = _check_dss_feeder(feeder)
+    _check_rule_feeder(rule, feeder)
+    circuit = _circuit(feeder, path)
+    packaged = feeder.name in CIRCUIT_YEARS and circuit == circuit_path(feeder.name)
+    if setup is None:
+        setup = [f'redirect "{year_script(feeder.name)}"'] if packaged else []
+    if pv_shape is None and packaged:
+        pv_shape = CIRCUIT_YEARS[feeder.name][1]
+    steps = np.atleast_1d(np.asarray(steps, np.int64))
+    names = _dss_names(feeder)
+    script = invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw) if script is None else script
+    follow = [] if pv_shape is None else [f"PVSystem.{n}.yearly={pv_shape}" for n in names]
+    if pv_shape is None:
+        follow = [f"PVSystem.{n}.irradiance=0" for n in names]
+    commands = [*setup, *script.splitlines(), *follow, "set mode=yearly number=1"]
+    run = opendss_control(circuit, commands, read=[f"pvsystem.{n}" for n in names],
+                          steps=[[f"set hour={int(k)} sec=0"] for k in steps],
+                          taps=feeder.taps)  # fmt: skip
+    pos = {n: i for i, n in enumerate(run.node_names)}
+    order = [pos[n] for n in feeder.node_names]
+    v = np.stack([np.asarray(feeder.port_voltages(jnp.asarray(x[order]))) for x in run.v])
+
+    def code(good):
+        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
+
+    return ClosedLoopSolution(jnp.asarray(v), jnp.asarray(run.kvar / 1e3),
+                              jax.vmap(code)(jnp.asarray(run.converged)),
+                              jnp.asarray(run.iterations, jnp.int32))  # fmt: skip
 
 
 def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.5,

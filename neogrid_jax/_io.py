@@ -115,13 +115,16 @@ def json_digest(record: dict) -> str:
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None):
-    """Read a neogrid-jax `.npz` of `kind`: its arrays `names` must match the metadata's
-    digest, and (if `feeder` is given) it must have been made for that feeder.
+def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None,
+                 optional: tuple[str, ...] = ()):  # fmt: skip
+    """Read a neogrid-jax `.npz` of `kind`: its arrays `names` (and those of `optional`
+    present in the file) must match the metadata's digest, and (if `feeder` is given) it
+    must have been made for that feeder.
 
     **Returns:**
 
-    `(meta, arrays)`, `arrays` in the order of `names`.
+    `(meta, arrays)`, `arrays` in the order of `names`, then `optional` (`None` where
+    absent).
 
     **Raises:**
 
@@ -135,7 +138,8 @@ def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None
         out = [arrays[k] for k in names]
     except KeyError as e:
         raise ValueError(f"{str(path)!r} is missing array {e}.") from e
-    if array_digest(*out) != meta.get("digest"):
+    extra = [arrays.get(k) for k in optional]
+    if array_digest(*out, *(a for a in extra if a is not None)) != meta.get("digest"):
         raise ValueError(f"{str(path)!r} is corrupted: its arrays do not match their digest.")
     if feeder is not None:
         if not feeder.made_for(meta.get("feeder_hash")):
@@ -145,4 +149,4 @@ def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None
                 f"(hash {feeder.fingerprint()})."
             )
         meta["feeder_hash"] = feeder.fingerprint()  # an earlier release's stamp: today's
-    return meta, out
+    return meta, out + extra

@@ -32,6 +32,10 @@ class Profiles(eqx.Module):
     - `step_seconds`: the step length (900 s for SimBench's quarter-hours).
     - `start`: the time stamp of step 0 (ISO 8601, local time of the data).
     - `feeder_name`, `feeder_hash`: the feeder the profiles were aggregated for.
+    - `load_scale`: on a feeder with its own load elements (a multiphase feeder), each
+        element's multiplier per row, `(T, L)`: its load shape's value; `p`, `q` are then
+        the constant-power net loads on top (the DERs' active power, negative, at their
+        ports). `None` where `p`, `q` are the whole net loads.
     """
 
     p: Float[Array, "t n"]
@@ -41,6 +45,7 @@ class Profiles(eqx.Module):
     start: str = eqx.field(static=True)
     feeder_name: str = eqx.field(static=True)
     feeder_hash: str = eqx.field(static=True)
+    load_scale: Float[Array, "t l"] | None = None
 
     def __check_init__(self):
         t = np.shape(self.step)
@@ -58,6 +63,14 @@ class Profiles(eqx.Module):
             if bad.any():
                 row, col = np.argwhere(bad)[0]
                 raise ValueError(f"`{label}` holds NaN or inf (row {row}, bus {col}).")
+        if self.load_scale is not None:
+            ls = np.asarray(self.load_scale)
+            if ls.ndim != 2 or ls.shape[0] != t[0]:
+                raise ValueError(f"`load_scale` must have shape ({t[0]}, L), got {ls.shape}.")
+            if not np.all(np.isfinite(ls) & (ls >= 0)):
+                row, col = np.argwhere(~(np.isfinite(ls) & (ls >= 0)))[0]
+                raise ValueError(f"`load_scale` must be finite and non-negative (row {row}, "
+                                 f"load element {col}).")  # fmt: skip
 
     def __len__(self) -> int:
         return int(np.shape(self.p)[0])
@@ -82,8 +95,9 @@ class Profiles(eqx.Module):
     def subset(self, index) -> Profiles:
         """The rows selected by `index` (a slice, integer array or boolean mask)."""
         index = np.asarray(index) if not isinstance(index, slice) else index
+        scale = None if self.load_scale is None else self.load_scale[index]
         return Profiles(self.p[index], self.q[index], self.step[index], self.step_seconds,
-                        self.start, self.feeder_name, self.feeder_hash)  # fmt: skip
+                        self.start, self.feeder_name, self.feeder_hash, scale)  # fmt: skip
 
     def split_weeks(self, every: int = 4, offset: int = 3) -> tuple[Profiles, Profiles]:
         """Split into whole weeks: `(train, test)`, no row in both, every row in one.
@@ -120,10 +134,12 @@ class Profiles(eqx.Module):
     def save(self, path: str | os.PathLike) -> None:
         """Save as `.npz` (no pickle), atomically, with a digest of the arrays."""
         p, q, step = (np.asarray(a) for a in (self.p, self.q, self.step))
+        extra = {} if self.load_scale is None else {"load_scale": np.asarray(self.load_scale)}
         meta = dict(kind="neogrid-profiles", format=FORMAT_VERSION, step_seconds=int(self.step_seconds),
                     start=self.start, feeder_name=self.feeder_name, feeder_hash=self.feeder_hash,
-                    digest=array_digest(p, q, step))  # fmt: skip
-        atomic_savez(path, meta, p=p, q=q, step=step)
+                    digest=array_digest(p, q, step, *extra.values()),
+                    load_scale=bool(extra))  # fmt: skip
+        atomic_savez(path, meta, p=p, q=q, step=step, **extra)
 
 
 def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
@@ -138,7 +154,8 @@ def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
 
     `ValueError` for a truncated or corrupted file, or one made for another feeder.
     """
-    meta, (p, q, step) = read_checked(path, "profiles", "neogrid-profiles", ("p", "q", "step"),
-                                      feeder)  # fmt: skip
+    meta, (p, q, step, scale) = read_checked(path, "profiles", "neogrid-profiles",
+                                             ("p", "q", "step"), feeder, ("load_scale",))  # fmt: skip
     return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.asarray(step), int(meta["step_seconds"]),
-                    meta["start"], meta["feeder_name"], meta["feeder_hash"])  # fmt: skip
+                    meta["start"], meta["feeder_name"], meta["feeder_hash"],
+                    None if scale is None else jnp.asarray(scale))  # fmt: skip

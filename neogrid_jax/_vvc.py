@@ -90,25 +90,25 @@ def _loop(model, feeder: AbstractFeeder):
         pmap = power_flow_map(feeder)
 
         def fn(x, args):
-            rule, p, q = args
-            return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])))
+            rule, p, q, scale = args
+            return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])), scale)
 
         return fn, pmap.start, pmap.volts, pmap.result
 
     def fn_model(v, args):
-        rule, p, q = args
+        rule, p, q, _ = args
         return model(p, q.at[der].add(-rule(v[der])))
 
     return fn_model, lambda: jnp.ones(feeder.n_bus), lambda v: v, lambda result, v: result
 
 
-def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size):
+def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None):
     """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device."""
     fn, start, volts, check = _loop(model, feeder)
 
-    def one(p1, q1):
+    def one(p1, q1, s1=None):
         x0 = start().astype(p1.dtype)
-        sol = fixed_point(fn, x0, (rule, p1, q1), solver=solver, throw=throw)
+        sol = fixed_point(fn, x0, (rule, p1, q1, s1), solver=solver, throw=throw)
         v = volts(sol.value)
         result = check(sol.result, sol.value)
         result = RESULTS.where(
@@ -117,8 +117,9 @@ def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size):
         return v, result, sol.stats.steps
 
     if p.ndim == 1:
-        return one(p, q)
-    return jax.lax.map(lambda pq: one(*pq), (p, q), batch_size=min(chunk_size, p.shape[0]))
+        return one(p, q, scale)
+    batched = (p, q) if scale is None else (p, q, scale)
+    return jax.lax.map(lambda xs: one(*xs), batched, batch_size=min(chunk_size, p.shape[0]))
 
 
 @eqx.filter_jit
@@ -133,6 +134,7 @@ def closed_loop(
     throw: bool = True,
     chunk_size: int = 256,
     mesh: Mesh | None = None,
+    load_scale: Float[Array, "*batch l"] | None = None,
 ) -> ClosedLoopSolution:
     """The closed-loop equilibrium of the volt-var rule with model `f`.
 
@@ -153,6 +155,10 @@ def closed_loop(
     - `chunk_size`: scenarios solved together; each chunk stops when its own are done.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device).
+    - `load_scale`: with `model="ac"` on a feeder with its own load elements (a
+        multiphase feeder: its OpenDSS loads, with their voltage models), one multiplier
+        per load element, `(L,)` or `(B, L)` (default 1): a load shape's value at each
+        step. `p`, `q` are then the constant-power net loads on top.
 
     **Returns:**
 
@@ -160,20 +166,32 @@ def closed_loop(
 
     **Raises:**
 
-    `ValueError` for a rule of another size, loads of the wrong shape, or an unknown model.
+    `ValueError` for a rule of another size, loads of the wrong shape, an unknown model,
+    or a `load_scale` of the wrong shape, with a surrogate, or on a feeder whose loads
+    are `p`, `q` themselves.
     """
-    _is_exact(model)
+    exact = _is_exact(model)
     _check_rule_feeder(rule, feeder)
     p, q = check_pq(p, q, feeder.n_bus)
     solver = CLOSED_LOOP_SOLVER if solver is None else solver
+    if load_scale is not None:
+        n_scale = power_flow_map(feeder).n_scale if exact else 0
+        if not n_scale:
+            raise ValueError("`load_scale` needs model='ac' on a feeder with its own load "
+                             "elements (a multiphase feeder); here the loads are `p`, `q`.")  # fmt: skip
+        load_scale = jnp.asarray(load_scale, p.dtype)
+        if load_scale.shape != p.shape[:-1] + (n_scale,):
+            raise ValueError(f"`load_scale` must have shape {p.shape[:-1] + (n_scale,)} (one "
+                             f"per load element and scenario), got {load_scale.shape}.")  # fmt: skip
 
-    def one(pp, qq):
-        return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size)
+    def one(pp, qq, ss=None):
+        return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size, ss)
 
     if p.ndim == 2:
-        v, result, steps = chunked(one, mesh, chunk_size, p, q)
+        extra = () if load_scale is None else (load_scale,)
+        v, result, steps = chunked(one, mesh, chunk_size, p, q, *extra)
     else:
-        v, result, steps = one(p, q)
+        v, result, steps = one(p, q, load_scale)
     return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 
@@ -187,7 +205,7 @@ def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps:
 
     def one(p1, q1):
         def body(x, _):
-            return fn(x, (rule, p1, q1)), None
+            return fn(x, (rule, p1, q1, None)), None
 
         x, _ = jax.lax.scan(body, start().astype(p1.dtype), None, length=steps)
         return volts(x)

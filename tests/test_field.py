@@ -131,3 +131,71 @@ def test_to_pandapower_runs_in_pandapowers_own_time_series():
     vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
     assert np.abs(vm - np.asarray(ours.v)).max() <= 1e-7
     assert np.asarray(ours.v).max() > 1.0  # the PV raises the voltages at noon
+
+
+@pytest.fixture(scope="module")
+def ieee123_year():
+    feeder = ng.ieee123()
+    return feeder, ng.profiles_from_opendss(feeder)
+
+
+def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_path):
+    """IEEE 123's year: every load on PaperLoadShape.txt, PV on PVShape.dss at the DER
+    sites, read against the packaged files themselves."""
+    import re
+
+    feeder, year = ieee123_year
+    folder = ng.circuit_path("ieee123").parent
+    paper = np.loadtxt(folder / "PaperLoadShape.txt")
+    assert len(year) == 8760 and year.step_seconds == 3600 and year.load_scale.shape == (8760, 91)
+    np.testing.assert_array_equal(np.asarray(year.load_scale), np.repeat(paper[:, None], 91, 1))
+    text = (folder / "PVShape.dss").read_text()
+    pv = np.array(re.search(r"mult=\[([^\]]*)\]", text).group(1).split(), float)
+    hour = np.arange(8760) + 1  # OpenDSS's time after each step: minute 60 h of the day
+    expected = pv[(60 * hour) % 1440 - 1]
+    pmpp = np.asarray(feeder.q_hat) / 0.44  # MW
+    port = np.asarray(feeder.der_port)
+    np.testing.assert_allclose(-np.asarray(year.p)[:, port], expected[:, None] * pmpp,
+                               rtol=1e-15, atol=0)  # fmt: skip
+    assert np.all(np.asarray(year.q) == 0)
+    train, test = year.split_weeks()
+    assert train.load_scale.shape[0] + test.load_scale.shape[0] == 8760
+    year.subset(slice(0, 48)).save(tmp_path / "y.npz")
+    back = ng.load_profiles(tmp_path / "y.npz", feeder)
+    np.testing.assert_array_equal(np.asarray(back.load_scale), np.asarray(year.load_scale[:48]))
+    with pytest.raises(ValueError, match="no yearly or daily load shape"):
+        ng.profiles_from_opendss(ng.ieee13())
+
+
+def test_opendss_yearly_day_matches_the_scaled_closed_loop(ieee123_year):
+    """A held-out summer day of IEEE 123's own year in OpenDSS's `yearly` mode with the
+    exported controls, taps frozen, against `ng.closed_loop("ac", ..., load_scale=...)`:
+    every port to 1e-7 p.u. at every step."""
+    feeder, year = ieee123_year
+    _, test = year.split_weeks()
+    held = np.asarray(test.step)
+    day = held[held // 24 == 7 * 27 + 3]  # a day of held-out week 27 (July)
+    assert len(day) == 24
+    rule = _varied_rule(feeder, seed=5)
+    ours = ng.closed_loop("ac", feeder, rule, year.p[day], year.q[day],
+                          load_scale=year.load_scale[day])  # fmt: skip
+    theirs = ng.opendss_year_loop(feeder, rule, day)
+    assert np.all(np.asarray(theirs.result._value) == 0)
+    assert np.abs(np.asarray(ours.v) - np.asarray(theirs.v)).max() <= 1e-7
+    assert 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g)).max() <= 1e-4
+    q = np.asarray(ours.q_g) / np.asarray(rule.q_bar)
+    assert q.max() > 0.1 and q.min() < -0.1  # the day's vars both ways
+
+
+def test_load_scale_is_refused_where_it_means_nothing(ieee13):
+    rule = ng.ieee1547_default(ieee13)
+    p = np.zeros(ieee13.n_port)
+    with pytest.raises(ValueError, match="shape"):
+        ng.closed_loop("ac", ieee13, rule, p, p, load_scale=np.ones(3))
+    radial = ng.ieee33()
+    with pytest.raises(ValueError, match="own load"):
+        ng.closed_loop("ac", radial, ng.ieee1547_default(radial), np.zeros(32), np.zeros(32),
+                       load_scale=np.ones(1))  # fmt: skip
+    lin = ng.linear_model(ieee13)
+    with pytest.raises(ValueError, match="model='ac'"):
+        ng.closed_loop(lin, ieee13, rule, p, p, load_scale=np.ones(ieee13.n_load))

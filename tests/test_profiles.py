@@ -341,9 +341,9 @@ def test_bad_profile_tables(lv, absolute, tmp_path):
     text = good.astype({"load.p_mw.2": object})
     text.loc[2, "load.p_mw.2"] = "n/a"
     refused(text, "NaN")
-    neg = good.copy()
-    neg.loc[4, "sgen.p_mw.0"] = -0.5
-    refused(neg, "negative value")
+    inf = good.copy()
+    inf.loc[4, "sgen.p_mw.0"] = np.inf
+    refused(inf, "NaN or infinite")
     refused(good.assign(time="yesterday"), "ISO 8601")
     with pytest.raises(ValueError, match="no profile table"):
         ng.profiles_from_pandapower(net, tmp_path / "missing.csv", feeder=feeder)

@@ -22,6 +22,7 @@ import numpy as np
 
 from .._checks import per_der
 from .._errors import renamed
+from .._profiles import Profiles
 from .multiphase import (
     LOAD_MODELS,
     MultiphaseFeeder,
@@ -632,3 +633,152 @@ def opendss_control(path, setup: Sequence[str], *, read: Sequence[str],
         kvar.append(q_row)
     return ControlRun([n.lower() for n in c.YNodeOrder], np.array(volts), np.array(kw),
                       np.array(kvar), np.array(ok), np.array(iters), message)  # fmt: skip
+
+
+# ---- the circuit's own time series ------------------------------------------------------
+
+# Packaged circuits with a year: name -> (script redirected after the master, the PV shape
+# of the DER sites that are not PVSystems).
+CIRCUIT_YEARS = {"ieee123": ("123Bus/IEEE123Year.dss", "pvshape")}
+YEAR_START = "2001-01-01T01:00"  # OpenDSS's hour 1 (a year of 8,760 hours has no date)
+PMPP_PER_VAR = 1 / 0.44  # default PV rating per var of capacity (Category B, 0.44 var/VA)
+
+
+def year_script(name: str) -> Path | None:
+    """The packaged year script of circuit `name` (see `CIRCUIT_YEARS`), or `None`."""
+    return CIRCUITS_DIR / CIRCUIT_YEARS[name][0] if name in CIRCUIT_YEARS else None
+
+
+def shape_at(mult: np.ndarray, interval_hours: float, hours: np.ndarray) -> np.ndarray:
+    """A fixed-interval load shape's multiplier at simulation times `hours`, as OpenDSS
+    reads it: point `round(hours / interval)` (1-based), wrapping around the shape."""
+    n = len(mult)
+    idx = np.rint(np.asarray(hours) / interval_hours).astype(np.int64) % n
+    return np.asarray(mult)[np.where(idx == 0, n, idx) - 1]
+
+
+def _shape(c, name: str, what: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """`(pmult, qmult, interval in hours)` of load shape `name`."""
+    ls = c.LoadShapes
+    ls.Name = name
+    if ls.Name.lower() != name.lower():
+        raise ValueError(f"{what} names load shape {name!r}, which the circuit does not define.")
+    if ls.UseActual:
+        raise ValueError(f"Load shape {name!r} holds actual kW (UseActual=yes); only "
+                         "multipliers are supported.")  # fmt: skip
+    if not ls.HrInterval > 0:
+        raise ValueError(f"Load shape {name!r} has a variable interval; only fixed-interval "
+                         "shapes are supported.")  # fmt: skip
+    p = np.asarray(ls.Pmult, float)
+    q = np.asarray(ls.Qmult, float)
+    if len(q) == len(p) and not np.array_equal(q, p):
+        raise ValueError(f"Load shape {name!r} has a Qmult of its own; the library scales a "
+                         "load's P and Q by one multiplier.")  # fmt: skip
+    return p, p, float(ls.HrInterval)
+
+
+def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | None = None,
+                 pmpp_kw: np.ndarray | None = None) -> dict:  # fmt: skip
+    """The circuit's own time series (see [`neogrid_jax.profiles_from_opendss`][]):
+    `load_scale` `(T, L)`, `der_p` `(T, d)` (MW) and `step_seconds`."""
+    dss = _engine()
+    _compile(dss, path)
+    c = dss.ActiveCircuit
+    cwd = os.getcwd()
+    try:
+        for command in setup:
+            dss.Text.Command = command
+    except Exception as e:
+        raise ValueError(f"`setup`: OpenDSS refused a command: {e}") from e
+    finally:
+        os.chdir(cwd)
+    names, kinds = [], []
+    ld = c.Loads
+    i = ld.First
+    while i:
+        yearly, daily = ld.Yearly, ld.daily
+        names.append(ld.Name.lower())
+        kinds.append(("yearly", yearly) if yearly else ("daily", daily) if daily else None)
+        i = ld.Next
+    missing = [n for n, k in zip(names, kinds) if k is None]
+    if missing:
+        raise ValueError(f"The circuit's loads {missing[:5]}{' ...' if len(missing) > 5 else ''} "
+                         "have no yearly or daily load shape, so the circuit has no year of its "
+                         "own: give them shapes (`batchedit load..* yearly=...`), or use random "
+                         "snapshots.")  # fmt: skip
+    if list(names) != list(feeder.load_names):
+        raise ValueError("`feeder` was not read from this circuit (its loads differ).")
+    shapes = {}
+    for kind, shape in kinds:
+        if shape.lower() not in shapes:
+            shapes[shape.lower()] = (kind, *_shape(c, shape, f"A load's {kind} shape"))
+    yearly = [s for s in shapes.values() if s[0] == "yearly"]
+    span = max(len(s[1]) * s[3] for s in (yearly or shapes.values()))
+    step = min(s[3] for s in (yearly or shapes.values()))
+    n_t = int(round(span / step))
+    hours = (np.arange(n_t) + 1) * step  # OpenDSS's time after each step's increment
+    sampled = {k: shape_at(s[1], s[3], hours) for k, s in shapes.items()}
+    scale = np.stack([sampled[s.lower()] for _, s in kinds], axis=1)
+    der_p = np.zeros((n_t, feeder.n_der))
+    if pv_shape is not None:
+        mult, _, interval = _shape(c, pv_shape, "`pv_shape`")
+        rating = np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,))
+        der_p = shape_at(mult, interval, hours)[:, None] * rating[None, :] / 1e3
+    return dict(load_scale=scale, der_p=der_p, step_seconds=int(round(step * 3600)))
+
+
+def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | None = None, *,
+                          setup: Sequence[str] | None = None, pv_shape: str | None = None,
+                          pmpp_kw: float | Sequence[float] | None = None) -> Profiles:  # fmt: skip
+    """A circuit's own year: its loads' yearly (or daily) load shapes and its DERs' PV.
+
+    Each load element follows its `yearly` shape (or, without one, its `daily` shape), in
+    the circuit's own time step (the finest interval of the yearly shapes), sampled as
+    OpenDSS samples it in `yearly` mode: step `k` is OpenDSS's time `(k + 1)` steps, point
+    `round(t / interval)` of a shape, wrapping around (a daily shape repeats every day).
+    The DER sites produce `pmpp_kw x pv_shape(t)`.
+
+    **Arguments:**
+
+    - `feeder`: the feeder read from the circuit.
+    - `path`: the circuit's master file (default: the packaged circuit of `feeder.name`).
+    - `setup`: OpenDSS commands run after the circuit, before the shapes are read
+        (default, for the packaged IEEE 123: `redirect IEEE123Year.dss`, which gives every
+        load `PaperLoadShape.txt` and defines `PVShape.dss`).
+    - `pv_shape`: the load shape the DER sites' PV follows (default, for IEEE 123:
+        `pvshape`; otherwise no PV).
+    - `pmpp_kw`: each DER's PV rating (kW; default `q_hat / 0.44`).
+
+    **Returns:**
+
+    A [`neogrid_jax.Profiles`][] with `load_scale` `(T, L)` (each load element's
+    multiplier per step) and `p` the constant-power net loads on top: minus each DER's PV
+    at its port; `q` zero. Steps run from `2001-01-01T01:00` (OpenDSS's hour 1).
+
+    **Raises:**
+
+    `ValueError` for a circuit whose loads have no yearly or daily shape, a shape the
+    circuit does not define, one with actual kW, a variable interval or a Qmult of its
+    own, or a feeder not read from this circuit; `ImportError` without `dss-python`.
+    """
+    if not isinstance(feeder, MultiphaseFeeder):
+        raise ValueError(f"`feeder` must be a MultiphaseFeeder read from OpenDSS, got "
+                         f"{type(feeder).__name__}.")  # fmt: skip
+    if path is None:
+        if feeder.name not in CIRCUITS:
+            raise ValueError(f"`path`: give the circuit file of feeder {feeder.name!r}.")
+        path = circuit_path(feeder.name)
+    packaged = feeder.name in CIRCUIT_YEARS and Path(path) == circuit_path(feeder.name)
+    if setup is None:
+        setup = [f'redirect "{year_script(feeder.name)}"'] if packaged else []
+    if pv_shape is None and packaged:
+        pv_shape = CIRCUIT_YEARS[feeder.name][1]
+    pmpp = (np.asarray(feeder.q_hat) * 1e3 * PMPP_PER_VAR if pmpp_kw is None
+            else np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,)))  # fmt: skip
+    year = opendss_year(path, feeder, setup=setup, pv_shape=pv_shape, pmpp_kw=pmpp)
+    n_t = year["load_scale"].shape[0]
+    p = np.zeros((n_t, feeder.n_port))
+    np.add.at(p.T, np.asarray(feeder.der_port), -year["der_p"].T)
+    return Profiles(jnp.asarray(p), jnp.zeros_like(jnp.asarray(p)), jnp.arange(n_t),
+                    year["step_seconds"], YEAR_START, feeder.name, feeder.fingerprint(),
+                    jnp.asarray(year["load_scale"]))  # fmt: skip

@@ -420,13 +420,6 @@ def _element_frames(net, element_profiles: Mapping) -> dict[tuple[str, str], Any
                 f"The profile {key!r} has a NaN or infinite value (row {row}, element "
                 f"{frame.columns[c]!r})."
             )
-        if kind == "sgen" and col == "p_mw" and np.any(values < 0):
-            row, c = np.argwhere(values < 0)[0]
-            raise ValueError(
-                f"The profile {key!r} has a negative value (row {row}, element "
-                f"{frame.columns[c]!r}): a static generator's active power is generation, "
-                "non-negative; model a consumer as a load."
-            )
         frames[(kind, col)] = frame
     lengths = {k: len(f) for k, f in frames.items()}
     if len(set(lengths.values())) > 1:
@@ -471,7 +464,7 @@ def profiles_from_pandapower(
 
     `ValueError` for an unknown or unsupported element or column, columns that are not
     element indices of `net`, empty frames or frames of different lengths, a table that
-    [`read_profile_table`][] refuses, a negative static-generator power, NaN or inf in
+    [`read_profile_table`][] refuses, NaN or inf in
     a frame or in an active element's static value or `scaling`, or an element with a
     profile at the slack bus (its power changes no voltage) or at an out-of-service bus
     (pandapower ignores it).

@@ -69,8 +69,14 @@ class AbstractPowerFlowMap(eqx.Module):
         """The flat start (the no-load voltages)."""
 
     @abc.abstractmethod
-    def step(self, x, p, q) -> Float[Array, " m"]:
-        """The next iterate at per-bus net loads `p`, `q` (MW / MVAr)."""
+    def step(self, x, p, q, scale=None) -> Float[Array, " m"]:
+        """The next iterate at per-bus net loads `p`, `q` (MW / MVAr), with the feeder's
+        own load elements scaled by `scale` (default 1; see `n_scale`)."""
+
+    @property
+    def n_scale(self) -> int:
+        """How many own load elements the step can scale (0: the loads are `p`, `q`)."""
+        return 0
 
     @abc.abstractmethod
     def volts(self, x) -> Float[Array, " n"]:

@@ -507,16 +507,22 @@ def _(feeder: MultiphaseFeeder, p, q, *, tol: float | None = None, mesh=None):
 
 
 class _NetLoadMap(AbstractPowerFlowMap):
-    """The Z-bus step at per-port net loads (the feeder's own loads at nominal)."""
+    """The Z-bus step at per-port net loads (the feeder's own loads at nominal, or at a
+    scaling per load element)."""
 
     zmap: _DenseZBus | _TreeZBus
 
     def start(self):
         return self.zmap.start()
 
-    def step(self, x, p, q):
-        scale = jnp.ones(self.zmap.feeder.n_load, p.dtype)
+    def step(self, x, p, q, scale=None):
+        if scale is None:
+            scale = jnp.ones(self.zmap.feeder.n_load, p.dtype)
         return self.zmap(x, self.zmap.prepare(scale, net_p=p, net_q=q))
+
+    @property
+    def n_scale(self) -> int:
+        return self.zmap.feeder.n_load
 
     def volts(self, x):
         return self.zmap.port_pu(x)

@@ -98,7 +98,7 @@ class _RadialDense(AbstractPowerFlowMap):
     def start(self):
         return self.w
 
-    def step(self, x, p, q):
+    def step(self, x, p, q, scale=None):
         n = p.shape[-1]
         vr, vi = x[:n], x[n:]
         m2 = vr * vr + vi * vi
@@ -151,7 +151,7 @@ class _RadialTree(AbstractPowerFlowMap):
         w = self._solve(-self.b_slack)
         return jnp.stack([w.real, w.imag])
 
-    def step(self, x, p, q):
+    def step(self, x, p, q, scale=None):
         s_o = (jax.lax.complex(p, q) / self.base_mva)[np.asarray(self.order)]
         v = jax.lax.complex(x[0], x[1])
         vn = self._solve(-jnp.conj(s_o / v) - self.b_slack)
