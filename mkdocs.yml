@@ -7,6 +7,7 @@ nav:
   - Concepts: concepts.md
   - Real grids (SimBench): simbench.md
   - Multiphase feeders (OpenDSS): multiphase.md
+  - From study to field: field.md
   - Devices and sharding: parallel.md
   - Design: design.md
   - API: api.md

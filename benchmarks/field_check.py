@@ -6,11 +6,16 @@
    and PV levels (night included). Bars: 1e-8 p.u. on every node, 1e-5 kvar on every
    inverter. The same with OpenDSS's default InvControl settings (VARAVAL, its own
    tolerances and damping, no flat curve ends), for comparison.
-2. pandapower: `ng.to_pandapower` on the original SimBench net (its ConstControls kept),
+2. A year of IEEE 123 (its own shapes): the library's closed loop with the rule at every
+   DER against OpenDSS's yearly solution with the exported InvControls, side by side,
+   with the tuned settings and with OpenDSS's defaults. Goal: 100x OpenDSS at equal
+   accuracy.
+3. pandapower: `ng.to_pandapower` on the original SimBench net (its ConstControls kept),
    `run_timeseries(recycle=False)` over a held-out day, against the library's closed loop
    over the same steps. Bar: 1e-7 p.u. at every step.
 
     python benchmarks/field_check.py [--rules DIR] [--codes 1-LV-rural1--2-sw,...]
+        [--only opendss|year|pandapower] [--year-steps 8760]
 
 `--rules DIR` takes the trained rules of a `neogrid reproduce --feeder ieee13` (or 37,
 123) run from `DIR/<feeder>/rule_*.npz` where present; otherwise each feeder uses the
@@ -152,15 +157,57 @@ def pandapower_day(codes):
           f"{t1 - t0:.1f} s on the last grid)")  # fmt: skip
 
 
+def ieee123_year(steps):
+    """A year of IEEE 123 with the exported rules at every DER: the library's exact closed
+    loop against OpenDSS's yearly solution with the exported InvControls (the tuned
+    settings, then OpenDSS's defaults), side by side."""
+    feeder = ng.ieee123()
+    year = ng.profiles_from_opendss(feeder)
+    idx = np.arange(len(year))[:steps]
+    rule = varied_rule(feeder)
+    print(f"## A year of IEEE 123 ({len(idx)} hourly steps, {feeder.n_der} DERs): the library's "
+          "closed loop vs OpenDSS's yearly solution with the exported InvControls\n")  # fmt: skip
+    args = (year.p[idx], year.q[idx])
+    t0 = time.perf_counter()
+    ours = ng.closed_loop("ac", feeder, rule, *args, load_scale=year.load_scale[idx])
+    jax.block_until_ready(ours.v)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ours = ng.closed_loop("ac", feeder, rule, *args, load_scale=year.load_scale[idx])
+    jax.block_until_ready(ours.v)
+    ours_s = time.perf_counter() - t0
+    rows = [("library, exact closed loop (compiled)", ours_s, 0.0, 0.0, float(np.mean(ours.steps)))]
+    for label, script in (("OpenDSS, exported settings", None),
+                          ("OpenDSS, its default InvControl settings", defaults_script(feeder, rule))):  # fmt: skip
+        t0 = time.perf_counter()
+        theirs = ng.opendss_year_loop(feeder, rule, idx, script=script)
+        sec = time.perf_counter() - t0
+        dv = np.abs(np.asarray(theirs.v) - np.asarray(ours.v)).max()
+        dq = 1e3 * np.abs(np.asarray(theirs.q_g) - np.asarray(ours.q_g)).max()
+        unsettled = int(np.sum(np.asarray(theirs.result._value) != 0))
+        rows.append((label + (f" ({unsettled} steps unsettled)" if unsettled else ""), sec, dv,
+                     dq, float(np.mean(np.asarray(theirs.steps)))))  # fmt: skip
+    print("| run | seconds | ms per step | max abs dv to the library (p.u.) | max abs dq (kvar) "
+          "| loop iterations (mean) | library's speed-up |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for label, sec, dv, dq, it in rows:
+        print(f"| {label} | {sec:.2f} | {1e3 * sec / len(idx):.3f} | {dv:.1e} | {dq:.1e} | "
+              f"{it:.1f} | {sec / ours_s:.1f}x |")  # fmt: skip
+    print(f"\n(the library's first call, compiling, took {first:.1f} s)\n")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rules", default=None, help="a folder of reproduce runs, per feeder")
     ap.add_argument("--codes", default="1-LV-rural1--2-sw,1-MV-rural--2-sw")
-    ap.add_argument("--only", choices=("opendss", "pandapower"), default=None)
+    ap.add_argument("--only", choices=("opendss", "year", "pandapower"), default=None)
+    ap.add_argument("--year-steps", type=int, default=8760)
     args = ap.parse_args()
-    if args.only != "pandapower":
+    if args.only in (None, "opendss"):
         opendss_snapshots(args.rules)
-    if args.only != "opendss":
+    if args.only in (None, "year"):
+        ieee123_year(args.year_steps)
+    if args.only in (None, "pandapower"):
         pandapower_day([c for c in args.codes.split(",") if c])
 
 

@@ -496,6 +496,20 @@ def _source(c, index: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
     return np.array([index[f"{bus}.{k}"] for k in nodes], dtype=np.int64), yprim
 
 
+def _scenario_circuit(path, taps):
+    """The engine with `path` compiled, its regulator `taps` set and its PVSystems and
+    Generators (DER sites: a scenario gives their output) disabled."""
+    dss = _engine()
+    _compile(dss, path)
+    c = dss.ActiveCircuit
+    for name, tap in taps or ():
+        dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
+    if c.PVSystems.Count or c.Generators.Count:
+        dss.Text.Command = "batchedit pvsystem..* enabled=false"
+        dss.Text.Command = "batchedit generator..* enabled=false"
+    return dss
+
+
 def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, der_q=None,
                      tol: float = 1e-12,
                      tolerance: float | None = None) -> tuple[list[str], np.ndarray]:  # fmt: skip
@@ -514,15 +528,9 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     `(node_names, voltage)`: OpenDSS's node order and complex node voltages (V).
     """
     tol = renamed(tol, tolerance, "tolerance", "tol", 1e-12)
-    dss = _engine()
-    _compile(dss, path)
+    dss = _scenario_circuit(path, taps)
     c = dss.ActiveCircuit
-    for name, tap in taps or ():
-        dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
     dss.Text.Command = "set controlmode=off"
-    if c.PVSystems.Count or c.Generators.Count:  # DER sites: their output is `der_p`, `der_q`
-        dss.Text.Command = "batchedit pvsystem..* enabled=false"
-        dss.Text.Command = "batchedit generator..* enabled=false"
     dss.Text.Command = f"set tolerance={tol!r}"
     dss.Text.Command = "set maxiterations=500"
     if load_scale is not None:
@@ -545,6 +553,18 @@ def opendss_voltages(path, *, taps=None, load_scale=None, der=None, der_p=None, 
     if not c.Solution.Converged:
         raise RuntimeError("OpenDSS did not converge.")
     return [n.lower() for n in c.YNodeOrder], np.asarray(c.YNodeVarray).view(complex)
+
+
+def _run_setup(dss, setup: Sequence[str]) -> None:
+    """Run OpenDSS commands (a `redirect` may change the working directory: restored)."""
+    cwd = os.getcwd()
+    try:
+        for command in setup:
+            dss.Text.Command = command
+    except Exception as e:
+        raise ValueError(f"`setup`: OpenDSS refused a command: {e}") from e
+    finally:
+        os.chdir(cwd)
 
 
 class ControlRun(NamedTuple):
@@ -590,25 +610,12 @@ def opendss_control(path, setup: Sequence[str], *, read: Sequence[str],
 
     A [`ControlRun`][].
     """
-    dss = _engine()
-    _compile(dss, path)
+    dss = _scenario_circuit(path, taps)
     c = dss.ActiveCircuit
-    for name, tap in taps or ():
-        dss.Text.Command = f"Transformer.{name}.wdg=2 tap={tap!r}"
     dss.Text.Command = "batchedit regcontrol..* enabled=false"
-    if c.PVSystems.Count or c.Generators.Count:
-        dss.Text.Command = "batchedit pvsystem..* enabled=false"
-        dss.Text.Command = "batchedit generator..* enabled=false"
     dss.Text.Command = f"set tolerance={tol!r}"
     dss.Text.Command = "set maxiterations=500"
-    cwd = os.getcwd()
-    try:
-        for command in setup:
-            dss.Text.Command = command
-    except Exception as e:
-        raise ValueError(f"`setup`: OpenDSS refused a command: {e}") from e
-    finally:
-        os.chdir(cwd)
+    _run_setup(dss, setup)
     dss.Text.Command = "set controlmode=static"
     dss.Text.Command = f"set maxcontroliter={int(max_control_iter)}"
     volts, kw, kvar, ok, iters, message = [], [], [], [], [], ""
@@ -684,14 +691,7 @@ def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | Non
     dss = _engine()
     _compile(dss, path)
     c = dss.ActiveCircuit
-    cwd = os.getcwd()
-    try:
-        for command in setup:
-            dss.Text.Command = command
-    except Exception as e:
-        raise ValueError(f"`setup`: OpenDSS refused a command: {e}") from e
-    finally:
-        os.chdir(cwd)
+    _run_setup(dss, setup)
     names, kinds = [], []
     ld = c.Loads
     i = ld.First
