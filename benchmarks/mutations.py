@@ -726,6 +726,76 @@ MUTATIONS = [
         ],
         "tests/test_layers.py -k optional_packages",
     ),
+    (
+        "field: the InvControl curve without its flat ends",
+        "neogrid_jax/_field.py",
+        [
+            (
+                'f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",',
+                'f"New XYCurve.{name}_vv npts=4 Yarray=[1 0 0 -1] Xarray=[{xs.split(maxsplit=1)[1].rsplit(maxsplit=1)[0]}]",',
+            ),
+        ],
+        "tests/test_field.py -k 'settles and ieee13'",
+    ),
+    (
+        "field: OpenDSS's default var reference (VARAVAL)",
+        "neogrid_jax/_field.py",
+        [("RefReactivePower=VARMAX voltage_curvex_ref", "voltage_curvex_ref")],
+        "tests/test_field.py -k 'settles and ieee123'",
+    ),
+    (
+        "field: a line-to-line inverter monitors its first node to ground",
+        "neogrid_jax/_field.py",
+        [
+            (
+                '+ (f" monBus=[{site}] MonBusesVbase=[{1e3 * float(kv[k])!r}]" if ll else ""),',
+                '+ "",',
+            )
+        ],
+        "tests/test_field.py -k 'settles and ieee37'",
+    ),
+    (
+        "field: pandapower DERControllers without the step's active power",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "max_q_error=max_q_error, max_p_error=1e-10, data_source=source,",
+                "max_q_error=max_q_error, max_p_error=1e-10, data_source=None,",
+            )
+        ],
+        "tests/test_field.py -k to_pandapower",
+    ),
+    (
+        "field: load shapes read one step late",
+        "neogrid_jax/_grids/opendss.py",
+        [
+            (
+                "    hours = (np.arange(n_t) + 1) * step  # OpenDSS's time after each step's increment",
+                "    hours = (np.arange(n_t) + 2) * step",
+            )
+        ],
+        "tests/test_field.py -k 'circuits_own or yearly_day'",
+    ),
+    (
+        "field: profile tables with duplicate time stamps accepted",
+        "neogrid_jax/_grids/pandapower.py",
+        [
+            ("    if np.any(step == 0):\n", "    if False:\n"),
+            ("    if np.any(step <= 0) or np.any(step != step[0]):", "    if np.any(step < 0):"),
+        ],
+        "tests/test_profiles.py -k bad_profile_tables",
+    ),
+    (
+        "field: the settings table's stability margin from the wrong row sums",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "margin = 1.0 - np.asarray(rule.alpha * stability_row_sums(feeder))",
+                "margin = 1.0 - np.asarray(rule.alpha * stability_row_sums(feeder)) ** 2",
+            )
+        ],
+        "tests/test_field.py -k settings_table",
+    ),
 ]
 
 
