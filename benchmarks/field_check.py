@@ -184,9 +184,13 @@ def ieee123_year(steps):
         sec = time.perf_counter() - t0
         dv = np.abs(np.asarray(theirs.v) - np.asarray(ours.v)).max()
         dq = 1e3 * np.abs(np.asarray(theirs.q_g) - np.asarray(ours.q_g)).max()
-        unsettled = int(np.sum(np.asarray(theirs.result._value) != 0))
-        rows.append((label + (f" ({unsettled} steps unsettled)" if unsettled else ""), sec, dv,
-                     dq, float(np.mean(np.asarray(theirs.steps)))))  # fmt: skip
+        bad = np.asarray(theirs.result._value) != 0
+        per_step = np.abs(np.asarray(theirs.v) - np.asarray(ours.v)).max(axis=1)
+        note = ""
+        if bad.any():
+            note = (f" ({int(bad.sum())} steps unsettled: {idx[bad][:5].tolist()}; max abs dv "
+                    f"over the settled ones {per_step[~bad].max():.1e})")  # fmt: skip
+        rows.append((label + note, sec, dv, dq, float(np.mean(np.asarray(theirs.steps)))))
     print("| run | seconds | ms per step | max abs dv to the library (p.u.) | max abs dq (kvar) "
           "| loop iterations (mean) | library's speed-up |")  # fmt: skip
     print("|---|---:|---:|---:|---:|---:|---:|")

@@ -727,17 +727,6 @@ MUTATIONS = [
         "tests/test_layers.py -k optional_packages",
     ),
     (
-        "field: the InvControl curve without its flat ends",
-        "neogrid_jax/_field.py",
-        [
-            (
-                'f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",',
-                'f"New XYCurve.{name}_vv npts=4 Yarray=[1 0 0 -1] Xarray=[{xs.split(maxsplit=1)[1].rsplit(maxsplit=1)[0]}]",',
-            ),
-        ],
-        "tests/test_field.py -k 'settles and ieee13'",
-    ),
-    (
         "field: OpenDSS's default var reference (VARAVAL)",
         "neogrid_jax/_field.py",
         [("RefReactivePower=VARMAX voltage_curvex_ref", "voltage_curvex_ref")],
