@@ -122,7 +122,7 @@ def _cmd_reproduce(args) -> int:
     try:
         run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
                       progress=False if args.no_progress else None,
-                      profiles=args.profiles)  # fmt: skip
+                      profiles=args.profiles, scenarios=args.scenarios)  # fmt: skip
     except (ValueError, ImportError, OutputError, SolveError) as e:
         print(f"neogrid: {e}", file=sys.stderr)
         return 2
@@ -158,6 +158,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --feeder pandapower:PATH: a CSV or Parquet table, a 'time' "
                          "column and one column per element and quantity named like "
                          "load.p_mw.3 (MW / MVAr)")  # fmt: skip
+    rp.add_argument("--scenarios", choices=("year", "random"), default=None,
+                    help="for an OpenDSS circuit: its own year of load shapes (the default "
+                         "where it has them, as ieee123) or random per-port snapshots")  # fmt: skip
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 3 min)")

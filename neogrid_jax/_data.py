@@ -112,11 +112,12 @@ def _recipe(d: dict) -> tuple[tuple[str, Any], ...]:
 
 
 def _solved(feeder: AbstractFeeder, p, q, *, seed: int, recipe: dict, mesh, what: str,
-            hint: str = "") -> Dataset:  # fmt: skip
+            hint: str = "", load_scale=None) -> Dataset:  # fmt: skip
     """The exact voltages of every scenario, checked, packed with the recipe: the one tail
     of every dataset builder."""
     p, q = jnp.asarray(p), jnp.asarray(q)
-    sol = exact_power_flow(feeder, p, q, mesh=mesh)
+    extra = {} if load_scale is None else {"load_scale": jnp.asarray(load_scale)}
+    sol = exact_power_flow(feeder, p, q, mesh=mesh, **extra)
     ok = gather(sol.converged)
     if not ok.all():
         raise ValueError(f"{int((~ok).sum())} of {p.shape[0]} {what} did not converge{hint}.")
@@ -245,7 +246,7 @@ def make_dataset(
 
 
 def profile_dataset(
-    feeder: Feeder,
+    feeder: AbstractFeeder,
     profiles: Profiles,
     *,
     seed: int = 0,
@@ -257,7 +258,10 @@ def profile_dataset(
     With `random_vars` each DER's var injection is drawn uniformly within its VVO limits
     (`q_g ~ U(q_min, q_max)`, independently per row and DER) and taken off the bus's net
     reactive load, so a surrogate learns the region VVO and VVC use; otherwise the
-    profiles' own net loads are used. Same seed, same bytes.
+    profiles' own net loads are used. Profiles with a `load_scale` (a multiphase
+    circuit's own year) scale the feeder's own loads with their models in the exact
+    power flow; `p`, `q` stay the per-port net loads at nominal voltage. Same seed, same
+    bytes.
 
     **Arguments:**
 
@@ -291,7 +295,8 @@ def profile_dataset(
         q[:, np.asarray(feeder.der_buses)] -= rng.uniform(lo, hi, size=(len(profiles), lo.size))
     recipe = dict(source="profiles", random_vars=bool(random_vars), n_samples=len(profiles),
                   first_step=int(np.asarray(profiles.step)[0]), start=profiles.start)  # fmt: skip
-    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="power flows")
+    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="power flows",
+                   load_scale=profiles.load_scale)  # fmt: skip
 
 
 def multiphase_dataset(

@@ -33,9 +33,10 @@ class Profiles(eqx.Module):
     - `start`: the time stamp of step 0 (ISO 8601, local time of the data).
     - `feeder_name`, `feeder_hash`: the feeder the profiles were aggregated for.
     - `load_scale`: on a feeder with its own load elements (a multiphase feeder), each
-        element's multiplier per row, `(T, L)`: its load shape's value; `p`, `q` are then
-        the constant-power net loads on top (the DERs' active power, negative, at their
-        ports). `None` where `p`, `q` are the whole net loads.
+        element's multiplier per row, `(T, L)`: its load shape's value. `p`, `q` stay the
+        per-port net loads at nominal voltage, the elements' change counted in them; the
+        exact power flow takes `load_scale` to scale the elements with their own voltage
+        models. `None` where `p`, `q` are the whole story.
     """
 
     p: Float[Array, "t n"]
@@ -71,6 +72,11 @@ class Profiles(eqx.Module):
                 row, col = np.argwhere(~(np.isfinite(ls) & (ls >= 0)))[0]
                 raise ValueError(f"`load_scale` must be finite and non-negative (row {row}, "
                                  f"load element {col}).")  # fmt: skip
+
+    @property
+    def step_name(self) -> str:
+        """The step in words, plural: "quarter-hours", "hours" or "steps" (for reports)."""
+        return {900: "quarter-hours", 3600: "hours"}.get(int(self.step_seconds), "steps")
 
     def __len__(self) -> int:
         return int(np.shape(self.p)[0])

@@ -158,7 +158,10 @@ def closed_loop(
     - `load_scale`: with `model="ac"` on a feeder with its own load elements (a
         multiphase feeder: its OpenDSS loads, with their voltage models), one multiplier
         per load element, `(L,)` or `(B, L)` (default 1): a load shape's value at each
-        step. `p`, `q` are then the constant-power net loads on top.
+        step. `p`, `q` stay the per-port net loads at nominal voltage, the elements'
+        change `(scale - 1) S0` counted in them (as in
+        [`neogrid_jax.profiles_from_opendss`][]), so that a surrogate sees the same
+        vectors.
 
     **Returns:**
 
@@ -195,35 +198,39 @@ def closed_loop(
     return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 
-def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps: int):
+def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps: int,
+                  load_scale=None):  # fmt: skip
     """`steps` iterations of the closed loop from a flat start (the RNN-style baseline).
 
     With `model="ac"` each iteration is one power-flow sweep of the joint iteration that
-    [`neogrid_jax.closed_loop`][] solves to convergence.
+    [`neogrid_jax.closed_loop`][] solves to convergence (`load_scale` as there).
     """
     fn, start, volts, _ = _loop(model, feeder)
 
-    def one(p1, q1):
+    def one(p1, q1, s1=None):
         def body(x, _):
-            return fn(x, (rule, p1, q1, None)), None
+            return fn(x, (rule, p1, q1, s1)), None
 
         x, _ = jax.lax.scan(body, start().astype(p1.dtype), None, length=steps)
         return volts(x)
 
-    return jax.vmap(one)(p, q) if jnp.ndim(p) == 2 else one(p, q)
+    if jnp.ndim(p) == 2:
+        return jax.vmap(one)(p, q) if load_scale is None else jax.vmap(one)(p, q, load_scale)
+    return one(p, q, load_scale)
 
 
-def _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver):
+def _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver, scale=None):
     if method == "deq":
-        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0])
+        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0], scale)
     elif method == "unroll":
-        v = unrolled_loop(model, feeder, rule, p, q, unroll_steps)
+        v = unrolled_loop(model, feeder, rule, p, q, unroll_steps, scale)
     else:
         raise ValueError(f"`method` must be 'deq' or 'unroll', got {method!r}.")
     return jnp.sum((v - 1.0) ** 2, axis=-1)
 
 
-def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver=None, mesh=None):
+def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver=None, mesh=None,
+             load_scale=None):  # fmt: skip
     """Mean over scenarios of `||v* - 1||^2` (the paper's DEQ loss).
 
     **Arguments:**
@@ -238,28 +245,38 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
 
     A scalar.
     """
-    _is_exact(model)
+    exact = _is_exact(model)
     p, q = check_pq(p, q, feeder.n_bus)
     solver = CLOSED_LOOP_SOLVER if solver is None else solver
+    scale = None if (load_scale is None or not exact) else jnp.asarray(load_scale, p.dtype)
     if p.ndim != 2:
         return jnp.mean(
-            _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver)
+            _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver, scale)
         )  # fmt: skip
 
-    def losses(r, pp, qq):
-        return _scenario_losses(model, feeder, r, pp, qq, method, unroll_steps, solver)
+    def losses(r, pp, qq, ss=None):
+        return _scenario_losses(model, feeder, r, pp, qq, method, unroll_steps, solver, ss)
 
-    return sharded_mean(losses, resolve_mesh(mesh), rule, p, q)
+    extra = () if scale is None else (scale,)
+    return sharded_mean(losses, resolve_mesh(mesh), rule, p, q, *extra)
 
 
 def _scenarios(scenarios):
+    """`(p, q, load_scale)` of a Dataset, a `(p, q)` pair or a `(p, q, load_scale)` triple
+    (`load_scale` `None` unless given)."""
+    scale = None
     if isinstance(scenarios, Dataset):
         p, q = scenarios.p, scenarios.q
     else:
         try:
-            p, q = scenarios
+            p, q, *rest = scenarios
         except (TypeError, ValueError) as e:
-            raise ValueError("`scenarios` must be a Dataset or a (p, q) pair.") from e
+            raise ValueError("`scenarios` must be a Dataset, a (p, q) pair or a "
+                             "(p, q, load_scale) triple.") from e  # fmt: skip
+        if len(rest) > 1:
+            raise ValueError("`scenarios` must be a Dataset, a (p, q) pair or a "
+                             "(p, q, load_scale) triple.")  # fmt: skip
+        scale = rest[0] if rest else None
     p, q = jnp.asarray(p), jnp.asarray(q)
     if p.ndim != 2 or p.shape != q.shape or p.shape[0] == 0:
         raise ValueError(
@@ -267,7 +284,12 @@ def _scenarios(scenarios):
         )
     if not (bool(jnp.all(jnp.isfinite(p))) and bool(jnp.all(jnp.isfinite(q)))):
         raise ValueError("`scenarios` contain NaN or infinite loads.")
-    return p, q
+    if scale is not None:
+        scale = jnp.asarray(scale, p.dtype)
+        if scale.ndim != 2 or scale.shape[0] != p.shape[0]:
+            raise ValueError(f"`scenarios`' load_scale must be (B, L) with B = {p.shape[0]}, "
+                             f"got {scale.shape}.")  # fmt: skip
+    return p, q, scale
 
 
 def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1,
@@ -322,7 +344,9 @@ def train_vvc(
 
     - `model`: the surrogate `f` (or `"ac"` for the exact power flow).
     - `feeder`: the feeder.
-    - `scenarios`: a [`neogrid_jax.Dataset`][] or a `(p, q)` pair of `(B, N)` arrays.
+    - `scenarios`: a [`neogrid_jax.Dataset`][], a `(p, q)` pair of `(B, N)` arrays, or a
+        `(p, q, load_scale)` triple (`load_scale` `(B, L)`: a multiphase feeder's own
+        loads scaled, for `model="ac"`; see [`neogrid_jax.closed_loop`][]).
     - `method`, `unroll_steps`, `epochs`, `batch_size`, `learning_rate`: as in the paper.
     - `key`: shuffles the mini-batches (keyword-only).
     - `init`: the initial rule (default [`neogrid_jax.ieee1547_default`][]).
@@ -349,7 +373,7 @@ def train_vvc(
     if not (learning_rate > 0):
         raise ValueError(f"`learning_rate` must be positive, got {learning_rate}.")
     _is_exact(model)
-    p_all, q_all = _scenarios(scenarios)
+    p_all, q_all, s_all = _scenarios(scenarios)
     if p_all.shape[1] != feeder.n_bus:
         raise ValueError(f"`scenarios` have {p_all.shape[1]} buses, the feeder {feeder.n_bus}.")
     mesh = resolve_mesh(mesh)
@@ -359,7 +383,7 @@ def train_vvc(
     state = opt.init(rule)
 
     @eqx.filter_jit
-    def step(rule, state, p, q):
+    def step(rule, state, p, q, s):
         loss, grads = eqx.filter_value_and_grad(
             lambda r: vvc_loss(
                 model,
@@ -371,6 +395,7 @@ def train_vvc(
                 unroll_steps=unroll_steps,
                 solver=solver,
                 mesh=mesh,
+                load_scale=s,
             )  # fmt: skip
         )(rule)
         updates, state = opt.update(grads, state, rule)
@@ -388,7 +413,8 @@ def train_vvc(
         for start in range(0, n, batch_size):
             idx = perm[start : start + batch_size]
             with jax.numpy_dtype_promotion("standard"):  # optax mixes int counters and floats
-                rule, state, loss = step(rule, state, p_all[idx], q_all[idx])
+                rule, state, loss = step(rule, state, p_all[idx], q_all[idx],
+                                         None if s_all is None else s_all[idx])  # fmt: skip
             losses.append(loss)
         history["loss"].append(float(np.mean(jax.device_get(losses))))
         history["active_constraints"].append(sum(active_constraints(rule, feeder, eps).values()))
@@ -406,7 +432,8 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
     - `feeder`: the feeder.
     - `rules`: label -> [`neogrid_jax.VoltVarRule`][] (each must satisfy the IEEE bounds
         and the stability constraint: pass rules through `project_rule`).
-    - `scenarios`: a [`neogrid_jax.Dataset`][] or `(p, q)` of the test scenarios.
+    - `scenarios`: a [`neogrid_jax.Dataset`][], `(p, q)` or `(p, q, load_scale)` of the
+        test scenarios (see `train_vvc`).
     - `eps`: the stability margin the rules must meet.
     - `limits`: add max v and the shares of entries above 1.03 / 1.05 and below 0.97 /
         0.95 p.u. to the table.
@@ -423,7 +450,8 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
     `ValueError` for a rule that violates its constraints or bad scenarios;
     [`neogrid_jax.SolveError`][] if an equilibrium or power flow does not converge.
     """
-    p, q = _scenarios(scenarios)
+    p, q, scale = _scenarios(scenarios)
+    extra = {} if scale is None else {"load_scale": scale}
     for label, rule in rules.items():
         _check_rule_feeder(rule, feeder)
         bad = {k: v for k, v in check_rule(rule, feeder, eps).items() if v}
@@ -434,7 +462,7 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
             )
     voltages = {}
     for label, rule in rules.items():
-        sol = closed_loop("ac", feeder, rule, p, q, throw=False, mesh=mesh)
+        sol = closed_loop("ac", feeder, rule, p, q, throw=False, mesh=mesh, **extra)
         if not bool(jnp.all(sol.converged)):
             k = int(np.argmin(np.asarray(sol.converged)))
             why = RESULTS[jax.tree.map(lambda r, k=k: r[k], sol.result)]
@@ -443,7 +471,7 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
                 f"converge: {why}"
             )
         voltages[label] = np.asarray(sol.v)
-    none = exact_power_flow(feeder, p, q, mesh=mesh)
+    none = exact_power_flow(feeder, p, q, mesh=mesh, **extra)
     v0, ok = none.v, none.converged
     if not bool(jnp.all(ok)):
         raise SolveError("The uncontrolled AC power flow of a scenario did not converge.")

@@ -154,10 +154,22 @@ def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_pa
     hour = np.arange(8760) + 1  # OpenDSS's time after each step: minute 60 h of the day
     expected = pv[(60 * hour) % 1440 - 1]
     pmpp = np.asarray(feeder.q_hat) / 0.44  # MW
-    port = np.asarray(feeder.der_port)
-    np.testing.assert_allclose(-np.asarray(year.p)[:, port], expected[:, None] * pmpp,
-                               rtol=1e-15, atol=0)  # fmt: skip
-    assert np.all(np.asarray(year.q) == 0)
+    # per-port net loads at nominal voltage: the loads' change (s - 1) S0 (here every load
+    # on one shape) minus the PV, in total over the ports
+    s0 = np.asarray(feeder.load_s).sum() / 1e6
+    np.testing.assert_allclose(
+        np.asarray(year.p).sum(axis=1), (paper - 1) * s0.real - expected * pmpp.sum(), rtol=1e-12
+    )
+    np.testing.assert_allclose(np.asarray(year.q).sum(axis=1), (paper - 1) * s0.imag,
+                               rtol=1e-12)  # fmt: skip
+    # the exact power flow at the year's steps is the closed loop of a rule with no vars
+    rows = slice(4000, 4006)
+    sol = ng.exact_power_flow(feeder, year.p[rows], year.q[rows], load_scale=year.load_scale[rows])
+    idle = ng.ieee1547_default(feeder)
+    idle = ng.VoltVarRule(idle.v_ref, idle.delta, idle.sigma, 0 * idle.q_bar)
+    loop = ng.closed_loop("ac", feeder, idle, year.p[rows], year.q[rows],
+                          load_scale=year.load_scale[rows])  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sol.v), np.asarray(loop.v), atol=1e-10)
     train, test = year.split_weeks()
     assert train.load_scale.shape[0] + test.load_scale.shape[0] == 8760
     year.subset(slice(0, 48)).save(tmp_path / "y.npz")

@@ -293,6 +293,56 @@ def test_reproduce_quick_ieee13_multiphase(tmp_path):
             im.verify()
 
 
+def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
+    """A circuit with its own load shape (IEEE 13 with a synthetic yearly shape, through
+    `opendss:PATH`) runs on its year: held-out weeks, the loads scaled with their own
+    OpenDSS models in every exact power flow of the three tables (small settings)."""
+    hours = np.arange(8760)
+    shape = 0.6 + 0.3 * np.sin(2 * np.pi * hours / 24) + 0.1 * np.cos(2 * np.pi * hours / 8760)
+    np.savetxt(tmp_path / "shape.txt", shape, fmt="%.6f")
+    pv = np.clip(np.sin(np.pi * (np.arange(24) - 6) / 12), 0, None)
+    master = tmp_path / "year13.dss"
+    master.write_text(
+        f'redirect "{ng.circuit_path("ieee13")}"\n'
+        f"New Loadshape.year npts=8760 interval=1 mult=(file={tmp_path / 'shape.txt'})\n"
+        "Batchedit Load..* yearly=year\n"
+        f"New Loadshape.pvshape npts=24 interval=1 mult=[{' '.join(f'{x:.6f}' for x in pv)}]\n"
+    )
+    feeder = ng.from_opendss(master)
+    year = ng.profiles_from_opendss(feeder, master)  # the PV on the circuit's `pvshape`
+    assert len(year) == 8760
+    np.testing.assert_allclose(np.asarray(year.load_scale), np.repeat(shape[:, None], 15, 1),
+                               atol=5e-7)  # fmt: skip
+    assert float(-np.asarray(year.p)[12, np.asarray(feeder.der_port)].sum()) > 0  # sun at noon
+    small = dict(n_train_steps=400, n_test_steps=100, vvo_hot_steps=2, vvo_random_steps=1,
+                 vvc_train_steps=16, vvc_epochs=1, vvc_batch=8, mlp_steps=300)  # fmt: skip
+    real = internal.reproduce.settings_for
+    monkeypatch.setattr(internal.reproduce, "settings_for",
+                        lambda *a, **k: {**real(*a, **k), **small})  # fmt: skip
+    out = tmp_path / "out"
+    assert main(["reproduce", "--feeder", f"opendss:{master}", "--quick", "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["settings"]["hold_out_every"] == 4  # the year recipe
+    assert "the circuit's own year (8760 hours): every load follows one load shape" in (
+        out / "report.md").read_text()  # fmt: skip
+    for key in ("table2", "table3"):
+        rows = {r["model"]: r for r in res["tables"][key]["rows"]}
+        assert all(np.isfinite(v) for r in rows.values() for k, v in r.items() if k != "model")
+    # Table 3's "No correction" row is the exact power flow at the held-out hours, with the
+    # loads scaled (not the constant-power equivalent at nominal voltage)
+    _, test = year.split_weeks()
+    held = ng.exact_power_flow(feeder, test.p, test.q, load_scale=test.load_scale)
+    flat = ng.exact_power_flow(feeder, test.p, test.q)
+    mean = lambda v: 100 * float(np.mean(np.abs(np.asarray(v) - 1)))  # noqa: E731
+    none = {r["model"]: r for r in res["tables"]["table3"]["rows"]}["No correction"]
+    assert abs(none["mean |v-1| (%)"] - mean(held.v)) < 1e-9
+    assert abs(mean(flat.v) - mean(held.v)) > 1e-4  # the models matter at these scalings
+    with pytest.raises(ValueError, match="no yearly or daily load shape"):
+        ng.grid_by_name("ieee13", scenarios="year")
+    assert ng.grid_by_name(f"opendss:{master}", scenarios="random").recipe == "multiphase"
+
+
 def _fake_stages(monkeypatch, content):
     """Stand-in stages that write one small file each (their text from `content`) and record
     which stages ran, so that the cache keys can be exercised in seconds."""
@@ -374,7 +424,7 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     year = ng.Profiles(jnp.tile(feeder.p_nom, (8, 1)), jnp.tile(feeder.q_nom, (8, 1)),
                        jnp.arange(8), 900, "2016-01-01T00:00", feeder.name, feeder.fingerprint())  # fmt: skip
     target = internal.Target("simbench:fake", feeder, "fake", False, False, 0, year, "year")
-    monkeypatch.setattr(rp, "resolve_target", lambda name, profiles=None: target)
+    monkeypatch.setattr(rp, "resolve_target", lambda name, profiles=None, scenarios=None: target)
     assert rerun("simbench:fake") == stages and rerun("simbench:fake") == []
     target = dataclasses.replace(target, profiles=year.subset(slice(None)))  # same bytes
     assert rerun("simbench:fake") == []

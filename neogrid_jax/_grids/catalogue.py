@@ -23,7 +23,14 @@ import numpy as np
 from .._profiles import Profiles
 from .base import AbstractFeeder
 from .multiphase import MultiphaseFeeder
-from .opendss import CIRCUITS, circuit_path, from_opendss
+from .opendss import (
+    CIRCUIT_YEARS,
+    CIRCUITS,
+    circuit_has_year,
+    circuit_path,
+    from_opendss,
+    profiles_from_opendss,
+)
 from .pandapower import (
     cigre_lv,
     cigre_mv,
@@ -114,7 +121,8 @@ def known_names() -> str:
             f"{PANDAPOWER_PREFIX}PATH or {OPENDSS_PREFIX}PATH")  # fmt: skip
 
 
-def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None) -> Grid:
+def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
+                 scenarios: str | None = None) -> Grid:  # fmt: skip
     """The [`Grid`][] of a name or prefix (see the module's table).
 
     **Arguments:**
@@ -123,17 +131,26 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None) -> Gri
     - `profiles`: with `pandapower:PATH`, a profile table (CSV or Parquet, see
         [`neogrid_jax.profiles_from_pandapower`][]) of the network's elements: the grid
         then runs on its year, as a SimBench grid does.
+    - `scenarios`: for an OpenDSS circuit, `"year"` (its own load shapes, see
+        [`neogrid_jax.profiles_from_opendss`][]) or `"random"` (per-port random
+        snapshots); default: the year where the circuit has load shapes (the packaged
+        IEEE 123 does), else random.
 
     **Raises:**
 
     `ValueError` naming the known grids for an unknown `name`, for `profiles` with any
-    other grid, or for what the network's or the table's reader refuses.
+    other grid, `scenarios` with a grid that is not an OpenDSS circuit or `"year"` for a
+    circuit without load shapes, or for what the network's or the table's reader refuses.
     """
     if not isinstance(name, str):
         raise ValueError(f"`name` must be a feeder name, got {name!r}.")
     if profiles is not None and not name.startswith(PANDAPOWER_PREFIX):
         raise ValueError(f"`profiles` goes with a {PANDAPOWER_PREFIX}PATH network, not {name!r} "
                          f"({SIMBENCH_PREFIX}CODE brings its own year).")  # fmt: skip
+    if scenarios not in (None, "year", "random"):
+        raise ValueError(f"`scenarios` must be 'year' or 'random', got {scenarios!r}.")
+    if scenarios is not None and not (name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX)):
+        raise ValueError(f"`scenarios` chooses an OpenDSS circuit's recipe; {name!r} is not one.")
     if name.startswith(PANDAPOWER_PREFIX):
         return _pandapower_grid(name, profiles)
     if name.startswith(SIMBENCH_PREFIX):
@@ -143,14 +160,31 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None) -> Gri
                 "buses with generators, q_hat = 0.44 x their sn_mva")  # fmt: skip
         return Grid(name, feeder, desc, profiles=profiles, recipe="year")
     if name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX):
-        if name in MULTIPHASE_NAMES:
-            feeder = from_opendss(circuit_path(name), name=name)
-        else:
-            feeder = from_opendss(name[len(OPENDSS_PREFIX) :])
-        return Grid(name, feeder, multiphase_description(feeder), recipe="multiphase")
+        return _opendss_grid(name, scenarios)
     if name not in FEEDERS:
         raise ValueError(f"Unknown feeder {name!r}; known feeders: {known_names()}.")
     return FEEDERS[name].grid(name)
+
+
+def _opendss_grid(name: str, scenarios: str | None) -> Grid:
+    path = circuit_path(name) if name in MULTIPHASE_NAMES else name[len(OPENDSS_PREFIX) :]
+    feeder = from_opendss(path, name=name) if name in MULTIPHASE_NAMES else from_opendss(path)
+    desc = multiphase_description(feeder)
+    if scenarios == "random" or (
+        scenarios is None
+        and not (
+            name in CIRCUIT_YEARS or (name.startswith(OPENDSS_PREFIX) and circuit_has_year(path))
+        )
+    ):
+        return Grid(name, feeder, desc, recipe="multiphase")
+    year = profiles_from_opendss(feeder, path)
+    scale = np.asarray(year.load_scale)
+    shared = bool(np.all(scale == scale[:, :1]))
+    desc += (f"; the circuit's own year ({len(year)} {year.step_name}): "
+             + ("every load follows one load shape (each customer's own shape would need one "
+                "per load in the circuit)" if shared else "each load follows its own shape")
+             + "; PV at the DER sites on the circuit's `pvshape`, if it has one")  # fmt: skip
+    return Grid(name, feeder, desc, profiles=year, recipe="year")
 
 
 def _pandapower_grid(name: str, profiles) -> Grid:
@@ -176,4 +210,5 @@ def feeder_by_name(name: str) -> AbstractFeeder:
 
     `ValueError` naming the known feeders for an unknown `name`.
     """
-    return grid_by_name(name).feeder
+    opendss = name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX)
+    return grid_by_name(name, scenarios="random" if opendss else None).feeder

@@ -647,6 +647,7 @@ def opendss_control(path, setup: Sequence[str], *, read: Sequence[str],
 # Packaged circuits with a year: name -> (script redirected after the master, the PV shape
 # of the DER sites that are not PVSystems).
 CIRCUIT_YEARS = {"ieee123": ("123Bus/IEEE123Year.dss", "pvshape")}
+PV_SHAPE = "pvshape"  # a circuit's load shape of this name is its DER sites' PV by default
 YEAR_START = "2001-01-01T01:00"  # OpenDSS's hour 1 (a year of 8,760 hours has no date)
 PMPP_PER_VAR = 1 / 0.44  # default PV rating per var of capacity (Category B, 0.44 var/VA)
 
@@ -654,6 +655,20 @@ PMPP_PER_VAR = 1 / 0.44  # default PV rating per var of capacity (Category B, 0.
 def year_script(name: str) -> Path | None:
     """The packaged year script of circuit `name` (see `CIRCUIT_YEARS`), or `None`."""
     return CIRCUITS_DIR / CIRCUIT_YEARS[name][0] if name in CIRCUIT_YEARS else None
+
+
+def circuit_has_year(path, setup: Sequence[str] = ()) -> bool:
+    """Whether any load of the circuit (after `setup`) has a yearly or daily load shape."""
+    dss = _engine()
+    _compile(dss, path)
+    _run_setup(dss, setup)
+    ld = dss.ActiveCircuit.Loads
+    i = ld.First
+    while i:
+        if ld.Yearly or ld.daily:
+            return True
+        i = ld.Next
+    return False
 
 
 def shape_at(mult: np.ndarray, interval_hours: float, hours: np.ndarray) -> np.ndarray:
@@ -720,6 +735,8 @@ def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | Non
     sampled = {k: shape_at(s[1], s[3], hours) for k, s in shapes.items()}
     scale = np.stack([sampled[s.lower()] for _, s in kinds], axis=1)
     der_p = np.zeros((n_t, feeder.n_der))
+    if pv_shape is None and any(n.lower() == PV_SHAPE for n in c.LoadShapes.AllNames):
+        pv_shape = PV_SHAPE
     if pv_shape is not None:
         mult, _, interval = _shape(c, pv_shape, "`pv_shape`")
         rating = np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,))
@@ -745,15 +762,19 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
     - `setup`: OpenDSS commands run after the circuit, before the shapes are read
         (default, for the packaged IEEE 123: `redirect IEEE123Year.dss`, which gives every
         load `PaperLoadShape.txt` and defines `PVShape.dss`).
-    - `pv_shape`: the load shape the DER sites' PV follows (default, for IEEE 123:
-        `pvshape`; otherwise no PV).
+    - `pv_shape`: the load shape the DER sites' PV follows (default: the circuit's load
+        shape named `pvshape` if it defines one, as IEEE 123's `PVShape.dss` does;
+        otherwise no PV).
     - `pmpp_kw`: each DER's PV rating (kW; default `q_hat / 0.44`).
 
     **Returns:**
 
     A [`neogrid_jax.Profiles`][] with `load_scale` `(T, L)` (each load element's
-    multiplier per step) and `p` the constant-power net loads on top: minus each DER's PV
-    at its port; `q` zero. Steps run from `2001-01-01T01:00` (OpenDSS's hour 1).
+    multiplier per step) and `p`, `q` the per-port net loads at nominal voltage: the
+    elements' change `(scale - 1) S0` at the ports they draw from, minus each DER's PV at
+    its port (what a surrogate sees; the exact power flow and closed loop, given
+    `load_scale`, scale the elements with their own models instead). Steps run from
+    `2001-01-01T01:00` (OpenDSS's hour 1).
 
     **Raises:**
 
@@ -776,9 +797,15 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
     pmpp = (np.asarray(feeder.q_hat) * 1e3 * PMPP_PER_VAR if pmpp_kw is None
             else np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,)))  # fmt: skip
     year = opendss_year(path, feeder, setup=setup, pv_shape=pv_shape, pmpp_kw=pmpp)
-    n_t = year["load_scale"].shape[0]
-    p = np.zeros((n_t, feeder.n_port))
+    scale = year["load_scale"]
+    which = branch_sites(feeder.load_a, feeder.load_b, feeder.port_a, feeder.port_b)
+    s0 = np.asarray(feeder.load_s) / 1e6
+    change = np.zeros((scale.shape[0], feeder.n_port), complex)  # (scale - 1) S0 per port
+    keep = which >= 0
+    np.add.at(change.T, which[keep], ((scale[:, np.asarray(feeder.load_element)] - 1.0)
+                                      * s0)[:, keep].T)  # fmt: skip
+    p, q = change.real.copy(), change.imag.copy()
     np.add.at(p.T, np.asarray(feeder.der_port), -year["der_p"].T)
-    return Profiles(jnp.asarray(p), jnp.zeros_like(jnp.asarray(p)), jnp.arange(n_t),
+    return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.arange(scale.shape[0]),
                     year["step_seconds"], YEAR_START, feeder.name, feeder.fingerprint(),
-                    jnp.asarray(year["load_scale"]))  # fmt: skip
+                    jnp.asarray(scale))  # fmt: skip

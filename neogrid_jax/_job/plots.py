@@ -129,19 +129,20 @@ def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabe
 
 
 def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
-                         limits=(1.03, 1.05)):  # fmt: skip
+                         limits=(1.03, 1.05), unit: str = "quarter-hours"):  # fmt: skip
     """Voltage duration curves: each label's per-step maximum voltage, sorted descending.
 
     **Arguments:**
 
     - `curves`: label -> per-step maximum bus voltage (p.u.), shape `(T,)`.
-    - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines.
+    - `path`: the PNG file; `title`: its title; `limits`: horizontal guide lines;
+        `unit`: the steps, in words.
     """
     fig, ax = new_figure(figsize=(8, 4))
     for label, vmax in curves.items():
         v = np.sort(np.asarray(vmax))[::-1]
         ax.plot(100 * np.arange(1, v.size + 1) / v.size, v, label=label, lw=1.2)
-    _finish(fig, ax, path, xlabel="share of held-out quarter-hours (%)",
+    _finish(fig, ax, path, xlabel=f"share of held-out {unit} (%)",
             ylabel="max bus voltage (p.u.)", title=title, guides=limits)  # fmt: skip
 
 

@@ -39,7 +39,8 @@ def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
     profiles.update(
         {f"VVC {lab}": b["profile"] for lab, b in bands.items() if lab != "No correction"}
     )
-    which = "test scenario 80" if t.profiles is None else "the hottest VVO quarter-hour"
+    which = ("test scenario 80" if t.profiles is None
+             else f"the hottest VVO {t.profiles.step_name.rstrip('s')}")  # fmt: skip
     if t.multiphase:  # wording, and fewer lines: a panel per phase holds them all
         keep = {k: v for k, v in profiles.items()
                 if k in ("No correction", f"VVO {NN}", f"VVC {NN}", f"VVC {AC_REFERENCE}")}  # fmt: skip
@@ -64,7 +65,9 @@ def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
     if t.profiles is not None:
         plot_duration_curves({lab: b["vmax"] for lab, b in bands.items()},
                              out / "voltage_duration.png",
-                             title=f"{feeder.name}: max bus voltage per held-out quarter-hour, "
+                             unit=t.profiles.step_name,
+                             title=f"{feeder.name}: max bus voltage per held-out "
+                                   f"{t.profiles.step_name.rstrip('s')}, "
                                    "sorted (exact AC)")  # fmt: skip
         steps = sc.vvc_test_steps
         week = t.profiles.subset(steps).week()

@@ -126,12 +126,13 @@ def _load_paper(run: Run, record: dict) -> Scenarios:
 def _uncontrolled_vmax(feeder, rows: Profiles, what: str) -> np.ndarray:
     """The highest uncontrolled bus voltage of every row; a `SolveError` naming the steps
     whose power flow fails (a NaN must never be taken for the hottest step)."""
-    sol = exact_power_flow(feeder, rows.p, rows.q)
+    extra = {} if rows.load_scale is None else {"load_scale": rows.load_scale}
+    sol = exact_power_flow(feeder, rows.p, rows.q, **extra)
     ok = np.asarray(sol.converged)
     if not ok.all():
         bad = np.asarray(rows.step)[~ok]
         raise SolveError(
-            f"The uncontrolled power flow of {bad.size} {what} quarter-hours does not converge "
+            f"The uncontrolled power flow of {bad.size} {what} {rows.step_name} does not converge "
             f"(steps {bad[:5].tolist()}{' ...' if bad.size > 5 else ''}); every held-out "
             "step is evaluated, so the year cannot be used as it is."
         )
@@ -142,7 +143,8 @@ def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.
     """Row indices (into the year) of every scenario set the later stages use."""
     s, feeder = run.settings, run.feeder
     rng = np.random.default_rng(run.seed + 3)
-    pick = lambda prof, n: np.sort(rng.choice(np.asarray(prof.step), n, replace=False))  # noqa: E731
+    pick = lambda prof, n: np.sort(rng.choice(np.asarray(prof.step), min(n, len(prof)),  # noqa: E731
+                                              replace=False))  # fmt: skip
     vmax = _uncontrolled_vmax(feeder, test, "held-out")
     days = test.day()
     hot_day = days[int(np.argmax(vmax))]
@@ -160,10 +162,14 @@ def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.
 
 def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) -> Scenarios:
     year = run.target.profiles
-    pq = lambda idx: (np.asarray(year.p)[idx], np.asarray(year.q)[idx])  # noqa: E731
+
+    def pq(idx):  # (p, q), and each element's load multiplier where the year has them
+        out = (np.asarray(year.p)[idx], np.asarray(year.q)[idx])
+        return out if year.load_scale is None else (*out, np.asarray(year.load_scale)[idx])
+
     hot = int(np.argmax(_uncontrolled_vmax(run.feeder, year.subset(sel["vvo"]), "VVO")))
     n_hot = len(sel["vvo"]) - run.settings["vvo_random_steps"]
-    note = (f"{len(sel['vvo'])} held-out quarter-hours: {n_hot} of day {int(sel['hot_day'][0])} "
+    note = (f"{len(sel['vvo'])} held-out {year.step_name}: {n_hot} of day {int(sel['hot_day'][0])} "
             f"(the held-out day with the highest uncontrolled voltage) and "
             f"{run.settings['vvo_random_steps']} random others")  # fmt: skip
     return Scenarios(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), pq(sel["vvc_test"]),
@@ -180,9 +186,10 @@ def _data_simbench(run: Run) -> tuple[dict, Scenarios]:
     d1.save(run.out / "dataset1.npz")
     t1.save(run.out / "test1.npz")
     atomic_savez(run.out / "selection.npz", {"kind": "neogrid-selection"}, **sel)
-    summary = (f"{len(train)} training / {len(test)} held-out quarter-hours; surrogate data "
+    unit = year.step_name
+    summary = (f"{len(train)} training / {len(test)} held-out {unit}; surrogate data "
                f"{len(d1)} + {len(t1)} with random DER vars; VVO {len(sel['vvo'])}, VVC "
-               f"training {len(sel['vvc_train'])}, VVC test {len(sel['vvc_test'])} quarter-hours")  # fmt: skip
+               f"training {len(sel['vvc_train'])}, VVC test {len(sel['vvc_test'])} {unit}")  # fmt: skip
     rec = dict(summary=summary, files=["dataset1.npz", "test1.npz", "selection.npz"])
     return rec, _simbench_scenarios(run, sel, d1, t1)
 
@@ -226,9 +233,11 @@ def _load_surrogates(run: Run, record: dict) -> dict:
 def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
     simbench_run = run.target.profiles is not None
     lin = run.target.linear_label
+    p, q, *scale = sc.vvo
     table, details = evaluate_vvo(run.feeder, {lin: models[lin], LS: models[LS], NN: models[NN]},
-                                  *sc.vvo, workers=run.settings["vvo_workers"],
-                                  limits=simbench_run, progress=run.progress)  # fmt: skip
+                                  p, q, workers=run.settings["vvo_workers"],
+                                  limits=simbench_run, progress=run.progress,
+                                  load_scale=scale[0] if scale else None)  # fmt: skip
     arrays = {}
     for i, dd in enumerate(details.values()):
         arrays[f"q_g_{i}"], arrays[f"v_{i}"] = np.asarray(dd["q_g"]), np.asarray(dd["v"])
@@ -316,7 +325,8 @@ def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
 
 def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, seed: int = 0,
                   quick: bool = False, force: bool = False, progress: bool | None = None,
-                  log: Callable[[str], None] = print, profiles=None) -> dict:  # fmt: skip
+                  log: Callable[[str], None] = print, profiles=None,
+                  scenarios: str | None = None) -> dict:  # fmt: skip
     """Run the whole pipeline; returns the `results.json` content.
 
     **Arguments:**
@@ -330,13 +340,15 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     - `progress`: progress bars (default: only on a terminal).
     - `log`: where the one line per stage (and the summary) goes.
     - `profiles`: a profile table (CSV or Parquet) for a `pandapower:PATH` network.
+    - `scenarios`: an OpenDSS circuit's recipe: `"year"` (its own load shapes; the
+        default where it has them) or `"random"` (per-port random snapshots).
 
     **Raises:**
 
     `ValueError` for an unknown feeder; [`OutputError`][] if `out` is not writable.
     """
     t_start = time.perf_counter()
-    target = resolve_target(feeder_name, profiles)
+    target = resolve_target(feeder_name, profiles, scenarios)
     out = prepare_output(out)
     settings = settings_for(feeder_name, seed, quick, target.recipe)
     run = Run(target, settings, out, progress)

@@ -40,7 +40,8 @@ def physical_result(result: RESULTS, v: Complex[Array, "*batch n"]) -> RESULTS:
 
 
 @functools.singledispatch
-def exact_power_flow(feeder: AbstractFeeder, p, q, *, tol: float | None = None, mesh=None):
+def exact_power_flow(feeder: AbstractFeeder, p, q, *, tol: float | None = None, mesh=None,
+                     load_scale=None):  # fmt: skip
     """The exact AC power flow of any feeder at per-bus net loads `p`, `q`.
 
     **Arguments:**
@@ -51,6 +52,11 @@ def exact_power_flow(feeder: AbstractFeeder, p, q, *, tol: float | None = None, 
     - `tol`: the power flow's tolerance on the voltage update, p.u. (default: the kind's
         power flow's own).
     - `mesh`: devices sharing the batch (default: every local device).
+    - `load_scale`: on a feeder with its own load elements (multiphase), one multiplier
+        per element, `(L,)` or `(B, L)`: the elements then draw `scale x` their nominal
+        power with their own voltage models, and `p`, `q` stay the per-port net loads at
+        nominal voltage (the elements' change `(scale - 1) S0` counted in them). A radial
+        feeder's loads are `p`, `q` themselves: `ValueError` there.
 
     **Returns:**
 

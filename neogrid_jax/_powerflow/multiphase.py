@@ -501,9 +501,44 @@ def power_flow_3ph(
     return MultiphaseSolution(v_port, v_node, v, result, stats.steps, stats.residual, ambiguous)
 
 
+def load_change(
+    feeder: MultiphaseFeeder, scale: Float[Array, "*batch l"]
+) -> Complex[Array, "*batch k"]:
+    """`(scale - 1) S0` of the feeder's own loads, summed at the ports they draw from (MW
+    + j MVAr): what per-port net loads at nominal voltage count of a load scaling.
+
+    A load branch draws from the port across its two nodes if there is one, else from its
+    first node's port to ground (as `multiphase_dataset` counts it); traceable.
+    """
+    a, b = feeder.load_a[:, None], feeder.load_b[:, None]
+    pa, pb = feeder.port_a[None, :], feeder.port_b[None, :]
+    pair = ((pa == a) & (pb == b)) | ((pa == b) & (pb == a) & (b >= 0))
+    ground = (pa == a) & (pb < 0)
+    match = jnp.where(jnp.any(pair, axis=1, keepdims=True), pair, ground)
+    first = jnp.cumsum(match, axis=1) == 1  # the first matching port only
+    incidence = (match & first).astype(scale.dtype)  # (branches, ports)
+    per_branch = jnp.take(scale, feeder.load_element, axis=-1) - 1.0
+    with jax.numpy_dtype_promotion("standard"):
+        return (per_branch * feeder.load_s / 1e6) @ incidence
+
+
+def net_loads(feeder: MultiphaseFeeder, p, q, scale):
+    """The constant-power net loads on top of the own loads at `scale`, from per-port net
+    loads at nominal voltage `p`, `q` (MW / MVAr): `p + j q - (scale - 1) S0`."""
+    if scale is None:
+        return p, q
+    d = load_change(feeder, scale)
+    return p - d.real, q - d.imag
+
+
 @exact_power_flow.register
-def _(feeder: MultiphaseFeeder, p, q, *, tol: float | None = None, mesh=None):
-    return power_flow_3ph(feeder, net_p=p, net_q=q, tol=1e-12 if tol is None else tol, mesh=mesh)
+def _(feeder: MultiphaseFeeder, p, q, *, tol: float | None = None, mesh=None, load_scale=None):
+    if load_scale is not None:
+        load_scale = check_batch(load_scale, "load_scale", feeder.n_load, 1.0,
+                                 jnp.asarray(p).dtype)  # fmt: skip
+        p, q = net_loads(feeder, jnp.asarray(p), jnp.asarray(q), load_scale)
+    return power_flow_3ph(feeder, load_scale, net_p=p, net_q=q,
+                          tol=1e-12 if tol is None else tol, mesh=mesh)  # fmt: skip
 
 
 class _NetLoadMap(AbstractPowerFlowMap):
@@ -516,8 +551,11 @@ class _NetLoadMap(AbstractPowerFlowMap):
         return self.zmap.start()
 
     def step(self, x, p, q, scale=None):
+        feeder = self.zmap.feeder
         if scale is None:
-            scale = jnp.ones(self.zmap.feeder.n_load, p.dtype)
+            scale = jnp.ones(feeder.n_load, p.dtype)
+        else:
+            p, q = net_loads(feeder, p, q, scale)
         return self.zmap(x, self.zmap.prepare(scale, net_p=p, net_q=q))
 
     @property

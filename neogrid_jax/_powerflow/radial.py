@@ -237,7 +237,10 @@ def power_flow(
 
 
 @exact_power_flow.register
-def _(feeder: Feeder, p, q, *, tol: float | None = None, mesh=None):
+def _(feeder: Feeder, p, q, *, tol: float | None = None, mesh=None, load_scale=None):
+    if load_scale is not None:
+        raise ValueError("`load_scale`: a radial feeder's loads are `p`, `q` themselves; "
+                         "scale them there.")  # fmt: skip
     return power_flow(feeder, p, q, tol=1e-11 if tol is None else tol, mesh=mesh)
 
 

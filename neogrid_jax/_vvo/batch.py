@@ -32,9 +32,9 @@ class _BatchSolver:
         self.problem = ExactVVO(feeder) if isinstance(model, str) else VVOProblem(model, feeder)
 
     def __call__(self, scenario) -> VVOSolution:
-        p, q, q0 = scenario
+        p, q, q0, scale = scenario
         if isinstance(self.problem, ExactVVO):
-            return self.problem.solve(p, q, q0=q0)
+            return self.problem.solve(p, q, q0=q0, load_scale=scale)
         return self.problem.solve(p, q, **self.options)
 
 
@@ -61,7 +61,7 @@ def _worker_solve(scenario) -> VVOSolution:
 def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
                     cvxpy_solver: str = "HIGHS", time_limit: float | None = None,
                     mip_gap: float = 1e-7, q0=None, progress: bool | None = None,
-                    solver: str | None = None) -> list[VVOSolution]:  # fmt: skip
+                    solver: str | None = None, load_scale=None) -> list[VVOSolution]:  # fmt: skip
     """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
 
     One problem is built per process and re-solved for every scenario.
@@ -77,6 +77,9 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     - `q0`: `(B, d)` starting setpoints of the exact-AC reference (default 0).
     - `progress`: show a progress bar (default: only on a terminal).
     - `solver`: the deprecated old name of `cvxpy_solver`.
+    - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own loads for the
+        exact-AC reference (see [`neogrid_jax.exact_power_flow`][]); surrogates see `p`,
+        `q` only.
 
     **Returns:**
 
@@ -98,7 +101,11 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
         raise ValueError(f"`q0` must have shape ({p.shape[0]}, {feeder.n_der}).")
     options = dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap)
     starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
-    scenarios = list(zip(p, q, starts))
+    scales = ([None] * p.shape[0] if load_scale is None
+              else list(np.asarray(load_scale, dtype=np.float64)))  # fmt: skip
+    if len(scales) != p.shape[0]:
+        raise ValueError(f"`load_scale` must have one row per scenario ({p.shape[0]}).")
+    scenarios = list(zip(p, q, starts, scales))
     bar = progress_bar(total=len(scenarios), progress=progress,
                        desc=f"solve_vvo[{'ac' if isinstance(model, str) else type(model).__name__}]")  # fmt: skip
     sols = []
@@ -133,8 +140,8 @@ AC_REFERENCE = "Exact AC (reference)"
 
 
 def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool = True,
-                 workers: int = 1, limits: bool = False,
-                 progress: bool | None = None) -> tuple[Table, dict]:  # fmt: skip
+                 workers: int = 1, limits: bool = False, progress: bool | None = None,
+                 load_scale=None) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 2: exact AC voltages at each method's VVO setpoints.
 
     **Arguments:**
@@ -146,6 +153,8 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     - `workers`: worker processes for the solves (see [`neogrid_jax.solve_vvo_batch`][]).
     - `limits`: add max v and the shares above 1.03 / 1.05 and below 0.97 / 0.95 p.u.
     - `progress`: show progress bars (default: only on a terminal).
+    - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own loads, for every
+        exact power flow here (see [`neogrid_jax.exact_power_flow`][]).
 
     **Returns:**
 
@@ -161,17 +170,19 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     """
     p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
     der = np.asarray(feeder.der_buses)
+    scale = {} if load_scale is None else {"load_scale": jnp.asarray(load_scale)}
     details = {}
     runs = list(models.items()) + ([(AC_REFERENCE, "ac")] if reference else [])
     q0 = None
     for label, model in runs:
         sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
-                               q0=q0 if isinstance(model, str) else None)  # fmt: skip
+                               q0=q0 if isinstance(model, str) else None,
+                               load_scale=load_scale)  # fmt: skip
         qg = np.stack([s.q_g for s in sols])
         q0 = qg
         qn = q.copy()
         qn[:, der] -= qg
-        sol_ac = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(qn))
+        sol_ac = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(qn), **scale)
         v_exact, ok = sol_ac.v, sol_ac.converged
         if not bool(jnp.all(ok)):
             raise VVOError(f"{label}: the AC power flow at the VVO setpoints did not converge.")
@@ -180,7 +191,7 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
                               n_binary=[s.n_binary for s in sols],
                               n_binary_interval=[s.n_binary_interval for s in sols],
                               fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
-    none = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
+    none = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(q), **scale)
     v0, ok0 = none.v, none.converged
     if not bool(jnp.all(ok0)):
         raise VVOError("The uncontrolled AC power flow of a scenario did not converge.")

@@ -43,14 +43,14 @@ class ExactVVO:
         self.feeder, self.max_steps, self.radius_tol = feeder, int(max_steps), float(radius_tol)
         self.lo, self.hi = var_limits(feeder)
 
-        def volts(qg, p, q):
-            return exact_power_flow(feeder, p, q.at[der].add(-qg)).v
+        def volts(qg, p, q, scale):
+            return exact_power_flow(feeder, p, q.at[der].add(-qg), load_scale=scale).v
 
         self._volts = jax.jit(volts)
         self._jac = jax.jit(jax.jacrev(volts))  # reverse mode: the power flow is a custom VJP
 
-    def _objective(self, qg, p, q):
-        v = np.asarray(self._volts(jnp.asarray(qg), p, q))
+    def _objective(self, qg, p, q, scale):
+        v = np.asarray(self._volts(jnp.asarray(qg), p, q, scale))
         if not np.all(np.isfinite(v)):
             return np.inf, v
         return float(np.sum(np.abs(v - 1))), v
@@ -68,18 +68,18 @@ class ExactVVO:
             raise VVOError("A trust-region LP of the exact-AC reference has no optimum.")
         return out[0][:d], out[1]
 
-    def _run(self, start, p, q):
+    def _run(self, start, p, q, scale):
         lo, hi = self.lo, self.hi
         qg = np.clip(start, lo, hi)
-        f, v = self._objective(qg, p, q)
+        f, v = self._objective(qg, p, q, scale)
         if not np.isfinite(f):
             raise VVOError("The AC power flow at the reference's start did not converge.")
         radius = 0.1 * float(np.max(hi - lo))
         for _ in range(self.max_steps):
-            jac = np.asarray(self._jac(jnp.asarray(qg), p, q))
+            jac = np.asarray(self._jac(jnp.asarray(qg), p, q, scale))
             dq, lp_value = self._step_lp(v, jac, qg, radius)
             cand = np.clip(qg + dq, lo, hi)
-            fc, vc = self._objective(cand, p, q)
+            fc, vc = self._objective(cand, p, q, scale)
             predicted = f - lp_value
             if fc < f - 1e-14:
                 ratio = (f - fc) / max(predicted, 1e-300)
@@ -92,8 +92,10 @@ class ExactVVO:
                 break
         return qg, f, v
 
-    def solve(self, p, q, *, q0=None) -> VVOSolution:
-        """The exact-AC optimum for one scenario (net loads `(N,)`), from `q0` (default 0).
+    def solve(self, p, q, *, q0=None, load_scale=None) -> VVOSolution:
+        """The exact-AC optimum for one scenario (net loads `(N,)`), from `q0` (default 0);
+        `load_scale` scales a multiphase feeder's own loads (see
+        [`neogrid_jax.exact_power_flow`][]).
 
         **Returns:**
 
@@ -104,10 +106,11 @@ class ExactVVO:
         p, q = check_inputs(None, self.feeder, p, q)
         t0 = time.perf_counter()
         pj, qj = jnp.asarray(p), jnp.asarray(q)
+        sj = None if load_scale is None else jnp.asarray(load_scale, pj.dtype)
         start = np.zeros(self.lo.size) if q0 is None else np.asarray(q0, dtype=np.float64)
-        qg, f, v = self._run(start, pj, qj)
+        qg, f, v = self._run(start, pj, qj, sj)
         mid = 0.5 * (self.lo + self.hi)
-        qg2, f2, v2 = self._run(mid - 0.25 * (qg - mid), pj, qj)
+        qg2, f2, v2 = self._run(mid - 0.25 * (qg - mid), pj, qj, sj)
         if abs(f2 - f) > REFERENCE_RTOL * max(1.0, f):
             raise VVOError(
                 f"The exact-AC reference is not reproducible: two starts found {f:.9f} and "
