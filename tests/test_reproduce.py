@@ -297,20 +297,20 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     """A circuit with its own load shape (IEEE 13 with a synthetic yearly shape, through
     `opendss:PATH`) runs on its year: held-out weeks, the loads scaled with their own
     OpenDSS models in every exact power flow of the three tables (small settings)."""
-    hours = np.arange(8760)
-    shape = 0.6 + 0.3 * np.sin(2 * np.pi * hours / 24) + 0.1 * np.cos(2 * np.pi * hours / 8760)
+    hours = np.arange(840)  # five weeks: the fourth is held out
+    shape = 0.6 + 0.3 * np.sin(2 * np.pi * hours / 24) + 0.1 * np.cos(2 * np.pi * hours / 840)
     np.savetxt(tmp_path / "shape.txt", shape, fmt="%.6f")
     pv = np.clip(np.sin(np.pi * (np.arange(24) - 6) / 12), 0, None)
     master = tmp_path / "year13.dss"
     master.write_text(
         f'redirect "{ng.circuit_path("ieee13")}"\n'
-        f"New Loadshape.year npts=8760 interval=1 mult=(file={tmp_path / 'shape.txt'})\n"
+        f"New Loadshape.year npts=840 interval=1 mult=(file={tmp_path / 'shape.txt'})\n"
         "Batchedit Load..* yearly=year\n"
         f"New Loadshape.pvshape npts=24 interval=1 mult=[{' '.join(f'{x:.6f}' for x in pv)}]\n"
     )
     feeder = ng.from_opendss(master)
     year = ng.profiles_from_opendss(feeder, master)  # the PV on the circuit's `pvshape`
-    assert len(year) == 8760
+    assert len(year) == 840
     np.testing.assert_allclose(np.asarray(year.load_scale), np.repeat(shape[:, None], 15, 1),
                                atol=5e-7)  # fmt: skip
     assert float(-np.asarray(year.p)[12, np.asarray(feeder.der_port)].sum()) > 0  # sun at noon
@@ -324,7 +324,7 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
                  "--no-progress"]) == 0  # fmt: skip
     res = json.loads((out / "results.json").read_text())
     assert res["settings"]["hold_out_every"] == 4  # the year recipe
-    assert "the circuit's own year (8760 hours): every load follows one load shape" in (
+    assert "the circuit's own year (840 hours): every load follows one load shape" in (
         out / "report.md").read_text()  # fmt: skip
     for key in ("table2", "table3"):
         rows = {r["model"]: r for r in res["tables"][key]["rows"]}
