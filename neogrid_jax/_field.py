@@ -175,10 +175,6 @@ def _check_dss_feeder(feeder) -> MultiphaseFeeder:
     if not isinstance(feeder, MultiphaseFeeder):
         raise ValueError("An InvControl script needs a feeder read from OpenDSS "
                          f"(a MultiphaseFeeder), got {type(feeder).__name__}.")  # fmt: skip
-    if any(n.startswith(("pvsystem.", "generator.")) for n in feeder.der_names):
-        raise ValueError("`feeder`: its DERs are the circuit's own PVSystem or Generator "
-                         "elements (several sites per element); export settings for sites "
-                         "named by node instead (`ng.from_opendss(path, der=[...])`).")  # fmt: skip
     return feeder
 
 
@@ -198,7 +194,9 @@ def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
     `monBus=[bus.p.q]` with `MonBusesVbase` the pair's base in volts: without it the
     DSS C-API engine's InvControl reads a delta element's first node to ground); then
     `MaxControlIter=1000`. Under these settings OpenDSS's
-    loop settles on the library's closed-loop equilibrium (see docs/field.md).
+    loop settles on the library's closed-loop equilibrium (see docs/field.md). The script
+    always adds its own PVSystems: where the circuit's DER sites are its own PVSystems,
+    disable those first (`batchedit pvsystem..* enabled=no`), or the PV counts twice.
 
     **Arguments:**
 
@@ -302,9 +300,7 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
         out["csv"] = atomic_write_text(folder / f"settings_{label}.csv", settings_csv(table))
         out["json"] = atomic_write_text(folder / f"settings_{label}.json",
                                         json.dumps({**meta, "inverters": rows}, indent=1))  # fmt: skip
-        if isinstance(feeder, MultiphaseFeeder) and not any(
-            n.startswith(("pvsystem.", "generator.")) for n in feeder.der_names
-        ):
+        if isinstance(feeder, MultiphaseFeeder):
             out["dss"] = atomic_write_text(
                 folder / f"invcontrol_{label}.dss",
                 invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw, label=label),

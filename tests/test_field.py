@@ -177,6 +177,21 @@ def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_pa
     np.testing.assert_array_equal(np.asarray(back.load_scale), np.asarray(year.load_scale[:48]))
     with pytest.raises(ValueError, match="no yearly or daily load shape"):
         ng.profiles_from_opendss(ng.ieee13())
+    # a circuit whose DERs are its own PVSystems: their shapes are not read, so no silent
+    # year without PV
+    master = tmp_path / "pv13.dss"
+    master.write_text(
+        f'redirect "{ng.circuit_path("ieee13")}"\n'
+        "New Loadshape.flat npts=24 interval=1 mult=[" + " ".join(["1"] * 24) + "]\n"
+        "Batchedit Load..* daily=flat\n"
+        "New PVSystem.pv675 phases=1 bus1=675.1 kV=2.4 kVA=400 Pmpp=350 irradiance=1\n"
+    )
+    pv_feeder = ng.from_opendss(master)
+    assert pv_feeder.n_der == 1
+    with pytest.raises(ValueError, match="irradiance shapes"):
+        ng.profiles_from_opendss(pv_feeder, master)
+    flat = ng.profiles_from_opendss(pv_feeder, master, pv_shape="flat", pmpp_kw=350.0)
+    assert len(flat) == 24 and float(flat.p[0, pv_feeder.der_port[0]]) == pytest.approx(-0.35)
 
 
 def test_opendss_yearly_day_matches_the_scaled_closed_loop(ieee123_year):

@@ -735,6 +735,10 @@ def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | Non
     sampled = {k: shape_at(s[1], s[3], hours) for k, s in shapes.items()}
     scale = np.stack([sampled[s.lower()] for _, s in kinds], axis=1)
     der_p = np.zeros((n_t, feeder.n_der))
+    if pv_shape is None and (c.PVSystems.Count or c.Generators.Count):
+        raise ValueError("The circuit's own PVSystems or Generators are DER sites, and their "
+                         "irradiance shapes (and temperatures) are not read yet: give "
+                         "`pv_shape`, a load shape the DER sites' PV follows.")  # fmt: skip
     if pv_shape is None and any(n.lower() == PV_SHAPE for n in c.LoadShapes.AllNames):
         pv_shape = PV_SHAPE
     if pv_shape is not None:
@@ -780,7 +784,9 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
 
     `ValueError` for a circuit whose loads have no yearly or daily shape, a shape the
     circuit does not define, one with actual kW, a variable interval or a Qmult of its
-    own, or a feeder not read from this circuit; `ImportError` without `dss-python`.
+    own, a feeder not read from this circuit, or a circuit with PVSystems or Generators
+    of its own and no `pv_shape` (their irradiance shapes are not read yet);
+    `ImportError` without `dss-python`.
     """
     if not isinstance(feeder, MultiphaseFeeder):
         raise ValueError(f"`feeder` must be a MultiphaseFeeder read from OpenDSS, got "
