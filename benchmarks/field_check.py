@@ -13,9 +13,11 @@
 3. pandapower: `ng.to_pandapower` on the original SimBench net (its ConstControls kept),
    `run_timeseries(recycle=False)` over a held-out day, against the library's closed loop
    over the same steps. Bar: 1e-7 p.u. at every step.
+4. The pandapower JSON round trip: `neogrid reproduce --quick` on a SimBench grid and on
+   the same net saved with `to_json` plus its year as a CSV table give the same tables.
 
     python benchmarks/field_check.py [--rules DIR] [--codes 1-LV-rural1--2-sw,...]
-        [--only opendss|year|pandapower] [--year-steps 8760]
+        [--only opendss|year|pandapower|roundtrip] [--year-steps 8760]
 
 `--rules DIR` takes the trained rules of a `neogrid reproduce --feeder ieee13` (or 37,
 123) run from `DIR/<feeder>/rule_*.npz` where present; otherwise each feeder uses the
@@ -200,11 +202,52 @@ def ieee123_year(steps):
     print(f"\n(the library's first call, compiling, took {first:.1f} s)\n")
 
 
+def json_round_trip(code):
+    """`neogrid reproduce --quick` on `simbench:CODE` and on the same net saved with
+    `pandapower.to_json` plus its year as a profile table, same seed: the tables compared."""
+    import json
+    import tempfile
+
+    import pandapower as pp
+    import simbench as sb
+
+    print(f"## The pandapower JSON round trip ({code}, --quick, seed 0)\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        net = ngi.simbench_net(code)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
+        pp.to_json(net, f"{tmp}/net.json")
+        ng.save_profile_table(absolute, f"{tmp}/year.csv", start="2016-01-01T00:00",
+                              step_seconds=900)  # fmt: skip
+        runs = {}
+        for label, args in (("simbench", ["--feeder", f"simbench:{code}"]),
+                            ("json + csv", ["--feeder", f"pandapower:{tmp}/net.json",
+                                            "--profiles", f"{tmp}/year.csv"])):  # fmt: skip
+            t0 = time.perf_counter()
+            code_ = ngi.main(["reproduce", *args, "--quick", "--out", f"{tmp}/{label[:4]}",
+                              "--no-progress"])  # fmt: skip
+            assert code_ == 0, label
+            with open(f"{tmp}/{label[:4]}/results.json") as fh:
+                runs[label] = (json.load(fh)["tables"], time.perf_counter() - t0)
+
+    def numbers(tables):  # the tables without their wall-clock columns
+        return [[{k: v for k, v in row.items() if "solve (s)" not in k} for row in t["rows"]]
+                for t in tables.values()]  # fmt: skip
+
+    same = numbers(runs["simbench"][0]) == numbers(runs["json + csv"][0])
+    print("| run | seconds | tables |\n|---|---:|---|")
+    for label, (_, sec) in runs.items():
+        print(f"| {label} | {sec:.0f} | {'identical' if same else 'DIFFERENT'} (but solve times) |")
+    print()
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rules", default=None, help="a folder of reproduce runs, per feeder")
     ap.add_argument("--codes", default="1-LV-rural1--2-sw,1-MV-rural--2-sw")
-    ap.add_argument("--only", choices=("opendss", "year", "pandapower"), default=None)
+    ap.add_argument("--only", choices=("opendss", "year", "pandapower", "roundtrip"),
+                    default=None)  # fmt: skip
     ap.add_argument("--year-steps", type=int, default=8760)
     args = ap.parse_args()
     if args.only in (None, "opendss"):
@@ -213,6 +256,8 @@ def main():
         ieee123_year(args.year_steps)
     if args.only in (None, "pandapower"):
         pandapower_day([c for c in args.codes.split(",") if c])
+    if args.only in (None, "roundtrip"):
+        json_round_trip("1-LV-rural1--2-sw")
 
 
 if __name__ == "__main__":

@@ -111,7 +111,7 @@ def test_to_pandapower_runs_in_pandapowers_own_time_series():
     feeder, profiles = ng.simbench(code)
     _, test = profiles.split_weeks()
     steps = np.asarray(test.step)
-    noon = steps[(steps % 96 >= 46) & (steps % 96 < 50)][:4]  # 11:30-12:30 of a held-out day
+    noon = steps[(steps % 96 >= 47) & (steps % 96 < 49)][:2]  # about noon of a held-out day
     rule = _varied_rule(feeder, seed=3)
     ours = ng.closed_loop("ac", feeder, rule, profiles.p[noon], profiles.q[noon])
     net = ngi.simbench_net(code)

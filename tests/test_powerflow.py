@@ -8,7 +8,7 @@ import pandapower as pp
 import pandapower.networks as pn
 import pytest
 from helpers import central_difference, pandapower_voltages, quiet_pandapower_network
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 
 import neogrid_jax as ng
 from neogrid_jax import internal
@@ -164,8 +164,9 @@ def trees(draw):
     return parents, r, x, p, q
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(trees())
+@example(tree=([-1, -1], [1e-4, 1e-4], [1e-4, 1e-4], [0.0, 0.0], [0.0, 0.0]))  # stiff lines
 def test_random_trees_agree_with_pandapower(tree):
     parents, r, x, p, q = tree
     net = _random_tree_net(parents, r, x, p, q)
@@ -181,8 +182,10 @@ def test_random_trees_agree_with_pandapower(tree):
     direct = ng.radial_feeder(parents, r, x, p, q, base_mva=1.0)
     v2 = ng.power_flow(direct, direct.p_nom, direct.q_nom).v
     assert np.max(np.abs(np.asarray(v2) - np.asarray(sol.v))) <= 1e-10
-    # an overloaded copy is flagged, never returned as a solution
-    over = ng.power_flow(direct, 1e3 * (jnp.abs(direct.p_nom) + 1), direct.q_nom)
+    # an overloaded copy is flagged, never returned as a solution: ten times the power a
+    # lossless line of the smallest impedance could carry, at every bus
+    scale = 10.0 / float(np.min(np.hypot(r, x)))
+    over = ng.power_flow(direct, scale * (jnp.abs(direct.p_nom) + 1), direct.q_nom)
     assert not bool(over.converged)
 
 

@@ -3,6 +3,7 @@ import json
 import os
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -243,7 +244,9 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd):
     )
 
     # The same grid as a utility brings it: the network saved by pandapower.to_json and
-    # its year as a profile table; the same seed gives the same tables.
+    # its year as a profile table give the job the same feeder and year, to the bit (the
+    # whole job on both, tables compared: `python benchmarks/field_check.py --only
+    # roundtrip`).
     import pandapower as pp
     import simbench as sb
 
@@ -252,51 +255,28 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd):
     pp.to_json(net, str(tmp_path / "net.json"))
     ng.save_profile_table(absolute, tmp_path / "year.csv", start="2016-01-01T00:00",
                           step_seconds=900)  # fmt: skip
-    mine = tmp_path / "mine"
-    assert main(["reproduce", "--feeder", f"pandapower:{tmp_path / 'net.json'}", "--profiles",
-                 str(tmp_path / "year.csv"), "--quick", "--out", str(mine),
-                 "--no-progress"]) == 0  # fmt: skip
-    again = json.loads((mine / "results.json").read_text())
-    assert again["feeder"]["n_der"] == 8 and again["feeder"]["hash"] != res["feeder"]["hash"]
-    assert _numbers(again) == _numbers(res)
-
-
-def test_reproduce_quick_ieee13_multiphase(tmp_path):
-    # The packaged IEEE 13 through the whole job: per-port datasets on the unbalanced power
-    # flow, per-phase surrogates, the NN MILP and the LPs of Table 2, DEQ-trained rules.
-    out = tmp_path / "ieee13"
-    assert main(["reproduce", "--feeder", "ieee13", "--quick", "--out", str(out),
-                 "--no-progress"]) == 0  # fmt: skip
-    res = json.loads((out / "results.json").read_text())
-    f = res["feeder"]
-    assert f["name"] == "ieee13" and f["multiphase"] and f["n_bus"] == 41 and f["n_der"] == 17
-    tables = {k: {r["model"]: r for r in res["tables"][k]["rows"]}
-              for k in ("table1", "table2", "table3")}  # fmt: skip
-    assert set(tables["table1"]) == {"Linear (fixed point)", "Linear Regression (LS)",
-                                     "NEO-Grid (NN)"}  # fmt: skip
-    for table in tables.values():
-        for row in table.values():
-            assert all(np.isfinite(v) for k, v in row.items() if k != "model")
-    assert res["vvo_fallbacks"]["NEO-Grid (NN)"] == 0
-    assert res["vvo_binaries"]["interval"] >= res["vvo_binaries"]["solved"]
-    for k in ("table2", "table3"):
-        mean = {m: r["mean |v-1| (%)"] for m, r in tables[k].items()}
-        assert max(mean, key=mean.get) == "No correction"
-    gaps = res["vvo_gap_to_reference_pct"]
-    assert all(v >= -1e-6 for k, v in gaps.items())  # nothing beats the exact-AC optimum
-    report = (out / "report.md").read_text()
-    assert (
-        "DERs at ports 634.1, 634.2, 634.3, 671.1" in report and "unbalanced multiphase" in report
-    )
-    for name in PNGS:
-        with Image.open(out / name) as im:
-            im.verify()
+    mine = internal.spec.resolve_target(f"pandapower:{tmp_path / 'net.json'}",
+                                        tmp_path / "year.csv")  # fmt: skip
+    theirs = internal.spec.resolve_target("simbench:1-LV-rural1--2-sw")
+    assert mine.recipe == theirs.recipe == "year"
+    for a, b in zip(jax.tree.leaves(mine.feeder), jax.tree.leaves(theirs.feeder)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for field in ("bus_names", "order", "levels", "base_mva"):
+        assert getattr(mine.feeder, field) == getattr(theirs.feeder, field)
+    for field in ("p", "q", "step"):
+        np.testing.assert_array_equal(np.asarray(getattr(mine.profiles, field)),
+                                      np.asarray(getattr(theirs.profiles, field)))  # fmt: skip
+    assert (mine.profiles.start, mine.profiles.step_seconds) == (
+        theirs.profiles.start, theirs.profiles.step_seconds)  # fmt: skip
 
 
 def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     """A circuit with its own load shape (IEEE 13 with a synthetic yearly shape, through
     `opendss:PATH`) runs on its year: held-out weeks, the loads scaled with their own
-    OpenDSS models in every exact power flow of the three tables (small settings)."""
+    OpenDSS models in every exact power flow of the three tables (settings smaller than
+    --quick: the suite's time is the limit). The random-snapshot recipe of multiphase
+    feeders is the paper recipe's code with `multiphase_dataset` (tests/test_data.py,
+    test_multiphase_pipeline.py)."""
     hours = np.arange(840)  # five weeks: the fourth is held out
     shape = 0.6 + 0.3 * np.sin(2 * np.pi * hours / 24) + 0.1 * np.cos(2 * np.pi * hours / 840)
     np.savetxt(tmp_path / "shape.txt", shape, fmt="%.6f")
@@ -324,6 +304,25 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
                  "--no-progress"]) == 0  # fmt: skip
     res = json.loads((out / "results.json").read_text())
     assert res["settings"]["hold_out_every"] == 4  # the year recipe
+    # the whole job on a multiphase feeder: per-port datasets on the unbalanced power flow,
+    # per-phase surrogates, the NN MILP and the LPs of Table 2, DEQ-trained rules
+    f = res["feeder"]
+    assert f["multiphase"] and f["n_bus"] == 41 and f["n_der"] == 17
+    tables = {k: {r["model"]: r for r in res["tables"][k]["rows"]}
+              for k in ("table1", "table2", "table3")}  # fmt: skip
+    assert set(tables["table1"]) == {"Linear (fixed point)", "Linear Regression (LS)",
+                                     "NEO-Grid (NN)"}  # fmt: skip
+    assert res["vvo_fallbacks"]["NEO-Grid (NN)"] == 0
+    assert res["vvo_binaries"]["interval"] >= res["vvo_binaries"]["solved"]
+    for k in ("table2", "table3"):
+        mean = {m: r["mean |v-1| (%)"] for m, r in tables[k].items()}
+        assert max(mean, key=mean.get) == "No correction"
+    assert all(v >= -1e-6 for v in res["vvo_gap_to_reference_pct"].values())
+    report = (out / "report.md").read_text()
+    assert "DERs at ports 634.1, 634.2, 634.3, 671.1" in report and "unbalanced" in report
+    for name in PNGS + ("voltage_duration.png", "held_out_week.png"):
+        with Image.open(out / name) as im:
+            im.verify()
     assert "the circuit's own year (840 hours): every load follows one load shape" in (
         out / "report.md").read_text()  # fmt: skip
     for key in ("table2", "table3"):
