@@ -46,15 +46,15 @@ sys.exit(internal.main(sys.argv[2:]))
 
 def _killed_runs(out, kills):
     """`reproduce --quick` into `out`, SIGKILLed after the given numbers of file writes
-    (each run resuming the last), then once more to the end. The runs share JAX's
-    persistent compilation cache (the same executables, so the same numbers, compiled
-    once)."""
+    (each run resuming the last), then once more to the end. The runs share this test
+    session's persistent compilation cache (the same executables, so the same numbers,
+    compiled once, and reused by the in-process runs that follow)."""
     import signal
     import subprocess
     import sys
 
     args = ["reproduce", "--quick", "--out", str(out), "--no-progress"]
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(out.parent / "jax-cache"),
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # fmt: skip
     for k in [*kills, 0]:
         proc = subprocess.run([sys.executable, "-c", KILLER, str(k), *args],
