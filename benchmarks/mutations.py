@@ -489,8 +489,8 @@ MUTATIONS = [
         "neogrid_jax/_vvc.py",
         [
             (
-                "            return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])))",
-                "            return pmap.step(x, p, q.at[der].add(-jax.lax.stop_gradient(rule(pmap.volts(x)[der]))) + 0 * rule.v_ref.sum())",
+                "            return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])), scale)",
+                "            return pmap.step(x, p, q.at[der].add(-jax.lax.stop_gradient(rule(pmap.volts(x)[der]))) + 0 * rule.v_ref.sum(), scale)",
             ),
         ],
         "tests/test_vvc.py -k exact_ac_deq_gradient",
@@ -522,8 +522,8 @@ MUTATIONS = [
         "neogrid_jax/_vvc.py",
         [
             (
-                "        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0])",
-                "        v = unrolled_loop(model, feeder, rule, p, q, solver.max_steps)",
+                "        v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0], scale)",
+                "        v = unrolled_loop(model, feeder, rule, p, q, solver.max_steps, scale)",
             ),
         ],
         "tests/test_vvc.py -k memory_does_not_grow",
@@ -544,7 +544,7 @@ MUTATIONS = [
         "neogrid_jax/_io.py",
         [
             (
-                '    if array_digest(*out) != meta.get("digest"):',
+                '    if array_digest(*out, *(a for a in extra if a is not None)) != meta.get("digest"):',
                 "    if False:",
             ),
         ],
