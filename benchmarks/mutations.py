@@ -735,13 +735,48 @@ MUTATIONS = [
     (
         "field: a line-to-line inverter monitors its first node to ground",
         "neogrid_jax/_field.py",
+        [('hysteresis_offset=0" + (mon or "")', 'hysteresis_offset=0"')],
+        "tests/test_field.py -k 'settles and ieee37'",
+    ),
+    (
+        "field: a line-to-line site on a two-phase bus monitored by its node numbers",
+        "neogrid_jax/_field.py",
+        [('mon = ll and f" monBus=[{_mon_bus(feeder, site)}]', 'mon = ll and f" monBus=[{site}]')],
+        "tests/test_field.py -k 'settles and two-phase'",
+    ),
+    (
+        "field: own PVSystems without their cut-in",
+        "neogrid_jax/_grids/opendss.py",
+        [("    on = panel >= el.cutin / 100.0 * el.kva", "    on = panel >= 0.0")],
+        "tests/test_field.py -k own_pvsystems_give",
+    ),
+    (
+        "field: own PVSystems without their temperature derating",
+        "neogrid_jax/_grids/opendss.py",
         [
             (
-                '+ (f" monBus=[{site}] MonBusesVbase=[{1e3 * float(kv[k])!r}]" if ll else ""),',
-                '+ "",',
+                "    panel = el.irradiance * mult * el.pmpp * factor",
+                "    panel = el.irradiance * mult * el.pmpp",
             )
         ],
-        "tests/test_field.py -k 'settles and ieee37'",
+        "tests/test_field.py -k own_pvsystems_give",
+    ),
+    (
+        "field: own PVSystems not clipped at their kVA",
+        "neogrid_jax/_grids/opendss.py",
+        [
+            (
+                "np.minimum(panel, el.pmpp * el.pct_pmpp / 100.0), el.kva)",
+                "panel, el.pmpp * el.pct_pmpp / 100.0)",
+            )
+        ],
+        "tests/test_field.py -k own_pvsystems_give",
+    ),
+    (
+        "field: the script's cut-in not re-expressed for the new kVA",
+        "neogrid_jax/_field.py",
+        [("            cut = el.cutin * (el.kva / n) / kva", "            cut = el.cutin")],
+        "tests/test_field.py -k own_pvsystems_in",
     ),
     (
         "field: pandapower DERControllers without the step's active power",

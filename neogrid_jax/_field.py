@@ -28,7 +28,6 @@ from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 
 from ._checks import check_pq
 from ._errors import OutputError
-from ._fixed_point import RESULTS
 from ._grids.base import AbstractFeeder
 from ._grids.multiphase import MultiphaseFeeder, branch_sites
 from ._grids.opendss import (
@@ -37,13 +36,14 @@ from ._grids.opendss import (
     PMPP_PER_VAR,
     circuit_path,
     opendss_control,
+    read_pv_elements,
     year_script,
 )
 from ._grids.pandapower import pandapower_bus_map
 from ._grids.radial import Feeder
 from ._io import atomic_write_text
 from ._rules import VoltVarRule, stability_row_sums
-from ._vvc import ClosedLoopSolution, _check_rule_feeder
+from ._vvc import ClosedLoopSolution, _check_rule_feeder, tool_solution
 
 SETTINGS_FORMAT = "neogrid-jax inverter settings"
 # OpenDSS InvControl settings under which its loop settles on the library's equilibrium.
@@ -171,6 +171,16 @@ def _dss_names(feeder: MultiphaseFeeder) -> list[str]:
     return [f"ng_{n.replace('.', '_')}" for n in feeder.der_names]
 
 
+def _mon_bus(feeder: MultiphaseFeeder, site: str) -> str:
+    """`monBus` for a line-to-line site `"bus.p.q"`: the engine's InvControl reads a
+    monitored bus's nodes by their positions on the bus (its `GetRef`), not by their
+    numbers, so on a bus without all three phases (646 of IEEE 13: nodes 2 and 3) the
+    pair is written as the positions of its nodes in the bus's node order."""
+    bus, a, b = site.split(".")
+    nodes = [n.split(".")[1] for n in feeder.node_names if n.split(".")[0] == bus]
+    return f"{bus}.{nodes.index(a) + 1}.{nodes.index(b) + 1}"
+
+
 def _check_dss_feeder(feeder) -> MultiphaseFeeder:
     if not isinstance(feeder, MultiphaseFeeder):
         raise ValueError("An InvControl script needs a feeder read from OpenDSS "
@@ -179,38 +189,70 @@ def _check_dss_feeder(feeder) -> MultiphaseFeeder:
 
 
 def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
-                      pmpp_kw: float | Sequence[float] | None = None,
-                      label: str = "rule") -> str:  # fmt: skip
+                      pmpp_kw: float | Sequence[float] | None = None, label: str = "rule",
+                      circuit: str | os.PathLike | None = None,
+                      setup: Sequence[str] | None = None) -> str:  # fmt: skip
     """An OpenDSS script of the rule's volt-var settings, to `redirect` after the circuit.
 
     Per inverter: an `XYCurve` with the curve points and flat ends
     (`Xarray = [0.5, V1, V2, V3, V4, 1.5]`, `Yarray = [1, 1, 0, 0, -1, -1]`), a
     single-phase `PVSystem` at the site (node to ground, or line to line; `kV` its port's
-    nominal voltage exactly; `Pmpp` the PV rating; `kVA` at least `hypot(Pmpp, kvarMax)`,
-    so nothing is curtailed; `kvarMax = kvarMaxAbs = 1000 q_bar`), and an `InvControl`
-    in `VOLTVAR` mode with `RefReactivePower=VARMAX`, `voltage_curvex_ref=rated`,
+    nominal voltage exactly; `kVA` at least `hypot(P, kvarMax)` for its largest active
+    power `P`, so no var is curtailed; `kvarMax = kvarMaxAbs = 1000 q_bar`; vars at any
+    active power, night included: `VarFollowInverter=no`), and an `InvControl` in
+    `VOLTVAR` mode with `RefReactivePower=VARMAX`, `voltage_curvex_ref=rated`,
     `deltaQ_factor=0.5`, `VarChangeTolerance=1e-9`, `VoltageChangeTolerance=1e-10` and
     `hysteresis_offset=0` (a line-to-line inverter also monitors its phase pair itself,
-    `monBus=[bus.p.q]` with `MonBusesVbase` the pair's base in volts: without it the
-    DSS C-API engine's InvControl reads a delta element's first node to ground); then
-    `MaxControlIter=1000`. Under these settings OpenDSS's
-    loop settles on the library's closed-loop equilibrium (see docs/field.md). The script
-    always adds its own PVSystems: where the circuit's DER sites are its own PVSystems,
-    disable those first (`batchedit pvsystem..* enabled=no`), or the PV counts twice.
+    `monBus` the pair, by its nodes' positions on the bus, with `MonBusesVbase` the pair's
+    base in volts: without it the DSS C-API engine's InvControl reads a delta element's
+    first node to ground); then
+    `MaxControlIter=1000`. Under these settings OpenDSS's loop settles on the library's
+    closed-loop equilibrium (see docs/field.md).
+
+    Where the DER sites are load nodes (the packaged IEEE feeders), each site's PVSystem
+    is new, rated `pmpp_kw`, its output set by `irradiance` per step. Where they are the
+    circuit's own PVSystems (`feeder.der_elements`), the script disables each of them and
+    puts one single-phase PVSystem per site in its place (a three-phase element is three
+    sites, each with a third of it), carrying the element's own PV model: its `Pmpp`
+    share, `irradiance`, `yearly` / `daily` shapes, temperatures and `P-TCurve`, and its
+    active power limits (`%Pmpp` and its kVA, as `%Pmpp`) and cut-in, re-expressed for the
+    new kVA. Its active power is then the element's, step by step, as
+    [`neogrid_jax.profiles_from_opendss`][] reads it.
 
     **Arguments:**
 
     - `rule`: the rule; `feeder`: the feeder read from the circuit, whose DER sites are
         nodes (`"675.1"`) or phase pairs (`"701.1.2"`).
-    - `pmpp_kw`: each PV's rating (kW; default `q_hat / 0.44`).
+    - `pmpp_kw`: each new PV's rating where the sites are load nodes (kW; default
+        `q_hat / 0.44`).
     - `label`: the rule's name, for the header.
+    - `circuit`, `setup`: where the sites are the circuit's own PVSystems, the circuit's
+        master file (default: the packaged circuit of `feeder.name`) and the commands its
+        year needs after it (as for `profiles_from_opendss`), to read the elements.
 
     **Returns:**
 
     The script's text.
+
+    **Raises:**
+
+    `ValueError` for a rule of another size, bad `pmpp_kw`, or (sites on the circuit's
+    own PVSystems) no `circuit` for a feeder that is not packaged, or an element the PV
+    model does not cover (see [`neogrid_jax.profiles_from_opendss`][]).
     """
     feeder = _check_dss_feeder(feeder)
     _check_rule_feeder(rule, feeder)
+    pv = None
+    if any(e.startswith("pvsystem.") for e in feeder.der_elements):
+        pv = read_pv_elements(_circuit(feeder, circuit, "circuit"), setup or (),
+                              feeder.der_elements)  # fmt: skip
+    return _script(rule, feeder, pmpp_kw=pmpp_kw, label=label, pv=pv)
+
+
+def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
+            pv: dict | None) -> str:  # fmt: skip
+    """The settings script; `pv` the circuit's own PVSystems behind the sites (`None`: a new
+    PVSystem of rating `pmpp_kw` at every site, its output set by `irradiance`)."""
     d = feeder.n_der
     pmpp = _pv_rating(feeder) if pmpp_kw is None else np.broadcast_to(
         np.asarray(pmpp_kw, float), (d,))  # fmt: skip
@@ -219,6 +261,7 @@ def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
     v_pts = np.asarray(rule.curve()[0])
     q_bar = np.asarray(rule.q_bar) * 1e3
     kv = np.asarray(feeder.port_base)[np.asarray(feeder.der_port)] / 1e3
+    elements = list(feeder.der_elements) if pv is not None else [""] * d
     lines = [
         f"! neogrid-jax volt-var settings: {label} on {feeder.name} ({d} inverters).",
         "! Redirect after the circuit. Regulator taps are the library's frozen ones: "
@@ -226,26 +269,48 @@ def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
         "! IEEE 1547-2018 curve per inverter; kvar = 1000 q_bar at V1 and below, -kvarMax at "
         "V4 and above.",
     ]
+    done = set()
     for k, name in enumerate(_dss_names(feeder)):
         site = feeder.der_names[k]
         ll = site.count(".") == 2
-        kva = 1.0001 * math.hypot(pmpp[k], q_bar[k]) + 1e-6
         xs = " ".join(repr(float(x)) for x in (DSS_CURVE_ENDS[0], *v_pts[k], DSS_CURVE_ENDS[1]))
-        lines += [
-            f"! {site}",
-            f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
-            f"New PVSystem.{name} phases=1 bus1={site} conn={'delta' if ll else 'wye'} "
-            f"kV={float(kv[k])!r} Pmpp={float(pmpp[k])!r} irradiance=1 kVA={kva!r} "
-            f"kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} %cutin=0 %cutout=0 "
-            "Vminpu=0.5 Vmaxpu=1.5",
+        head = f"New PVSystem.{name} phases=1 bus1={site} conn={'delta' if ll else 'wye'} kV={float(kv[k])!r} "
+        el = pv.get(elements[k]) if pv is not None else None
+        if el is None:
+            kva = 1.0001 * math.hypot(pmpp[k], q_bar[k]) + 1e-6
+            lines += [f"! {site}",
+                      f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
+                      head + f"Pmpp={float(pmpp[k])!r} irradiance=1 kVA={kva!r} "
+                      f"kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} %cutin=0 "
+                      "%cutout=0 VarFollowInverter=no Vminpu=0.5 Vmaxpu=1.5"]  # fmt: skip
+        else:
+            n = elements.count(elements[k])
+            cap = min(el.pmpp * el.pct_pmpp / 100.0, el.kva)  # the element's largest kW
+            kva = 1.0001 * math.hypot(cap / n, q_bar[k]) + 1e-6
+            cut = el.cutin * (el.kva / n) / kva  # the same cut-in kW, per site
+            shapes = " ".join(f"{key}={v}" for key, v in (
+                ("yearly", el.yearly), ("daily", el.daily), ("Tyearly", el.tyearly),
+                ("Tdaily", el.tdaily), ("P-TCurve", el.pt_curve)) if v not in ("", "none"))  # fmt: skip
+            lines += [f"! {site}: {'' if n == 1 else f'one of {n} phases of '}the circuit's "
+                      f"{el.name}, which this script replaces"]  # fmt: skip
+            if elements[k] not in done:
+                done.add(elements[k])
+                lines.append(f"Edit {el.name} enabled=no")
+            lines += [f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
+                      head + f"Pmpp={el.pmpp / n!r} irradiance={el.irradiance!r} {shapes} "
+                      f"temperature={el.temperature!r} %Pmpp={100.0 * cap / el.pmpp!r} "
+                      f"kVA={kva!r} kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} "
+                      f"%cutin={cut!r} %cutout={cut!r} VarFollowInverter=no Vminpu=0.5 "
+                      "Vmaxpu=1.5"]  # fmt: skip
+        # A delta PVSystem's InvControl reads its first node to ground in this engine;
+        # monitoring the phase pair itself (its base in volts) gives the port voltage.
+        mon = ll and f" monBus=[{_mon_bus(feeder, site)}] MonBusesVbase=[{1e3 * float(kv[k])!r}]"
+        lines.append(
             f"New InvControl.{name} DERList=[PVSystem.{name}] Mode=VOLTVAR "
             f"vvc_curve1={name}_vv RefReactivePower=VARMAX voltage_curvex_ref=rated "
             f"deltaQ_factor={DSS_DELTA_Q} VarChangeTolerance={DSS_VAR_TOL} "
-            f"VoltageChangeTolerance={DSS_VOLT_TOL} hysteresis_offset=0"
-            # A delta PVSystem's InvControl reads its first node to ground in this engine;
-            # monitoring the phase pair itself (its base in volts) gives the port voltage.
-            + (f" monBus=[{site}] MonBusesVbase=[{1e3 * float(kv[k])!r}]" if ll else ""),
-        ]
+            f"VoltageChangeTolerance={DSS_VOLT_TOL} hysteresis_offset=0" + (mon or "")
+        )
     lines.append(f"Set MaxControlIter={DSS_MAX_CONTROL_ITER}")
     return "\n".join(lines) + "\n"
 
@@ -261,7 +326,8 @@ def _writable(folder: Path) -> Path:
 
 
 def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.PathLike, *,
-                    label: str = "rule", pmpp_kw=None) -> dict[str, Path]:  # fmt: skip
+                    label: str = "rule", pmpp_kw=None, circuit=None,
+                    setup: Sequence[str] | None = None) -> dict[str, Path]:  # fmt: skip
     """Write a rule's per-inverter settings in the forms the field uses.
 
     Writes, atomically, into the folder `path`: `settings_<label>.csv` and `.json` (one
@@ -274,7 +340,7 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
     - `rule`, `feeder`: the rule and its feeder.
     - `path`: the output folder (created if missing).
     - `label`: a file-name-safe name of the rule.
-    - `pmpp_kw`: PV ratings for the OpenDSS script.
+    - `pmpp_kw`, `circuit`, `setup`: for the OpenDSS script (see [`invcontrol_script`][]).
 
     **Returns:**
 
@@ -303,19 +369,21 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
         if isinstance(feeder, MultiphaseFeeder):
             out["dss"] = atomic_write_text(
                 folder / f"invcontrol_{label}.dss",
-                invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw, label=label),
+                invcontrol_script(
+                    rule, feeder, pmpp_kw=pmpp_kw, label=label, circuit=circuit, setup=setup
+                ),  # fmt: skip
             )
     except OSError as e:
         raise OutputError(f"`path`: cannot write the settings into {str(folder)!r}: {e}") from e
     return out
 
 
-def _circuit(feeder: MultiphaseFeeder, path) -> Path:
+def _circuit(feeder: MultiphaseFeeder, path, what: str = "path") -> Path:
     if path is not None:
         return Path(path)
     if feeder.name in CIRCUITS:
         return circuit_path(feeder.name)
-    raise ValueError(f"`path`: give the circuit file of feeder {feeder.name!r}.")
+    raise ValueError(f"`{what}`: give the circuit file of feeder {feeder.name!r}.")
 
 
 def _net_load_commands(feeder: MultiphaseFeeder, p, q) -> list[str]:
@@ -397,8 +465,8 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
     if np.any((1e3 * dp > pmpp + 1e-9) & (pmpp >= 0)):
         pmpp = np.maximum(pmpp, 1e3 * dp.max(axis=0))
     names = _dss_names(feeder)
-    if script is None:
-        script = invcontrol_script(rule, feeder, pmpp_kw=pmpp)
+    if script is None:  # a new PVSystem at every site: the scenario sets its output
+        script = _script(rule, feeder, pmpp_kw=pmpp, label="rule", pv=None)
     circuit = _circuit(feeder, path)
     port = np.asarray(feeder.der_port)
     vs, qs, ok, iters = [], [], [], []
@@ -410,21 +478,19 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
                     for i, n in enumerate(names)]]  # fmt: skip
         run = opendss_control(circuit, script.splitlines(), read=[f"pvsystem.{n}" for n in names],
                               steps=steps, taps=feeder.taps)  # fmt: skip
-        pos = {n: i for i, n in enumerate(run.node_names)}
-        v = run.v[0][[pos[n] for n in feeder.node_names]]
-        vs.append(np.asarray(feeder.port_voltages(jnp.asarray(v))))
+        vs.append(_port_voltages(feeder, run)[0])
         qs.append(run.kvar[0] / 1e3)
         ok.append(bool(run.converged[0]))
         iters.append(int(run.iterations[0]))
+    pick = (lambda a: a[0]) if one else np.stack
+    return tool_solution(pick(vs), pick(qs), pick(ok), pick(iters))
 
-    def code(good):
-        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
 
-    if one:
-        return ClosedLoopSolution(jnp.asarray(vs[0]), jnp.asarray(qs[0]), code(jnp.asarray(ok[0])),
-                                  jnp.asarray(iters[0], jnp.int32))  # fmt: skip
-    return ClosedLoopSolution(jnp.asarray(np.array(vs)), jnp.asarray(np.array(qs)),
-                              jax.vmap(code)(jnp.asarray(ok)), jnp.asarray(iters, jnp.int32))  # fmt: skip
+def _port_voltages(feeder: MultiphaseFeeder, run) -> np.ndarray:
+    """The port voltages (p.u.) per step of an OpenDSS `ControlRun`."""
+    pos = {n: i for i, n in enumerate(run.node_names)}
+    order = [pos[n] for n in feeder.node_names]
+    return np.stack([np.asarray(feeder.port_voltages(jnp.asarray(x[order]))) for x in run.v])
 
 
 def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, path=None,
@@ -462,25 +528,26 @@ def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, pat
     if pv_shape is None and packaged:
         pv_shape = CIRCUIT_YEARS[feeder.name][1]
     steps = np.atleast_1d(np.asarray(steps, np.int64))
+    if steps.ndim != 1 or np.any(steps < 0):
+        raise ValueError("`steps` must be non-negative indices into the year, got "
+                         f"{np.asarray(steps).tolist()!r}.")  # fmt: skip
     names = _dss_names(feeder)
-    script = invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw) if script is None else script
-    follow = [] if pv_shape is None else [f"PVSystem.{n}.yearly={pv_shape}" for n in names]
-    if pv_shape is None:
-        follow = [f"PVSystem.{n}.irradiance=0" for n in names]
+    if script is None and pv_shape is not None:  # every site's PV follows `pv_shape`
+        script = _script(rule, feeder, pmpp_kw=pmpp_kw, label="rule", pv=None)
+    elif script is None:
+        script = invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw, circuit=circuit, setup=setup)
+    # Sites on the circuit's own PVSystems follow their elements' shapes (in the script).
+    own = [e.startswith("pvsystem.") and pv_shape is None
+           for e in (feeder.der_elements or [""] * feeder.n_der)]  # fmt: skip
+    plain = [n for n, o in zip(names, own) if not o]
+    follow = ([f"PVSystem.{n}.irradiance=0" for n in plain] if pv_shape is None
+              else [f"PVSystem.{n}.yearly={pv_shape}" for n in plain])  # fmt: skip
     commands = [*setup, *script.splitlines(), *follow, "set mode=yearly number=1"]
     run = opendss_control(circuit, commands, read=[f"pvsystem.{n}" for n in names],
                           steps=[[f"set hour={int(k)} sec=0"] for k in steps],
                           taps=feeder.taps)  # fmt: skip
-    pos = {n: i for i, n in enumerate(run.node_names)}
-    order = [pos[n] for n in feeder.node_names]
-    v = np.stack([np.asarray(feeder.port_voltages(jnp.asarray(x[order]))) for x in run.v])
-
-    def code(good):
-        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
-
-    return ClosedLoopSolution(jnp.asarray(v), jnp.asarray(run.kvar / 1e3),
-                              jax.vmap(code)(jnp.asarray(run.converged)),
-                              jnp.asarray(run.iterations, jnp.int32))  # fmt: skip
+    return tool_solution(_port_voltages(feeder, run), run.kvar / 1e3, run.converged,
+                         run.iterations)  # fmt: skip
 
 
 def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.5,

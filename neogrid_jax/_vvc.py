@@ -55,6 +55,22 @@ class ClosedLoopSolution(ResultCoded, eqx.Module):
     steps: Int[Array, "*batch"]
 
 
+def tool_solution(v, q_g, converged, steps) -> ClosedLoopSolution:
+    """A [`neogrid_jax.ClosedLoopSolution`][] of an outside tool's control loop (OpenDSS,
+    pandapower), from its voltages `v` (p.u.), vars `q_g` (MVAr), `converged` flags and
+    iteration counts `steps`, one scenario (`converged` a bool) or a batch (one flag per
+    row): `result` `successful` where the tool's loop settled, `max_steps_reached` where
+    not."""
+    ok = jnp.asarray(np.asarray(converged, bool))
+
+    def code(good):
+        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
+
+    result = jax.vmap(code)(ok) if ok.ndim else code(ok)
+    return ClosedLoopSolution(jnp.asarray(np.asarray(v)), jnp.asarray(np.asarray(q_g)), result,
+                              jnp.asarray(np.asarray(steps), jnp.int32))  # fmt: skip
+
+
 def _is_exact(model) -> bool:
     if isinstance(model, str):
         if model != "ac":
@@ -548,15 +564,8 @@ def pandapower_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *, damping: fl
         volts.append(net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy())
         vars_.append(net.res_sgen.q_mvar.loc[sgens].to_numpy())
         ok.append(bool(net.converged) and _controllers_converged(net))
-    one = p.ndim == 1
-    pick = (lambda a: a[0]) if one else np.stack
-
-    def code(good):
-        return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
-
-    result = code(jnp.asarray(ok[0])) if one else jax.vmap(code)(jnp.asarray(ok))
-    return ClosedLoopSolution(jnp.asarray(pick(volts)), jnp.asarray(pick(vars_)), result,
-                              jnp.zeros(() if one else (len(ok),), jnp.int32))  # fmt: skip
+    pick = (lambda a: a[0]) if p.ndim == 1 else np.stack
+    return tool_solution(pick(volts), pick(vars_), pick(ok), pick([0] * len(ok)))
 
 
 def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,

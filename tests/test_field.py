@@ -83,13 +83,17 @@ def test_export_refuses_bad_targets(ieee13, tmp_path):
         ng.invcontrol_script(ng.ieee1547_default(radial), radial)
 
 
-@pytest.mark.parametrize("name", ["ieee13", "ieee37", "ieee123"])
+@pytest.mark.parametrize("name", ["ieee13", "ieee13-two-phase", "ieee37", "ieee123"])
 def test_opendss_invcontrol_settles_on_the_library_equilibrium(name, request):
     """OpenDSS's own loop (ControlMode=STATIC) with the exported script: every node to
     1e-8 p.u. and every inverter to 1e-5 kvar of `ng.closed_loop("ac")`, from sagging to
     saturated, by night and by day; node-to-ground sites (IEEE 13, 123) and line-to-line
-    ones (IEEE 37)."""
-    feeder = request.getfixturevalue(name) if name != "ieee123" else ng.ieee123()
+    ones (IEEE 37, and on IEEE 13's two-phase buses 646 and 684, whose nodes the engine's
+    InvControl reads by position)."""
+    if name == "ieee13-two-phase":
+        feeder = ng.ieee13(der=["646.2.3", "684.1.3", "671.1.2", "675.1"], q_hat=0.05)
+    else:
+        feeder = request.getfixturevalue(name) if name != "ieee123" else ng.ieee123()
     rule = _varied_rule(feeder)
     p, q, der_p = ngi.level_scenarios(feeder, LEVELS)
     ours = ng.closed_loop("ac", feeder, rule, p, q)
@@ -177,21 +181,6 @@ def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_pa
     np.testing.assert_array_equal(np.asarray(back.load_scale), np.asarray(year.load_scale[:48]))
     with pytest.raises(ValueError, match="no yearly or daily load shape"):
         ng.profiles_from_opendss(ng.ieee13())
-    # a circuit whose DERs are its own PVSystems: their shapes are not read, so no silent
-    # year without PV
-    master = tmp_path / "pv13.dss"
-    master.write_text(
-        f'redirect "{ng.circuit_path("ieee13")}"\n'
-        "New Loadshape.flat npts=24 interval=1 mult=[" + " ".join(["1"] * 24) + "]\n"
-        "Batchedit Load..* daily=flat\n"
-        "New PVSystem.pv675 phases=1 bus1=675.1 kV=2.4 kVA=400 Pmpp=350 irradiance=1\n"
-    )
-    pv_feeder = ng.from_opendss(master)
-    assert pv_feeder.n_der == 1
-    with pytest.raises(ValueError, match="irradiance shapes"):
-        ng.profiles_from_opendss(pv_feeder, master)
-    flat = ng.profiles_from_opendss(pv_feeder, master, pv_shape="flat", pmpp_kw=350.0)
-    assert len(flat) == 24 and float(flat.p[0, pv_feeder.der_port[0]]) == pytest.approx(-0.35)
 
 
 def test_opendss_yearly_day_matches_the_scaled_closed_loop(ieee123_year):
@@ -226,3 +215,103 @@ def test_load_scale_is_refused_where_it_means_nothing(ieee13):
     lin = ng.linear_model(ieee13)
     with pytest.raises(ValueError, match="model='ac'"):
         ng.closed_loop(lin, ieee13, rule, p, p, load_scale=np.ones(ieee13.n_load))
+
+
+def _shape_text(values) -> str:
+    return "[" + " ".join(repr(float(x)) for x in values) + "]"
+
+
+@pytest.fixture(scope="module")
+def pv13(tmp_path_factory):
+    """IEEE 13 whose DER sites are its own PVSystems, over two days: a single-phase one
+    cutting in at 10 % on a yearly irradiance shape, a three-phase one on a daily shape
+    with a temperature derating (`P-TCurve` on a `Tdaily` shape), a `%Pmpp` limit and
+    clipped at its kVA, and a line-to-line one on the two-phase bus 646 (default 20 %
+    cut-in)."""
+    rng = np.random.default_rng(0)
+    hour = np.arange(48) % 24
+    sun = np.clip(np.sin((hour - 6) / 12 * np.pi), 0, None)
+    master = tmp_path_factory.mktemp("pv13") / "pv13.dss"
+    master.write_text(
+        f'redirect "{ng.circuit_path("ieee13")}"\n'
+        f"New Loadshape.ld npts=48 interval=1 mult={_shape_text(0.6 + 0.5 * rng.random(48))}\n"
+        f"New Loadshape.irr npts=48 interval=1 mult={_shape_text(1.1 * sun * (0.7 + 0.3 * rng.random(48)))}\n"
+        f"New Loadshape.irr2 npts=24 interval=1 mult={_shape_text(sun[:24])}\n"
+        f"New Tshape.tmp npts=24 interval=1 temp={_shape_text(10 + 30 * rng.random(24))}\n"
+        "New XYCurve.pt npts=4 xarray=[0 25 75 100] yarray=[1.2 1.0 0.8 0.6]\n"
+        "Batchedit Load..* yearly=ld\n"
+        "New PVSystem.pv1 phases=1 bus1=675.1 kV=2.4 kVA=300 Pmpp=280 irradiance=0.9 yearly=irr "
+        "%cutin=10 %cutout=10\n"
+        "New PVSystem.pv3 phases=3 bus1=671 kV=4.16 kVA=600 Pmpp=650 irradiance=1 daily=irr2 "
+        "Tdaily=tmp P-TCurve=pt %Pmpp=95\n"
+        "New PVSystem.pvd phases=1 bus1=646.2.3 conn=delta kV=4.16 kVA=100 Pmpp=90 irradiance=1 "
+        "yearly=irr\n"
+    )  # fmt: skip
+    return master
+
+
+def test_own_pvsystems_give_the_year_their_own_output(pv13):
+    """Sites on the circuit's own PVSystems: `profiles_from_opendss` reads each one's
+    irradiance shape, temperature derating, limits and cut-in, against the output
+    OpenDSS's own PVSystems give in `yearly` mode (to 1e-8 kW), and leaves it at their
+    ports."""
+    feeder = ng.from_opendss(pv13)
+    assert feeder.der_elements == ("pvsystem.pv1", *["pvsystem.pv3"] * 3, "pvsystem.pvd")
+    year = ng.profiles_from_opendss(feeder, pv13)
+    der_p = ngi.opendss.opendss_year(pv13, feeder)["der_p"] * 1e3  # kW per site
+    ours = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
+    theirs = ngi.opendss.opendss_control(
+        pv13, ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],
+        read=["pvsystem.pv1", "pvsystem.pv3", "pvsystem.pvd"],
+        steps=[[f"set hour={k} sec=0"] for k in range(len(year))],
+    ).kw  # fmt: skip
+    assert np.abs(ours - theirs).max() <= 1e-8
+    assert np.any(np.isclose(theirs[:, 1], 600.0))  # pv3 clipped at its kVA
+    assert np.any((theirs[:, 2] == 0) & (theirs[:, 0] > 0))  # pvd below its cut-in in the sun
+    change = np.asarray(year.p).sum(axis=1) + der_p.sum(axis=1) / 1e3  # the loads' part
+    scale = np.asarray(year.load_scale)[:, 0]
+    s0 = np.asarray(feeder.load_s).real.sum() / 1e6
+    np.testing.assert_allclose(change, (scale - 1) * s0, rtol=1e-10, atol=1e-12)
+
+
+def test_own_pvsystems_in_opendss_yearly_loop(pv13):
+    """The exported script replaces each own PVSystem by one per site with its PV model:
+    OpenDSS's `yearly` solution with the controls over both days, night and cut-in
+    included, against the library's closed loop: every port to 1e-7 p.u."""
+    feeder = ng.from_opendss(pv13)
+    year = ng.profiles_from_opendss(feeder, pv13)
+    rule = _varied_rule(feeder, seed=5)
+    steps = np.arange(len(year))
+    ours = ng.closed_loop("ac", feeder, rule, year.p, year.q, load_scale=year.load_scale)
+    theirs = ng.opendss_year_loop(feeder, rule, steps, path=pv13)
+    assert np.all(np.asarray(theirs.result._value) == 0)
+    assert np.abs(np.asarray(ours.v) - np.asarray(theirs.v)).max() <= 1e-7
+    assert 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g)).max() <= 1e-4
+    script = ng.invcontrol_script(rule, feeder, circuit=pv13)
+    assert script.count("Edit pvsystem.") == 3 and script.count("New InvControl.") == 5
+    with pytest.raises(ValueError, match="circuit"):
+        ng.invcontrol_script(rule, feeder)  # not packaged: the circuit is needed
+    with pytest.raises(ValueError, match="steps"):
+        ng.opendss_year_loop(feeder, rule, [-1], path=pv13)
+
+
+@pytest.mark.parametrize(
+    ("element", "match"),
+    [
+        ("New Generator.g1 phases=1 bus1=675.1 kV=2.4 kW=100", "Generators"),
+        ("New XYCurve.eff npts=2 xarray=[0 1] yarray=[0.95 0.97]\n"
+         "New PVSystem.p phases=1 bus1=675.1 kV=2.4 kVA=100 Pmpp=90 EffCurve=eff", "efficiency"),
+        ("New PVSystem.p phases=1 bus1=675.1 kV=2.4 kVA=100 Pmpp=90 %cutin=10 %cutout=5",
+         "hysteresis"),
+    ],
+)  # fmt: skip
+def test_own_der_elements_the_year_cannot_read_are_refused(element, match, tmp_path):
+    master = tmp_path / "c.dss"
+    master.write_text(f'redirect "{ng.circuit_path("ieee13")}"\n'
+                      f"New Loadshape.flat npts=24 interval=1 mult={_shape_text([1.0] * 24)}\n"
+                      f"Batchedit Load..* daily=flat\n{element}\n")  # fmt: skip
+    feeder = ng.from_opendss(master)
+    with pytest.raises(ValueError, match=match):
+        ng.profiles_from_opendss(feeder, master)
+    flat = ng.profiles_from_opendss(feeder, master, pv_shape="flat", pmpp_kw=50.0)
+    assert float(flat.p[0, feeder.der_port[0]]) == pytest.approx(-0.05)  # pv_shape still works

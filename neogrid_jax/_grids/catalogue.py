@@ -58,7 +58,8 @@ class Grid:
     indices in plots: 1 gives the paper's numbering), `profiles` (a year of time series,
     or `None`), `recipe` (how the main job makes its scenarios: `"paper"`, the paper's
     synthetic +-10 % loads; `"multiphase"`, per-port load variation and PV; `"year"`,
-    training and held-out weeks of `profiles`).
+    training and held-out weeks of `profiles`), `circuit` (an OpenDSS feeder's circuit
+    file, or `None`).
     """
 
     name: str
@@ -69,6 +70,7 @@ class Grid:
     bus_offset: int = 0
     profiles: Profiles | None = None
     recipe: str = "paper"
+    circuit: str | None = None
 
 
 class _Named:
@@ -176,15 +178,17 @@ def _opendss_grid(name: str, scenarios: str | None) -> Grid:
             name in CIRCUIT_YEARS or (name.startswith(OPENDSS_PREFIX) and circuit_has_year(path))
         )
     ):
-        return Grid(name, feeder, desc, recipe="multiphase")
+        return Grid(name, feeder, desc, recipe="multiphase", circuit=str(path))
     year = profiles_from_opendss(feeder, path)
     scale = np.asarray(year.load_scale)
     shared = bool(np.all(scale == scale[:, :1]))
     desc += (f"; the circuit's own year ({len(year)} {year.step_name}): "
              + ("every load follows one load shape (each customer's own shape would need one "
                 "per load in the circuit)" if shared else "each load follows its own shape")
-             + "; PV at the DER sites on the circuit's `pvshape`, if it has one")  # fmt: skip
-    return Grid(name, feeder, desc, profiles=year, recipe="year")
+             + ("; PV at the DER sites from the circuit's own PVSystems (their irradiance "
+                "shapes, temperatures and limits)" if feeder.der_elements else
+                "; PV at the DER sites on the circuit's `pvshape`, if it has one"))  # fmt: skip
+    return Grid(name, feeder, desc, profiles=year, recipe="year", circuit=str(path))
 
 
 def _pandapower_grid(name: str, profiles) -> Grid:

@@ -55,7 +55,9 @@ class MultiphaseFeeder(AbstractFeeder):
     - DER sites (single-phase inverters): `der_nodes` and `der_b` (the second node of a
         line-to-line inverter, `-1` for node to ground), `der_port` (the site's port),
         `q_hat`, `q_min`, `q_max` (MVAr), `der_names` (`"bus.p"` to ground, `"bus.p.q"`
-        line to line).
+        line to line); `der_elements`, where the sites are the circuit's own PVSystems or
+        Generators, each site's element (`"pvsystem.name"`; a three-phase element is three
+        sites), else empty (sites on load nodes).
     - `taps`: the frozen regulator taps `(transformer, tap)`.
     - `source_nodes`, `y_source`: the source bus's nodes and the source's own admittance
         there (its series impedance to the EMF), so that `replicate` can copy the network
@@ -98,6 +100,8 @@ class MultiphaseFeeder(AbstractFeeder):
     source_nodes: Int[Array, " s"]
     y_source: Complex[Array, "s s"]
     bus_tree: tuple | None = eqx.field(static=True, default=None)
+    der_elements: tuple[str, ...] = eqx.field(static=True, default=(),
+                                              metadata={"digest": "omit-default"})  # fmt: skip
 
     @property
     def n_node(self) -> int:
@@ -177,6 +181,27 @@ def branch_sites(load_a, load_b, site_a, site_b) -> np.ndarray:
     return np.array([pair.get((a, b), pair.get((a, -1), -1))
                      for a, b in zip(np.asarray(load_a).tolist(), np.asarray(load_b).tolist())],
                     dtype=np.int64)  # fmt: skip
+
+
+def load_change(
+    feeder: MultiphaseFeeder, scale: Float[Array, "*batch l"]
+) -> Complex[Array, "*batch k"]:
+    """`(scale - 1) S0` of the feeder's own loads, summed at the ports they draw from (MW
+    + j MVAr): what per-port net loads at nominal voltage count of a load scaling.
+
+    A load branch draws from the port across its two nodes if there is one, else from its
+    first node's port to ground (as `multiphase_dataset` counts it); traceable.
+    """
+    a, b = feeder.load_a[:, None], feeder.load_b[:, None]
+    pa, pb = feeder.port_a[None, :], feeder.port_b[None, :]
+    pair = ((pa == a) & (pb == b)) | ((pa == b) & (pb == a) & (b >= 0))
+    ground = (pa == a) & (pb < 0)
+    match = jnp.where(jnp.any(pair, axis=1, keepdims=True), pair, ground)
+    first = jnp.cumsum(match, axis=1) == 1  # the first matching port only
+    incidence = (match & first).astype(scale.dtype)  # (branches, ports)
+    per_branch = jnp.take(scale, feeder.load_element, axis=-1) - 1.0
+    with jax.numpy_dtype_promotion("standard"):
+        return (per_branch * feeder.load_s / 1e6) @ incidence
 
 
 def _port_base(v_base, v0, a, b) -> np.ndarray:

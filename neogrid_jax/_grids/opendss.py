@@ -30,6 +30,7 @@ from .multiphase import (
     _ports,
     branch_sites,
     bus_tree,
+    load_change,
     site_names,
 )
 
@@ -399,8 +400,9 @@ def from_opendss(
     y = np.asarray(c.SystemY).view(complex).reshape(len(order), len(order))[np.ix_(perm, perm)]
     v0 = np.asarray(c.YNodeVarray).view(complex)[perm]
     src_nodes, y_src = _source(c, index)
+    elements = ()
     if der is None and generators[0].size:
-        nodes, nodes_b, cap = generators[:3]
+        nodes, nodes_b, cap, elements = generators
     else:
         nodes, nodes_b = _default_ders(loads) if der is None else _der_sites(der, order)
         cap = _site_capacity(loads, nodes, nodes_b, var_ratio)
@@ -426,6 +428,7 @@ def from_opendss(
         q_hat=jnp.asarray(cap), q_min=jnp.asarray(-cap), q_max=jnp.asarray(cap),
         der_names=names, taps=frozen, source_nodes=jnp.asarray(src_nodes),
         y_source=jnp.asarray(y_src), bus_tree=bus_tree(order, y, src_nodes),
+        der_elements=elements,
     )  # fmt: skip
 
 
@@ -679,8 +682,9 @@ def shape_at(mult: np.ndarray, interval_hours: float, hours: np.ndarray) -> np.n
     return np.asarray(mult)[np.where(idx == 0, n, idx) - 1]
 
 
-def _shape(c, name: str, what: str) -> tuple[np.ndarray, np.ndarray, float]:
-    """`(pmult, qmult, interval in hours)` of load shape `name`."""
+def _shape(c, name: str, what: str, qmult: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
+    """`(pmult, qmult, interval in hours)` of load shape `name` (`qmult=False`: a shape
+    whose Qmult does not matter, such as a PVSystem's irradiance)."""
     ls = c.LoadShapes
     ls.Name = name
     if ls.Name.lower() != name.lower():
@@ -693,10 +697,124 @@ def _shape(c, name: str, what: str) -> tuple[np.ndarray, np.ndarray, float]:
                          "shapes are supported.")  # fmt: skip
     p = np.asarray(ls.Pmult, float)
     q = np.asarray(ls.Qmult, float)
-    if len(q) == len(p) and not np.array_equal(q, p):
+    if qmult and len(q) == len(p) and not np.array_equal(q, p):
         raise ValueError(f"Load shape {name!r} has a Qmult of its own; the library scales a "
                          "load's P and Q by one multiplier.")  # fmt: skip
     return p, p, float(ls.HrInterval)
+
+
+class PVElement(NamedTuple):
+    """A circuit's own PVSystem, as its active power over a year needs it (kW, kVA, per
+    unit of irradiance, percent, degrees C; shape and curve names, empty where unset)."""
+
+    name: str
+    pmpp: float
+    irradiance: float
+    pct_pmpp: float
+    kva: float
+    cutin: float
+    cutout: float
+    yearly: str
+    daily: str
+    tyearly: str
+    tdaily: str
+    temperature: float
+    pt_curve: str
+    eff_curve: str
+
+
+def _prop(dss, element: str, prop: str) -> str:
+    dss.Text.Command = f"? {element}.{prop}"
+    return dss.Text.Result.strip()
+
+
+def pv_elements(dss, names: Sequence[str]) -> dict[str, PVElement]:
+    """The PVSystems `names` (`"pvsystem.x"`) of the compiled circuit, read for their year.
+
+    **Raises:**
+
+    `ValueError` for an element that is not a PVSystem (a Generator's output over a year is
+    not read yet), one with an inverter efficiency curve (`EffCurve`: its per-unit power
+    axis is the inverter's kVA, which the exported settings re-rate) or with a cut-in
+    differing from its cut-out (a hysteresis whose state carries from step to step).
+    """
+    out = {}
+    for name in dict.fromkeys(names):
+        if not name.startswith("pvsystem."):
+            raise ValueError(f"The DER site {name!r} is not a PVSystem: the yearly output of "
+                             "Generators is not read yet; give `pv_shape`, a load shape their "
+                             "output follows, or read the feeder with `der=` sites.")  # fmt: skip
+        q = {k: _prop(dss, name, k) for k in (
+            "Pmpp", "irradiance", "%Pmpp", "kVA", "%cutin", "%cutout", "yearly", "daily",
+            "Tyearly", "Tdaily", "temperature", "P-TCurve", "EffCurve")}  # fmt: skip
+        el = PVElement(name, float(q["Pmpp"]), float(q["irradiance"]), float(q["%Pmpp"]),
+                       float(q["kVA"]), float(q["%cutin"]), float(q["%cutout"]),
+                       *(q[k].lower() for k in ("yearly", "daily", "Tyearly", "Tdaily")),
+                       float(q["temperature"]), q["P-TCurve"].lower(), q["EffCurve"].lower())  # fmt: skip
+        if el.eff_curve not in ("", "none"):
+            raise ValueError(f"{name} has an inverter efficiency curve (EffCurve={el.eff_curve}), "
+                             "which is not supported yet: its axis is the inverter's kVA, which "
+                             "the exported settings raise so that no var is curtailed.")  # fmt: skip
+        if el.cutin != el.cutout:
+            raise ValueError(f"{name} cuts in at {el.cutin:g} % and out at {el.cutout:g} % of its "
+                             "kVA: a hysteresis is not supported; give both the same value.")  # fmt: skip
+        out[name] = el
+    return out
+
+
+def read_pv_elements(path, setup: Sequence[str], names: Sequence[str]) -> dict[str, PVElement]:
+    """`pv_elements` of the circuit at `path` after `setup` (the names that are
+    PVSystems; other sites are left out)."""
+    dss = _engine()
+    _compile(dss, path)
+    _run_setup(dss, setup)
+    return pv_elements(dss, [n for n in names if n.startswith("pvsystem.")])
+
+
+def xy_value(x: np.ndarray, y: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """An OpenDSS XYCurve's value: linear between its points, and extrapolated linearly
+    along its first and last segments beyond them."""
+    x, y, at = np.asarray(x, float), np.asarray(y, float), np.asarray(at, float)
+    if x.size == 1:
+        return np.full(at.shape, y[0])
+    k = np.clip(np.searchsorted(x, at, side="right") - 1, 0, x.size - 2)
+    return y[k] + (y[k + 1] - y[k]) * (at - x[k]) / (x[k + 1] - x[k])
+
+
+def _temperature(dss, name: str, hours: np.ndarray) -> np.ndarray:
+    """TShape `name`'s temperature (degrees C) at simulation times `hours`."""
+    values = np.array(_prop(dss, f"tshape.{name}", "temp").strip("[]()").replace(",", " ")
+                      .split(), float)  # fmt: skip
+    interval = float(_prop(dss, f"tshape.{name}", "interval"))
+    if not (values.size and interval > 0):
+        raise ValueError(f"TShape {name!r} is empty or has a variable interval; only "
+                         "fixed-interval temperature shapes are supported.")  # fmt: skip
+    return shape_at(values, interval, hours)
+
+
+def pv_output(dss, el: PVElement, hours: np.ndarray) -> np.ndarray:
+    """A PVSystem's active power (kW) at simulation times `hours`, as OpenDSS's PVSystem
+    computes it in `yearly` mode without controls: panel power `irradiance x mult(t) x
+    Pmpp x PT(T(t))` (the yearly irradiance shape, else the daily one, else 1; the
+    temperature from `Tyearly`, else `Tdaily`, else `temperature`, through `P-TCurve` if
+    set), zero below the cut-in (`%cutin` of kVA), at most `%Pmpp` of Pmpp and the kVA."""
+    c = dss.ActiveCircuit
+    shape = el.yearly or el.daily
+    mult = np.ones(len(hours))
+    if shape:
+        m, _, interval = _shape(c, shape, f"{el.name}'s irradiance shape", qmult=False)
+        mult = shape_at(m, interval, hours)
+    factor = np.ones(len(hours))
+    if el.pt_curve not in ("", "none"):
+        t_shape = el.tyearly or el.tdaily
+        temp = (_temperature(dss, t_shape, hours) if t_shape
+                else np.full(len(hours), el.temperature))  # fmt: skip
+        xy = c.XYCurves
+        xy.Name = el.pt_curve
+        factor = xy_value(np.asarray(xy.Xarray), np.asarray(xy.Yarray), temp)
+    panel = el.irradiance * mult * el.pmpp * factor
+    on = panel >= el.cutin / 100.0 * el.kva
+    return np.where(on, np.minimum(np.minimum(panel, el.pmpp * el.pct_pmpp / 100.0), el.kva), 0.0)
 
 
 def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | None = None,
@@ -735,10 +853,20 @@ def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | Non
     sampled = {k: shape_at(s[1], s[3], hours) for k, s in shapes.items()}
     scale = np.stack([sampled[s.lower()] for _, s in kinds], axis=1)
     der_p = np.zeros((n_t, feeder.n_der))
+    elements = list(feeder.der_elements) or [""] * feeder.n_der
+    own = np.array([e.startswith("pvsystem.") for e in elements], bool)
+    if own.any() and pv_shape is None:  # the sites are the circuit's own PVSystems
+        pv = pv_elements(dss, elements)
+        sites = {e: elements.count(e) for e in pv}
+        for k in np.nonzero(own)[0]:
+            e = elements[k]
+            der_p[:, k] = pv_output(dss, pv[e], hours) / sites[e] / 1e3
+        return dict(load_scale=scale, der_p=der_p, step_seconds=int(round(step * 3600)))
     if pv_shape is None and (c.PVSystems.Count or c.Generators.Count):
-        raise ValueError("The circuit's own PVSystems or Generators are DER sites, and their "
-                         "irradiance shapes (and temperatures) are not read yet: give "
-                         "`pv_shape`, a load shape the DER sites' PV follows.")  # fmt: skip
+        raise ValueError("The circuit's own PVSystems or Generators are not this feeder's DER "
+                         "sites (read with `der=`) or are Generators, whose yearly output is "
+                         "not read yet: give `pv_shape`, a load shape the DER sites' PV "
+                         "follows.")  # fmt: skip
     if pv_shape is None and any(n.lower() == PV_SHAPE for n in c.LoadShapes.AllNames):
         pv_shape = PV_SHAPE
     if pv_shape is not None:
@@ -757,7 +885,10 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
     the circuit's own time step (the finest interval of the yearly shapes), sampled as
     OpenDSS samples it in `yearly` mode: step `k` is OpenDSS's time `(k + 1)` steps, point
     `round(t / interval)` of a shape, wrapping around (a daily shape repeats every day).
-    The DER sites produce `pmpp_kw x pv_shape(t)`.
+    DER sites on load nodes produce `pmpp_kw x pv_shape(t)`; sites on the circuit's own
+    PVSystems (`feeder.der_elements`, without `pv_shape`) produce each element's output
+    in OpenDSS's `yearly` mode, split evenly over its phases (`pv_output`: its
+    irradiance shape, temperature derating through `P-TCurve`, cut-in, `%Pmpp` and kVA).
 
     **Arguments:**
 
@@ -766,10 +897,10 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
     - `setup`: OpenDSS commands run after the circuit, before the shapes are read
         (default, for the packaged IEEE 123: `redirect IEEE123Year.dss`, which gives every
         load `PaperLoadShape.txt` and defines `PVShape.dss`).
-    - `pv_shape`: the load shape the DER sites' PV follows (default: the circuit's load
-        shape named `pvshape` if it defines one, as IEEE 123's `PVShape.dss` does;
-        otherwise no PV).
-    - `pmpp_kw`: each DER's PV rating (kW; default `q_hat / 0.44`).
+    - `pv_shape`: the load shape the DER sites' PV follows (default: the circuit's own
+        PVSystems' shapes where they are the sites; else the circuit's load shape named
+        `pvshape` if it defines one, as IEEE 123's `PVShape.dss` does; otherwise no PV).
+    - `pmpp_kw`: each DER's PV rating under `pv_shape` (kW; default `q_hat / 0.44`).
 
     **Returns:**
 
@@ -784,8 +915,9 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
 
     `ValueError` for a circuit whose loads have no yearly or daily shape, a shape the
     circuit does not define, one with actual kW, a variable interval or a Qmult of its
-    own, a feeder not read from this circuit, or a circuit with PVSystems or Generators
-    of its own and no `pv_shape` (their irradiance shapes are not read yet);
+    own, a feeder not read from this circuit, and, without `pv_shape`, DER sites on
+    Generators or on PVSystems with an `EffCurve` or a cut-in other than their cut-out, or
+    PVSystems of the circuit's that are not the feeder's sites (read with `der=`);
     `ImportError` without `dss-python`.
     """
     if not isinstance(feeder, MultiphaseFeeder):
@@ -804,12 +936,7 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
             else np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,)))  # fmt: skip
     year = opendss_year(path, feeder, setup=setup, pv_shape=pv_shape, pmpp_kw=pmpp)
     scale = year["load_scale"]
-    which = branch_sites(feeder.load_a, feeder.load_b, feeder.port_a, feeder.port_b)
-    s0 = np.asarray(feeder.load_s) / 1e6
-    change = np.zeros((scale.shape[0], feeder.n_port), complex)  # (scale - 1) S0 per port
-    keep = which >= 0
-    np.add.at(change.T, which[keep], ((scale[:, np.asarray(feeder.load_element)] - 1.0)
-                                      * s0)[:, keep].T)  # fmt: skip
+    change = np.asarray(load_change(feeder, jnp.asarray(scale)))  # (scale - 1) S0 per port
     p, q = change.real.copy(), change.imag.copy()
     np.add.at(p.T, np.asarray(feeder.der_port), -year["der_p"].T)
     return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.arange(scale.shape[0]),

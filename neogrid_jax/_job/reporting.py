@@ -95,7 +95,8 @@ def settings(run, rules) -> dict:
     files, head = {}, {}
     for label, rule in rules.items():
         key = "default" if label == run.target.default_rule else file_key(label)
-        written = export_settings(rule, run.feeder, folder, label=key)
+        written = export_settings(rule, run.feeder, folder, label=key,
+                                  circuit=run.target.circuit)  # fmt: skip
         files[label] = [f"settings/{p.name}" for p in written.values()]
         if label == NN:
             table = settings_table(rule, run.feeder)

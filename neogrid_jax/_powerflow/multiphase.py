@@ -30,7 +30,7 @@ from .._fixed_point import (
     ResultCoded,
     fixed_point,
 )
-from .._grids.multiphase import MultiphaseFeeder
+from .._grids.multiphase import MultiphaseFeeder, load_change
 from .._grids.tree import BlockTree
 from .._sharding import chunked
 from .base import (
@@ -499,27 +499,6 @@ def power_flow_3ph(
     else:
         v_port, v_node, v, result, stats, ambiguous = one(*inputs.values())
     return MultiphaseSolution(v_port, v_node, v, result, stats.steps, stats.residual, ambiguous)
-
-
-def load_change(
-    feeder: MultiphaseFeeder, scale: Float[Array, "*batch l"]
-) -> Complex[Array, "*batch k"]:
-    """`(scale - 1) S0` of the feeder's own loads, summed at the ports they draw from (MW
-    + j MVAr): what per-port net loads at nominal voltage count of a load scaling.
-
-    A load branch draws from the port across its two nodes if there is one, else from its
-    first node's port to ground (as `multiphase_dataset` counts it); traceable.
-    """
-    a, b = feeder.load_a[:, None], feeder.load_b[:, None]
-    pa, pb = feeder.port_a[None, :], feeder.port_b[None, :]
-    pair = ((pa == a) & (pb == b)) | ((pa == b) & (pb == a) & (b >= 0))
-    ground = (pa == a) & (pb < 0)
-    match = jnp.where(jnp.any(pair, axis=1, keepdims=True), pair, ground)
-    first = jnp.cumsum(match, axis=1) == 1  # the first matching port only
-    incidence = (match & first).astype(scale.dtype)  # (branches, ports)
-    per_branch = jnp.take(scale, feeder.load_element, axis=-1) - 1.0
-    with jax.numpy_dtype_promotion("standard"):
-        return (per_branch * feeder.load_s / 1e6) @ incidence
 
 
 def net_loads(feeder: MultiphaseFeeder, p, q, scale):
