@@ -3,9 +3,12 @@
 1. OpenDSS snapshots: the rule's `invcontrol_<model>.dss` redirected after the circuit,
    OpenDSS's own control loop (`ControlMode=STATIC`, taps frozen), against
    `ng.closed_loop("ac")` on the same scenario, on IEEE 13, 37 and 123 at a grid of load
-   and PV levels (night included). Bars: 1e-8 p.u. on every node, 1e-5 kvar on every
-   inverter. The same with OpenDSS's default InvControl settings (VARAVAL, its own
+   and PV levels (night included), and on IEEE 13 with line-to-line sites on two-phase
+   buses. Bars: 1e-8 p.u. on every node, 1e-5 kvar on every inverter. The same with OpenDSS's default InvControl settings (VARAVAL, its own
    tolerances and damping, no flat curve ends), for comparison.
+1b. A circuit whose DER sites are its own PVSystems (IEEE 13 on IEEE 123's year): the PV
+   read into the year against OpenDSS's own PVSystems, and OpenDSS's yearly loop with the
+   exported script over held-out days against the library. Bar: 1e-7 p.u.
 2. A year of IEEE 123 (its own shapes): the library's closed loop with the rule at every
    DER against OpenDSS's yearly solution with the exported InvControls, side by side,
    with the tuned settings and with OpenDSS's defaults. Goal: 100x OpenDSS at equal
@@ -17,7 +20,8 @@
    the same net saved with `to_json` plus its year as a CSV table give the same tables.
 
     python benchmarks/field_check.py [--rules DIR] [--codes 1-LV-rural1--2-sw,...]
-        [--only opendss|year|pandapower|roundtrip] [--year-steps 8760]
+        [--only opendss|pvsystems|year|pandapower|roundtrip] [--year-steps 8760]
+        [--pv-days 7]
 
 `--rules DIR` takes the trained rules of a `neogrid reproduce --feeder ieee13` (or 37,
 123) run from `DIR/<feeder>/rule_*.npz` where present; otherwise each feeder uses the
@@ -88,8 +92,10 @@ def opendss_snapshots(rules_dir):
           "(mean) | ours (s; the first row compiles) | OpenDSS (s) | defaults: max abs dq (kvar) |")  # fmt: skip
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     worst_v = worst_q = 0.0
-    for name in ("ieee13", "ieee37", "ieee123"):
-        feeder = getattr(ng, name)()
+    feeders = {"ieee13": ng.ieee13(), "ieee13, line-to-line on two-phase buses": ng.ieee13(
+        der=["646.2.3", "684.1.3", "671.1.2", "675.1"], q_hat=0.05), "ieee37": ng.ieee37(),
+        "ieee123": ng.ieee123()}  # fmt: skip
+    for name, feeder in feeders.items():
         p, q, der_p = ngi.level_scenarios(feeder, LEVELS)
         for label, rule in rules_for(feeder, name, rules_dir).items():
             t0 = time.perf_counter()
@@ -109,6 +115,62 @@ def opendss_snapshots(rules_dir):
                   f"{np.mean(np.asarray(theirs.steps)):.0f}{'' if ok else ' (not all settled)'} | "
                   f"{t1 - t0:.2f} | {t2 - t1:.2f} | {dflt.max():.2g} |")  # fmt: skip
     print(f"\nworst: {worst_v:.1e} p.u. (bar 1e-8), {worst_q:.1e} kvar (bar 1e-5)\n")
+
+
+def own_pvsystems(days):
+    """IEEE 13 with DER sites on the circuit's own PVSystems, on IEEE 123's year (every load
+    on PaperLoadShape.txt, every PVSystem's irradiance on PVShape.dss): a single-phase one
+    (cut-in 10 %), a three-phase one derated by temperature (P-TCurve on a daily TShape,
+    %Pmpp 95) and a line-to-line one on the two-phase bus 646. The PV read into the year
+    against OpenDSS's own PVSystem output, then OpenDSS's yearly loop with the exported
+    script (which replaces each PVSystem by one per site) against the library."""
+    import tempfile
+
+    folder = ng.circuit_path("ieee123").parent
+    temp = 15 + 20 * np.clip(np.sin((np.arange(24) - 8) / 24 * 2 * np.pi), -0.3, None)
+    with tempfile.TemporaryDirectory() as tmp:
+        master = Path(tmp) / "pv13.dss"
+        master.write_text(
+            f'redirect "{ng.circuit_path("ieee13")}"\n'
+            f'New Loadshape.paper npts=8760 interval=1 mult=(file="{folder / "PaperLoadShape.txt"}")\n'
+            f'redirect "{folder / "PVShape.dss"}"\n'
+            "New Tshape.temp npts=24 interval=1 temp=[" + " ".join(f"{t:.2f}" for t in temp) + "]\n"
+            "New XYCurve.pt npts=4 xarray=[0 25 75 100] yarray=[1.2 1.0 0.8 0.6]\n"
+            "Batchedit Load..* yearly=paper\n"
+            "New PVSystem.pv1 phases=1 bus1=675.1 kV=2.4 kVA=300 Pmpp=280 irradiance=1 yearly=pvshape "
+            "%cutin=10 %cutout=10\n"
+            "New PVSystem.pv3 phases=3 bus1=671 kV=4.16 kVA=900 Pmpp=950 irradiance=1 daily=pvshape "
+            "Tdaily=temp P-TCurve=pt %Pmpp=95\n"
+            "New PVSystem.pvd phases=1 bus1=646.2.3 conn=delta kV=4.16 kVA=150 Pmpp=140 irradiance=1 "
+            "yearly=pvshape\n"
+        )  # fmt: skip
+        feeder = ng.from_opendss(master)
+        year = ng.profiles_from_opendss(feeder, master)
+        _, test = year.split_weeks()
+        idx = np.asarray(test.step)[: 24 * days]  # the first held-out days
+        print(f"## Own PVSystems: IEEE 13 with {feeder.n_der} DER sites on 3 PVSystems, "
+              f"{len(idx)} held-out hours of IEEE 123's year\n")  # fmt: skip
+        der_p = ngi.opendss.opendss_year(master, feeder)["der_p"][idx] * 1e3
+        ours_kw = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
+        theirs_kw = ngi.opendss.opendss_control(
+            master, ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],
+            read=["pvsystem.pv1", "pvsystem.pv3", "pvsystem.pvd"],
+            steps=[[f"set hour={int(k)} sec=0"] for k in idx]).kw  # fmt: skip
+        print("| check | max abs difference | note |\n|---|---:|---|")
+        print(f"| PV read into the year vs OpenDSS's own PVSystems (kW) | "
+              f"{np.abs(ours_kw - theirs_kw).max():.1e} | peak {theirs_kw.max(axis=0).round(1)} kW |")  # fmt: skip
+        for label, rule in (("IEEE 1547 default", ng.ieee1547_default(feeder)),
+                            ("varied", varied_rule(feeder))):  # fmt: skip
+            ours = ng.closed_loop("ac", feeder, rule, year.p[idx], year.q[idx],
+                                  load_scale=year.load_scale[idx])  # fmt: skip
+            theirs = ng.opendss_year_loop(feeder, rule, idx, path=master)
+            dv = np.abs(np.asarray(ours.v) - np.asarray(theirs.v)).max()
+            dq = 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g)).max()
+            ok = bool(np.all(np.asarray(theirs.result._value) == 0))
+            print(f"| OpenDSS yearly loop, {label} rule: port voltages (p.u.) / vars (kvar) | "
+                  f"{dv:.1e} / {dq:.1e} | {'all settled' if ok else 'NOT ALL SETTLED'}, vmax "
+                  f"{np.asarray(ours.v).max():.4f} |")  # fmt: skip
+    print("\n(bar 1e-7 p.u., as for the OpenDSS day)\n")
 
 
 def pandapower_day(codes):
@@ -246,12 +308,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rules", default=None, help="a folder of reproduce runs, per feeder")
     ap.add_argument("--codes", default="1-LV-rural1--2-sw,1-MV-rural--2-sw")
-    ap.add_argument("--only", choices=("opendss", "year", "pandapower", "roundtrip"),
-                    default=None)  # fmt: skip
+    ap.add_argument("--only", choices=("opendss", "pvsystems", "year", "pandapower",
+                                        "roundtrip"), default=None)  # fmt: skip
+    ap.add_argument("--pv-days", type=int, default=7)
     ap.add_argument("--year-steps", type=int, default=8760)
     args = ap.parse_args()
     if args.only in (None, "opendss"):
         opendss_snapshots(args.rules)
+    if args.only in (None, "pvsystems"):
+        own_pvsystems(args.pv_days)
     if args.only in (None, "year"):
         ieee123_year(args.year_steps)
     if args.only in (None, "pandapower"):
