@@ -86,7 +86,11 @@ from ._powerflow.multiphase import (
     power_flow_3ph as power_flow_3ph,
 )
 from ._powerflow.radial import PowerFlowSolution as PowerFlowSolution, power_flow as power_flow
-from ._profiles import Profiles as Profiles, load_profiles as load_profiles
+from ._profiles import (
+    ProfileFactors as ProfileFactors,
+    Profiles as Profiles,
+    load_profiles as load_profiles,
+)
 from ._rules import (
     VoltVarRule as VoltVarRule,
     check_rule as check_rule,

@@ -14,11 +14,36 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._io import array_digest, atomic_savez, read_checked
+from ._io import array_digest, atomic_savez, read_checked, read_npz
 
 FORMAT_VERSION = 1
 STEP_SECONDS = 900  # SimBench's quarter-hours
 WEEK_SECONDS = 7 * 24 * 3600
+
+
+class ProfileFactors(eqx.Module):
+    """An exact low-rank form of per-bus net loads over time: `p = basis @ p_weights`,
+    `q = basis @ q_weights`.
+
+    A SimBench year has this form: every element follows one of a few dozen relative
+    profiles (and a constant column for static values), scaled by its own power and
+    `scaling`, so `basis` holds those profiles per step, `(T, K)`, and the weights each
+    profile's total share at every bus, `(K, N)`: tens of megabytes where the dense year
+    of a 5,000-bus grid holds gigabytes.
+    """
+
+    basis: Float[Array, "t k"]
+    p_weights: Float[Array, "k n"]
+    q_weights: Float[Array, "k n"]
+
+    def __check_init__(self):
+        b, wp, wq = (np.shape(a) for a in (self.basis, self.p_weights, self.q_weights))
+        if len(b) != 2 or len(wp) != 2 or wp != wq or b[1] != wp[0]:
+            raise ValueError(f"`basis` (T, K) and `p_weights`, `q_weights` (K, N) must agree; "
+                             f"got {b}, {wp}, {wq}.")  # fmt: skip
+        for label in ("basis", "p_weights", "q_weights"):
+            if not np.all(np.isfinite(np.asarray(getattr(self, label)))):
+                raise ValueError(f"`{label}` holds NaN or inf.")
 
 
 class Profiles(eqx.Module):
@@ -26,7 +51,10 @@ class Profiles(eqx.Module):
 
     **Fields:**
 
-    - `p`, `q`: net loads, shape `(T, N)`, in feeder bus order.
+    - `p`, `q`: net loads, shape `(T, N)`, in feeder bus order. Held densely, or (with
+        `factors`) built on access from the exact factored form: `subset` keeps the
+        factors, so a window of a large year is `year.subset(rows).p`, and only the full
+        year's `p` builds the full dense year.
     - `step`: the index of each row on the time axis, `(T,)`: row `k` is at
         `start + step[k] * step_seconds`. A subset keeps its rows' steps.
     - `step_seconds`: the step length (900 s for SimBench's quarter-hours).
@@ -37,33 +65,59 @@ class Profiles(eqx.Module):
         per-port net loads at nominal voltage, the elements' change counted in them; the
         exact power flow takes `load_scale` to scale the elements with their own voltage
         models. `None` where `p`, `q` are the whole story.
+    - `factors`: a [`neogrid_jax.ProfileFactors`][] in place of dense `p`, `q` (then
+        pass `p = q = None`), or `None`.
     """
 
-    p: Float[Array, "t n"]
-    q: Float[Array, "t n"]
+    dense_p: Float[Array, "t n"] | None
+    dense_q: Float[Array, "t n"] | None
     step: Int[Array, " t"]
     step_seconds: int = eqx.field(static=True)
     start: str = eqx.field(static=True)
     feeder_name: str = eqx.field(static=True)
     feeder_hash: str = eqx.field(static=True)
     load_scale: Float[Array, "t l"] | None = None
+    factors: ProfileFactors | None = None
+
+    def __init__(self, p, q, step, step_seconds, start, feeder_name, feeder_hash,
+                 load_scale=None, factors=None):  # fmt: skip
+        if (factors is None) == (p is None or q is None):
+            raise ValueError("Give dense `p` and `q`, or `factors` (with `p = q = None`).")
+        self.dense_p, self.dense_q, self.step = p, q, step
+        self.step_seconds, self.start = step_seconds, start
+        self.feeder_name, self.feeder_hash = feeder_name, feeder_hash
+        self.load_scale, self.factors = load_scale, factors
+
+    @property
+    def p(self) -> Float[Array, "t n"]:
+        """Net active loads `(T, N)` (MW); built from the factors where factored."""
+        if self.factors is None:
+            return self.dense_p
+        return self.factors.basis @ self.factors.p_weights
+
+    @property
+    def q(self) -> Float[Array, "t n"]:
+        """Net reactive loads `(T, N)` (MVAr); built from the factors where factored."""
+        if self.factors is None:
+            return self.dense_q
+        return self.factors.basis @ self.factors.q_weights
 
     def __check_init__(self):
         t = np.shape(self.step)
-        if np.ndim(self.p) != 2 or np.shape(self.p) != np.shape(self.q):
-            raise ValueError(
-                f"`p` and `q` must be (T, N) arrays of one shape; got {np.shape(self.p)}, "
-                f"{np.shape(self.q)}."
-            )
-        if len(t) != 1 or t[0] != np.shape(self.p)[0]:
-            raise ValueError(f"`step` must have shape ({np.shape(self.p)[0]},); got {t}.")
+        if self.factors is None:
+            if np.ndim(self.dense_p) != 2 or np.shape(self.dense_p) != np.shape(self.dense_q):
+                raise ValueError(f"`p` and `q` must be (T, N) arrays of one shape; got "
+                                 f"{np.shape(self.dense_p)}, {np.shape(self.dense_q)}.")  # fmt: skip
+            for label, a in (("p", self.dense_p), ("q", self.dense_q)):
+                bad = ~np.isfinite(np.asarray(a))
+                if bad.any():
+                    row, col = np.argwhere(bad)[0]
+                    raise ValueError(f"`{label}` holds NaN or inf (row {row}, bus {col}).")
+        rows = np.shape(self.dense_p if self.factors is None else self.factors.basis)[0]
+        if len(t) != 1 or t[0] != rows:
+            raise ValueError(f"`step` must have shape ({rows},); got {t}.")
         if not (int(self.step_seconds) == self.step_seconds and self.step_seconds > 0):
             raise ValueError(f"`step_seconds` must be a positive integer, got {self.step_seconds}.")
-        for label in ("p", "q"):
-            bad = ~np.isfinite(np.asarray(getattr(self, label)))
-            if bad.any():
-                row, col = np.argwhere(bad)[0]
-                raise ValueError(f"`{label}` holds NaN or inf (row {row}, bus {col}).")
         if self.load_scale is not None:
             ls = np.asarray(self.load_scale)
             if ls.ndim != 2 or ls.shape[0] != t[0]:
@@ -79,11 +133,13 @@ class Profiles(eqx.Module):
         return {900: "quarter-hours", 3600: "hours"}.get(int(self.step_seconds), "steps")
 
     def __len__(self) -> int:
-        return int(np.shape(self.p)[0])
+        return int(np.shape(self.step)[0])
 
     @property
     def n_bus(self) -> int:
-        return int(np.shape(self.p)[1])
+        if self.factors is not None:
+            return int(np.shape(self.factors.p_weights)[1])
+        return int(np.shape(self.dense_p)[1])
 
     def times(self) -> np.ndarray:
         """The time stamp of every row (`numpy.datetime64`, seconds)."""
@@ -102,8 +158,27 @@ class Profiles(eqx.Module):
         """The rows selected by `index` (a slice, integer array or boolean mask)."""
         index = np.asarray(index) if not isinstance(index, slice) else index
         scale = None if self.load_scale is None else self.load_scale[index]
+        if self.factors is not None:
+            f = self.factors
+            return Profiles(None, None, self.step[index], self.step_seconds, self.start,
+                            self.feeder_name, self.feeder_hash, scale,
+                            ProfileFactors(f.basis[index], f.p_weights, f.q_weights))  # fmt: skip
         return Profiles(self.p[index], self.q[index], self.step[index], self.step_seconds,
                         self.start, self.feeder_name, self.feeder_hash, scale)  # fmt: skip
+
+    def window(self, start: int, stop: int) -> Profiles:
+        """Rows `start:stop` (the dense view of a stretch of a factored year).
+
+        **Raises:**
+
+        `ValueError` for a window that is empty or outside the rows `0..len - 1`.
+        """
+        n = len(self)
+        if not (isinstance(start, int | np.integer) and isinstance(stop, int | np.integer)
+                and 0 <= start < stop <= n):  # fmt: skip
+            raise ValueError(f"The window [{start}, {stop}) is empty or outside the profiles' "
+                             f"{n} rows [0, {n}).")  # fmt: skip
+        return self.subset(slice(int(start), int(stop)))
 
     def split_weeks(self, every: int = 4, offset: int = 3) -> tuple[Profiles, Profiles]:
         """Split into whole weeks: `(train, test)`, no row in both, every row in one.
@@ -138,14 +213,20 @@ class Profiles(eqx.Module):
         return self.subset(idx)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Save as `.npz` (no pickle), atomically, with a digest of the arrays."""
-        p, q, step = (np.asarray(a) for a in (self.p, self.q, self.step))
+        """Save as `.npz` (no pickle), atomically, with a digest of the arrays (factored
+        profiles keep their factors)."""
+        if self.factors is not None:
+            f = self.factors
+            arrays = dict(basis=f.basis, p_weights=f.p_weights, q_weights=f.q_weights)
+        else:
+            arrays = dict(p=self.dense_p, q=self.dense_q)
+        arrays = {k: np.asarray(a) for k, a in (arrays | {"step": self.step}).items()}
         extra = {} if self.load_scale is None else {"load_scale": np.asarray(self.load_scale)}
         meta = dict(kind="neogrid-profiles", format=FORMAT_VERSION, step_seconds=int(self.step_seconds),
                     start=self.start, feeder_name=self.feeder_name, feeder_hash=self.feeder_hash,
-                    digest=array_digest(p, q, step, *extra.values()),
-                    load_scale=bool(extra))  # fmt: skip
-        atomic_savez(path, meta, p=p, q=q, step=step, **extra)
+                    digest=array_digest(*arrays.values(), *extra.values()),
+                    load_scale=bool(extra), factored=self.factors is not None)  # fmt: skip
+        atomic_savez(path, meta, **arrays, **extra)
 
 
 def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
@@ -160,8 +241,17 @@ def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
 
     `ValueError` for a truncated or corrupted file, or one made for another feeder.
     """
-    meta, (p, q, step, scale) = read_checked(path, "profiles", "neogrid-profiles",
-                                             ("p", "q", "step"), feeder, ("load_scale",))  # fmt: skip
-    return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.asarray(step), int(meta["step_seconds"]),
-                    meta["start"], meta["feeder_name"], meta["feeder_hash"],
-                    None if scale is None else jnp.asarray(scale))  # fmt: skip
+    meta, _ = read_npz(path, "profiles")
+    if meta.get("factored"):
+        meta, (basis, wp, wq, step, scale) = read_checked(
+            path, "profiles", "neogrid-profiles", ("basis", "p_weights", "q_weights", "step"),
+            feeder, ("load_scale",))  # fmt: skip
+        p = q = None
+        factors = ProfileFactors(jnp.asarray(basis), jnp.asarray(wp), jnp.asarray(wq))
+    else:
+        meta, (p, q, step, scale) = read_checked(path, "profiles", "neogrid-profiles",
+                                                 ("p", "q", "step"), feeder, ("load_scale",))  # fmt: skip
+        p, q, factors = jnp.asarray(p), jnp.asarray(q), None
+    return Profiles(p, q, jnp.asarray(step), int(meta["step_seconds"]), meta["start"],
+                    meta["feeder_name"], meta["feeder_hash"],
+                    None if scale is None else jnp.asarray(scale), factors)  # fmt: skip

@@ -364,3 +364,56 @@ def test_pandapower_path_feeder_and_its_bad_inputs(lv, tmp_path):
         ng.grid_by_name(f"pandapower:{tmp_path / 'junk.json'}")
     with pytest.raises(ValueError, match="`profiles` goes with"):
         ng.grid_by_name("ieee33", profiles=tmp_path / "year.csv")
+
+
+def test_factored_year_is_the_dense_aggregation(lv, tmp_path):
+    """`simbench(..., factored=True)`: each relative profile per step and its share at
+    every bus, against the dense aggregation of `get_absolute_values` (to 1e-12 of the
+    largest load); subsets and windows keep the factors and give the same rows."""
+    feeder, dense, _ = lv
+    _, year = ng.simbench(LV, factored=True)
+    assert dense.factors is None and year.factors is not None
+    k = year.factors.basis.shape[1]
+    assert year.factors.p_weights.shape == (k, feeder.n_bus) and k < 40  # low rank
+    scale = float(np.abs(np.asarray(dense.p)).max())
+    for a, b in ((year.p, dense.p), (year.q, dense.q)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * scale)
+    assert (len(year), year.n_bus, year.start) == (len(dense), dense.n_bus, dense.start)
+    train, test = year.split_weeks()
+    assert train.factors is not None and test.factors is not None
+    window = year.window(96 * 100, 96 * 101)
+    assert window.factors is not None and len(window) == 96
+    np.testing.assert_allclose(np.asarray(window.p), np.asarray(dense.p[9600:9696]),
+                               rtol=0, atol=1e-12 * scale)  # fmt: skip
+    year.subset(slice(0, 500)).save(tmp_path / "f.npz")
+    back = ng.load_profiles(tmp_path / "f.npz", feeder)
+    assert back.factors is not None
+    np.testing.assert_array_equal(np.asarray(back.p), np.asarray(year.p[:500]))
+    for start, stop in ((-1, 5), (10, 10), (0, len(year) + 1)):
+        with pytest.raises(ValueError, match="window"):
+            year.window(start, stop)
+    # pandapower's rules in the factored form too: scaling, in_service, storage as load
+    net = copy.deepcopy(lv[2])
+    net.load.loc[net.load.index[:5], "scaling"] = 0.7
+    net.sgen.loc[net.sgen.index[0], "in_service"] = False
+    net.storage.loc[net.storage.index[:2], "scaling"] = 1.3
+    net.load.loc[net.load.index[6], "in_service"] = False
+    f = ng.from_pandapower(net)
+    factors = internal.simbench.factored_year(
+        net, f, internal.pandapower.pandapower_bus_map(net, f)
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import simbench as sb
+
+        ref = ng.profiles_from_pandapower(net, sb.get_absolute_values(net, True), feeder=f)
+    for a, b in (
+        (factors.basis @ factors.p_weights, ref.p),
+        (factors.basis @ factors.q_weights, ref.q),
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * scale)
+    with pytest.raises(ValueError, match="factors"):
+        ng.Profiles(None, None, year.step, 900, year.start, feeder.name, feeder.fingerprint())
+    with pytest.raises(ValueError, match="agree"):
+        ng.ProfileFactors(year.factors.basis, year.factors.p_weights[:, :3],
+                          year.factors.q_weights)  # fmt: skip

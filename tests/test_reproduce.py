@@ -213,10 +213,26 @@ def test_reproduce_quick_cigre_mv(tmp_path):
             im.verify()
 
 
-def test_reproduce_quick_simbench_lv(tmp_path, capfd):
+def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
+    # The year stays factored, as an MV+LV grid's does, and no stage builds its dense
+    # (T, N) arrays: only windows of it (training rows, held-out weeks, days).
+    monkeypatch.setattr(internal.simbench, "DENSE_MAX_BYTES", 0)
+    full = []
+    for name in ("p", "q"):
+        dense = getattr(ng.Profiles, name)
+
+        def guarded(self, dense=dense):
+            if self.factors is not None and len(self) == 35136:
+                full.append(len(self))
+            return dense.fget(self)
+
+        monkeypatch.setattr(ng.Profiles, name, property(guarded))
     out = tmp_path / "lv"
     assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
                  str(out)]) == 0  # fmt: skip
+    assert not full, "a stage built the dense year"
+    monkeypatch.undo()
+    assert internal.spec.resolve_target("simbench:1-LV-rural1--2-sw").profiles.factors is None
     log = capfd.readouterr()
     assert "Running HiGHS" not in log.out + log.err  # no solver banner, no progress redraws
     assert "\r" not in log.out + log.err and len((log.out + log.err).splitlines()) <= 60

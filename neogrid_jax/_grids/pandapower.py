@@ -100,8 +100,11 @@ class _PandapowerImport(NamedTuple):
     bus_map: dict  # pandapower bus index -> feeder bus (fused buses share one)
 
 
-def _kron_reduce_leaves(ydense, parent_all, aux, bus, used):
-    """Eliminate auxiliary leaf buses (open line ends) exactly onto their neighbours."""
+def _kron_reduce_leaves(ysub, parent_all, aux, bus, used) -> np.ndarray:
+    """Eliminate auxiliary leaf buses (open line ends) exactly onto their neighbours: the
+    diagonal of the sparse `ysub` after the elimination (the off-diagonal entries of the
+    remaining buses do not change)."""
+    diag = np.asarray(ysub.diagonal()).copy()
     children_count = np.bincount(parent_all[parent_all >= 0], minlength=len(used))
     for i in aux:
         if children_count[i] != 0:
@@ -112,8 +115,8 @@ def _kron_reduce_leaves(ydense, parent_all, aux, bus, used):
         if abs(bus[used[i], PD]) + abs(bus[used[i], QD]) > 0:
             raise ValueError(f"Auxiliary ppc bus {used[i]} carries load; not supported.")
         p = parent_all[i]
-        ydense[p, p] -= ydense[p, i] * ydense[i, p] / ydense[i, i]
-    return ydense
+        diag[p] -= ysub[p, i] * ysub[i, p] / diag[i]
+    return diag
 
 
 def _series_impedance(y_up, y_down):
@@ -164,19 +167,20 @@ def _import_pandapower(net) -> _PandapowerImport:
     parent_all = radial_parents(len(used), idx[slack], [(idx[a], idx[b]) for a, b in edges],
                                   [names[k] for k in used])  # fmt: skip
     aux = [i for i, k in enumerate(used) if k not in pp_names]
-    ydense = _kron_reduce_leaves(ybus[np.ix_(used, used)].toarray(), parent_all, aux, bus, used)
+    ysub = ybus[used][:, used].tocsr()  # sparse: a dense copy of 10,000 buses is 1.6 GB
+    diag = _kron_reduce_leaves(ysub, parent_all, aux, bus, used)
     s_idx = idx[slack]
     real_nodes = [i for i in range(len(used)) if i not in set(aux) and i != s_idx]
     pos = {i: j for j, i in enumerate(real_nodes)}
     up_of = [s_idx if parent_all[i] == s_idx else parent_all[i] for i in real_nodes]
-    y_up = np.array([ydense[i, u] for i, u in zip(real_nodes, up_of)])
-    y_down = np.array([ydense[u, i] for i, u in zip(real_nodes, up_of)])
+    y_up = np.asarray(ysub[real_nodes, up_of]).ravel().astype(complex)
+    y_down = np.asarray(ysub[up_of, real_nodes]).ravel().astype(complex)
     r, x = _series_impedance(y_up, y_down)
     rows = [used[i] for i in real_nodes]
     fields = dict(
         bus_names=[pp_names[k] for k in rows],
         parent=np.array([-1 if u == s_idx else pos[u] for u in up_of], dtype=np.int64),
-        r=r, x=x, y_diag=np.array([ydense[i, i] for i in real_nodes]), y_up=y_up,
+        r=r, x=x, y_diag=diag[real_nodes].astype(complex), y_up=y_up,
         y_down=y_down, p_nom=bus[rows, PD].real.astype(np.float64),
         q_nom=bus[rows, QD].real.astype(np.float64), base_mva=base_mva,
         v0=float(bus[slack, VM].real), v0_angle=float(np.deg2rad(bus[slack, VA].real)),

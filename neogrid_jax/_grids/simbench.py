@@ -4,11 +4,30 @@ from __future__ import annotations
 
 import warnings
 
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
 from .._checks import check_positive
 from .._errors import renamed
-from .._profiles import STEP_SECONDS, Profiles
-from .pandapower import _aggregate, _check_statics, _element_frames, _sgen_feeder
+from .._profiles import STEP_SECONDS, ProfileFactors, Profiles
+from .pandapower import (
+    COLUMNS,
+    ELEMENTS,
+    _aggregate,
+    _check_elements,
+    _check_statics,
+    _element_frames,
+    _sgen_feeder,
+)
 from .radial import Feeder
+
+# Above this size the dense year (p and q, float64) is not built: the profiles stay
+# factored (a SimBench MV grid's year is 54 MB dense; an MVLV grid's 3 GB).
+DENSE_MAX_BYTES = 256 * 2**20
+# The relative profiles of each element kind's columns (simbench's get_absolute_values).
+PROFILE_TABLES = {("load", "p_mw"): ("load", "_pload"), ("load", "q_mvar"): ("load", "_qload"),
+                  ("sgen", "p_mw"): ("renewables", ""), ("storage", "p_mw"): ("storage", "")}  # fmt: skip
 
 SIMBENCH_INSTALL = 'pip install "neogrid-jax[simbench]"'
 
@@ -36,8 +55,87 @@ def simbench_net(code: str):
         return sb.get_simbench_net(code)
 
 
-def simbench(code: str, *, var_ratio: float = 0.44,
-             q_ratio: float | None = None) -> tuple[Feeder, Profiles]:  # fmt: skip
+def _relative(net, kind: str, col: str):
+    """The relative profiles of `(kind, col)` (time x profile name), or `None`."""
+    if (kind, col) not in PROFILE_TABLES:
+        return None, ""
+    table, suffix = PROFILE_TABLES[(kind, col)]
+    frames = [net.profiles[t] for t in ((table,) if table != "renewables"
+                                        else ("powerplants", "renewables")) if t in net.profiles]  # fmt: skip
+    if not frames:
+        return None, suffix
+    return pd.concat([f.drop(columns="time", errors="ignore") for f in frames], axis=1), suffix
+
+
+def factored_year(net, feeder: Feeder, bus_map: dict) -> ProfileFactors:
+    """The year of a SimBench net in factored form (see [`neogrid_jax.ProfileFactors`][]):
+    `p_bus(t) = sum_e sign_e scaling_e active_e rel_{profile_e}(t) value_e`, as
+    `simbench.get_absolute_values` and the dense aggregation compute it, with one basis
+    column per relative profile in use and one constant column (elements without a
+    profile, and columns without profiles, keep their static value)."""
+    if len(net.gen) and bool(net.gen.in_service.any()):
+        raise ValueError("Profiles for 'gen' elements are not supported (only "
+                         f"{', '.join(ELEMENTS)}); remove them from the network.")  # fmt: skip
+    in_service_bus = set(net.bus.index[net.bus.in_service].tolist())
+    columns: dict[tuple[str, str], int] = {("const", ""): 0}
+    series = [None]
+    entries = {c: [] for c in COLUMNS}  # (basis column, bus, weight x value)
+    for kind, sign in ELEMENTS.items():
+        tab = net[kind]
+        if len(tab) == 0:
+            continue
+        target = np.array([bus_map.get(int(b), -1) for b in tab.bus])
+        active = tab.in_service.to_numpy(bool) & tab.bus.isin(in_service_bus).to_numpy()
+        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)
+        keep = (target >= 0) & (weight != 0)
+        profiled = {}
+        for col in COLUMNS:
+            rel, suffix = _relative(net, kind, col)
+            names = tab["profile"] if rel is not None and "profile" in tab else None
+            has = np.zeros(len(tab), bool) if names is None else names.notna().to_numpy()
+            if has.any():
+                wanted = (names[has] + suffix).tolist()
+                missing = sorted(set(wanted) - set(rel.columns))
+                if missing:
+                    raise ValueError(f"`net.{kind}` profiles {missing[:5]} are missing in "
+                                     "`net.profiles`.")  # fmt: skip
+            profiled[col] = pd.DataFrame(columns=tab.index[has])
+            value = tab[col].to_numpy(float)
+            for e in np.nonzero(keep)[0]:
+                key = ("const", "")
+                if has[e]:
+                    key = (kind + col, names.iloc[e] + suffix)
+                    if key not in columns:
+                        columns[key] = len(series)
+                        series.append(rel[key[1]].to_numpy(float))
+                entries[col].append((columns[key], target[e], weight[e] * value[e]))
+        _check_elements(net, {(kind, c): f for c, f in profiled.items()}, kind, tab, target,
+                        in_service_bus)  # fmt: skip
+    n_t = len(next(s for s in series[1:])) if len(series) > 1 else 1
+    basis = np.stack([np.ones(n_t)] + series[1:], axis=1)
+    weights = {}
+    for col in COLUMNS:
+        w = np.zeros((basis.shape[1], feeder.n_bus))
+        if entries[col]:
+            k, b, x = (np.array(a) for a in zip(*entries[col]))
+            np.add.at(w, (k.astype(np.int64), b.astype(np.int64)), x)
+        weights[col] = w
+    return ProfileFactors(jnp.asarray(basis), jnp.asarray(weights["p_mw"]),
+                          jnp.asarray(weights["q_mvar"]))  # fmt: skip
+
+
+def _start(net) -> str:
+    start = "2016-01-01T00:00"
+    if "load" in net.profiles and "time" in net.profiles["load"]:
+        first = str(net.profiles["load"]["time"].iloc[0])  # "01.01.2016 00:00"
+        day, month, rest = first.split(".", 2)
+        year, clock = rest.split(" ")
+        start = f"{year}-{month}-{day}T{clock}"
+    return start
+
+
+def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None,
+             factored: bool | None = None) -> tuple[Feeder, Profiles]:  # fmt: skip
     """A SimBench grid and its year of load, PV, wind and storage profiles.
 
     The grid must be radial once its open switches are out. DERs: one inverter at every
@@ -50,6 +148,13 @@ def simbench(code: str, *, var_ratio: float = 0.44,
     - `code`: a SimBench code, e.g. `"1-MV-rural--2-sw"` or `"1-LV-rural1--2-sw"`.
     - `var_ratio`: var capability per MVA of generation (0.44 for Category B).
     - `q_ratio`: the deprecated old name of `var_ratio`.
+    - `factored`: keep the year in its exact factored form
+        ([`neogrid_jax.ProfileFactors`][]: each relative profile per step, and its share at
+        every bus) instead of dense `(T, N)` arrays. Default: factored where the dense year
+        would exceed 256 MiB (the MV+LV grids; the dense year of `1-MVLV-rural-all-2-sw`
+        is 3 GB), dense otherwise (so the small grids' numbers stay those of the dense
+        aggregation, to the bit). A window of a factored year is `profiles.subset(rows)`
+        or `profiles.window(start, stop)`, and its `p`, `q` are dense.
 
     **Returns:**
 
@@ -69,15 +174,20 @@ def simbench(code: str, *, var_ratio: float = 0.44,
         feeder, bus_map = _sgen_feeder(net, f"simbench:{code}", var_ratio)
     except (ValueError, KeyError) as e:
         raise ValueError(f"SimBench grid {code!r} cannot be used: {e}") from e
+    _check_statics(net)
+    n_t = len(net.profiles["load"]) if "load" in net.profiles else 0
+    if factored is None:
+        factored = 2 * 8 * n_t * feeder.n_bus > DENSE_MAX_BYTES
+    if factored:
+        try:
+            factors = factored_year(net, feeder, bus_map)
+        except (ValueError, KeyError) as e:
+            raise ValueError(f"SimBench grid {code!r} cannot be used: {e}") from e
+        steps = factors.basis.shape[0]
+        return feeder, Profiles(None, None, jnp.arange(steps), STEP_SECONDS, _start(net),
+                                feeder.name, feeder.fingerprint(), factors=factors)  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
-    start = "2016-01-01T00:00"
-    if "load" in net.profiles and "time" in net.profiles["load"]:
-        first = str(net.profiles["load"]["time"].iloc[0])  # "01.01.2016 00:00"
-        day, month, rest = first.split(".", 2)
-        year, clock = rest.split(" ")
-        start = f"{year}-{month}-{day}T{clock}"
     frames = _element_frames(net, absolute)
-    _check_statics(net)
-    return feeder, _aggregate(net, frames, feeder, bus_map, start, STEP_SECONDS)
+    return feeder, _aggregate(net, frames, feeder, bus_map, _start(net), STEP_SECONDS)

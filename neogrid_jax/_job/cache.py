@@ -62,7 +62,12 @@ def _code_digest() -> str:
 def _profiles_digest(profiles: Profiles | None) -> str | None:
     if profiles is None:
         return None
-    arrays = (np.asarray(profiles.p), np.asarray(profiles.q), np.asarray(profiles.step))
+    if profiles.factors is not None:  # the factors: never the dense year of a large grid
+        f = profiles.factors
+        arrays = (np.asarray(f.basis), np.asarray(f.p_weights), np.asarray(f.q_weights),
+                  np.asarray(profiles.step))  # fmt: skip
+    else:
+        arrays = (np.asarray(profiles.p), np.asarray(profiles.q), np.asarray(profiles.step))
     if profiles.load_scale is not None:
         arrays += (np.asarray(profiles.load_scale),)
     return json_digest(dict(arrays=array_digest(*arrays), start=profiles.start,

@@ -164,8 +164,9 @@ def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) ->
     year = run.target.profiles
 
     def pq(idx):  # (p, q), and each element's load multiplier where the year has them
-        out = (np.asarray(year.p)[idx], np.asarray(year.q)[idx])
-        return out if year.load_scale is None else (*out, np.asarray(year.load_scale)[idx])
+        rows = year.subset(idx)  # a factored year builds only these rows
+        out = (np.asarray(rows.p), np.asarray(rows.q))
+        return out if rows.load_scale is None else (*out, np.asarray(rows.load_scale))
 
     hot = int(np.argmax(_uncontrolled_vmax(run.feeder, year.subset(sel["vvo"]), "VVO")))
     n_hot = len(sel["vvo"]) - run.settings["vvo_random_steps"]
