@@ -150,7 +150,7 @@ def own_pvsystems(days):
         idx = np.asarray(test.step)[: 24 * days]  # the first held-out days
         print(f"## Own PVSystems: IEEE 13 with {feeder.n_der} DER sites on 3 PVSystems, "
               f"{len(idx)} held-out hours of IEEE 123's year\n")  # fmt: skip
-        der_p = ngi.opendss.opendss_year(master, feeder)["der_p"][idx] * 1e3
+        der_p = np.asarray(year.der_p)[idx] * 1e3
         ours_kw = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
         theirs_kw = ngi.opendss.opendss_control(
             master, ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],

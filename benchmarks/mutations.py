@@ -779,6 +779,58 @@ MUTATIONS = [
         "tests/test_field.py -k own_pvsystems_in",
     ),
     (
+        "scale: the job builds the dense year for its scenario rows",
+        "neogrid_jax/_job/reproduce.py",
+        [
+            (
+                "        rows = year.subset(idx)  # a factored year builds only these rows",
+                "        rows, idx_ = year, idx",
+            ),
+            (
+                "        out = (np.asarray(rows.p), np.asarray(rows.q))",
+                "        out = (np.asarray(rows.p)[idx_], np.asarray(rows.q)[idx_])",
+            ),
+            (
+                "        return out if rows.load_scale is None else (*out, np.asarray(rows.load_scale))",
+                "        return out if rows.load_scale is None else (*out, np.asarray(rows.load_scale)[idx_])",
+            ),
+        ],
+        "tests/test_reproduce.py -k quick_simbench_lv",
+    ),
+    (
+        "scale: factored year without the elements' scaling",
+        "neogrid_jax/_grids/simbench.py",
+        [
+            (
+                "        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)",
+                "        weight = np.where(active, sign, 0.0)",
+            )
+        ],
+        "tests/test_profiles.py -k factored",
+    ),
+    (
+        "scale: a factored subset drops its rows' basis",
+        "neogrid_jax/_profiles.py",
+        [
+            (
+                "                            ProfileFactors(f.basis[index], f.p_weights, f.q_weights))",
+                "                            ProfileFactors(f.basis[: len(self.step[index])], f.p_weights, f.q_weights))",
+            )
+        ],
+        "tests/test_profiles.py -k factored",
+    ),
+    (
+        "scale: the sparse Kron reduction reads the updated pivot of the wrong bus",
+        "neogrid_jax/_grids/pandapower.py",
+        [
+            (
+                "        diag[p] -= ysub[p, i] * ysub[i, p] / diag[i]",
+                "        diag[p] -= ysub[p, i] * ysub[i, p] / diag[p]",
+            )
+        ],
+        "tests/test_feeder.py",
+    ),
+    (
         "field: pandapower DERControllers without the step's active power",
         "neogrid_jax/_field.py",
         [

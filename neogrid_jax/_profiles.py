@@ -67,6 +67,9 @@ class Profiles(eqx.Module):
         models. `None` where `p`, `q` are the whole story.
     - `factors`: a [`neogrid_jax.ProfileFactors`][] in place of dense `p`, `q` (then
         pass `p = q = None`), or `None`.
+    - `der_p`: each DER's active power per row (MW), `(T, d)`, where the source knows it
+        apart from the loads (an OpenDSS circuit's PV; it is already in `p`, subtracted at
+        the DER's port), else `None`.
     """
 
     dense_p: Float[Array, "t n"] | None
@@ -78,15 +81,16 @@ class Profiles(eqx.Module):
     feeder_hash: str = eqx.field(static=True)
     load_scale: Float[Array, "t l"] | None = None
     factors: ProfileFactors | None = None
+    der_p: Float[Array, "t d"] | None = None
 
     def __init__(self, p, q, step, step_seconds, start, feeder_name, feeder_hash,
-                 load_scale=None, factors=None):  # fmt: skip
+                 load_scale=None, factors=None, der_p=None):  # fmt: skip
         if (factors is None) == (p is None or q is None):
             raise ValueError("Give dense `p` and `q`, or `factors` (with `p = q = None`).")
         self.dense_p, self.dense_q, self.step = p, q, step
         self.step_seconds, self.start = step_seconds, start
         self.feeder_name, self.feeder_hash = feeder_name, feeder_hash
-        self.load_scale, self.factors = load_scale, factors
+        self.load_scale, self.factors, self.der_p = load_scale, factors, der_p
 
     @property
     def p(self) -> Float[Array, "t n"]:
@@ -118,6 +122,10 @@ class Profiles(eqx.Module):
             raise ValueError(f"`step` must have shape ({rows},); got {t}.")
         if not (int(self.step_seconds) == self.step_seconds and self.step_seconds > 0):
             raise ValueError(f"`step_seconds` must be a positive integer, got {self.step_seconds}.")
+        if self.der_p is not None:
+            dp = np.asarray(self.der_p)
+            if dp.ndim != 2 or dp.shape[0] != t[0] or not np.all(np.isfinite(dp)):
+                raise ValueError(f"`der_p` must be finite, of shape ({t[0]}, d), got {dp.shape}.")
         if self.load_scale is not None:
             ls = np.asarray(self.load_scale)
             if ls.ndim != 2 or ls.shape[0] != t[0]:
@@ -158,13 +166,14 @@ class Profiles(eqx.Module):
         """The rows selected by `index` (a slice, integer array or boolean mask)."""
         index = np.asarray(index) if not isinstance(index, slice) else index
         scale = None if self.load_scale is None else self.load_scale[index]
+        der_p = None if self.der_p is None else self.der_p[index]
         if self.factors is not None:
             f = self.factors
             return Profiles(None, None, self.step[index], self.step_seconds, self.start,
                             self.feeder_name, self.feeder_hash, scale,
-                            ProfileFactors(f.basis[index], f.p_weights, f.q_weights))  # fmt: skip
+                            ProfileFactors(f.basis[index], f.p_weights, f.q_weights), der_p)  # fmt: skip
         return Profiles(self.p[index], self.q[index], self.step[index], self.step_seconds,
-                        self.start, self.feeder_name, self.feeder_hash, scale)  # fmt: skip
+                        self.start, self.feeder_name, self.feeder_hash, scale, None, der_p)  # fmt: skip
 
     def window(self, start: int, stop: int) -> Profiles:
         """Rows `start:stop` (the dense view of a stretch of a factored year).
@@ -221,11 +230,12 @@ class Profiles(eqx.Module):
         else:
             arrays = dict(p=self.dense_p, q=self.dense_q)
         arrays = {k: np.asarray(a) for k, a in (arrays | {"step": self.step}).items()}
-        extra = {} if self.load_scale is None else {"load_scale": np.asarray(self.load_scale)}
+        extra = {k: np.asarray(a) for k, a in (("load_scale", self.load_scale),
+                                                ("der_p", self.der_p)) if a is not None}  # fmt: skip
         meta = dict(kind="neogrid-profiles", format=FORMAT_VERSION, step_seconds=int(self.step_seconds),
                     start=self.start, feeder_name=self.feeder_name, feeder_hash=self.feeder_hash,
                     digest=array_digest(*arrays.values(), *extra.values()),
-                    load_scale=bool(extra), factored=self.factors is not None)  # fmt: skip
+                    load_scale="load_scale" in extra, factored=self.factors is not None)  # fmt: skip
         atomic_savez(path, meta, **arrays, **extra)
 
 
@@ -242,16 +252,20 @@ def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
     `ValueError` for a truncated or corrupted file, or one made for another feeder.
     """
     meta, _ = read_npz(path, "profiles")
+    optional = ("load_scale", "der_p")
     if meta.get("factored"):
-        meta, (basis, wp, wq, step, scale) = read_checked(
+        meta, (basis, wp, wq, step, scale, der_p) = read_checked(
             path, "profiles", "neogrid-profiles", ("basis", "p_weights", "q_weights", "step"),
-            feeder, ("load_scale",))  # fmt: skip
+            feeder, optional)  # fmt: skip
         p = q = None
         factors = ProfileFactors(jnp.asarray(basis), jnp.asarray(wp), jnp.asarray(wq))
     else:
-        meta, (p, q, step, scale) = read_checked(path, "profiles", "neogrid-profiles",
-                                                 ("p", "q", "step"), feeder, ("load_scale",))  # fmt: skip
+        meta, (p, q, step, scale, der_p) = read_checked(path, "profiles", "neogrid-profiles",
+                                                        ("p", "q", "step"), feeder, optional)  # fmt: skip
         p, q, factors = jnp.asarray(p), jnp.asarray(q), None
+
+    def arr(a):
+        return None if a is None else jnp.asarray(a)
+
     return Profiles(p, q, jnp.asarray(step), int(meta["step_seconds"]), meta["start"],
-                    meta["feeder_name"], meta["feeder_hash"],
-                    None if scale is None else jnp.asarray(scale), factors)  # fmt: skip
+                    meta["feeder_name"], meta["feeder_hash"], arr(scale), factors, arr(der_p))  # fmt: skip

@@ -179,6 +179,9 @@ def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_pa
     year.subset(slice(0, 48)).save(tmp_path / "y.npz")
     back = ng.load_profiles(tmp_path / "y.npz", feeder)
     np.testing.assert_array_equal(np.asarray(back.load_scale), np.asarray(year.load_scale[:48]))
+    np.testing.assert_array_equal(np.asarray(back.der_p), np.asarray(year.der_p[:48]))
+    np.testing.assert_allclose(np.asarray(year.der_p), expected[:, None] * pmpp[None, :],
+                               rtol=1e-12)  # fmt: skip
     with pytest.raises(ValueError, match="no yearly or daily load shape"):
         ng.profiles_from_opendss(ng.ieee13())
 
@@ -258,7 +261,7 @@ def test_own_pvsystems_give_the_year_their_own_output(pv13):
     feeder = ng.from_opendss(pv13)
     assert feeder.der_elements == ("pvsystem.pv1", *["pvsystem.pv3"] * 3, "pvsystem.pvd")
     year = ng.profiles_from_opendss(feeder, pv13)
-    der_p = ngi.opendss.opendss_year(pv13, feeder)["der_p"] * 1e3  # kW per site
+    der_p = np.asarray(year.der_p) * 1e3  # kW per site
     ours = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
     theirs = ngi.opendss.opendss_control(
         pv13, ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],

@@ -905,7 +905,8 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
     **Returns:**
 
     A [`neogrid_jax.Profiles`][] with `load_scale` `(T, L)` (each load element's
-    multiplier per step) and `p`, `q` the per-port net loads at nominal voltage: the
+    multiplier per step), `der_p` `(T, d)` (each DER's PV, MW) and `p`, `q` the per-port
+    net loads at nominal voltage: the
     elements' change `(scale - 1) S0` at the ports they draw from, minus each DER's PV at
     its port (what a surrogate sees; the exact power flow and closed loop, given
     `load_scale`, scale the elements with their own models instead). Steps run from
@@ -941,4 +942,4 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
     np.add.at(p.T, np.asarray(feeder.der_port), -year["der_p"].T)
     return Profiles(jnp.asarray(p), jnp.asarray(q), jnp.arange(scale.shape[0]),
                     year["step_seconds"], YEAR_START, feeder.name, feeder.fingerprint(),
-                    jnp.asarray(scale))  # fmt: skip
+                    jnp.asarray(scale), der_p=jnp.asarray(year["der_p"]))  # fmt: skip
