@@ -813,8 +813,8 @@ MUTATIONS = [
         "neogrid_jax/_profiles.py",
         [
             (
-                "                            ProfileFactors(f.basis[index], f.p_weights, f.q_weights))",
-                "                            ProfileFactors(f.basis[: len(self.step[index])], f.p_weights, f.q_weights))",
+                "ProfileFactors(f.basis[index], f.p_weights, f.q_weights), der_p)",
+                "ProfileFactors(f.basis[: len(self.step[index])], f.p_weights, f.q_weights), der_p)",
             )
         ],
         "tests/test_profiles.py -k factored",
