@@ -123,7 +123,8 @@ def own_pvsystems(days):
     (cut-in 10 %), a three-phase one derated by temperature (P-TCurve on a daily TShape,
     %Pmpp 95) and a line-to-line one on the two-phase bus 646. The PV read into the year
     against OpenDSS's own PVSystem output, then OpenDSS's yearly loop with the exported
-    script (which replaces each PVSystem by one per site) against the library."""
+    script (the single-phase PVSystems controlled in place, the three-phase one replaced
+    by one PVSystem per site) against the library."""
     import tempfile
 
     folder = ng.circuit_path("ieee123").parent

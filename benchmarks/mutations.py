@@ -831,6 +831,17 @@ MUTATIONS = [
         "tests/test_feeder.py",
     ),
     (
+        "field: an own PVSystem controlled in place keeps the circuit's rounded kV",
+        "neogrid_jax/_field.py",
+        [
+            (
+                'f"Edit {el.name} enabled=yes kV={float(kv[k])!r} {rating}"',
+                'f"Edit {el.name} enabled=yes {rating}"',
+            )
+        ],
+        "tests/test_field.py -k own_pvsystems_in",
+    ),
+    (
         "field: pandapower DERControllers without the step's active power",
         "neogrid_jax/_field.py",
         [

@@ -171,6 +171,18 @@ def _dss_names(feeder: MultiphaseFeeder) -> list[str]:
     return [f"ng_{n.replace('.', '_')}" for n in feeder.der_names]
 
 
+def _pv_names(feeder: MultiphaseFeeder, own: bool) -> list[str]:
+    """Per site, the PVSystem its InvControl drives: the circuit's own single-phase
+    PVSystem, controlled in place (`own`, sites on the circuit's PVSystems), else the
+    script's new one."""
+    names = _dss_names(feeder)
+    elements = list(feeder.der_elements)
+    if not own or not elements:
+        return names
+    return [e.split(".", 1)[1] if e.startswith("pvsystem.") and elements.count(e) == 1 else n
+            for n, e in zip(names, elements)]  # fmt: skip
+
+
 def _mon_bus(feeder: MultiphaseFeeder, site: str) -> str:
     """`monBus` for a line-to-line site `"bus.p.q"`: the engine's InvControl reads a
     monitored bus's nodes by their positions on the bus (its `GetRef`), not by their
@@ -211,13 +223,17 @@ def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
 
     Where the DER sites are load nodes (the packaged IEEE feeders), each site's PVSystem
     is new, rated `pmpp_kw`, its output set by `irradiance` per step. Where they are the
-    circuit's own PVSystems (`feeder.der_elements`), the script disables each of them and
-    puts one single-phase PVSystem per site in its place (a three-phase element is three
-    sites, each with a third of it), carrying the element's own PV model: its `Pmpp`
-    share, `irradiance`, `yearly` / `daily` shapes, temperatures and `P-TCurve`, and its
-    active power limits (`%Pmpp` and its kVA, as `%Pmpp`) and cut-in, re-expressed for the
-    new kVA. Its active power is then the element's, step by step, as
-    [`neogrid_jax.profiles_from_opendss`][] reads it.
+    circuit's own PVSystems (`feeder.der_elements`), a single-phase one is controlled in
+    place: the script edits its `kV`, `kVA` (raised so that no var is curtailed),
+    `kvarMax`, its active power limits (its kVA limit moved into `%Pmpp`) and its cut-in
+    (re-expressed for the new kVA), so that its active power stays its own, step by step.
+    A multi-phase one is several sites with rules of their own: the script disables it
+    and puts one single-phase PVSystem per phase in its place, each with its share of
+    `Pmpp` and the element's `irradiance`, `yearly` / `daily` shapes, temperatures and
+    `P-TCurve`. Either way each site's active power is what
+    [`neogrid_jax.profiles_from_opendss`][] reads. Every site's PVSystem gets `Vminpu=0.5`
+    and `Vmaxpu=1.5`, so that it stays a constant-power injection, as the library models
+    it (OpenDSS's default 0.9 / 1.1 turns it into an impedance outside that band).
 
     **Arguments:**
 
@@ -270,6 +286,7 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
         "V4 and above.",
     ]
     done = set()
+    controlled = _pv_names(feeder, pv is not None)
     for k, name in enumerate(_dss_names(feeder)):
         site = feeder.der_names[k]
         ll = site.count(".") == 2
@@ -291,22 +308,26 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
             shapes = " ".join(f"{key}={v}" for key, v in (
                 ("yearly", el.yearly), ("daily", el.daily), ("Tyearly", el.tyearly),
                 ("Tdaily", el.tdaily), ("P-TCurve", el.pt_curve)) if v not in ("", "none"))  # fmt: skip
-            lines += [f"! {site}: {'' if n == 1 else f'one of {n} phases of '}the circuit's "
-                      f"{el.name}, which this script replaces"]  # fmt: skip
-            if elements[k] not in done:
-                done.add(elements[k])
-                lines.append(f"Edit {el.name} enabled=no")
-            lines += [f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
-                      head + f"Pmpp={el.pmpp / n!r} irradiance={el.irradiance!r} {shapes} "
-                      f"temperature={el.temperature!r} %Pmpp={100.0 * cap / el.pmpp!r} "
-                      f"kVA={kva!r} kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} "
-                      f"%cutin={cut!r} %cutout={cut!r} VarFollowInverter=no Vminpu=0.5 "
-                      "Vmaxpu=1.5"]  # fmt: skip
+            rating = (f"%Pmpp={100.0 * cap / el.pmpp!r} kVA={kva!r} kvarMax={float(q_bar[k])!r} "
+                      f"kvarMaxAbs={float(q_bar[k])!r} %cutin={cut!r} %cutout={cut!r} "
+                      "VarFollowInverter=no Vminpu=0.5 Vmaxpu=1.5")  # fmt: skip
+            curve = f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]"
+            if n == 1:  # the circuit's own single-phase PVSystem, controlled in place
+                lines += [f"! {site}: the circuit's {el.name}, controlled in place", curve,
+                          f"Edit {el.name} enabled=yes kV={float(kv[k])!r} {rating}"]  # fmt: skip
+            else:  # one element, several sites with rules of their own: one PVSystem each
+                lines.append(f"! {site}: one of {n} phases of the circuit's {el.name}, which "
+                             "this script replaces")  # fmt: skip
+                if elements[k] not in done:
+                    done.add(elements[k])
+                    lines.append(f"Edit {el.name} enabled=no")
+                lines += [curve, head + f"Pmpp={el.pmpp / n!r} irradiance={el.irradiance!r} "
+                          f"{shapes} temperature={el.temperature!r} {rating}"]  # fmt: skip
         # A delta PVSystem's InvControl reads its first node to ground in this engine;
         # monitoring the phase pair itself (its base in volts) gives the port voltage.
         mon = ll and f" monBus=[{_mon_bus(feeder, site)}] MonBusesVbase=[{1e3 * float(kv[k])!r}]"
         lines.append(
-            f"New InvControl.{name} DERList=[PVSystem.{name}] Mode=VOLTVAR "
+            f"New InvControl.{name} DERList=[PVSystem.{controlled[k]}] Mode=VOLTVAR "
             f"vvc_curve1={name}_vv RefReactivePower=VARMAX voltage_curvex_ref=rated "
             f"deltaQ_factor={DSS_DELTA_Q} VarChangeTolerance={DSS_VAR_TOL} "
             f"VoltageChangeTolerance={DSS_VOLT_TOL} hysteresis_offset=0" + (mon or "")
@@ -531,7 +552,7 @@ def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, pat
     if steps.ndim != 1 or np.any(steps < 0):
         raise ValueError("`steps` must be non-negative indices into the year, got "
                          f"{np.asarray(steps).tolist()!r}.")  # fmt: skip
-    names = _dss_names(feeder)
+    names = _pv_names(feeder, pv_shape is None)
     if script is None and pv_shape is not None:  # every site's PV follows `pv_shape`
         script = _script(rule, feeder, pmpp_kw=pmpp_kw, label="rule", pv=None)
     elif script is None:

@@ -292,6 +292,8 @@ def test_own_pvsystems_in_opendss_yearly_loop(pv13):
     assert 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g)).max() <= 1e-4
     script = ng.invcontrol_script(rule, feeder, circuit=pv13)
     assert script.count("Edit pvsystem.") == 3 and script.count("New InvControl.") == 5
+    assert "DERList=[PVSystem.pv1]" in script and "DERList=[PVSystem.pvd]" in script  # in place
+    assert "Edit pvsystem.pv3 enabled=no" in script  # three-phase: one PVSystem per site
     with pytest.raises(ValueError, match="circuit"):
         ng.invcontrol_script(rule, feeder)  # not packaged: the circuit is needed
     with pytest.raises(ValueError, match="steps"):
