@@ -7,13 +7,19 @@ For every JAX backend found (`cpu`, and `gpu` with `pip install ".[cuda]"`), wit
 - one DEQ training step (loss and adjoint gradient of the NN-surrogate closed loop) at
   B = 256 and B = 4,096 scenarios;
 - the SimBench MV year (35,136 quarter-hours, 94 DERs) through the exact AC closed loop
-  with the IEEE 1547 default rule (skipped without the `simbench` package).
+  with the IEEE 1547 default rule (skipped without the `simbench` package);
+- a whole grid, `1-MVLV-rural-all-2-sw` (5,478 buses, 956 DERs, its year factored): one
+  week through the exact closed loop on every backend, and on a GPU the whole year in
+  windows of 61 days (282 s on 2 CPU cores; the goal is 30 s). Skipped with `--quick`
+  or `--no-mvlv`.
 
 Each timing is the best of `--repeats` runs after a compiling warm-up. Writes JSON with
 the devices, versions and figures (`--out`, default `results/gpu_check.json`) and prints
-a Markdown table. About 2 minutes on 2 CPU cores without a GPU.
+a Markdown table. About 2 minutes on 2 CPU cores without a GPU, plus about 2 minutes for
+the MV+LV week (most of it compiling).
 
     python benchmarks/gpu_check.py [--out results/gpu_check.json] [--repeats 3] [--quick]
+                                   [--no-mvlv]
 """
 
 import argparse
@@ -50,6 +56,30 @@ def backends():
         except RuntimeError:
             pass
     return found
+
+
+MVLV = "1-MVLV-rural-all-2-sw"
+MVLV_WINDOW = 96 * 61  # rows solved together: the year in six windows
+
+
+def mvlv(device, grid, whole_year):
+    """The MV+LV grid's first week, and (`whole_year`) its year in windows, through the
+    exact closed loop on `device` (seconds, after a compiling warm-up of each size)."""
+    feeder, year = grid
+    rule = ng.ieee1547_default(feeder)
+
+    def solve(rows):
+        pp, qq = (jax.device_put(jnp.asarray(x), device) for x in (rows.p, rows.q))
+        return ng.closed_loop("ac", feeder, rule, pp, qq, throw=False, chunk_size=4096).v
+
+    out = {"mvlv_week_closed_loop_s": best_time(lambda: solve(year.window(0, 672)), 1)}
+    if whole_year:
+        jax.block_until_ready(solve(year.window(0, MVLV_WINDOW)))  # compile the window size
+        t0 = time.perf_counter()
+        for start in range(0, len(year), MVLV_WINDOW):
+            jax.block_until_ready(solve(year.window(start, min(start + MVLV_WINDOW, len(year)))))
+        out["mvlv_year_closed_loop_s"] = time.perf_counter() - t0
+    return out
 
 
 def workloads(quick):
@@ -105,14 +135,20 @@ def main():
     ap.add_argument("--out", default="results/gpu_check.json")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    ap.add_argument("--no-mvlv", action="store_true", help="skip the MV+LV grid")
     args = ap.parse_args()
     t0 = time.perf_counter()
     wl = workloads(args.quick)
+    grid = None
+    if not (args.quick or args.no_mvlv or wl[-1] is None):
+        grid = ng.simbench(MVLV)
     found = backends()
     figures = {}
     for name, device in found.items():
         with jax.default_device(device):
             figures[name] = measure(device, wl, args.repeats, args.quick)
+            if grid is not None:
+                figures[name] |= mvlv(device, grid, whole_year=name != "cpu")
         print(f"[{name}] {device.device_kind}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     result = dict(
         devices={k: dict(platform=d.platform, kind=d.device_kind) for k, d in found.items()},
