@@ -119,11 +119,12 @@ def json_digest(record: dict) -> str:
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None,
+def read_checked(path, what: str, kind: str, names, feeder=None,
                  optional: tuple[str, ...] = ()):  # fmt: skip
     """Read a neogrid-jax `.npz` of `kind`: its arrays `names` (and those of `optional`
     present in the file) must match the metadata's digest, and (if `feeder` is given) it
-    must have been made for that feeder.
+    must have been made for that feeder. `names` is a tuple, or a function of the
+    metadata giving one (a file whose layout its metadata names: the file is read once).
 
     **Returns:**
 
@@ -138,6 +139,8 @@ def read_checked(path, what: str, kind: str, names: tuple[str, ...], feeder=None
     meta, arrays = read_npz(path, what)
     if meta.get("kind") != kind:
         raise ValueError(f"{str(path)!r} is not a neogrid-jax {what} (kind={meta.get('kind')!r}).")
+    if callable(names):
+        names = names(meta)
     try:
         out = [arrays[k] for k in names]
     except KeyError as e:

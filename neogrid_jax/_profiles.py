@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._io import array_digest, atomic_savez, read_checked, read_npz
+from ._io import array_digest, atomic_savez, read_checked
 
 FORMAT_VERSION = 1
 STEP_SECONDS = 900  # SimBench's quarter-hours
@@ -251,18 +251,20 @@ def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
 
     `ValueError` for a truncated or corrupted file, or one made for another feeder.
     """
-    meta, _ = read_npz(path, "profiles")
-    optional = ("load_scale", "der_p")
+
+    def layout(meta):
+        return ("basis", "p_weights", "q_weights", "step") if meta.get("factored") else (
+            "p", "q", "step")  # fmt: skip
+
+    meta, arrays = read_checked(path, "profiles", "neogrid-profiles", layout, feeder,
+                                ("load_scale", "der_p"))  # fmt: skip
+    *main, step, scale, der_p = arrays
     if meta.get("factored"):
-        meta, (basis, wp, wq, step, scale, der_p) = read_checked(
-            path, "profiles", "neogrid-profiles", ("basis", "p_weights", "q_weights", "step"),
-            feeder, optional)  # fmt: skip
         p = q = None
-        factors = ProfileFactors(jnp.asarray(basis), jnp.asarray(wp), jnp.asarray(wq))
+        factors = ProfileFactors(*(jnp.asarray(a) for a in main))
     else:
-        meta, (p, q, step, scale, der_p) = read_checked(path, "profiles", "neogrid-profiles",
-                                                        ("p", "q", "step"), feeder, optional)  # fmt: skip
-        p, q, factors = jnp.asarray(p), jnp.asarray(q), None
+        p, q = (jnp.asarray(a) for a in main)
+        factors = None
 
     def arr(a):
         return None if a is None else jnp.asarray(a)

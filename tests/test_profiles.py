@@ -185,6 +185,8 @@ def test_bad_simbench_inputs(lv, monkeypatch):
         ng.simbench("1-LV-nowhere--2-sw")
     with pytest.raises(ValueError, match="var_ratio"):
         ng.simbench(LV, var_ratio=-1.0)
+    with pytest.raises(ValueError, match="factored"):
+        ng.simbench(LV, factored="yes")
     meshed = copy.deepcopy(net)
     a, b = (int(x) for x in net.load.bus.iloc[:2])
     pp.create_line_from_parameters(meshed, a, b, 0.1, 0.2, 0.1, 0.0, 0.3)

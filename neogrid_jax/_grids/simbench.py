@@ -111,7 +111,7 @@ def factored_year(net, feeder: Feeder, bus_map: dict) -> ProfileFactors:
                 entries[col].append((columns[key], target[e], weight[e] * value[e]))
         _check_elements(net, {(kind, c): f for c, f in profiled.items()}, kind, tab, target,
                         in_service_bus)  # fmt: skip
-    n_t = len(next(s for s in series[1:])) if len(series) > 1 else 1
+    n_t = max((len(f) for f in net.profiles.values()), default=1)  # every table: the year
     basis = np.stack([np.ones(n_t)] + series[1:], axis=1)
     weights = {}
     for col in COLUMNS:
@@ -164,10 +164,12 @@ def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None
     **Raises:**
 
     `ImportError` without the `simbench` package; `ValueError` for an unknown code, a
-    meshed grid, or a grid without generators.
+    meshed grid, a grid without generators, or a `factored` that is not a bool or `None`.
     """
     var_ratio = check_positive(renamed(var_ratio, q_ratio, "q_ratio", "var_ratio", 0.44),
                                "var_ratio")  # fmt: skip
+    if factored not in (None, True, False):
+        raise ValueError(f"`factored` must be True, False or None (by size), got {factored!r}.")
     net = simbench_net(code)
     sb = _import_simbench()
     try:
