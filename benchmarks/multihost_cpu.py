@@ -3,10 +3,12 @@
 Starts two processes, each with one CPU device. Each one calls
 `jax.distributed.initialize` (coordinator on localhost, gloo CPU collectives), builds the
 two-device global mesh, and runs the sharded power flow and dataset generation of
-docs/parallel.md on the same seeded scenarios. It then gathers the results and compares
-them with a single-process run.
+docs/parallel.md on the same seeded scenarios, and a SimBench year (35,136 quarter-hours)
+through the exact AC closed loop with the IEEE 1547 default rule, its time axis sharded
+over the mesh (each process solves half of the year). It then gathers the results and
+compares them with a single-process run.
 
-    python benchmarks/multihost_cpu.py
+    python benchmarks/multihost_cpu.py [--code 1-LV-rural1--2-sw]
 """
 
 from __future__ import annotations
@@ -18,9 +20,27 @@ import sys
 import tempfile
 
 N_SCENARIOS = 200
+YEAR_CODE = "1-LV-rural1--2-sw"
 
 
-def worker(process_id: int, port: int, out_path: str) -> None:
+def year_vmax(code: str, mesh=None):
+    """The year of `code` through the exact closed loop (default rule), the time axis over
+    `mesh`: `(v at every step and bus, steps, seconds)` gathered to every process."""
+    import time
+
+    import numpy as np
+
+    import neogrid_jax as ng
+
+    feeder, year = ng.simbench(code)
+    rule = ng.ieee1547_default(feeder)
+    t0 = time.perf_counter()
+    sol = ng.closed_loop("ac", feeder, rule, year.p, year.q, mesh=mesh)
+    v = np.asarray(ng.gather(sol.v))
+    return v, time.perf_counter() - t0
+
+
+def worker(process_id: int, port: int, out_path: str, code: str) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
@@ -38,16 +58,18 @@ def worker(process_id: int, port: int, out_path: str) -> None:
     sol = ng.power_flow(feeder, p, q, mesh=mesh)
     v = ng.gather(sol.v)
     data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
+    year_v, year_s = year_vmax(code, mesh)
     meta = dict(process=jax.process_index(), processes=jax.process_count(),
                 devices=jax.device_count(), local_devices=jax.local_device_count(),
-                fully_addressable=bool(sol.v.is_fully_addressable))  # fmt: skip
+                fully_addressable=bool(sol.v.is_fully_addressable), year_s=year_s)  # fmt: skip
     from neogrid_jax.internal import atomic_savez
 
-    atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v))
+    atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v), year_v=year_v)
     jax.distributed.shutdown()
 
 
 def main() -> None:
+    code = sys.argv[sys.argv.index("--code") + 1] if "--code" in sys.argv else YEAR_CODE
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -58,7 +80,7 @@ def main() -> None:
     logs = [open(os.path.join(tmp, f"worker{i}.log"), "w") for i in range(2)]
     procs = [
         subprocess.Popen(
-            [sys.executable, __file__, "--worker", str(i), str(port), paths[i]],
+            [sys.executable, __file__, "--worker", str(i), str(port), paths[i], code],
             env=env,
             stdout=logs[i],
             stderr=subprocess.STDOUT,
@@ -69,11 +91,11 @@ def main() -> None:
 
     results = []
     for i, pr in enumerate(procs):
-        code = pr.wait(timeout=600)
+        rc = pr.wait(timeout=600)
         logs[i].close()
-        if code != 0:
+        if rc != 0:
             print(open(logs[i].name).read()[-3000:])
-            raise SystemExit(f"worker {i} failed with code {code} (log: {logs[i].name})")
+            raise SystemExit(f"worker {i} failed with code {rc} (log: {logs[i].name})")
         meta, arrays = read_npz(paths[i], "worker result")
         results.append(dict(meta, **arrays))
 
@@ -89,18 +111,25 @@ def main() -> None:
     p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     ref = np.asarray(ng.power_flow(feeder, p, q).v)
     ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
+    ref_year, year_s = year_vmax(code)
     for r in results:
         dv = np.max(np.abs(np.asarray(r["v"]) - ref))
         dd = np.max(np.abs(np.asarray(r["dataset_v"]) - ref_data))
+        dy = np.max(np.abs(np.asarray(r["year_v"]) - ref_year))
         print(
             f"process {r['process']} of {r['processes']}: {r['devices']} global devices "
             f"({r['local_devices']} local), output fully addressable: {r['fully_addressable']}; "
-            f"max |v - single-process v| = {dv:.1e} (power flow), {dd:.1e} (dataset)"
+            f"max |v - single-process v| = {dv:.1e} (power flow), {dd:.1e} (dataset), "
+            f"{dy:.1e} (year)"
         )
+    same = all(np.array_equal(r["year_v"], ref_year) for r in results)
+    print(f"the {code} year ({ref_year.shape[0]} quarter-hours x {ref_year.shape[1]} buses) "
+          f"through the closed loop: {float(results[0]['year_s']):.1f} s on two processes, "
+          f"{year_s:.1f} s on one (with compilation); bit-identical: {same}")  # fmt: skip
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 5 and sys.argv[1] == "--worker":
-        worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
+    if len(sys.argv) == 6 and sys.argv[1] == "--worker":
+        worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5])
     else:
         main()

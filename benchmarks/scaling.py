@@ -22,7 +22,16 @@ warm-up, compile excluded):
 
 The growth exponent of each cost is the least-squares slope of log(cost) on log(N).
 
+With `--simbench CODE ...` the feeders are real SimBench grids instead (e.g. MV rural, then
+the three MV+LV grids of 5,000-10,000 buses), the scenarios quarter-hours of their own
+year (random rows), the surrogate data `make_dataset` around their nominal loads, and the
+series add one closed-loop step: the exact AC closed loop with the IEEE 1547 default rule
+at every DER (`ng.closed_loop("ac", ...)`), its time per scenario divided by the mean
+number of loop steps. The peak RSS of the process after each grid is printed too.
+
     python benchmarks/scaling.py [--out results] [--sizes 1 3 32 96] [--milp-time-limit 300]
+    python benchmarks/scaling.py --simbench 1-MV-rural--2-sw 1-MVLV-rural-all-2-sw \
+        1-MVLV-semiurb-all-2-sw 1-MVLV-urban-all-2-sw --out results/scaling_simbench
 """
 
 from __future__ import annotations
@@ -101,10 +110,22 @@ def bench_power_flow(f, p, q):
     return out
 
 
-def bench_nn_epoch(train):
+def bench_closed_loop(f, p, q):
+    """The exact AC closed loop with the default rule: time per scenario and loop step."""
+    rule = ng.ieee1547_default(f)
+    t = _median_time(lambda: ng.closed_loop("ac", f, rule, p, q, throw=False).v, repeats=3)
+    sol = ng.closed_loop("ac", f, rule, p, q, throw=False)
+    assert bool(np.all(sol.converged)), "a benchmark closed loop did not converge"
+    steps = float(np.mean(sol.steps))
+    mem = _bytes(ng.closed_loop.lower("ac", f, rule, p, q, throw=False).compile().compiled)
+    return dict(us_per_scenario=1e6 * t / p.shape[0], steps=steps,
+                us_per_step=1e6 * t / (p.shape[0] * steps), bytes_per_scenario=mem / p.shape[0])  # fmt: skip
+
+
+def bench_nn_epoch(train, fit_steps=1000):
     import optax
 
-    nn = ng.fit_mlp(train, hidden=64, key=jax.random.PRNGKey(0), steps=1000,
+    nn = ng.fit_mlp(train, hidden=64, key=jax.random.PRNGKey(0), steps=fit_steps,
                     batch_size=NN_BATCH, learning_rate=1e-3, progress=False)  # fmt: skip
     # One epoch = EPOCH_SCENARIOS / NN_BATCH Adam steps on scaled mini-batches, the same
     # arithmetic as fit_mlp's inner loop (gathered batch, MSE, gradient, Adam update).
@@ -180,23 +201,44 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 3, 32, 96],
                     help="numbers of IEEE 33 copies")  # fmt: skip
     ap.add_argument("--milp-time-limit", type=float, default=300.0)
+    ap.add_argument("--simbench", nargs="+", default=None, metavar="CODE",
+                    help="real SimBench grids instead of the synthetic feeders")  # fmt: skip
+    ap.add_argument("--nn-fit-steps", type=int, default=1000,
+                    help="Adam steps of the NN that the MILP and DEQ step embed")  # fmt: skip
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     print(f"device: {jax.devices()[0].platform} x{jax.device_count()}")
-    for copies in args.sizes:
-        f = synthetic_feeder(copies)
+    import resource
+
+    for item in args.simbench or args.sizes:
+        if args.simbench:
+            f, year = ng.simbench(item)
+            rows_idx = np.sort(np.random.default_rng(1).choice(len(year), PF_BATCH, replace=False))
+            sub = year.subset(rows_idx)
+            p, q = jnp.asarray(sub.p), jnp.asarray(sub.q)
+        else:
+            f = synthetic_feeder(item)
+            p, q = (jnp.asarray(a) for a in sample_loads(f, PF_BATCH, seed=1, q_perturbation=None))
         n = f.n_bus
-        p, q = (jnp.asarray(a) for a in sample_loads(f, PF_BATCH, seed=1, q_perturbation=None))
-        row = dict(n_bus=n, depth=f.depth)
+        row = dict(n_bus=n, depth=f.depth, name=f.name, n_der=f.n_der)
         row["power_flow"] = bench_power_flow(f, p, q)
+        if args.simbench:
+            row["closed_loop"] = bench_closed_loop(f, p, q)
         train = ng.make_dataset(f, 2048, seed=2, q_scale=ng.der_load_scale(f))
-        nn, row["nn_epoch"] = bench_nn_epoch(train)
+        nn, row["nn_epoch"] = bench_nn_epoch(train, args.nn_fit_steps)
         row["deq_step"] = bench_deq_step(f, nn, p[:DEQ_BATCH], q[:DEQ_BATCH])
         row["milp"] = bench_milp(f, nn, np.asarray(p[:3]), np.asarray(q[:3]), args.milp_time_limit)
+        row["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         rows.append(row)
         pf = row["power_flow"]
+        if "closed_loop" in row:
+            cl = row["closed_loop"]
+            print(f"{f.name}: {f.n_der} DERs | closed loop {cl['us_per_scenario']:.1f} us/scenario, "
+                  f"{cl['steps']:.1f} steps, {cl['us_per_step']:.2f} us/step "
+                  f"({1e3 * cl['us_per_step'] / n:.1f} ns per bus and step) | peak RSS "
+                  f"{row['peak_rss_gib']:.2f} GiB")  # fmt: skip
         print(
             f"N={n:5d} depth={f.depth:3d} | PF tree {pf['tree']['us_per_scenario']:9.2f} us "
             f"{pf['tree']['bytes_per_scenario'] / 1e3:8.1f} kB | PF auto "
@@ -212,6 +254,9 @@ def main():
         "NN epoch, us/scenario": [r["nn_epoch"]["us_per_scenario"] for r in rows],
         "DEQ step, us/scenario": [r["deq_step"]["us_per_scenario"] for r in rows],
         "VVO MILP, s/scenario": [r["milp"]["seconds"] for r in rows],
+        **({"closed-loop step, us/scenario": [r["closed_loop"]["us_per_step"] for r in rows],
+            "closed loop, bytes/scenario": [r["closed_loop"]["bytes_per_scenario"] for r in rows]}
+           if args.simbench else {}),
         "power flow (tree), bytes/scenario": [r["power_flow"]["tree"]["bytes_per_scenario"] for r in rows],
         "NN epoch, bytes/scenario": [r["nn_epoch"]["bytes_per_scenario"] for r in rows],
         "DEQ step, bytes/scenario": [r["deq_step"]["bytes_per_scenario"] for r in rows],
@@ -230,6 +275,11 @@ def main():
             f"{r['deq_step']['seconds'] * 1e3:.1f} | {r['deq_step']['bytes_per_scenario'] / 1e3:.1f} | "
             f"{r['milp']['seconds']:.2f} | {r['milp']['binaries']} | {r['milp']['nonzeros']} |"
         )  # fmt: skip
+    print("\nper bus (ns per bus and scenario): power flow (tree) / closed-loop step:")
+    for r in rows:
+        cl = r.get("closed_loop", {}).get("us_per_step", float("nan"))
+        print(f"  N={r['n_bus']}: {1e3 * r['power_flow']['tree']['us_per_scenario'] / r['n_bus']:.1f}"
+              f" / {1e3 * cl / r['n_bus']:.1f}")  # fmt: skip
     print("\nfitted growth exponents (cost ~ N^k):")
     for k, e in exponents.items():
         print(f"  {k}: k = {e:.2f}")

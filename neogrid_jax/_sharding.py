@@ -117,6 +117,23 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched):
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
+# Bus-scenarios per chunk of a batched solve: past this a chunk's iterates (and Anderson's
+# history) fall out of the CPU caches and every sweep runs at memory speed (see the
+# closed-loop chunk sizes in docs/results.md).
+CHUNK_BUS_SCENARIOS = 65_536
+
+
+def default_chunk(chunk_size: int | None, n_bus: int, cap: int) -> int:
+    """`chunk_size`, or (`None`) the largest power of two of at most `cap` scenarios with
+    at most `CHUNK_BUS_SCENARIOS` bus-scenarios (at least 4)."""
+    if chunk_size is not None:
+        if int(chunk_size) < 1:
+            raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size}.")
+        return int(chunk_size)
+    fit = max(CHUNK_BUS_SCENARIOS // max(n_bus, 1), 1)
+    return int(max(4, min(cap, 2 ** int(np.log2(fit)))))
+
+
 def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched):
     """Map `fn` over the leading axis in chunks of `chunk_size`, split across `mesh`.
 

@@ -107,22 +107,36 @@ def _training_arrays(train: Dataset):
     return x, y
 
 
+def _lstsq(a, y):
+    """`argmin ||a c - y||`: numpy's for a tall `a`; for a wide one (fewer samples than
+    columns) the minimum-norm solution on columns scaled to unit range, with singular
+    values below `1e-10` of the largest dropped (a relative cut-off that ignores the
+    round-off directions of inputs lying in a low-dimensional subspace)."""
+    if a.shape[0] >= a.shape[1]:
+        return np.linalg.lstsq(a, y, rcond=None)[0]
+    scale = np.ptp(a, axis=0)
+    scale = np.where(scale > 0, scale, np.maximum(np.abs(a).max(axis=0), 1.0))
+    return np.linalg.lstsq(a / scale, y, rcond=1e-10)[0] / scale[:, None]
+
+
 def fit_least_squares(train: Dataset) -> LeastSquares:
     """Fit the affine least-squares map `[p; q] -> v` in closed form.
 
     **Arguments:**
 
-    - `train`: a [`neogrid_jax.Dataset`][] with at least `2N + 1` samples.
+    - `train`: a [`neogrid_jax.Dataset`][]. With fewer than `2N + 1` samples (a grid of
+        thousands of buses) the fit is the minimum-norm one, on inputs scaled to their
+        range and with singular values below `1e-10` of the largest dropped: a year's
+        loads span a subspace of far fewer dimensions than `2N`, and the fit is exact
+        there.
 
     **Returns:**
 
     A [`neogrid_jax.LeastSquares`][] model.
     """
     x, y = _training_arrays(train)
-    if x.shape[0] < x.shape[1] + 1:
-        raise ValueError(f"`train` needs at least {x.shape[1] + 1} samples for least squares.")
     a = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
-    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    coef = _lstsq(a, y)
     return LeastSquares(jnp.asarray(coef[:-1].T), jnp.asarray(coef[-1]), train.feeder_hash)
 
 
@@ -137,14 +151,33 @@ def _init_mlp(sizes, key):
     return tuple(weights), tuple(biases)
 
 
+FULL_SVD_MAX = 2048
+
+
+def _top_svd(a, r, oversample=10, power=4):
+    """The top `r` singular triplets of `a` by a seeded randomised range finder (Halko,
+    Martinsson & Tropp 2011) with `power` subspace iterations: a few products with `a`
+    instead of its full SVD (minutes for a 10,000-bus grid's least-squares map)."""
+    rng = np.random.default_rng(0)
+    y = a @ rng.standard_normal((a.shape[1], r + oversample))
+    for _ in range(power):
+        y = a @ (a.T @ np.linalg.qr(y)[0])
+    basis = np.linalg.qr(y)[0]
+    ub, sv, vt = np.linalg.svd(basis.T @ a, full_matrices=False)
+    return (basis @ ub)[:, :r], sv[:r], vt[:r]
+
+
 def _affine_start(zx, zy, weights, biases, r):
     """Start a one-hidden-layer network at a rank-r least-squares fit (scaled units)."""
     k = weights[0].shape[0]
     r = min(r, k, zx.shape[1], zy.shape[1])
     a = np.concatenate([zx, np.ones((zx.shape[0], 1))], axis=1)
-    coef, *_ = np.linalg.lstsq(a, zy, rcond=None)
+    coef = _lstsq(a, zy)
     lin, off = coef[:-1].T, coef[-1]  # zy ~ lin @ z + off
-    u, sv, vt = np.linalg.svd(lin, full_matrices=False)
+    if min(lin.shape) > FULL_SVD_MAX:  # thousands of buses: only the top r directions
+        u, sv, vt = _top_svd(lin, r)
+    else:
+        u, sv, vt = np.linalg.svd(lin, full_matrices=False)
     w1 = np.array(weights[0])
     b1 = np.array(biases[0])
     w2 = np.zeros((zy.shape[1], k))

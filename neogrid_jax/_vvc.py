@@ -37,7 +37,7 @@ from ._rules import (
     project_rule,
     stability_row_sums,
 )
-from ._sharding import chunked, resolve_mesh, sharded_mean
+from ._sharding import chunked, default_chunk, resolve_mesh, sharded_mean
 
 CLOSED_LOOP_SOLVER = Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
 
@@ -148,7 +148,7 @@ def closed_loop(
     *,
     solver: AbstractFixedPointSolver | None = None,
     throw: bool = True,
-    chunk_size: int = 256,
+    chunk_size: int | None = None,
     mesh: Mesh | None = None,
     load_scale: Float[Array, "*batch l"] | None = None,
 ) -> ClosedLoopSolution:
@@ -169,6 +169,9 @@ def closed_loop(
     - `solver`: the fixed-point solver.
     - `throw`: raise if an equilibrium is not found; with `throw=False` read `result`.
     - `chunk_size`: scenarios solved together; each chunk stops when its own are done.
+        Default: 256, fewer on feeders of more than 256 buses so that a chunk stays in the
+        CPU caches (65,536 bus-scenarios, at least 4). The result depends on it only to
+        round-off.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device).
     - `load_scale`: with `model="ac"` on a feeder with its own load elements (a
@@ -202,6 +205,8 @@ def closed_loop(
         if load_scale.shape != p.shape[:-1] + (n_scale,):
             raise ValueError(f"`load_scale` must have shape {p.shape[:-1] + (n_scale,)} (one "
                              f"per load element and scenario), got {load_scale.shape}.")  # fmt: skip
+
+    chunk_size = default_chunk(chunk_size, feeder.n_bus, 256)
 
     def one(pp, qq, ss=None):
         return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size, ss)

@@ -61,7 +61,9 @@ def test_two_processes_with_jax_distributed():
     for ln in lines:
         assert "2 global devices (1 local)" in ln and "fully addressable: False" in ln
         diffs = [float(x) for x in re.findall(r"\d\.\de[+-]\d\d", ln.split("= ")[1])]
-        assert len(diffs) == 2 and max(diffs) <= TOL, ln
+        assert len(diffs) == 3 and max(diffs) <= TOL, ln
+    # the SimBench year, its time axis split over the two processes, to the bit
+    assert "bit-identical: True" in proc.stdout, proc.stdout[-2000:]
 
 
 def test_one_device_mesh_is_plain_path():

@@ -36,6 +36,24 @@ def test_least_squares_recovers_affine_map():
     assert np.allclose(np.asarray(ls.b), b, atol=1e-10)
 
 
+def test_least_squares_with_fewer_samples_than_inputs():
+    """A grid of thousands of buses has more inputs (2N) than samples; its loads lie in a
+    low-dimensional subspace (a year's few profile types). The minimum-norm fit is then
+    exact there: on held-out points of the same subspace it recovers the affine map."""
+    rng = np.random.default_rng(2)
+    basis = rng.normal(size=(6, 40))  # 20 buses, inputs [p; q] in a 6-dimensional subspace
+    w = rng.normal(size=(20, 40))
+    b = rng.normal(size=20)
+
+    def points(k):
+        x = rng.normal(size=(k, 6)) @ basis
+        return x[:, :20], x[:, 20:], x @ w.T + b
+
+    ls = ng.fit_least_squares(_dataset(*points(15)))  # 15 samples < 41 unknowns per output
+    p, q, v = points(100)
+    assert np.max(np.abs(np.asarray(ls(jnp.asarray(p), jnp.asarray(q))) - v)) < 1e-8
+
+
 @pytest.fixture(scope="module")
 def smooth_data():
     rng = np.random.default_rng(1)
@@ -143,3 +161,20 @@ def test_surrogate_table_on_ieee33():
     rows = dict(table.rows)
     assert rows["LS"][0] < rows["LinDistFlow"][0] < 1e-3
     assert "| LS |" in table.markdown()
+
+
+def test_top_svd_matches_the_full_svd():
+    """The NN's least-squares start on a grid of thousands of buses takes its top
+    directions from a randomised range finder instead of a full SVD: the same triplets."""
+    from neogrid_jax._surrogates import _top_svd
+
+    rng = np.random.default_rng(1)
+    spectrum = np.diag(np.logspace(0, -3, 30))
+    a = rng.standard_normal((300, 30)) @ spectrum @ rng.standard_normal((30, 500))
+    a += 1e-6 * rng.standard_normal(a.shape)
+    u, s, vt = _top_svd(a, 16)
+    uf, sf, vtf = np.linalg.svd(a, full_matrices=False)
+    assert np.max(np.abs(s - sf[:16])) <= 1e-12 * sf[0]
+    # the same directions up to sign, and the same rank-16 part
+    assert np.max(np.abs(np.abs(np.sum(vt * vtf[:16], axis=1)) - 1)) <= 1e-10
+    assert np.max(np.abs((u * s) @ vt - (uf[:, :16] * sf[:16]) @ vtf[:16])) <= 1e-10

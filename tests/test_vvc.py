@@ -300,3 +300,22 @@ def test_deq_gradient_memory_does_not_grow_with_the_solver_iterations(feeder, sc
     unroll = [temp_bytes("unroll", s) for s in (10, 100)]
     assert deq[0] == deq[1]
     assert unroll[1] > 5 * unroll[0] and unroll[1] > deq[1]
+
+
+def test_default_chunk_size_and_chunk_independence():
+    """Small feeders keep one wide chunk; a grid of thousands of buses gets a few scenarios
+    per chunk (cache-sized); the equilibria do not depend on the chunk beyond round-off."""
+    from neogrid_jax import internal
+    from neogrid_jax._sharding import default_chunk
+
+    assert default_chunk(None, 32, 256) == 256 and default_chunk(None, 5478, 256) == 8
+    assert default_chunk(None, 10452, 256) == 4 and default_chunk(7, 5478, 256) == 7
+    with pytest.raises(ValueError, match="chunk_size"):
+        default_chunk(0, 32, 256)
+    feeder = ng.ieee33()
+    p, q = internal.sample_loads(feeder, 10, seed=3)
+    rule = ng.ieee1547_default(feeder)
+    wide = ng.closed_loop("ac", feeder, rule, p, q)
+    narrow = ng.closed_loop("ac", feeder, rule, p, q, chunk_size=3)
+    assert np.max(np.abs(np.asarray(wide.v) - np.asarray(narrow.v))) <= 1e-14
+    assert np.array_equal(np.asarray(wide.steps), np.asarray(narrow.steps))

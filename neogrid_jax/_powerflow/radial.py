@@ -26,7 +26,7 @@ from .._errors import deprecated
 from .._fixed_point import RESULTS, Picard, ResultCoded, fixed_point
 from .._grids.radial import Feeder
 from .._grids.tree import BlockTree
-from .._sharding import chunked
+from .._sharding import chunked, default_chunk
 from .base import AbstractPowerFlowMap, exact_power_flow, physical_result, power_flow_map
 
 DENSE_MAX_BUSES = 128
@@ -184,7 +184,7 @@ def power_flow(
     method: str = "auto",
     tol: float = 1e-11,
     max_steps: int = 100,
-    chunk_size: int = 128,
+    chunk_size: int | None = None,
     mesh: Mesh | None = None,
 ) -> PowerFlowSolution:
     """Exact AC power flow of a radial feeder, batched, jitted and differentiable.
@@ -199,10 +199,12 @@ def power_flow(
     - `max_steps`: maximum sweeps; scenarios that do not converge (e.g. loads beyond
         voltage collapse, or non-finite input) are flagged and returned as NaN.
     - `chunk_size`: scenarios solved together (vectorised); each chunk stops when its
-        own scenarios have converged.
+        own scenarios have converged. Default: 128, fewer on feeders of more than 512
+        buses so that a chunk stays in the CPU caches (65,536 bus-scenarios, at least 4).
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device, [`neogrid_jax.default_mesh`][]). Each scenario stops on its own
-        criterion, so the result does not depend on how the batch is split.
+        criterion, so the result does not depend on how the batch (or `chunk_size`) is
+        split.
 
     **Returns:**
 
@@ -227,7 +229,7 @@ def power_flow(
         return v, physical_result(sol.result, v), sol.stats
 
     if p.ndim == 2:
-        v, result, stats = chunked(one, mesh, chunk_size, p, q)
+        v, result, stats = chunked(one, mesh, default_chunk(chunk_size, feeder.n_bus, 128), p, q)
     else:
         v, result, stats = one(p, q)
     ok = (result == RESULTS.successful)[..., None]
