@@ -23,9 +23,9 @@ N_SCENARIOS = 200
 YEAR_CODE = "1-LV-rural1--2-sw"
 
 
-def year_vmax(code: str, mesh=None):
+def year_voltages(code: str, mesh=None):
     """The year of `code` through the exact closed loop (default rule), the time axis over
-    `mesh`: `(v at every step and bus, steps, seconds)` gathered to every process."""
+    `mesh`: `(v at every step and bus, seconds)`, `v` gathered to every process."""
     import time
 
     import numpy as np
@@ -58,7 +58,7 @@ def worker(process_id: int, port: int, out_path: str, code: str) -> None:
     sol = ng.power_flow(feeder, p, q, mesh=mesh)
     v = ng.gather(sol.v)
     data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
-    year_v, year_s = year_vmax(code, mesh)
+    year_v, year_s = year_voltages(code, mesh)
     meta = dict(process=jax.process_index(), processes=jax.process_count(),
                 devices=jax.device_count(), local_devices=jax.local_device_count(),
                 fully_addressable=bool(sol.v.is_fully_addressable), year_s=year_s)  # fmt: skip
@@ -111,7 +111,7 @@ def main() -> None:
     p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     ref = np.asarray(ng.power_flow(feeder, p, q).v)
     ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
-    ref_year, year_s = year_vmax(code)
+    ref_year, year_s = year_voltages(code)
     for r in results:
         dv = np.max(np.abs(np.asarray(r["v"]) - ref))
         dd = np.max(np.abs(np.asarray(r["dataset_v"]) - ref_data))

@@ -127,7 +127,7 @@ def default_chunk(chunk_size: int | None, n_bus: int, cap: int) -> int:
     """`chunk_size`, or (`None`) the largest power of two of at most `cap` scenarios with
     at most `CHUNK_BUS_SCENARIOS` bus-scenarios (at least 4)."""
     if chunk_size is not None:
-        if int(chunk_size) < 1:
+        if int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size}.")
         return int(chunk_size)
     fit = max(CHUNK_BUS_SCENARIOS // max(n_bus, 1), 1)

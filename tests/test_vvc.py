@@ -310,8 +310,9 @@ def test_default_chunk_size_and_chunk_independence():
 
     assert default_chunk(None, 32, 256) == 256 and default_chunk(None, 5478, 256) == 8
     assert default_chunk(None, 10452, 256) == 4 and default_chunk(7, 5478, 256) == 7
-    with pytest.raises(ValueError, match="chunk_size"):
-        default_chunk(0, 32, 256)
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="chunk_size"):
+            default_chunk(bad, 32, 256)
     feeder = ng.ieee33()
     p, q = internal.sample_loads(feeder, 10, seed=3)
     rule = ng.ieee1547_default(feeder)
