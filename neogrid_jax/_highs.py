@@ -1,7 +1,8 @@
-"""Small dense LPs solved directly in HiGHS (highspy), without a banner or solver chatter.
+"""LPs solved directly in HiGHS (highspy), without a banner or solver chatter.
 
-The VVO pipeline uses these for its cheap stages (the incumbent's region LPs and the
-bound-tightening LPs); the MILP itself goes through cvxpy.
+The VVO pipeline uses these for its cheap stages (the incumbent's region LPs, the
+bound-tightening LPs and the exact-AC reference's trust-region LPs); the MILP itself goes
+through cvxpy.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import sys
 
 import highspy
 import numpy as np
+import scipy.sparse as sp
 
 INF = highspy.kHighsInf  # HiGHS's infinity, for row and column bounds
 
@@ -53,15 +55,17 @@ def new_highs():
     return h
 
 
-class DenseLP:
+class HighsLP:
     """`min / max  c x  s.t.  row_lo <= A x <= row_hi,  col_lo <= x <= col_hi` in HiGHS.
 
-    Built once; re-solved for new objectives with a warm start from the last basis.
+    `A` dense or `scipy.sparse` (only its nonzeros are passed). Built once; re-solved for
+    new objectives with a warm start from the last basis.
     """
 
     def __init__(self, a, row_lo, row_hi, col_lo, col_hi):
-
-        a = np.asarray(a, dtype=np.float64)
+        a = sp.csc_matrix(a, dtype=np.float64)
+        a.eliminate_zeros()
+        a.sort_indices()
         self.n_col = a.shape[1]
         self.highs = new_highs()
         inf = highspy.kHighsInf
@@ -72,12 +76,10 @@ class DenseLP:
         lp.col_upper_ = np.where(np.isfinite(col_hi), col_hi, inf)
         lp.row_lower_ = np.where(np.isfinite(row_lo), row_lo, -inf)
         lp.row_upper_ = np.where(np.isfinite(row_hi), row_hi, inf)
-        nz = a != 0
         lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = np.concatenate([[0], np.cumsum(nz.sum(axis=0))]).astype(np.int32)
-        rows, cols = np.nonzero(nz.T)  # column-major order: (column, row) pairs
-        lp.a_matrix_.index_ = cols.astype(np.int32)
-        lp.a_matrix_.value_ = a.T[rows, cols]
+        lp.a_matrix_.start_ = a.indptr.astype(np.int32)
+        lp.a_matrix_.index_ = a.indices.astype(np.int32)
+        lp.a_matrix_.value_ = a.data
         self.highs.passModel(lp)
         self._all = np.arange(self.n_col, dtype=np.int32)
 

@@ -21,7 +21,7 @@ from ._grids.pandapower import (
 )
 from ._grids.simbench import simbench_net as simbench_net
 from ._grids.tree import BlockTree as BlockTree, levels as levels, spanning_tree as spanning_tree
-from ._highs import DenseLP as DenseLP
+from ._highs import HighsLP as HighsLP
 from ._io import (
     atomic_savez as atomic_savez,
     atomic_write_bytes as atomic_write_bytes,

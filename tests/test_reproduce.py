@@ -113,13 +113,14 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     assert second < 0.5 * first
 
     # a valid .npz with altered arrays and the old metadata is caught by the stage's file
-    # digest, so the stage is recomputed, not trusted; here the run is interrupted in the
-    # next stage, and the rerun resumes there
+    # digest, so the stage is recomputed, not trusted, to the same numbers (the run is
+    # interrupted in the next stage: resuming is the killed runs' part above)
     rp = internal.reproduce
 
     path = out / "vvo.npz"
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
+    clean = arrays["v_0"].copy()
     arrays["v_0"] = arrays["v_0"] + 1e-9
     np.savez(path, **arrays)
 
@@ -132,10 +133,8 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
         assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 130
     assert "vvo.npz does not match its digest" in capsys.readouterr().out
     assert (out / "stage_vvo.json").exists() and not (out / "stage_vvc.json").exists()
-    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
-    third = json.loads((out / "results.json").read_text())
-    assert third["cached"] == {"data": True, "surrogates": True, "vvo": True, "vvc": False}
-    assert _numbers(third) == _numbers(res)
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["v_0"], clean)
 
 
 def test_stage_cache_trusts_only_intact_records_and_files(tmp_path):

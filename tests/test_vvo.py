@@ -349,12 +349,12 @@ def test_parallel_workers_give_the_same_answers(feeder, small_nn, scenarios):
 def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
     # HiGHS once ended a warm-started bound LP with status Unknown on SimBench MV (a
     # numerical failure from the previous basis; the LP was feasible and a fresh solve
-    # found its optimum). DenseLP retries such a solve once from scratch.
+    # found its optimum). HighsLP retries such a solve once from scratch.
     import highspy
 
-    from neogrid_jax.internal import DenseLP
+    from neogrid_jax.internal import HighsLP
 
-    lp = DenseLP(np.array([[1.0, 1.0]]), np.array([1.0]), np.array([np.inf]),
+    lp = HighsLP(np.array([[1.0, 1.0]]), np.array([1.0]), np.array([np.inf]),
                  np.zeros(2), np.full(2, 10.0))  # fmt: skip
 
     class Flaky:  # the first verdict after a run is "Unknown"
@@ -384,7 +384,7 @@ def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
     np.testing.assert_allclose(x, [1.0, 0.0], atol=1e-12)
     assert abs(obj - 1.0) <= 1e-12
     # An infeasible LP is a verdict: no retry, no answer.
-    bad = DenseLP(np.array([[1.0, 1.0]]), np.array([30.0]), np.array([np.inf]),
+    bad = HighsLP(np.array([[1.0, 1.0]]), np.array([30.0]), np.array([np.inf]),
                   np.zeros(2), np.full(2, 10.0))  # fmt: skip
     bad.highs = Flaky(bad.highs)
     bad.highs.flaky = False
@@ -499,3 +499,39 @@ def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monke
         assert not ng.VVOProblem(nn, feeder).solve(p, q).fallback
     assert len(seen) == 1 and seen[0]["objective_bound"] == pytest.approx(ub, rel=1e-6)
     assert seen[0]["objective_bound"] >= ub
+
+
+def test_lindistflow_lp_in_branch_flows_only_for_the_feeders_own_sensitivities(feeder, scenarios):
+    from neogrid_jax._vvo import milp
+
+    own = ng.LinDistFlow(feeder)
+    assert type(milp.affine_in_qg(own, feeder)[1]).__name__ == "BranchFlowMap"
+    # a LinDistFlow given other sensitivities keeps the dense rows, and the LP answers agree
+    other = ng.LinDistFlow(R=own.R, X=own.X * (1 + 1e-6 * jnp.eye(feeder.n_bus)))
+    assert type(milp.affine_in_qg(other, feeder)[1]).__name__ == "DenseMap"
+    p, q = np.asarray(scenarios.p[1]), np.asarray(scenarios.q[1])
+    a, b = ng.solve_vvo(own, feeder, p, q), ng.solve_vvo(other, feeder, p, q)
+    assert abs(a.objective - b.objective) <= 1e-5 * a.objective
+
+
+def test_exact_reference_sparse_linearisation_is_the_jacobian(feeder, scenarios):
+    from scipy.sparse.linalg import spsolve
+
+    p, q = np.asarray(scenarios.p[2]), np.asarray(scenarios.q[2])
+    sparse, dense = ng.ExactVVO(feeder, method="sparse"), ng.ExactVVO(feeder, method="dense")
+    der = np.asarray(feeder.der_buses)
+    qg = np.random.default_rng(1).uniform(feeder.q_min, feeder.q_max)
+    args = (jnp.asarray(qg), jnp.asarray(p), jnp.asarray(q), None)
+    jac = np.asarray(dense._jac(*args))  # reverse mode through the power flow's adjoint
+    qn = q.copy()
+    qn[der] -= qg
+    eq, dv = sparse._linear.rows(np.asarray(sparse._phasors(*args)), p, qn)
+    dq = np.random.default_rng(2).normal(size=der.size)
+    ab = spsolve(eq[:, der.size :].tocsc(), -(eq[:, : der.size] @ dq))
+    lin = dv @ np.concatenate([dq, ab])
+    np.testing.assert_allclose(lin, jac @ dq, rtol=0, atol=1e-12 * np.max(np.abs(jac @ dq)))
+    a, b = sparse.solve(p, q), dense.solve(p, q)
+    assert abs(a.objective - b.objective) <= 1e-9 * b.objective
+    np.testing.assert_allclose(a.q_g, b.q_g, atol=1e-8)
+    with pytest.raises(ValueError, match="method"):
+        ng.ExactVVO(feeder, method="newton")

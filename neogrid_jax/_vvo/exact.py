@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -10,11 +11,74 @@ import numpy as np
 
 from .._errors import VVOError, renamed
 from .._grids.base import AbstractFeeder
-from .._highs import DenseLP
+from .._grids.radial import Feeder
+from .._highs import HighsLP
 from .._powerflow.base import exact_power_flow
+from .._powerflow.radial import DENSE_MAX_BUSES, _slack_injection
 from .solution import VVOSolution, check_inputs, var_limits
 
 REFERENCE_RTOL = 1e-6  # how far the exact-AC reference's two starts may disagree
+METHODS = ("auto", "dense", "sparse")
+
+
+class _RadialLinearisation:
+    """The exact power flow of a radial feeder linearised at a solution, as sparse rows.
+
+    At a solution `V` of `Y V + Y_s V_s + conj(s) / conj(V) = 0` (`s = (p + j q) / base`,
+    net load positive), the DERs' vars `dq` (injection positive, so `ds = -j dq / base`)
+    move the voltages by `dV = a + j b` with
+
+        Y dV - conj(s) conj(dV) / conj(V)^2 + j dq / (base conj(V)) = 0,
+
+    `2 N` real rows with the tree's sparsity, and the magnitudes by
+    `dv = (Re V a + Im V b) / |V|`. That is the Jacobian `J dq` of the dense method without
+    forming `J` (`N x d`: 5,478 x 956 on SimBench MV+LV rural, and `N` adjoint solves).
+    """
+
+    def __init__(self, feeder: Feeder):
+        import scipy.sparse as sp
+
+        n = feeder.n_bus
+        par = np.asarray(feeder.parent_static)
+        rows = np.nonzero(par >= 0)[0]
+        i = np.concatenate([np.arange(n), rows, par[rows]])
+        j = np.concatenate([np.arange(n), par[rows], rows])
+        y = np.concatenate([np.asarray(feeder.y_diag), np.asarray(feeder.y_up)[rows],
+                            np.asarray(feeder.y_down)[rows]])  # fmt: skip
+        self.g = sp.csr_matrix((y.real, (i, j)), shape=(n, n))
+        self.b = sp.csr_matrix((y.imag, (i, j)), shape=(n, n))
+        self.der = np.asarray(feeder.der_buses)
+        self.n, self.base = n, feeder.base_mva
+        self.b_slack = np.asarray(_slack_injection(feeder))
+
+    def rows(self, volts: np.ndarray, p: np.ndarray, q: np.ndarray):
+        """`(A_eq, A_v)`: the equalities over `[dq, a, b]` and `dv = A_v [dq, a, b]`."""
+        import scipy.sparse as sp
+
+        n, d = self.n, self.der.size
+        s = (p + 1j * q) / self.base
+        c = -np.conj(s) / np.conj(volts) ** 2
+        e = 1j / (self.base * np.conj(volts[self.der]))
+        pick = sp.csr_matrix((np.ones(d), (self.der, np.arange(d))), shape=(n, d))
+        cr, ci = sp.diags(c.real), sp.diags(c.imag)
+        eq = sp.bmat([
+            [pick @ sp.diags(e.real), self.g + cr, -self.b + ci],
+            [pick @ sp.diags(e.imag), self.b + ci, self.g - cr],
+        ], format="csr")  # fmt: skip
+        mag = np.abs(volts)
+        dv = sp.hstack([sp.csr_matrix((n, d)), sp.diags(volts.real / mag),
+                        sp.diags(volts.imag / mag)], format="csr")  # fmt: skip
+        return eq, dv
+
+
+@functools.singledispatch
+def sparse_linearisation(feeder: AbstractFeeder):
+    """The feeder kind's sparse linearisation of its exact power flow, or `None` (then
+    the reference forms the Jacobian densely)."""
+    return None
+
+
+sparse_linearisation.register(Feeder, _RadialLinearisation)
 
 
 class ExactVVO:
@@ -32,21 +96,38 @@ class ExactVVO:
 
     - `feeder`: the feeder (DER buses, var limits).
     - `max_steps`: LP steps per run; `radius_tol`: the final trust-region radius (MVAr).
+    - `method`: how each step linearises the power flow: `"dense"` (the Jacobian of the
+        differentiable power flow, one adjoint solve per bus), `"sparse"` (the power flow
+        equations linearised at the current solution, as sparse LP rows: radial feeders)
+        or `"auto"` (sparse for radial feeders of more than 128 buses). Both give the
+        same LP.
     - `tol`: the deprecated old name of `radius_tol`.
     """
 
     def __init__(self, feeder: AbstractFeeder, *, max_steps: int = 200, radius_tol: float = 1e-10,
-                 tol: float | None = None):  # fmt: skip
+                 method: str = "auto", tol: float | None = None):  # fmt: skip
         der = jnp.asarray(feeder.der_buses)
         radius_tol = renamed(radius_tol, tol, "ExactVVO(tol=...)", "ExactVVO(radius_tol=...)",
                              1e-10)  # fmt: skip
+        if method not in METHODS:
+            raise ValueError(f"`method` must be one of {', '.join(METHODS)}; got {method!r}.")
         self.feeder, self.max_steps, self.radius_tol = feeder, int(max_steps), float(radius_tol)
         self.lo, self.hi = var_limits(feeder)
+        self._linear = None
+        if method != "dense" and (method == "sparse" or feeder.n_bus > DENSE_MAX_BUSES):
+            self._linear = sparse_linearisation(feeder)
+            if self._linear is None and method == "sparse":
+                raise ValueError(f"`method='sparse'` needs a radial feeder; got "
+                                 f"{type(feeder).__name__}.")  # fmt: skip
+
+        def solution(qg, p, q, scale):
+            return exact_power_flow(feeder, p, q.at[der].add(-qg), load_scale=scale)
 
         def volts(qg, p, q, scale):
-            return exact_power_flow(feeder, p, q.at[der].add(-qg), load_scale=scale).v
+            return solution(qg, p, q, scale).v
 
         self._volts = jax.jit(volts)
+        self._phasors = jax.jit(lambda *a: _phasors(solution(*a)))
         self._jac = jax.jit(jax.jacrev(volts))  # reverse mode: the power flow is a custom VJP
 
     def _objective(self, qg, p, q, scale):
@@ -55,6 +136,44 @@ class ExactVVO:
             return np.inf, v
         return float(np.sum(np.abs(v - 1))), v
 
+    def _sparse_step_lp(self, qg, p, q, radius, basis):
+        """The step LP of `_step_lp` over `[dq, a, b, t+, t-]`, with the power flow's
+        linearisation at `qg` as sparse rows (`v + dv - 1 = t+ - t-`).
+
+        The first LP of a run is solved by HiGHS's interior point method (with crossover,
+        for a basis); each later one by the dual simplex from the last optimal basis
+        (consecutive LPs differ a little), with Devex pricing: dual steepest-edge weights
+        cost one solve per row to set up, far more than the few pivots left to do.
+        Returns `(dq, LP optimum, basis)`.
+        """
+        import scipy.sparse as sp
+
+        lin = self._linear
+        volts = np.asarray(self._phasors(jnp.asarray(qg), p, q, None))
+        qn = np.asarray(q).copy()
+        qn[lin.der] -= qg
+        eq, dv = lin.rows(volts, np.asarray(p), qn)
+        n, d = lin.n, lin.der.size
+        eye = sp.eye(n, format="csr")
+        a = sp.vstack([sp.hstack([eq, sp.csr_matrix((2 * n, 2 * n))]),
+                       sp.hstack([dv, -eye, eye])], format="csc")  # fmt: skip
+        v = np.abs(volts)
+        rhs = np.concatenate([np.zeros(2 * n), 1 - v])
+        col_lo = np.concatenate([np.maximum(self.lo - qg, -radius), np.full(2 * n, -np.inf),
+                                 np.zeros(2 * n)])  # fmt: skip
+        col_hi = np.concatenate([np.minimum(self.hi - qg, radius), np.full(4 * n, np.inf)])
+        lp = HighsLP(a, rhs, rhs, col_lo, col_hi)
+        if basis is None:
+            lp.highs.setOptionValue("solver", "ipm")
+        else:
+            lp.highs.setBasis(basis)
+            lp.highs.setOptionValue("presolve", "off")
+            lp.highs.setOptionValue("simplex_dual_edge_weight_strategy", 1)  # Devex
+        out = lp.solve(np.concatenate([np.zeros(d + 2 * n), np.ones(2 * n)]))
+        if out is None:
+            raise VVOError("A trust-region LP of the exact-AC reference has no optimum.")
+        return out[0][:d], out[1], lp.highs.getBasis()
+
     def _step_lp(self, v, jac, qg, radius):
         """min sum t, t >= |v + J dq - 1|, dq in the box and the trust region."""
         n, d = jac.shape
@@ -62,7 +181,7 @@ class ExactVVO:
         rlo = np.concatenate([v - 1, 1 - v])
         col_lo = np.concatenate([np.maximum(self.lo - qg, -radius), np.zeros(n)])
         col_hi = np.concatenate([np.minimum(self.hi - qg, radius), np.full(n, np.inf)])
-        lp = DenseLP(a, rlo, np.full(2 * n, np.inf), col_lo, col_hi)
+        lp = HighsLP(a, rlo, np.full(2 * n, np.inf), col_lo, col_hi)
         out = lp.solve(np.concatenate([np.zeros(d), np.ones(n)]))
         if out is None:
             raise VVOError("A trust-region LP of the exact-AC reference has no optimum.")
@@ -75,9 +194,13 @@ class ExactVVO:
         if not np.isfinite(f):
             raise VVOError("The AC power flow at the reference's start did not converge.")
         radius = 0.1 * float(np.max(hi - lo))
+        basis = None
         for _ in range(self.max_steps):
-            jac = np.asarray(self._jac(jnp.asarray(qg), p, q, scale))
-            dq, lp_value = self._step_lp(v, jac, qg, radius)
+            if self._linear is not None:
+                dq, lp_value, basis = self._sparse_step_lp(qg, p, q, radius, basis)
+            else:
+                jac = np.asarray(self._jac(jnp.asarray(qg), p, q, scale))
+                dq, lp_value = self._step_lp(v, jac, qg, radius)
             cand = np.clip(qg + dq, lo, hi)
             fc, vc = self._objective(cand, p, q, scale)
             predicted = f - lp_value
@@ -119,6 +242,11 @@ class ExactVVO:
         if f2 < f:
             qg, f, v, f2 = qg2, f2, v2, f
         return VVOSolution(qg, v, f, "optimal", time.perf_counter() - t0, 0, abs(f2 - f))
+
+
+def _phasors(sol):
+    """The complex bus voltages of a radial power flow solution."""
+    return jax.lax.complex(sol.v * jnp.cos(sol.angle), sol.v * jnp.sin(sol.angle))
 
 
 def vvo_reference(feeder: AbstractFeeder, p, q, *, q0=None, max_steps: int = 200,

@@ -1,6 +1,8 @@
 """The stages before VVO's MILP: an incumbent, and bound tightening under its cutoff.
 
-All LPs are dense and small and are solved directly in HiGHS (`highspy`). The relaxation
+All LPs are solved directly in HiGHS (`highspy`), sparse: the output layer's rows
+`v = W2 h + b2` keep the network's factored form, never the dense `N x d` product
+`W2 diag(s) A` (5,478 x 956 on SimBench MV+LV rural). The relaxation
 is the big-M MILP with binaries relaxed; a region LP fixes an activation pattern and
 optimises over that linear piece of the network, over `[q_g, t+, t-]`. The incumbent's
 objective is the MILP's cutoff, and tightening each free unit's pre-activation bounds under
@@ -11,8 +13,9 @@ point at least as good as the incumbent, so no optimum is lost.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
-from .._highs import INF, DenseLP
+from .._highs import INF, HighsLP
 from .relu import ReluNet
 
 BOUND_MARGIN = 1e-7  # slack on LP-derived bounds and cutoffs (HiGHS's tolerances are 1e-7)
@@ -22,7 +25,7 @@ class FastPathError(Exception):
     """A check of the incumbent / bound-tightening stages failed (never leaves `_vvo`)."""
 
 
-class _Relaxation(DenseLP):
+class _Relaxation(HighsLP):
     """The LP relaxation, with units fixed in place as bound tightening proves them.
 
     It keeps its own copy of the rows and bounds, with finite bounds on every column that
@@ -33,7 +36,7 @@ class _Relaxation(DenseLP):
     unit_row: dict
     h_col: int
     t_col: int
-    a: np.ndarray
+    a: sp.csr_matrix
     row_lo: np.ndarray
     row_hi: np.ndarray
     col_lo: np.ndarray
@@ -60,7 +63,10 @@ class _Relaxation(DenseLP):
         d = a_j.size
         for c in range(d):
             self.highs.changeCoeff(r, c, -s * a_j[c])
-        self.a[r, :d] = -s * a_j
+        span = slice(self.a.indptr[r], self.a.indptr[r + 1])
+        cols = self.a.indices[span]
+        on_q = cols < d  # the row's q entries (its sparsity is a_j's, scaled)
+        self.a.data[span][on_q] = -s * a_j[cols[on_q]]
         rhs = s * (z0_j - low_j)
         self.highs.changeRowBounds(r, -np.inf, rhs)
         self.row_hi[r] = rhs
@@ -129,28 +135,23 @@ def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
     k, n, d = net.k, net.n, net.d
     active, inactive = low >= 0, up <= 0
     free = ~(active | inactive)
-    rows, rlo, rhi = [], [], []
-    eye_k = np.eye(k)
-    for j in np.nonzero(~inactive)[0]:  # h_j - A_j q >= z0_j (= for active units)
-        rows.append(np.concatenate([-net.a[j], eye_k[j], np.zeros(2 * n)]))
-        rlo.append(z0[j])
-        rhi.append(z0[j] if active[j] else np.inf)
-    for j in np.nonzero(free)[0]:  # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
-        s = up[j] / (up[j] - low[j])
-        rows.append(np.concatenate([-s * net.a[j], eye_k[j], np.zeros(2 * n)]))
-        rlo.append(-np.inf)
-        rhi.append(s * (z0[j] - low[j]))
-    eye_n = np.eye(n)
-    rows += list(np.hstack([np.zeros((n, d)), net.w2, -eye_n, eye_n]))  # v - 1 = t+ - t-
-    rlo += list(1 - net.b2)
-    rhi += list(1 - net.b2)
-    rows.append(np.concatenate([np.zeros(d + k), np.ones(2 * n)]))  # sum t <= cutoff
-    rlo.append(-np.inf)
-    rhi.append(cutoff)
+    on, fr = np.nonzero(~inactive)[0], np.nonzero(free)[0]
+    s = up[fr] / (up[fr] - low[fr])
+    eye_k = sp.eye(k, format="csr")
+    zeros = lambda r, c: sp.csr_matrix((r, c))  # noqa: E731
+    a = sp.vstack([
+        sp.hstack([sp.csr_matrix(-net.a[on]), eye_k[on], zeros(on.size, 2 * n)]),  # h - A q >= z0
+        # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
+        sp.hstack([sp.csr_matrix(-s[:, None] * net.a[fr]), eye_k[fr], zeros(fr.size, 2 * n)]),
+        sp.hstack([zeros(n, d), sp.csr_matrix(net.w2), -sp.eye(n), sp.eye(n)]),  # v - 1 = t+ - t-
+        sp.hstack([zeros(1, d + k), np.ones((1, 2 * n))]),  # sum t <= cutoff
+    ], format="csr")  # fmt: skip
+    rlo = np.concatenate([z0[on], np.full(fr.size, -np.inf), 1 - net.b2, [-np.inf]])
+    rhi = np.concatenate([np.where(active[on], z0[on], np.inf), s * (z0[fr] - low[fr]),
+                          1 - net.b2, [cutoff]])  # fmt: skip
     h_hi = np.where(inactive, 0.0, np.inf)
     col_lo = np.concatenate([lo, np.zeros(k), np.zeros(2 * n)])
     col_hi = np.concatenate([hi, h_hi, np.full(2 * n, np.inf)])
-    a, rlo, rhi = np.asarray(rows), np.asarray(rlo), np.asarray(rhi)
     lp = _Relaxation(a, rlo, rhi, col_lo, col_hi)
     lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
     n_unit = len(lp.unit_row)
@@ -187,23 +188,22 @@ class IncumbentSearch:
     def region_lp(self, z0, pattern, free):
         """min sum |v - 1| over the linear piece where the free units follow `pattern`."""
         net = self.net
-        n, d = net.n, net.d
+        n, d, k = net.n, net.d, net.k
         s = pattern.astype(np.float64)
+        # over [q, y, t+, t-] with y = A q: v = W2 (s (z0 + y)) + b2, and the piece's
+        # inequalities s_j (z0_j + y_j) >= 0 (active) or <= 0 (inactive) as bounds on y
         c = net.w2 @ (s * z0) + net.b2
-        g = net.w2 @ (s[:, None] * net.a)
-        fr = np.nonzero(free)[0]
-        sign = np.where(pattern[fr], 1.0, -1.0)  # active: A q >= -z0; inactive: -A q >= z0
-        eye_n = np.eye(n)
-        a = np.vstack([
-            np.hstack([g, -eye_n, eye_n]),  # v - 1 = t+ - t-
-            np.hstack([sign[:, None] * net.a[fr], np.zeros((fr.size, 2 * n))]),
-        ])  # fmt: skip
-        rlo = np.concatenate([1 - c, -sign * z0[fr]])
-        rhi = np.concatenate([1 - c, np.full(fr.size, np.inf)])
-        lp = DenseLP(a, rlo, rhi, np.concatenate([self.lo, np.zeros(2 * n)]),
-                     np.concatenate([self.hi, np.full(2 * n, np.inf)]))  # fmt: skip
+        a = sp.vstack([
+            sp.hstack([sp.csr_matrix(-net.a), sp.eye(k), sp.csr_matrix((k, 2 * n))]),
+            sp.hstack([sp.csr_matrix((n, d)), sp.csr_matrix(net.w2 * s), -sp.eye(n), sp.eye(n)]),
+        ], format="csc")  # fmt: skip
+        rows = np.concatenate([np.zeros(k), 1 - c])
+        y_lo = np.where(free & pattern, -z0, -np.inf)
+        y_hi = np.where(free & ~pattern, -z0, np.inf)
+        lp = HighsLP(a, rows, rows, np.concatenate([self.lo, y_lo, np.zeros(2 * n)]),
+                     np.concatenate([self.hi, y_hi, np.full(2 * n, np.inf)]))  # fmt: skip
         lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more
-        out = lp.solve(np.concatenate([np.zeros(d), np.ones(2 * n)]))
+        out = lp.solve(np.concatenate([np.zeros(d + k), np.ones(2 * n)]))
         return None if out is None else (out[0][:d], out[1])
 
     def find(self, z0, low, up) -> Incumbent:

@@ -26,7 +26,7 @@ import numpy as np
 from .._errors import VVOError, renamed
 from .._grids.base import AbstractFeeder
 from .._highs import silence_highs_banner
-from .._powerflow.linear import LinearModel
+from .._powerflow.linear import LinDistFlow, LinearModel
 from .._surrogates import MLP, LeastSquares
 from .fast_path import BOUND_MARGIN, BoundTightening, FastPathError, IncumbentSearch
 from .relu import ReluNet
@@ -44,9 +44,60 @@ def _quiet_cvxpy():
         yield
 
 
+class DenseMap:
+    """`G q_g` with a dense sensitivity matrix `G` (N, d)."""
+
+    def __init__(self, g: np.ndarray):
+        self.g = g
+
+    def expression(self, qg):
+        """`(G q_g, constraints)` as cvxpy objects."""
+        return self.g @ qg, []
+
+
+class BranchFlowMap:
+    """LinDistFlow's `X[:, D] q_g` through the tree's branch flows, with O(N) nonzeros.
+
+    `X = T diag(w) T^T` (`T` the path matrix, `w = x / base_mva` per branch), so
+    `X[:, D] q_g = T (w Q)` with `Q = T^T[:, D] q_g` the DER vars below each branch:
+    `Q_k - sum_{children c} Q_c = q_g` at a DER bus (0 elsewhere) and
+    `u_i - u_{parent(i)} = w_i Q_i`, two sparse rows per bus instead of one dense row of
+    `d` sensitivities (on SimBench MV+LV rural, 5,478 x 956).
+    """
+
+    def __init__(self, parent: np.ndarray, w: np.ndarray, der: np.ndarray):
+        import scipy.sparse as sp
+
+        n = parent.size
+        child = np.nonzero(parent >= 0)[0]
+        # A = I - C, C[k, c] = 1 where parent(c) = k: A Q = S q_g and A^T u = w Q
+        self.a = (sp.eye(n, format="csr")
+                  - sp.csr_matrix((np.ones(child.size), (parent[child], child)), shape=(n, n)))  # fmt: skip
+        self.s = sp.csr_matrix((np.ones(der.size), (der, np.arange(der.size))),
+                               shape=(n, der.size))  # fmt: skip
+        self.w = w
+        self.parent, self.der = parent, der
+
+    def apply(self, qg: np.ndarray) -> np.ndarray:
+        """`X[:, D] q_g` by the same two tree passes, in numpy (for the check)."""
+        import scipy.sparse.linalg as spla
+
+        flows = spla.spsolve(self.a.tocsc(), self.s @ qg)
+        return spla.spsolve(self.a.T.tocsc(), self.w * flows)
+
+    def expression(self, qg):
+        import cvxpy as cp
+
+        n = self.w.size
+        flows = cp.Variable(n, name="Q")
+        u = cp.Variable(n, name="u")
+        return u, [self.a @ flows == self.s @ qg, self.a.T @ u == cp.multiply(self.w, flows)]
+
+
 @functools.singledispatch
 def affine_in_qg(model, feeder: AbstractFeeder):
-    """`(c, G)` with `v = c(p, q) + G q_g` for a model affine in the DERs' vars, or `None`."""
+    """`(c, G)` with `v = c(p, q) + G q_g` for a model affine in the DERs' vars (`G` a
+    [`DenseMap`][] or a sparse [`BranchFlowMap`][]), or `None`."""
     return None
 
 
@@ -56,16 +107,39 @@ def _(model: LinearModel, feeder: AbstractFeeder):
 
 
 @affine_in_qg.register
+def _(model: LinDistFlow, feeder: AbstractFeeder):
+    # The branch-flow form where the model's X is the feeder's path matrix form (checked on
+    # a random vector to 1e-12 relative; a model given its own X keeps the dense rows).
+    der = np.asarray(feeder.der_buses)
+    g = np.asarray(model.X)[:, der]
+    parent = np.asarray(getattr(feeder, "parent_static", ()), dtype=np.int64)
+    if parent.size != feeder.n_bus:
+        return _affine(model, g)
+    tree = BranchFlowMap(parent, np.asarray(feeder.x) / feeder.base_mva, der)
+    probe = np.random.default_rng(0).uniform(-1, 1, der.size)
+    dense = g @ probe
+    if np.max(np.abs(tree.apply(probe) - dense)) > 1e-12 * (1 + np.max(np.abs(dense))):
+        return _affine(model, g)
+    return model_voltages(model), tree
+
+
+@affine_in_qg.register
 def _(model: LeastSquares, feeder: AbstractFeeder):
     der = np.asarray(feeder.der_buses)
     return _affine(model, -np.asarray(model.W)[:, feeder.n_bus + der])
 
 
-def _affine(model, g):
+def model_voltages(model):
+    """The model's voltages `c(p, q)` as numpy (the `q_g = 0` part of `v`)."""
+
     def c(p, q):
         return np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
 
-    return c, g
+    return c
+
+
+def _affine(model, g):
+    return model_voltages(model), DenseMap(g)
 
 
 class VVOProblem:
@@ -222,7 +296,8 @@ class LinearVVO(VVOProblem):
         self._c_fn, g = affine_in_qg(model, feeder)
         self.c = cp.Parameter(feeder.n_bus, name="c")
         self.fast = None
-        self._finish(self.c + g @ self.qg, [])
+        gq, cons = g.expression(self.qg)
+        self._finish(self.c + gq, cons)
 
     def _solve(self, p, q, solver, time_limit, mip_gap, verify) -> VVOSolution:
         t0 = time.perf_counter()
