@@ -19,6 +19,7 @@ from .solution import VVOSolution, check_inputs, var_limits
 
 REFERENCE_RTOL = 1e-6  # how far the exact-AC reference's two starts may disagree
 METHODS = ("auto", "dense", "sparse")
+LP_TOL = 1e-10  # HiGHS's primal and dual feasibility tolerances in the sparse step LPs
 
 
 class _RadialLinearisation:
@@ -163,6 +164,10 @@ class ExactVVO:
                                  np.zeros(2 * n)])  # fmt: skip
         col_hi = np.concatenate([np.minimum(self.hi - qg, radius), np.full(4 * n, np.inf)])
         lp = HighsLP(a, rhs, rhs, col_lo, col_hi)
+        # HiGHS's default tolerances (1e-7 per row) would blur the LP optimum by up to
+        # N * 1e-7 (5e-4 on 5,478 buses), the size of the steps left near the optimum
+        lp.highs.setOptionValue("primal_feasibility_tolerance", LP_TOL)
+        lp.highs.setOptionValue("dual_feasibility_tolerance", LP_TOL)
         if basis is None:
             lp.highs.setOptionValue("solver", "ipm")
         else:
