@@ -149,7 +149,10 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     - `feeder`: the feeder.
     - `models`: label -> surrogate (`LinDistFlow`, `LeastSquares`, one-hidden-layer `MLP`).
     - `p`, `q`: the test scenarios, `(B, N)`.
-    - `reference`: add the exact-AC optimum row (started from the last model's setpoints).
+    - `reference`: add the exact-AC optimum row, started in each scenario from the
+        models' setpoints with the lowest exact-AC objective (the reference is a local
+        method: from a poor start on a large grid it can stop at a local optimum that its
+        mirrored second start does not reproduce).
     - `workers`: worker processes for the solves (see [`neogrid_jax.solve_vvo_batch`][]).
     - `limits`: add max v and the shares above 1.03 / 1.05 and below 0.97 / 0.95 p.u.
     - `progress`: show progress bars (default: only on a terminal).
@@ -173,19 +176,24 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     scale = {} if load_scale is None else {"load_scale": jnp.asarray(load_scale)}
     details = {}
     runs = list(models.items()) + ([(AC_REFERENCE, "ac")] if reference else [])
-    q0 = None
+    q0 = best = None  # per scenario: the models' best setpoints on the exact AC power flow
     for label, model in runs:
         sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
                                q0=q0 if isinstance(model, str) else None,
                                load_scale=load_scale)  # fmt: skip
         qg = np.stack([s.q_g for s in sols])
-        q0 = qg
         qn = q.copy()
         qn[:, der] -= qg
         sol_ac = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(qn), **scale)
         v_exact, ok = sol_ac.v, sol_ac.converged
         if not bool(jnp.all(ok)):
             raise VVOError(f"{label}: the AC power flow at the VVO setpoints did not converge.")
+        exact = np.sum(np.abs(np.asarray(v_exact) - 1), axis=1)
+        # the reference starts where the exact AC objective is lowest so far (ties: the
+        # later model, as before, when the last model's setpoints were the start)
+        take = np.ones(len(sols), dtype=bool) if best is None else exact <= best
+        q0 = qg if q0 is None else np.where(take[:, None], qg, q0)
+        best = exact if best is None else np.where(take, exact, best)
         details[label] = dict(q_g=qg, v=np.asarray(v_exact), objective=[s.objective for s in sols],
                               solve_time=[s.solve_time for s in sols],
                               n_binary=[s.n_binary for s in sols],
