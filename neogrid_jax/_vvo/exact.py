@@ -8,6 +8,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
 
 from .._errors import VVOError, renamed
 from .._grids.base import AbstractFeeder
@@ -37,8 +38,6 @@ class _RadialLinearisation:
     """
 
     def __init__(self, feeder: Feeder):
-        import scipy.sparse as sp
-
         n = feeder.n_bus
         par = np.asarray(feeder.parent_static)
         rows = np.nonzero(par >= 0)[0]
@@ -54,8 +53,6 @@ class _RadialLinearisation:
 
     def rows(self, volts: np.ndarray, p: np.ndarray, q: np.ndarray):
         """`(A_eq, A_v)`: the equalities over `[dq, a, b]` and `dv = A_v [dq, a, b]`."""
-        import scipy.sparse as sp
-
         n, d = self.n, self.der.size
         s = (p + 1j * q) / self.base
         c = -np.conj(s) / np.conj(volts) ** 2
@@ -147,8 +144,6 @@ class ExactVVO:
         cost one solve per row to set up, far more than the few pivots left to do.
         Returns `(dq, LP optimum, basis)`.
         """
-        import scipy.sparse as sp
-
         lin = self._linear
         volts = np.asarray(self._phasors(jnp.asarray(qg), p, q, None))
         qn = np.asarray(q).copy()

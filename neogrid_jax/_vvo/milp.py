@@ -22,6 +22,8 @@ import warnings
 
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from .._errors import VVOError, renamed
 from .._grids.base import AbstractFeeder
@@ -66,8 +68,6 @@ class BranchFlowMap:
     """
 
     def __init__(self, parent: np.ndarray, w: np.ndarray, der: np.ndarray):
-        import scipy.sparse as sp
-
         n = parent.size
         child = np.nonzero(parent >= 0)[0]
         # A = I - C, C[k, c] = 1 where parent(c) = k: A Q = S q_g and A^T u = w Q
@@ -80,8 +80,6 @@ class BranchFlowMap:
 
     def apply(self, qg: np.ndarray) -> np.ndarray:
         """`X[:, D] q_g` by the same two tree passes, in numpy (for the check)."""
-        import scipy.sparse.linalg as spla
-
         flows = spla.spsolve(self.a.tocsc(), self.s @ qg)
         return spla.spsolve(self.a.T.tocsc(), self.w * flows)
 
