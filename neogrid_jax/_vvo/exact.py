@@ -15,7 +15,7 @@ from .._grids.base import AbstractFeeder
 from .._grids.radial import Feeder
 from .._highs import HighsLP
 from .._powerflow.base import exact_power_flow
-from .._powerflow.radial import DENSE_MAX_BUSES, _slack_injection
+from .._powerflow.radial import DENSE_MAX_BUSES
 from .solution import VVOSolution, check_inputs, var_limits
 
 REFERENCE_RTOL = 1e-6  # how far the exact-AC reference's two starts may disagree
@@ -49,7 +49,6 @@ class _RadialLinearisation:
         self.b = sp.csr_matrix((y.imag, (i, j)), shape=(n, n))
         self.der = np.asarray(feeder.der_buses)
         self.n, self.base = n, feeder.base_mva
-        self.b_slack = np.asarray(_slack_injection(feeder))
 
     def rows(self, volts: np.ndarray, p: np.ndarray, q: np.ndarray):
         """`(A_eq, A_v)`: the equalities over `[dq, a, b]` and `dv = A_v [dq, a, b]`."""
