@@ -256,3 +256,51 @@ def test_tree_gradient_matches_finite_differences(big_tree):
         fd_q = central_difference(lambda q: loss(big.p_nom, q), big.q_nom, i)
         assert abs(float(gp[i]) - fd_p) <= 1e-6 * max(abs(fd_p), 1e-3)
         assert abs(float(gq[i]) - fd_q) <= 1e-6 * max(abs(fd_q), 1e-3)
+
+
+def test_block_tree_transposed_solve_and_its_gradients():
+    """`BlockTree.solve_transpose` against a dense `Y^T` solve on a random tree of 3 x 3
+    complex blocks (not symmetric); `solve`'s vector-Jacobian product (the transposed
+    solve) against reverse mode through the sweeps, and, with the blocks themselves
+    differentiated, against finite differences."""
+    rng = np.random.default_rng(0)
+    n, k = 40, 3
+    parent = np.array([-1] + [int(rng.integers(0, i)) for i in range(1, n)])
+    order, ptr = internal.levels(parent)
+    inv = np.empty(n, dtype=int)
+    inv[order] = np.arange(n)
+    par = np.array([inv[parent[i]] if parent[i] >= 0 else -1 for i in order])
+
+    def cplx(*shape):
+        return rng.normal(size=shape) + 1j * rng.normal(size=shape)
+
+    diag, up, low = cplx(n, k, k) + 6 * np.eye(k), cplx(n, k, k), cplx(n, k, k)
+    up[par < 0], low[par < 0] = 0, 0
+    tree = internal.BlockTree(jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par, ptr)
+    y = np.zeros((n * k, n * k), dtype=complex)
+    for b in range(n):
+        y[b * k : (b + 1) * k, b * k : (b + 1) * k] = diag[b]
+        if par[b] >= 0:
+            a = par[b]
+            y[b * k : (b + 1) * k, a * k : (a + 1) * k] = up[b]
+            y[a * k : (a + 1) * k, b * k : (b + 1) * k] = low[b]
+    r, g = cplx(n, k), cplx(n, k)
+    assert np.max(np.abs(np.asarray(tree.solve(jnp.asarray(r))).ravel()
+                         - np.linalg.solve(y, r.ravel()))) <= 1e-12  # fmt: skip
+    assert np.max(np.abs(np.asarray(tree.solve_transpose(jnp.asarray(g))).ravel()
+                         - np.linalg.solve(y.T, g.ravel()))) <= 1e-12  # fmt: skip
+    _, vjp = jax.vjp(tree.solve, jnp.asarray(r))
+    _, vjp_sweeps = jax.vjp(tree._sweeps, jnp.asarray(r))
+    assert float(jnp.max(jnp.abs(vjp(jnp.asarray(g))[0] - vjp_sweeps(jnp.asarray(g))[0]))) <= 1e-12
+
+    def loss(d):
+        t = internal.BlockTree(
+            jax.lax.complex(d, jnp.asarray(diag.imag)), jnp.asarray(up), jnp.asarray(low), par, ptr
+        )
+        return jnp.sum(jnp.abs(t.solve(jnp.asarray(r))) ** 2)
+
+    d0 = jnp.asarray(diag.real)
+    grad = jax.grad(lambda d: loss(d))(d0)
+    for i in (0, 17, 200, 359):
+        fd = central_difference(loss, d0, i)
+        assert abs(float(grad.ravel()[i]) - fd) <= 1e-6 * max(abs(fd), 1e-3)

@@ -123,7 +123,17 @@ class BlockTree(eqx.Module):
         return out.at[par].add(_bmv(self.low, xb))
 
     def solve(self, rb: Complex[Array, "b k"]) -> Complex[Array, "b k"]:
-        """`Y^{-1} r` (blocks in, blocks out)."""
+        """`Y^{-1} r` (blocks in, blocks out).
+
+        Its vector-Jacobian product in `r` is the transposed solve `Y^{-T} g`
+        ([`BlockTree.solve_transpose`][]: the same two sweeps in mirror order, O(N)); a
+        reverse pass through the sweeps themselves would cost several times more (each
+        level's slice transposes to a pad of the whole vector). Where the tree's own
+        arrays are differentiated too, the reverse pass goes through the sweeps.
+        """
+        return _solve((self, rb))
+
+    def _sweeps(self, rb):
         lv = self.levels
         blocks = [rb[lv[k] : lv[k + 1]] for k in range(len(lv) - 1)]
         for k in reversed(range(1, len(blocks))):
@@ -138,3 +148,53 @@ class BlockTree(eqx.Module):
             par = xs[k - 1][np.asarray(self.parent_local[k - 1])]
             xs.append(_bmv(self.dinv[sl], blocks[k] - _bmv(self.up[sl], par)))
         return jnp.concatenate(xs)
+
+    def solve_transpose(self, rb: Complex[Array, "b k"]) -> Complex[Array, "b k"]:
+        """`Y^{-T} r` (the transpose, not the conjugate transpose) from the same factors.
+
+        With `Y = L P U` (`L`: `mult` below the pivots `P`, `U`: `P^{-1} up` above),
+        `Y^T = (P U)^T L^T`: a sweep from the leaves to the roots with `dinv^T` and `up^T`,
+        then one from the roots to the leaves with `mult^T`.
+        """
+        lv = self.levels
+        t = lambda a: jnp.swapaxes(a, -1, -2)  # noqa: E731
+        blocks = [rb[lv[k] : lv[k + 1]] for k in range(len(lv) - 1)]
+        ws = [None] * len(blocks)
+        for k in reversed(range(len(blocks))):
+            sl = slice(lv[k], lv[k + 1])
+            ws[k] = _bmv(t(self.dinv[sl]), blocks[k])
+            if k > 0:
+                blocks[k - 1] = blocks[k - 1] - jax.ops.segment_sum(
+                    _bmv(t(self.up[sl]), ws[k]), np.asarray(self.parent_local[k - 1]),
+                    num_segments=lv[k] - lv[k - 1],
+                )  # fmt: skip
+        xs = [ws[0]]
+        for k in range(1, len(blocks)):
+            sl = slice(lv[k], lv[k + 1])
+            par = xs[k - 1][np.asarray(self.parent_local[k - 1])]
+            xs.append(ws[k] - _bmv(t(self.mult[sl]), par))
+        return jnp.concatenate(xs)
+
+
+@eqx.filter_custom_vjp
+def _solve(tree_rb):
+    tree, rb = tree_rb
+    return tree._sweeps(rb)
+
+
+@_solve.def_fwd
+def _solve_fwd(perturbed, tree_rb):
+    del perturbed
+    tree, rb = tree_rb
+    return tree._sweeps(rb), None
+
+
+@_solve.def_bwd
+def _solve_bwd(residuals, g, perturbed, tree_rb):
+    del residuals
+    tree, rb = tree_rb
+    if any(jax.tree.leaves(perturbed[0])):  # the factors themselves are differentiated
+        _, vjp = eqx.filter_vjp(lambda tr: tr[0]._sweeps(tr[1]), tree_rb)
+        return vjp(g)[0]
+    no_ct = jax.tree.map(lambda _: None, eqx.filter(tree, eqx.is_inexact_array))
+    return no_ct, tree.solve_transpose(g)
