@@ -8,6 +8,7 @@ models built from the feeder alone, LinDistFlow and its multiphase counterpart, 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -17,12 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import Mesh
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._checks import check_pq
 from ._data import Dataset
 from ._errors import deprecated
 from ._grids.base import AbstractFeeder
+from ._powerflow.linear import LinearModel
 from ._progress import progress_bar
 from ._sharding import resolve_mesh, sharded_mean
 
@@ -93,6 +95,86 @@ class MLP(eqx.Module):
         sx = 1.0 / (self.x_max - self.x_min)
         sy = self.y_max - self.y_min
         return w1 * sx, b1 - (w1 * sx) @ self.x_min, sy[:, None] * w2, self.y_min + sy * b2
+
+
+@functools.singledispatch
+def der_response(model, der: Int[Array, " d"]):
+    """A surrogate's voltages at the DER buses as a function of the DERs' var change: the
+    map a closed loop iterates (`v_D = f(p, q + dq|_D)[D]`), without the other buses.
+
+    **Arguments:**
+
+    - `model`: a surrogate `model(p, q) -> v`.
+    - `der`: the DER buses (indices into `v`).
+
+    **Returns:**
+
+    `(prepare, step)`: `state = prepare(p, q)` once per scenario (`(N,)` vectors), then
+    `step(state, dq)` gives `model(p, q.at[der].add(dq))[der]` for a `(d,)` change `dq`.
+    The models affine in `q` (the linear ones, least squares) and the ReLU network keep
+    what does not depend on `dq` in `state`, so a step costs `d x d` (or `hidden x d`)
+    instead of the whole model; any other callable is evaluated in full.
+    """
+
+    def prepare(p, q):
+        return p, q
+
+    def step(state, dq):
+        p, q = state
+        return model(p, q.at[der].add(dq))[der]
+
+    return prepare, step
+
+
+@der_response.register
+def _(model: LinearModel, der):
+    x_dd = model.X[der][:, der]
+    v0 = model.v0 if jnp.ndim(model.v0) == 0 else model.v0[der]
+
+    def prepare(p, q):
+        return v0 - model.R[der] @ p - model.X[der] @ q
+
+    def step(state, dq):
+        return state - x_dd @ dq
+
+    return prepare, step
+
+
+@der_response.register
+def _(model: LeastSquares, der):
+    w_d = model.W[der]
+    w_dd = w_d[:, model.n_bus + der]
+
+    def prepare(p, q):
+        return w_d @ jnp.concatenate([p, q]) + model.b[der]
+
+    def step(state, dq):
+        return state + w_dd @ dq
+
+    return prepare, step
+
+
+@der_response.register
+def _(model: MLP, der):
+    # The first layer's pre-activation is affine in the inputs, the last layer's rows
+    # outside D are not needed.
+    w1 = model.weights[0]
+    n = model.n_bus
+    w1_d = w1[:, n + der] / (model.x_max - model.x_min)[n + der]
+    w_out, b_out = model.weights[-1][der], model.biases[-1][der]
+    y0, sy = model.y_min[der], (model.y_max - model.y_min)[der]
+
+    def prepare(p, q):
+        z = (jnp.concatenate([p, q]) - model.x_min) / (model.x_max - model.x_min)
+        return w1 @ z + model.biases[0]
+
+    def step(state, dq):
+        h = jax.nn.relu(state + w1_d @ dq)
+        for w, b in zip(model.weights[1:-1], model.biases[1:-1]):
+            h = jax.nn.relu(w @ h + b)
+        return y0 + sy * (w_out @ h + b_out)
+
+    return prepare, step
 
 
 def _training_arrays(train: Dataset):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import time
 import warnings
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -38,6 +40,7 @@ from ._rules import (
     stability_row_sums,
 )
 from ._sharding import chunked, default_chunk, resolve_mesh, sharded_mean
+from ._surrogates import der_response
 
 CLOSED_LOOP_SOLVER = Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
 
@@ -90,16 +93,32 @@ def _check_rule_feeder(rule: VoltVarRule, feeder: AbstractFeeder):
         raise ValueError(f"The rule has {rule.n_der} DERs but the feeder has {feeder.n_der}.")
 
 
-def _loop(model, feeder: AbstractFeeder):
-    """`(fn, start, volts, check)`: the closed-loop map on its iterate, its start, |V| per
-    bus of an iterate, and the check of a solve's result there.
+class _Loop(NamedTuple):
+    """A closed loop's fixed-point map: `args = prepare(rule, p, q, scale)` once per
+    scenario, then `fn(x, args)` on the iterate from `start()`; `volts(x, args)` is |V|
+    per bus and `check(result, x)` the solve's result there. `ahead` is 1 where
+    `volts(x_k, args)` is already the next iterate's voltages (the surrogates'), 0 where it
+    is the iterate's own."""
 
-    With a surrogate the iterate is the voltage vector and one step evaluates the model.
-    With the exact power flow the iterate is the power flow's own (complex voltages as a
-    real vector) and one step is a single power-flow step at the rule's current
-    injections (the feeder kind's [`power_flow_map`][]): the loop and the power flow
-    converge together, to the same equilibrium as a power flow solved to convergence
-    inside every loop step, at a fraction of the cost.
+    prepare: Callable
+    fn: Callable
+    start: Callable
+    volts: Callable
+    check: Callable
+    ahead: int
+
+
+def _loop(model, feeder: AbstractFeeder) -> _Loop:
+    """The closed-loop map of `model` on `feeder`.
+
+    With a surrogate the iterate is the voltage vector at the DER buses and one step
+    evaluates the model there (`der_response`: a `d x d` product for the affine models
+    instead of the whole `N x N` model); the other buses' voltages follow from the
+    equilibrium in one full evaluation. With the exact power flow the iterate is the power
+    flow's own (complex voltages as a real vector) and one step is a single power-flow step
+    at the rule's current injections (the feeder kind's [`power_flow_map`][]): the loop
+    and the power flow converge together, to the same equilibrium as a power flow solved
+    to convergence inside every loop step, at a fraction of the cost.
     """
     der = feeder.der_buses
     if _is_exact(model):
@@ -109,24 +128,36 @@ def _loop(model, feeder: AbstractFeeder):
             rule, p, q, scale = args
             return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])), scale)
 
-        return fn, pmap.start, pmap.volts, pmap.result
+        return _Loop(lambda *args: args, fn, pmap.start, lambda x, args: pmap.volts(x),
+                     pmap.result, 0)  # fmt: skip
 
-    def fn_model(v, args):
-        rule, p, q, _ = args
-        return model(p, q.at[der].add(-rule(v[der])))
+    prepare_state, step = der_response(model, der)
 
-    return fn_model, lambda: jnp.ones(feeder.n_bus), lambda v: v, lambda result, v: result
+    def prepare(rule, p, q, scale):
+        return rule, prepare_state(p, q), p, q
+
+    def fn_model(z, args):
+        rule, state, _, _ = args
+        return step(state, -rule(z))
+
+    def volts(z, args):
+        rule, _, p, q = args
+        return model(p, q.at[der].add(-rule(z)))
+
+    return _Loop(prepare, fn_model, lambda: jnp.ones(der.shape[0]), volts,
+                 lambda result, v: result, 1)  # fmt: skip
 
 
 def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None):
     """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device."""
-    fn, start, volts, check = _loop(model, feeder)
+    loop = _loop(model, feeder)
 
     def one(p1, q1, s1=None):
-        x0 = start().astype(p1.dtype)
-        sol = fixed_point(fn, x0, (rule, p1, q1, s1), solver=solver, throw=throw)
-        v = volts(sol.value)
-        result = check(sol.result, sol.value)
+        x0 = loop.start().astype(p1.dtype)
+        args = loop.prepare(rule, p1, q1, s1)
+        sol = fixed_point(loop.fn, x0, args, solver=solver, throw=throw)
+        v = loop.volts(sol.value, args)
+        result = loop.check(sol.result, sol.value)
         result = RESULTS.where(
             (result == RESULTS.successful) & ~jnp.all(jnp.isfinite(v)), RESULTS.nonfinite, result
         )
@@ -226,14 +257,19 @@ def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps:
     With `model="ac"` each iteration is one power-flow sweep of the joint iteration that
     [`neogrid_jax.closed_loop`][] solves to convergence (`load_scale` as there).
     """
-    fn, start, volts, _ = _loop(model, feeder)
+    if int(steps) != steps or steps < 1:
+        raise ValueError(f"`steps` must be a positive integer, got {steps}.")
+    loop = _loop(model, feeder)
 
     def one(p1, q1, s1=None):
-        def body(x, _):
-            return fn(x, (rule, p1, q1, s1)), None
+        args = loop.prepare(rule, p1, q1, s1)
 
-        x, _ = jax.lax.scan(body, start().astype(p1.dtype), None, length=steps)
-        return volts(x)
+        def body(x, _):
+            return loop.fn(x, args), None
+
+        x0 = loop.start().astype(p1.dtype)
+        x, _ = jax.lax.scan(body, x0, None, length=steps - loop.ahead)
+        return loop.volts(x, args)
 
     if jnp.ndim(p) == 2:
         return jax.vmap(one)(p, q) if load_scale is None else jax.vmap(one)(p, q, load_scale)

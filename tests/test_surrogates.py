@@ -178,3 +178,32 @@ def test_top_svd_matches_the_full_svd():
     # the same directions up to sign, and the same rank-16 part
     assert np.max(np.abs(np.abs(np.sum(vt * vtf[:16], axis=1)) - 1)) <= 1e-10
     assert np.max(np.abs((u * s) @ vt - (uf[:, :16] * sf[:16]) @ vtf[:16])) <= 1e-10
+
+
+def test_der_response_is_the_model_at_the_der_buses(smooth_data):
+    """Each surrogate's closed-loop map on the DER buses (what `closed_loop` iterates)
+    against the full model at those buses, for the affine, ReLU and generic forms."""
+    from neogrid_jax._surrogates import der_response
+
+    feeder = ng.ieee33()
+    rng = np.random.default_rng(3)
+    n = feeder.n_bus
+    der = feeder.der_buses
+    data = _dataset(rng.uniform(-0.1, 0.1, (200, n)), rng.uniform(-0.1, 0.1, (200, n)),
+                    rng.uniform(0.95, 1.05, (200, n)))  # fmt: skip
+    models = {
+        "lindistflow": ng.LinDistFlow(feeder),
+        "least squares": ng.fit_least_squares(data),
+        "mlp": ng.fit_mlp(data, hidden=16, key=jax.random.PRNGKey(0), steps=20, progress=False),
+        "deep mlp": ng.fit_mlp(
+            data, hidden=(8, 6), key=jax.random.PRNGKey(0), steps=20, progress=False
+        ),  # fmt: skip
+    }
+    models["a plain callable"] = lambda p, q: models["mlp"](p, q) ** 2
+    p, q = jnp.asarray(data.p[0]), jnp.asarray(data.q[0])
+    dq = jnp.asarray(rng.uniform(-0.5, 0.5, der.shape[0]))
+    for name, m in models.items():
+        prepare, step = der_response(m, der)
+        got = step(prepare(p, q), dq)
+        want = m(p, q.at[der].add(dq))[der]
+        assert float(jnp.max(jnp.abs(got - want))) <= 1e-12, name
