@@ -102,6 +102,25 @@ def _changed(old: dict, new: dict) -> list[str]:
     return out
 
 
+def _reset_peak_rss() -> None:
+    """Reset this process's peak resident memory (Linux: `VmHWM`); elsewhere a no-op."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
+def peak_rss_bytes() -> int | None:
+    """This process's peak resident memory since the last reset (Linux), or `None`."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 class StageCache:
     """Runs the stages in order, reusing a stage's stored results where they are intact.
 
@@ -117,6 +136,7 @@ class StageCache:
         self.chain = json_digest(self.key)
         self.invalidated = False
         self.timings: dict[str, float] = {}
+        self.peak_rss: dict[str, int | None] = {}  # per computed stage, this process
         self.cached: dict[str, bool] = {}
         self.files: dict[str, str] = {}  # every file the stages so far wrote, with digests
         stale = [p for p in out.glob(".*.tmp") if p.is_file()]
@@ -174,13 +194,17 @@ class StageCache:
         self.invalidated = True
         # An interrupted stage must not leave its old record beside half-written files.
         self._record_path(name).unlink(missing_ok=True)
+        _reset_peak_rss()
         record, value = compute()
+        peak = peak_rss_bytes()
         record = dict(record, key=self.chain, cache_key=self.key, stage=name,
-                      seconds=time.perf_counter() - t0)  # fmt: skip
+                      seconds=time.perf_counter() - t0, peak_rss_bytes=peak)  # fmt: skip
         record["files"] = {f: file_digest(self.out / f) for f in record.get("files", ())}
         record["record_digest"] = json_digest(record)
         atomic_write_text(self._record_path(name), json.dumps(record, indent=2, sort_keys=True))
         self.files.update(record["files"])
         self.cached[name], self.timings[name] = False, record["seconds"]
-        self.log(f"[{name}] {record['summary']} ({record['seconds']:.1f} s)")
+        self.peak_rss[name] = peak
+        memory = "" if peak is None else f", peak RSS {peak / 2**30:.2f} GiB"
+        self.log(f"[{name}] {record['summary']} ({record['seconds']:.1f} s{memory})")
         return record, value

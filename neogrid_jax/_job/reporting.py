@@ -137,6 +137,7 @@ def results_json(run, rec1, rec2, rec3, cache, versions, device, field=None) -> 
         vvc_gap_to_ac_trained_pct=rec3["gap_to_ac_trained_pct"], vvc_rules=rec3["rules"],
         vvc_train_seconds=rec3["train_seconds"], default_rule=t.default_rule,
         versions=versions, device=device, timings=dict(cache.timings), cached=dict(cache.cached),
+        peak_rss_bytes=dict(cache.peak_rss),
         inverter_settings=field,
     )  # fmt: skip
 
