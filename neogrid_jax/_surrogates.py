@@ -189,12 +189,59 @@ def _training_arrays(train: Dataset):
     return x, y
 
 
+# Tall least-squares problems with more columns than this go through their row space
+# first (`_row_space_lstsq`); the smaller ones (every grid up to 1,000 buses) stay numpy's.
+ROW_SPACE_MIN_COLS = 2048
+
+
+def _row_space_lstsq(a, y, *, seed: int = 0, probes: int = 4, check: float = 1e-9):
+    """numpy's minimum-norm `lstsq(a, y, rcond=None)` for a tall `a` of low rank, through
+    a basis of its row space; `None` where the rank is not low or the check fails.
+
+    A year's loads span few dimensions (a few hundred profile shapes and the DERs' random
+    vars, against `2N + 1` columns), and numpy's SVD of a 20,000 x 10,957 matrix takes
+    tens of minutes. Here `Q` is an orthonormal basis of the row space, from `a^T G` for a
+    seeded Gaussian `G` with more columns than the rank (1,024, doubled until the sketch is
+    rank-deficient, so that it holds the whole row space; at most a quarter of the
+    columns), then `c = Q lstsq(a Q, y)` with
+    numpy's cut-off for `a`'s shape. That is the same solution: the minimum-norm solution
+    lies in the row space, and `a Q` has `a`'s nonzero singular values. Checked on
+    `probes` random vectors of the row space, `a^T g`, which must lie in `span Q` to
+    `check` (relative).
+    """
+    m, n = a.shape
+    rng = np.random.default_rng(seed)
+    cut = np.finfo(np.float64).eps * max(m, n)  # numpy's relative cut-off for `a`
+    k = min(1024, n // 4)
+    while True:
+        u, sv, _ = np.linalg.svd(a.T @ rng.standard_normal((m, k)), full_matrices=False)
+        # keep every direction well below numpy's cut-off (a sketch mixes the singular
+        # values by small factors); round-off directions sit lower still
+        rank = int(np.sum(sv > sv[0] * 1e-2 * cut))
+        if rank < k:
+            break
+        if 2 * k > n // 4:
+            return None  # not of low rank: numpy's own SVD costs about as much
+        k *= 2
+    q = u[:, :rank]
+    g = a.T @ rng.standard_normal((m, probes))
+    if np.linalg.norm(g - q @ (q.T @ g)) > check * np.linalg.norm(g):
+        return None
+    c = np.linalg.lstsq(a @ q, y, rcond=cut)[0]
+    return q @ c
+
+
 def _lstsq(a, y):
-    """`argmin ||a c - y||`: numpy's for a tall `a`; for a wide one (fewer samples than
-    columns) the minimum-norm solution on columns scaled to unit range, with singular
-    values below `1e-10` of the largest dropped (a relative cut-off that ignores the
-    round-off directions of inputs lying in a low-dimensional subspace)."""
+    """`argmin ||a c - y||`: numpy's minimum-norm solution for a tall `a` (through its row
+    space where it is wide and of low rank: `_row_space_lstsq`); for a wide one (fewer
+    samples than columns) the minimum-norm solution on columns scaled to unit range, with
+    singular values below `1e-10` of the largest dropped (a relative cut-off that ignores
+    the round-off directions of inputs lying in a low-dimensional subspace)."""
     if a.shape[0] >= a.shape[1]:
+        if a.shape[1] > ROW_SPACE_MIN_COLS:
+            coef = _row_space_lstsq(a, y)
+            if coef is not None:
+                return coef
         return np.linalg.lstsq(a, y, rcond=None)[0]
     scale = np.ptp(a, axis=0)
     scale = np.where(scale > 0, scale, np.maximum(np.abs(a).max(axis=0), 1.0))

@@ -207,3 +207,30 @@ def test_der_response_is_the_model_at_the_der_buses(smooth_data):
         got = step(prepare(p, q), dq)
         want = m(p, q.at[der].add(dq))[der]
         assert float(jnp.max(jnp.abs(got - want))) <= 1e-12, name
+
+
+def test_row_space_least_squares_is_numpys_minimum_norm_solution(monkeypatch):
+    """The least-squares fit through a low-rank design's row space (what a whole grid's
+    year gives: few profile shapes, thousands of columns) against numpy's SVD-based
+    minimum-norm `lstsq`, to 1e-10; a design of full rank is left to numpy."""
+    from neogrid_jax import _surrogates
+
+    rng = np.random.default_rng(5)
+    m, n, r = 900, 700, 60
+    a = rng.standard_normal((m, r)) @ rng.standard_normal((r, n)) * np.exp(rng.uniform(-3, 3, n))
+    a[:, :40] = 0.0  # buses without loads
+    a = np.concatenate([a, np.ones((m, 1))], axis=1)
+    y = rng.standard_normal((m, 5))
+    ref = np.linalg.lstsq(a, y, rcond=None)[0]
+    got = _surrogates._row_space_lstsq(a, y)
+    assert np.max(np.abs(got - ref)) <= 1e-10 * np.max(np.abs(ref))
+    assert _surrogates._row_space_lstsq(rng.standard_normal((m, n)), y) is None
+    # through fit_least_squares, with the size threshold lowered
+    data = _dataset(a[:, : n // 2], a[:, n // 2 : n], a[:, :n] @ rng.standard_normal((n, n // 2)))
+    plain = ng.fit_least_squares(data)
+    monkeypatch.setattr(_surrogates, "ROW_SPACE_MIN_COLS", 10)
+    lowrank = ng.fit_least_squares(data)
+    assert float(jnp.max(jnp.abs(lowrank.W - plain.W))) <= 1e-10 * float(jnp.max(jnp.abs(plain.W)))
+    assert float(jnp.max(jnp.abs(lowrank.b - plain.b))) <= 1e-10 * (
+        1 + float(jnp.max(jnp.abs(plain.b)))
+    )
