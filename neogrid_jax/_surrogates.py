@@ -425,6 +425,7 @@ def fit_mlp(
     if len(hidden) == 1 and ls_units > 0:
         weights, biases = _affine_start(zx_np, zy_np, weights, biases, ls_units)
     zx, zy = jnp.asarray(zx_np), jnp.asarray(zy_np)  # one transfer of the training data
+    del x, y, zx_np, zy_np  # the host copies (the caller keeps `train`)
     model = MLP(weights, biases, jnp.asarray(x_min), jnp.asarray(x_max), jnp.asarray(y_min),
                 jnp.asarray(y_max), train.feeder_hash)  # fmt: skip
     schedule = optax.cosine_decay_schedule(
@@ -453,19 +454,21 @@ def fit_mlp(
         low, up = _box_bounds(w1, b1, x_batch, cols, box_lo, box_hi)
         return -jnp.tanh(1.0 + low * up)
 
-    def loss_fn(tr, idx):
+    def loss_fn(tr, xb, yb):
         # The mini-batch is split across the mesh's devices; gradients are all-reduced.
-        mse = sharded_mean(squared_errors, mesh, tr, zx[idx], zy[idx])
+        mse = sharded_mean(squared_errors, mesh, tr, xb, yb)
         if stability == 0:
             return mse, mse
-        return mse + stability * sharded_mean(instability, mesh, tr, zx[idx]), mse
+        return mse + stability * sharded_mean(instability, mesh, tr, xb), mse
 
+    # The training data are arguments, not constants of the compiled loop: captured, they
+    # would be copied into the program (2.6 GB for 20,000 samples of a 5,478-bus grid).
     @eqx.filter_jit
-    def run_chunk(tr, state, keys):
+    def run_chunk(tr, state, keys, zx, zy):
         def step(carry, k):
             tr, state = carry
             idx = jax.random.randint(k, (batch_size,), 0, n)
-            (_, loss), g = jax.value_and_grad(loss_fn, has_aux=True)(tr, idx)
+            (_, loss), g = jax.value_and_grad(loss_fn, has_aux=True)(tr, zx[idx], zy[idx])
             updates, state = opt.update(g, state, tr)
             return (optax.apply_updates(tr, updates), state), loss
 
@@ -481,7 +484,7 @@ def fit_mlp(
     for c in bar:
         # optax's schedules mix integer step counts with floats internally.
         with jax.numpy_dtype_promotion("standard"):
-            trainable, state, loss = run_chunk(trainable, state, keys[c])
+            trainable, state, loss = run_chunk(trainable, state, keys[c], zx, zy)
         history.append(float(loss))
         bar.set_postfix(scaled_mse=f"{history[-1]:.2e}")
         if callback is not None:
