@@ -67,14 +67,15 @@ def main():
     print("| model | loss only (ms) | loss and gradient (ms) | compile (s) | loop steps |")
     print("|---|---:|---:|---:|---:|")
     for key, model in models.items():
-        loss = eqx.filter_jit(lambda r, p, q, m=model: ng.vvc_loss(m, feeder, r, p, q))
-        grad = eqx.filter_jit(
-            lambda r, p, q, m=model: eqx.filter_value_and_grad(
-                lambda rr: ng.vvc_loss(m, feeder, rr, p, q)
-            )(r)
-        )
-        t_loss, _ = _median_time(loss, rule, p, q, repeats=args.repeats)
-        t_grad, first = _median_time(grad, rule, p, q, repeats=args.repeats)
+        # the model and feeder are arguments, as in train_vvc's step (not captured constants)
+        loss = eqx.filter_jit(ng.vvc_loss)
+
+        def value_and_grad(m, f, r, p, q):
+            return eqx.filter_value_and_grad(lambda rr: ng.vvc_loss(m, f, rr, p, q))(r)
+
+        grad = eqx.filter_jit(value_and_grad)
+        t_loss, _ = _median_time(loss, model, feeder, rule, p, q, repeats=args.repeats)
+        t_grad, first = _median_time(grad, model, feeder, rule, p, q, repeats=args.repeats)
         steps = float(np.mean(np.asarray(ng.closed_loop(model, feeder, rule, p, q).steps)))
         print(f"| {LABELS[key]} | {1e3 * t_loss:.1f} | {1e3 * t_grad:.1f} | "
               f"{first - t_grad:.1f} | {steps:.1f} |", flush=True)  # fmt: skip

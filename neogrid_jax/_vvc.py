@@ -439,8 +439,10 @@ def train_vvc(
     opt = optax.adam(learning_rate)
     state = opt.init(rule)
 
+    # The model and feeder are arguments, not captured constants: a whole grid's affine
+    # model is a (N, N) array, which XLA would otherwise fold slices of at compile time.
     @eqx.filter_jit
-    def step(rule, state, p, q, s):
+    def step(model, feeder, rule, state, p, q, s):
         loss, grads = eqx.filter_value_and_grad(
             lambda r: vvc_loss(
                 model,
@@ -470,7 +472,7 @@ def train_vvc(
         for start in range(0, n, batch_size):
             idx = perm[start : start + batch_size]
             with jax.numpy_dtype_promotion("standard"):  # optax mixes int counters and floats
-                rule, state, loss = step(rule, state, p_all[idx], q_all[idx],
+                rule, state, loss = step(model, feeder, rule, state, p_all[idx], q_all[idx],
                                          None if s_all is None else s_all[idx])  # fmt: skip
             losses.append(loss)
         history["loss"].append(float(np.mean(jax.device_get(losses))))
