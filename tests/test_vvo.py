@@ -75,6 +75,39 @@ def test_milp_equals_brute_force_over_activation_patterns(feeder, small_nn, scen
     assert max(free) > 0  # the MILP really branches: some unit is free over the q_g box
 
 
+def test_whole_grid_region_enumeration_equals_brute_force(feeder, small_nn, scenarios, monkeypatch):
+    # The whole-grid settings (primal simplex; the MILP's optimum as the best region LP of
+    # the units tightening leaves free), forced on IEEE 33 with its 6 hidden units.
+    monkeypatch.setattr(internal.fast_path, "LARGE_ROWS", 0)
+    monkeypatch.setattr(internal.milp, "ENUMERATE_MAX_FREE", 6)
+    prob = ng.VVOProblem(small_nn, feeder)
+    untightened = ng.VVOProblem(small_nn, feeder, tighten_rounds=0)  # more units left free
+    free = []
+    for k in range(3):
+        p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+        brute = _brute_force(small_nn, feeder, p, q)
+        for pr in (prob, untightened):
+            sol = pr.solve(p, q)
+            assert sol.status == "optimal" and not sol.fallback and "regions" in sol.stage_times
+            assert "milp" not in sol.stage_times
+            assert abs(sol.objective - brute) <= 1e-9 * max(1.0, brute), (k, sol.objective, brute)
+        free.append(sol.n_binary)
+    assert max(free) > 0  # some scenario enumerated more than one region
+    for seed, hidden in ((0, 12), (2, 8)):  # random networks with optima in mixed patterns
+        nn = _random_mlp(jax.random.PRNGKey(seed), feeder, hidden)
+        fast = ng.VVOProblem(nn, feeder, tighten_rounds=0)
+        plain = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0)
+        for k in range(2):
+            p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+            a, b = fast.solve(p, q), plain.solve(p, q, mip_gap=1e-9)
+            assert not a.fallback and "milp" not in a.stage_times and "milp" in b.stage_times
+            assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
+    # above ENUMERATE_MAX_FREE free units the MILP answers as before
+    monkeypatch.setattr(internal.milp, "ENUMERATE_MAX_FREE", -1)
+    sol = prob.solve(np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0]))
+    assert "milp" in sol.stage_times and "regions" not in sol.stage_times
+
+
 def _random_mlp(key, feeder, hidden):
     """A random one-hidden-layer network on the feeder's inputs, outputs near 1 p.u."""
     n = feeder.n_bus

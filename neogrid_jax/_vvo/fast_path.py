@@ -12,6 +12,8 @@ point at least as good as the incumbent, so no optimum is lost.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -19,6 +21,19 @@ from .._highs import INF, HighsLP
 from .relu import ReluNet
 
 BOUND_MARGIN = 1e-7  # slack on LP-derived bounds and cutoffs (HiGHS's tolerances are 1e-7)
+# Whole grids: a network with more outputs (voltage rows) than this solves its relaxation and
+# region LPs by HiGHS's primal simplex (the region LPs with presolve), and where bound
+# tightening leaves at most ENUMERATE_MAX_FREE units free, the MILP's optimum is the best of
+# their region LPs (`IncumbentSearch.best_region`). On SimBench MV+LV rural (5,478 rows, 64
+# units) a region LP took 0.8 s by primal simplex against 3.5 s by dual simplex, and the
+# relaxation 0.8 s against 2.1 s. The smaller grids keep the settings their tables came from.
+LARGE_ROWS = 2048
+ENUMERATE_MAX_FREE = 3
+
+
+def whole_grid(net: ReluNet) -> bool:
+    """Whether `net` takes the whole-grid settings above (more than `LARGE_ROWS` outputs)."""
+    return net.n > LARGE_ROWS
 
 
 class FastPathError(Exception):
@@ -153,6 +168,8 @@ def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
     col_lo = np.concatenate([lo, np.zeros(k), np.zeros(2 * n)])
     col_hi = np.concatenate([hi, h_hi, np.full(2 * n, np.inf)])
     lp = _Relaxation(a, rlo, rhi, col_lo, col_hi)
+    if whole_grid(net):
+        lp.highs.setOptionValue("simplex_strategy", 4)  # primal simplex
     lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
     n_unit = len(lp.unit_row)
     lp.tri_row = {int(j): n_unit + r for r, j in enumerate(np.nonzero(free)[0])}
@@ -171,8 +188,12 @@ class Incumbent:
     that relaxation at its optimal basis, which the first tightening round takes over
     once (`take_warm`)."""
 
-    def __init__(self, q, objective, q_relax, warm):
+    def __init__(self, q, objective, q_relax, warm, regions=None, free=None):
         self.q, self.objective, self.q_relax, self._warm = q, objective, q_relax, warm
+        # the region LPs solved on the way, by pattern, and the interval-free units they
+        # constrain (`IncumbentSearch.best_region` reuses them)
+        self.regions = {} if regions is None else regions
+        self.free = free
 
     def take_warm(self):
         warm, self._warm = self._warm, None
@@ -202,9 +223,44 @@ class IncumbentSearch:
         y_hi = np.where(free & ~pattern, -z0, np.inf)
         lp = HighsLP(a, rows, rows, np.concatenate([self.lo, y_lo, np.zeros(2 * n)]),
                      np.concatenate([self.hi, y_hi, np.full(2 * n, np.inf)]))  # fmt: skip
-        lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more
+        if whole_grid(net):
+            lp.highs.setOptionValue("simplex_strategy", 4)  # primal simplex, presolve on
+        else:
+            lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more
         out = lp.solve(np.concatenate([np.zeros(d + k), np.ones(2 * n)]))
         return None if out is None else (out[0][:d], out[1])
+
+    def _region(self, z0, pattern, free, regions):
+        key = pattern.tobytes()
+        if key not in regions:
+            regions[key] = self.region_lp(z0, pattern, free)
+        return regions[key]
+
+    def best_region(self, z0, low, up, incumbent: Incumbent):
+        """The MILP's optimum under the tightened bounds `low, up`, by enumeration: the best
+        `(q_g, objective)` over the region LPs of every pattern of the units they leave free
+        (the others at the sign their bounds fix), or `None` if none has an optimum.
+
+        Exact: the tightened bounds hold for every point at least as good as the incumbent,
+        so the optimum lies in one of these pieces; and each piece's points are feasible for
+        the network itself (a region LP constrains every unit the box leaves free), so
+        none is better than the optimum. The objective is the network's own at the clipped
+        `q_g`.
+        """
+        free_now = np.nonzero((low < 0) & (up > 0))[0]
+        base = low >= 0
+        best = None
+        for bits in itertools.product((False, True), repeat=free_now.size):
+            pattern = base.copy()
+            pattern[free_now] = bits
+            out = self._region(z0, pattern, incumbent.free, incumbent.regions)
+            if out is None:
+                continue
+            q = np.clip(out[0], self.lo, self.hi)
+            f = self.net.objective(z0, q)
+            if best is None or f < best[1]:
+                best = (q, f)
+        return best
 
     def find(self, z0, low, up) -> Incumbent:
         """A feasible point, its objective, and the relaxation's optimum (a known point of the
@@ -222,7 +278,8 @@ class IncumbentSearch:
             raise FastPathError("the LP relaxation has no optimum")
         q = relaxed[0][: net.d]
         pattern = (z0 + net.a @ q) > 0
-        best = self.region_lp(z0, pattern, free)
+        regions: dict = {}
+        best = self._region(z0, pattern, free, regions)
         if best is None:
             raise FastPathError("the region LP of the relaxation's optimum failed")
         for _ in range(self.max_moves):
@@ -232,7 +289,7 @@ class IncumbentSearch:
             for j in np.nonzero(free & (np.abs(z) <= tol))[0]:
                 flipped = pattern.copy()
                 flipped[j] = ~flipped[j]
-                cand = self.region_lp(z0, flipped, free)
+                cand = self._region(z0, flipped, free, regions)
                 if cand is not None and cand[1] < best[1] - 1e-12 * (1 + best[1]):
                     pattern, best, moved = flipped, cand, True
                     break
@@ -240,7 +297,8 @@ class IncumbentSearch:
                 break
         q_inc = np.clip(best[0], self.lo, self.hi)
         # the first tightening round goes on from the relaxation, at its optimal basis
-        return Incumbent(q_inc, net.objective(z0, q_inc), q, (lp, low.copy(), up.copy()))
+        return Incumbent(q_inc, net.objective(z0, q_inc), q, (lp, low.copy(), up.copy()),
+                         regions, free)  # fmt: skip
 
 
 class BoundTightening:

@@ -30,7 +30,14 @@ from .._grids.base import AbstractFeeder
 from .._highs import silence_highs_banner
 from .._powerflow.linear import LinDistFlow, LinearModel
 from .._surrogates import MLP, LeastSquares
-from .fast_path import BOUND_MARGIN, BoundTightening, FastPathError, IncumbentSearch
+from .fast_path import (
+    BOUND_MARGIN,
+    ENUMERATE_MAX_FREE,
+    BoundTightening,
+    FastPathError,
+    IncumbentSearch,
+    whole_grid,
+)
 from .relu import ReluNet
 from .solution import VERIFY_TOL, VVOSolution, check_inputs, var_limits, verify_vvo
 
@@ -402,7 +409,7 @@ class ReluVVO(VVOProblem):
         slack = BOUND_MARGIN * (1 + np.abs(z_inc))
         if np.any(z_inc < low - slack) or np.any(z_inc > up + slack):
             raise FastPathError("the incumbent violates the tightened bounds")
-        return low, up, ub, cutoff, counts
+        return low, up, ub, cutoff, counts, inc
 
     def _solve(self, p, q, solver, time_limit, mip_gap, verify) -> VVOSolution:
         t0 = time.perf_counter()
@@ -428,7 +435,11 @@ class ReluVVO(VVOProblem):
 
     def _solve_fast(self, p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval,
                     times) -> VVOSolution:  # fmt: skip
-        low, up, ub, cutoff, counts = self._fast_bounds(z0, low, up, times)
+        low, up, ub, cutoff, counts, inc = self._fast_bounds(z0, low, up, times)
+        n_free = int(np.sum((low < 0) & (up > 0)))
+        if whole_grid(self.net) and n_free <= ENUMERATE_MAX_FREE:
+            return self._solve_by_regions(p, q, z0, low, up, ub, inc, verify, t0, n_free,
+                                          n_interval, times, counts)  # fmt: skip
         t1 = time.perf_counter()
         n_bin = self._set_bounds(z0, low, up)
         q_g, v, obj, status, gap = self._run(
@@ -441,6 +452,24 @@ class ReluVVO(VVOProblem):
             raise FastPathError("the MILP's objective exceeds the incumbent's")
         sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, n_bin, gap, n_interval,
                           False, times, *counts)  # fmt: skip
+        return self._checked(p, q, sol, verify)
+
+    def _solve_by_regions(self, p, q, z0, low, up, ub, inc, verify, t0, n_free, n_interval,
+                          times, counts) -> VVOSolution:  # fmt: skip
+        """A whole grid's MILP with at most `ENUMERATE_MAX_FREE` free binaries: the best of
+        the free units' region LPs (exact; see `IncumbentSearch.best_region`)."""
+        t1 = time.perf_counter()
+        best = self.search.best_region(z0, low, up, inc)
+        times["regions"] = time.perf_counter() - t1
+        if best is None:
+            raise FastPathError("no region LP of the free units has an optimum")
+        q_g, obj = best
+        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
+            raise FastPathError("the best region's objective exceeds the incumbent's")
+        net = self.net
+        v = net.w2 @ np.maximum(z0 + net.a @ q_g, 0.0) + net.b2
+        sol = VVOSolution(q_g, v, obj, "optimal", time.perf_counter() - t0, n_free, 0.0,
+                          n_interval, False, times, *counts)  # fmt: skip
         return self._checked(p, q, sol, verify)
 
 
