@@ -27,12 +27,20 @@ def _numbers(results):
     return json.dumps(tables, sort_keys=True)
 
 
-# A `neogrid` process that SIGKILLs itself right after its n-th atomic file write.
+# The end-to-end test's settings on top of --quick's: fewer VVC epochs (20 by default),
+# for the suite's time; the resumed, cached and clean runs all use them.
+E2E_SETTINGS = {"vvc_epochs": 4}
+
+# A `neogrid` process that SIGKILLs itself right after its n-th atomic file write (with
+# the end-to-end test's settings).
 KILLER = """
-import os, signal, sys
+import json, os, signal, sys
 from neogrid_jax import internal
 io = internal.io
 limit, writes, honest = int(sys.argv[1]), [0], io.atomic_write_bytes
+real = internal.reproduce.settings_for
+extra = json.loads(os.environ["NEOGRID_TEST_SETTINGS"])
+internal.reproduce.settings_for = lambda *a, **k: {**real(*a, **k), **extra}
 def write(path, data):
     out = honest(path, data)
     writes[0] += 1
@@ -55,7 +63,8 @@ def _killed_runs(out, kills):
 
     args = ["reproduce", "--quick", "--out", str(out), "--no-progress"]
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # fmt: skip
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               NEOGRID_TEST_SETTINGS=json.dumps(E2E_SETTINGS))  # fmt: skip
     for k in [*kills, 0]:
         proc = subprocess.run([sys.executable, "-c", KILLER, str(k), *args],
                               capture_output=True, text=True, env=env)  # fmt: skip
@@ -70,6 +79,9 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     # dataset2.npz; then right after the data stage's record, before the next stage
     # begins; then after two of the three surrogate models. The run that finishes must
     # give the clean run's tables.
+    real = internal.reproduce.settings_for
+    monkeypatch.setattr(internal.reproduce, "settings_for",
+                        lambda *a, **k: {**real(*a, **k), **E2E_SETTINGS})  # fmt: skip
     killed = _killed_runs(tmp_path / "killed", kills=(1, 3, 2))
     out = tmp_path / "run"
     t0 = time.perf_counter()
