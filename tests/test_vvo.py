@@ -260,14 +260,22 @@ def test_solver_failures_give_vvo_errors(feeder, small_nn, scenarios, monkeypatc
         monkeypatch.undo()
 
 
-def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios):
+@pytest.mark.parametrize("whole_grid", [False, True])
+def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios, whole_grid,
+                                                      monkeypatch):  # fmt: skip
+    if whole_grid:  # the dense (least-squares) LP as its dual in HiGHS, forced on IEEE 33
+        monkeypatch.setattr(internal.fast_path, "LARGE_ROWS", 0)
     der = np.asarray(feeder.der_buses)
     n, d = feeder.n_bus, der.size
     for model in (ng.LinDistFlow(feeder), ng.fit_least_squares(data)):
+        problem = ng.VVOProblem(model, feeder)
+        dual = whole_grid and isinstance(model, ng.LeastSquares)
+        assert (problem.dual is not None) == dual
         for k in range(3):
             p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
-            sol = ng.solve_vvo(model, feeder, p, q)
-            assert sol.status == "optimal" and sol.n_binary == 0
+            sol = problem.solve(p, q)
+            assert sol.status == "optimal" and sol.n_binary == 0 and not sol.fallback
+            assert ("dual" in sol.stage_times) == dual
             assert np.all(sol.q_g <= np.asarray(feeder.q_max) + 1e-9)
             assert np.all(sol.q_g >= np.asarray(feeder.q_min) - 1e-9)
             # an independent LP: v = c + G q_g from the model itself, solved by scipy
@@ -279,6 +287,10 @@ def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios):
                           bounds=[*zip(np.asarray(feeder.q_min), np.asarray(feeder.q_max)),
                                   *[(0, None)] * n], method="highs")  # fmt: skip
             assert res.status == 0 and abs(res.fun - sol.objective) <= 1e-9
+    if whole_grid:  # a dual that fails its certificate: cvxpy's LP answers, marked fallback
+        monkeypatch.setattr(internal.milp.DenseDualLP, "solve", lambda self, c, t=None: None)
+        again = problem.solve(p, q)
+        assert again.fallback and abs(again.objective - sol.objective) <= 1e-9
 
 
 def test_highs_agrees_with_scip(feeder, data, scenarios):

@@ -31,9 +31,10 @@ LARGE_ROWS = 2048
 ENUMERATE_MAX_FREE = 3
 
 
-def whole_grid(net: ReluNet) -> bool:
-    """Whether `net` takes the whole-grid settings above (more than `LARGE_ROWS` outputs)."""
-    return net.n > LARGE_ROWS
+def whole_grid(n_rows: int) -> bool:
+    """Whether a VVO problem of `n_rows` voltage rows takes the whole-grid settings (more
+    than `LARGE_ROWS`): these above, and the least-squares LP's dual (`milp.DenseDualLP`)."""
+    return n_rows > LARGE_ROWS
 
 
 class FastPathError(Exception):
@@ -168,7 +169,7 @@ def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
     col_lo = np.concatenate([lo, np.zeros(k), np.zeros(2 * n)])
     col_hi = np.concatenate([hi, h_hi, np.full(2 * n, np.inf)])
     lp = _Relaxation(a, rlo, rhi, col_lo, col_hi)
-    if whole_grid(net):
+    if whole_grid(net.n):
         lp.highs.setOptionValue("simplex_strategy", 4)  # primal simplex
     lp.unit_row = {int(j): r for r, j in enumerate(np.nonzero(~inactive)[0])}
     n_unit = len(lp.unit_row)
@@ -223,7 +224,7 @@ class IncumbentSearch:
         y_hi = np.where(free & ~pattern, -z0, np.inf)
         lp = HighsLP(a, rows, rows, np.concatenate([self.lo, y_lo, np.zeros(2 * n)]),
                      np.concatenate([self.hi, y_hi, np.full(2 * n, np.inf)]))  # fmt: skip
-        if whole_grid(net):
+        if whole_grid(net.n):
             lp.highs.setOptionValue("simplex_strategy", 4)  # primal simplex, presolve on
         else:
             lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more

@@ -27,7 +27,7 @@ import scipy.sparse.linalg as spla
 
 from .._errors import VVOError, renamed
 from .._grids.base import AbstractFeeder
-from .._highs import silence_highs_banner
+from .._highs import INF, HighsLP, silence_highs_banner
 from .._powerflow.linear import LinDistFlow, LinearModel
 from .._surrogates import MLP, LeastSquares
 from .fast_path import (
@@ -42,6 +42,7 @@ from .relu import ReluNet
 from .solution import VERIFY_TOL, VVOSolution, check_inputs, var_limits, verify_vvo
 
 MIP_ABS_GAP = 1e-10
+DUAL_GAP_TOL = 1e-8  # the most a DenseDualLP answer may lie above its dual bound (relative)
 
 
 @contextlib.contextmanager
@@ -62,6 +63,43 @@ class DenseMap:
     def expression(self, qg):
         """`(G q_g, constraints)` as cvxpy objects."""
         return self.g @ qg, []
+
+
+class DenseDualLP:
+    """`min_q sum_i |c_i + (G q)_i - 1|` over the box `lo <= q <= hi`, as its dual in HiGHS:
+
+        max  r^T lam - hi^T a + lo^T b   s.t.  G^T lam - a + b = 0,  -1 <= lam <= 1,  a, b >= 0
+
+    with `r = 1 - c`. It has one row per DER instead of one per bus (956 against 5,478 on
+    SimBench MV+LV rural, where the dense least-squares LP took 20 to 72 s through cvxpy
+    and its dual 6 to 16 s). The primal `q` is the rows' duals. Every scenario starts from
+    scratch, so an answer does not depend on the order of the scenarios or on the worker.
+
+    `solve` returns `(q, objective)`, the objective the primal's own at the clipped `q`, or
+    `None` if HiGHS ends without an optimum or that objective exceeds the dual's by more
+    than `DUAL_GAP_TOL` (relative): the duality gap certifies the answer.
+    """
+
+    def __init__(self, g: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+        n, d = g.shape
+        a = sp.hstack([sp.csc_matrix(g.T), -sp.eye(d), sp.eye(d)], format="csc")
+        col_lo = np.concatenate([-np.ones(n), np.zeros(2 * d)])
+        col_hi = np.concatenate([np.ones(n), np.full(2 * d, np.inf)])
+        self.lp = HighsLP(a, np.zeros(d), np.zeros(d), col_lo, col_hi)
+        self.g, self.lo, self.hi = g, lo, hi
+
+    def solve(self, c: np.ndarray, time_limit: float | None = None):
+        h = self.lp.highs
+        h.clearSolver()
+        h.setOptionValue("time_limit", INF if time_limit is None else float(time_limit))
+        out = self.lp.solve(np.concatenate([1 - c, -self.hi, self.lo]), maximise=True)
+        if out is None:
+            return None
+        q = np.clip(np.asarray(self.lp.last_solution.row_dual, dtype=np.float64), self.lo, self.hi)
+        f = float(np.abs(c + self.g @ q - 1).sum())
+        if f - out[1] > DUAL_GAP_TOL * (1 + abs(out[1])):
+            return None
+        return q, f
 
 
 class BranchFlowMap:
@@ -295,20 +333,43 @@ class LinearVVO(VVOProblem):
     """VVO on a model affine in the DERs' vars: an LP."""
 
     def __init__(self, model, feeder: AbstractFeeder, **options):
+        super().__init__(model, feeder, **options)
+        self._c_fn, self._g = affine_in_qg(model, feeder)
+        self.fast = None
+        # A whole grid's dense LP (least squares) goes to HiGHS as its dual; cvxpy's
+        # problem is built only if that fails or another solver is asked for.
+        self.dual = None
+        if isinstance(self._g, DenseMap) and whole_grid(feeder.n_bus):
+            self.dual = DenseDualLP(self._g.g, self.lo, self.hi)
+            self.build_time = time.perf_counter() - self._t0
+        else:
+            self._build()
+
+    def _build(self) -> None:
         import cvxpy as cp
 
-        super().__init__(model, feeder, **options)
-        self._c_fn, g = affine_in_qg(model, feeder)
-        self.c = cp.Parameter(feeder.n_bus, name="c")
-        self.fast = None
-        gq, cons = g.expression(self.qg)
+        self.c = cp.Parameter(self.feeder.n_bus, name="c")
+        gq, cons = self._g.expression(self.qg)
         self._finish(self.c + gq, cons)
 
     def _solve(self, p, q, solver, time_limit, mip_gap, verify) -> VVOSolution:
         t0 = time.perf_counter()
-        self.c.value = self._c_fn(p, q)
+        c = self._c_fn(p, q)
+        if self.dual is not None and solver == "HIGHS":
+            out = self.dual.solve(c, time_limit)
+            if out is not None:
+                q_g, obj = out
+                t = time.perf_counter() - t0
+                sol = VVOSolution(q_g, c + self._g.g @ q_g, obj, "optimal", t, 0, 0.0,
+                                  stage_times={"dual": t})  # fmt: skip
+                return self._checked(p, q, sol, verify)
+        fallback = self.dual is not None and solver == "HIGHS"
+        if not hasattr(self, "problem"):
+            self._build()
+        self.c.value = c
         q_g, v, obj, status, gap = self._run(solver, self._options(solver, time_limit, 0, True))
-        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, 0, gap)
+        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, 0, gap,
+                          fallback=fallback)  # fmt: skip
         return self._checked(p, q, sol, verify)
 
 
@@ -437,7 +498,7 @@ class ReluVVO(VVOProblem):
                     times) -> VVOSolution:  # fmt: skip
         low, up, ub, cutoff, counts, inc = self._fast_bounds(z0, low, up, times)
         n_free = int(np.sum((low < 0) & (up > 0)))
-        if whole_grid(self.net) and n_free <= ENUMERATE_MAX_FREE:
+        if whole_grid(self.net.n) and n_free <= ENUMERATE_MAX_FREE:
             return self._solve_by_regions(p, q, z0, low, up, ub, inc, verify, t0, n_free,
                                           n_interval, times, counts)  # fmt: skip
         t1 = time.perf_counter()
