@@ -27,8 +27,8 @@ def _numbers(results):
     return json.dumps(tables, sort_keys=True)
 
 
-# The end-to-end test's settings on top of --quick's: fewer VVC epochs (20 by default),
-# for the suite's time; the resumed, cached and clean runs all use them.
+# The end-to-end and CIGRE MV tests' settings on top of --quick's: fewer VVC epochs (20
+# by default), for the suite's time; the resumed, cached and clean runs all use them.
 E2E_SETTINGS = {"vvc_epochs": 4}
 
 # A `neogrid` process that SIGKILLs itself right after its n-th atomic file write (with
@@ -200,7 +200,10 @@ def test_reproduce_bad_input(tmp_path, capsys):
     assert "cannot write" in capsys.readouterr().err
 
 
-def test_reproduce_quick_cigre_mv(tmp_path):
+def test_reproduce_quick_cigre_mv(tmp_path, monkeypatch):
+    real = internal.reproduce.settings_for
+    monkeypatch.setattr(internal.reproduce, "settings_for",
+                        lambda *a, **k: {**real(*a, **k), **E2E_SETTINGS})  # fmt: skip
     out = tmp_path / "mv"
     assert main(["reproduce", "--feeder", "cigre-mv", "--quick", "--out", str(out),
                  "--no-progress"]) == 0  # fmt: skip
