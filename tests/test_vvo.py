@@ -374,6 +374,32 @@ def test_exact_ac_reference_beats_or_matches_surrogate_setpoints(feeder, data, s
         assert ref.objective <= np.sum(np.abs(v - 1)) + 1e-9
 
 
+def test_exact_reference_that_does_not_reproduce_raises_or_is_kept_and_counted(
+        feeder, scenarios, monkeypatch):  # fmt: skip
+    p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
+    der = np.asarray(feeder.der_buses)
+    short = ng.ExactVVO(feeder, max_steps=1)  # one step from two starts: they disagree
+    with pytest.raises(ng.VVOError, match="not reproducible"):
+        short.solve(p, q)
+    kept = short.solve(p, q, throw=False)
+    assert kept.status == "not_reproducible" and not kept.converged
+    assert kept.gap > 1e-6 * max(1.0, kept.objective)
+    qn = q.copy()
+    qn[der] -= kept.q_g
+    v = np.asarray(ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(qn)).v)
+    assert abs(kept.objective - np.sum(np.abs(v - 1))) <= 1e-12  # the better start's point
+    full = ng.ExactVVO(feeder).solve(p, q)
+    assert full.status == "optimal" and full.objective <= kept.objective + 1e-12
+    # every scenario made to disagree: the batch names the scenario; the table counts them
+    monkeypatch.setattr("neogrid_jax._vvo.exact.REFERENCE_RTOL", -1.0)
+    models = {"lin": ng.LinDistFlow(feeder)}
+    with pytest.raises(ng.VVOError, match="Scenario 0: The exact-AC reference"):
+        ng.evaluate_vvo(feeder, models, scenarios.p[:2], scenarios.q[:2])
+    _, details = ng.evaluate_vvo(feeder, models, scenarios.p[:2], scenarios.q[:2], throw=False)
+    ref = details["Exact AC (reference)"]
+    assert ref["not_reproducible"] == 2 and ref["max_start_gap"] >= 0.0
+
+
 def test_parallel_workers_give_the_same_answers(feeder, small_nn, scenarios):
     p, q = scenarios.p[:3], scenarios.q[:3]
     serial = ng.solve_vvo_batch(small_nn, feeder, p, q, workers=1)

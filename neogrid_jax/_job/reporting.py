@@ -134,6 +134,7 @@ def results_json(run, rec1, rec2, rec3, cache, versions, device, field=None) -> 
         tables=dict(table1=rec1["table"], table2=rec2["table"], table3=rec3["table"]),
         vvo_scenarios=rec2["scenarios"], vvo_gap_to_reference_pct=rec2["gap_to_reference_pct"],
         vvo_binaries=rec2["binaries"], vvo_fallbacks=rec2["fallbacks"],
+        vvo_reference=rec2.get("reference"),
         vvc_gap_to_ac_trained_pct=rec3["gap_to_ac_trained_pct"], vvc_rules=rec3["rules"],
         vvc_train_seconds=rec3["train_seconds"], default_rule=t.default_rule,
         versions=versions, device=device, timings=dict(cache.timings), cached=dict(cache.cached),
@@ -169,6 +170,17 @@ def _feeder_line(f: dict) -> str:
     return f"{f['description']}. DERs at {where} {buses}; VVO limits {lim}."
 
 
+def _reference_line(ref: dict | None) -> list[str]:
+    """The exact-AC reference's reproducibility, when the record has it."""
+    if ref is None:
+        return []
+    return [
+        f"Exact-AC reference: {ref['not_reproducible']} scenarios where its two starts "
+        f"disagree by more than 1e-6 relative (the better start kept, a local optimum); "
+        f"largest gap between the starts' objectives {ref['max_start_gap']:.2e}."
+    ]
+
+
 def report(results: dict) -> str:
     """`report.md`: the three tables, their notes, and the settings."""
     s, dev, f = results["settings"], results["device"], results["feeder"]
@@ -194,7 +206,8 @@ def report(results: dict) -> str:
         + ", ".join(f"{k} {v:+.3f}" for k, v in gaps2.items()) + ".",
         f"NN MILP: {results['vvo_binaries']['interval']:.1f} binaries free under interval bounds, "
         f"{results['vvo_binaries']['solved']:.1f} after bound tightening (mean per scenario); "
-        f"fallbacks to the plain MILP: {results['vvo_fallbacks'].get(NN, 0)}.", "",
+        f"fallbacks to the plain MILP: {results['vvo_fallbacks'].get(NN, 0)}.",
+        *_reference_line(results.get("vvo_reference")), "",
         f"## Table 3: VVC ({s['vvc_epochs']} epochs)", "",
         t3.markdown(_paper_cells(PAPER_TABLE3 if paper else None, ".2f")), "",
         "Gap of each row's mean deviation to the AC-trained rule (percentage points): "

@@ -238,7 +238,8 @@ def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
     table, details = evaluate_vvo(run.feeder, {lin: models[lin], LS: models[LS], NN: models[NN]},
                                   p, q, workers=run.settings["vvo_workers"],
                                   limits=simbench_run, progress=run.progress,
-                                  load_scale=scale[0] if scale else None)  # fmt: skip
+                                  load_scale=scale[0] if scale else None,
+                                  throw=False)  # fmt: skip
     arrays = {}
     for i, dd in enumerate(details.values()):
         arrays[f"q_g_{i}"], arrays[f"v_{i}"] = np.asarray(dd["q_g"]), np.asarray(dd["v"])
@@ -250,6 +251,8 @@ def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
                binaries=dict(interval=float(np.mean(nn["n_binary_interval"])),
                              solved=float(np.mean(nn["n_binary"]))),
                fallbacks={k: d["fallbacks"] for k, d in details.items()},
+               reference=dict(not_reproducible=details[AC_REFERENCE]["not_reproducible"],
+                              max_start_gap=details[AC_REFERENCE]["max_start_gap"]),
                summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
     return rec, {label: details[label]["v"] for label in details}
 

@@ -28,13 +28,14 @@ class _BatchSolver:
     """What one process solves scenarios with: a VVO problem, or the exact-AC reference."""
 
     def __init__(self, model, feeder: AbstractFeeder, options: dict):
-        self.options = options
+        self.options = dict(options)
+        self.throw = self.options.pop("throw", True)
         self.problem = ExactVVO(feeder) if isinstance(model, str) else VVOProblem(model, feeder)
 
     def __call__(self, scenario) -> VVOSolution:
         p, q, q0, scale = scenario
         if isinstance(self.problem, ExactVVO):
-            return self.problem.solve(p, q, q0=q0, load_scale=scale)
+            return self.problem.solve(p, q, q0=q0, load_scale=scale, throw=self.throw)
         return self.problem.solve(p, q, **self.options)
 
 
@@ -61,7 +62,8 @@ def _worker_solve(scenario) -> VVOSolution:
 def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
                     cvxpy_solver: str = "HIGHS", time_limit: float | None = None,
                     mip_gap: float = 1e-7, q0=None, progress: bool | None = None,
-                    solver: str | None = None, load_scale=None) -> list[VVOSolution]:  # fmt: skip
+                    solver: str | None = None, load_scale=None,
+                    throw: bool = True) -> list[VVOSolution]:  # fmt: skip
     """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
 
     One problem is built per process and re-solved for every scenario.
@@ -80,6 +82,9 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own loads for the
         exact-AC reference (see [`neogrid_jax.exact_power_flow`][]); surrogates see `p`,
         `q` only.
+    - `throw`: for `"ac"`, raise if a scenario's two starts disagree (default); with
+        `False` keep the better one, its status "not_reproducible" (see
+        [`neogrid_jax.ExactVVO`][]).
 
     **Returns:**
 
@@ -87,8 +92,9 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
 
     **Raises:**
 
-    `ValueError` for scenarios of the wrong shape or a bad `workers`; `VVOError` unless
-    every solve is optimal and verified.
+    `ValueError` for scenarios of the wrong shape or a bad `workers`; `VVOError` (naming
+    the scenario) unless every solve is optimal (or, with `throw=False`, a
+    non-reproducible reference) and verified.
     """
     cvxpy_solver = renamed(cvxpy_solver, solver, "solve_vvo_batch(solver=...)",
                            "solve_vvo_batch(cvxpy_solver=...)", "HIGHS")  # fmt: skip
@@ -99,7 +105,9 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
         raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
     if q0 is not None and np.shape(q0) != (p.shape[0], feeder.n_der):
         raise ValueError(f"`q0` must have shape ({p.shape[0]}, {feeder.n_der}).")
-    options = dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap)
+    options = dict(
+        cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap, throw=bool(throw)
+    )
     starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
     scales = ([None] * p.shape[0] if load_scale is None
               else list(np.asarray(load_scale, dtype=np.float64)))  # fmt: skip
@@ -111,8 +119,11 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     sols = []
     if workers == 1:
         solve = _BatchSolver(model, feeder, options)
-        for scenario in scenarios:
-            sols.append(solve(scenario))
+        for k, scenario in enumerate(scenarios):
+            try:
+                sols.append(solve(scenario))
+            except VVOError as e:
+                raise VVOError(f"Scenario {k}: {e}") from e
             bar.update()
     else:
         kind = type(feeder).__name__
@@ -126,12 +137,17 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
             ctx = mp.get_context("spawn")
             with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
                                         initargs=(kind, fields, path, options)) as pool:  # fmt: skip
-                for sol in pool.map(_worker_solve, scenarios):
-                    sols.append(sol)
+                results = pool.map(_worker_solve, scenarios)
+                for k in range(len(scenarios)):
+                    try:
+                        sols.append(next(results))
+                    except VVOError as e:
+                        raise VVOError(f"Scenario {k}: {e}") from e
                     bar.update()
     bar.close()
+    allowed = ("optimal",) if throw else ("optimal", "not_reproducible")
     for k, sol in enumerate(sols):
-        if sol.status != "optimal":
+        if sol.status not in allowed:
             raise VVOError(f"Scenario {k} ended with status {sol.status!r}.")
     return sols
 
@@ -141,7 +157,7 @@ AC_REFERENCE = "Exact AC (reference)"
 
 def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool = True,
                  workers: int = 1, limits: bool = False, progress: bool | None = None,
-                 load_scale=None) -> tuple[Table, dict]:  # fmt: skip
+                 load_scale=None, throw: bool = True) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 2: exact AC voltages at each method's VVO setpoints.
 
     **Arguments:**
@@ -158,13 +174,17 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     - `progress`: show progress bars (default: only on a terminal).
     - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own loads, for every
         exact power flow here (see [`neogrid_jax.exact_power_flow`][]).
+    - `throw`: raise if the reference's two starts disagree in a scenario (default); with
+        `False` the better one is kept and counted in `not_reproducible`.
 
     **Returns:**
 
     `(table, details)`: the [`neogrid_jax.Table`][] (mean deviation %, % of entries above
     1 %, 3 %, 5 %, the limit columns, median and max solve time per scenario), and per
-    label the setpoints `q_g`, exact voltages `v`, objectives, solve times, free binaries
-    and `fallbacks` (MILPs answered by the plain interval-bound MILP).
+    label the setpoints `q_g`, exact voltages `v`, objectives, solve times, free
+    binaries, `fallbacks` (MILPs answered by the plain interval-bound MILP) and, for the
+    reference, `not_reproducible` (scenarios whose two starts disagreed, `throw=False`)
+    and `max_start_gap` (the largest absolute gap between two starts' objectives).
 
     **Raises:**
 
@@ -180,7 +200,7 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     for label, model in runs:
         sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
                                q0=q0 if isinstance(model, str) else None,
-                               load_scale=load_scale)  # fmt: skip
+                               load_scale=load_scale, throw=throw)  # fmt: skip
         qg = np.stack([s.q_g for s in sols])
         qn = q.copy()
         qn[:, der] -= qg
@@ -199,6 +219,10 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
                               n_binary=[s.n_binary for s in sols],
                               n_binary_interval=[s.n_binary_interval for s in sols],
                               fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
+        if isinstance(model, str):
+            details[label].update(
+                not_reproducible=int(sum(s.status == "not_reproducible" for s in sols)),
+                max_start_gap=float(max(s.gap for s in sols)))  # fmt: skip
     none = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(q), **scale)
     v0, ok0 = none.v, none.converged
     if not bool(jnp.all(ok0)):

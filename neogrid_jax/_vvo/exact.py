@@ -214,16 +214,24 @@ class ExactVVO:
                 break
         return qg, f, v
 
-    def solve(self, p, q, *, q0=None, load_scale=None) -> VVOSolution:
+    def solve(self, p, q, *, q0=None, load_scale=None, throw: bool = True) -> VVOSolution:
         """The exact-AC optimum for one scenario (net loads `(N,)`), from `q0` (default 0);
         `load_scale` scales a multiphase feeder's own loads (see
         [`neogrid_jax.exact_power_flow`][]).
+
+        With `throw=False` two runs that disagree do not raise: the better one is returned
+        with `status` "not_reproducible" (a local optimum, not a proven reference).
 
         **Returns:**
 
         A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage; `status`
         is "optimal" and `gap` the difference of the two runs' objectives (at most 1e-6
-        relative).
+        relative), or "not_reproducible" (only with `throw=False`) with the larger gap.
+
+        **Raises:**
+
+        [`neogrid_jax.VVOError`][] if a power flow or step LP fails, or (with
+        `throw=True`) the two runs disagree.
         """
         p, q = check_inputs(None, self.feeder, p, q)
         t0 = time.perf_counter()
@@ -233,14 +241,17 @@ class ExactVVO:
         qg, f, v = self._run(start, pj, qj, sj)
         mid = 0.5 * (self.lo + self.hi)
         qg2, f2, v2 = self._run(mid - 0.25 * (qg - mid), pj, qj, sj)
-        if abs(f2 - f) > REFERENCE_RTOL * max(1.0, f):
+        agree = abs(f2 - f) <= REFERENCE_RTOL * max(1.0, f)
+        if not agree and throw:
             raise VVOError(
                 f"The exact-AC reference is not reproducible: two starts found {f:.9f} and "
-                f"{f2:.9f}."
+                f"{f2:.9f} (more than {REFERENCE_RTOL:g} relative apart); `throw=False` "
+                "keeps the better one."
             )
         if f2 < f:
             qg, f, v, f2 = qg2, f2, v2, f
-        return VVOSolution(qg, v, f, "optimal", time.perf_counter() - t0, 0, abs(f2 - f))
+        status = "optimal" if agree else "not_reproducible"
+        return VVOSolution(qg, v, f, status, time.perf_counter() - t0, 0, abs(f2 - f))
 
 
 def _phasors(sol):
