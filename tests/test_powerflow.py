@@ -302,5 +302,7 @@ def test_block_tree_transposed_solve_and_its_gradients():
     d0 = jnp.asarray(diag.real)
     grad = jax.grad(lambda d: loss(d))(d0)
     for i in (0, 17, 200, 359):
-        fd = central_difference(loss, d0, i)
+        # h = 1e-5: the difference's roundoff is about eps |loss| / h (4e-9 at h = 1e-6,
+        # the tolerance's size on one machine), its truncation about h^2
+        fd = central_difference(loss, d0, i, h=1e-5)
         assert abs(float(grad.ravel()[i]) - fd) <= 1e-6 * max(abs(fd), 1e-3)
