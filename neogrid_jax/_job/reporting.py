@@ -8,6 +8,7 @@ import numpy as np
 
 from .._field import COLUMNS, distance_unit, export_settings, settings_table
 from .._metrics import Table
+from .._vvo.exact import REFERENCE_RTOL
 from .plots import (
     plot_curves,
     plot_duration_curves,
@@ -176,7 +177,8 @@ def _reference_line(ref: dict | None) -> list[str]:
         return []
     return [
         f"Exact-AC reference: {ref['not_reproducible']} scenarios where its two starts "
-        f"disagree by more than 1e-6 relative (the better start kept, a local optimum); "
+        f"disagree by more than {REFERENCE_RTOL:g} relative (the better start kept, a local "
+        "optimum); "
         f"largest gap between the starts' objectives {ref['max_start_gap']:.2e}."
     ]
 
