@@ -373,6 +373,23 @@ def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0
     return {k: int(v.sum()) for k, v in act.items()}
 
 
+# One compiled step for every call with the same shapes and settings: the model, feeder,
+# rule, optimiser state, batch and learning rate are arguments, not captured constants (a
+# whole grid's affine model is a (N, N) array, which XLA would otherwise fold slices of at
+# compile time, and a step defined per call would be traced and compiled per call).
+@eqx.filter_jit
+def _train_step(model, feeder, rule, state, p, q, s, learning_rate, *, method, unroll_steps,
+                solver, mesh, eps):  # fmt: skip
+    def loss(r):
+        return vvc_loss(model, feeder, r, p, q, method=method, unroll_steps=unroll_steps,
+                        solver=solver, mesh=mesh, load_scale=s)  # fmt: skip
+
+    value, grads = eqx.filter_value_and_grad(loss)(rule)
+    updates, state = optax.adam(learning_rate).update(grads, state, rule)
+    rule = project_rule(eqx.apply_updates(rule, updates), feeder, eps)
+    return rule, state, value
+
+
 def train_vvc(
     model,
     feeder: AbstractFeeder,
@@ -436,31 +453,9 @@ def train_vvc(
     mesh = resolve_mesh(mesh)
     rule = ieee1547_default(feeder, eps) if init is None else project_rule(init, feeder, eps)
     _check_rule_feeder(rule, feeder)
-    opt = optax.adam(learning_rate)
-    state = opt.init(rule)
-
-    # The model and feeder are arguments, not captured constants: a whole grid's affine
-    # model is a (N, N) array, which XLA would otherwise fold slices of at compile time.
-    @eqx.filter_jit
-    def step(model, feeder, rule, state, p, q, s):
-        loss, grads = eqx.filter_value_and_grad(
-            lambda r: vvc_loss(
-                model,
-                feeder,
-                r,
-                p,
-                q,
-                method=method,
-                unroll_steps=unroll_steps,
-                solver=solver,
-                mesh=mesh,
-                load_scale=s,
-            )  # fmt: skip
-        )(rule)
-        updates, state = opt.update(grads, state, rule)
-        rule = project_rule(eqx.apply_updates(rule, updates), feeder, eps)
-        return rule, state, loss
-
+    state = optax.adam(learning_rate).init(rule)
+    lr = jnp.asarray(learning_rate, dtype=rule.v_ref.dtype)
+    static = dict(method=method, unroll_steps=unroll_steps, solver=solver, mesh=mesh, eps=eps)
     n = p_all.shape[0]
     history = {"loss": [], "active_constraints": []}
     t0 = time.perf_counter()
@@ -472,8 +467,9 @@ def train_vvc(
         for start in range(0, n, batch_size):
             idx = perm[start : start + batch_size]
             with jax.numpy_dtype_promotion("standard"):  # optax mixes int counters and floats
-                rule, state, loss = step(model, feeder, rule, state, p_all[idx], q_all[idx],
-                                         None if s_all is None else s_all[idx])  # fmt: skip
+                rule, state, loss = _train_step(model, feeder, rule, state, p_all[idx],
+                                                q_all[idx], None if s_all is None else s_all[idx],
+                                                lr, **static)  # fmt: skip
             losses.append(loss)
         history["loss"].append(float(np.mean(jax.device_get(losses))))
         history["active_constraints"].append(sum(active_constraints(rule, feeder, eps).values()))

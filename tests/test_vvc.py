@@ -165,6 +165,35 @@ def test_short_training_lowers_the_loss(feeder, scenarios):
     assert not any(ng.check_rule(rule, feeder).values())
 
 
+def test_train_vvc_traces_its_step_once(feeder, scenarios):
+    """A second call with the same shapes (another learning rate, key and epoch count)
+    reuses the compiled step: nothing is traced or compiled again (it used to be, on every
+    call: 4.6 s for three epochs on IEEE 33 that now take 0.05 s)."""
+    import logging
+
+    model = ng.LinDistFlow(feeder)
+    kw = dict(batch_size=8, progress=False)
+    first, _ = ng.train_vvc(model, feeder, scenarios, epochs=1, key=jax.random.PRNGKey(0), **kw)
+    messages = []
+    handler = logging.Handler()
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            again, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=3e-3,
+                                    key=jax.random.PRNGKey(1), **kw)  # fmt: skip
+    finally:
+        logger.removeHandler(handler)
+    assert not [m for m in messages if "step" in m], messages
+    # the learning rate is an argument of the compiled step, not a stale constant
+    slow, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=1e-9,
+                           key=jax.random.PRNGKey(1), **kw)  # fmt: skip
+    moved = lambda r: max(float(jnp.max(jnp.abs(a - b))) for a, b in  # noqa: E731
+                          zip(jax.tree.leaves(r), jax.tree.leaves(ng.ieee1547_default(feeder))))
+    assert moved(again) > 1e3 * moved(slow) > 0
+
+
 def test_bad_inputs(feeder, scenarios):
     with pytest.raises(ValueError, match="DERs"):
         ng.closed_loop("ac", feeder, _rule(d=3), scenarios.p[0], scenarios.q[0])
