@@ -189,8 +189,11 @@ def test_train_vvc_traces_its_step_once(feeder, scenarios):
     # the learning rate is an argument of the compiled step, not a stale constant
     slow, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=1e-9,
                            key=jax.random.PRNGKey(1), **kw)  # fmt: skip
-    moved = lambda r: max(float(jnp.max(jnp.abs(a - b))) for a, b in  # noqa: E731
-                          zip(jax.tree.leaves(r), jax.tree.leaves(ng.ieee1547_default(feeder))))
+    init = jax.tree.leaves(ng.ieee1547_default(feeder))
+
+    def moved(rule):
+        return max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(rule), init))
+
     assert moved(again) > 1e3 * moved(slow) > 0
 
 
