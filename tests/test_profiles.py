@@ -7,6 +7,7 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pandapower as pp
+import pandas as pd
 import pytest
 
 import neogrid_jax as ng
@@ -177,6 +178,17 @@ def test_bad_element_profiles(lv, absolute):
         ng.profiles_from_pandapower(with_gen, {("gen", "p_mw"): loads.iloc[:, :1]})
     with pytest.raises(ValueError, match="not built from"):
         ng.profiles_from_pandapower(net, absolute, feeder=ng.ieee33())
+
+
+def test_simbench_net_is_parsed_once_and_copied_per_call():
+    """The CSV files are parsed once per process; each caller gets its own deep copy."""
+    net, mine = simbench_net(LV), simbench_net(LV)
+    mine.load["p_mw"] *= 2
+    mine.profiles["load"].iloc[:, 1:] = 0.0
+    theirs = simbench_net(LV)
+    assert theirs is not mine and theirs.profiles["load"] is not mine.profiles["load"]
+    pd.testing.assert_frame_equal(theirs.load, net.load)
+    pd.testing.assert_frame_equal(theirs.profiles["load"], net.profiles["load"])
 
 
 def test_bad_simbench_inputs(lv, monkeypatch):

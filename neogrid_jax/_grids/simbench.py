@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import functools
 import warnings
 
 import jax.numpy as jnp
@@ -41,7 +43,10 @@ def _import_simbench():
 
 
 def simbench_net(code: str):
-    """The pandapower network of a SimBench grid code, with a clear error for unknown codes."""
+    """The pandapower network of a SimBench grid code, with a clear error for unknown codes.
+
+    The grid's CSV files are parsed once per process; every call returns a fresh deep copy.
+    """
     sb = _import_simbench()
     codes = sb.collect_all_simbench_codes()
     if code not in codes:
@@ -50,6 +55,14 @@ def simbench_net(code: str):
             f"Unknown SimBench code {code!r}; e.g. {', '.join(close or codes[:5])} "
             f"({len(codes)} codes in simbench.collect_all_simbench_codes())."
         )
+    return copy.deepcopy(_parsed_net(code))  # the caller's own copy, to change at will
+
+
+@functools.lru_cache(maxsize=2)
+def _parsed_net(code: str):
+    """`simbench.get_simbench_net(code)`, parsed once per process (its CSV files take most
+    of a load: about 5 s for a 14-bus LV grid); callers get deep copies."""
+    sb = _import_simbench()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return sb.get_simbench_net(code)
