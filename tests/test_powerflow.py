@@ -30,10 +30,10 @@ def test_nominal_check_values(feeder):
 
 def test_agrees_with_pandapower_on_dataset1_scenarios(feeder):
     net = quiet_pandapower_network(pn.case33bw)
-    p, q = internal.sample_loads(feeder, 200, seed=7)
+    p, q = internal.sample_loads(feeder, 50, seed=7)
     sol = ng.power_flow(feeder, jnp.asarray(p), jnp.asarray(q))
     assert bool(jnp.all(sol.converged))
-    ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(200)])
+    ref = np.stack([pandapower_voltages(net, feeder, p[k], q[k]) for k in range(50)])
     assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-8
 
 

@@ -76,13 +76,13 @@ def _killed_runs(out, kills):
 
 def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     # Killed runs first (in a folder of their own): after dataset1.npz but before
-    # dataset2.npz; then right after the data stage's record, before the next stage
-    # begins; then after two of the three surrogate models. The run that finishes must
-    # give the clean run's tables.
+    # dataset2.npz; then, recomputing the data stage (dataset 1, dataset 2, its record),
+    # after two of the three surrogate models. The run that finishes must give the clean
+    # run's tables. (A stop right at a stage boundary is the cached rerun below.)
     real = internal.reproduce.settings_for
     monkeypatch.setattr(internal.reproduce, "settings_for",
                         lambda *a, **k: {**real(*a, **k), **E2E_SETTINGS})  # fmt: skip
-    killed = _killed_runs(tmp_path / "killed", kills=(1, 3, 2))
+    killed = _killed_runs(tmp_path / "killed", kills=(1, 5))
     out = tmp_path / "run"
     t0 = time.perf_counter()
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
