@@ -336,6 +336,47 @@ def _box_bounds(w1, b1, x, cols, box_lo, box_hi):
     return low, up
 
 
+def _mlp_optimiser(*, learning_rate: float, steps: int, alpha: float):
+    return optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha))
+
+
+# One compiled chunk of training steps for every call with the same shapes and settings:
+# the model, parameters, optimiser state, keys and training data are arguments. (Captured,
+# the training data would be copied into the program, 2.6 GB for 20,000 samples of a
+# 5,478-bus grid; and a chunk defined per call would be traced and compiled per call.)
+@eqx.filter_jit
+def _mlp_chunk(model, tr, state, keys, zx, zy, box, *, batch_size, mesh, stability,
+               learning_rate, steps, alpha):  # fmt: skip
+    opt = _mlp_optimiser(learning_rate=learning_rate, steps=steps, alpha=alpha)
+    n = zx.shape[0]
+
+    def squared_errors(tr, x_batch, y_batch):
+        m = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, tr)
+        return (m.scaled(x_batch) - y_batch) ** 2
+
+    def instability(tr, x_batch):
+        (w1, _), (b1, _) = tr
+        low, up = _box_bounds(w1, b1, x_batch, *box)
+        return -jnp.tanh(1.0 + low * up)
+
+    def loss_fn(tr, xb, yb):
+        # The mini-batch is split across the mesh's devices; gradients are all-reduced.
+        mse = sharded_mean(squared_errors, mesh, tr, xb, yb)
+        if stability == 0:
+            return mse, mse
+        return mse + stability * sharded_mean(instability, mesh, tr, xb), mse
+
+    def step(carry, k):
+        tr, state = carry
+        idx = jax.random.randint(k, (batch_size,), 0, n)
+        (_, loss), g = jax.value_and_grad(loss_fn, has_aux=True)(tr, zx[idx], zy[idx])
+        updates, state = opt.update(g, state, tr)
+        return (optax.apply_updates(tr, updates), state), loss
+
+    (tr, state), losses = jax.lax.scan(step, (tr, state), keys)
+    return tr, state, jnp.mean(losses)
+
+
 def fit_mlp(
     train: Dataset,
     *,
@@ -428,52 +469,19 @@ def fit_mlp(
     del x, y, zx_np, zy_np  # the host copies (the caller keeps `train`)
     model = MLP(weights, biases, jnp.asarray(x_min), jnp.asarray(x_max), jnp.asarray(y_min),
                 jnp.asarray(y_max), train.feeder_hash)  # fmt: skip
-    schedule = optax.cosine_decay_schedule(
-        learning_rate, steps, final_learning_rate / learning_rate
-    )
-    opt = optax.adam(schedule)
+    schedule = dict(learning_rate=float(learning_rate), steps=int(steps),
+                    alpha=float(final_learning_rate / learning_rate))  # fmt: skip
     trainable = (model.weights, model.biases)
-    state = opt.init(trainable)
-    n = zx.shape[0]
-
+    state = _mlp_optimiser(**schedule).init(trainable)
     mesh = resolve_mesh(mesh)
-
-    def squared_errors(tr, x_batch, y_batch):
-        m = eqx.tree_at(lambda mm: (mm.weights, mm.biases), model, tr)
-        return (m.scaled(x_batch) - y_batch) ** 2
-
+    box = None
     if stability > 0:
         # The VVO box in scaled inputs: q at a DER bus moves by -q_g, q_g in [q_min, q_max].
         cols = feeder.n_bus + np.asarray(feeder.der_buses)
         span = (x_max - x_min)[cols]
-        box_lo = jnp.asarray(-np.asarray(feeder.q_max) / span)
-        box_hi = jnp.asarray(-np.asarray(feeder.q_min) / span)
-
-    def instability(tr, x_batch):
-        (w1, _), (b1, _) = tr
-        low, up = _box_bounds(w1, b1, x_batch, cols, box_lo, box_hi)
-        return -jnp.tanh(1.0 + low * up)
-
-    def loss_fn(tr, xb, yb):
-        # The mini-batch is split across the mesh's devices; gradients are all-reduced.
-        mse = sharded_mean(squared_errors, mesh, tr, xb, yb)
-        if stability == 0:
-            return mse, mse
-        return mse + stability * sharded_mean(instability, mesh, tr, xb), mse
-
-    # The training data are arguments, not constants of the compiled loop: captured, they
-    # would be copied into the program (2.6 GB for 20,000 samples of a 5,478-bus grid).
-    @eqx.filter_jit
-    def run_chunk(tr, state, keys, zx, zy):
-        def step(carry, k):
-            tr, state = carry
-            idx = jax.random.randint(k, (batch_size,), 0, n)
-            (_, loss), g = jax.value_and_grad(loss_fn, has_aux=True)(tr, zx[idx], zy[idx])
-            updates, state = opt.update(g, state, tr)
-            return (optax.apply_updates(tr, updates), state), loss
-
-        (tr, state), losses = jax.lax.scan(step, (tr, state), keys)
-        return tr, state, jnp.mean(losses)
+        box = (jnp.asarray(cols), jnp.asarray(-np.asarray(feeder.q_max) / span),
+               jnp.asarray(-np.asarray(feeder.q_min) / span))  # fmt: skip
+    static = dict(batch_size=int(batch_size), mesh=mesh, stability=float(stability), **schedule)
 
     chunk = min(1000, steps)
     n_chunks = -(-steps // chunk)
@@ -484,7 +492,8 @@ def fit_mlp(
     for c in bar:
         # optax's schedules mix integer step counts with floats internally.
         with jax.numpy_dtype_promotion("standard"):
-            trainable, state, loss = run_chunk(trainable, state, keys[c], zx, zy)
+            trainable, state, loss = _mlp_chunk(model, trainable, state, keys[c], zx, zy, box,
+                                                **static)  # fmt: skip
         history.append(float(loss))
         bar.set_postfix(scaled_mse=f"{history[-1]:.2e}")
         if callback is not None:

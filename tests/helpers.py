@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import logging
 import warnings
 
 import numpy as np
@@ -48,3 +50,20 @@ def opendss_ports(path, feeder, **scenario):
     v = v[[pos[n] for n in feeder.node_names]]
     a, b = np.asarray(feeder.port_a), np.asarray(feeder.port_b)
     return v[a] - np.where(b >= 0, v[np.maximum(b, 0)], 0.0)
+
+
+@contextlib.contextmanager
+def jax_compile_log():
+    """The messages JAX logs (tracing, lowering, compiling) inside the block, as a list."""
+    import jax
+
+    messages = []
+    handler = logging.Handler()
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield messages
+    finally:
+        logger.removeHandler(handler)

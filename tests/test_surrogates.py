@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import jax_compile_log
 
 import neogrid_jax as ng
 
@@ -69,8 +70,11 @@ def test_mlp_fits_a_small_smooth_map(smooth_data):
     ls = ng.fit_least_squares(tr)
     mse_ls = float(jnp.mean((ls(te.p, te.q) - te.v) ** 2))
     assert mse < 0.05 * mse_ls and mse < 2e-3
-    again = ng.fit_mlp(tr, hidden=32, key=jax.random.PRNGKey(0), steps=4000, progress=False)
+    # the same call again: the same model, from the same compiled chunk (nothing traced)
+    with jax_compile_log() as messages:
+        again = ng.fit_mlp(tr, hidden=32, key=jax.random.PRNGKey(0), steps=4000, progress=False)
     assert all(np.array_equal(a, b) for a, b in zip(nn.weights, again.weights))
+    assert not [m for m in messages if "chunk" in m], messages
 
 
 def test_affine_relu_equivalence(smooth_data):

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import jax_compile_log
 
 import neogrid_jax as ng
 from neogrid_jax.internal import project_delta_sigma as _project_delta_sigma, stability_row_sums
@@ -169,22 +170,12 @@ def test_train_vvc_traces_its_step_once(feeder, scenarios):
     """A second call with the same shapes (another learning rate, key and epoch count)
     reuses the compiled step: nothing is traced or compiled again (it used to be, on every
     call: 4.6 s for three epochs on IEEE 33 that now take 0.05 s)."""
-    import logging
-
     model = ng.LinDistFlow(feeder)
     kw = dict(batch_size=8, progress=False)
     first, _ = ng.train_vvc(model, feeder, scenarios, epochs=1, key=jax.random.PRNGKey(0), **kw)
-    messages = []
-    handler = logging.Handler()
-    handler.emit = lambda record: messages.append(record.getMessage())
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            again, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=3e-3,
-                                    key=jax.random.PRNGKey(1), **kw)  # fmt: skip
-    finally:
-        logger.removeHandler(handler)
+    with jax_compile_log() as messages:
+        again, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=3e-3,
+                                key=jax.random.PRNGKey(1), **kw)  # fmt: skip
     assert not [m for m in messages if "step" in m], messages
     # the learning rate is an argument of the compiled step, not a stale constant
     slow, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=1e-9,
