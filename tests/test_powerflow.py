@@ -285,14 +285,17 @@ def test_block_tree_transposed_solve_and_its_gradients():
             y[b * k : (b + 1) * k, a * k : (a + 1) * k] = up[b]
             y[a * k : (a + 1) * k, b * k : (b + 1) * k] = low[b]
     r, g = cplx(n, k), cplx(n, k)
-    assert np.max(np.abs(np.asarray(tree.solve(jnp.asarray(r))).ravel()
+    solve, sweeps, solve_t = (jax.jit(lambda x, f=f: f(x))  # compiled, not op by op
+                              for f in (tree.solve, tree._sweeps, tree.solve_transpose))  # fmt: skip
+    assert np.max(np.abs(np.asarray(solve(jnp.asarray(r))).ravel()
                          - np.linalg.solve(y, r.ravel()))) <= 1e-12  # fmt: skip
-    assert np.max(np.abs(np.asarray(tree.solve_transpose(jnp.asarray(g))).ravel()
+    assert np.max(np.abs(np.asarray(solve_t(jnp.asarray(g))).ravel()
                          - np.linalg.solve(y.T, g.ravel()))) <= 1e-12  # fmt: skip
-    _, vjp = jax.vjp(tree.solve, jnp.asarray(r))
-    _, vjp_sweeps = jax.vjp(tree._sweeps, jnp.asarray(r))
+    _, vjp = jax.vjp(solve, jnp.asarray(r))
+    _, vjp_sweeps = jax.vjp(sweeps, jnp.asarray(r))
     assert float(jnp.max(jnp.abs(vjp(jnp.asarray(g))[0] - vjp_sweeps(jnp.asarray(g))[0]))) <= 1e-12
 
+    @jax.jit  # one compilation for the gradient's 8 finite-difference evaluations
     def loss(d):
         t = internal.BlockTree(
             jax.lax.complex(d, jnp.asarray(diag.imag)), jnp.asarray(up), jnp.asarray(low), par, ptr
@@ -300,7 +303,7 @@ def test_block_tree_transposed_solve_and_its_gradients():
         return jnp.sum(jnp.abs(t.solve(jnp.asarray(r))) ** 2)
 
     d0 = jnp.asarray(diag.real)
-    grad = jax.grad(lambda d: loss(d))(d0)
+    grad = jax.grad(loss)(d0)
     for i in (0, 17, 200, 359):
         # h = 1e-5: the difference's roundoff is about eps |loss| / h (4e-9 at h = 1e-6,
         # the tolerance's size on one machine), its truncation about h^2
