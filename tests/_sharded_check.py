@@ -36,9 +36,11 @@ def main():
     out = {"devices": len(devices), "default_mesh_size": int(two.size)}
     feeder = ng.ieee33()
     p, q = internal.sample_loads(feeder, 301, seed=3)
+    single = {}
     for method, n in (("dense", 300), ("tree", 301)):  # 301: exercises the padding
         a = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=one)
         b = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=two)
+        single[method] = a.v
         out[f"pf_{method}"] = maxdiff(a.v, b.v)
         out[f"pf_{method}_angle"] = maxdiff(a.angle, b.angle)
         out[f"pf_{method}_same_iterations"] = bool(np.array_equal(a.steps, b.steps))
@@ -48,9 +50,8 @@ def main():
             out["pf_output_devices"] = len(b.v.sharding.device_set)
     # A mesh from jax.make_mesh has Explicit axes (resharded, not constrained).
     explicit = jax.make_mesh((2,), ("batch",))
-    c = ng.power_flow(feeder, p[:301], q[:301], method="dense", mesh=explicit)
-    ref = ng.power_flow(feeder, p[:301], q[:301], method="dense", mesh=one)
-    out["pf_explicit_mesh"] = maxdiff(c.v, ref.v)
+    c = ng.power_flow(feeder, p[:300], q[:300], method="dense", mesh=explicit)
+    out["pf_explicit_mesh"] = maxdiff(c.v, single["dense"])
     # Gradients through the sharded power flow.
     g1, g2 = (
         jax.grad(lambda pp, m=m: ng.power_flow(feeder, pp, q[:8], mesh=m).v.sum())(p[:8])
