@@ -53,8 +53,8 @@ sys.exit(internal.main(sys.argv[2:]))
 
 
 def _killed_runs(out, kills):
-    """`reproduce --quick` into `out`, SIGKILLed after the given numbers of file writes
-    (each run resuming the last), then once more to the end. The runs share this test
+    """`reproduce --quick` into `out`, SIGKILLed after the given numbers of file writes,
+    each run resuming the last; returns the last run's log. The runs share this test
     session's persistent compilation cache (the same executables, so the same numbers,
     compiled once, and reused by the in-process runs that follow)."""
     import signal
@@ -65,24 +65,33 @@ def _killed_runs(out, kills):
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                NEOGRID_TEST_SETTINGS=json.dumps(E2E_SETTINGS))  # fmt: skip
-    for k in [*kills, 0]:
+    for k in kills:
         proc = subprocess.run([sys.executable, "-c", KILLER, str(k), *args],
                               capture_output=True, text=True, env=env)  # fmt: skip
-        assert proc.returncode == (-signal.SIGKILL if k else 0), (k, proc.stderr[-2000:])
-        if k:
-            assert not (out / "results.json").exists()
-    return json.loads((out / "results.json").read_text())
+        assert proc.returncode == -signal.SIGKILL, (k, proc.stderr[-2000:])
+        assert not (out / "results.json").exists()
+    return proc.stdout
+
+
+def _stage_records(out, names=("data", "surrogates")):
+    """Each stage's cache key and the digests of the files it wrote."""
+    records = {name: json.loads((out / f"stage_{name}.json").read_text()) for name in names}
+    return {name: (r["key"], r["files"]) for name, r in records.items()}
 
 
 def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     # Killed runs first (in a folder of their own): after dataset1.npz but before
     # dataset2.npz; then, recomputing the data stage (dataset 1, dataset 2, its record),
-    # after two of the three surrogate models. The run that finishes must give the clean
-    # run's tables. (A stop right at a stage boundary is the cached rerun below.)
+    # after two of the three surrogate models; then, reusing the data stage, right after
+    # the surrogates stage's record (its three models and the record: four writes). The
+    # resumed stages must have written the clean run's bytes, under the clean run's cache
+    # keys: every later stage's key chains those, so the later stages are the clean run's.
     real = internal.reproduce.settings_for
     monkeypatch.setattr(internal.reproduce, "settings_for",
                         lambda *a, **k: {**real(*a, **k), **E2E_SETTINGS})  # fmt: skip
-    killed = _killed_runs(tmp_path / "killed", kills=(1, 5))
+    last = _killed_runs(tmp_path / "killed", kills=(1, 5, 4))
+    assert "[data] reused from cache" in last, last
+    assert not (tmp_path / "killed" / "stage_vvo.json").exists()  # stopped at the boundary
     out = tmp_path / "run"
     t0 = time.perf_counter()
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
@@ -112,8 +121,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     with open(out / "settings" / "settings_nn.csv") as fh:
         row0 = next(csv.DictReader(fh))
     assert float(row0["V1_pu"]) == float(nn.v_ref[0] - nn.sigma[0])
-    assert _numbers(killed) == _numbers(res)
-    assert killed["cached"] == {"data": True, "surrogates": False, "vvo": False, "vvc": False}
+    assert _stage_records(tmp_path / "killed") == _stage_records(out)
 
     # a second run reuses the cache: much faster, identical numbers
     t0 = time.perf_counter()
