@@ -27,6 +27,24 @@ jax.config.update("jax_compilation_cache_dir",
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+# The longest tests (over 30 s on 2 cores) start first, so that `pytest -n 2` does not end
+# with one worker running a long test while the other waits (they use no module-scoped
+# fixtures, so moving them costs nothing). The rest keep their order.
+LONG_TESTS = (
+    "test_reproduce.py::test_reproduce_multiphase_on_the_circuits_own_year",
+    "test_reproduce.py::test_reproduce_quick_end_to_end",
+    "test_reproduce.py::test_reproduce_quick_simbench_lv",
+    "test_reproduce.py::test_reproduce_quick_cigre_mv",
+    "test_sharding.py::test_sharded_equals_unsharded_on_two_devices",
+    "test_sharding.py::test_two_processes_with_jax_distributed",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_TESTS)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("/")[-1], len(rank)))
+
+
 def pytest_configure(config):
     # The controller names the run, so that it can remove the workers' cache at the end.
     if not hasattr(config, "workerinput") and getattr(config.option, "numprocesses", None):
