@@ -156,6 +156,13 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     with np.load(path) as z:
         np.testing.assert_array_equal(z["v_0"], clean)
 
+    # resumed to the end: the VVC stage and the report run on the data, models and VVO
+    # results loaded from the cache, and give the clean run's tables
+    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
+    resumed = json.loads((out / "results.json").read_text())
+    assert resumed["cached"] == {"data": True, "surrogates": True, "vvo": True, "vvc": False}
+    assert _numbers(resumed) == _numbers(res)
+
 
 def test_stage_cache_trusts_only_intact_records_and_files(tmp_path):
     from neogrid_jax.internal import StageCache, atomic_savez, read_npz
