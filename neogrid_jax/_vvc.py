@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 import warnings
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -27,6 +28,7 @@ from ._grids.base import AbstractFeeder
 from ._grids.radial import Feeder
 from ._metrics import Table, deviation_table
 from ._powerflow.base import ExactPowerFlow, exact_power_flow, power_flow_map
+from ._profiles import Profiles
 from ._progress import progress_bar
 from ._rules import (
     DELTA_MAX,
@@ -479,7 +481,9 @@ def train_vvc(
 
 
 def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float = 0.1,
-                 limits: bool = False, mesh: Mesh | None = None) -> tuple[Table, dict]:  # fmt: skip
+                 limits: bool = False, mesh: Mesh | None = None,
+                 reduce: Callable[[np.ndarray], Any] | None = None,
+                 window: int | None = None) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 3: closed-loop equilibria of each rule on the exact AC power flow.
 
     **Arguments:**
@@ -488,25 +492,55 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
     - `rules`: label -> [`neogrid_jax.VoltVarRule`][] (each must satisfy the IEEE bounds
         and the stability constraint: pass rules through `project_rule`).
     - `scenarios`: a [`neogrid_jax.Dataset`][], `(p, q)` or `(p, q, load_scale)` of the
-        test scenarios (see `train_vvc`).
+        test scenarios (see `train_vvc`), or [`neogrid_jax.Profiles`][] (a factored
+        year's rows are then built one `window` at a time).
     - `eps`: the stability margin the rules must meet.
     - `limits`: add max v and the shares of entries above 1.03 / 1.05 and below 0.97 /
         0.95 p.u. to the table.
     - `mesh`: devices sharing the scenarios (default: every local device).
+    - `window`: solve at most this many scenarios at a time (default: all at once), so
+        that memory holds one window's loads rather than all of them. The windows are of
+        one size (one compilation): as even as they can be, the last one padded with
+        copies of its last scenario. Each scenario stops on its own test, so the windows
+        change the voltages only by round-off.
+    - `reduce`: applied to each row's equilibrium voltages `(B, N)` (a NumPy array) as
+        soon as the row's table entries are computed; what it returns is kept in place of
+        the voltages (default: keep them whole). On a whole grid's year of scenarios the
+        voltages of every row together outgrow the rest of the job (8,736 scenarios of
+        5,478 buses: 383 MB a row); `reduce=lambda v: v.max(axis=1)`, say, keeps one row's
+        at a time. The table is the same either way.
 
     **Returns:**
 
     `(table, voltages)`: the [`neogrid_jax.Table`][] with mean deviation (%) and % of
     entries above 5 % and 7 % (and the limit columns), including a "No correction" row;
-    and label -> the exact equilibrium voltages `(B, N)` behind each row.
+    and label -> the exact equilibrium voltages `(B, N)` behind each row (or what `reduce`
+    made of them).
 
     **Raises:**
 
     `ValueError` for a rule that violates its constraints or bad scenarios;
     [`neogrid_jax.SolveError`][] if an equilibrium or power flow does not converge.
     """
-    p, q, scale = _scenarios(scenarios)
-    extra = {} if scale is None else {"load_scale": scale}
+    n = _count(scenarios)
+    if window is not None and not (isinstance(window, int | np.integer) and window >= 1):
+        raise ValueError(f"`window` must be a positive integer or None, got {window!r}.")
+    size = n if window is None else -(-n // -(-n // int(window)))  # even windows
+    starts = range(0, n, size)
+    loads = {}  # the one window that fits in memory, kept across the rows if it is all
+
+    def window_loads(start):
+        if start not in loads:
+            loads.clear()
+            stop = min(start + size, n)
+            p, q, scale = _scenarios(_rows(scenarios, start, stop))
+            if stop - start < size:  # pad to one shape: copies of the last scenario
+                pad = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], size - (stop - start), 0)])  # noqa: E731
+                p, q, scale = pad(p), pad(q), None if scale is None else pad(scale)
+            loads[start] = (p, q, {} if scale is None else {"load_scale": scale}), stop - start
+        return loads[start]
+
+    window_loads(0)  # the loads' checks, before any rule's
     for label, rule in rules.items():
         _check_rule_feeder(rule, feeder)
         bad = {k: v for k, v in check_rule(rule, feeder, eps).items() if v}
@@ -515,25 +549,66 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
                 f"Rule {label!r} violates the IEEE 1547 / stability constraints {bad}; "
                 "project it with `project_rule` first."
             )
-    voltages = {}
+    keep = (lambda v: v) if reduce is None else reduce
+    title = "VVC on the exact AC power flow"
+    rows, voltages = [], {}
+
+    def solve_row(label, solve, failed):  # the row's table entries, then what `reduce` keeps
+        v = None
+        for start in starts:
+            (p, q, extra), m = window_loads(start)
+            sol = solve(p, q, extra)
+            ok = np.asarray(sol.converged)[:m]
+            if not ok.all():
+                k = int(np.argmin(ok))
+                raise SolveError(failed(start + k, jax.tree.map(lambda r, k=k: r[k], sol.result)))
+            out = np.asarray(sol.v)[:m]
+            del sol
+            if m == n:  # one window: its voltages are the row's
+                v = out
+                continue
+            if v is None:
+                v = np.empty((n, *out.shape[1:]), out.dtype)
+            v[start : start + m] = out
+        rows.append(deviation_table(title, {label: v}, thresholds=(0.05, 0.07), limits=limits))
+        voltages[label] = keep(v)
+
     for label, rule in rules.items():
-        sol = closed_loop("ac", feeder, rule, p, q, throw=False, mesh=mesh, **extra)
-        if not bool(jnp.all(sol.converged)):
-            k = int(np.argmin(np.asarray(sol.converged)))
-            why = RESULTS[jax.tree.map(lambda r, k=k: r[k], sol.result)]
-            raise SolveError(
-                f"Rule {label!r}: the closed-loop AC equilibrium of scenario {k} did not "
-                f"converge: {why}"
-            )
-        voltages[label] = np.asarray(sol.v)
-    none = exact_power_flow(feeder, p, q, mesh=mesh, **extra)
-    v0, ok = none.v, none.converged
-    if not bool(jnp.all(ok)):
-        raise SolveError("The uncontrolled AC power flow of a scenario did not converge.")
-    voltages["No correction"] = np.asarray(v0)
-    table = deviation_table("VVC on the exact AC power flow", voltages, thresholds=(0.05, 0.07),
-                            limits=limits)  # fmt: skip
+        solve_row(label,
+                  lambda p, q, extra, rule=rule: closed_loop("ac", feeder, rule, p, q, throw=False,
+                                                             mesh=mesh, **extra),
+                  lambda k, r, label=label: f"Rule {label!r}: the closed-loop AC equilibrium of "
+                                            f"scenario {k} did not converge: {RESULTS[r]}")  # fmt: skip
+    solve_row("No correction",
+              lambda p, q, extra: exact_power_flow(feeder, p, q, mesh=mesh, **extra),
+              lambda k, r: "The uncontrolled AC power flow of a scenario did not converge.")  # fmt: skip
+    table = dataclasses.replace(rows[0], rows=tuple(r for t in rows for r in t.rows))
     return table, voltages
+
+
+def _count(scenarios) -> int:
+    """The number of scenarios (rows) in what `evaluate_vvc` takes."""
+    if isinstance(scenarios, Profiles):
+        return len(scenarios)
+    try:
+        shape = np.shape(scenarios.p if isinstance(scenarios, Dataset) else scenarios[0])
+    except (TypeError, IndexError, KeyError, ValueError):
+        shape = ()
+    if len(shape) != 2 or shape[0] == 0:
+        _scenarios(scenarios)  # raises the message for what is wrong
+        raise ValueError(f"`scenarios` must hold (B, N) arrays with B >= 1; got {shape}.")
+    return int(shape[0])
+
+
+def _rows(scenarios, start: int, stop: int):
+    """Rows `start:stop` of what `evaluate_vvc` takes, as `(p, q)` or `(p, q, load_scale)`."""
+    if isinstance(scenarios, Profiles):
+        rows = scenarios.window(start, stop)  # a factored year builds only these rows
+        out = (rows.p, rows.q)
+        return out if rows.load_scale is None else (*out, rows.load_scale)
+    if isinstance(scenarios, Dataset):
+        return scenarios.p[start:stop], scenarios.q[start:stop]
+    return tuple(a[start:stop] for a in scenarios)
 
 
 def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):

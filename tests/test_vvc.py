@@ -188,6 +188,39 @@ def test_train_vvc_traces_its_step_once(feeder, scenarios):
     assert moved(again) > 1e3 * moved(slow) > 0
 
 
+def test_evaluate_vvc_reduce_keeps_the_table_and_only_what_it_returns(feeder, scenarios):
+    """`reduce` bounds the memory of Table 3 (one row's voltages at a time): the table is
+    the same to the bit, and each row keeps what `reduce` made of its voltages."""
+    rules = {"default": ng.ieee1547_default(feeder), "steep": ng.project_rule(
+        _rule(d=feeder.n_der, sigma=0.04), feeder)}  # fmt: skip
+    rows = (scenarios.p[:6], scenarios.q[:6])
+    table, volts = ng.evaluate_vvc(feeder, rules, rows, limits=True)
+    seen = []
+
+    def reduce(v):
+        seen.append(v.shape)
+        return v.max(axis=1)
+
+    small, kept = ng.evaluate_vvc(feeder, rules, rows, limits=True, reduce=reduce)
+    assert small == table
+    assert list(kept) == list(volts) == ["default", "steep", "No correction"]
+    assert seen == [(6, feeder.n_bus)] * 3
+    for label, v in volts.items():
+        np.testing.assert_array_equal(kept[label], v.max(axis=1))
+    assert table.column("mean |v-1| (%)")["No correction"] > table.column("mean |v-1| (%)")[
+        "default"]  # fmt: skip
+    # in windows of 4 (the last one padded), from a factored year: the same numbers
+    year = ng.Profiles(None, None, jnp.arange(6), 900, "2016-01-01T00:00:00", feeder.name, "",
+                       factors=ng.ProfileFactors(jnp.eye(6), *rows))  # fmt: skip
+    windowed, kept = ng.evaluate_vvc(feeder, rules, year, limits=True, window=4)
+    for (label, a), (_, b) in zip(table.rows, windowed.rows, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14, err_msg=label)
+    for label, v in volts.items():
+        np.testing.assert_allclose(kept[label], v, rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="window"):
+        ng.evaluate_vvc(feeder, rules, rows, window=0)
+
+
 def test_bad_inputs(feeder, scenarios):
     with pytest.raises(ValueError, match="DERs"):
         ng.closed_loop("ac", feeder, _rule(d=3), scenarios.p[0], scenarios.q[0])
