@@ -81,7 +81,7 @@ class Scenarios:
     test1: Dataset
     vvo: tuple[np.ndarray, np.ndarray]
     vvc_train: tuple[np.ndarray, np.ndarray]
-    vvc_test: tuple[np.ndarray, np.ndarray]
+    vvc_test: tuple[np.ndarray, np.ndarray] | Profiles  # Profiles: a factored year's rows
     note: str
     profile_vvo: int = 0
     profile_vvc: int = 0
@@ -173,7 +173,10 @@ def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) ->
     note = (f"{len(sel['vvo'])} held-out {year.step_name}: {n_hot} of day {int(sel['hot_day'][0])} "
             f"(the held-out day with the highest uncontrolled voltage) and "
             f"{run.settings['vvo_random_steps']} random others")  # fmt: skip
-    return Scenarios(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), pq(sel["vvc_test"]),
+    # The held-out year stays factored where the year is (one whole grid's is 766 MB dense);
+    # Table 3 builds it a window at a time.
+    test = year.subset(sel["vvc_test"]) if year.factors is not None else pq(sel["vvc_test"])
+    return Scenarios(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), test,
                      note, hot, int(np.searchsorted(sel["vvc_test"], sel["vvo"][hot])),
                      sel["vvc_test"])  # fmt: skip
 
@@ -291,29 +294,42 @@ def _vvc(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
     for label, st in stats.items():
         if any(st["violations"].values()):
             raise RuntimeError(f"Rule {label!r} violates its constraints: {st['violations']}")
-    table, volts = evaluate_vvc(run.feeder, rules, sc.vvc_test, eps=eps, limits=simbench_run)
+    window = VVC_WINDOW if isinstance(sc.vvc_test, Profiles) else None  # a factored year
+    table, kept = evaluate_vvc(run.feeder, rules, sc.vvc_test, eps=eps, limits=simbench_run,
+                               reduce=lambda v: _vvc_summary(v, sc.profile_vvc), window=window)  # fmt: skip
     if simbench_run:  # the training loss beside the reported metric
-        mse = {k: (float(np.mean((v - 1) ** 2)),) for k, v in volts.items()}
         table = dataclasses.replace(
             table, columns=(*table.columns, MSE_COLUMN), formats=(*table.formats, ".3e"),
-            rows=tuple((k, (*vals, *mse[k])) for k, vals in table.rows),
+            rows=tuple((k, (*vals, kept[k]["mse"])) for k, vals in table.rows),
         )  # fmt: skip
-    bands = {f"vmax_{i}": v.max(axis=1) for i, v in enumerate(volts.values())}
-    bands.update({f"vmin_{i}": v.min(axis=1) for i, v in enumerate(volts.values())})
-    bands.update({f"profile_{i}": v[sc.profile_vvc] for i, v in enumerate(volts.values())})
-    atomic_savez(run.out / "vvc.npz", {"labels": list(volts)}, **bands)
+    bands = {f"{b}_{i}": s[b] for b in _BANDS for i, s in enumerate(kept.values())}
+    atomic_savez(run.out / "vvc.npz", {"labels": list(kept)}, **bands)
     mean = table.column("mean |v-1| (%)")
     rec = dict(table=table.as_dict(), histories=histories, train_seconds=seconds, rules=stats,
                gap_to_ac_trained_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
                files=[f"rule_{k}.npz" for k in RULE_KEYS.values()] + ["vvc.npz"],
                summary="trained in " + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
                + "; mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
-    return rec, (rules, _bands(volts.keys(), bands))
+    return rec, (rules, _bands(kept.keys(), bands))
+
+
+_BANDS = ("vmax", "vmin", "profile")
+# Table 3's scenarios solved at a time on a factored year (a whole grid's): 2,048 rows of
+# 5,478 buses are 180 MB of loads, against 766 MB for its 8,736 held-out quarter-hours.
+VVC_WINDOW = 2048
+
+
+def _vvc_summary(v: np.ndarray, profile: int) -> dict:
+    """What the job keeps of one Table 3 row's equilibrium voltages `(B, N)`: each
+    scenario's highest and lowest voltage, the plotted scenario's profile and the mean
+    squared deviation (the whole array is 383 MB a row on the rural MV+LV grid)."""
+    # the profile is copied: a view of one row would keep the whole array alive
+    return dict(vmax=v.max(axis=1), vmin=v.min(axis=1), profile=v[profile].copy(),
+                mse=float(np.mean((v - 1) ** 2)))  # fmt: skip
 
 
 def _bands(labels, arrays) -> dict:
-    return {label: {k: arrays[f"{k}_{i}"] for k in ("vmax", "vmin", "profile")}
-            for i, label in enumerate(labels)}  # fmt: skip
+    return {label: {k: arrays[f"{k}_{i}"] for k in _BANDS} for i, label in enumerate(labels)}
 
 
 def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
