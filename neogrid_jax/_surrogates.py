@@ -231,12 +231,13 @@ def _row_space_lstsq(a, y, *, seed: int = 0, probes: int = 4, check: float = 1e-
     return q @ c
 
 
-def _lstsq(a, y):
+def _lstsq(a, y, *, overwrite: bool = False):
     """`argmin ||a c - y||`: numpy's minimum-norm solution for a tall `a` (through its row
     space where it is wide and of low rank: `_row_space_lstsq`); for a wide one (fewer
     samples than columns) the minimum-norm solution on columns scaled to unit range, with
     singular values below `1e-10` of the largest dropped (a relative cut-off that ignores
-    the round-off directions of inputs lying in a low-dimensional subspace)."""
+    the round-off directions of inputs lying in a low-dimensional subspace). With
+    `overwrite`, a wide `a` is scaled in place (a whole grid's design is 263 MB)."""
     if a.shape[0] >= a.shape[1]:
         if a.shape[1] > ROW_SPACE_MIN_COLS:
             coef = _row_space_lstsq(a, y)
@@ -245,7 +246,10 @@ def _lstsq(a, y):
         return np.linalg.lstsq(a, y, rcond=None)[0]
     scale = np.ptp(a, axis=0)
     scale = np.where(scale > 0, scale, np.maximum(np.abs(a).max(axis=0), 1.0))
-    return np.linalg.lstsq(a / scale, y, rcond=1e-10)[0] / scale[:, None]
+    a = np.divide(a, scale, out=a if overwrite else None)
+    coef = np.linalg.lstsq(a, y, rcond=1e-10)[0]
+    coef /= scale[:, None]  # in place: the coefficients are 480 MB on a whole grid
+    return coef
 
 
 def fit_least_squares(train: Dataset) -> LeastSquares:
@@ -265,7 +269,9 @@ def fit_least_squares(train: Dataset) -> LeastSquares:
     """
     x, y = _training_arrays(train)
     a = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
-    coef = _lstsq(a, y)
+    del x  # `a` holds it (the host copies are hundreds of MB on a whole grid)
+    coef = _lstsq(a, y, overwrite=True)
+    del a
     return LeastSquares(jnp.asarray(coef[:-1].T), jnp.asarray(coef[-1]), train.feeder_hash)
 
 
@@ -301,7 +307,8 @@ def _affine_start(zx, zy, weights, biases, r):
     k = weights[0].shape[0]
     r = min(r, k, zx.shape[1], zy.shape[1])
     a = np.concatenate([zx, np.ones((zx.shape[0], 1))], axis=1)
-    coef = _lstsq(a, zy)
+    coef = _lstsq(a, zy, overwrite=True)
+    del a
     lin, off = coef[:-1].T, coef[-1]  # zy ~ lin @ z + off
     if min(lin.shape) > FULL_SVD_MAX:  # thousands of buses: only the top r directions
         u, sv, vt = _top_svd(lin, r)
@@ -460,13 +467,16 @@ def fit_mlp(
     x_max = np.where(x_max > x_min, x_max, x_min + 1.0)
     y_min, y_max = y.min(0), y.max(0)
     y_max = np.where(y_max > y_min, y_max, y_min + 1.0)
-    zx_np, zy_np = (x - x_min) / (x_max - x_min), (y - y_min) / (y_max - y_min)
+    zx_np, zy_np = x - x_min, y - y_min  # scaled in place: no temporaries
+    zx_np /= x_max - x_min
+    zy_np /= y_max - y_min
     init_key, batch_key = jax.random.split(key)
     weights, biases = _init_mlp((x.shape[1], *hidden, y.shape[1]), init_key)
+    del x, y  # the unscaled host copies (the caller keeps `train`)
     if len(hidden) == 1 and ls_units > 0:
         weights, biases = _affine_start(zx_np, zy_np, weights, biases, ls_units)
     zx, zy = jnp.asarray(zx_np), jnp.asarray(zy_np)  # one transfer of the training data
-    del x, y, zx_np, zy_np  # the host copies (the caller keeps `train`)
+    del zx_np, zy_np
     model = MLP(weights, biases, jnp.asarray(x_min), jnp.asarray(x_max), jnp.asarray(y_min),
                 jnp.asarray(y_max), train.feeder_hash)  # fmt: skip
     schedule = dict(learning_rate=float(learning_rate), steps=int(steps),

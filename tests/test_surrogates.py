@@ -6,6 +6,7 @@ import pytest
 from helpers import jax_compile_log
 
 import neogrid_jax as ng
+from neogrid_jax._surrogates import _lstsq
 
 
 def _dataset(p, q, v, name="toy"):
@@ -50,9 +51,23 @@ def test_least_squares_with_fewer_samples_than_inputs():
         x = rng.normal(size=(k, 6)) @ basis
         return x[:, :20], x[:, 20:], x @ w.T + b
 
-    ls = ng.fit_least_squares(_dataset(*points(15)))  # 15 samples < 41 unknowns per output
+    train = _dataset(*points(15))  # 15 samples < 41 unknowns per output
+    before = np.array(train.p), np.array(train.q)
+    ls = ng.fit_least_squares(train)
     p, q, v = points(100)
     assert np.max(np.abs(np.asarray(ls(jnp.asarray(p), jnp.asarray(q))) - v)) < 1e-8
+    # the fit scales its own copy of the design in place, never the caller's data, and
+    # gives the scaled minimum-norm solution of numpy to the bit
+    np.testing.assert_array_equal(train.p, before[0])
+    np.testing.assert_array_equal(train.q, before[1])
+    a = np.concatenate([*before, np.ones((15, 1))], axis=1)
+    scale = np.where(np.ptp(a, 0) > 0, np.ptp(a, 0), np.maximum(np.abs(a).max(0), 1.0))
+    y = np.asarray(train.v)
+    ref = np.linalg.lstsq(a / scale, y, rcond=1e-10)[0] / scale[:, None]
+    np.testing.assert_array_equal(np.asarray(ls.W), ref[:-1].T)
+    kept = a.copy()
+    np.testing.assert_array_equal(_lstsq(a, y), ref)
+    np.testing.assert_array_equal(a, kept)  # not overwritten unless asked
 
 
 @pytest.fixture(scope="module")
