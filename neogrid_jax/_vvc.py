@@ -523,8 +523,11 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
     [`neogrid_jax.SolveError`][] if an equilibrium or power flow does not converge.
     """
     n = _count(scenarios)
-    if window is not None and not (isinstance(window, int | np.integer) and window >= 1):
+    if window is not None and (isinstance(window, bool) or not (
+            isinstance(window, int | np.integer) and window >= 1)):  # fmt: skip
         raise ValueError(f"`window` must be a positive integer or None, got {window!r}.")
+    if reduce is not None and not callable(reduce):
+        raise ValueError(f"`reduce` must be a function of (B, N) voltages, got {reduce!r}.")
     size = n if window is None else -(-n // -(-n // int(window)))  # even windows
     starts = range(0, n, size)
     loads = {}  # the one window that fits in memory, kept across the rows if it is all

@@ -217,8 +217,11 @@ def test_evaluate_vvc_reduce_keeps_the_table_and_only_what_it_returns(feeder, sc
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14, err_msg=label)
     for label, v in volts.items():
         np.testing.assert_allclose(kept[label], v, rtol=0, atol=1e-13)
-    with pytest.raises(ValueError, match="window"):
-        ng.evaluate_vvc(feeder, rules, rows, window=0)
+    for window in (0, True, 2.5):
+        with pytest.raises(ValueError, match="window"):
+            ng.evaluate_vvc(feeder, rules, rows, window=window)
+    with pytest.raises(ValueError, match="reduce"):
+        ng.evaluate_vvc(feeder, rules, rows, reduce="max")
 
 
 def test_bad_inputs(feeder, scenarios):
