@@ -502,7 +502,8 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
         that memory holds one window's loads rather than all of them. The windows are of
         one size (one compilation): as even as they can be, the last one padded with
         copies of its last scenario. Each scenario stops on its own test, so the windows
-        change the voltages only by round-off.
+        change the voltages only by round-off. The first window's loads are checked
+        before any rule is solved; a later window's when it is built.
     - `reduce`: applied to each row's equilibrium voltages `(B, N)` (a NumPy array) as
         soon as the row's table entries are computed; what it returns is kept in place of
         the voltages (default: keep them whole). On a whole grid's year of scenarios the
