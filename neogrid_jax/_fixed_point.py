@@ -99,17 +99,39 @@ class FixedPointSolution(ResultCoded, eqx.Module):
 class _LoopState(eqx.Module):
     """The loop carry of every solver: the iterate, counters and the solver's memory."""
 
-    x: Float[Array, " n"]
-    steps: Int[Array, ""]
-    residual: Float[Array, ""]
-    scale: Float[Array, ""]  # max(|x0|, |fn(x0)|), fixed at the first evaluation
-    converged: Bool[Array, ""]
+    x: Float[Array, "*b n"]  # one problem, or (run_rows) a row per problem
+    steps: Int[Array, " *b"]
+    residual: Float[Array, " *b"]
+    scale: Float[Array, " *b"]  # max(|x0|, |fn(x0)|), fixed at the first evaluation
+    converged: Bool[Array, " *b"]
     failure: RESULTS  # `successful` until a non-finite value or divergence is seen
     memory: Any
 
 
 def _max_norm(x: Array) -> Array:
     return jnp.max(jnp.abs(x)) if x.size > 0 else jnp.zeros((), x.dtype)
+
+
+def _successful(shape) -> RESULTS:
+    """`RESULTS.successful` of the given (batch) shape."""
+    return jax.tree.map(lambda v: jnp.broadcast_to(v, shape), RESULTS.successful)
+
+
+def results_where(pred, a: RESULTS, b: RESULTS) -> RESULTS:
+    """`RESULTS.where`, also elementwise for a `pred` with a batch shape (`a`, `b` scalar
+    items or of that shape)."""
+    if jnp.ndim(pred) == 0:
+        return RESULTS.where(pred, a, b)
+
+    def axis(r):
+        return 0 if jnp.ndim(jax.tree.leaves(r)[0]) else None
+
+    return jax.vmap(results_where, in_axes=(0, axis(a), axis(b)))(pred, a, b)
+
+
+def _final_result(s: _LoopState) -> RESULTS:
+    ran_out = results_where(s.failure == RESULTS.successful, RESULTS.max_steps_reached, s.failure)
+    return results_where(s.converged, RESULTS.successful, ran_out)
 
 
 class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
@@ -149,29 +171,34 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
         if not (self.divergence > 1):
             raise ValueError(f"`divergence` must be greater than 1, got {self.divergence}.")
 
-    def _first_state(self, x0: Float[Array, " n"]) -> _LoopState:
-        zero = jnp.zeros((), x0.dtype)
-        return _LoopState(x0, jnp.array(0), zero + jnp.inf, zero, jnp.array(False),
-                          RESULTS.successful, self._init_memory(x0))  # fmt: skip
+    def _first_state(self, x0: Float[Array, "*b n"]) -> _LoopState:
+        zero = jnp.zeros(x0.shape[:-1], x0.dtype)
+        return _LoopState(x0, jnp.zeros(x0.shape[:-1], int), zero + jnp.inf, zero,
+                          jnp.zeros(x0.shape[:-1], bool), _successful(x0.shape[:-1]),
+                          self._init_memory(x0))  # fmt: skip
 
-    def _advance(self, fn: Callable[[Array], Array], state: _LoopState) -> _LoopState:
+    def _advance(self, fn: Callable[[Array], Array], state: _LoopState, counter=None) -> _LoopState:
+        """One step. `x` is `(n,)`, or `(b, n)` rows each with its own test; `counter` (rows
+        only) is the loop's shared step count, which every running row's own equals."""
         x = state.x
         f = fn(x)
-        res = self.norm(f - x)
-        f_norm = self.norm(f)
-        scale = jnp.where(state.steps == 0, jnp.maximum(self.norm(x), f_norm), state.scale)
+        norm = self.norm if x.ndim == 1 else jax.vmap(self.norm)
+        res = norm(f - x)
+        f_norm = norm(f)
+        scale = jnp.where(state.steps == 0, jnp.maximum(norm(x), f_norm), state.scale)
         nonfinite = ~jnp.isfinite(res) | ~jnp.isfinite(f_norm)
         converged = (res <= self.atol + self.rtol * scale) & ~nonfinite
         bound = self.divergence * scale
         diverged = ~converged & ((f_norm > bound) | (res > bound))
-        x_next, memory = self._next(x, f, res, state.steps, state.memory)
-        failure = RESULTS.where(
+        steps = state.steps if counter is None else counter
+        x_next, memory = self._next(x, f, res, steps, state.memory)
+        failure = results_where(
             nonfinite,
             RESULTS.nonfinite,
-            RESULTS.where(diverged, RESULTS.diverged, RESULTS.successful),
+            results_where(diverged, RESULTS.diverged, RESULTS.successful),
         )
-        return _LoopState(jnp.where(converged, f, x_next), state.steps + 1, res, scale,
-                          converged, failure, memory)  # fmt: skip
+        return _LoopState(jnp.where(converged[..., None], f, x_next), state.steps + 1, res,
+                          scale, converged, failure, memory)  # fmt: skip
 
     def run(
         self, fn: Callable[[Float[Array, " n"]], Float[Array, " n"]], x0: Float[Array, " n"]
@@ -192,11 +219,53 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
             return (s.steps < self.max_steps) & ~s.converged & (s.failure == RESULTS.successful)
 
         s = lax.while_loop(cond, lambda s: self._advance(fn, s), self._first_state(x0))
-        ran_out = RESULTS.where(
-            s.failure == RESULTS.successful, RESULTS.max_steps_reached, s.failure
-        )
-        result = RESULTS.where(s.converged, RESULTS.successful, ran_out)
-        return s.x, result, FixedPointStats(s.steps, s.residual)
+        return s.x, _final_result(s), FixedPointStats(s.steps, s.residual)
+
+    def run_rows(
+        self, fn: Callable[[Float[Array, "b n"]], Float[Array, "b n"]], x0: Float[Array, "b n"]
+    ) -> tuple[Float[Array, "b n"], RESULTS, FixedPointStats]:
+        """Solve `b` independent problems `x[i] = fn(x)[i]` in one loop.
+
+        Each row has its own convergence test, result code and step count, and stops
+        (keeps its value) when it is done; the loop ends when every row is. The rows'
+        iterates are those of `jax.vmap` over `run` up to
+        round-off, but the loop's counter, the history slot and the memory updates are
+        shared, so that the memory is updated in place rather than selected row by row.
+
+        **Arguments:**
+
+        - `fn`: a map from `(b, n)` to `(b, n)` whose row `i` depends on row `i` only.
+        - `x0`: the initial guesses, `(b, n)`.
+
+        **Returns:**
+
+        `(value, result, stats)`, with a result and stats per row.
+        """
+        if x0.ndim != 2:
+            raise ValueError(f"`x0` must be a (b, n) array of rows, got shape {x0.shape}.")
+
+        def running(s: _LoopState):
+            return ~s.converged & (s.failure == RESULTS.successful)
+
+        def cond(carry):
+            k, s = carry
+            return (k < self.max_steps) & jnp.any(running(s))
+
+        def body(carry):
+            k, s = carry
+            new, run = self._advance(fn, s, k), running(s)
+
+            def keep(a, b):
+                return jnp.where(run.reshape(run.shape + (1,) * (a.ndim - 1)), a, b)
+
+            return k + 1, _LoopState(
+                keep(new.x, s.x), keep(new.steps, s.steps), keep(new.residual, s.residual),
+                keep(new.scale, s.scale), keep(new.converged, s.converged),
+                results_where(run, new.failure, s.failure), new.memory,
+            )  # fmt: skip
+
+        _, s = lax.while_loop(cond, body, (jnp.array(0), self._first_state(x0)))
+        return s.x, _final_result(s), FixedPointStats(s.steps, s.residual)
 
     # ---- the optimistix interface ---------------------------------------------------------
 
@@ -270,27 +339,28 @@ def _spd_solve(a: Array, b: Array) -> Array:
     arithmetic rather than a batched LAPACK call. A non-positive pivot yields NaN, which
     the caller treats as an ill-conditioned system.
     """
-    m = a.shape[0]
+    m = a.shape[-1]
     low = [[None] * m for _ in range(m)]
     for j in range(m):
-        d = a[j, j] - sum(low[j][k] * low[j][k] for k in range(j))
+        d = a[..., j, j] - sum(low[j][k] * low[j][k] for k in range(j))
         low[j][j] = jnp.sqrt(jnp.where(d > 0, d, jnp.nan))
         for i in range(j + 1, m):
-            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+            low[i][j] = (a[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
     z = []
     for i in range(m):
-        z.append((b[i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i])
+        z.append((b[..., i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i])
     x = [None] * m
     for i in reversed(range(m)):
         x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, m))) / low[i][i]
-    return jnp.stack(x)
+    return jnp.stack(x, axis=-1)
 
 
 class _AndersonMemory(eqx.Module):
-    xs: Float[Array, "m n"]  # past iterates
-    fs: Float[Array, "m n"]  # their map values
-    valid: Bool[Array, " m"]  # slots in use since the last restart
-    best: Float[Array, ""]  # smallest residual since the last restart
+    fs: Float[Array, "*b m n"]  # past map values
+    rs: Float[Array, "*b m n"]  # their residuals fn(x) - x
+    gram: Float[Array, "*b m m"]  # their inner products (kept only for rows)
+    valid: Bool[Array, "*b m"]  # slots in use since the last restart
+    best: Float[Array, " *b"]  # smallest residual since the last restart
 
 
 class Anderson(AbstractFixedPointSolver):
@@ -335,58 +405,102 @@ class Anderson(AbstractFixedPointSolver):
         self._check_common()
 
     def _init_memory(self, x0):
-        m, n = self.history, x0.shape[0]
-        z = jnp.zeros((m, n), x0.dtype)
-        return _AndersonMemory(z, z, jnp.zeros((m,), bool), jnp.array(jnp.inf, x0.dtype))
+        m, rows = self.history, x0.shape[:-1]
+        z = jnp.zeros(rows + (m, x0.shape[-1]), x0.dtype)
+        return _AndersonMemory(z, z, jnp.zeros(rows + (m, m), x0.dtype), jnp.zeros(rows + (m,), bool),
+                               jnp.full(rows, jnp.inf, x0.dtype))  # fmt: skip
 
     def _next(self, x, f, residual, steps, memory):
+        # `x` is `(n,)`, or `(b, n)` rows with a shared `steps`; the memory is `(*b, m, n)`.
         m = self.history
         dtype = x.dtype
         slot = steps % m
         onehot = jnp.arange(m) == slot
         grew = residual > self.restart_factor * memory.best
-        valid = jnp.where(grew, onehot, memory.valid | onehot)
+        valid = jnp.where(grew[..., None], onehot, memory.valid | onehot)
         best = jnp.where(grew, residual, jnp.minimum(memory.best, residual))
-        xs = memory.xs.at[slot].set(x)
-        fs = memory.fs.at[slot].set(f)
-        rs = jnp.where(valid[:, None], fs - xs, 0.0)
-        gram = rs @ rs.T
-        scale = jnp.maximum(jnp.max(jnp.diag(gram)), jnp.finfo(dtype).tiny)
-        mask2 = valid[:, None] & valid[None, :]
+        r = f - x
+        fs = memory.fs.at[..., slot, :].set(f)
+        rs = memory.rs.at[..., slot, :].set(r)
+        # Invalid slots' residuals are stale: masked in the Gram matrix, never mixed.
+        if x.ndim == 1:
+            gram = rs @ rs.T
+        else:  # rows: only the new residual's products, one fused pass over the history
+            dots = jnp.sum(rs * r[..., None, :], axis=-1)
+            gram = memory.gram.at[..., slot, :].set(dots).at[..., :, slot].set(dots)
+        gram_raw = gram
+        diag = jnp.where(valid, jnp.diagonal(gram, axis1=-2, axis2=-1), 0.0)
+        scale = jnp.maximum(jnp.max(diag, axis=-1), jnp.finfo(dtype).tiny)
+        mask2 = valid[..., :, None] & valid[..., None, :]
         # Invalid slots become identity rows (weight 0 after masking the right side).
         eye = jnp.eye(m, dtype=dtype)
-        gram = jnp.where(mask2, gram / scale, 0.0) + eye * jnp.where(valid, self.ridge, 1.0)
+        gram = (
+            jnp.where(mask2, gram / scale[..., None, None], 0.0)
+            + eye * jnp.where(valid, self.ridge, 1.0)[..., None, :]
+        )
         # min ||R^T alpha|| s.t. sum(alpha) = 1  <=>  alpha = y / sum(y), G y = 1.
-        y = _spd_solve(gram, valid.astype(dtype))
-        alpha = jnp.where(valid, y, 0.0) / jnp.sum(jnp.where(valid, y, 0.0))
-        ok = jnp.all(jnp.isfinite(alpha)) & (jnp.max(jnp.abs(alpha)) < 1e8)
-        safe_alpha = jnp.where(ok, alpha, onehot.astype(dtype))
-        mixed = self.mixing * (safe_alpha @ fs) + (1 - self.mixing) * (safe_alpha @ xs)
-        return mixed, _AndersonMemory(xs, fs, jnp.where(ok, valid, onehot), best)
+        y = jnp.where(valid, _spd_solve(gram, valid.astype(dtype)), 0.0)
+        alpha = y / jnp.sum(y, axis=-1, keepdims=True)
+        ok = jnp.all(jnp.isfinite(alpha), axis=-1) & (jnp.max(jnp.abs(alpha), axis=-1) < 1e8)
+        safe_alpha = jnp.where(ok[..., None], alpha, onehot.astype(dtype))
+
+        def mix(a):
+            if x.ndim == 1:
+                return safe_alpha @ a
+            return sum(safe_alpha[..., i, None] * a[..., i, :] for i in range(m))
+
+        mixed = mix(fs)
+        if self.mixing != 1.0:
+            mixed = self.mixing * mixed + (1 - self.mixing) * mix(fs - rs)
+        return mixed, _AndersonMemory(fs, rs, gram_raw, jnp.where(ok[..., None], valid, onehot),
+                                      best)  # fmt: skip
 
 
 AdjointSolver = AbstractFixedPointSolver | lx.AbstractLinearSolver
 
 
-def _forward(fn, x0, solver: AbstractFixedPointSolver, throw: bool):
-    flat_x0, unravel = ravel_pytree(x0)
+def _ravel(x, batched: bool):
+    """`(flat, unravel)`: one flat vector, or (`batched`) one flat row per problem."""
+    if not batched:
+        return ravel_pytree(x)
+    _, unravel_row = ravel_pytree(jax.tree.map(lambda a: a[0], x))
+    return jax.vmap(lambda r: ravel_pytree(r)[0])(x), jax.vmap(unravel_row)
+
+
+def _run(solver: AbstractFixedPointSolver, fn, x0, batched: bool):
+    return solver.run_rows(fn, x0) if batched else solver.run(fn, x0)
+
+
+def _forward(fn, x0, solver: AbstractFixedPointSolver, throw: bool, batched: bool = False):
+    flat_x0, unravel = _ravel(x0, batched)
 
     def flat_fn(x):
-        return ravel_pytree(fn(unravel(x)))[0]
+        return _ravel(fn(unravel(x)), batched)[0]
 
-    value, result, stats = solver.run(flat_fn, flat_x0)
+    value, result, stats = _run(solver, flat_fn, flat_x0, batched)
     if throw:
         value = result.error_if(value, result != RESULTS.successful)
     return unravel(value), result, stats
 
 
-def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver) -> FixedPointSolution:
-    """Solve `(I - J^T) lambda = cotangent` at the fixed point `value` of `fn(x)`."""
+def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver, batched: bool = False
+                   ) -> FixedPointSolution:  # fmt: skip
+    """Solve `(I - J^T) lambda = cotangent` at the fixed point `value` of `fn(x)` (for
+    `batched` rows, each row's own system with a fixed-point solver)."""
     _, vjp_x = jax.vjp(fn, value)
     flat_g, unravel = ravel_pytree(cotangent)
 
     def jt(lam):
         return ravel_pytree(vjp_x(unravel(lam))[0])[0]
+
+    if batched and not isinstance(solver, lx.AbstractLinearSolver):
+        rows_g, unravel_rows = _ravel(cotangent, True)
+
+        def jt_rows(lam):
+            return _ravel(vjp_x(unravel_rows(lam))[0], True)[0]
+
+        lam, result, stats = solver.run_rows(lambda lam: jt_rows(lam) + rows_g, rows_g)
+        return FixedPointSolution(unravel_rows(lam), result, stats)
 
     if isinstance(solver, lx.AbstractLinearSolver):
         struct = jax.ShapeDtypeStruct(flat_g.shape, flat_g.dtype)
@@ -403,25 +517,27 @@ def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver) -> FixedPointSol
 
 
 @eqx.filter_custom_vjp
-def _solve(fn, x0, solver, adjoint_solver, throw):
-    return _forward(fn, x0, solver, throw)
+def _solve(fn, x0, solver, adjoint_solver, throw, batched):
+    return _forward(fn, x0, solver, throw, batched)
 
 
 @_solve.def_fwd
-def _solve_fwd(perturbed, fn, x0, solver, adjoint_solver, throw):
+def _solve_fwd(perturbed, fn, x0, solver, adjoint_solver, throw, batched):
     del perturbed
-    out = _forward(fn, x0, solver, throw)
+    out = _forward(fn, x0, solver, throw, batched)
     return out, (out[0], out[1])
 
 
 def _where_leaves(tree, bad):
     return jtu.tree_map(
-        lambda g: g if g is None else jnp.where(bad, jnp.nan, g), tree, is_leaf=lambda z: z is None
+        lambda g: g if g is None else jnp.where(jnp.any(bad), jnp.nan, g),
+        tree,
+        is_leaf=lambda z: z is None,
     )
 
 
 @_solve.def_bwd
-def _solve_bwd(residuals, grad_obj, perturbed, fn, x0, solver, adjoint_solver, throw):
+def _solve_bwd(residuals, grad_obj, perturbed, fn, x0, solver, adjoint_solver, throw, batched):
     del x0
     value, forward_result = residuals
     g_value = jtu.tree_map(
@@ -430,7 +546,7 @@ def _solve_bwd(residuals, grad_obj, perturbed, fn, x0, solver, adjoint_solver, t
         value,
         is_leaf=lambda z: z is None,
     )
-    adj = _adjoint_solve(fn, value, g_value, adjoint_solver)
+    adj = _adjoint_solve(fn, value, g_value, adjoint_solver, batched)
     _, vjp_params = eqx.filter_vjp(lambda f: f(value), fn)
     (grads,) = vjp_params(adj.value)
     failed = adj.result != RESULTS.successful
@@ -536,6 +652,7 @@ def fixed_point(
     solver: AbstractFixedPointSolver | None = None,
     adjoint_solver: AdjointSolver | None = None,
     throw: bool = True,
+    batched: bool = False,
 ) -> FixedPointSolution:
     """Solve `x* = fn(x*, args)`, differentiable in `args` by implicit differentiation.
 
@@ -560,6 +677,15 @@ def fixed_point(
         contracting problems, `lineax.LU()` to factorise the materialised Jacobian).
     - `throw`: raise a runtime error (through `equinox.error_if`) when the forward solve
         fails. With `throw=False` inspect `solution.result` instead.
+    - `batched`: `x0`'s leaves carry a leading axis of independent problems, and `fn`
+        maps each row on its own (row `i` of `fn(x, args)` depends on row `i` of `x`
+        only; `args` is passed whole). Each row has its own test, result code and step
+        count, as under `jax.vmap` of an unbatched solve, and gives the same iterates up
+        to round-off; but the rows share one loop (the solver's `run_rows`), which
+        updates the solver's memory in place instead of selecting it row by row (see
+        `benchmarks/closed_loop_rows.py`). The adjoint is batched the same way with a
+        fixed-point `adjoint_solver` (a lineax solver sees one system). The gradient is
+        NaN (or raises) as a whole if any row failed, forward or adjoint.
 
     **Returns:**
 
@@ -576,8 +702,13 @@ def fixed_point(
     # The fixed point does not depend on the initial guess: no gradient flows to `x0`.
     x0 = jax.lax.stop_gradient(jax.tree.map(jnp.asarray, x0))
     _check_x0(x0)
+    if batched:
+        rows = {jnp.shape(a)[0] if jnp.ndim(a) else None for a in jax.tree.leaves(x0)}
+        if len(rows) != 1 or None in rows:
+            raise ValueError("With `batched=True` every leaf of `x0` needs the same leading "
+                             f"(batch) axis; got leading sizes {sorted(map(str, rows))}.")  # fmt: skip
     closed = _closure_convert(lambda x: fn(x, args), x0)
-    value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw)
+    value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw, bool(batched))
     return FixedPointSolution(value, result, stats)
 
 

@@ -134,15 +134,35 @@ def default_chunk(chunk_size: int | None, n_bus: int, cap: int) -> int:
     return int(max(4, min(cap, 2 ** int(np.log2(fit)))))
 
 
-def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched):
+def map_chunks(fn: Callable, chunk: int, *batched):
+    """`fn` (a chunk of rows in, rows out) over the leading axis, `chunk` rows at a time
+    (the last chunk shorter), in one `lax.map`: `lax.map(..., batch_size=chunk)` for a
+    function that is batched already."""
+    n = batched[0].shape[0]
+    full, rest = divmod(n, chunk)
+    outs = []
+    if full:
+        head = tuple(x[: full * chunk].reshape((full, chunk) + x.shape[1:]) for x in batched)
+        out = jax.lax.map(lambda args: fn(*args), head)
+        outs.append(jax.tree.map(lambda a: a.reshape((full * chunk,) + a.shape[2:]), out))
+    if rest:
+        outs.append(fn(*(x[full * chunk :] for x in batched)))
+    return outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
+
+
+def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bool = False):
     """Map `fn` over the leading axis in chunks of `chunk_size`, split across `mesh`.
 
-    Each chunk is one vectorised solve that stops when its own scenarios are done.
+    Each chunk is one vectorised solve that stops when its own scenarios are done: `fn`
+    maps one scenario (and is vectorised over the chunk), or with `rows=True` a whole
+    chunk of them at once.
     """
     mesh = resolve_mesh(mesh)
     chunk = max(1, min(chunk_size, -(-batched[0].shape[0] // mesh.size)))
 
     def local(*xs):
+        if rows:
+            return map_chunks(fn, chunk, *xs)
         return jax.lax.map(lambda args: fn(*args), xs, batch_size=chunk)
 
     return sharded_map(local, mesh, *batched)

@@ -23,7 +23,14 @@ from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 from ._checks import check_pq
 from ._data import Dataset
 from ._errors import SolveError, deprecated, renamed
-from ._fixed_point import RESULTS, AbstractFixedPointSolver, Anderson, ResultCoded, fixed_point
+from ._fixed_point import (
+    RESULTS,
+    AbstractFixedPointSolver,
+    Anderson,
+    ResultCoded,
+    fixed_point,
+    results_where,
+)
 from ._grids.base import AbstractFeeder
 from ._grids.radial import Feeder
 from ._metrics import Table, deviation_table
@@ -150,23 +157,38 @@ def _loop(model, feeder: AbstractFeeder) -> _Loop:
                  lambda result, v: result, 1)  # fmt: skip
 
 
-def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None):
-    """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device."""
+def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None, *,
+                rows: bool = False):  # fmt: skip
+    """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device: with `rows`
+    the `B` scenarios in one batched solve ([`fixed_point`][]'s `batched`), else in
+    chunks of `chunk_size`, each a `vmap` of one scenario's solve."""
     loop = _loop(model, feeder)
+
+    def finish(v, result):
+        bad = (result == RESULTS.successful) & ~jnp.all(jnp.isfinite(v), axis=-1)
+        return results_where(bad, RESULTS.nonfinite, result)
 
     def one(p1, q1, s1=None):
         x0 = loop.start().astype(p1.dtype)
         args = loop.prepare(rule, p1, q1, s1)
         sol = fixed_point(loop.fn, x0, args, solver=solver, throw=throw)
         v = loop.volts(sol.value, args)
-        result = loop.check(sol.result, sol.value)
-        result = RESULTS.where(
-            (result == RESULTS.successful) & ~jnp.all(jnp.isfinite(v)), RESULTS.nonfinite, result
+        return v, finish(v, loop.check(sol.result, sol.value)), sol.stats.steps
+
+    def batch(pb, qb, sb=None):
+        start = loop.start().astype(pb.dtype)
+        x0 = jnp.broadcast_to(start, pb.shape[:1] + start.shape)
+        args = jax.vmap(loop.prepare, in_axes=(None, 0, 0, None if sb is None else 0))(
+            rule, pb, qb, sb
         )
-        return v, result, sol.stats.steps
+        sol = fixed_point(jax.vmap(loop.fn), x0, args, solver=solver, throw=throw, batched=True)
+        v = jax.vmap(loop.volts)(sol.value, args)
+        return v, finish(v, jax.vmap(loop.check)(sol.result, sol.value)), sol.stats.steps
 
     if p.ndim == 1:
         return one(p, q, scale)
+    if rows:
+        return batch(p, q, scale)
     batched = (p, q) if scale is None else (p, q, scale)
     return jax.lax.map(lambda xs: one(*xs), batched, batch_size=min(chunk_size, p.shape[0]))
 
@@ -201,8 +223,9 @@ def closed_loop(
     - `p`, `q`: net loads (MW / MVAr), `(N,)` or `(B, N)`.
     - `solver`: the fixed-point solver.
     - `throw`: raise if an equilibrium is not found; with `throw=False` read `result`.
-    - `chunk_size`: scenarios solved together; each chunk stops when its own are done.
-        Default: 256, fewer on feeders of more than 256 buses so that a chunk stays in the
+    - `chunk_size`: scenarios solved together, as the rows of one batched fixed point
+        ([`neogrid_jax.fixed_point`][]'s `batched`); each scenario stops on its own test
+        and the chunk when all its scenarios are done. Default: 256, fewer on feeders of more than 256 buses so that a chunk stays in the
         CPU caches (65,536 bus-scenarios, at least 4). The result depends on it only to
         round-off.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
@@ -241,14 +264,14 @@ def closed_loop(
 
     chunk_size = default_chunk(chunk_size, feeder.n_bus, 256)
 
-    def one(pp, qq, ss=None):
-        return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size, ss)
+    def chunk(pp, qq, ss=None):
+        return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size, ss, rows=True)
 
     if p.ndim == 2:
         extra = () if load_scale is None else (load_scale,)
-        v, result, steps = chunked(one, mesh, chunk_size, p, q, *extra)
+        v, result, steps = chunked(chunk, mesh, chunk_size, p, q, *extra, rows=True)
     else:
-        v, result, steps = one(p, q, load_scale)
+        v, result, steps = chunk(p, q, load_scale)
     return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 

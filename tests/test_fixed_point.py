@@ -334,3 +334,74 @@ def test_lineax_adjoint_matches_the_fixed_point_adjoint(adjoint):
     fn = lambda x, a: x + 0.0 * a
     _, bad = ng.fixed_point_vjp(fn, jnp.ones(2), jnp.ones(2), jnp.ones(2), solver=adjoint)
     assert not bool(bad.result == ng.RESULTS.successful)
+
+
+@pytest.mark.parametrize("solver", [ng.Anderson(history=3), ng.Picard(), ng.Anderson(mixing=0.7)])
+def test_batched_rows_match_vmap(solver):
+    # Rows that converge at different speeds (different contractions), one with a NaN start
+    # and one that oscillates forever: each row keeps its own value, code and step count.
+    w, u = _problem(2, 0.9)
+    scales = jnp.array([0.2, 0.5, 0.95, 0.7, 0.9])
+    a = jnp.stack([0.1 * A0 * (1 + i) for i in range(5)])
+
+    def fn(x, args):
+        s, a = args
+        return s * jnp.tanh(x @ w.T + a @ u.T)
+
+    x0 = jnp.zeros((5, N)).at[3, 0].set(jnp.nan)
+    rows = ng.fixed_point(lambda x, args: fn(x, args), x0, (scales[:, None], a),
+                          solver=solver, throw=False, batched=True)  # fmt: skip
+    each = jax.vmap(
+        lambda x, s, a: ng.fixed_point(fn, x, (s, a), solver=solver, throw=False)
+    )(x0, scales[:, None], a)  # fmt: skip
+    ok = [True, True, True, False, True]
+    assert np.asarray(rows.result == ng.RESULTS.successful).tolist() == ok
+    assert np.asarray(rows.result == each.result).all()
+    assert np.asarray(rows.result == ng.RESULTS.nonfinite).tolist()[3]
+    np.testing.assert_array_equal(np.asarray(rows.stats.steps), np.asarray(each.stats.steps))
+    good = np.asarray(ok)
+    np.testing.assert_allclose(np.asarray(rows.value)[good], np.asarray(each.value)[good],
+                               rtol=0, atol=1e-12)  # fmt: skip
+    steps = np.asarray(rows.stats.steps)
+    assert steps[0] < steps[2]  # the fast row stopped early, its value kept
+    res = fn(rows.value, (scales[:, None], a)) - rows.value
+    assert float(jnp.max(jnp.abs(res[good]))) <= 1e-9
+
+    def loss(a, batched):
+        if batched:
+            v = ng.fixed_point(fn, jnp.zeros((5, N)), (scales[:, None], a), solver=solver,
+                               batched=True).value  # fmt: skip
+        else:
+            v = jax.vmap(lambda s, a: ng.fixed_point(fn, jnp.zeros(N), (s, a), solver=solver).value
+                         )(scales[:, None], a)  # fmt: skip
+        return jnp.sum(v**2 + jnp.sin(v))
+
+    g_rows, g_each = jax.grad(lambda a: loss(a, True))(a), jax.grad(lambda a: loss(a, False))(a)
+    np.testing.assert_allclose(np.asarray(g_rows), np.asarray(g_each), rtol=1e-8, atol=1e-12)
+    fd = central_difference(lambda t: loss(a.at[2, 1].set(t), False), a[2, 1], 0)
+    assert abs(float(g_rows[2, 1]) - fd) <= 1e-6 * abs(fd)
+
+
+def test_batched_failures_raise_and_poison_the_gradient():
+    def fn(x, c):
+        return c[:, None] * x + 1.0
+
+    c = jnp.array([0.5, -1.0, 0.3])  # the middle row oscillates and never converges
+    solver = ng.Picard(max_steps=200)
+    sol = ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver, throw=False, batched=True)
+    assert np.asarray(sol.result == ng.RESULTS.max_steps_reached).tolist() == [False, True, False]
+    assert np.asarray(sol.stats.steps).tolist()[1] == 200
+    np.testing.assert_allclose(np.asarray(sol.value)[[0, 2]], [[2.0, 2.0], [1 / 0.7, 1 / 0.7]],
+                               rtol=1e-8)  # fmt: skip
+    with pytest.raises(eqx.EquinoxRuntimeError, match="max_steps"):
+        jax.block_until_ready(
+            ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver, batched=True).value
+        )
+    g = jax.grad(lambda c: jnp.sum(ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver,
+                                                  throw=False, batched=True).value))(c)  # fmt: skip
+    assert bool(jnp.all(jnp.isnan(g)))  # one failed row: never a silent number
+    with pytest.raises(ValueError, match="leading"):
+        ng.fixed_point(lambda x, _: x, {"a": jnp.zeros((3, 2)), "b": jnp.zeros((4, 2))}, None,
+                       batched=True)  # fmt: skip
+    with pytest.raises(ValueError, match="rows"):
+        ng.Anderson().run_rows(lambda x: x, jnp.zeros(3))

@@ -379,3 +379,8 @@ def test_default_chunk_size_and_chunk_independence():
     narrow = ng.closed_loop("ac", feeder, rule, p, q, chunk_size=3)
     assert np.max(np.abs(np.asarray(wide.v) - np.asarray(narrow.v))) <= 1e-14
     assert np.array_equal(np.asarray(wide.steps), np.asarray(narrow.steps))
+    # A chunk is one batched solve (rows); each scenario alone is the unbatched solve.
+    for i in (0, 7):
+        alone = ng.closed_loop("ac", feeder, rule, p[i], q[i])
+        assert np.max(np.abs(np.asarray(alone.v) - np.asarray(narrow.v[i]))) <= 1e-14
+        assert int(alone.steps) == int(narrow.steps[i])
