@@ -160,7 +160,7 @@ def _loop(model, feeder: AbstractFeeder) -> _Loop:
 def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None, *,
                 rows: bool = False):  # fmt: skip
     """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device: with `rows`
-    the `B` scenarios in one batched solve ([`fixed_point`][]'s `batched`), else in
+    the `B` scenarios in one batched solve (`fixed_point`'s `batched`), else in
     chunks of `chunk_size`, each a `vmap` of one scenario's solve."""
     loop = _loop(model, feeder)
 
@@ -225,9 +225,9 @@ def closed_loop(
     - `throw`: raise if an equilibrium is not found; with `throw=False` read `result`.
     - `chunk_size`: scenarios solved together, as the rows of one batched fixed point
         ([`neogrid_jax.fixed_point`][]'s `batched`); each scenario stops on its own test
-        and the chunk when all its scenarios are done. Default: 256, fewer on feeders of more than 256 buses so that a chunk stays in the
-        CPU caches (65,536 bus-scenarios, at least 4). The result depends on it only to
-        round-off.
+        and the chunk when all its scenarios are done. Default: 256, fewer on feeders of
+        more than 256 buses so that a chunk stays in the CPU caches (65,536
+        bus-scenarios, at least 4). The result depends on it only to round-off.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device).
     - `load_scale`: with `model="ac"` on a feeder with its own load elements (a
