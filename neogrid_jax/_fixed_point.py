@@ -488,21 +488,14 @@ def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver, batched: bool = 
     """Solve `(I - J^T) lambda = cotangent` at the fixed point `value` of `fn(x)` (for
     `batched` rows, each row's own system with a fixed-point solver)."""
     _, vjp_x = jax.vjp(fn, value)
-    flat_g, unravel = ravel_pytree(cotangent)
+    linear = isinstance(solver, lx.AbstractLinearSolver)
+    rows = batched and not linear  # a lineax solver sees the batch as one system
+    flat_g, unravel = _ravel(cotangent, rows)
 
     def jt(lam):
-        return ravel_pytree(vjp_x(unravel(lam))[0])[0]
+        return _ravel(vjp_x(unravel(lam))[0], rows)[0]
 
-    if batched and not isinstance(solver, lx.AbstractLinearSolver):
-        rows_g, unravel_rows = _ravel(cotangent, True)
-
-        def jt_rows(lam):
-            return _ravel(vjp_x(unravel_rows(lam))[0], True)[0]
-
-        lam, result, stats = solver.run_rows(lambda lam: jt_rows(lam) + rows_g, rows_g)
-        return FixedPointSolution(unravel_rows(lam), result, stats)
-
-    if isinstance(solver, lx.AbstractLinearSolver):
+    if linear:
         struct = jax.ShapeDtypeStruct(flat_g.shape, flat_g.dtype)
         op = lx.FunctionLinearOperator(lambda lam: lam - jt(lam), struct)
         sol = lx.linear_solve(op, flat_g, solver=solver, throw=False)
@@ -512,7 +505,7 @@ def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver, batched: bool = 
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.linear_solve_failed)
         steps = jnp.asarray(sol.stats.get("num_steps", 0))
         return FixedPointSolution(unravel(lam), result, FixedPointStats(steps, res))
-    lam, result, stats = solver.run(lambda lam: jt(lam) + flat_g, flat_g)
+    lam, result, stats = _run(solver, lambda lam: jt(lam) + flat_g, flat_g, rows)
     return FixedPointSolution(unravel(lam), result, stats)
 
 
@@ -702,13 +695,15 @@ def fixed_point(
     # The fixed point does not depend on the initial guess: no gradient flows to `x0`.
     x0 = jax.lax.stop_gradient(jax.tree.map(jnp.asarray, x0))
     _check_x0(x0)
+    if not isinstance(batched, bool):
+        raise ValueError(f"`batched` must be True or False, got {batched!r}.")
     if batched:
         rows = {jnp.shape(a)[0] if jnp.ndim(a) else None for a in jax.tree.leaves(x0)}
         if len(rows) != 1 or None in rows:
             raise ValueError("With `batched=True` every leaf of `x0` needs the same leading "
                              f"(batch) axis; got leading sizes {sorted(map(str, rows))}.")  # fmt: skip
     closed = _closure_convert(lambda x: fn(x, args), x0)
-    value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw, bool(batched))
+    value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw, batched)
     return FixedPointSolution(value, result, stats)
 
 

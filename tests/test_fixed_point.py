@@ -405,3 +405,5 @@ def test_batched_failures_raise_and_poison_the_gradient():
                        batched=True)  # fmt: skip
     with pytest.raises(ValueError, match="rows"):
         ng.Anderson().run_rows(lambda x: x, jnp.zeros(3))
+    with pytest.raises(ValueError, match="batched"):
+        ng.fixed_point(lambda x, _: x, jnp.zeros((3, 2)), None, batched="yes")
