@@ -185,7 +185,10 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
         norm = self.norm if x.ndim == 1 else jax.vmap(self.norm)
         res = norm(f - x)
         f_norm = norm(f)
-        scale = jnp.where(state.steps == 0, jnp.maximum(norm(x), f_norm), state.scale)
+        # The scale is set at the first step only (for rows that is the shared counter's
+        # first step: no pass over `x` on the others).
+        first = state.steps == 0 if counter is None else counter == 0
+        scale = lax.cond(first, lambda: jnp.maximum(norm(x), f_norm), lambda: state.scale)
         nonfinite = ~jnp.isfinite(res) | ~jnp.isfinite(f_norm)
         converged = (res <= self.atol + self.rtol * scale) & ~nonfinite
         bound = self.divergence * scale
@@ -420,8 +423,9 @@ class Anderson(AbstractFixedPointSolver):
         valid = jnp.where(grew[..., None], onehot, memory.valid | onehot)
         best = jnp.where(grew, residual, jnp.minimum(memory.best, residual))
         r = f - x
-        fs = memory.fs.at[..., slot, :].set(f)
-        rs = memory.rs.at[..., slot, :].set(r)
+        # A slice update at the slot (a scatter there became a select over the whole history)
+        fs = lax.dynamic_update_slice_in_dim(memory.fs, f[..., None, :], slot, axis=-2)
+        rs = lax.dynamic_update_slice_in_dim(memory.rs, r[..., None, :], slot, axis=-2)
         # Invalid slots' residuals are stale: masked in the Gram matrix, never mixed.
         if x.ndim == 1:
             gram = rs @ rs.T

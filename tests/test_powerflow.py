@@ -57,6 +57,29 @@ def test_dense_and_tree_agree(feeder):
     assert np.max(np.abs(np.asarray(a.v - b.v))) <= 1e-10
 
 
+@pytest.mark.parametrize("method", ["dense", "tree"])
+def test_chunk_rows_are_the_scenarios_solved_alone(feeder, method):
+    """A batch is solved in chunks, each chunk's scenarios the rows of one loop: every row
+    stops on its own test, so it is the scenario solved alone, in as many sweeps and to
+    round-off (the vectorised sweep may round differently), and a row that fails (an
+    overload) fails alone."""
+    p, q = internal.sample_loads(feeder, 10, seed=5)
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    p = p.at[6].multiply(40.0)  # beyond voltage collapse
+    batch = ng.power_flow(feeder, p, q, method=method, chunk_size=4)  # chunks 4, 4, 2
+    assert np.asarray(batch.converged).tolist() == [k != 6 for k in range(10)]
+    assert np.all(np.isnan(np.asarray(batch.v[6])))
+    steps = np.asarray(batch.steps)
+    assert len(set(steps[np.arange(10) != 6].tolist())) > 1  # rows of different lengths
+    for k in range(10):
+        alone = ng.power_flow(feeder, p[k], q[k], method=method)
+        np.testing.assert_allclose(np.asarray(batch.v[k]), np.asarray(alone.v), rtol=0,
+                                   atol=1e-15)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(batch.angle[k]), np.asarray(alone.angle),
+                                   rtol=0, atol=1e-15)  # fmt: skip
+        assert int(batch.steps[k]) == int(alone.steps)
+
+
 def test_gradient_matches_finite_differences(feeder):
     w = jnp.linspace(0.5, 1.5, feeder.n_bus)
 

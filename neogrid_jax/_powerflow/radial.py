@@ -80,6 +80,13 @@ def _slack_injection(feeder: Feeder):
     return jnp.where(roots, feeder.y_up, 0.0) * slack_v
 
 
+def _load_currents(p, q, vr, vi):
+    """`conj(S / V)` of constant-power loads (p.u.) as `(Re, Im)`, in real arithmetic
+    (a complex division costs several times more on CPU)."""
+    m2 = vr * vr + vi * vi
+    return (p * vr + q * vi) / m2, (p * vi - q * vr) / m2
+
+
 class _RadialDense(AbstractPowerFlowMap):
     """The step with a dense `Z_rr` product; the iterate is `[Re V; Im V]` in bus order."""
 
@@ -100,11 +107,7 @@ class _RadialDense(AbstractPowerFlowMap):
 
     def step(self, x, p, q, scale=None):
         n = p.shape[-1]
-        vr, vi = x[:n], x[n:]
-        m2 = vr * vr + vi * vi
-        pp, qq = p / self.base_mva, q / self.base_mva
-        ir = (pp * vr + qq * vi) / m2
-        ii = (pp * vi - qq * vr) / m2
+        ir, ii = _load_currents(p / self.base_mva, q / self.base_mva, x[:n], x[n:])
         return self.w - jnp.concatenate([ir, ii]) @ self.zblock
 
     def voltage(self, x) -> Complex[Array, " n"]:
@@ -121,7 +124,7 @@ class _RadialDense(AbstractPowerFlowMap):
 
 class _RadialTree(AbstractPowerFlowMap):
     """The step as a backward/forward sweep of the block LU (1 x 1 blocks) over the tree;
-    the iterate is `[Re V, Im V]` stacked, in breadth-first order."""
+    the iterate is `[Re V; Im V]` in breadth-first order."""
 
     base_mva: float = eqx.field(static=True)
     tree: BlockTree
@@ -149,17 +152,21 @@ class _RadialTree(AbstractPowerFlowMap):
 
     def start(self):
         w = self._solve(-self.b_slack)
-        return jnp.stack([w.real, w.imag])
+        return jnp.concatenate([w.real, w.imag])
 
     def step(self, x, p, q, scale=None):
-        s_o = (jax.lax.complex(p, q) / self.base_mva)[np.asarray(self.order)]
-        v = jax.lax.complex(x[0], x[1])
-        vn = self._solve(-jnp.conj(s_o / v) - self.b_slack)
-        return jnp.stack([vn.real, vn.imag])
+        # One flat iterate (not a stacked (2, N) one, which `vmap` would transpose on
+        # every step); the loads' currents in real arithmetic.
+        n, order = p.shape[-1], np.asarray(self.order)
+        ir, ii = _load_currents((p / self.base_mva)[order], (q / self.base_mva)[order],
+                                x[:n], x[n:])  # fmt: skip
+        vn = self._solve(-jax.lax.complex(ir, ii) - self.b_slack)
+        return jnp.concatenate([vn.real, vn.imag])
 
     def voltage(self, x) -> Complex[Array, " n"]:
         """The complex bus voltages (p.u., bus order) of an iterate."""
-        return jax.lax.complex(x[0], x[1])[np.asarray(self.inv)]
+        n = x.shape[-1] // 2
+        return jax.lax.complex(x[:n], x[n:])[np.asarray(self.inv)]
 
     def volts(self, x):
         return jnp.abs(self.voltage(x))
@@ -222,16 +229,21 @@ def power_flow(
     zmap = radial_map(feeder, method)
     solver = Picard(rtol=0.0, atol=tol, max_steps=max_steps)
 
-    def one(pp, qq):
-        sol = fixed_point(lambda x, pq: zmap.step(x, *pq), zmap.start(), (pp, qq),
-                          solver=solver, throw=False)  # fmt: skip
-        v = zmap.voltage(sol.value)
-        return v, physical_result(sol.result, v), sol.stats
+    def solve(pp, qq, batched):  # one scenario, or a chunk of them as rows of one loop
+        step = lambda x, pq: zmap.step(x, *pq)  # noqa: E731
+        x0 = zmap.start()
+        if batched:
+            step, x0 = jax.vmap(step), jnp.broadcast_to(x0, pp.shape[:1] + x0.shape)
+        sol = fixed_point(step, x0, (pp, qq), solver=solver, throw=False, batched=batched)
+        v = jax.vmap(zmap.voltage)(sol.value) if batched else zmap.voltage(sol.value)
+        check = jax.vmap(physical_result) if batched else physical_result
+        return v, check(sol.result, v), sol.stats
 
     if p.ndim == 2:
-        v, result, stats = chunked(one, mesh, default_chunk(chunk_size, feeder.n_bus, 128), p, q)
+        v, result, stats = chunked(lambda pp, qq: solve(pp, qq, True), mesh,
+                                   default_chunk(chunk_size, feeder.n_bus, 128), p, q, rows=True)  # fmt: skip
     else:
-        v, result, stats = one(p, q)
+        v, result, stats = solve(p, q, False)
     ok = (result == RESULTS.successful)[..., None]
     vm = jnp.where(ok, jnp.abs(v), jnp.nan).astype(p.dtype)
     va = jnp.where(ok, jnp.angle(v), jnp.nan).astype(p.dtype)
