@@ -711,6 +711,16 @@ def fixed_point(
     return FixedPointSolution(value, result, stats)
 
 
+def fixed_point_rows(fn, x0, args, **kwargs) -> FixedPointSolution:
+    """[`neogrid_jax.fixed_point`][]`(..., batched=True)` from one problem's map and
+    start: `fn(x, args)` and `x0` are those of a single problem, every leaf of `args` has
+    a leading axis of problems, and each row starts from `x0`. `kwargs` as for
+    `fixed_point`."""
+    b = jax.tree.leaves(args)[0].shape[0]
+    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), x0)
+    return fixed_point(jax.vmap(fn), rows, args, batched=True, **kwargs)
+
+
 def fixed_point_vjp(
     fn: Callable[[PyTree[Array], Any], PyTree[Array]],
     value: PyTree[Array],

@@ -29,6 +29,7 @@ from ._fixed_point import (
     Anderson,
     ResultCoded,
     fixed_point,
+    fixed_point_rows,
     results_where,
 )
 from ._grids.base import AbstractFeeder
@@ -176,12 +177,11 @@ def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None
         return v, finish(v, loop.check(sol.result, sol.value)), sol.stats.steps
 
     def batch(pb, qb, sb=None):
-        start = loop.start().astype(pb.dtype)
-        x0 = jnp.broadcast_to(start, pb.shape[:1] + start.shape)
         args = jax.vmap(loop.prepare, in_axes=(None, 0, 0, None if sb is None else 0))(
             rule, pb, qb, sb
         )
-        sol = fixed_point(jax.vmap(loop.fn), x0, args, solver=solver, throw=throw, batched=True)
+        sol = fixed_point_rows(loop.fn, loop.start().astype(pb.dtype), args, solver=solver,
+                               throw=throw)  # fmt: skip
         v = jax.vmap(loop.volts)(sol.value, args)
         return v, finish(v, jax.vmap(loop.check)(sol.result, sol.value)), sol.stats.steps
 

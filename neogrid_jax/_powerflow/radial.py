@@ -23,7 +23,7 @@ from jaxtyping import Array, ArrayLike, Complex, Float, Int
 
 from .._checks import check_pq, check_tol
 from .._errors import deprecated
-from .._fixed_point import RESULTS, Picard, ResultCoded, fixed_point
+from .._fixed_point import RESULTS, Picard, ResultCoded, fixed_point, fixed_point_rows
 from .._grids.radial import Feeder
 from .._grids.tree import BlockTree
 from .._sharding import chunked, default_chunk
@@ -230,14 +230,11 @@ def power_flow(
     solver = Picard(rtol=0.0, atol=tol, max_steps=max_steps)
 
     def solve(pp, qq, batched):  # one scenario, or a chunk of them as rows of one loop
-        step = lambda x, pq: zmap.step(x, *pq)  # noqa: E731
-        x0 = zmap.start()
-        if batched:
-            step, x0 = jax.vmap(step), jnp.broadcast_to(x0, pp.shape[:1] + x0.shape)
-        sol = fixed_point(step, x0, (pp, qq), solver=solver, throw=False, batched=batched)
-        v = jax.vmap(zmap.voltage)(sol.value) if batched else zmap.voltage(sol.value)
-        check = jax.vmap(physical_result) if batched else physical_result
-        return v, check(sol.result, v), sol.stats
+        run, each = (fixed_point_rows, jax.vmap) if batched else (fixed_point, lambda f: f)
+        sol = run(lambda x, pq: zmap.step(x, *pq), zmap.start(), (pp, qq), solver=solver,
+                  throw=False)  # fmt: skip
+        v = each(zmap.voltage)(sol.value)
+        return v, each(physical_result)(sol.result, v), sol.stats
 
     if p.ndim == 2:
         v, result, stats = chunked(lambda pp, qq: solve(pp, qq, True), mesh,
