@@ -21,10 +21,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pandapower as pp
 from jaxtyping import Array, Float
-from pandapower.control import DERController
-from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 
 from ._checks import check_pq
 from ._errors import OutputError
@@ -600,6 +597,10 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
 
     `ValueError` if the feeder was not built from `net`, or for a rule of another size.
     """
+    import pandapower as pp
+    from pandapower.control import DERController
+    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
+
     _check_rule_feeder(rule, feeder)
     bus_map = pandapower_bus_map(net, feeder)
     v_pts, q_pts = (np.asarray(a) for a in rule.curve())

@@ -14,11 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import pandapower as pp
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray
-from pandapower.control import DERController
-from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 
 from ._checks import check_pq
 from ._data import Dataset
@@ -640,6 +637,10 @@ def _rows(scenarios, start: int, stop: int):
 
 def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):
     """A copy of `net` with one load per feeder bus and a `DERController` per DER."""
+    import pandapower as pp
+    from pandapower.control import DERController
+    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
+
     net = copy.deepcopy(net)
     # Every element that injects or draws power is replaced by the per-bus net loads:
     # loads, static generators and storage (a storage unit left in place would count
@@ -691,6 +692,8 @@ def pandapower_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *, damping: fl
     controllers converged, `max_steps_reached` where they did not (with `steps` pandapower's
     own count, not kept: zero).
     """
+    import pandapower as pp
+
     _check_rule_feeder(rule, feeder)
     p, q = check_pq(p, q, feeder.n_bus, numpy=True, what=f"feeder {feeder.name!r}")
     net, loads, sgens = _pandapower_der_net(net, feeder, rule, damping=damping)

@@ -10,6 +10,7 @@ os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 " + os.envir
 )
 
 import json  # noqa: E402
+import sys  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -22,6 +23,10 @@ from jax.sharding import Mesh  # noqa: E402
 import neogrid_jax as ng  # noqa: E402
 from neogrid_jax import internal  # noqa: E402
 
+# A fresh interpreter: whether importing the package imported pandapower (it should not:
+# that import takes seconds, and a circuit read from OpenDSS never needs it).
+PANDAPOWER_AT_IMPORT = "pandapower" in sys.modules
+
 
 def maxdiff(a, b):
     return float(max(np.max(np.abs(np.asarray(x) - np.asarray(y)))
@@ -33,7 +38,8 @@ def main():
     assert len(devices) == 2, devices
     one = Mesh(np.asarray(devices[:1]), ("batch",))
     two = ng.default_mesh()
-    out = {"devices": len(devices), "default_mesh_size": int(two.size)}
+    out = {"devices": len(devices), "default_mesh_size": int(two.size),
+           "pandapower_at_import": PANDAPOWER_AT_IMPORT}  # fmt: skip
     feeder = ng.ieee33()
     p, q = internal.sample_loads(feeder, 301, seed=3)
     single = {}

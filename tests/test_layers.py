@@ -1,8 +1,8 @@
 """The package's layers, read from its own imports (see docs/design.md).
 
 Each module may import only modules of its own layer or of layers below it, the imports
-form no circle, and the optional or heavy third-party packages are imported in one module
-each (lazily inside functions only where they are optional or slow to import).
+form no circle, and the optional or slow-to-import third-party packages are imported
+inside functions only, in the modules named for them.
 """
 
 import ast
@@ -21,12 +21,14 @@ LAYERS = [
     ["_cli"],
     ["__init__", "internal"],
 ]
-# Imported inside a function, and only in the one module named (optional extras, or
-# slow to import and needed by few calls).
+# Imported inside functions only, and only in the modules named (optional extras, or slow
+# to import and needed by few calls: pandapower takes seconds, and a circuit read from
+# OpenDSS never needs it, so `import neogrid_jax` does not import it).
 LAZY = {
-    "cvxpy": "_vvo.milp",
-    "dss": "_grids.opendss",
-    "simbench": "_grids.simbench",
+    "cvxpy": ("_vvo.milp",),
+    "dss": ("_grids.opendss",),
+    "simbench": ("_grids.simbench",),
+    "pandapower": ("_grids.pandapower", "_vvc", "_field"),
 }
 
 
@@ -110,11 +112,11 @@ def test_every_import_goes_down_or_sideways_and_no_module_imports_itself_back():
             visit(node, [])
 
 
-def test_optional_packages_are_imported_in_one_module_each():
+def test_optional_and_slow_packages_are_imported_lazily_where_named():
     _, external = _imports(_modules())
     for name, mod, level in external:
         if mod in LAZY:
-            assert name == LAZY[mod] and not level, (name, mod)
+            assert name in LAZY[mod] and not level, (name, mod)
         else:
             assert level, f"{name} imports {mod} inside a function: import it at the top"
     assert {mod for _, mod, _ in external} >= set(LAZY)  # each is imported somewhere

@@ -33,6 +33,7 @@ def test_sharded_equals_unsharded_on_two_devices():
     """One subprocess (about a minute) checks everything, so xdist cannot run it twice."""
     r = _two_device_run()
     assert r["devices"] == 2 and r["default_mesh_size"] == 2
+    assert r["pandapower_at_import"] is False  # `import neogrid_jax` leaves pandapower out
     for method in ("dense", "tree"):  # power flow
         assert r[f"pf_{method}_converged"], method
         assert r[f"pf_{method}"] <= TOL, (method, r[f"pf_{method}"])

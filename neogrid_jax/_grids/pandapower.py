@@ -19,14 +19,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-import pandapower as pp
-import pandapower.networks as pn
 import pandas as pd
-from pandapower.auxiliary import _add_ppc_options
-from pandapower.pd2ppc import _pd2ppc
-from pandapower.pypower.idx_brch import BR_STATUS, F_BUS, T_BUS
-from pandapower.pypower.idx_bus import BUS_TYPE, NONE, PD, QD, REF, VA, VM
-from pandapower.pypower.makeYbus import makeYbus
 
 from .._checks import check_positive
 from .._io import atomic_write_bytes, atomic_write_text
@@ -37,8 +30,15 @@ IEEE33_ALT_DER_BUSES = (4, 8, 12, 16, 18, 22, 25, 32)  # pandapower indices
 PARQUET_INSTALL = 'pip install "neogrid-jax[parquet]"'
 
 
+# pandapower is imported where it is used: the import takes seconds, and circuits read
+# from OpenDSS never need it.
+
+
 def _pandapower_ppc(net):
     """The full ppc pandapower builds for a power flow, and its bus lookup."""
+    from pandapower.auxiliary import _add_ppc_options
+    from pandapower.pd2ppc import _pd2ppc
+
     net = copy.deepcopy(net)
     net["_options"] = {}
     _add_ppc_options(
@@ -104,6 +104,8 @@ def _kron_reduce_leaves(ysub, parent_all, aux, bus, used) -> np.ndarray:
     """Eliminate auxiliary leaf buses (open line ends) exactly onto their neighbours: the
     diagonal of the sparse `ysub` after the elimination (the off-diagonal entries of the
     remaining buses do not change)."""
+    from pandapower.pypower.idx_bus import PD, QD
+
     diag = np.asarray(ysub.diagonal()).copy()
     children_count = np.bincount(parent_all[parent_all >= 0], minlength=len(used))
     for i in aux:
@@ -135,6 +137,10 @@ def _series_impedance(y_up, y_down):
 
 def _import_pandapower(net) -> _PandapowerImport:
     """Read a radial pandapower network through the ppc pandapower builds for its solve."""
+    from pandapower.pypower.idx_brch import BR_STATUS, F_BUS, T_BUS
+    from pandapower.pypower.idx_bus import BUS_TYPE, NONE, PD, QD, REF, VA, VM
+    from pandapower.pypower.makeYbus import makeYbus
+
     _check_supported(net)
     ppc, lookup = _pandapower_ppc(net)
     bus, branch = ppc["bus"], ppc["branch"]
@@ -289,6 +295,8 @@ def ieee33(
         if der_buses != "paper8":
             raise ValueError(f"Unknown DER placement {der_buses!r}; use 'paper8' or a list.")
         der_buses = IEEE33_ALT_DER_BUSES
+    import pandapower.networks as pn
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         net = pn.case33bw()
@@ -362,6 +370,8 @@ def cigre_mv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
     12, whose 20 MW loads stand for the rest of the substation, carry none. Var limits
     scale with each DER bus's load ([`neogrid_jax.load_scaled_limits`][]).
     """
+    import pandapower.networks as pn
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         net = pn.create_cigre_network_mv(with_der=False)
@@ -377,6 +387,8 @@ def cigre_lv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
     customers, carry none. Var limits scale with each DER bus's load
     ([`neogrid_jax.load_scaled_limits`][]).
     """
+    import pandapower.networks as pn
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         net = pn.create_cigre_network_lv()
@@ -714,6 +726,8 @@ def read_pandapower(path: str | os.PathLike):
     is missing or not such a network."""
     if not os.path.isfile(path):
         raise ValueError(f"`path`: no pandapower network file at {str(path)!r}.")
+    import pandapower as pp
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
