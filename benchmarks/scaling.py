@@ -184,10 +184,14 @@ def bench_milp(f, nn, p, q, time_limit):
     sols = [problem.solve(pi, qi, time_limit=time_limit) for pi, qi in zip(p, q)]
     data, _, _ = problem.problem.get_problem_data("HIGHS")
     nnz = int(data["A"].nnz) if "A" in data else None
+    stages = sorted({k for s in sols for k in s.stage_times})
     return dict(seconds=float(np.median([s.solve_time for s in sols])), build_seconds=build,
                 status=",".join(sorted({s.status for s in sols})),
                 binaries=float(np.median([s.n_binary for s in sols])),
-                gap=max(s.gap for s in sols), nonzeros=nnz)  # fmt: skip
+                gap=max(s.gap for s in sols), nonzeros=nnz,
+                fallbacks=int(sum(s.fallback for s in sols)),
+                stage_seconds={k: float(np.median([s.stage_times.get(k, 0.0) for s in sols]))
+                               for k in stages})  # fmt: skip
 
 
 def fit_exponent(n, y):
@@ -244,7 +248,9 @@ def main():
             f"{pf['tree']['bytes_per_scenario'] / 1e3:8.1f} kB | PF auto "
             f"{pf['auto']['us_per_scenario']:9.2f} us | NN epoch {row['nn_epoch']['epoch_seconds']:7.3f} s"
             f" | DEQ step {row['deq_step']['seconds'] * 1e3:8.1f} ms | MILP "
-            f"{row['milp']['seconds']:7.2f} s ({row['milp']['status']}, {row['milp']['binaries']} bin)",
+            f"{row['milp']['seconds']:7.2f} s ({row['milp']['status']}, {row['milp']['binaries']} bin, "
+            f"{row['milp']['fallbacks']} fallbacks; stages "
+            + ", ".join(f"{k} {v:.2f} s" for k, v in row["milp"]["stage_seconds"].items()) + ")",
             flush=True,
         )  # fmt: skip
     ns = [r["n_bus"] for r in rows]
