@@ -14,6 +14,7 @@ compares them with a single-process run.
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -93,11 +94,12 @@ def main() -> None:
     for i, pr in enumerate(procs):
         rc = pr.wait(timeout=600)
         logs[i].close()
-        if rc != 0:
+        if rc != 0:  # the folder stays, with the workers' logs
             print(open(logs[i].name).read()[-3000:])
             raise SystemExit(f"worker {i} failed with code {rc} (log: {logs[i].name})")
         meta, arrays = read_npz(paths[i], "worker result")
         results.append(dict(meta, **arrays))
+    shutil.rmtree(tmp)  # both workers finished: their results are read
 
     import jax
 
