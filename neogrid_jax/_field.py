@@ -397,7 +397,11 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
 
 
 def _circuit(feeder: MultiphaseFeeder, path, what: str = "path") -> Path:
+    """The circuit file `path` (the packaged one of `feeder.name` if `None`); a
+    `ValueError` naming the argument `what` if there is none."""
     if path is not None:
+        if not Path(path).is_file():
+            raise ValueError(f"`{what}`: no OpenDSS circuit file at {str(path)!r}.")
         return Path(path)
     if feeder.name in CIRCUITS:
         return circuit_path(feeder.name)

@@ -296,6 +296,8 @@ def test_own_pvsystems_in_opendss_yearly_loop(pv13):
     assert "Edit pvsystem.pv3 enabled=no" in script  # three-phase: one PVSystem per site
     with pytest.raises(ValueError, match="circuit"):
         ng.invcontrol_script(rule, feeder)  # not packaged: the circuit is needed
+    with pytest.raises(ValueError, match="^`circuit`: no OpenDSS circuit file"):
+        ng.invcontrol_script(rule, feeder, circuit=pv13.with_name("missing.dss"))
     with pytest.raises(ValueError, match="steps"):
         ng.opendss_year_loop(feeder, rule, [-1], path=pv13)
 
