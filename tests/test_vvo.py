@@ -108,6 +108,42 @@ def test_whole_grid_region_enumeration_equals_brute_force(feeder, small_nn, scen
     assert "milp" in sol.stage_times and "regions" not in sol.stage_times
 
 
+def test_region_lps_from_the_relaxation_equal_the_region_lps(feeder, scenarios):
+    # Whole grids solve each region LP as the relaxation with the free units fixed, warm
+    # from the last basis: the same optimum as the region LP built on its own, for every
+    # pattern of the free units, in any order (flips back and forth included).
+    import itertools
+
+    fp = internal.fast_path
+    for seed, hidden in ((0, 12), (2, 8)):
+        net = internal.ReluNet(_random_mlp(jax.random.PRNGKey(seed), feeder, hidden), feeder)
+        lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
+        search = fp.IncumbentSearch(net, lo, hi)
+        for k in range(2):
+            z0 = net.z0(np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k]))
+            low, up = net.interval_bounds(z0, lo, hi)
+            free = (low < 0) & (up > 0)
+            assert 2 <= free.sum() <= 10
+            lp = fp.relaxation(net, lo, hi, z0, low, up, np.inf)
+            assert lp.solve(np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)]))
+            solver = fp._RegionSolver(net, lo, hi, z0, low, up, lp.highs.getBasis())
+            idx = np.nonzero(free)[0][:4]
+            patterns = []
+            for bits in itertools.product((False, True), repeat=idx.size):
+                pattern = low >= 0
+                pattern[idx] = bits
+                patterns.append(pattern)
+            for pattern in patterns + patterns[::-1]:
+                pattern[np.nonzero(free)[0][4:]] = False  # the rest inactive
+                a, b = solver.solve(pattern), search.region_lp(z0, pattern, free)
+                assert (a is None) == (b is None)
+                if a is not None:
+                    assert abs(a[1] - b[1]) <= 1e-9 * max(1.0, b[1]), (a[1], b[1])
+                    # both minimisers lie in the piece: the network equals the LP there
+                    qa = np.clip(a[0], lo, hi)
+                    assert abs(net.objective(z0, qa) - a[1]) <= 1e-7 * max(1.0, a[1])
+
+
 def _random_mlp(key, feeder, hidden):
     """A random one-hidden-layer network on the feeder's inputs, outputs near 1 p.u."""
     n = feeder.n_bus

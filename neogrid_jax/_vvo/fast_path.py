@@ -29,6 +29,8 @@ BOUND_MARGIN = 1e-7  # slack on LP-derived bounds and cutoffs (HiGHS's tolerance
 # relaxation 0.8 s against 2.1 s. The smaller grids keep the settings their tables came from.
 LARGE_ROWS = 2048
 ENUMERATE_MAX_FREE = 3
+REGIONS_FROM_RELAXATION = True
+REGION_TOL = 1e-10
 
 
 def whole_grid(n_rows: int) -> bool:
@@ -184,17 +186,57 @@ def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
     return lp
 
 
+class _RegionSolver:
+    """The region LPs of one scenario on a whole grid, as the LP relaxation with every
+    interval-free unit fixed to its pattern (active: `h_j = z_j`, so `z_j >= 0`; inactive:
+    `h_j = 0`, so the unit's row gives `z_j <= 0`).
+
+    The same piece as `IncumbentSearch.region_lp` (the triangle rows hold on it, the
+    bounds `L, U` being valid over the box), so the same optimum. Each LP differs from the
+    last by a few bounds, so it is solved by the dual simplex from the last optimal basis,
+    the first from the relaxation's.
+    """
+
+    def __init__(self, net: ReluNet, lo, hi, z0, low, up, basis):
+        self.lp = relaxation(net, lo, hi, z0, low, up, np.inf)
+        self.lp.highs.setOptionValue("simplex_strategy", 1)  # dual: only bounds change
+        self.lp.highs.setOptionValue("presolve", "off")  # warm from a basis
+        # An inactive unit's `z_j <= 0` is a row here (a column bound in the region LP):
+        # HiGHS's default 1e-7 row tolerance left `z_j` up to 1e-7 above 0 on whole grids.
+        self.lp.highs.setOptionValue("primal_feasibility_tolerance", REGION_TOL)
+        self.lp.highs.setBasis(basis)
+        self.z0 = z0
+        self.free = np.nonzero((low < 0) & (up > 0))[0]
+        self.fixed: dict[int, bool] = {}  # each free unit's side in the last LP
+        self.cost = np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)])
+
+    def solve(self, pattern):
+        h, lp = self.lp.highs, self.lp
+        for j in self.free:
+            side = bool(pattern[j])
+            if self.fixed.get(int(j)) is side:
+                continue
+            row, col, z = lp.unit_row[int(j)], lp.h_col + int(j), float(self.z0[j])
+            h.changeColBounds(col, 0.0, INF if side else 0.0)
+            h.changeRowBounds(row, z, z if side else INF)
+            self.fixed[int(j)] = side
+        out = lp.solve(self.cost)
+        return None if out is None else (out[0][: lp.h_col], out[1])
+
+
 class Incumbent:
     """A feasible point `q` and its `objective`, the relaxation's optimum `q_relax`, and
     that relaxation at its optimal basis, which the first tightening round takes over
     once (`take_warm`)."""
 
-    def __init__(self, q, objective, q_relax, warm, regions=None, free=None):
+    def __init__(self, q, objective, q_relax, warm, regions=None, free=None, solver=None):
         self.q, self.objective, self.q_relax, self._warm = q, objective, q_relax, warm
-        # the region LPs solved on the way, by pattern, and the interval-free units they
-        # constrain (`IncumbentSearch.best_region` reuses them)
+        # the region LPs solved on the way, by pattern, the interval-free units they
+        # constrain, and (whole grids) their warm solver (`IncumbentSearch.best_region`
+        # reuses them)
         self.regions = {} if regions is None else regions
         self.free = free
+        self.solver = solver
 
     def take_warm(self):
         warm, self._warm = self._warm, None
@@ -231,10 +273,11 @@ class IncumbentSearch:
         out = lp.solve(np.concatenate([np.zeros(d + k), np.ones(2 * n)]))
         return None if out is None else (out[0][:d], out[1])
 
-    def _region(self, z0, pattern, free, regions):
+    def _region(self, z0, pattern, free, regions, solver=None):
         key = pattern.tobytes()
         if key not in regions:
-            regions[key] = self.region_lp(z0, pattern, free)
+            regions[key] = (self.region_lp(z0, pattern, free) if solver is None
+                            else solver.solve(pattern))  # fmt: skip
         return regions[key]
 
     def best_region(self, z0, low, up, incumbent: Incumbent):
@@ -254,7 +297,7 @@ class IncumbentSearch:
         for bits in itertools.product((False, True), repeat=free_now.size):
             pattern = base.copy()
             pattern[free_now] = bits
-            out = self._region(z0, pattern, incumbent.free, incumbent.regions)
+            out = self._region(z0, pattern, incumbent.free, incumbent.regions, incumbent.solver)
             if out is None:
                 continue
             q = np.clip(out[0], self.lo, self.hi)
@@ -280,7 +323,10 @@ class IncumbentSearch:
         q = relaxed[0][: net.d]
         pattern = (z0 + net.a @ q) > 0
         regions: dict = {}
-        best = self._region(z0, pattern, free, regions)
+        solver = None
+        if whole_grid(net.n) and REGIONS_FROM_RELAXATION:
+            solver = _RegionSolver(net, self.lo, self.hi, z0, low, up, lp.highs.getBasis())
+        best = self._region(z0, pattern, free, regions, solver)
         if best is None:
             raise FastPathError("the region LP of the relaxation's optimum failed")
         for _ in range(self.max_moves):
@@ -290,7 +336,7 @@ class IncumbentSearch:
             for j in np.nonzero(free & (np.abs(z) <= tol))[0]:
                 flipped = pattern.copy()
                 flipped[j] = ~flipped[j]
-                cand = self._region(z0, flipped, free, regions)
+                cand = self._region(z0, flipped, free, regions, solver)
                 if cand is not None and cand[1] < best[1] - 1e-12 * (1 + best[1]):
                     pattern, best, moved = flipped, cand, True
                     break
@@ -299,7 +345,7 @@ class IncumbentSearch:
         q_inc = np.clip(best[0], self.lo, self.hi)
         # the first tightening round goes on from the relaxation, at its optimal basis
         return Incumbent(q_inc, net.objective(z0, q_inc), q, (lp, low.copy(), up.copy()),
-                         regions, free)  # fmt: skip
+                         regions, free, solver)  # fmt: skip
 
 
 class BoundTightening:
