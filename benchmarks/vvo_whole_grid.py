@@ -4,9 +4,11 @@ On a grid of more than 2,048 buses (`fast_path.LARGE_ROWS`) the least-squares LP
 HiGHS as its dual, and the NN's LPs run the primal simplex, its MILP replaced by the best
 of the free units' region LPs where at most three units are free
 ([concepts](../docs/concepts.md)). This script solves the same random quarter-hours of
-the grid's year both ways, one after the other in one process: with those settings
-(forced, whatever the grid's size), and with `LARGE_ROWS` raised past the grid (the path
-every grid took before, and the smaller grids take). It prints the
+the grid's year (or, with `--table2`, the run's own Table 2 quarter-hours) each way in
+turn, in one process: with those settings (forced, whatever the grid's size); with them
+but each region LP built and solved on its own (`fast_path.REGIONS_FROM_RELAXATION` off,
+as before the region LPs were taken from the relaxation); and with `LARGE_ROWS` raised
+past the grid (the path every grid took before, and the smaller grids take). It prints the
 median and max solve time and the objective of each on the surrogate itself, evaluated at
 the returned setpoints.
 
@@ -42,17 +44,23 @@ def _surrogate_objective(model, feeder, p, q, q_g) -> float:
     return float(np.sum(np.abs(v - 1)))
 
 
-def _solve_all(model, feeder, p, q, whole_grid: bool):
-    saved = internal.fast_path.LARGE_ROWS
-    internal.fast_path.LARGE_ROWS = 0 if whole_grid else 10**9  # forced either way
-    try:
-        t0 = time.perf_counter()
-        problem = ng.VVOProblem(model, feeder)
-        build = time.perf_counter() - t0
-        sols = [problem.solve(pi, qi) for pi, qi in zip(p, q)]
-    finally:
-        internal.fast_path.LARGE_ROWS = saved
-    return sols, build
+# path -> (fast_path.LARGE_ROWS, fast_path.REGIONS_FROM_RELAXATION), forced either way
+PATHS = {
+    "whole-grid settings": (0, True),
+    "whole grid, each region LP built alone": (0, False),
+    "small grids' path": (10**9, False),
+}
+
+
+def _settings(path):
+    fp = internal.fast_path
+    saved = fp.LARGE_ROWS, fp.REGIONS_FROM_RELAXATION
+    fp.LARGE_ROWS, fp.REGIONS_FROM_RELAXATION = PATHS[path]
+    return saved
+
+
+def _restore(saved):
+    internal.fast_path.LARGE_ROWS, internal.fast_path.REGIONS_FROM_RELAXATION = saved
 
 
 def main():
@@ -62,33 +70,54 @@ def main():
                     help="the main job's output folder with model_ls.npz and model_nn.npz")  # fmt: skip
     ap.add_argument("--scenarios", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--table2", action="store_true",
+                    help="the run's own Table 2 quarter-hours (its selection.npz), not random ones")  # fmt: skip
     ap.add_argument("--only", choices=sorted(LABELS), nargs="+", default=sorted(LABELS))
+    ap.add_argument("--paths", nargs="+", choices=list(PATHS), default=list(PATHS))
     args = ap.parse_args()
 
     feeder, year = ng.simbench(args.code)
-    rows = np.sort(np.random.default_rng(args.seed).choice(len(year), args.scenarios,
-                                                            replace=False))  # fmt: skip
+    if args.table2:
+        rows = internal.read_npz(args.models / "selection.npz", "selection")[1]["vvo"]
+    else:
+        rng = np.random.default_rng(args.seed)
+        rows = np.sort(rng.choice(len(year), args.scenarios, replace=False))
     window = year.subset(rows)
     p, q = np.asarray(window.p), np.asarray(window.q)
     print(f"{args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, quarter-hours {rows.tolist()}")
+    print("Each quarter-hour is solved by every path in turn (the order rotating), in one process.")
     print("| model | path | median solve (s) | max solve (s) | build (s) | max objective "
-          "difference to the other path | max binaries | fallbacks |")  # fmt: skip
+          "difference to the first path | max binaries | fallbacks |")  # fmt: skip
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for key in args.only:
         model = ng.load_model(args.models / f"model_{key}.npz", feeder)
-        out = {}
-        for whole in (True, False):
-            sols, build = _solve_all(model, feeder, p, q, whole)
-            f = [_surrogate_objective(model, feeder, p[i], q[i], s.q_g) for i, s in enumerate(sols)]
-            out[whole] = (sols, build, np.asarray(f))
-        for whole in (True, False):
-            sols, build, f = out[whole]
-            other = out[not whole][2]
-            times = [s.solve_time for s in sols]
-            name = "whole-grid settings" if whole else "small grids' path"
-            print(f"| {LABELS[key]} | {name} | {np.median(times):.2f} | {np.max(times):.2f} | "
-                  f"{build:.2f} | {np.max(f - other):+.2e} | {max(s.n_binary for s in sols)} | "
-                  f"{sum(s.fallback for s in sols)} |", flush=True)  # fmt: skip
+        problems, builds = {}, {}
+        for path in args.paths:
+            saved = _settings(path)
+            try:
+                t0 = time.perf_counter()
+                problems[path] = ng.VVOProblem(model, feeder)
+                builds[path] = time.perf_counter() - t0
+            finally:
+                _restore(saved)
+        sols = {path: [None] * len(p) for path in args.paths}
+        for i in range(len(p)):
+            k = i % len(args.paths)
+            for path in args.paths[k:] + args.paths[:k]:
+                saved = _settings(path)
+                try:
+                    sols[path][i] = problems[path].solve(p[i], q[i])
+                finally:
+                    _restore(saved)
+        f = {path: np.asarray([_surrogate_objective(model, feeder, p[i], q[i], s.q_g)
+                               for i, s in enumerate(sols[path])]) for path in args.paths}  # fmt: skip
+        first = f[args.paths[0]]
+        for path in args.paths:
+            times = [s.solve_time for s in sols[path]]
+            print(f"| {LABELS[key]} | {path} | {np.median(times):.2f} | {np.max(times):.2f} | "
+                  f"{builds[path]:.2f} | {np.max(f[path] - first):+.2e} | "
+                  f"{max(s.n_binary for s in sols[path])} | "
+                  f"{sum(s.fallback for s in sols[path])} |", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

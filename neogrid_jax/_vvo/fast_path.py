@@ -26,7 +26,10 @@ BOUND_MARGIN = 1e-7  # slack on LP-derived bounds and cutoffs (HiGHS's tolerance
 # tightening leaves at most ENUMERATE_MAX_FREE units free, the MILP's optimum is the best of
 # their region LPs (`IncumbentSearch.best_region`). On SimBench MV+LV rural (5,478 rows, 64
 # units) a region LP took 0.8 s by primal simplex against 3.5 s by dual simplex, and the
-# relaxation 0.8 s against 2.1 s. The smaller grids keep the settings their tables came from.
+# relaxation 0.8 s against 2.1 s. Each region LP there is the relaxation with the free units
+# fixed, re-solved warm (`_RegionSolver`; REGIONS_FROM_RELAXATION off builds each one alone):
+# the NN MILP's median 1.36 s against 2.82 s on that grid's Table 2 quarter-hours. The
+# smaller grids keep the settings their tables came from.
 LARGE_ROWS = 2048
 ENUMERATE_MAX_FREE = 3
 REGIONS_FROM_RELAXATION = True
