@@ -21,6 +21,7 @@ The models are the main job's saved ones (`--models` its output folder, with
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from pathlib import Path
 
@@ -52,15 +53,16 @@ PATHS = {
 }
 
 
-def _settings(path):
+@contextlib.contextmanager
+def _path(path):
+    """`fast_path`'s settings of `path` (see `PATHS`) for the duration of the block."""
     fp = internal.fast_path
     saved = fp.LARGE_ROWS, fp.REGIONS_FROM_RELAXATION
     fp.LARGE_ROWS, fp.REGIONS_FROM_RELAXATION = PATHS[path]
-    return saved
-
-
-def _restore(saved):
-    internal.fast_path.LARGE_ROWS, internal.fast_path.REGIONS_FROM_RELAXATION = saved
+    try:
+        yield
+    finally:
+        fp.LARGE_ROWS, fp.REGIONS_FROM_RELAXATION = saved
 
 
 def main():
@@ -93,22 +95,16 @@ def main():
         model = ng.load_model(args.models / f"model_{key}.npz", feeder)
         problems, builds = {}, {}
         for path in args.paths:
-            saved = _settings(path)
-            try:
+            with _path(path):
                 t0 = time.perf_counter()
                 problems[path] = ng.VVOProblem(model, feeder)
                 builds[path] = time.perf_counter() - t0
-            finally:
-                _restore(saved)
         sols = {path: [None] * len(p) for path in args.paths}
         for i in range(len(p)):
             k = i % len(args.paths)
             for path in args.paths[k:] + args.paths[:k]:
-                saved = _settings(path)
-                try:
+                with _path(path):
                     sols[path][i] = problems[path].solve(p[i], q[i])
-                finally:
-                    _restore(saved)
         f = {path: np.asarray([_surrogate_objective(model, feeder, p[i], q[i], s.q_g)
                                for i, s in enumerate(sols[path])]) for path in args.paths}  # fmt: skip
         first = f[args.paths[0]]

@@ -125,8 +125,8 @@ def test_region_lps_from_the_relaxation_equal_the_region_lps(feeder, scenarios):
             free = (low < 0) & (up > 0)
             assert 2 <= free.sum() <= 10
             lp = fp.relaxation(net, lo, hi, z0, low, up, np.inf)
-            assert lp.solve(np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)]))
-            solver = fp._RegionSolver(net, lo, hi, z0, low, up, lp.highs.getBasis())
+            assert lp.solve(fp.deviation_cost(net))
+            solver = fp._RegionSolver(net, lo, hi, z0, low, up, free, lp.highs.getBasis())
             idx = np.nonzero(free)[0][:4]
             patterns = []
             for bits in itertools.product((False, True), repeat=idx.size):

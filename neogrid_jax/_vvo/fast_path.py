@@ -36,6 +36,12 @@ REGIONS_FROM_RELAXATION = True
 REGION_TOL = 1e-10
 
 
+def deviation_cost(net: ReluNet) -> np.ndarray:
+    """The objective `sum (t+ + t-) = sum |v - 1|` over the columns `[q_g, h or y, t+, t-]`
+    of the relaxation and region LPs."""
+    return np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)])
+
+
 def whole_grid(n_rows: int) -> bool:
     """Whether a VVO problem of `n_rows` voltage rows takes the whole-grid settings (more
     than `LARGE_ROWS`): these above, and the least-squares LP's dual (`milp.DenseDualLP`)."""
@@ -200,7 +206,7 @@ class _RegionSolver:
     the first from the relaxation's.
     """
 
-    def __init__(self, net: ReluNet, lo, hi, z0, low, up, basis):
+    def __init__(self, net: ReluNet, lo, hi, z0, low, up, free, basis):
         self.lp = relaxation(net, lo, hi, z0, low, up, np.inf)
         self.lp.highs.setOptionValue("simplex_strategy", 1)  # dual: only bounds change
         self.lp.highs.setOptionValue("presolve", "off")  # warm from a basis
@@ -209,9 +215,9 @@ class _RegionSolver:
         self.lp.highs.setOptionValue("primal_feasibility_tolerance", REGION_TOL)
         self.lp.highs.setBasis(basis)
         self.z0 = z0
-        self.free = np.nonzero((low < 0) & (up > 0))[0]
+        self.free = np.nonzero(free)[0]
         self.fixed: dict[int, bool] = {}  # each free unit's side in the last LP
-        self.cost = np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)])
+        self.cost = deviation_cost(net)
 
     def solve(self, pattern):
         h, lp = self.lp.highs, self.lp
@@ -273,7 +279,7 @@ class IncumbentSearch:
             lp.highs.setOptionValue("simplex_strategy", 4)  # primal simplex, presolve on
         else:
             lp.highs.setOptionValue("presolve", "off")  # small and dense: presolve costs more
-        out = lp.solve(np.concatenate([np.zeros(d + k), np.ones(2 * n)]))
+        out = lp.solve(deviation_cost(net))
         return None if out is None else (out[0][:d], out[1])
 
     def _region(self, z0, pattern, free, regions, solver=None):
@@ -320,7 +326,7 @@ class IncumbentSearch:
         net = self.net
         free = (low < 0) & (up > 0)
         lp = relaxation(net, self.lo, self.hi, z0, low, up, np.inf)
-        relaxed = lp.solve(np.concatenate([np.zeros(net.d + net.k), np.ones(2 * net.n)]))
+        relaxed = lp.solve(deviation_cost(net))
         if relaxed is None:
             raise FastPathError("the LP relaxation has no optimum")
         q = relaxed[0][: net.d]
@@ -328,7 +334,7 @@ class IncumbentSearch:
         regions: dict = {}
         solver = None
         if whole_grid(net.n) and REGIONS_FROM_RELAXATION:
-            solver = _RegionSolver(net, self.lo, self.hi, z0, low, up, lp.highs.getBasis())
+            solver = _RegionSolver(net, self.lo, self.hi, z0, low, up, free, lp.highs.getBasis())
         best = self._region(z0, pattern, free, regions, solver)
         if best is None:
             raise FastPathError("the region LP of the relaxation's optimum failed")
