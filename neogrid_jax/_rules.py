@@ -285,6 +285,9 @@ def ieee1547_default(feeder: AbstractFeeder, eps: float = 0.1) -> VoltVarRule:
     V1..V4 = 0.92, 0.98, 1.02, 1.08 p.u. (`v_ref = 1`, `delta = 0.02`, `sigma = 0.08`),
     `q_bar = q_hat`, then [`neogrid_jax.project_rule`][].
     """
-    d = feeder.n_der
-    rule = VoltVarRule(jnp.ones(d), jnp.full(d, 0.02), jnp.full(d, 0.08), feeder.q_hat)
+    d, dtype = feeder.n_der, feeder.q_hat.dtype
+    # Strongly typed (not weak like `jnp.full(d, 0.02)`): a trained rule's leaves are, and
+    # leaves that differ only in weak type compile every jitted function they enter twice.
+    rule = VoltVarRule(jnp.ones(d, dtype), jnp.full(d, 0.02, dtype), jnp.full(d, 0.08, dtype),
+                       feeder.q_hat)  # fmt: skip
     return project_rule(rule, feeder, eps)

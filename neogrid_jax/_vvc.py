@@ -398,18 +398,20 @@ def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0
 # One compiled step for every call with the same shapes and settings: the model, feeder,
 # rule, optimiser state, batch and learning rate are arguments, not captured constants (a
 # whole grid's affine model is a (N, N) array, which XLA would otherwise fold slices of at
-# compile time, and a step defined per call would be traced and compiled per call).
+# compile time, and a step defined per call would be traced and compiled per call). The
+# projection after the step is a compiled call of its own, which every surrogate kind on
+# the feeder shares: inside the step it added about a third to the step's compile time,
+# once per kind, for the same numbers (the trained rules are the same to the bit).
 @eqx.filter_jit
 def _train_step(model, feeder, rule, state, p, q, s, learning_rate, *, method, unroll_steps,
-                solver, mesh, eps):  # fmt: skip
+                solver, mesh):  # fmt: skip
     def loss(r):
         return vvc_loss(model, feeder, r, p, q, method=method, unroll_steps=unroll_steps,
                         solver=solver, mesh=mesh, load_scale=s)  # fmt: skip
 
     value, grads = eqx.filter_value_and_grad(loss)(rule)
     updates, state = optax.adam(learning_rate).update(grads, state, rule)
-    rule = project_rule(eqx.apply_updates(rule, updates), feeder, eps)
-    return rule, state, value
+    return eqx.apply_updates(rule, updates), state, value
 
 
 def train_vvc(
@@ -477,7 +479,7 @@ def train_vvc(
     _check_rule_feeder(rule, feeder)
     state = optax.adam(learning_rate).init(rule)
     lr = jnp.asarray(learning_rate, dtype=rule.v_ref.dtype)
-    static = dict(method=method, unroll_steps=unroll_steps, solver=solver, mesh=mesh, eps=eps)
+    static = dict(method=method, unroll_steps=unroll_steps, solver=solver, mesh=mesh)
     n = p_all.shape[0]
     history = {"loss": [], "active_constraints": []}
     t0 = time.perf_counter()
@@ -492,6 +494,7 @@ def train_vvc(
                 rule, state, loss = _train_step(model, feeder, rule, state, p_all[idx],
                                                 q_all[idx], None if s_all is None else s_all[idx],
                                                 lr, **static)  # fmt: skip
+            rule = project_rule(rule, feeder, eps)
             losses.append(loss)
         history["loss"].append(float(np.mean(jax.device_get(losses))))
         history["active_constraints"].append(sum(active_constraints(rule, feeder, eps).values()))

@@ -188,6 +188,18 @@ def test_train_vvc_traces_its_step_once(feeder, scenarios):
     assert moved(again) > 1e3 * moved(slow) > 0
 
 
+def test_default_rule_and_training_share_one_compiled_projection():
+    """`ieee1547_default` projects strongly typed leaves, as every training step does, so
+    the projection compiles once for both (weakly typed `jnp.full(d, 0.02)` leaves compiled
+    it a second time for each feeder). Seven DERs: a size no other test projects."""
+    feeder = ng.ieee33(der_buses=[3, 7, 11, 15, 19, 23, 27])
+    init = ng.ieee1547_default(feeder)
+    moved = jax.tree.map(lambda x: x * 0.999, init)  # strongly typed, as Adam's updates are
+    with jax_compile_log() as messages:
+        ng.project_rule(moved, feeder)
+    assert not [m for m in messages if "project" in m], messages
+
+
 def test_evaluate_vvc_reduce_keeps_the_table_and_only_what_it_returns(feeder, scenarios):
     """`reduce` bounds the memory of Table 3 (one row's voltages at a time): the table is
     the same to the bit, and each row keeps what `reduce` made of its voltages."""
