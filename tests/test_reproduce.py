@@ -28,8 +28,9 @@ def _numbers(results):
 
 
 # The end-to-end and CIGRE MV tests' settings on top of --quick's: fewer VVC epochs (20
-# by default), for the suite's time; the resumed, cached and clean runs all use them.
-E2E_SETTINGS = {"vvc_epochs": 4}
+# by default) and VVO scenarios (4), for the suite's time; the resumed, cached and clean
+# runs all use them.
+E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2}
 
 # A `neogrid` process that SIGKILLs itself right after its n-th atomic file write (with
 # the end-to-end test's settings).
