@@ -42,10 +42,21 @@ def main():
            "pandapower_at_import": PANDAPOWER_AT_IMPORT}  # fmt: skip
     feeder = ng.ieee33()
     p, q = internal.sample_loads(feeder, 301, seed=3)
+    # The tree method on a shallow tree of as many buses (3 levels, not IEEE 33's 17): the
+    # sharding is the same, and the sweeps compile in a fraction of the time.
+    parents = [-1] * 4 + [i % 4 for i in range(12)] + [4 + i % 12 for i in range(16)]
+    m = len(parents)
+    shallow = ng.radial_feeder(parents, [0.004] * m, [0.006] * m, [0.03] * m, [0.015] * m,
+                               base_mva=1.0)  # fmt: skip
+    cases = {
+        "dense": (feeder, p, q),
+        "tree": (shallow, *internal.sample_loads(shallow, 301, seed=3)),
+    }
     single = {}
     for method, n in (("dense", 300), ("tree", 301)):  # 301: exercises the padding
-        a = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=one)
-        b = ng.power_flow(feeder, p[:n], q[:n], method=method, mesh=two)
+        grid, pm, qm = cases[method]
+        a = ng.power_flow(grid, pm[:n], qm[:n], method=method, mesh=one)
+        b = ng.power_flow(grid, pm[:n], qm[:n], method=method, mesh=two)
         single[method] = a.v
         out[f"pf_{method}"] = maxdiff(a.v, b.v)
         out[f"pf_{method}_angle"] = maxdiff(a.angle, b.angle)

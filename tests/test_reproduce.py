@@ -257,6 +257,13 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
             return dense.fget(self)
 
         monkeypatch.setattr(ng.Profiles, name, property(guarded))
+    # Smaller than --quick's (the suite's time): the same stages, and Table 3 still on the
+    # whole held-out year.
+    real = internal.reproduce.settings_for
+    small = dict(n_train_steps=1000, mlp_steps=1000, vvo_hot_steps=4, vvo_random_steps=4,
+                 vvc_epochs=2)  # fmt: skip
+    monkeypatch.setattr(internal.reproduce, "settings_for",
+                        lambda *a, **k: {**real(*a, **k), **small})  # fmt: skip
     out = tmp_path / "lv"
     assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
                  str(out)]) == 0  # fmt: skip
