@@ -286,8 +286,8 @@ def ieee1547_default(feeder: AbstractFeeder, eps: float = 0.1) -> VoltVarRule:
     `q_bar = q_hat`, then [`neogrid_jax.project_rule`][].
     """
     d, dtype = feeder.n_der, feeder.q_hat.dtype
-    # Strongly typed (not weak like `jnp.full(d, 0.02)`): a trained rule's leaves are, and
-    # leaves that differ only in weak type compile every jitted function they enter twice.
+    # Strongly typed (not weak like `jnp.full(d, 0.02)`), as a trained rule's leaves are:
+    # leaves that differ only in weak type compiled the projection twice per feeder.
     rule = VoltVarRule(jnp.ones(d, dtype), jnp.full(d, 0.02, dtype), jnp.full(d, 0.08, dtype),
                        feeder.q_hat)  # fmt: skip
     return project_rule(rule, feeder, eps)

@@ -32,6 +32,14 @@ def _numbers(results):
 # runs all use them.
 E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2}
 
+
+def _with_settings(monkeypatch, extra):
+    """The job's settings with `extra` on top, for the rest of the test."""
+    real = internal.reproduce.settings_for
+    monkeypatch.setattr(internal.reproduce, "settings_for",
+                        lambda *a, **k: {**real(*a, **k), **extra})  # fmt: skip
+
+
 # A `neogrid` process that SIGKILLs itself right after its n-th atomic file write (with
 # the end-to-end test's settings).
 KILLER = """
@@ -87,9 +95,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     # the surrogates stage's record (its three models and the record: four writes). The
     # resumed stages must have written the clean run's bytes, under the clean run's cache
     # keys: every later stage's key chains those, so the later stages are the clean run's.
-    real = internal.reproduce.settings_for
-    monkeypatch.setattr(internal.reproduce, "settings_for",
-                        lambda *a, **k: {**real(*a, **k), **E2E_SETTINGS})  # fmt: skip
+    _with_settings(monkeypatch, E2E_SETTINGS)
     last = _killed_runs(tmp_path / "killed", kills=(1, 5, 4))
     assert "[data] reused from cache" in last, last
     assert not (tmp_path / "killed" / "stage_vvo.json").exists()  # stopped at the boundary
@@ -217,9 +223,7 @@ def test_reproduce_bad_input(tmp_path, capsys):
 
 
 def test_reproduce_quick_cigre_mv(tmp_path, monkeypatch):
-    real = internal.reproduce.settings_for
-    monkeypatch.setattr(internal.reproduce, "settings_for",
-                        lambda *a, **k: {**real(*a, **k), **E2E_SETTINGS})  # fmt: skip
+    _with_settings(monkeypatch, E2E_SETTINGS)
     out = tmp_path / "mv"
     assert main(["reproduce", "--feeder", "cigre-mv", "--quick", "--out", str(out),
                  "--no-progress"]) == 0  # fmt: skip
@@ -259,11 +263,8 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
         monkeypatch.setattr(ng.Profiles, name, property(guarded))
     # Smaller than --quick's (the suite's time): the same stages, and Table 3 still on the
     # whole held-out year.
-    real = internal.reproduce.settings_for
-    small = dict(n_train_steps=1000, mlp_steps=1000, vvo_hot_steps=4, vvo_random_steps=4,
-                 vvc_epochs=2)  # fmt: skip
-    monkeypatch.setattr(internal.reproduce, "settings_for",
-                        lambda *a, **k: {**real(*a, **k), **small})  # fmt: skip
+    _with_settings(monkeypatch, dict(n_train_steps=1000, mlp_steps=1000, vvo_hot_steps=4,
+                                     vvo_random_steps=4, vvc_epochs=2))  # fmt: skip
     out = tmp_path / "lv"
     assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
                  str(out)]) == 0  # fmt: skip
@@ -349,9 +350,7 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     assert float(-np.asarray(year.p)[12, np.asarray(feeder.der_port)].sum()) > 0  # sun at noon
     small = dict(n_train_steps=400, n_test_steps=100, vvo_hot_steps=2, vvo_random_steps=1,
                  vvc_train_steps=16, vvc_epochs=1, vvc_batch=8, mlp_steps=300)  # fmt: skip
-    real = internal.reproduce.settings_for
-    monkeypatch.setattr(internal.reproduce, "settings_for",
-                        lambda *a, **k: {**real(*a, **k), **small})  # fmt: skip
+    _with_settings(monkeypatch, small)
     out = tmp_path / "out"
     assert main(["reproduce", "--feeder", f"opendss:{master}", "--quick", "--out", str(out),
                  "--no-progress"]) == 0  # fmt: skip
