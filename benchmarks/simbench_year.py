@@ -12,6 +12,10 @@ Side by side in one run, on the same quarter-hours and the same volt-var rule (t
 
     python benchmarks/simbench_year.py [--code 1-MV-rural--2-sw] [--rule results/mv/rule_nn.npz]
                                        [--pandapower-steps 5] [--window-days 61]
+                                       [--cpu-devices 2]
+
+`--cpu-devices N` gives JAX N CPU devices (`jax_num_cpu_devices`, one per core), so that
+the library's default mesh splits each window's scenarios over the cores.
 """
 
 import argparse
@@ -24,6 +28,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
+from neogrid_jax._sharding import default_chunk  # noqa: E402
 from neogrid_jax.internal import simbench_net  # noqa: E402
 
 
@@ -51,7 +56,10 @@ def main():
         default=61,
         help="rows solved together (the year is 366 days; memory is bounded by it)",
     )
+    ap.add_argument("--cpu-devices", type=int, default=1,
+                    help="JAX CPU devices (one per core); the default mesh uses them all")  # fmt: skip
     args = ap.parse_args()
+    jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before JAX's backend starts
     feeder, year = ng.simbench(args.code)
     net = simbench_net(args.code)
     rule = ng.ieee1547_default(feeder) if args.rule is None else ng.load_model(args.rule)
@@ -82,7 +90,8 @@ def main():
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"SimBench {args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, {len(year)} "
           f"quarter-hours; rule {'IEEE 1547 default' if args.rule is None else args.rule}; "
-          f"windows of {window} rows")  # fmt: skip
+          f"windows of {window} rows; {jax.device_count()} CPU device(s), chunks of "
+          f"{default_chunk(None, feeder.n_bus, 256)} scenarios per device")  # fmt: skip
     print(f"all equilibria converged: {bool(np.all(ok))}; mean steps "
           f"{float(np.mean(steps_used)):.1f}, max {int(np.max(steps_used))}")  # fmt: skip
     print(f"the year through the exact AC closed loop: {warm:.2f} s ({first:.2f} s compiling "

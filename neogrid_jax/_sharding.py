@@ -117,21 +117,32 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched):
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
-# Bus-scenarios per chunk of a batched solve: past this a chunk's iterates (and Anderson's
-# history) fall out of the CPU caches and every sweep runs at memory speed (see the
-# closed-loop chunk sizes in docs/results.md).
+# Bus-scenarios per chunk of a batched solve on one host: past this a chunk's iterates (and
+# Anderson's history) fall out of the CPU caches and every sweep runs at memory speed (see
+# the closed-loop chunk sizes in docs/results.md). A host's CPU devices share it.
 CHUNK_BUS_SCENARIOS = 65_536
 
 
-def default_chunk(chunk_size: int | None, n_bus: int, cap: int) -> int:
-    """`chunk_size`, or (`None`) the largest power of two of at most `cap` scenarios with
-    at most `CHUNK_BUS_SCENARIOS` bus-scenarios (at least 4)."""
+def _host_cpu_devices(mesh: Mesh) -> int:
+    """How many of `mesh`'s devices are CPUs of this process (at least 1)."""
+    me = jax.process_index()
+    return max(1, sum(d.platform == "cpu" and d.process_index == me for d in mesh.devices.flat))
+
+
+def default_chunk(chunk_size: int | None, n_bus: int, cap: int, mesh: Mesh | None = None) -> int:
+    """`chunk_size`, or (`None`) the scenarios per device in a chunk: the largest power of
+    two of at most `cap` such that this host's chunks together hold at most
+    `CHUNK_BUS_SCENARIOS` bus-scenarios and at least 4 scenarios. With `k` CPU devices of
+    this process in `mesh` (default: [`neogrid_jax.default_mesh`][]; one device per core
+    with `jax_num_cpu_devices`), each device's chunk gets a `k`-th of that budget: the
+    cores share the host's caches."""
     if chunk_size is not None:
         if int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size}.")
         return int(chunk_size)
-    fit = max(CHUNK_BUS_SCENARIOS // max(n_bus, 1), 1)
-    return int(max(4, min(cap, 2 ** int(np.log2(fit)))))
+    k = _host_cpu_devices(resolve_mesh(mesh))
+    fit = max(CHUNK_BUS_SCENARIOS // (k * max(n_bus, 1)), 1)
+    return int(max(-(-4 // k), min(cap, 2 ** int(np.log2(fit)))))
 
 
 def map_chunks(fn: Callable, chunk: int, *batched):

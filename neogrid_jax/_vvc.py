@@ -222,9 +222,10 @@ def closed_loop(
     - `throw`: raise if an equilibrium is not found; with `throw=False` read `result`.
     - `chunk_size`: scenarios solved together, as the rows of one batched fixed point
         ([`neogrid_jax.fixed_point`][]'s `batched`); each scenario stops on its own test
-        and the chunk when all its scenarios are done. Default: 256, fewer on feeders of
-        more than 256 buses so that a chunk stays in the CPU caches (65,536
-        bus-scenarios, at least 4). The result depends on it only to round-off.
+        and the chunk when all its scenarios are done. Default: 256 per device, fewer on
+        feeders of more than 256 buses so that a chunk stays in the CPU caches (65,536
+        bus-scenarios, at least 4, per host: `k` CPU devices of this process in the mesh
+        each take a `k`-th). The result depends on it only to round-off.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device).
     - `load_scale`: with `model="ac"` on a feeder with its own load elements (a
@@ -259,7 +260,7 @@ def closed_loop(
             raise ValueError(f"`load_scale` must have shape {p.shape[:-1] + (n_scale,)} (one "
                              f"per load element and scenario), got {load_scale.shape}.")  # fmt: skip
 
-    chunk_size = default_chunk(chunk_size, feeder.n_bus, 256)
+    chunk_size = default_chunk(chunk_size, feeder.n_bus, 256, mesh)
 
     def chunk(pp, qq, ss=None):
         return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size, ss, rows=True)

@@ -40,6 +40,12 @@ def main():
     two = ng.default_mesh()
     out = {"devices": len(devices), "default_mesh_size": int(two.size),
            "pandapower_at_import": PANDAPOWER_AT_IMPORT}  # fmt: skip
+    # Default chunks per device (rural and urban MVLV sizes, and IEEE 33's): the host's
+    # budget is shared by its two CPU devices.
+    from neogrid_jax._sharding import default_chunk
+
+    out["chunks"] = {name: [default_chunk(None, n, 256, mesh) for n in (5478, 10452, 32)]
+                     for name, mesh in (("one", one), ("two", two), ("default", None))}  # fmt: skip
     feeder = ng.ieee33()
     p, q = internal.sample_loads(feeder, 301, seed=3)
     # The tree method on a shallow tree of as many buses (3 levels, not IEEE 33's 17): the

@@ -381,6 +381,7 @@ def test_default_chunk_size_and_chunk_independence():
 
     assert default_chunk(None, 32, 256) == 256 and default_chunk(None, 5478, 256) == 8
     assert default_chunk(None, 10452, 256) == 4 and default_chunk(7, 5478, 256) == 7
+    assert default_chunk(None, 10452, 256, ng.default_mesh()) == 4  # one CPU device here
     for bad in (0, 2.5):
         with pytest.raises(ValueError, match="chunk_size"):
             default_chunk(bad, 32, 256)

@@ -205,9 +205,11 @@ def power_flow(
     - `tol`: stop when the voltage update is below `tol` p.u. (per scenario).
     - `max_steps`: maximum sweeps; scenarios that do not converge (e.g. loads beyond
         voltage collapse, or non-finite input) are flagged and returned as NaN.
-    - `chunk_size`: scenarios solved together (vectorised); each chunk stops when its
-        own scenarios have converged. Default: 128, fewer on feeders of more than 512
-        buses so that a chunk stays in the CPU caches (65,536 bus-scenarios, at least 4).
+    - `chunk_size`: scenarios solved together on each device (vectorised); each chunk
+        stops when its own scenarios have converged. Default: 128, fewer on feeders of
+        more than 512 buses so that a chunk stays in the CPU caches (65,536
+        bus-scenarios, at least 4, per host: `k` CPU devices of this process in the mesh
+        each take a `k`-th).
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device, [`neogrid_jax.default_mesh`][]). Each scenario stops on its own
         criterion, so the result does not depend on how the batch (or `chunk_size`) is
@@ -238,7 +240,7 @@ def power_flow(
 
     if p.ndim == 2:
         v, result, stats = chunked(lambda pp, qq: solve(pp, qq, True), mesh,
-                                   default_chunk(chunk_size, feeder.n_bus, 128), p, q, rows=True)  # fmt: skip
+                                   default_chunk(chunk_size, feeder.n_bus, 128, mesh), p, q, rows=True)  # fmt: skip
     else:
         v, result, stats = solve(p, q, False)
     ok = (result == RESULTS.successful)[..., None]
