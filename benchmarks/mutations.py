@@ -243,6 +243,17 @@ MUTATIONS = [
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (
+        "cache key without the devices",
+        "neogrid_jax/_job/cache.py",
+        [
+            (
+                "versions=_versions(), devices=_devices())  # fmt: skip",
+                "versions=_versions())  # fmt: skip",
+            ),
+        ],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
         "stage keys without the earlier stages' file digests",
         "neogrid_jax/_job/cache.py",
         [

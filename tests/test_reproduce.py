@@ -470,6 +470,13 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     assert rerun(seed=1, quick=True) == stages
     monkeypatch.setattr(cache, "_code_digest", lambda: "other code")
     assert rerun(seed=1, quick=True) == stages
+    # the devices: another count (e.g. JAX_NUM_CPU_DEVICES=2), then back
+    real_devices = cache._devices
+    assert real_devices()["count"] == jax.device_count() >= 1
+    monkeypatch.setattr(cache, "_devices", lambda: {**real_devices(), "count": 2})
+    assert rerun(seed=1, quick=True) == stages and rerun(seed=1, quick=True) == []
+    monkeypatch.setattr(cache, "_devices", real_devices)
+    assert rerun(seed=1, quick=True) == stages
     # the profiles: the same feeder with one value of its year changed
     feeder = ng.ieee33()
     year = ng.Profiles(jnp.tile(feeder.p_nom, (8, 1)), jnp.tile(feeder.q_nom, (8, 1)),

@@ -4,7 +4,8 @@ Each stage writes its artefacts atomically, then a `stage_<name>.json` record wi
 the SHA-256 digest of every artefact file, and a digest of the record itself. The key of
 the first stage covers everything that changes a result ([`cache_key`][]): the settings,
 the feeder's complete fingerprint, a digest of the profiles, the library's version and a
-digest of its own files, and the versions of its numerical dependencies; every later
+digest of its own files, the versions of its numerical dependencies, and the devices
+(platform, kind and count: sums over several devices add in another order); every later
 stage's key chains the one before it with the digests of the files the stages before it
 wrote. A rerun reuses a stage only if its record is intact, its key matches and every
 artefact matches its digest and loads; otherwise the stage and everything after it are
@@ -23,6 +24,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from .._grids.catalogue import Grid
@@ -45,6 +47,15 @@ def _versions() -> dict:
     out = {pkg: _version(pkg) for pkg in VERSIONED}
     out["python"] = platform.python_version()
     return out
+
+
+def _devices() -> dict:
+    """The devices a run computes on: a stage's numbers can depend on their platform and
+    kind, and on their count (training sums its losses over the devices, and a host's
+    chunks are shared among its CPU devices)."""
+    d = jax.devices()[0]
+    return dict(platform=d.platform, kind=getattr(d, "device_kind", str(d)),
+                count=jax.device_count())  # fmt: skip
 
 
 @functools.cache
@@ -81,12 +92,12 @@ def cache_key(target: Grid, settings: dict) -> dict:
 
     A JSON-ready dict: `settings`, `feeder` (the feeder's complete fingerprint), `profiles`
     (a digest of the year's arrays and time axis, `None` without profiles), `code` (a
-    digest of the package's files) and `versions` (the library's and its numerical
-    dependencies').
+    digest of the package's files), `versions` (the library's and its numerical
+    dependencies') and `devices` (platform, kind and count).
     """
     return dict(settings=settings, feeder=target.feeder.fingerprint(),
                 profiles=_profiles_digest(target.profiles), code=_code_digest(),
-                versions=_versions())  # fmt: skip
+                versions=_versions(), devices=_devices())  # fmt: skip
 
 
 def _changed(old: dict, new: dict) -> list[str]:

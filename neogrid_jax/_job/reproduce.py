@@ -35,7 +35,7 @@ from .._surrogates import fit_least_squares, fit_mlp
 from .._vvc import active_constraints, evaluate_vvc, train_vvc
 from .._vvo.batch import evaluate_vvo
 from . import reporting
-from .cache import StageCache, _versions, cache_key
+from .cache import StageCache, _devices, _versions, cache_key
 from .spec import (
     _FILE_KEYS,
     AC_REFERENCE,
@@ -398,6 +398,4 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
 
 
 def _device() -> dict:
-    d = jax.devices()[0]
-    return dict(platform=d.platform, kind=getattr(d, "device_kind", str(d)),
-                count=jax.device_count(), host=platform.node(), cpu=platform.processor())  # fmt: skip
+    return dict(_devices(), host=platform.node(), cpu=platform.processor())
