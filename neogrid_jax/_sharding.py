@@ -102,18 +102,25 @@ def _split(batched, mesh: Mesh):
     return size, tuple(_constrain(_pad(x, size), mesh) for x in batched)
 
 
-def sharded_map(fn: Callable, mesh: Mesh, *batched):
+def sharded_map(fn: Callable, mesh: Mesh, *batched, shared=None):
     """Apply `fn` (batch in, batch out) with its leading axis split across `mesh`.
 
     Traced inside jit. `fn` receives each device's shard of `batched` and returns arrays
-    (or pytrees of arrays) with the same leading axis.
+    (or pytrees of arrays) with the same leading axis. With `shared` (a pytree of arrays,
+    e.g. a model's), `fn(shared, *shard)`: `shared` enters replicated, as an input of the
+    `shard_map`. Arrays closed over instead keep the outer mesh's sharding (a model
+    trained on the mesh), which operations inside the `shard_map` refuse.
     """
     n = batched[0].shape[0]
     if mesh.size == 1:
-        return fn(*batched)
+        return fn(*batched) if shared is None else fn(shared, *batched)
     _, args = _split(batched, mesh)
     spec = batch_spec(mesh)
-    out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+    if shared is None:
+        out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+    else:
+        out = jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(args),
+                            out_specs=spec, check_vma=False)(shared, *args)  # fmt: skip
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
@@ -161,22 +168,26 @@ def map_chunks(fn: Callable, chunk: int, *batched):
     return outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
 
 
-def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bool = False):
+def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bool = False,
+            shared=None):  # fmt: skip
     """Map `fn` over the leading axis in chunks of `chunk_size`, split across `mesh`.
 
     Each chunk is one vectorised solve that stops when its own scenarios are done: `fn`
     maps one scenario (and is vectorised over the chunk), or with `rows=True` a whole
-    chunk of them at once.
+    chunk of them at once. With `shared`, `fn(shared, ...)` (see [`sharded_map`][]).
     """
     mesh = resolve_mesh(mesh)
     chunk = max(1, min(chunk_size, -(-batched[0].shape[0] // mesh.size)))
 
-    def local(*xs):
+    def local(sh, *xs):
+        f = fn if shared is None else (lambda *a: fn(sh, *a))
         if rows:
-            return map_chunks(fn, chunk, *xs)
-        return jax.lax.map(lambda args: fn(*args), xs, batch_size=chunk)
+            return map_chunks(f, chunk, *xs)
+        return jax.lax.map(lambda args: f(*args), xs, batch_size=chunk)
 
-    return sharded_map(local, mesh, *batched)
+    if shared is None:
+        return sharded_map(lambda *xs: local(None, *xs), mesh, *batched)
+    return sharded_map(local, mesh, *batched, shared=shared)
 
 
 def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):

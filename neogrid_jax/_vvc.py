@@ -262,14 +262,20 @@ def closed_loop(
 
     chunk_size = default_chunk(chunk_size, feeder.n_bus, 256, mesh)
 
-    def chunk(pp, qq, ss=None):
-        return _equilibria(model, feeder, rule, pp, qq, solver, throw, chunk_size, ss, rows=True)
+    # The model, feeder and rule enter each device's part as replicated inputs (a model
+    # trained on the mesh carries its sharding, which a closure would keep).
+    arrays, static = eqx.partition((model, feeder, rule), eqx.is_array)
+
+    def chunk(shared, pp, qq, ss=None):
+        m, f, r = eqx.combine(shared, static)
+        return _equilibria(m, f, r, pp, qq, solver, throw, chunk_size, ss, rows=True)
 
     if p.ndim == 2:
         extra = () if load_scale is None else (load_scale,)
-        v, result, steps = chunked(chunk, mesh, chunk_size, p, q, *extra, rows=True)
+        v, result, steps = chunked(chunk, mesh, chunk_size, p, q, *extra, rows=True,
+                                   shared=arrays)  # fmt: skip
     else:
-        v, result, steps = chunk(p, q, load_scale)
+        v, result, steps = chunk(arrays, p, q, load_scale)
     return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 
@@ -334,11 +340,16 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
             _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver, scale)
         )  # fmt: skip
 
-    def losses(r, pp, qq, ss=None):
-        return _scenario_losses(model, feeder, r, pp, qq, method, unroll_steps, solver, ss)
+    # The model and feeder are replicated parameters with the rule (see `closed_loop`).
+    arrays, static = eqx.partition((model, feeder), eqx.is_array)
+
+    def losses(params, pp, qq, ss=None):
+        r, shared = params
+        m, f = eqx.combine(shared, static)
+        return _scenario_losses(m, f, r, pp, qq, method, unroll_steps, solver, ss)
 
     extra = () if scale is None else (scale,)
-    return sharded_mean(losses, resolve_mesh(mesh), rule, p, q, *extra)
+    return sharded_mean(losses, resolve_mesh(mesh), (rule, arrays), p, q, *extra)
 
 
 def _scenarios(scenarios):

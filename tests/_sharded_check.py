@@ -99,6 +99,14 @@ def main():
     r2, _ = ng.train_vvc(lin, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
                          mesh=two)  # fmt: skip
     out["vvc_step"] = maxdiff(r1, r2)
+    # The NN trained on the two-device mesh (its arrays carry that mesh's sharding) in the
+    # closed loop and the DEQ loss on both meshes: it enters each device's part as an input.
+    rule = ng.ieee1547_default(feeder)
+    c1, c2 = (ng.closed_loop(m2, feeder, rule, d.p, d.q, mesh=m) for m in (one, two))
+    out["nn_closed_loop"] = maxdiff(c1.v, c2.v)
+    out["nn_closed_loop_converged"] = bool(np.all(c1.converged) and np.all(c2.converged))
+    out["nn_vvc_loss"] = maxdiff(*(ng.vvc_loss(m2, feeder, rule, d.p, d.q, mesh=m)
+                                   for m in (one, two)))  # fmt: skip
     out["vvc_step_size"] = maxdiff(r1, ng.ieee1547_default(feeder))
     print("RESULT " + json.dumps(out))
 
