@@ -34,10 +34,19 @@ def central_difference(f, x, i, h=1e-6):
     return (float(f(x + e)) - float(f(x - e))) / (2 * h)
 
 
+_NETWORKS: dict = {}
+
+
 def quiet_pandapower_network(factory, *args, **kwargs):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return factory(*args, **kwargs)
+    """`factory(*args, **kwargs)`, a pandapower network, without its warnings: a fresh copy
+    of the one built at the first call (building one takes up to a second, a copy 20 ms),
+    so that a test may change or solve it."""
+    key = (factory, args, tuple(sorted(kwargs.items())))
+    if key not in _NETWORKS:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            _NETWORKS[key] = factory(*args, **kwargs)
+    return copy.deepcopy(_NETWORKS[key])
 
 
 def opendss_ports(path, feeder, **scenario):

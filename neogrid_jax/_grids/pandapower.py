@@ -10,6 +10,7 @@ pandapower aggregates its elements for a power flow.
 from __future__ import annotations
 
 import copy
+import functools
 import io
 import os
 import warnings
@@ -264,10 +265,37 @@ def from_pandapower(
     a bus not connected to the slack, unknown DER buses, inverted var limits, non-finite or
     negative impedances.
     """
+    return _feeder(_import_pandapower(net), name or _default_name(net), der_buses=der_buses,
+                   q_min=q_min, q_max=q_max, q_hat=q_hat)  # fmt: skip
+
+
+def _feeder(imp: _PandapowerImport, name: str, *, der_buses, q_min, q_max, q_hat) -> Feeder:
+    return _make_feeder(name=name, **imp.fields, der_buses=_place_ders(imp, der_buses),
+                        q_min=q_min, q_max=q_max, q_hat=q_hat)  # fmt: skip
+
+
+# The packaged networks' pandapower constructors. Building one takes up to a second (IEEE 33
+# parses a JSON file), so each is read once per process (`_packaged`).
+_PACKAGED = {"ieee33": lambda pn: pn.case33bw(),
+             "cigre-mv": lambda pn: pn.create_cigre_network_mv(with_der=False),
+             "cigre-lv": lambda pn: pn.create_cigre_network_lv()}  # fmt: skip
+
+
+@functools.cache
+def _packaged(name: str) -> _PandapowerImport:
+    """The packaged network `name` as feeder data, read once per process; every caller
+    shares it, so its arrays are read-only."""
+    import pandapower.networks as pn
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        net = _PACKAGED[name](pn)
     imp = _import_pandapower(net)
-    return _make_feeder(name=name or _default_name(net), **imp.fields,
-                        der_buses=_place_ders(imp, der_buses), q_min=q_min, q_max=q_max,
-                        q_hat=q_hat)  # fmt: skip
+    for value in imp.fields.values():
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+    return _PandapowerImport(dict(imp.fields, bus_names=tuple(imp.fields["bus_names"])),
+                             dict(imp.bus_map))  # fmt: skip
 
 
 def ieee33(
@@ -295,14 +323,8 @@ def ieee33(
         if der_buses != "paper8":
             raise ValueError(f"Unknown DER placement {der_buses!r}; use 'paper8' or a list.")
         der_buses = IEEE33_ALT_DER_BUSES
-    import pandapower.networks as pn
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        net = pn.case33bw()
-    return from_pandapower(
-        net, der_buses=der_buses, q_min=q_min, q_max=q_max, q_hat=q_hat, name="ieee33"
-    )
+    return _feeder(_packaged("ieee33"), "ieee33", der_buses=der_buses, q_min=q_min,
+                   q_max=q_max, q_hat=q_hat)  # fmt: skip
 
 
 # Var capacity per MVA of DER-bus load: IEEE 33's 0.6 MVAr per DER over its mean bus
@@ -350,8 +372,11 @@ def load_scaled_limits(
 
     A [`neogrid_jax.Feeder`][].
     """
+    return _load_scaled(_import_pandapower(net), der_buses, var_ratio, name)
+
+
+def _load_scaled(imp: _PandapowerImport, der_buses, var_ratio: float, name: str) -> Feeder:
     check_positive(var_ratio, "var_ratio")
-    imp = _import_pandapower(net)
     der = np.asarray(_place_ders(imp, der_buses), dtype=np.int64)
     s = np.abs(imp.fields["p_nom"] + 1j * imp.fields["q_nom"])[der]
     if np.any(s == 0):
@@ -370,12 +395,7 @@ def cigre_mv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
     12, whose 20 MW loads stand for the rest of the substation, carry none. Var limits
     scale with each DER bus's load ([`neogrid_jax.load_scaled_limits`][]).
     """
-    import pandapower.networks as pn
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        net = pn.create_cigre_network_mv(with_der=False)
-    return load_scaled_limits(net, CIGRE_MV_DER_BUSES, var_ratio=var_ratio, name="cigre-mv")
+    return _load_scaled(_packaged("cigre-mv"), CIGRE_MV_DER_BUSES, var_ratio, "cigre-mv")
 
 
 def cigre_lv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
@@ -387,12 +407,7 @@ def cigre_lv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
     customers, carry none. Var limits scale with each DER bus's load
     ([`neogrid_jax.load_scaled_limits`][]).
     """
-    import pandapower.networks as pn
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        net = pn.create_cigre_network_lv()
-    return load_scaled_limits(net, CIGRE_LV_DER_BUSES, var_ratio=var_ratio, name="cigre-lv")
+    return _load_scaled(_packaged("cigre-lv"), CIGRE_LV_DER_BUSES, var_ratio, "cigre-lv")
 
 
 # Elements whose power pandapower adds to a bus's demand, with the sign of consumption.
