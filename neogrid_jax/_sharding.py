@@ -18,6 +18,7 @@ so they are identical) and [`neogrid_jax.gather`][] brings results back to each 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -102,6 +103,14 @@ def _split(batched, mesh: Mesh):
     return size, tuple(_constrain(_pad(x, size), mesh) for x in batched)
 
 
+def _with_shared(fn: Callable, shared):
+    """`(fn, shared)` as a function of `(shared, *batched)` and its `shared` (`None`: an
+    empty pytree, which `fn` does not see)."""
+    if shared is None:
+        return (lambda _, *xs: fn(*xs)), ()
+    return fn, shared
+
+
 def sharded_map(fn: Callable, mesh: Mesh, *batched, shared=None):
     """Apply `fn` (batch in, batch out) with its leading axis split across `mesh`.
 
@@ -111,16 +120,14 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched, shared=None):
     `shard_map`. Arrays closed over instead keep the outer mesh's sharding (a model
     trained on the mesh), which operations inside the `shard_map` refuse.
     """
+    fn, shared = _with_shared(fn, shared)
     n = batched[0].shape[0]
     if mesh.size == 1:
-        return fn(*batched) if shared is None else fn(shared, *batched)
+        return fn(shared, *batched)
     _, args = _split(batched, mesh)
     spec = batch_spec(mesh)
-    if shared is None:
-        out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
-    else:
-        out = jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(args),
-                            out_specs=spec, check_vma=False)(shared, *args)  # fmt: skip
+    out = jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(args),
+                        out_specs=spec, check_vma=False)(shared, *args)  # fmt: skip
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
@@ -178,15 +185,13 @@ def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bo
     """
     mesh = resolve_mesh(mesh)
     chunk = max(1, min(chunk_size, -(-batched[0].shape[0] // mesh.size)))
+    fn, shared = _with_shared(fn, shared)
 
     def local(sh, *xs):
-        f = fn if shared is None else (lambda *a: fn(sh, *a))
         if rows:
-            return map_chunks(f, chunk, *xs)
-        return jax.lax.map(lambda args: f(*args), xs, batch_size=chunk)
+            return map_chunks(functools.partial(fn, sh), chunk, *xs)
+        return jax.lax.map(lambda args: fn(sh, *args), xs, batch_size=chunk)
 
-    if shared is None:
-        return sharded_map(lambda *xs: local(None, *xs), mesh, *batched)
     return sharded_map(local, mesh, *batched, shared=shared)
 
 
