@@ -12,7 +12,7 @@ from jaxtyping import Array, Float
 
 from ._errors import renamed
 from ._grids.base import AbstractFeeder
-from ._powerflow.linear import der_row_sums, linear_model
+from ._powerflow.linear import der_row_sums, der_x
 
 V_REF_BOUNDS = (0.95, 1.05)
 DELTA_MAX = 0.03
@@ -95,8 +95,7 @@ def stability_row_sums(feeder: AbstractFeeder) -> Float[Array, " d"]:
 
 def spectral_radius(rule: VoltVarRule, feeder: AbstractFeeder) -> Float[Array, ""]:
     """Spectral radius of `diag(alpha) X_DD` (< 1 means a contractive linear-model loop)."""
-    d = feeder.der_buses
-    m = rule.alpha[:, None] * linear_model(feeder).X[d][:, d]
+    m = rule.alpha[:, None] * der_x(feeder)
     return jnp.max(jnp.abs(jnp.linalg.eigvals(m)))
 
 

@@ -32,6 +32,7 @@ from ._job import cache as cache, reporting as reporting, reproduce as reproduce
 from ._job.cache import StageCache as StageCache
 from ._job.plots import new_figure as new_figure, save_figure as save_figure
 from ._job.spec import RULE_KEYS as RULE_KEYS, Target as Target, settings_for as settings_for
+from ._powerflow.linear import der_x as der_x
 from ._powerflow.multiphase import (
     _node_injections as node_injections,  # noqa: F401
     zbus_3ph as zbus_3ph,

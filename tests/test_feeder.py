@@ -119,6 +119,20 @@ def test_stability_row_sums_match_dense():
         np.testing.assert_allclose(np.asarray(stability_row_sums(f)), dense, rtol=1e-12)
 
 
+def test_der_x_is_the_dense_models_der_block():
+    """`der_x` (the DER rows of the path matrix) against the (N, N) LinDistFlow `X`, with
+    the DERs in the feeder's order (not sorted), and the spectral radius it gives."""
+    from neogrid_jax.internal import der_x
+
+    for f in (ng.ieee33(), ng.ieee33(der_buses=[20, 3, 31, 7]), ng.cigre_lv()):
+        d = np.asarray(f.der_buses)
+        dense = np.asarray(ng.LinDistFlow(f).X)[d][:, d]
+        np.testing.assert_array_equal(np.asarray(der_x(f)), dense)
+        rule = ng.ieee1547_default(f)
+        rho = np.max(np.abs(np.linalg.eigvals(np.asarray(rule.alpha)[:, None] * dense)))
+        np.testing.assert_allclose(float(ng.spectral_radius(rule, f)), rho, rtol=1e-12)
+
+
 def test_phase_shifting_transformer_series_impedance():
     """CIGRE MV's 110/20 kV transformers (Dyn, 30 degrees): r, x are the trafo's own."""
     f = ng.cigre_mv()

@@ -3,8 +3,9 @@
 [`LinDistFlow`][] is the radial feeder's (common-path sensitivities), [`MultiphaseLinear`][]
 the multiphase feeder's (the fixed-point linearisation of Bernstein & Dall'Anese 2017);
 both are [`LinearModel`][]s, so VVO, VVC and serialisation treat them alike.
-[`linear_model`][]`(feeder)` builds the one of any feeder and [`der_row_sums`][] the
-stability set's row sums; each kind registers both here.
+[`linear_model`][]`(feeder)` builds the one of any feeder, [`der_row_sums`][] the
+stability set's row sums and [`der_x`][] its `X` among the DERs; each kind registers all
+three here.
 """
 
 import functools
@@ -157,9 +158,40 @@ def _radial_row_sums(feeder: Feeder) -> Float[Array, " d"]:
 
 @eqx.filter_jit
 def _multiphase_row_sums(feeder: MultiphaseFeeder) -> Float[Array, " d"]:
-    d = feeder.der_port
-    return jnp.sum(jnp.abs(linear_model_3ph(feeder)[2][d][:, d]), axis=1)
+    return jnp.sum(jnp.abs(_multiphase_x(feeder)), axis=1)
 
 
 der_row_sums.register(Feeder, _radial_row_sums)
 der_row_sums.register(MultiphaseFeeder, _multiphase_row_sums)
+
+
+@functools.singledispatch
+def der_x(feeder: AbstractFeeder) -> Float[Array, "d d"]:
+    """`X_DD`: the linear model's reactive sensitivities among the DER buses (p.u. per
+    MVAr), `linear_model(feeder).X[d][:, d]` without building the `(N, N)` model."""
+    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
+
+
+def _radial_x(feeder: Feeder) -> Float[Array, "d d"]:
+    # `X_ij` is the reactance of the path shared by buses i and j, `T diag(x) T^T` with `T`
+    # the path matrix: its DER rows alone (each DER's branches up to the slack, one level
+    # at a time) give the DER block in O(d N) memory instead of the N x N matrices.
+    parent = np.asarray(feeder.parent_static)
+    rows = np.arange(feeder.n_der)
+    at = np.asarray(feeder.der_buses)
+    t = np.zeros((rows.size, parent.size))
+    while rows.size:
+        t[rows, at] = 1.0
+        up = parent[at]
+        rows, at = rows[up >= 0], up[up >= 0]
+    t = jnp.asarray(t)
+    return (t * feeder.x) @ t.T / feeder.base_mva
+
+
+def _multiphase_x(feeder: MultiphaseFeeder) -> Float[Array, "d d"]:
+    d = feeder.der_port
+    return linear_model_3ph(feeder)[2][d][:, d]
+
+
+der_x.register(Feeder, _radial_x)
+der_x.register(MultiphaseFeeder, _multiphase_x)
