@@ -294,8 +294,7 @@ def _packaged(name: str) -> _PandapowerImport:
     for value in imp.fields.values():
         if isinstance(value, np.ndarray):
             value.setflags(write=False)
-    return _PandapowerImport(dict(imp.fields, bus_names=tuple(imp.fields["bus_names"])),
-                             dict(imp.bus_map))  # fmt: skip
+    return imp._replace(fields=dict(imp.fields, bus_names=tuple(imp.fields["bus_names"])))
 
 
 def ieee33(

@@ -119,18 +119,20 @@ class Feeder(AbstractFeeder):
         )
 
 
-def _path_matrix(parent: Sequence[int]) -> np.ndarray:
+def _path_matrix(parent: Sequence[int], rows: Sequence[int] | None = None) -> np.ndarray:
     """T[i, k] = 1 if the branch into bus k lies on the path from the slack to bus i.
 
-    The common-path impedance is then `T diag(z) T^T`.
+    The common-path impedance is then `T diag(z) T^T`. With `rows`, only those buses' rows
+    of `T`, in that order (`(len(rows), n)`: the DER block without the `(n, n)` matrix).
     """
-    n = len(parent)
-    order, _ = levels(parent)
-    t = np.zeros((n, n))
-    for i in order:  # parents before children
-        if parent[i] >= 0:
-            t[i] = t[parent[i]]
-        t[i, i] = 1.0
+    parent = np.asarray(parent, dtype=np.int64)
+    at = np.arange(parent.size) if rows is None else np.asarray(rows, dtype=np.int64)
+    t = np.zeros((at.size, parent.size))
+    row = np.arange(at.size)
+    while row.size:  # every row one branch up at a time, to the slack
+        t[row, at] = 1.0
+        up = parent[at]
+        row, at = row[up >= 0], up[up >= 0]
     return t
 
 

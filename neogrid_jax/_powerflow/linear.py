@@ -19,7 +19,7 @@ from jaxtyping import Array, Float
 from .._checks import check_pq
 from .._grids.base import AbstractFeeder
 from .._grids.multiphase import MultiphaseFeeder
-from .._grids.radial import Feeder
+from .._grids.radial import Feeder, _path_matrix
 from .multiphase import load_currents
 
 
@@ -173,18 +173,8 @@ def der_x(feeder: AbstractFeeder) -> Float[Array, "d d"]:
 
 
 def _radial_x(feeder: Feeder) -> Float[Array, "d d"]:
-    # `X_ij` is the reactance of the path shared by buses i and j, `T diag(x) T^T` with `T`
-    # the path matrix: its DER rows alone (each DER's branches up to the slack, one level
-    # at a time) give the DER block in O(d N) memory instead of the N x N matrices.
-    parent = np.asarray(feeder.parent_static)
-    rows = np.arange(feeder.n_der)
-    at = np.asarray(feeder.der_buses)
-    t = np.zeros((rows.size, parent.size))
-    while rows.size:
-        t[rows, at] = 1.0
-        up = parent[at]
-        rows, at = rows[up >= 0], up[up >= 0]
-    t = jnp.asarray(t)
+    # `T diag(x) T^T` on the DER rows of the path matrix alone: O(d N) memory, not N x N.
+    t = jnp.asarray(_path_matrix(feeder.parent_static, feeder.der_buses))
     return (t * feeder.x) @ t.T / feeder.base_mva
 
 
