@@ -81,7 +81,8 @@ def surrogate_table(models: dict, test: Dataset) -> Table:
 
 def deviation_stats(v, thresholds=(0.01, 0.03, 0.05)) -> dict:
     """Mean |v - 1| (%) and the % of entries above each threshold, over all entries."""
-    d = np.abs(np.asarray(v) - 1.0)
+    d = np.asarray(v) - 1.0
+    np.abs(d, out=d)  # in place: one array the size of `v` (383 MB a Table 3 row on MV+LV)
     if not np.all(np.isfinite(d)):
         raise ValueError("`v` contains NaN (an unconverged solve?); refusing to summarise it.")
     out = {"mean_deviation_pct": 100 * float(d.mean())}

@@ -414,9 +414,10 @@ def _fake_stages(monkeypatch, content):
 
         return compute, load
 
+    scenarios = rp.Scenarios(None, None, None, None, None, "")  # the job drops train1
     for name, (compute, load) in {
-        ("_data_paper", "_load_paper"): stage("data"),
-        ("_data_simbench", "_load_simbench"): stage("data"),
+        ("_data_paper", "_load_paper"): stage("data", scenarios),
+        ("_data_simbench", "_load_simbench"): stage("data", scenarios),
         ("_surrogates", "_load_surrogates"): stage("surrogates"),
         ("_vvo", "_load_vvo"): stage("vvo"),
         ("_vvc", "_load_vvc"): stage("vvc", (None, None)),

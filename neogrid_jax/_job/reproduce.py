@@ -77,7 +77,7 @@ class Scenarios:
     `profile_vvc` index the scenario whose voltage profile is plotted.
     """
 
-    train1: Dataset
+    train1: Dataset | None  # None once the surrogates are fitted
     test1: Dataset
     vvo: tuple[np.ndarray, np.ndarray]
     vvc_train: tuple[np.ndarray, np.ndarray]
@@ -324,8 +324,10 @@ def _vvc_summary(v: np.ndarray, profile: int) -> dict:
     scenario's highest and lowest voltage, the plotted scenario's profile and the mean
     squared deviation (the whole array is 383 MB a row on the rural MV+LV grid)."""
     # the profile is copied: a view of one row would keep the whole array alive
+    d = v - 1.0
+    np.square(d, out=d)  # in place, as `deviation_stats`: one temporary the size of `v`
     return dict(vmax=v.max(axis=1), vmin=v.min(axis=1), profile=v[profile].copy(),
-                mse=float(np.mean((v - 1) ** 2)))  # fmt: skip
+                mse=float(np.mean(d)))  # fmt: skip
 
 
 def _bands(labels, arrays) -> dict:
@@ -378,6 +380,9 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
                       lambda r: (_load_simbench if year else _load_paper)(run, r))  # fmt: skip
     rec1, models = cache.run("surrogates", lambda: _surrogates(run, sc),
                              lambda r: _load_surrogates(run, r))  # fmt: skip
+    # The surrogates are fitted: their training data (394 MB on 1-MVLV-rural) is not held
+    # through the VVO and VVC stages.
+    sc = dataclasses.replace(sc, train1=None)
     rec2, vvo_v = cache.run("vvo", lambda: _vvo(run, sc, models), lambda r: _load_vvo(run, r))
     rec3, (rules, bands) = cache.run("vvc", lambda: _vvc(run, sc, models),
                                      lambda r: _load_vvc(run, r))  # fmt: skip
