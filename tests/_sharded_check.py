@@ -93,21 +93,19 @@ def main():
                     learning_rate=1e-12, final_learning_rate=1e-12, mesh=one)  # fmt: skip
     out["mlp_step_size"] = maxdiff((m1.weights, m1.biases), (m0.weights, m0.biases))
     d = ng.make_dataset(feeder, 15, seed=6, q_perturbation=None)  # odd batch
-    lin = ng.LinDistFlow(feeder)
-    r1, _ = ng.train_vvc(lin, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
+    # The NN trained on the two-device mesh (its arrays carry that mesh's sharding): one
+    # DEQ training step on each mesh (the DEQ loss and its adjoint) and the closed loop.
+    # It enters each device's part as an input; a closure would keep the outer mesh.
+    r1, _ = ng.train_vvc(m2, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
                          mesh=one)  # fmt: skip
-    r2, _ = ng.train_vvc(lin, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
+    r2, _ = ng.train_vvc(m2, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
                          mesh=two)  # fmt: skip
     out["vvc_step"] = maxdiff(r1, r2)
-    # The NN trained on the two-device mesh (its arrays carry that mesh's sharding) in the
-    # closed loop and the DEQ loss on both meshes: it enters each device's part as an input.
     rule = ng.ieee1547_default(feeder)
     c1, c2 = (ng.closed_loop(m2, feeder, rule, d.p, d.q, mesh=m) for m in (one, two))
     out["nn_closed_loop"] = maxdiff(c1.v, c2.v)
     out["nn_closed_loop_converged"] = bool(np.all(c1.converged) and np.all(c2.converged))
-    out["nn_vvc_loss"] = maxdiff(*(ng.vvc_loss(m2, feeder, rule, d.p, d.q, mesh=m)
-                                   for m in (one, two)))  # fmt: skip
-    out["vvc_step_size"] = maxdiff(r1, ng.ieee1547_default(feeder))
+    out["vvc_step_size"] = maxdiff(r1, rule)
     print("RESULT " + json.dumps(out))
 
 

@@ -51,9 +51,8 @@ def test_sharded_equals_unsharded_on_two_devices():
     assert r["mlp_step_size"] > 1e-4 and r["vvc_step_size"] > 1e-4
     # ... by the same amounts on one and on two devices
     assert r["mlp_step"] <= TOL and r["vvc_step"] <= TOL
-    # a model trained on the mesh, in the closed loop and the DEQ loss on it
+    # a model trained on the mesh, in the closed loop on it (the DEQ step above used it)
     assert r["nn_closed_loop_converged"] and r["nn_closed_loop"] <= TOL
-    assert r["nn_vvc_loss"] <= TOL
 
 
 def test_two_processes_with_jax_distributed():
