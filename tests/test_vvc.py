@@ -397,3 +397,27 @@ def test_default_chunk_size_and_chunk_independence():
         alone = ng.closed_loop("ac", feeder, rule, p[i], q[i])
         assert np.max(np.abs(np.asarray(alone.v) - np.asarray(narrow.v[i]))) <= 1e-14
         assert int(alone.steps) == int(narrow.steps[i])
+
+
+def test_deviation_stats_values_and_one_temporary():
+    """Table 3's statistics against hand counts, and their memory: one temporary the size
+    of `v` (a row's voltages are 383 MB on 1-MVLV-rural; `np.abs(v - 1.0)` held two)."""
+    import tracemalloc
+
+    v = np.ones((400, 250))
+    v[:100], v[100:150] = 1.02, 0.94  # 100 rows 2 % high, 50 rows 6 % low
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        s = ng.deviation_stats(v, thresholds=(0.01, 0.03, 0.05))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # mean |v-1| = (100 * 0.02 + 50 * 0.06) / 400; 150, 50 and 50 of 400 rows above
+    assert s["mean_deviation_pct"] == pytest.approx(100 * (2.0 + 3.0) / 400, rel=1e-12)
+    assert s["pct_above_1"] == pytest.approx(37.5) and s["pct_above_3"] == pytest.approx(12.5)
+    assert s["pct_above_5"] == pytest.approx(12.5)
+    assert peak < 1.5 * v.nbytes, peak / v.nbytes
+    v[3, 7] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ng.deviation_stats(v)

@@ -324,10 +324,8 @@ def _vvc_summary(v: np.ndarray, profile: int) -> dict:
     scenario's highest and lowest voltage, the plotted scenario's profile and the mean
     squared deviation (the whole array is 383 MB a row on the rural MV+LV grid)."""
     # the profile is copied: a view of one row would keep the whole array alive
-    d = v - 1.0
-    np.square(d, out=d)  # in place, as `deviation_stats`: one temporary the size of `v`
     return dict(vmax=v.max(axis=1), vmin=v.min(axis=1), profile=v[profile].copy(),
-                mse=float(np.mean(d)))  # fmt: skip
+                mse=float(np.mean((v - 1) ** 2)))  # fmt: skip
 
 
 def _bands(labels, arrays) -> dict:
