@@ -90,14 +90,19 @@ class Feeder(AbstractFeeder):
         `R[i, j]` is the resistance of the path shared by buses i and j from the slack,
         divided by `base_mva`.
         """
-        t = jnp.asarray(_path_matrix(self.parent_static))
-        return (t * self.r) @ t.T / self.base_mva
+        return self._common_path(self.r)
 
     @property
     def X(self) -> Float[Array, "n n"]:
         """LinDistFlow sensitivity of voltage to reactive net load, p.u. per MVAr."""
-        t = jnp.asarray(_path_matrix(self.parent_static))
-        return (t * self.x) @ t.T / self.base_mva
+        return self._common_path(self.x)
+
+    def _common_path(self, z, rows=None) -> Float[Array, "m m"]:
+        """`T diag(z) T^T / base_mva`: entry `(i, j)` sums the branch values `z` on the path
+        that buses i and j share from the slack. With `rows`, among those buses only (in
+        that order), from their rows of the path matrix: no `(N, N)` array."""
+        t = jnp.asarray(_path_matrix(self.parent_static, rows))
+        return (t * z) @ t.T / self.base_mva
 
     def former_fingerprints(self) -> tuple[str, ...]:
         """0.1.0's fingerprint of the same feeder (its defining arrays' bytes and the slack

@@ -19,7 +19,7 @@ from jaxtyping import Array, Float
 from .._checks import check_pq
 from .._grids.base import AbstractFeeder
 from .._grids.multiphase import MultiphaseFeeder
-from .._grids.radial import Feeder, _path_matrix
+from .._grids.radial import Feeder
 from .multiphase import load_currents
 
 
@@ -173,9 +173,7 @@ def der_x(feeder: AbstractFeeder) -> Float[Array, "d d"]:
 
 
 def _radial_x(feeder: Feeder) -> Float[Array, "d d"]:
-    # `T diag(x) T^T` on the DER rows of the path matrix alone: O(d N) memory, not N x N.
-    t = jnp.asarray(_path_matrix(feeder.parent_static, feeder.der_buses))
-    return (t * feeder.x) @ t.T / feeder.base_mva
+    return feeder._common_path(feeder.x, feeder.der_buses)  # O(d N) memory, not N x N
 
 
 def _multiphase_x(feeder: MultiphaseFeeder) -> Float[Array, "d d"]:
