@@ -19,6 +19,7 @@ so they are identical) and [`neogrid_jax.gather`][] brings results back to each 
 from __future__ import annotations
 
 import functools
+import inspect
 from collections.abc import Callable
 
 import jax
@@ -193,6 +194,141 @@ def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bo
         return jax.lax.map(lambda args: fn(sh, *args), xs, batch_size=chunk)
 
     return sharded_map(local, mesh, *batched, shared=shared)
+
+
+def _concrete_rows(x) -> bool:
+    """`x` is a concrete `(B, ...)` array of this process (numpy, or a fully addressable
+    `jax.Array`), not a tracer."""
+    if isinstance(x, np.ndarray):
+        return x.ndim >= 2
+    return (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer)
+            and x.ndim >= 2 and x.is_fully_addressable)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=8)
+def _device_ops(mesh: Mesh):
+    """Jitted per-device operations on a `(k * m, ...)` batch split over `mesh`'s `k`
+    devices: `put(buf, block, i)` writes each device's share of a block (`r` rows) at
+    its own rows `i * r` (in place: `buf` is donated), and `head(buf, m0)` keeps each
+    device's first `m0` rows."""
+    spec = batch_spec(mesh)
+
+    def put(buf, block, i):
+        return jax.lax.dynamic_update_slice_in_dim(buf, block, i * block.shape[0], 0)
+
+    def head(buf, m0: int):
+        return jax.shard_map(lambda b: b[:m0], mesh=mesh, in_specs=spec, out_specs=spec,
+                             check_vma=False)(buf)  # fmt: skip
+
+    put = jax.shard_map(put, mesh=mesh, in_specs=(spec, spec, PartitionSpec()),
+                        out_specs=spec, check_vma=False)  # fmt: skip
+    return jax.jit(put, donate_argnums=0), jax.jit(head, static_argnums=1)
+
+
+def _block_index(n: int, k: int, m0: int, rows: int, i: int) -> np.ndarray:
+    """The rows of a `(n, ...)` batch in block `i` of `top_level_blocks`: `rows` from
+    each of the `k` devices' shares of `m0` rows, as inside the jitted functions (the
+    batch padded to `k * m0` rows with copies of its last row), past the end of a share
+    copies of the share's last row."""
+    j = np.minimum(i * rows + np.arange(rows), m0 - 1)
+    return np.minimum(np.arange(k)[:, None] * m0 + j, n - 1).reshape(-1)
+
+
+def feeder_rows(cap: int) -> Callable[[dict], int | None]:
+    """`rows_per_device` for [`top_level_blocks`][] of an entry point with arguments
+    `feeder`, `p`, `chunk_size` and `mesh`: [`default_chunk`][] with `cap`, or `None` if
+    `p` does not fit the feeder (the entry point raises its own error)."""
+
+    def rows(arguments) -> int | None:
+        n = getattr(arguments["feeder"], "n_bus", None)
+        if not isinstance(n, int) or arguments["p"].shape[-1] != n:
+            return None
+        return default_chunk(arguments["chunk_size"], n, cap, arguments["mesh"])
+
+    return rows
+
+
+# Chunks per device in one block of `top_level_blocks`: each call of a jitted entry point
+# pays its own set-up (on 1-MVLV-rural, a call of the power flow on one 8-scenario chunk
+# takes about 19 ms against 5.6 ms a chunk inside one call), which a block of this many
+# chunks spreads; the last block's padding costs at most this many chunks.
+BLOCK_CHUNKS = 16
+
+
+def _pow2(n: int) -> int:
+    """The least power of two `>= n` (`n >= 1`)."""
+    return 1 << (n - 1).bit_length()
+
+
+def top_level_blocks(batched: tuple[str, ...], rows_per_device: Callable[[dict], int | None]):
+    """Decorate a jitted batched entry point so that a call from the top level compiles
+    once per block shape, not once per batch size.
+
+    A jitted function of a `(B, N)` batch is one program per `B`: its chunks' loop count
+    is part of it, and on a grid of thousands of buses each new `B` costs tens of seconds
+    of compilation. Called from the top level with concrete arrays (every argument named
+    in `batched` that is not `None` a `(B, ...)` array of this process), the decorated
+    function solves the batch in blocks of `rows` scenarios per device of the mesh, each
+    block one call of the jitted function, the last one padded with copies of its last
+    scenario; `rows` is `rows_per_device(arguments)` (the bound arguments, defaults
+    applied), or a smaller power of two for a smaller batch. The function's
+    `chunk_size` is set to `rows`, so each block is one chunk per device, as inside the
+    jitted function. Every output leaf must carry the batch as its leading axis.
+    Traced calls (inside `jit`, `grad`, `vmap`), one-scenario calls, arrays spread over
+    other processes, meshes with Explicit axes, and `rows_per_device` returning `None`
+    (arguments it cannot read: the jitted function raises its own error) go straight to
+    the jitted function.
+    """
+
+    def decorate(jitted: Callable) -> Callable:
+        sig = inspect.signature(jitted)
+
+        @functools.wraps(jitted)
+        def wrapper(*args, **kwargs):
+            bound = sig.bind(*args, **kwargs)
+            bound.apply_defaults()
+            arguments = bound.arguments
+            xs = {k: arguments[k] for k in batched if arguments[k] is not None}
+            mesh = arguments.get("mesh")
+            if (not xs or not all(_concrete_rows(x) for x in xs.values())
+                    or len({x.shape[0] for x in xs.values()}) != 1
+                    or not (mesh is None or isinstance(mesh, Mesh)) or
+                    (mesh is not None and _is_explicit(mesh))):  # fmt: skip
+                return jitted(*args, **kwargs)
+            mesh = resolve_mesh(mesh)
+            chunk = rows_per_device(arguments)
+            n = next(iter(xs.values())).shape[0]
+            if chunk is None or n == 0:
+                return jitted(*args, **kwargs)
+            k = mesh.size
+            m0 = -(-n // k)  # rows per device, as inside the jitted function
+            # One block of a power of two rows per device for a batch of at most one
+            # chunk, else blocks of `BLOCK_CHUNKS` whole chunks.
+            arguments["chunk_size"] = chunk = min(chunk, _pow2(m0))
+            rows = chunk if m0 <= chunk else chunk * BLOCK_CHUNKS  # per device and block
+            count = -(-m0 // rows)
+            xs = {name: np.asarray(x) for name, x in xs.items()}
+            put, head = _device_ops(mesh)
+            sharding = NamedSharding(mesh, batch_spec(mesh))
+            bufs = treedef = None
+            for i in range(count):  # block i: rows i * rows.. of every device's share
+                index = _block_index(n, k, m0, rows, i)
+                arguments.update({name: x[index] for name, x in xs.items()})
+                leaves, treedef = jax.tree.flatten(jitted(*bound.args, **bound.kwargs))
+                if bufs is None:
+                    if not all(leaf.shape[:1] == (k * rows,) for leaf in leaves):
+                        raise AssertionError("every output needs the batch as its leading axis")
+                    bufs = [jnp.zeros((k * count * rows,) + leaf.shape[1:], leaf.dtype,
+                                      device=sharding) for leaf in leaves]  # fmt: skip
+                # (a model that carries another placement may take the output there)
+                bufs = [put(b, jax.device_put(leaf, sharding), jnp.asarray(i))
+                        for b, leaf in zip(bufs, leaves)]  # fmt: skip
+            out = [head(b, m0) if count * rows != m0 else b for b in bufs]
+            return jax.tree.unflatten(treedef, [_unpad(b, n, mesh) for b in out])
+
+        return wrapper
+
+    return decorate
 
 
 def sharded_mean(fn: Callable, mesh: Mesh, params, *batched):

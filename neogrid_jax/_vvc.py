@@ -46,7 +46,14 @@ from ._rules import (
     project_rule,
     stability_row_sums,
 )
-from ._sharding import chunked, default_chunk, resolve_mesh, sharded_mean
+from ._sharding import (
+    chunked,
+    default_chunk,
+    feeder_rows,
+    resolve_mesh,
+    sharded_mean,
+    top_level_blocks,
+)
 from ._surrogates import der_response
 
 CLOSED_LOOP_SOLVER = Anderson(history=3, rtol=1e-10, atol=1e-12, max_steps=300)
@@ -190,6 +197,7 @@ def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None
     return jax.lax.map(lambda xs: one(*xs), batched, batch_size=min(chunk_size, p.shape[0]))
 
 
+@top_level_blocks(("p", "q", "load_scale"), feeder_rows(256))
 @eqx.filter_jit
 def closed_loop(
     model,

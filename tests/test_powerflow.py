@@ -1,3 +1,4 @@
+import logging
 import warnings
 
 import hypothesis.strategies as st
@@ -78,6 +79,29 @@ def test_chunk_rows_are_the_scenarios_solved_alone(feeder, method):
         np.testing.assert_allclose(np.asarray(batch.angle[k]), np.asarray(alone.angle),
                                    rtol=0, atol=1e-15)  # fmt: skip
         assert int(batch.steps[k]) == int(alone.steps)
+
+
+def test_top_level_batches_share_one_compiled_block(feeder, caplog):
+    """Called with concrete arrays, batches of different sizes beyond one chunk are solved
+    in blocks of one shape: one compilation for both (the jitted function alone compiles
+    once per batch size). Rows the jitted function solves in whole chunks are equal to
+    the bit; its last, shorter chunk (here one row) may round differently (4e-16
+    measured), in as many sweeps."""
+    p, q = internal.sample_loads(feeder, 300, seed=3)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        a = ng.power_flow(feeder, p[:200], q[:200], method="tree", chunk_size=23)
+        b = ng.power_flow(feeder, p, q, method="tree", chunk_size=23)
+    compiles = [r for r in caplog.records if "Compiling jit(power_flow)" in r.getMessage()]
+    assert len(compiles) == 1, [r.getMessage()[:120] for r in compiles]
+    ref = ng.power_flow.__wrapped__(feeder, jnp.asarray(p), jnp.asarray(q), method="tree",
+                                    chunk_size=23)  # fmt: skip
+    whole = 300 // 23 * 23
+    for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_array_equal(np.asarray(x)[:whole], np.asarray(y)[:whole])
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(b.steps), np.asarray(ref.steps))
+    np.testing.assert_array_equal(np.asarray(a.v), np.asarray(ref.v)[:200])
+    assert a.v.shape == (200, feeder.n_bus) and b.steps.shape == (300,)
 
 
 def test_gradient_matches_finite_differences(feeder):

@@ -26,7 +26,7 @@ from .._errors import deprecated
 from .._fixed_point import RESULTS, Picard, ResultCoded, fixed_point, fixed_point_rows
 from .._grids.radial import Feeder
 from .._grids.tree import BlockTree
-from .._sharding import chunked, default_chunk
+from .._sharding import chunked, default_chunk, feeder_rows, top_level_blocks
 from .base import AbstractPowerFlowMap, exact_power_flow, physical_result, power_flow_map
 
 DENSE_MAX_BUSES = 128
@@ -182,6 +182,7 @@ def radial_map(feeder: Feeder, method: str = "auto") -> _RadialDense | _RadialTr
     return _RadialDense(feeder) if kind == "dense" else _RadialTree(feeder)
 
 
+@top_level_blocks(("p", "q"), feeder_rows(128))
 @eqx.filter_jit
 def power_flow(
     feeder: Feeder,
