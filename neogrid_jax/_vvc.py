@@ -234,6 +234,9 @@ def closed_loop(
         feeders of more than 256 buses so that a chunk stays in the CPU caches (65,536
         bus-scenarios, at least 4, per host: `k` CPU devices of this process in the mesh
         each take a `k`-th). The result depends on it only to round-off.
+        Called from the top level with concrete `(B, N)` arrays, the batch runs in
+        blocks of 16 chunks per device, one compiled call each: a new batch size does
+        not compile again.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device).
     - `load_scale`: with `model="ac"` on a feeder with its own load elements (a

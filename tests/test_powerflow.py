@@ -86,22 +86,22 @@ def test_top_level_batches_share_one_compiled_block(feeder, caplog):
     in blocks of one shape: one compilation for both (the jitted function alone compiles
     once per batch size). Rows the jitted function solves in whole chunks are equal to
     the bit; its last, shorter chunk (here one row) may round differently (4e-16
-    measured), in as many sweeps."""
-    p, q = internal.sample_loads(feeder, 300, seed=3)
+    measured with the tree method), in as many sweeps."""
+    p, q = internal.sample_loads(feeder, 100, seed=3)
     with jax.log_compiles(), caplog.at_level(logging.WARNING):
-        a = ng.power_flow(feeder, p[:200], q[:200], method="tree", chunk_size=23)
-        b = ng.power_flow(feeder, p, q, method="tree", chunk_size=23)
+        a = ng.power_flow(feeder, p[:60], q[:60], method="dense", chunk_size=9)
+        b = ng.power_flow(feeder, p, q, method="dense", chunk_size=9)
     compiles = [r for r in caplog.records if "Compiling jit(power_flow)" in r.getMessage()]
     assert len(compiles) == 1, [r.getMessage()[:120] for r in compiles]
-    ref = ng.power_flow.__wrapped__(feeder, jnp.asarray(p), jnp.asarray(q), method="tree",
-                                    chunk_size=23)  # fmt: skip
-    whole = 300 // 23 * 23
+    ref = ng.power_flow.__wrapped__(feeder, jnp.asarray(p), jnp.asarray(q), method="dense",
+                                    chunk_size=9)  # fmt: skip
+    whole = 100 // 9 * 9
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(ref), strict=True):
         np.testing.assert_array_equal(np.asarray(x)[:whole], np.asarray(y)[:whole])
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-15)
     np.testing.assert_array_equal(np.asarray(b.steps), np.asarray(ref.steps))
-    np.testing.assert_array_equal(np.asarray(a.v), np.asarray(ref.v)[:200])
-    assert a.v.shape == (200, feeder.n_bus) and b.steps.shape == (300,)
+    np.testing.assert_array_equal(np.asarray(a.v), np.asarray(ref.v)[:60])
+    assert a.v.shape == (60, feeder.n_bus) and b.steps.shape == (100,)
 
 
 def test_gradient_matches_finite_differences(feeder):

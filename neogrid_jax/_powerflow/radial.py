@@ -213,8 +213,10 @@ def power_flow(
         each take a `k`-th).
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device, [`neogrid_jax.default_mesh`][]). Each scenario stops on its own
-        criterion, so the result does not depend on how the batch (or `chunk_size`) is
-        split.
+        criterion, so the result depends on how the batch (or `chunk_size`) is split
+        only to round-off (a shorter chunk may round differently). Called from the top
+        level with concrete `(B, N)` arrays, the batch runs in blocks of 16 chunks per
+        device, one compiled call each: a new batch size does not compile again.
 
     **Returns:**
 
