@@ -249,9 +249,9 @@ def feeder_rows(cap: int) -> Callable[[dict], int | None]:
 
 
 # Chunks per device in one block of `top_level_blocks`: each call of a jitted entry point
-# pays its own set-up (on 1-MVLV-rural, a call of the power flow on one 8-scenario chunk
-# takes about 19 ms against 5.6 ms a chunk inside one call), which a block of this many
-# chunks spreads; the last block's padding costs at most this many chunks.
+# pays its own set-up (on 1-MVLV-rural, two devices: 18.0 ms for a call of one 4-scenario
+# chunk per device, 6.1 ms a chunk in a call of 16), which a block of this many chunks
+# spreads; the last block's padding costs at most this many chunks.
 BLOCK_CHUNKS = 16
 
 
@@ -268,12 +268,12 @@ def top_level_blocks(batched: tuple[str, ...], rows_per_device: Callable[[dict],
     is part of it, and on a grid of thousands of buses each new `B` costs tens of seconds
     of compilation. Called from the top level with concrete arrays (every argument named
     in `batched` that is not `None` a `(B, ...)` array of this process), the decorated
-    function solves the batch in blocks of `rows` scenarios per device of the mesh, each
-    block one call of the jitted function, the last one padded with copies of its last
-    scenario; `rows` is `rows_per_device(arguments)` (the bound arguments, defaults
-    applied), or a smaller power of two for a smaller batch. The function's
-    `chunk_size` is set to `rows`, so each block is one chunk per device, as inside the
-    jitted function. Every output leaf must carry the batch as its leading axis.
+    function solves the batch in blocks of `BLOCK_CHUNKS` chunks per device of the mesh,
+    each block one call of the jitted function with its `chunk_size` set to the chunk,
+    the last one padded with copies of its last scenario. The chunk is
+    `rows_per_device(arguments)` (the bound arguments, defaults applied); a batch of at
+    most one chunk per device is one block of the least power of two rows that holds
+    it. Every output leaf must carry the batch as its leading axis.
     Traced calls (inside `jit`, `grad`, `vmap`), one-scenario calls, arrays spread over
     other processes, meshes with Explicit axes, and `rows_per_device` returning `None`
     (arguments it cannot read: the jitted function raises its own error) go straight to
@@ -292,8 +292,7 @@ def top_level_blocks(batched: tuple[str, ...], rows_per_device: Callable[[dict],
             mesh = arguments.get("mesh")
             if (not xs or not all(_concrete_rows(x) for x in xs.values())
                     or len({x.shape[0] for x in xs.values()}) != 1
-                    or not (mesh is None or isinstance(mesh, Mesh)) or
-                    (mesh is not None and _is_explicit(mesh))):  # fmt: skip
+                    or (mesh is not None and (not isinstance(mesh, Mesh) or _is_explicit(mesh)))):  # fmt: skip
                 return jitted(*args, **kwargs)
             mesh = resolve_mesh(mesh)
             chunk = rows_per_device(arguments)
@@ -309,7 +308,7 @@ def top_level_blocks(batched: tuple[str, ...], rows_per_device: Callable[[dict],
             count = -(-m0 // rows)
             xs = {name: np.asarray(x) for name, x in xs.items()}
             put, head = _device_ops(mesh)
-            sharding = NamedSharding(mesh, batch_spec(mesh))
+            sharding = batch_sharding(mesh)
             bufs = treedef = None
             for i in range(count):  # block i: rows i * rows.. of every device's share
                 index = _block_index(n, k, m0, rows, i)
