@@ -309,7 +309,9 @@ def test_block_tree_transposed_solve_and_its_gradients():
     """`BlockTree.solve_transpose` against a dense `Y^T` solve on a random tree of 3 x 3
     complex blocks (not symmetric); `solve`'s vector-Jacobian product (the transposed
     solve) against reverse mode through the sweeps, and, with the blocks themselves
-    differentiated, against finite differences."""
+    differentiated, against finite differences. The tree is small, so its sweeps are one
+    `scan` over padded levels (rolled); the levels written out one by one (unrolled) give
+    the same solves."""
     rng = np.random.default_rng(0)
     n, k = 40, 3
     parent = np.array([-1] + [int(rng.integers(0, i)) for i in range(1, n)])
@@ -332,12 +334,17 @@ def test_block_tree_transposed_solve_and_its_gradients():
             y[b * k : (b + 1) * k, a * k : (a + 1) * k] = up[b]
             y[a * k : (a + 1) * k, b * k : (b + 1) * k] = low[b]
     r, g = cplx(n, k), cplx(n, k)
-    solve, sweeps, solve_t = (jax.jit(lambda x, f=f: f(x))  # compiled, not op by op
-                              for f in (tree.solve, tree._sweeps, tree.solve_transpose))  # fmt: skip
-    assert np.max(np.abs(np.asarray(solve(jnp.asarray(r))).ravel()
-                         - np.linalg.solve(y, r.ravel()))) <= 1e-12  # fmt: skip
-    assert np.max(np.abs(np.asarray(solve_t(jnp.asarray(g))).ravel()
-                         - np.linalg.solve(y.T, g.ravel()))) <= 1e-12  # fmt: skip
+    unrolled = internal.BlockTree(jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par,
+                                  ptr, rolled=False)  # fmt: skip
+    assert tree.rolled and not unrolled.rolled
+    assert tree.dinv.shape == (len(ptr) - 1, np.diff(ptr).max(), k, k)  # levels x widest
+    for t in (unrolled, tree):  # the default (rolled) last: the reverse passes below use it
+        solve, sweeps, solve_t = (jax.jit(lambda x, f=f: f(x))  # compiled, not op by op
+                                  for f in (t.solve, t._sweeps, t.solve_transpose))  # fmt: skip
+        assert np.max(np.abs(np.asarray(solve(jnp.asarray(r))).ravel()
+                             - np.linalg.solve(y, r.ravel()))) <= 1e-12  # fmt: skip
+        assert np.max(np.abs(np.asarray(solve_t(jnp.asarray(g))).ravel()
+                             - np.linalg.solve(y.T, g.ravel()))) <= 1e-12  # fmt: skip
     _, vjp = jax.vjp(solve, jnp.asarray(r))
     _, vjp_sweeps = jax.vjp(sweeps, jnp.asarray(r))
     assert float(jnp.max(jnp.abs(vjp(jnp.asarray(g))[0] - vjp_sweeps(jnp.asarray(g))[0]))) <= 1e-12

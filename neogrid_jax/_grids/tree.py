@@ -62,6 +62,10 @@ def levels(parent: Sequence[int]) -> tuple[list[int], list[int]]:
     return order, ptr
 
 
+# Trees of at most this many blocks solve in the rolled layout by default (`BlockTree`).
+ROLLED_MAX_BLOCKS = 1024
+
+
 def _bmv(a, x):
     """Batched small matrix-vector products `a[b] @ x[b]`, as a fused multiply-add (XLA's
     batched dot is slow for 1 x 1 to 9 x 9 blocks on CPU)."""
@@ -76,25 +80,52 @@ class BlockTree(eqx.Module):
     once, from the leaves to the roots; `solve` is a forward and a backward sweep, one
     batched step per depth level; `matvec` is `Y x` from the unfactored blocks.
 
+    The steps per level are either written out one after another (unrolled: the fewest
+    operations, for wide trees such as whole-grid feeders) or one `jax.lax.scan` over the
+    levels, each level padded to the widest (rolled: one compiled step whatever the depth,
+    so a deep tree compiles in a fraction of the time, but each solve takes about 1.5x
+    as long). By default a tree of at most `ROLLED_MAX_BLOCKS` blocks is rolled where the
+    padding at most quadruples them: compiling is what such a tree costs (IEEE 33 as a
+    tree: 2.1 s against 5.7 s, 8.5 against 5.5 ms for 256 scenarios); a whole-grid feeder
+    stays unrolled, for its sweeps' speed.
+
     **Arguments:**
 
     - `diag`, `up`, `low`: `(nb, k, k)` blocks.
     - `parent`: each block's parent block (`-1` for a root), breadth-first order.
     - `levels`: the offsets of each depth level in that order.
+    - `rolled`: `True`, `False`, or `None` (the default: rolled for at most
+        `ROLLED_MAX_BLOCKS` blocks whose padded levels hold at most 4 times as many).
     """
 
-    dinv: Complex[Array, "b k k"]  # inverse pivots
-    mult: Complex[Array, "b k k"]  # low[b] @ dinv[b]
+    dinv: Complex[Array, "..."]  # inverse pivots: (b, k, k), or (levels, width, k, k) rolled
+    mult: Complex[Array, "..."]  # low[b] @ dinv[b], laid out as `dinv`
     up: Complex[Array, "b k k"]
     diag: Complex[Array, "b k k"]
     low: Complex[Array, "b k k"]
+    up_rolled: Complex[Array, "d w k k"] | None  # `up` in the rolled layout (None unrolled)
     parent_local: tuple = eqx.field(static=True)  # per level: each block's parent in the last
     levels: tuple = eqx.field(static=True)
+    rolled: bool = eqx.field(static=True)
 
-    def __init__(self, diag, up, low, parent, levels):
+    def __init__(self, diag, up, low, parent, levels, rolled: bool | None = None):
         parent = np.asarray(parent)
         local = [np.asarray(parent[levels[d] : levels[d + 1]] - levels[d - 1])
                  for d in range(1, len(levels) - 1)]  # fmt: skip
+        self.parent_local = tuple(tuple(int(x) for x in pl) for pl in local)
+        self.levels = tuple(int(x) for x in levels)
+        widths = np.diff(self.levels)
+        if rolled is None:
+            nb = int(widths.sum())
+            rolled = nb <= ROLLED_MAX_BLOCKS and widths.size * int(widths.max()) <= 4 * nb
+        self.rolled = bool(rolled)
+        self.up, self.diag, self.low = up, diag, low
+        self.up_rolled = None
+        if self.rolled:
+            zero = jnp.zeros(up.shape[-2:], up.dtype)
+            self.up_rolled = self._padded(up, zero)
+            self.dinv, self.mult = self._factor_rolled()
+            return
         blocks = [diag[levels[k] : levels[k + 1]] for k in range(len(levels) - 1)]
         dinvs, mults = [None] * len(blocks), [None] * len(blocks)
         for k in reversed(range(len(blocks))):
@@ -107,9 +138,81 @@ class BlockTree(eqx.Module):
                     schur, local[k - 1], num_segments=levels[k] - levels[k - 1]
                 )
         self.dinv, self.mult = jnp.concatenate(dinvs), jnp.concatenate(mults)
-        self.up, self.diag, self.low = up, diag, low
-        self.parent_local = tuple(tuple(int(x) for x in pl) for pl in local)
-        self.levels = tuple(int(x) for x in levels)
+
+    # The rolled layout: level `d`'s blocks in slots `0..width_d - 1` of a row of `width`
+    # slots; the rest are padding (an identity pivot, zero off-diagonal blocks), whose
+    # parent is the extra slot `width` that every step drops.
+
+    def _layout(self):
+        """`(slots, parent_slot, flat)`: the block in each `(level, slot)` (`nb` for
+        padding), each slot's parent slot in the level above (`width` for roots and
+        padding), and each block's index in the flattened `(levels * width)` layout."""
+        lv = np.asarray(self.levels)
+        widths = np.diff(lv)
+        width, nb = int(widths.max()), int(lv[-1])
+        slots = np.full((widths.size, width), nb, dtype=np.int64)
+        pslot = np.full((widths.size, width), width, dtype=np.int64)
+        for d, w in enumerate(widths):
+            slots[d, :w] = np.arange(lv[d], lv[d + 1])
+            if d > 0:
+                pslot[d, :w] = self.parent_local[d - 1]
+        flat = np.concatenate([d * width + np.arange(w) for d, w in enumerate(widths)])
+        return slots, pslot, flat
+
+    def _padded(self, blocks, fill):
+        """`(nb, ...)` blocks in the rolled layout, padding slots `fill`."""
+        slots = self._layout()[0]
+        return jnp.concatenate([blocks, fill[None].astype(blocks.dtype)])[slots]
+
+    def _unpadded(self, x):
+        """The rolled layout's `(levels, width, ...)` back to `(nb, ...)`."""
+        return x.reshape(-1, *x.shape[2:])[self._layout()[2]]
+
+    def _factor_rolled(self):
+        k = self.diag.shape[-1]
+        _, pslot, _ = self._layout()
+        width = pslot.shape[1]
+        eye, zero = jnp.eye(k, dtype=self.diag.dtype), jnp.zeros((k, k), self.diag.dtype)
+        diag, low, up = self._padded(self.diag, eye), self._padded(self.low, zero), self.up_rolled
+
+        def level(schur, xs):  # from the leaves: one level's pivots, and its parents' Schur
+            d, u, lo, ps = xs
+            dinv = jnp.linalg.inv(d - schur)
+            mult = jnp.einsum("bij,bjk->bik", lo, dinv)
+            up_schur = jax.ops.segment_sum(jnp.einsum("bij,bjk->bik", mult, u), ps,
+                                           num_segments=width + 1)[:width]  # fmt: skip
+            return up_schur, (dinv, mult)
+
+        init = jnp.zeros((width, k, k), self.diag.dtype)
+        _, (dinv, mult) = jax.lax.scan(level, init, (diag, up, low, jnp.asarray(pslot)),
+                                       reverse=True)  # fmt: skip
+        return dinv, mult
+
+    def _rolled_sweeps(self, rb, first, down, outer, across):
+        """Both sweeps in the rolled layout (blocks `(levels, width, k, k)`, `None` for the
+        identity): from the leaves, `w = first (b - sum over the children of down_c w_c)`;
+        then from the roots, `x = outer (w - across x_parent)`."""
+        _, pslot, _ = self._layout()
+        width, k = pslot.shape[1], rb.shape[-1]
+        ps = jnp.asarray(pslot)
+        b = self._padded(rb, jnp.zeros(k, rb.dtype))
+        apply = lambda a, x: x if a is None else _bmv(a, x)  # noqa: E731
+
+        def leaves(acc, xs):
+            bd, f, dn, p = xs
+            w = apply(f, bd - acc)
+            return jax.ops.segment_sum(_bmv(dn, w), p, num_segments=width + 1)[:width], w
+
+        def roots(x_par, xs):
+            w, o, ac, p = xs
+            ext = jnp.concatenate([x_par, jnp.zeros((1, k), x_par.dtype)])
+            x = apply(o, w - _bmv(ac, ext[p]))
+            return x, x
+
+        zero = jnp.zeros((width, k), rb.dtype)
+        _, w = jax.lax.scan(leaves, zero, (b, first, down, ps), reverse=True)
+        _, x = jax.lax.scan(roots, zero, (w, outer, across, ps))
+        return self._unpadded(x)
 
     def _parents(self) -> np.ndarray:
         lv = self.levels
@@ -134,6 +237,8 @@ class BlockTree(eqx.Module):
         return _solve((self, rb))
 
     def _sweeps(self, rb):
+        if self.rolled:
+            return self._rolled_sweeps(rb, None, self.mult, self.dinv, self.up_rolled)
         lv = self.levels
         blocks = [rb[lv[k] : lv[k + 1]] for k in range(len(lv) - 1)]
         for k in reversed(range(1, len(blocks))):
@@ -156,8 +261,10 @@ class BlockTree(eqx.Module):
         `Y^T = (P U)^T L^T`: a sweep from the leaves to the roots with `dinv^T` and `up^T`,
         then one from the roots to the leaves with `mult^T`.
         """
-        lv = self.levels
         t = lambda a: jnp.swapaxes(a, -1, -2)  # noqa: E731
+        if self.rolled:
+            return self._rolled_sweeps(rb, t(self.dinv), t(self.up_rolled), None, t(self.mult))
+        lv = self.levels
         blocks = [rb[lv[k] : lv[k + 1]] for k in range(len(lv) - 1)]
         ws = [None] * len(blocks)
         for k in reversed(range(len(blocks))):
