@@ -47,6 +47,8 @@ def main():
     out["chunks"] = {name: [default_chunk(None, n, 256, mesh) for n in (5478, 10452, 32)]
                      for name, mesh in (("one", one), ("two", two), ("default", None))}  # fmt: skip
     feeder = ng.ieee33()
+    # the packaged feeders' data ships with the package: building one imports no pandapower
+    out["pandapower_after_ieee33"] = "pandapower" in sys.modules
     p, q = internal.sample_loads(feeder, 301, seed=3)
     # The tree method on a shallow tree of as many buses (3 levels, not IEEE 33's 17): the
     # sharding is the same, and the sweeps compile in a fraction of the time.

@@ -17,6 +17,31 @@ def test_ieee33_defaults():
     assert np.asarray(alt.der_buses).tolist() == [3, 7, 11, 15, 17, 21, 24, 31]
 
 
+@pytest.mark.parametrize("name", ["ieee33", "cigre-mv", "cigre-lv"])
+def test_packaged_networks_are_pandapowers_own(name, tmp_path):
+    """The feeder data that ships with the package (read without importing pandapower) is
+    pandapower's own network, imported from its constructor now, to the bit; and
+    `write_packaged_networks` writes those files."""
+    pdp = internal.pandapower
+    stored, live = pdp._packaged(name), pdp.pandapower_packaged(name)
+    assert stored.bus_map == live.bus_map
+    assert stored.fields.keys() == live.fields.keys()
+    for key, value in live.fields.items():
+        if isinstance(value, np.ndarray):
+            assert stored.fields[key].dtype == value.dtype, key
+            np.testing.assert_array_equal(stored.fields[key], value, err_msg=key)
+        else:
+            assert stored.fields[key] == (tuple(value) if key == "bus_names" else value), key
+    paths = pdp.write_packaged_networks(tmp_path)
+    for path in paths:
+        (meta, arrays), (meta0, arrays0) = (internal.read_npz(f, "network")
+                                            for f in (path, pdp.PACKAGED_NETWORKS / path.name))  # fmt: skip
+        del meta["source"], meta0["source"]  # the pandapower releases that wrote them
+        assert meta == meta0 and arrays.keys() == arrays0.keys()
+        for key in arrays:
+            np.testing.assert_array_equal(arrays[key], arrays0[key], err_msg=key)
+
+
 def test_lindistflow_sensitivities_three_bus():
     # slack - 0 - 1, and 2 hanging from 0
     f = ng.radial_feeder(

@@ -34,6 +34,7 @@ def test_sharded_equals_unsharded_on_two_devices():
     r = _two_device_run()
     assert r["devices"] == 2 and r["default_mesh_size"] == 2
     assert r["pandapower_at_import"] is False  # `import neogrid_jax` leaves pandapower out
+    assert r["pandapower_after_ieee33"] is False  # and so does `ng.ieee33()`
     # each of the host's two CPU devices takes half its chunk budget; one device all of it
     assert r["chunks"] == {"one": [8, 4, 256], "two": [4, 2, 256], "default": [4, 2, 256]}
     for method in ("dense", "tree"):  # power flow

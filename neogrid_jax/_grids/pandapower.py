@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from .._checks import check_positive
-from .._io import atomic_write_bytes, atomic_write_text
+from .._io import atomic_savez, atomic_write_bytes, atomic_write_text, read_npz
 from .._profiles import STEP_SECONDS, Profiles
 from .radial import IEEE33_Q_HAT, IEEE33_Q_MAX, IEEE33_Q_MIN, Feeder, _make_feeder, radial_parents
 
@@ -274,27 +274,56 @@ def _feeder(imp: _PandapowerImport, name: str, *, der_buses, q_min, q_max, q_hat
                         q_min=q_min, q_max=q_max, q_hat=q_hat)  # fmt: skip
 
 
-# The packaged networks' pandapower constructors. Building one takes up to a second (IEEE 33
-# parses a JSON file), so each is read once per process (`_packaged`).
+# The packaged networks' pandapower constructors. Building one imports pandapower (about
+# 3.5 s) and parses its case file, so their feeder data ships with the package
+# (`networks/<name>.npz`, written by `write_packaged_networks` from these constructors; the
+# tests check it against them to the bit) and is read once per process (`_packaged`).
 _PACKAGED = {"ieee33": lambda pn: pn.case33bw(),
              "cigre-mv": lambda pn: pn.create_cigre_network_mv(with_der=False),
              "cigre-lv": lambda pn: pn.create_cigre_network_lv()}  # fmt: skip
+PACKAGED_NETWORKS = Path(__file__).resolve().parents[1] / "networks"
 
 
-@functools.cache
-def _packaged(name: str) -> _PandapowerImport:
-    """The packaged network `name` as feeder data, read once per process; every caller
-    shares it, so its arrays are read-only."""
+def pandapower_packaged(name: str) -> _PandapowerImport:
+    """The packaged network `name` imported from pandapower's own constructor now."""
     import pandapower.networks as pn
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         net = _PACKAGED[name](pn)
-    imp = _import_pandapower(net)
-    for value in imp.fields.values():
-        if isinstance(value, np.ndarray):
-            value.setflags(write=False)
-    return imp._replace(fields=dict(imp.fields, bus_names=tuple(imp.fields["bus_names"])))
+    return _import_pandapower(net)
+
+
+def write_packaged_networks(folder: str | os.PathLike = PACKAGED_NETWORKS) -> list[Path]:
+    """Write the packaged networks' feeder data (`<name>.npz`, atomically) from
+    pandapower's constructors, to refresh them after a pandapower release changes one."""
+    import pandapower
+
+    paths = []
+    for name in _PACKAGED:
+        imp = pandapower_packaged(name)
+        arrays = {k: v for k, v in imp.fields.items() if isinstance(v, np.ndarray)}
+        scalars = {k: v for k, v in imp.fields.items() if k not in arrays}
+        scalars["bus_names"] = list(scalars["bus_names"])
+        meta = dict(network=name, source=f"pandapower {pandapower.__version__}", fields=scalars)
+        keys = np.asarray(list(imp.bus_map), dtype=np.int64)
+        values = np.asarray([imp.bus_map[k] for k in imp.bus_map], dtype=np.int64)
+        paths.append(atomic_savez(Path(folder) / f"{name}.npz", meta, **arrays,
+                                  bus_map_keys=keys, bus_map_values=values))  # fmt: skip
+    return paths
+
+
+@functools.cache
+def _packaged(name: str) -> _PandapowerImport:
+    """The packaged network `name` as feeder data, read once per process from the file
+    that ships with the package; every caller shares it, so its arrays are read-only."""
+    meta, arrays = read_npz(PACKAGED_NETWORKS / f"{name}.npz", f"packaged network {name!r}")
+    keys, values = arrays.pop("bus_map_keys"), arrays.pop("bus_map_values")
+    for value in arrays.values():
+        value.setflags(write=False)
+    fields = dict(meta["fields"], **arrays)
+    fields["bus_names"] = tuple(fields["bus_names"])
+    return _PandapowerImport(fields, dict(zip(keys.tolist(), values.tolist())))
 
 
 def ieee33(
