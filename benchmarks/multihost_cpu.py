@@ -6,7 +6,9 @@ two-device global mesh, and runs the sharded power flow and dataset generation o
 docs/parallel.md on the same seeded scenarios, and a SimBench year (35,136 quarter-hours)
 through the exact AC closed loop with the IEEE 1547 default rule, its time axis sharded
 over the mesh (each process solves half of the year). It then gathers the results and
-compares them with a single-process run.
+compares them with a single-process run. The parent reads the SimBench grid and its year
+once (simbench's CSV files take seconds) and hands them to the workers in an `.npz`; its
+own single-process reference uses the grid as `ng.simbench` returns it.
 
     python benchmarks/multihost_cpu.py [--code 1-LV-rural1--2-sw]
 """
@@ -24,8 +26,8 @@ N_SCENARIOS = 200
 YEAR_CODE = "1-LV-rural1--2-sw"
 
 
-def year_voltages(code: str, mesh=None):
-    """The year of `code` through the exact closed loop (default rule), the time axis over
+def year_voltages(feeder, p, q, mesh=None):
+    """The year `(p, q)` through the exact closed loop (default rule), the time axis over
     `mesh`: `(v at every step and bus, seconds)`, `v` gathered to every process."""
     import time
 
@@ -33,15 +35,46 @@ def year_voltages(code: str, mesh=None):
 
     import neogrid_jax as ng
 
-    feeder, year = ng.simbench(code)
     rule = ng.ieee1547_default(feeder)
     t0 = time.perf_counter()
-    sol = ng.closed_loop("ac", feeder, rule, year.p, year.q, mesh=mesh)
+    sol = ng.closed_loop("ac", feeder, rule, p, q, mesh=mesh)
     v = np.asarray(ng.gather(sol.v))
     return v, time.perf_counter() - t0
 
 
-def worker(process_id: int, port: int, out_path: str, code: str) -> None:
+def write_case(path: str, feeder, year) -> None:
+    """A feeder and its year's `(p, q)` in one `.npz` (array fields as arrays, the static
+    ones in the JSON metadata), for [`read_case`][]."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from neogrid_jax.internal import atomic_savez
+
+    fields = {f.name: getattr(feeder, f.name) for f in dataclasses.fields(feeder)}
+    arrays = {f"feeder_{k}": np.asarray(v) for k, v in fields.items() if isinstance(v, jax.Array)}
+    static = {k: v for k, v in fields.items() if f"feeder_{k}" not in arrays}
+    atomic_savez(path, dict(kind=type(feeder).__name__, static=static), **arrays,
+                 p=np.asarray(year.p), q=np.asarray(year.q))  # fmt: skip
+
+
+def read_case(path: str):
+    """`(feeder, p, q)` from [`write_case`][]'s file."""
+    import jax.numpy as jnp
+
+    from neogrid_jax._grids.base import FEEDER_KINDS
+    from neogrid_jax.internal import read_npz
+
+    meta, arrays = read_npz(path, "case")
+    tuples = lambda v: tuple(map(tuples, v)) if isinstance(v, list) else v  # noqa: E731
+    fields = {k: tuples(v) for k, v in meta["static"].items()}
+    fields.update({k[len("feeder_"):]: jnp.asarray(v) for k, v in arrays.items()
+                   if k.startswith("feeder_")})  # fmt: skip
+    return FEEDER_KINDS[meta["kind"]](**fields), arrays["p"], arrays["q"]
+
+
+def worker(process_id: int, port: int, out_path: str, case: str) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
@@ -59,7 +92,7 @@ def worker(process_id: int, port: int, out_path: str, code: str) -> None:
     sol = ng.power_flow(feeder, p, q, mesh=mesh)
     v = ng.gather(sol.v)
     data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
-    year_v, year_s = year_voltages(code, mesh)
+    year_v, year_s = year_voltages(*read_case(case), mesh)
     meta = dict(process=jax.process_index(), processes=jax.process_count(),
                 devices=jax.device_count(), local_devices=jax.local_device_count(),
                 fully_addressable=bool(sol.v.is_fully_addressable), year_s=year_s)  # fmt: skip
@@ -77,11 +110,18 @@ def main() -> None:
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
     tmp = tempfile.mkdtemp(prefix="neogrid-multihost-")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import neogrid_jax as ng
+
+    feeder_year, case = ng.simbench(code), os.path.join(tmp, "case.npz")
+    write_case(case, *feeder_year)
     paths = [os.path.join(tmp, f"worker{i}.npz") for i in range(2)]
     logs = [open(os.path.join(tmp, f"worker{i}.log"), "w") for i in range(2)]
     procs = [
         subprocess.Popen(
-            [sys.executable, __file__, "--worker", str(i), str(port), paths[i], code],
+            [sys.executable, __file__, "--worker", str(i), str(port), paths[i], case],
             env=env,
             stdout=logs[i],
             stderr=subprocess.STDOUT,
@@ -101,19 +141,15 @@ def main() -> None:
         results.append(dict(meta, **arrays))
     shutil.rmtree(tmp)  # both workers finished: their results are read
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    import neogrid_jax as ng
     from neogrid_jax import internal
 
     feeder = ng.ieee33()
     p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     ref = np.asarray(ng.power_flow(feeder, p, q).v)
     ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
-    ref_year, year_s = year_voltages(code)
+    ref_year, year_s = year_voltages(feeder_year[0], feeder_year[1].p, feeder_year[1].q)
     for r in results:
         dv = np.max(np.abs(np.asarray(r["v"]) - ref))
         dd = np.max(np.abs(np.asarray(r["dataset_v"]) - ref_data))
