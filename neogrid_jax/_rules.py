@@ -234,24 +234,25 @@ def project_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1) ->
 
     `ValueError` for a rule of another size or `eps` outside [0, 1).
     """
-    # The checks run first; the projection itself is one jitted computation.
+    # The checks run first; then the feeder's row sums (one jitted computation per feeder,
+    # shared with `check_rule`), and the projection, jitted per number of DERs only.
     if not isinstance(rule, VoltVarRule):
         raise ValueError(f"`rule` must be a VoltVarRule, got {type(rule).__name__}.")
     if rule.n_der != feeder.n_der:
         raise ValueError(f"The rule has {rule.n_der} DERs but the feeder has {feeder.n_der}.")
     if not (0.0 <= eps < 1.0):
         raise ValueError(f"`eps` must lie in [0, 1), got {eps}.")
-    return _project_rule(rule, feeder, float(eps))
+    return _project_rule(rule, feeder.q_hat, stability_row_sums(feeder), float(eps))
 
 
 @eqx.filter_jit
-def _project_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float) -> VoltVarRule:
+def _project_rule(rule: VoltVarRule, q_hat, row_sums, eps: float) -> VoltVarRule:
     v_ref = jnp.clip(rule.v_ref, *V_REF_BOUNDS)
-    c = (1.0 - eps) / stability_row_sums(feeder)
+    c = (1.0 - eps) / row_sums
     x = jnp.stack([rule.delta, rule.sigma, rule.q_bar], axis=1)
-    y = _project_polytope(x, feeder.q_hat, c)
+    y = _project_polytope(x, q_hat, c)
     delta, sigma = _project_delta_sigma(y[:, 0], y[:, 1])
-    q_bar = jnp.clip(y[:, 2], 0.0, feeder.q_hat)
+    q_bar = jnp.clip(y[:, 2], 0.0, q_hat)
     q_bar = jnp.minimum(q_bar, c * (sigma - delta))
     return VoltVarRule(v_ref, delta, sigma, q_bar)
 
