@@ -136,7 +136,9 @@ def test_gradients_match_finite_differences(ieee13, method):
     # on both methods (the tree's adjoint runs through its block LU).
     n, d = ieee13.n_port, ieee13.n_der
     w = jnp.linspace(0.5, 1.5, ieee13.n_node)
-    x0 = dict(scale=jnp.full(ieee13.n_load, 1.1), der_q=jnp.zeros(d).at[3].set(0.05),
+    # strongly typed inputs (not weak like `jnp.full(n, 1.1)`), as the differences' shifted
+    # points are: one compilation of `loss` serves every evaluation
+    x0 = dict(scale=jnp.full(ieee13.n_load, 1.1, jnp.float64), der_q=jnp.zeros(d).at[3].set(0.05),
               net_p=jnp.zeros(n).at[20].set(0.02), net_q=jnp.zeros(n).at[30].set(-0.01))  # fmt: skip
 
     @jax.jit
