@@ -300,17 +300,18 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
     # The same grid as a utility brings it: the network saved by pandapower.to_json and
     # its year as a profile table give the job the same feeder and year, to the bit (the
     # whole job on both, tables compared: `python benchmarks/field_check.py --only
-    # roundtrip`).
+    # roundtrip`). The table is Parquet: the year as CSV takes 8.8 s to write and read
+    # against 2.4 s, and test_profiles.py checks CSV tables to the bit.
     import pandapower as pp
     import simbench as sb
 
     net = internal.simbench_net("1-LV-rural1--2-sw")
     absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
     pp.to_json(net, str(tmp_path / "net.json"))
-    ng.save_profile_table(absolute, tmp_path / "year.csv", start="2016-01-01T00:00",
+    ng.save_profile_table(absolute, tmp_path / "year.parquet", start="2016-01-01T00:00",
                           step_seconds=900)  # fmt: skip
     mine = internal.spec.resolve_target(f"pandapower:{tmp_path / 'net.json'}",
-                                        tmp_path / "year.csv")  # fmt: skip
+                                        tmp_path / "year.parquet")  # fmt: skip
     theirs = internal.spec.resolve_target("simbench:1-LV-rural1--2-sw")
     assert mine.recipe == theirs.recipe == "year"
     for a, b in zip(jax.tree.leaves(mine.feeder), jax.tree.leaves(theirs.feeder)):
