@@ -83,7 +83,7 @@ class BlockTree(eqx.Module):
     The steps per level are either written out one after another (unrolled: the fewest
     operations, for wide trees such as whole-grid feeders) or one `jax.lax.scan` over the
     levels, each level padded to the widest (rolled: one compiled step whatever the depth,
-    so a deep tree compiles in a fraction of the time, but each solve takes about 1.5x
+    so a deep tree compiles in a fraction of the time, but each solve takes 1.3x-2.1x
     as long). By default a tree of at most `ROLLED_MAX_BLOCKS` blocks is rolled where the
     padding at most quadruples them: compiling is what such a tree costs (IEEE 33 as a
     tree: 2.1 s against 5.7 s, 8.5 against 5.5 ms for 256 scenarios); a whole-grid feeder
