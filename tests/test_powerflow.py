@@ -337,6 +337,9 @@ def test_block_tree_transposed_solve_and_its_gradients():
     unrolled = internal.BlockTree(jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par,
                                   ptr, rolled=False)  # fmt: skip
     assert tree.rolled and not unrolled.rolled
+    with pytest.raises(ValueError, match="`rolled` must be"):
+        internal.BlockTree(jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par, ptr,
+                           rolled="yes")  # fmt: skip
     assert tree.dinv.shape == (len(ptr) - 1, np.diff(ptr).max(), k, k)  # levels x widest
     for t in (unrolled, tree):  # the default (rolled) last: the reverse passes below use it
         solve, sweeps, solve_t = (jax.jit(lambda x, f=f: f(x))  # compiled, not op by op

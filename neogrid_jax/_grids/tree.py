@@ -115,6 +115,8 @@ class BlockTree(eqx.Module):
         self.parent_local = tuple(tuple(int(x) for x in pl) for pl in local)
         self.levels = tuple(int(x) for x in levels)
         widths = np.diff(self.levels)
+        if rolled not in (None, True, False):
+            raise ValueError(f"`rolled` must be True, False or None, got {rolled!r}.")
         if rolled is None:
             nb = int(widths.sum())
             rolled = nb <= ROLLED_MAX_BLOCKS and widths.size * int(widths.max()) <= 4 * nb
