@@ -45,33 +45,28 @@ def year_voltages(feeder, p, q, mesh=None):
 def write_case(path: str, feeder, year) -> None:
     """A feeder and its year's `(p, q)` in one `.npz` (array fields as arrays, the static
     ones in the JSON metadata), for [`read_case`][]."""
-    import dataclasses
-
-    import jax
     import numpy as np
 
+    from neogrid_jax._grids.base import feeder_fields
     from neogrid_jax.internal import atomic_savez
 
-    fields = {f.name: getattr(feeder, f.name) for f in dataclasses.fields(feeder)}
-    arrays = {f"feeder_{k}": np.asarray(v) for k, v in fields.items() if isinstance(v, jax.Array)}
+    kind, fields = feeder_fields(feeder)
+    arrays = {f"feeder_{k}": v for k, v in fields.items() if isinstance(v, np.ndarray)}
     static = {k: v for k, v in fields.items() if f"feeder_{k}" not in arrays}
-    atomic_savez(path, dict(kind=type(feeder).__name__, static=static), **arrays,
-                 p=np.asarray(year.p), q=np.asarray(year.q))  # fmt: skip
+    atomic_savez(path, dict(kind=kind, static=static), **arrays, p=np.asarray(year.p),
+                 q=np.asarray(year.q))  # fmt: skip
 
 
 def read_case(path: str):
     """`(feeder, p, q)` from [`write_case`][]'s file."""
-    import jax.numpy as jnp
-
-    from neogrid_jax._grids.base import FEEDER_KINDS
+    from neogrid_jax._grids.base import feeder_from_fields
     from neogrid_jax.internal import read_npz
 
     meta, arrays = read_npz(path, "case")
     tuples = lambda v: tuple(map(tuples, v)) if isinstance(v, list) else v  # noqa: E731
     fields = {k: tuples(v) for k, v in meta["static"].items()}
-    fields.update({k[len("feeder_"):]: jnp.asarray(v) for k, v in arrays.items()
-                   if k.startswith("feeder_")})  # fmt: skip
-    return FEEDER_KINDS[meta["kind"]](**fields), arrays["p"], arrays["q"]
+    fields.update({k[len("feeder_") :]: v for k, v in arrays.items() if k.startswith("feeder_")})
+    return feeder_from_fields(meta["kind"], fields), arrays["p"], arrays["q"]
 
 
 def worker(process_id: int, port: int, out_path: str, case: str) -> None:

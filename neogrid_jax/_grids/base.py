@@ -11,13 +11,31 @@ does for its operators. A new kind of feeder is a new module that subclasses
 """
 
 import abc
+import dataclasses
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._io import fields_digest
 
 FEEDER_KINDS: dict[str, type] = {}  # class name -> class, for rebuilding a feeder from its fields
+
+
+def feeder_fields(feeder) -> tuple[str, dict]:
+    """`(kind, fields)`: a feeder's class name and its fields, arrays as numpy (to hand
+    to another process; [`feeder_from_fields`][] rebuilds it)."""
+    fields = {f.name: getattr(feeder, f.name) for f in dataclasses.fields(feeder)}
+    return type(feeder).__name__, {k: np.asarray(v) if isinstance(v, jax.Array) else v
+                                   for k, v in fields.items()}  # fmt: skip
+
+
+def feeder_from_fields(kind: str, fields: dict):
+    """The feeder of [`feeder_fields`][]'s `(kind, fields)`, arrays back on the device."""
+    fields = {k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in fields.items()}
+    return FEEDER_KINDS[kind](**fields)  # the feeder's own class, by name
 
 
 class AbstractFeeder(eqx.Module):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
-import dataclasses
 import multiprocessing as mp
 import tempfile
 
@@ -13,7 +12,7 @@ import numpy as np
 
 from .._checks import check_pq
 from .._errors import VVOError, renamed
-from .._grids.base import FEEDER_KINDS, AbstractFeeder
+from .._grids.base import AbstractFeeder, feeder_fields, feeder_from_fields
 from .._highs import silence_highs_banner
 from .._metrics import Table, deviation_table
 from .._powerflow.base import exact_power_flow
@@ -42,14 +41,11 @@ class _BatchSolver:
 _worker_solver: _BatchSolver | None = None  # the solver of a worker process (see below)
 
 
-def _worker_init(kind: str, feeder_fields: dict, model_path: str | None, options: dict) -> None:
+def _worker_init(kind: str, fields: dict, model_path: str | None, options: dict) -> None:
     global _worker_solver
     jax.config.update("jax_enable_x64", True)
     silence_highs_banner()
-    fields = {
-        k: jnp.asarray(v) if isinstance(v, np.ndarray) else v for k, v in feeder_fields.items()
-    }
-    feeder = FEEDER_KINDS[kind](**fields)  # the feeder's own class, by name
+    feeder = feeder_from_fields(kind, fields)
     model = "ac" if model_path is None else load_model(model_path)
     _worker_solver = _BatchSolver(model, feeder, options)
 
@@ -126,9 +122,7 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
                 raise VVOError(f"Scenario {k}: {e}") from e
             bar.update()
     else:
-        kind = type(feeder).__name__
-        fields = {f.name: getattr(feeder, f.name) for f in dataclasses.fields(feeder)}
-        fields = {k: np.asarray(v) if isinstance(v, jax.Array) else v for k, v in fields.items()}
+        kind, fields = feeder_fields(feeder)
         with tempfile.TemporaryDirectory() as tmp:
             path = None
             if not isinstance(model, str):
