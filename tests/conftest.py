@@ -7,6 +7,12 @@ import warnings
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 )
+# The suite compiles about 3,000 distinct programs, most of them run once or a few times, so
+# XLA's backend optimization (LLVM at -O2) costs more than it saves: the tests compile with
+# JAX's `jax_disable_most_optimizations` (the HLO passes still run), in this process and in
+# the subprocesses that inherit the environment. `JAX_DISABLE_MOST_OPTIMIZATIONS=0 pytest`
+# runs the suite on the optimizing compiler that users get; both pass.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

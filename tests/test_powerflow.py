@@ -298,11 +298,14 @@ def test_tree_gradient_matches_finite_differences(big_tree):
         return jnp.sum(w * sol.v**2) + jnp.sum(jnp.sin(sol.angle))
 
     gp, gq = jax.grad(loss, argnums=(0, 1))(big.p_nom, big.q_nom)
+    # h = 1e-4 MW (the loads are 10-30 kW): with h = 1e-6 the loss's rounding (about 200
+    # x 1e-16, over 2h) alone is 1e-6 of the smallest derivatives; here the worst relative
+    # error is about 7e-9, with or without XLA's backend optimizations
     for i in (0, 57, 123, 199):
-        fd_p = central_difference(lambda p: loss(p, big.q_nom), big.p_nom, i)
-        fd_q = central_difference(lambda q: loss(big.p_nom, q), big.q_nom, i)
-        assert abs(float(gp[i]) - fd_p) <= 1e-6 * max(abs(fd_p), 1e-3)
-        assert abs(float(gq[i]) - fd_q) <= 1e-6 * max(abs(fd_q), 1e-3)
+        fd_p = central_difference(lambda p: loss(p, big.q_nom), big.p_nom, i, h=1e-4)
+        fd_q = central_difference(lambda q: loss(big.p_nom, q), big.q_nom, i, h=1e-4)
+        assert abs(float(gp[i]) - fd_p) <= 1e-7 * max(abs(fd_p), 1e-3)
+        assert abs(float(gq[i]) - fd_q) <= 1e-7 * max(abs(fd_q), 1e-3)
 
 
 def test_block_tree_transposed_solve_and_its_gradients():
