@@ -110,8 +110,9 @@ def main() -> None:
     jax.config.update("jax_enable_x64", True)
     import neogrid_jax as ng
 
-    feeder_year, case = ng.simbench(code), os.path.join(tmp, "case.npz")
-    write_case(case, *feeder_year)
+    grid, year = ng.simbench(code)
+    case = os.path.join(tmp, "case.npz")
+    write_case(case, grid, year)
     paths = [os.path.join(tmp, f"worker{i}.npz") for i in range(2)]
     logs = [open(os.path.join(tmp, f"worker{i}.log"), "w") for i in range(2)]
     procs = [
@@ -144,7 +145,7 @@ def main() -> None:
     p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     ref = np.asarray(ng.power_flow(feeder, p, q).v)
     ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
-    ref_year, year_s = year_voltages(feeder_year[0], feeder_year[1].p, feeder_year[1].q)
+    ref_year, year_s = year_voltages(grid, year.p, year.q)
     for r in results:
         dv = np.max(np.abs(np.asarray(r["v"]) - ref))
         dd = np.max(np.abs(np.asarray(r["dataset_v"]) - ref_data))
