@@ -23,24 +23,25 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import check_pq
+from ._checks import check_positive, check_pq
 from ._errors import OutputError
 from ._grids.base import AbstractFeeder
 from ._grids.multiphase import MultiphaseFeeder, branch_sites
 from ._grids.opendss import (
     CIRCUIT_YEARS,
     CIRCUITS,
-    PMPP_PER_VAR,
+    check_pmpp,
     circuit_path,
     opendss_control,
     read_pv_elements,
+    year_length,
     year_script,
 )
 from ._grids.pandapower import pandapower_bus_map
 from ._grids.radial import Feeder
 from ._io import atomic_write_text
-from ._rules import VoltVarRule, stability_row_sums
-from ._vvc import ClosedLoopSolution, _check_rule_feeder, tool_solution
+from ._rules import VoltVarRule, check_rule, stability_row_sums
+from ._vvc import ClosedLoopSolution, _absolute_der_controller, _check_rule_feeder, tool_solution
 
 SETTINGS_FORMAT = "neogrid-jax inverter settings"
 # OpenDSS InvControl settings under which its loop settles on the library's equilibrium.
@@ -62,7 +63,8 @@ COLUMNS = (
 def inverter_sites(feeder: AbstractFeeder) -> dict[str, list]:
     """Each inverter's `inverter` name, `bus`, `phases` and `distance` from the source, per
     feeder kind (the distance in km on a multiphase feeder, as the path's series
-    impedance in p.u. on a radial one)."""
+    impedance in p.u. on a radial one: the sum of `|r + jx|` over every branch from the
+    slack to the bus, the slack's own branch included)."""
     raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
 
 
@@ -88,8 +90,8 @@ def _(feeder: Feeder) -> dict[str, list]:
     z = np.abs(np.asarray(feeder.r) + 1j * np.asarray(feeder.x))
     dist = np.zeros(feeder.n_bus)
     for i in feeder.order:  # breadth first: a parent comes before its children
-        if parent[i] >= 0:
-            dist[i] = dist[parent[i]] + z[i]
+        # the whole path from the source: a bus fed by the slack is its branch's length
+        dist[i] = (dist[parent[i]] if parent[i] >= 0 else 0.0) + z[i]
     buses = [feeder.bus_names[int(i)] for i in np.asarray(feeder.der_buses)]
     return {"inverter": [f"der_{b}" for b in buses], "bus": buses, "phases": ["abc"] * len(buses),
             "distance": [float(dist[int(i)]) for i in np.asarray(feeder.der_buses)]}  # fmt: skip
@@ -154,16 +156,6 @@ def settings_csv(table: dict[str, list]) -> str:
     return buf.getvalue()
 
 
-@functools.singledispatch
-def _pv_rating(feeder: AbstractFeeder) -> np.ndarray:
-    raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
-
-
-@_pv_rating.register
-def _(feeder: MultiphaseFeeder) -> np.ndarray:
-    return np.asarray(feeder.q_hat) * 1e3 * PMPP_PER_VAR
-
-
 def _dss_names(feeder: MultiphaseFeeder) -> list[str]:
     return [f"ng_{n.replace('.', '_')}" for n in feeder.der_names]
 
@@ -195,6 +187,53 @@ def _check_dss_feeder(feeder) -> MultiphaseFeeder:
         raise ValueError("An InvControl script needs a feeder read from OpenDSS "
                          f"(a MultiphaseFeeder), got {type(feeder).__name__}.")  # fmt: skip
     return feeder
+
+
+def _check_label(label) -> str:
+    """A rule's label, which names files and goes into scripts: letters, digits, '-', '_'."""
+    if (
+        not isinstance(label, str)
+        or not label
+        or not all(ch.isascii() and (ch.isalnum() or ch in "-_") for ch in label)
+    ):
+        raise ValueError(f"`label` must be letters, digits, '-' or '_', got {label!r}.")
+    return label
+
+
+# What a name may hold to stand bare in an OpenDSS command; others are quoted, and none
+# may hold a line break, a control character or a double quote (which would end or split
+# the command, or the comment it is named in).
+_DSS_BARE = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+
+
+def _dss_text(text, what: str) -> str:
+    """`text` (a name or a comment's words) checked for what would break a script line."""
+    text = str(text)
+    if any(ord(ch) < 32 or ch in '"\x7f' for ch in text):
+        raise ValueError(f"{what} {text!r} holds a line break, a control character or a "
+                         "double quote, which would break the OpenDSS script.")  # fmt: skip
+    return text
+
+
+def _dss_name(name, what: str) -> str:
+    """An element or shape name as the engine reads it: bare where it is plain, else in
+    double quotes (OpenDSS's quoting of a token with spaces or delimiters)."""
+    name = _dss_text(name, what)
+    return name if name and set(name) <= _DSS_BARE else f'"{name}"'
+
+
+def _check_exportable(rule: VoltVarRule, feeder: AbstractFeeder) -> None:
+    """Refuse a rule whose settings no inverter of `feeder` may take: outside the IEEE 1547
+    bounds ([`neogrid_jax.check_rule`][]; `q_bar` above the DER's `q_hat`, say) or with a
+    stability margin `1 - alpha_i sum_j |X_ij|` below zero (a rule trained for another
+    feeder of the same size, for example)."""
+    _check_rule_feeder(rule, feeder)
+    bad = {k: n for k, n in check_rule(rule, feeder, eps=0.0).items() if n}
+    if bad:
+        what = ", ".join(f"{k} at {n} of {feeder.n_der} DERs" for k, n in bad.items())
+        raise ValueError(f"`rule` violates its bounds on feeder {feeder.name!r} ({what}; see "
+                         "check_rule): project it first (project_rule), or check that it "
+                         "was trained for this feeder.")  # fmt: skip
 
 
 def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
@@ -267,10 +306,14 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
     """The settings script; `pv` the circuit's own PVSystems behind the sites (`None`: a new
     PVSystem of rating `pmpp_kw` at every site, its output set by `irradiance`)."""
     d = feeder.n_der
-    pmpp = _pv_rating(feeder) if pmpp_kw is None else np.broadcast_to(
-        np.asarray(pmpp_kw, float), (d,))  # fmt: skip
-    if not np.all(np.isfinite(pmpp) & (pmpp >= 0)):
-        raise ValueError("`pmpp_kw` must be finite and non-negative.")
+    _check_label(label)
+    _dss_text(feeder.name, "The feeder's name")
+    for n, _ in feeder.taps:
+        _dss_text(n, "The regulator name")
+    for site in feeder.der_names:
+        if not set(site) <= _DSS_BARE:
+            raise ValueError(f"The DER site {site!r} is not a plain bus.node name.")
+    pmpp = check_pmpp(feeder, pmpp_kw)
     v_pts = np.asarray(rule.curve()[0])
     q_bar = np.asarray(rule.q_bar) * 1e3
     kv = np.asarray(feeder.port_base)[np.asarray(feeder.der_port)] / 1e3
@@ -290,6 +333,7 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
         xs = " ".join(repr(float(x)) for x in (DSS_CURVE_ENDS[0], *v_pts[k], DSS_CURVE_ENDS[1]))
         head = f"New PVSystem.{name} phases=1 bus1={site} conn={'delta' if ll else 'wye'} kV={float(kv[k])!r} "
         el = pv.get(elements[k]) if pv is not None else None
+        el_name = None if el is None else _dss_name(el.name, "The PVSystem name")
         if el is None:
             kva = 1.0001 * math.hypot(pmpp[k], q_bar[k]) + 1e-6
             lines += [f"! {site}",
@@ -302,7 +346,7 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
             cap = min(el.pmpp * el.pct_pmpp / 100.0, el.kva)  # the element's largest kW
             kva = 1.0001 * math.hypot(cap / n, q_bar[k]) + 1e-6
             cut = el.cutin * (el.kva / n) / kva  # the same cut-in kW, per site
-            shapes = " ".join(f"{key}={v}" for key, v in (
+            shapes = " ".join(f"{key}={_dss_name(v, 'The shape')}" for key, v in (
                 ("yearly", el.yearly), ("daily", el.daily), ("Tyearly", el.tyearly),
                 ("Tdaily", el.tdaily), ("P-TCurve", el.pt_curve)) if v not in ("", "none"))  # fmt: skip
             rating = (f"%Pmpp={100.0 * cap / el.pmpp!r} kVA={kva!r} kvarMax={float(q_bar[k])!r} "
@@ -311,20 +355,20 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
             curve = f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]"
             if n == 1:  # the circuit's own single-phase PVSystem, controlled in place
                 lines += [f"! {site}: the circuit's {el.name}, controlled in place", curve,
-                          f"Edit {el.name} enabled=yes kV={float(kv[k])!r} {rating}"]  # fmt: skip
+                          f"Edit {el_name} enabled=yes kV={float(kv[k])!r} {rating}"]  # fmt: skip
             else:  # one element, several sites with rules of their own: one PVSystem each
                 lines.append(f"! {site}: one of {n} phases of the circuit's {el.name}, which "
                              "this script replaces")  # fmt: skip
                 if elements[k] not in done:
                     done.add(elements[k])
-                    lines.append(f"Edit {el.name} enabled=no")
+                    lines.append(f"Edit {el_name} enabled=no")
                 lines += [curve, head + f"Pmpp={el.pmpp / n!r} irradiance={el.irradiance!r} "
                           f"{shapes} temperature={el.temperature!r} {rating}"]  # fmt: skip
         # A delta PVSystem's InvControl reads its first node to ground in this engine;
         # monitoring the phase pair itself (its base in volts) gives the port voltage.
         mon = ll and f" monBus=[{_mon_bus(feeder, site)}] MonBusesVbase=[{1e3 * float(kv[k])!r}]"
         lines.append(
-            f"New InvControl.{name} DERList=[PVSystem.{controlled[k]}] Mode=VOLTVAR "
+            f"New InvControl.{name} DERList=[PVSystem.{_dss_name(controlled[k], 'The PVSystem name')}] Mode=VOLTVAR "
             f"vvc_curve1={name}_vv RefReactivePower=VARMAX voltage_curvex_ref=rated "
             f"deltaQ_factor={DSS_DELTA_Q} VarChangeTolerance={DSS_VAR_TOL} "
             f"VoltageChangeTolerance={DSS_VOLT_TOL} hysteresis_offset=0" + (mon or "")
@@ -366,11 +410,13 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
 
     **Raises:**
 
-    `ValueError` for a rule of another size or a label that is not a plain name;
+    `ValueError` (and no file written) for a rule of another size, a rule outside its
+    IEEE 1547 bounds or with a negative stability margin on this feeder
+    ([`neogrid_jax.check_rule`][]), or a label that is not a plain name;
     [`neogrid_jax.OutputError`][] if the folder cannot be created or written.
     """
-    if not label or not all(ch.isalnum() or ch in "-_" for ch in label):
-        raise ValueError(f"`label` must be letters, digits, '-' or '_', got {label!r}.")
+    _check_label(label)
+    _check_exportable(rule, feeder)
     table = settings_table(rule, feeder)
     folder = _writable(Path(path))
     meta = {"format": SETTINGS_FORMAT, "version": 1, "feeder": feeder.name, "rule": label,
@@ -482,8 +528,7 @@ def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
     if dp.shape != (p.shape[0], feeder.n_der) or not np.all(np.isfinite(dp) & (dp >= 0)):
         raise ValueError(f"`der_p` must be finite, non-negative and of shape "
                          f"({p.shape[0]}, {feeder.n_der}), got {dp.shape}.")  # fmt: skip
-    pmpp = _pv_rating(feeder) if pmpp_kw is None else np.broadcast_to(
-        np.asarray(pmpp_kw, float), (feeder.n_der,))  # fmt: skip
+    pmpp = check_pmpp(feeder, pmpp_kw)
     if np.any((1e3 * dp > pmpp + 1e-9) & (pmpp >= 0)):
         pmpp = np.maximum(pmpp, 1e3 * dp.max(axis=0))
     names = _dss_names(feeder)
@@ -549,10 +594,7 @@ def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, pat
         setup = [f'redirect "{year_script(feeder.name)}"'] if packaged else []
     if pv_shape is None and packaged:
         pv_shape = CIRCUIT_YEARS[feeder.name][1]
-    steps = np.atleast_1d(np.asarray(steps, np.int64))
-    if steps.ndim != 1 or np.any(steps < 0):
-        raise ValueError("`steps` must be non-negative indices into the year, got "
-                         f"{np.asarray(steps).tolist()!r}.")  # fmt: skip
+    steps = _year_steps(steps, *year_length(circuit, feeder, setup=setup))
     names = _pv_names(feeder, pv_shape is None)
     if script is None and pv_shape is not None:  # every site's PV follows `pv_shape`
         script = _script(rule, feeder, pmpp_kw=pmpp_kw, label="rule", pv=None)
@@ -572,26 +614,62 @@ def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, pat
                          run.iterations)  # fmt: skip
 
 
+def _year_steps(steps, n_steps: int, step_seconds: int) -> np.ndarray:
+    """`steps` as indices into a year of `n_steps` hourly steps; `ValueError` naming
+    `steps` for a fraction, a negative index or one past the year's end (OpenDSS would
+    wrap its shapes round, or run step 1.7 as step 1, without a word)."""
+    raw = np.atleast_1d(np.asarray(steps))
+    if raw.ndim != 1 or raw.size == 0 or not (np.issubdtype(raw.dtype, np.integer) or (
+            np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
+            and np.all(raw == np.round(raw)))):  # fmt: skip
+        raise ValueError("`steps` must be a non-empty list of whole indices into the year, got "
+                         f"{raw.tolist()!r}.")  # fmt: skip
+    out = raw.astype(np.int64)
+    if np.any((out < 0) | (out >= n_steps)):
+        bad = out[(out < 0) | (out >= n_steps)]
+        raise ValueError(f"`steps` {bad[:5].tolist()} lie outside the circuit's year of "
+                         f"{n_steps} steps (0 ... {n_steps - 1}).")  # fmt: skip
+    if step_seconds != 3600:
+        raise ValueError(f"The circuit's year steps by {step_seconds} s; OpenDSS's yearly loop "
+                         "is run in hourly steps here, so only hourly years are supported.")  # fmt: skip
+    return out
+
+
 def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.5,
-                  max_q_error: float = 1e-10):  # fmt: skip
+                  max_q_error: float = 1e-10, absolute_tolerance: bool = False,
+                  var_ratio: float | None = None):  # fmt: skip
     """Add a rule's volt-var controllers to the user's own pandapower network.
 
     Per DER: one `DERController` with a `QModelQVCurve` (the rule's curve, flat beyond V1
     and V4) over the network's in-service static generators at the DER's bus (buses
     fused by closed bus-bus switches count as one), the curve's vars shared in proportion
-    to their `sn_mva`; a DER bus without a static generator gets a new var-only one
-    (`p_mw = 0`, named `neogrid var source`). A `ConstControl` that drives those
-    generators' `p_mw` from a data source (as SimBench's `apply_const_controllers` makes)
-    stays, and the new controller reads the same profile, so that both write the active
-    power of the step `run_timeseries` solves (a `DERController` without a profile would
-    carry the previous step's).
+    to their `sn_mva x scaling`; a DER bus without a static generator gets a new var-only
+    one (`p_mw = 0`, named `neogrid var source`). pandapower injects an sgen's `q_mvar`
+    times its `scaling`, so the exported curve is in per unit of the DER's
+    `sum(sn_mva x scaling)`: the DER injects the rule's vars whatever the scalings. A
+    `ConstControl` that drives those generators' `p_mw` from a data source (as SimBench's
+    `apply_const_controllers` makes) stays, and the new controller reads the same
+    profile, so that both write the active power of the step `run_timeseries` solves (a
+    `DERController` without a profile would carry the previous step's).
 
     **Arguments:**
 
     - `net`: the pandapower network the (radial) feeder was built from; changed in place.
+        Its branches, shunts, transformers, base and slack voltage must be the feeder's
+        (to 1e-9, relative), and it must not hold a `DERController` over a DER's static
+        generators already (from an earlier call, say).
     - `feeder`, `rule`: the feeder and its rule.
     - `damping`: the controllers' damping coefficient (pandapower's `damping_coef`).
     - `max_q_error`: their convergence tolerance (MVAr).
+    - `absolute_tolerance`: `False` (default) adds pandapower's own `DERController`,
+        whose convergence test `np.allclose` also has a relative tolerance of 1e-5 of the
+        vars, so that `max_q_error` below that does nothing (its loop stops 1e-8..1e-7 p.u.
+        short of the equilibrium); `True` adds `neogrid_jax._vvc.AbsoluteDERController`,
+        the same controller with an absolute test (a network saved with it then needs
+        neogrid-jax installed to load).
+    - `var_ratio`: if given, the var capability per MVA of generation the feeder was built
+        with ([`neogrid_jax.sgen_feeder`][], [`neogrid_jax.simbench`][]): each DER's
+        `q_hat` must then be `var_ratio x sum(sn_mva)` of its static generators.
 
     **Returns:**
 
@@ -599,34 +677,85 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
 
     **Raises:**
 
-    `ValueError` if the feeder was not built from `net`, or for a rule of another size.
+    `ValueError` if the feeder was not built from `net` (other buses or branch data, or,
+    with `var_ratio`, other ratings), if a DER's generators already have a `DERController`,
+    if their `sn_mva` is not positive or their `scaling` not finite and non-negative with
+    a positive total, or for a rule of another size.
     """
     import pandapower as pp
-    from pandapower.control import DERController
     from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
 
+    if absolute_tolerance:
+        DERController = _absolute_der_controller()
+    else:
+        from pandapower.control import DERController
+
     _check_rule_feeder(rule, feeder)
-    bus_map = pandapower_bus_map(net, feeder)
+    if var_ratio is not None:
+        var_ratio = check_positive(var_ratio, "var_ratio")
+    bus_map = pandapower_bus_map(net, feeder, check_network=True)
     v_pts, q_pts = (np.asarray(a) for a in rule.curve())
     sgen = net.sgen[net.sgen.in_service.astype(bool)]
     at = sgen.bus.map(lambda b: bus_map.get(int(b), -1))
     drivers = _p_drivers(net)
+    controlled = _der_controlled(net)
+    q_hat = np.asarray(feeder.q_hat)
+    plan = []
     for k, i in enumerate(np.asarray(feeder.der_buses).tolist()):
         idx = [int(g) for g in sgen.index[at.to_numpy() == i]]
+        bus_name = feeder.bus_names[i]
         if not idx:
+            if var_ratio is not None:
+                raise ValueError(f"`net`: DER bus {bus_name} has no in-service static "
+                                 f"generator, so `var_ratio` {var_ratio} rates nothing there.")  # fmt: skip
+            plan.append((k, i, None, None))
+            continue
+        again = sorted(set(idx) & controlled)
+        if again:
+            raise ValueError(f"`net`: static generators {again} at DER bus {bus_name} already "
+                             "have a DERController (from an earlier to_pandapower?); remove "
+                             "it from net.controller first.")  # fmt: skip
+        sn = net.sgen.sn_mva.loc[idx].to_numpy(float)
+        scaling = net.sgen.scaling.loc[idx].to_numpy(float)
+        if not np.all(np.isfinite(sn) & (sn > 0)):
+            raise ValueError(f"`net`: static generators {idx} at DER bus "
+                             f"{bus_name} need a positive sn_mva.")  # fmt: skip
+        if not np.all(np.isfinite(scaling) & (scaling >= 0)) or not (sn @ scaling) > 0:
+            raise ValueError(f"`net`: static generators {idx} at DER bus {bus_name} need "
+                             f"finite, non-negative scalings with a positive total, got "
+                             f"{scaling.tolist()}.")  # fmt: skip
+        rated = float(sn @ scaling)
+        if var_ratio is not None and not math.isclose(q_hat[k], var_ratio * sn.sum(),
+                                                      rel_tol=1e-9):  # fmt: skip
+            raise ValueError(f"`feeder` {feeder.name!r} was not built from this network: DER "
+                             f"bus {bus_name}'s q_hat {q_hat[k]!r} MVAr is not var_ratio "
+                             f"{var_ratio} x its static generators' sn_mva {sn.sum()!r}.")  # fmt: skip
+        plan.append((k, i, idx, rated))
+    for k, i, idx, rated in plan:  # every check passed: only now is `net` changed
+        if idx is None:
             bus = next(b for b, j in bus_map.items() if j == i)
             idx = [int(pp.create_sgen(net, bus=bus, p_mw=0.0, q_mvar=0.0, sn_mva=1.0,
                                       name="neogrid var source"))]  # fmt: skip
-        sn = net.sgen.sn_mva.loc[idx].to_numpy(float)
-        if not np.all(np.isfinite(sn) & (sn > 0)):
-            raise ValueError(f"`net`: static generators {idx} at DER bus "
-                             f"{feeder.bus_names[i]} need a positive sn_mva.")  # fmt: skip
-        curve = QVCurve(vm_points_pu=list(v_pts[k]), q_points_pu=list(q_pts[k] / sn.sum()))
+            rated = 1.0
+        curve = QVCurve(vm_points_pu=list(v_pts[k]), q_points_pu=list(q_pts[k] / rated))
         source, profiles, scale = _take_profiles(net, drivers, idx)
         DERController(net, idx, q_model=QModelQVCurve(curve), damping_coef=damping,
                       max_q_error=max_q_error, max_p_error=1e-10, data_source=source,
                       p_profile=profiles, profile_scale=scale, order=1)  # fmt: skip
     return net
+
+
+def _der_controlled(net) -> set[int]:
+    """The static generators that a `DERController` of `net` already drives."""
+    if "controller" not in net or len(net.controller) == 0:
+        return set()
+    out: set[int] = set()
+    for c in net.controller.object:
+        if any(t.__name__ == "DERController" for t in type(c).__mro__) and (
+            getattr(c, "element", "sgen") == "sgen"
+        ):
+            out |= {int(g) for g in np.atleast_1d(c.element_index)}
+    return out
 
 
 def _p_drivers(net) -> list:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import time
 import warnings
 from collections.abc import Callable
@@ -17,7 +18,7 @@ import optax
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from ._checks import check_pq
+from ._checks import check_pq, check_tol
 from ._data import Dataset
 from ._errors import SolveError, deprecated, renamed
 from ._fixed_point import (
@@ -197,6 +198,15 @@ def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None
     return jax.lax.map(lambda xs: one(*xs), batched, batch_size=min(chunk_size, p.shape[0]))
 
 
+def _check_solver_precision(solver, dtype) -> None:
+    """A `ValueError` up front where the solver's relative tolerance cannot be met in
+    `dtype` (float32 without `jax_enable_x64`: the default `rtol` of 1e-10 is below its
+    resolution, and the loop would run into `max_steps` as if it were no contraction)."""
+    rtol = getattr(solver, "rtol", None)
+    if isinstance(rtol, int | float) and rtol > 0:
+        check_tol(float(rtol), dtype, "solver.rtol")
+
+
 @top_level_blocks(("p", "q", "load_scale"), feeder_rows(256))
 @eqx.filter_jit
 def closed_loop(
@@ -254,13 +264,16 @@ def closed_loop(
     **Raises:**
 
     `ValueError` for a rule of another size, loads of the wrong shape, an unknown model,
-    or a `load_scale` of the wrong shape, with a surrogate, or on a feeder whose loads
-    are `p`, `q` themselves.
+    a solver whose `rtol` the loads' precision cannot resolve (float32 without
+    `jax_enable_x64` and the default solver: enable x64, or give a looser solver), or a
+    `load_scale` of the wrong shape, with a surrogate, or on a feeder whose loads are `p`,
+    `q` themselves.
     """
     exact = _is_exact(model)
     _check_rule_feeder(rule, feeder)
     p, q = check_pq(p, q, feeder.n_bus)
     solver = CLOSED_LOOP_SOLVER if solver is None else solver
+    _check_solver_precision(solver, p.dtype)
     if load_scale is not None:
         n_scale = power_flow_map(feeder).n_scale if exact else 0
         if not n_scale:
@@ -661,11 +674,50 @@ def _rows(scenarios, start: int, stop: int):
     return tuple(a[start:stop] for a in scenarios)
 
 
-def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):
-    """A copy of `net` with one load per feeder bus and a `DERController` per DER."""
-    import pandapower as pp
+@functools.cache
+def _absolute_der_controller():
+    """pandapower's `DERController` with an absolute convergence test (see
+    `AbsoluteDERController`), made at the first use so that importing this module does not
+    import pandapower."""
     from pandapower.control import DERController
+
+    class AbsoluteDERController(DERController):
+        """A pandapower `DERController` that has converged only where every target is
+        within `max_q_error` MVAr and `max_p_error` MW of its element's value.
+
+        pandapower's own test is `np.allclose(target, value, atol=max_q_error)`, whose
+        default relative tolerance (1e-5 of the value) dominates any `max_q_error` below
+        about 1e-5 of the vars: a loop stops 1e-8..1e-7 p.u. short of its equilibrium. This
+        class is importable as `neogrid_jax._vvc.AbsoluteDERController`, so a network
+        saved with `pandapower.to_json` loads again where neogrid-jax is installed.
+        """
+
+        def is_converged(self, net):
+            self._determine_target_powers(net)
+            dq = np.abs(np.asarray(self.target_q_mvar, float) - np.asarray(self.q_mvar, float))
+            dp = np.abs(np.asarray(self.target_p_mw, float) - np.asarray(self.p_mw, float))
+            return bool(np.all(dq <= self.max_q_error) and np.all(dp <= self.max_p_error))
+
+    AbsoluteDERController.__module__ = __name__
+    AbsoluteDERController.__qualname__ = "AbsoluteDERController"
+    return AbsoluteDERController
+
+
+def __getattr__(name: str):
+    # `AbsoluteDERController` is made on first use (it subclasses a pandapower class), and
+    # looked up here by name when pandapower loads a network that holds one.
+    if name == "AbsoluteDERController":
+        return _absolute_der_controller()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):
+    """A copy of `net` with one load per feeder bus and a `DERController` per DER (its
+    convergence test absolute: `AbsoluteDERController`)."""
+    import pandapower as pp
     from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
+
+    DERController = _absolute_der_controller()
 
     net = copy.deepcopy(net)
     # Every element that injects or draws power is replaced by the per-bus net loads:

@@ -11,6 +11,7 @@ import pytest
 
 import neogrid_jax as ng
 import neogrid_jax.internal as ngi
+from neogrid_jax._grids.pandapower import pandapower_bus_map
 
 # (load x nominal, PV x the port's load kVA): sagging, mid-day export, heavy load at
 # night (no PV: the inverters still give vars), and saturated export (IEEE 37 at PV 3x,
@@ -44,7 +45,12 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
     np.testing.assert_allclose(table["stability_margin"], margin, rtol=1e-14)
     assert min(table["stability_margin"]) >= 0.1 - 1e-12  # the projection's eps
     assert table["inverter"] == list(ieee13.der_names)
-    assert table["phases"][0] in ("a", "b", "c")
+    letters = {"1": "a", "2": "b", "3": "c"}
+    for k, site in enumerate(ieee13.der_names):  # every row, not only the first
+        bus, *nodes = site.split(".")
+        assert table["bus"][k] == bus and table["phases"][k] == "".join(letters[n] for n in nodes)
+        node = list(ieee13.node_names).index(f"{bus}.{nodes[0]}")
+        assert table["distance"][k] == float(np.asarray(ieee13.distance)[node])
 
     files = ng.export_settings(rule, ieee13, tmp_path / "out", label="nn")
     assert sorted(files) == ["csv", "dss", "json"]
@@ -60,7 +66,12 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
     meta = json.loads(files["json"].read_text())
     assert meta["feeder"] == "ieee13" and len(meta["inverters"]) == ieee13.n_der
     assert meta["fingerprint"] == ieee13.fingerprint()
-    assert meta["inverters"][3]["V2_pu"] == table["V2_pu"][3]
+    for k, (row, inv) in enumerate(zip(rows, meta["inverters"])):  # every row, every column
+        for col, values in table.items():
+            assert inv[col] == values[k], (k, col)
+            text = row[col]
+            assert (float(text) == values[k]) if isinstance(values[k], float) else (
+                text == str(values[k])), (k, col)  # fmt: skip
     script = files["dss"].read_text()
     assert script.count("New InvControl.") == ieee13.n_der
     assert "RefReactivePower=VARMAX" in script and "voltage_curvex_ref=rated" in script
@@ -322,3 +333,169 @@ def test_own_der_elements_the_year_cannot_read_are_refused(element, match, tmp_p
         ng.profiles_from_opendss(feeder, master)
     flat = ng.profiles_from_opendss(feeder, master, pv_shape="flat", pmpp_kw=50.0)
     assert float(flat.p[0, feeder.der_port[0]]) == pytest.approx(-0.05)  # pv_shape still works
+
+
+def _scaled_net(*, switch: bool = False):
+    """A 0.4 kV feeder of four buses whose static generators have scalings 0.5 and 2 and
+    different ratings, with a scaled load; `switch` adds a bus fused to bus 2 by a closed
+    bus-bus switch, with a third static generator there (two DER sites, one of them of
+    two generators on two fused buses)."""
+    import pandapower as pp
+
+    net = pp.create_empty_network(sn_mva=1.0)
+    b = [pp.create_bus(net, vn_kv=0.4) for _ in range(4)]
+    pp.create_ext_grid(net, b[0], vm_pu=1.0)
+    for f, t in ((0, 1), (1, 2), (2, 3)):
+        pp.create_line_from_parameters(net, b[f], b[t], length_km=0.15, r_ohm_per_km=0.2,
+                                       x_ohm_per_km=0.08, c_nf_per_km=0.0, max_i_ka=0.4)  # fmt: skip
+    pp.create_sgen(net, b[2], p_mw=0.03, sn_mva=0.04, scaling=0.5)
+    pp.create_sgen(net, b[2], p_mw=0.01, sn_mva=0.015, scaling=2.0)
+    pp.create_sgen(net, b[3], p_mw=0.025, sn_mva=0.03, scaling=1.0)
+    pp.create_load(net, b[1], p_mw=0.02, q_mvar=0.006, scaling=0.7)
+    if switch:
+        extra = pp.create_bus(net, vn_kv=0.4)
+        pp.create_switch(net, b[3], extra, et="b", closed=True)
+        pp.create_sgen(net, extra, p_mw=0.01, sn_mva=0.02, scaling=0.5)
+    return net
+
+
+@pytest.mark.parametrize("switch", [False, True])
+def test_to_pandapower_divides_the_sgen_scaling_out(switch):
+    """pandapower injects an sgen's q times its `scaling`: with scalings 0.5 and 2, several
+    generators per DER (on fused buses too) and a scaled load, pandapower's own loop on the
+    exported controllers settles on the library's closed loop to 1e-7 p.u. (fails with
+    the curve in per unit of sum(sn_mva), the scalings ignored)."""
+    import pandapower as pp
+
+    net = _scaled_net(switch=switch)
+    feeder = ng.sgen_feeder(net, name="scaled")
+    assert feeder.n_der == 2
+    rule = ng.VoltVarRule(jnp.asarray([1.0, 1.0]), jnp.asarray([0.0, 0.0]),
+                          jnp.asarray([0.05, 0.05]), jnp.asarray(np.asarray(feeder.q_hat)))  # fmt: skip
+    rule = ng.project_rule(rule, feeder)
+    ours = ng.closed_loop("ac", feeder, rule, feeder.p_nom, feeder.q_nom)
+    frac = np.asarray(ours.q_g) / np.asarray(rule.q_bar)
+    assert np.all(frac < -0.05) and np.all(frac > -0.999)  # both on the curve's ramp
+    ng.to_pandapower(net, feeder, rule, absolute_tolerance=True, var_ratio=0.44)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pp.runpp(net, run_control=True, tolerance_mva=1e-12, max_iter=500)
+    vm = net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()
+    assert np.abs(vm - np.asarray(ours.v)).max() <= 1e-7
+    bus_map = pandapower_bus_map(net, feeder)
+    at = net.sgen.bus.map(lambda b: bus_map.get(int(b), -1))
+    q_tool = [net.res_sgen.q_mvar[at == int(i)].sum() for i in np.asarray(feeder.der_buses)]
+    assert np.abs(np.asarray(q_tool) - np.asarray(ours.q_g)).max() <= 1e-9
+
+
+def test_to_pandapower_refuses_a_network_it_was_not_built_from():
+    """Lines twice as long, ratings ten times larger (with `var_ratio`) and a second call
+    on the same net are refused, naming the cause; the net is left unchanged."""
+    net = _scaled_net()
+    feeder = ng.sgen_feeder(net, name="scaled")
+    rule = ng.ieee1547_default(feeder)
+    longer = _scaled_net()
+    longer.line.length_km *= 2
+    with pytest.raises(ValueError, match="`r` differs"):
+        ng.to_pandapower(longer, feeder, rule)
+    rated = _scaled_net()
+    rated.sgen.sn_mva *= 10
+    with pytest.raises(ValueError, match="var_ratio"):
+        ng.to_pandapower(rated, feeder, rule, var_ratio=0.44)
+    assert "controller" not in rated or len(rated.controller) == 0
+    ng.to_pandapower(net, feeder, rule)
+    n_ctrl, n_sgen = len(net.controller), len(net.sgen)
+    with pytest.raises(ValueError, match="already have a DERController"):
+        ng.to_pandapower(net, feeder, rule)
+    assert (len(net.controller), len(net.sgen)) == (n_ctrl, n_sgen)
+    zero = _scaled_net()
+    zero.sgen.loc[[0, 1], "scaling"] = 0.0
+    with pytest.raises(ValueError, match="positive total"):
+        ng.to_pandapower(zero, feeder, rule)
+
+
+def _path_length(feeder, i):
+    """The series impedance `sum |r + jx|` of every branch from the slack to bus `i`,
+    walked up the parents (an independent reference for the settings' `distance`)."""
+    parent, z = np.asarray(feeder.parent), np.abs(np.asarray(feeder.r) + 1j * np.asarray(feeder.x))
+    total = 0.0
+    while i >= 0:
+        total, i = total + z[i], parent[i]
+    return total
+
+
+@pytest.mark.parametrize("name", ["ieee33", "cigre-lv"])
+def test_settings_distance_counts_the_branch_from_the_source(name):
+    """The `distance` column is the whole path's impedance, the slack's own branch (the
+    substation transformer on CIGRE LV, one per sub-feeder) included: bus 1 of IEEE 33
+    reads its branch, 0.0065 p.u., not 0 (fails without the first branch)."""
+    feeder = ng.feeder_by_name(name)
+    table = ng.settings_table(ng.ieee1547_default(feeder), feeder)
+    ref = [_path_length(feeder, int(i)) for i in np.asarray(feeder.der_buses)]
+    np.testing.assert_allclose(table["distance"], ref, rtol=1e-14)
+    assert min(table["distance"]) > 0
+    if name == "ieee33":
+        assert table["distance"][0] == pytest.approx(0.0065, abs=5e-5)
+
+
+def test_export_refuses_a_rule_outside_its_bounds(tmp_path):
+    """A rule with q_bar far above this feeder's q_hat (as one trained for another feeder
+    of the same size has), and a rule whose stability margins are negative, are refused
+    by name, and no file is written (fails where the export writes whatever it is given:
+    Q1_pct in the thousands, margins below zero)."""
+    feeder = ng.cigre_lv()
+    good = ng.ieee1547_default(feeder)
+    big = ng.VoltVarRule(good.v_ref, good.delta, good.sigma, 40 * feeder.q_hat)
+    assert ng.check_rule(big, feeder)["q_bar"] == feeder.n_der
+    with pytest.raises(ValueError, match="`rule` violates its bounds.*q_bar"):
+        ng.export_settings(big, feeder, tmp_path / "out", label="nn")
+    assert not (tmp_path / "out").exists()
+    steep = ng.VoltVarRule(good.v_ref, jnp.zeros(feeder.n_der), jnp.full(feeder.n_der, 0.02),
+                           feeder.q_hat)  # fmt: skip
+    assert ng.check_rule(steep, feeder, eps=0.0)["stability"] == feeder.n_der
+    with pytest.raises(ValueError, match="stability at 13 of 13"):
+        ng.export_settings(steep, feeder, tmp_path / "out", label="nn")
+    assert not (tmp_path / "out").exists()
+    ng.export_settings(good, feeder, tmp_path / "out", label="nn")  # a feasible rule goes
+
+
+def test_opendss_inputs_that_would_run_wrong_are_refused(ieee123_year, tmp_path):
+    """Steps past the year's end (OpenDSS wraps its shapes: step 8761 of 8760 would be step
+    1's) and fractional steps (1.7 ran as 1); a label, feeder or element name that would
+    put a command such as `clear` on a line of its own; a negative PV rating; an unknown
+    `pv_shape` (the engine's raw DSSException): each a ValueError naming it, no file."""
+    feeder, year = ieee123_year
+    rule = ng.ieee1547_default(feeder)
+    n = len(year)
+    for steps, match in (([n], "outside the circuit's year"), ([0, n + 5], "outside"),
+                         ([-1], "outside"), ([1.7], "whole indices"), ([], "non-empty")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            ng.opendss_year_loop(feeder, rule, steps)
+    for label in ("x\nclear", "a b", "x;clear", ""):
+        with pytest.raises(ValueError, match="`label`"):
+            ng.invcontrol_script(rule, feeder, label=label)
+        with pytest.raises(ValueError, match="`label`"):
+            ng.export_settings(rule, feeder, tmp_path / "out", label=label)
+    import dataclasses
+
+    evil = dataclasses.replace(feeder, name="x\nclear")  # a feeder read from a file so named
+    with pytest.raises(ValueError, match="line break"):
+        ng.invcontrol_script(rule, evil)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ValueError, match="`pmpp_kw`"):
+        ng.profiles_from_opendss(feeder, pmpp_kw=-50)
+    with pytest.raises(ValueError, match="`pmpp_kw`"):
+        ng.invcontrol_script(rule, feeder, pmpp_kw=[1.0, 2.0])
+    with pytest.raises(ValueError, match="load shape 'nosuch'"):
+        ng.profiles_from_opendss(feeder, pv_shape="nosuch")
+
+
+def test_dss_names_are_quoted_where_not_plain():
+    """An element name with a space goes into the script in double quotes; plain ones stay
+    bare (the packaged feeders' scripts are unchanged)."""
+    from neogrid_jax._field import _dss_name
+
+    assert _dss_name("pvsystem.cust17", "x") == "pvsystem.cust17"
+    assert _dss_name("pvsystem.my pv", "x") == '"pvsystem.my pv"'
+    with pytest.raises(ValueError, match="line break"):
+        _dss_name("pv\nclear", "The PVSystem name")

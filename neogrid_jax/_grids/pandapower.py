@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import functools
 import io
+import logging
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -29,6 +30,7 @@ from .radial import IEEE33_Q_HAT, IEEE33_Q_MAX, IEEE33_Q_MIN, Feeder, _make_feed
 
 IEEE33_ALT_DER_BUSES = (4, 8, 12, 16, 18, 22, 25, 32)  # pandapower indices
 PARQUET_INSTALL = 'pip install "neogrid-jax[parquet]"'
+logger = logging.getLogger("neogrid_jax")
 
 
 # pandapower is imported where it is used: the import takes seconds, and circuits read
@@ -213,19 +215,38 @@ def _default_name(net) -> str:
     return name if isinstance(name, str) and name else "pandapower"
 
 
-def pandapower_bus_map(net, feeder: Feeder) -> dict[int, int]:
+# The feeder fields that describe the network itself (not its loads or DERs), which a
+# network the feeder was built from reproduces.
+NETWORK_FIELDS = ("parent", "r", "x", "y_diag", "y_up", "y_down", "base_mva", "v0", "v0_angle")
+
+
+def pandapower_bus_map(net, feeder: Feeder, *, check_network: bool = False) -> dict[int, int]:
     """pandapower bus index -> feeder bus index, for every bus the feeder holds.
 
     Buses fused by closed bus-bus switches map to one feeder bus; the slack bus and
     out-of-service buses are absent.
 
+    **Arguments:**
+
+    - `net`, `feeder`: the network and the feeder built from it.
+    - `check_network`: also require the network's branches, shunts, transformers, base
+        and slack voltage to be the feeder's (to 1e-9, relative), not only its buses.
+
     **Raises:**
 
-    `ValueError` if `feeder` was not built from `net`.
+    `ValueError` if `feeder` was not built from `net`, naming the first field that differs.
     """
     imp = _import_pandapower(net)
     if tuple(imp.fields["bus_names"]) != tuple(feeder.bus_names):
-        raise ValueError(f"`feeder` {feeder.name!r} was not built from this network.")
+        raise ValueError(f"`feeder` {feeder.name!r} was not built from this network: its "
+                         "buses differ.")  # fmt: skip
+    for field in NETWORK_FIELDS if check_network else ():
+        ours, theirs = np.asarray(getattr(feeder, field)), np.asarray(imp.fields[field])
+        scale = max(float(np.max(np.abs(theirs), initial=0.0)), 1e-300)
+        if ours.shape != theirs.shape or np.max(np.abs(ours - theirs), initial=0.0) > 1e-9 * scale:
+            raise ValueError(f"`feeder` {feeder.name!r} was not built from this network: its "
+                             f"`{field}` differs (lines, transformers, shunts or the slack "
+                             "changed since).")  # fmt: skip
     return imp.bus_map
 
 
@@ -689,38 +710,80 @@ def read_profile_table(path: str | os.PathLike) -> tuple[dict, str, int]:
             raise ValueError(f"`path`: column {col!r} is not named <element>.<quantity>.<index> "
                              "(for example load.p_mw.3).")  # fmt: skip
         values = pd.to_numeric(frame[col], errors="coerce").to_numpy(float)
-        groups.setdefault((parts[0], parts[1]), {})[int(parts[2])] = values
+        group = groups.setdefault((parts[0], parts[1]), {})
+        if int(parts[2]) in group:
+            raise ValueError(f"`path`: two columns for {parts[0]} {int(parts[2])}'s "
+                             f"{parts[1]} (one of them {col!r}): each element and quantity "
+                             "needs one column.")  # fmt: skip
+        group[int(parts[2])] = values
     if not groups:
         raise ValueError("`path`: the profile table has no element columns.")
     index = pd.RangeIndex(len(times))
     profiles = {key: pd.DataFrame(cols, index=index) for key, cols in groups.items()}
-    return profiles, str(np.datetime64(times[0], "m")), int(step[0])
+    return profiles, _stamp(times[0]), int(step[0])
+
+
+def _stamp(time) -> str:
+    """An ISO 8601 time stamp to the minute, or to the second where it has seconds."""
+    t = np.datetime64(time, "s")
+    return str(np.datetime64(t, "m")) if t == np.datetime64(t, "m") else str(t)
 
 
 def save_profile_table(element_profiles: Mapping, path: str | os.PathLike, *,
                        start: str = "2016-01-01T00:00",
                        step_seconds: int = STEP_SECONDS) -> Path:  # fmt: skip
     """Write element time series as a profile table ([`read_profile_table`][]'s format),
-    atomically; CSV or Parquet by the file's suffix.
+    atomically; CSV or Parquet by the file's suffix. Time stamps are written to the
+    minute, or to the second where the start or the step has seconds, so that
+    [`read_profile_table`][] reads back the same axis.
 
     **Arguments:**
 
     - `element_profiles`: `(element, quantity)` (or `"element.quantity"`) -> a DataFrame,
         time x element index (as `simbench.get_absolute_values(net, True)` returns them).
     - `path`: a `.csv` or `.parquet` file.
-    - `start`, `step_seconds`: the time axis.
+    - `start`, `step_seconds`: the time axis: an ISO 8601 time stamp and a whole, positive
+        number of seconds.
+
+    **Raises:**
+
+    `ValueError` (and no file written) for a `start` that does not parse, a step that is
+    not a positive whole number of seconds, fewer than two steps, frames of different
+    lengths, or element columns that are not indices or name one element twice.
     """
     fmt = _table_format(path)
+    if isinstance(step_seconds, bool) or not isinstance(step_seconds, int | np.integer) or (
+            step_seconds <= 0):  # fmt: skip
+        raise ValueError(f"`step_seconds` must be a positive whole number of seconds, got "
+                         f"{step_seconds!r}.")  # fmt: skip
+    try:
+        first = np.datetime64(str(start), "s")
+    except ValueError:
+        raise ValueError(f"`start` must be an ISO 8601 time stamp (e.g. 2016-01-01T00:00), "
+                         f"got {start!r}.") from None  # fmt: skip
     n_t = {len(f) for f in element_profiles.values()}
     if len(n_t) != 1:
         raise ValueError(f"`element_profiles` have different lengths: {sorted(n_t)}.")
     n = n_t.pop()
-    times = np.datetime64(start, "s") + np.arange(n) * np.timedelta64(int(step_seconds), "s")
-    cols = {TIME_COLUMN: np.datetime_as_string(times, unit="m")}
+    if n < 2:
+        raise ValueError("`element_profiles` need at least two time steps for a table.")
+    times = first + np.arange(n) * np.timedelta64(int(step_seconds), "s")
+    whole_minutes = first == np.datetime64(first, "m") and step_seconds % 60 == 0
+    cols = {TIME_COLUMN: np.datetime_as_string(times, unit="m" if whole_minutes else "s")}
     for key, frame in element_profiles.items():
         kind, quantity = key.split(".", 1) if isinstance(key, str) else key
         for c in frame.columns:
-            cols[f"{kind}.{quantity}.{int(c)}"] = frame[c].to_numpy(float)
+            try:
+                index = int(c)
+            except (TypeError, ValueError):
+                raise ValueError(f"`element_profiles[{key!r}]`: column {c!r} is not an element "
+                                 "index.") from None  # fmt: skip
+            name = f"{kind}.{quantity}.{index}"
+            if name in cols or str(c) != str(index):
+                raise ValueError(f"`element_profiles[{key!r}]`: column {c!r} names element "
+                                 f"{index} {'twice' if name in cols else 'as not a plain index'}"
+                                 ".")  # fmt: skip
+            cols[name] = frame[c].to_numpy(float)
     table = pd.DataFrame(cols)
     if fmt == "csv":
         return atomic_write_text(path, table.to_csv(index=False))
@@ -732,34 +795,91 @@ def save_profile_table(element_profiles: Mapping, path: str | os.PathLike, *,
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def sgen_feeder(net, *, name: str, var_ratio: float = 0.44) -> Feeder:
+def idle_sgens(net) -> list[int]:
+    """The in-service static generators that are no DER site: rated zero (`sn_mva = 0`)
+    and producing nothing (`p_mw = q_mvar = 0`), as a placeholder in a data set is."""
+    sgen = net.sgen[net.sgen.in_service.astype(bool)]
+    if len(sgen) == 0:
+        return []
+    sn, p, q = (sgen[c].to_numpy(float) for c in ("sn_mva", "p_mw", "q_mvar"))
+    return [int(g) for g in sgen.index[(sn == 0) & (p == 0) & (q == 0)]]
+
+
+def sgen_feeder(net, *, name: str, var_ratio: float = 0.44,
+                der_buses: Sequence[int] | None = None,
+                q_hat: float | Sequence[float] | None = None) -> Feeder:  # fmt: skip
     """A feeder with one inverter at every bus with in-service static generators (buses
     fused by closed bus-bus switches share one), `q_hat = var_ratio x` their `sn_mva`, VVO
     limits `[-q_hat, +q_hat]`: SimBench's and a user network's DERs.
 
+    A generator rated zero that produces nothing (`idle_sgens`: a placeholder) is no
+    DER site: it is left out, with one logged line naming it.
+
+    **Arguments:**
+
+    - `net`: the radial pandapower network.
+    - `name`: the feeder's label.
+    - `var_ratio`: var capability per MVA of generation (0.44 for IEEE 1547 Category B).
+    - `der_buses`: the DER sites (pandapower bus indices), where the data's generators
+        are poor (default: every bus with rated in-service generators).
+    - `q_hat`: each DER's var capability (MVAr; a scalar broadcasts; default `var_ratio x`
+        its generators' `sn_mva`, which must then be positive).
+
     **Raises:**
 
-    `ValueError` for a network without in-service static generators, a generator at the
-    slack bus or outside the feeder, or what [`neogrid_jax.from_pandapower`][] refuses.
+    `ValueError` for a network without rated in-service static generators (and no
+    `der_buses`), a generator at the slack bus or outside the feeder, one that produces
+    with a rating that is zero, negative or not finite (named), a DER site without a
+    rating and no `q_hat`, or what [`neogrid_jax.from_pandapower`][] refuses.
     """
-    return _sgen_feeder(net, name, var_ratio)[0]
+    return _sgen_feeder(net, name, var_ratio, der_buses=der_buses, q_hat=q_hat)[0]
 
 
-def _sgen_feeder(net, name: str, var_ratio: float) -> tuple[Feeder, dict]:
+def _sgen_feeder(net, name: str, var_ratio: float, *, der_buses=None,
+                 q_hat=None) -> tuple[Feeder, dict]:  # fmt: skip
     """`sgen_feeder` and the network's bus map (pandapower bus -> feeder bus)."""
     var_ratio = check_positive(var_ratio, "var_ratio")
-    sgen = net.sgen[net.sgen.in_service.astype(bool)]
-    if len(sgen) == 0:
-        raise ValueError(f"{name!r} has no in-service static generators (DERs).")
+    idle = idle_sgens(net)
+    if idle:
+        logger.warning("%s: static generators %s rated zero and producing nothing are no DER "
+                    "sites; left out.", name, idle)  # fmt: skip
+    sgen = net.sgen[net.sgen.in_service.astype(bool) & ~net.sgen.index.isin(idle)]
+    if len(sgen) == 0 and der_buses is None:
+        raise ValueError(f"{name!r} has no rated in-service static generators (DERs); give "
+                         "`der_buses` and `q_hat`.")  # fmt: skip
     imp = _import_pandapower(net)
     at = sgen.bus.map(lambda b: imp.bus_map.get(int(b), -1))
     if bool((at < 0).any()):
-        raise ValueError("a static generator sits at the slack bus or outside the feeder")
+        bad = sgen.index[(at < 0).to_numpy()].tolist()
+        raise ValueError(f"static generators {bad[:5]} sit at the slack bus or outside the "
+                         "feeder")  # fmt: skip
+    sn = sgen.sn_mva.to_numpy(float)
+    bad = ~(np.isfinite(sn) & (sn > 0))
+    if bad.any():
+        idx = sgen.index[bad].tolist()
+        raise ValueError(f"every static generator needs a positive, finite sn_mva (its "
+                         f"rating): sgen {idx[:5]}{' ...' if len(idx) > 5 else ''} has "
+                         f"{sn[bad][:5].tolist()}")  # fmt: skip
     capacity = sgen.sn_mva.groupby(at).sum()
-    if not np.all(np.isfinite(capacity.to_numpy(float))) or bool((capacity <= 0).any()):
-        raise ValueError("every static generator needs a positive, finite sn_mva (its rating)")
-    q_hat = var_ratio * capacity.to_numpy(float)
-    feeder = _make_feeder(name=name, **imp.fields, der_buses=[int(i) for i in capacity.index],
+    if der_buses is None:
+        der = [int(i) for i in capacity.index]
+    else:
+        der = _place_ders(imp, der_buses)
+        if len(set(der)) != len(der):
+            raise ValueError(f"`der_buses` {list(der_buses)} name one feeder bus twice (buses "
+                             "fused by a closed bus-bus switch are one).")  # fmt: skip
+    if q_hat is None:
+        rated = capacity.reindex(der, fill_value=0.0).to_numpy(float)
+        if np.any(rated <= 0):
+            bad = [imp.fields["bus_names"][i] for i, r in zip(der, rated) if r <= 0]
+            raise ValueError(f"`der_buses` {bad[:5]} have no rated static generator: give "
+                             "`q_hat`, their var capability.")  # fmt: skip
+        q_hat = var_ratio * rated
+    else:
+        q_hat = np.broadcast_to(np.asarray(q_hat, float), (len(der),)).copy()
+        if not np.all(np.isfinite(q_hat) & (q_hat > 0)):
+            raise ValueError(f"`q_hat` must be positive and finite (MVAr), got {q_hat.tolist()}.")
+    feeder = _make_feeder(name=name, **imp.fields, der_buses=der,
                           q_min=-q_hat, q_max=q_hat, q_hat=q_hat)  # fmt: skip
     return feeder, imp.bus_map
 
