@@ -208,7 +208,7 @@ def test_bad_simbench_inputs(lv, monkeypatch):
     no_gen = copy.deepcopy(net)
     no_gen.sgen["in_service"] = False
     monkeypatch.setattr(internal.simbench, "simbench_net", lambda code: no_gen)
-    with pytest.raises(ValueError, match="no in-service static generators"):
+    with pytest.raises(ValueError, match="no rated in-service static generators"):
         ng.simbench(LV)
     monkeypatch.setitem(sys.modules, "simbench", None)
     with pytest.raises(ImportError, match=r"neogrid-jax\[simbench\]"):
@@ -359,6 +359,10 @@ def test_bad_profile_tables(lv, absolute, tmp_path):
     inf.loc[4, "sgen.p_mw.0"] = np.inf
     refused(inf, "NaN or infinite")
     refused(good.assign(time="yesterday"), "ISO 8601")
+    # two columns for one element (`load.p_mw.3` and `load.p_mw.03`): one would replace
+    # the other without a word
+    twice = good.assign(**{"load.p_mw.03": good["load.p_mw.3"] * 2})
+    refused(twice, "two columns for load 3's p_mw")
     with pytest.raises(ValueError, match="no profile table"):
         ng.profiles_from_pandapower(net, tmp_path / "missing.csv", feeder=feeder)
     with pytest.raises(ValueError, match=".csv or .parquet"):
@@ -431,3 +435,67 @@ def test_factored_year_is_the_dense_aggregation(lv, tmp_path):
     with pytest.raises(ValueError, match="agree"):
         ng.ProfileFactors(year.factors.basis, year.factors.p_weights[:, :3],
                           year.factors.q_weights)  # fmt: skip
+
+
+def test_save_profile_table_writes_only_what_it_reads_back(lv, absolute, tmp_path):
+    """Sub-minute steps and a start with seconds keep their seconds (they were cut to
+    duplicate or shifted stamps); a step of 0 or -900 s, a start that does not parse,
+    or a frame naming one element twice is refused, and no file is written."""
+    feeder, profiles, net = lv
+    frames = _table(absolute, 6)
+    for start, step in (("2016-01-01T00:00:30", 900), ("2016-01-01T00:00", 30),
+                        ("2016-03-01T12:00:15", 45)):  # fmt: skip
+        path = ng.save_profile_table(frames, tmp_path / "s.csv", start=start, step_seconds=step)
+        back, back_start, back_step = ng.read_profile_table(path)
+        assert back_step == step and np.datetime64(back_start) == np.datetime64(start)
+        year = ng.profiles_from_pandapower(net, path, feeder=feeder)
+        times = np.datetime64(start, "s") + np.arange(6) * np.timedelta64(step, "s")
+        np.testing.assert_array_equal(year.times(), times)
+        np.testing.assert_array_equal(np.asarray(year.p), np.asarray(profiles.p[:6]))
+    for kw, match in (({"step_seconds": 0}, "step_seconds"), ({"step_seconds": -900}, "step_seconds"),
+                      ({"step_seconds": 1.5}, "step_seconds"), ({"start": "soon"}, "ISO 8601")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            ng.save_profile_table(frames, tmp_path / "bad.csv", **kw)
+        assert not (tmp_path / "bad.csv").exists()
+    load = frames[("load", "p_mw")]
+    twice = {("load", "p_mw"): pd.concat([load, load.iloc[:, :1].set_axis(["0"], axis=1)], axis=1)}
+    with pytest.raises(ValueError, match="column '0'"):
+        ng.save_profile_table(twice, tmp_path / "bad.csv")
+    assert not (tmp_path / "bad.csv").exists()
+
+
+def test_zero_rated_idle_sgens_are_no_der_sites(caplog):
+    """A static generator rated zero that produces nothing (a placeholder, as one whole
+    SimBench MV+LV grid has) is left out with one logged line naming it, where it made the
+    whole grid unusable; one rated zero, NaN or negative that produces is refused by
+    name; `der_buses` / `q_hat` choose the sites and ratings where the data is poor."""
+    import logging
+
+    net = pp.create_empty_network()
+    b = [pp.create_bus(net, vn_kv=0.4) for _ in range(4)]
+    pp.create_ext_grid(net, b[0])
+    for f, t in ((0, 1), (1, 2), (2, 3)):
+        pp.create_line_from_parameters(net, b[f], b[t], length_km=0.1, r_ohm_per_km=0.2,
+                                       x_ohm_per_km=0.08, c_nf_per_km=0.0, max_i_ka=0.4)  # fmt: skip
+    pp.create_load(net, b[3], p_mw=0.02, q_mvar=0.005)
+    pp.create_sgen(net, b[2], p_mw=0.01, sn_mva=0.02)
+    idle = pp.create_sgen(net, b[3], p_mw=0.0, sn_mva=0.0, name="placeholder")
+    with caplog.at_level(logging.WARNING, logger="neogrid_jax"):
+        feeder = ng.sgen_feeder(net, name="idle")
+    assert feeder.n_der == 1 and feeder.bus_names[int(feeder.der_buses[0])] == b[2]
+    lines = [r.getMessage() for r in caplog.records if "left out" in r.getMessage()]
+    assert len(lines) == 1 and f"[{idle}]" in lines[0]
+    assert internal.pandapower.idle_sgens(net) == [idle]
+    for sn, p in ((0.0, 0.01), (np.nan, 0.01), (-0.02, 0.01)):
+        bad = copy.deepcopy(net)
+        bad.sgen.loc[idle, ["sn_mva", "p_mw"]] = (sn, p)
+        with pytest.raises(ValueError, match=rf"sgen \[{idle}\]"):
+            ng.sgen_feeder(bad, name="bad")
+    # the sites and ratings chosen by hand: a site without generators needs its q_hat
+    chosen = ng.sgen_feeder(net, name="chosen", der_buses=[b[2], b[3]], q_hat=[0.01, 0.004])
+    np.testing.assert_array_equal(np.asarray(chosen.q_hat), [0.01, 0.004])
+    assert [chosen.bus_names[int(i)] for i in np.asarray(chosen.der_buses)] == [b[2], b[3]]
+    with pytest.raises(ValueError, match="give `q_hat`"):
+        ng.sgen_feeder(net, name="chosen", der_buses=[b[2], b[3]])
+    with pytest.raises(ValueError, match="`q_hat`"):
+        ng.sgen_feeder(net, name="chosen", der_buses=[b[2]], q_hat=-1.0)

@@ -378,6 +378,25 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
             im.verify()
     assert "the circuit's own year (840 hours): every load follows one load shape" in (
         out / "report.md").read_text()  # fmt: skip
+    # settings/: next to each rule's table its OpenDSS script, one curve and InvControl per
+    # inverter, the curve's points those of the table's row
+    tables_csv = sorted((out / "settings").glob("settings_*.csv"))
+    assert len(tables_csv) >= 2
+    for path in tables_csv:
+        key = path.stem[len("settings_") :]
+        script = (out / "settings" / f"invcontrol_{key}.dss").read_text()
+        assert script.count("New InvControl.") == feeder.n_der
+        assert script.count("New XYCurve.") == feeder.n_der
+        with open(path) as fh:
+            rows = list(csv.DictReader(fh))
+        assert [r["inverter"] for r in rows] == list(feeder.der_names)
+        for r in rows:
+            name = "ng_" + r["inverter"].replace(".", "_")
+            line = next(ln for ln in script.splitlines()
+                        if ln.startswith(f"New XYCurve.{name}_vv "))  # fmt: skip
+            xs = [float(x) for x in line.split("Xarray=[")[1].rstrip("]").split()]
+            assert xs[1:5] == [float(r[f"V{k}_pu"]) for k in range(1, 5)], (key, name)
+            assert f"New InvControl.{name} DERList=[PVSystem.{name}]" in script
     for key in ("table2", "table3"):
         rows = {r["model"]: r for r in res["tables"][key]["rows"]}
         assert all(np.isfinite(v) for r in rows.values() for k, v in r.items() if k != "model")
@@ -492,6 +511,32 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
                         year.feeder_name, year.feeder_hash)  # fmt: skip
     target = dataclasses.replace(target, profiles=other)
     assert rerun("simbench:fake") == stages
+    # ... and each other part of the year: its start, its step, its rows' steps, its load
+    # scalings and DER powers, and (a factored year) its basis and weights
+    kw = dict(feeder_name=year.feeder_name, feeder_hash=year.feeder_hash)
+    scale, der_p = jnp.ones((8, 3)), jnp.zeros((8, feeder.n_der))
+    factors = ng.ProfileFactors(jnp.ones((8, 1)), feeder.p_nom[None], feeder.q_nom[None])
+    variants = [
+        ng.Profiles(year.p, year.q, year.step, 900, "2016-01-01T00:15", **kw),
+        ng.Profiles(year.p, year.q, year.step, 1800, year.start, **kw),
+        ng.Profiles(year.p, year.q, year.step + 1, 900, year.start, **kw),
+        ng.Profiles(year.p, year.q, year.step, 900, year.start, load_scale=scale, **kw),
+        ng.Profiles(year.p, year.q, year.step, 900, year.start, load_scale=scale.at[2, 1].add(1e-9),
+                    **kw),  # fmt: skip
+        ng.Profiles(year.p, year.q, year.step, 900, year.start, der_p=der_p, **kw),
+        ng.Profiles(year.p, year.q, year.step, 900, year.start, der_p=der_p.at[1, 0].add(1e-9),
+                    **kw),  # fmt: skip
+        ng.Profiles(None, None, year.step, 900, year.start, factors=factors, **kw),
+        ng.Profiles(None, None, year.step, 900, year.start, **kw,
+                    factors=ng.ProfileFactors(factors.basis.at[4, 0].add(1e-9),
+                                              factors.p_weights, factors.q_weights)),
+        ng.Profiles(None, None, year.step, 900, year.start, **kw,
+                    factors=ng.ProfileFactors(factors.basis, factors.p_weights,
+                                              factors.q_weights.at[0, 7].add(1e-9))),
+    ]  # fmt: skip
+    for k, changed in enumerate(variants):
+        target = dataclasses.replace(target, profiles=changed)
+        assert rerun("simbench:fake") == stages, k
     # a multiphase feeder's load fields (laws, connections, bases, CVR exponents)
     ieee13 = ng.ieee13()
     target = internal.Target("ieee13", ieee13, "ieee13", False, False, 0, None, "multiphase")

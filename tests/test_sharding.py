@@ -62,13 +62,18 @@ def test_two_processes_with_jax_distributed():
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                           timeout=600)  # fmt: skip
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("process ")]
+    lines = [ln for ln in proc.stdout.splitlines()
+             if ln.startswith("process ") and "global devices" in ln]  # fmt: skip
     assert len(lines) == 2
     for ln in lines:
         assert "2 global devices (1 local)" in ln and "fully addressable: False" in ln
         diffs = [float(x) for x in re.findall(r"\d\.\de[+-]\d\d", ln.split("= ")[1])]
         assert len(diffs) == 3 and max(diffs) <= TOL, ln
-    # the SimBench year, its time axis split over the two processes, to the bit
+    # the SimBench year, its time axis split over the two processes (each held a part,
+    # the parts disjoint and together the year), to the bit
+    assert "the year split over the two processes: True" in proc.stdout, proc.stdout[-2000:]
+    held = re.findall(r"process (\d) held the year's steps (\[.*\])", proc.stdout)
+    assert sorted(p for p, _ in held) == ["0", "1"] and held[0][1] != held[1][1]
     assert "bit-identical: True" in proc.stdout, proc.stdout[-2000:]
 
 

@@ -1,4 +1,5 @@
 import itertools
+import os
 
 import equinox as eqx
 import jax
@@ -421,3 +422,26 @@ def test_deviation_stats_values_and_one_temporary():
     v[3, 7] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         ng.deviation_stats(v)
+
+
+def test_closed_loop_in_float32_says_so_up_front():
+    """Without x64 the default solver's rtol (1e-10) is below float32's resolution: a
+    ValueError naming `solver.rtol` and x64, not a run into `max_steps` with a "may not
+    be a contraction" hint (run in a fresh process: this one has x64 on)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import warnings; warnings.simplefilter('ignore')\n"
+        "import neogrid_jax as ng\n"
+        "f = ng.ieee33(); r = ng.ieee1547_default(f)\n"
+        "try:\n"
+        "    ng.closed_loop('ac', f, r, f.p_nom, f.q_nom)\n"
+        "except ValueError as e:\n"
+        "    print('REFUSED', e)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, env=env)  # fmt: skip
+    assert "REFUSED `solver.rtol`=1e-10 cannot be met in float32" in out.stdout, out.stderr[-2000:]
+    assert "jax_enable_x64" in out.stdout

@@ -34,12 +34,13 @@ from .opendss import (
 from .pandapower import (
     cigre_lv,
     cigre_mv,
+    idle_sgens,
     ieee33,
     profiles_from_pandapower,
     read_pandapower,
     sgen_feeder,
 )
-from .simbench import simbench
+from .simbench import simbench, simbench_idle_sgens
 
 SIMBENCH_PREFIX = "simbench:"
 OPENDSS_PREFIX = "opendss:"
@@ -159,13 +160,25 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
         code = name[len(SIMBENCH_PREFIX) :]
         feeder, profiles = simbench(code)
         desc = (f"SimBench {code} ({feeder.n_bus} buses), a DER at each of the {feeder.n_der} "
-                "buses with generators, q_hat = 0.44 x their sn_mva")  # fmt: skip
+                "buses with generators, q_hat = 0.44 x their sn_mva"
+                + _idle_note(simbench_idle_sgens(code)))  # fmt: skip
         return Grid(name, feeder, desc, profiles=profiles, recipe="year")
     if name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX):
         return _opendss_grid(name, scenarios)
     if name not in FEEDERS:
         raise ValueError(f"Unknown feeder {name!r}; known feeders: {known_names()}.")
     return FEEDERS[name].grid(name)
+
+
+def _idle_note(idle: list[int]) -> str:
+    """The report's words on the static generators left out as no DER site, if any."""
+    if not idle:
+        return ""
+    return (
+        f" ({len(idle)} static generator{'s' if len(idle) > 1 else ''} rated zero and "
+        f"producing nothing left out: sgen {', '.join(map(str, idle[:10]))}"
+        f"{' ...' if len(idle) > 10 else ''})"
+    )
 
 
 def _opendss_grid(name: str, scenarios: str | None) -> Grid:
@@ -196,7 +209,8 @@ def _pandapower_grid(name: str, profiles) -> Grid:
     net = read_pandapower(path)
     feeder = sgen_feeder(net, name=name)
     desc = (f"pandapower network {os.path.basename(path)} ({feeder.n_bus} buses), a DER at each "
-            f"of the {feeder.n_der} buses with generators, q_hat = 0.44 x their sn_mva")  # fmt: skip
+            f"of the {feeder.n_der} buses with generators, q_hat = 0.44 x their sn_mva"
+            + _idle_note(idle_sgens(net)))  # fmt: skip
     if profiles is None:
         return Grid(name, feeder, desc, scaled_perturbation=True)
     year = profiles_from_pandapower(net, profiles, feeder=feeder)

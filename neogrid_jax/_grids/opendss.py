@@ -686,7 +686,11 @@ def _shape(c, name: str, what: str, qmult: bool = True) -> tuple[np.ndarray, np.
     """`(pmult, qmult, interval in hours)` of load shape `name` (`qmult=False`: a shape
     whose Qmult does not matter, such as a PVSystem's irradiance)."""
     ls = c.LoadShapes
-    ls.Name = name
+    try:
+        ls.Name = name
+    except Exception:  # the engine's DSSException: no such load shape
+        raise ValueError(f"{what} names load shape {name!r}, which the circuit does not "
+                         "define.") from None  # fmt: skip
     if ls.Name.lower() != name.lower():
         raise ValueError(f"{what} names load shape {name!r}, which the circuit does not define.")
     if ls.UseActual:
@@ -701,6 +705,22 @@ def _shape(c, name: str, what: str, qmult: bool = True) -> tuple[np.ndarray, np.
         raise ValueError(f"Load shape {name!r} has a Qmult of its own; the library scales a "
                          "load's P and Q by one multiplier.")  # fmt: skip
     return p, p, float(ls.HrInterval)
+
+
+def check_pmpp(feeder, pmpp_kw) -> np.ndarray:
+    """Each DER site's PV rating (kW): `pmpp_kw` broadcast to the sites (default
+    `q_hat / 0.44`); `ValueError` naming `pmpp_kw` unless finite, non-negative and of one
+    value or one per site."""
+    if pmpp_kw is None:
+        return np.asarray(feeder.q_hat) * 1e3 * PMPP_PER_VAR
+    try:
+        pmpp = np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,))
+    except (ValueError, TypeError):
+        raise ValueError(f"`pmpp_kw` must be one rating or one per DER site ({feeder.n_der}), "
+                         f"got {pmpp_kw!r}.") from None  # fmt: skip
+    if not np.all(np.isfinite(pmpp) & (pmpp >= 0)):
+        raise ValueError(f"`pmpp_kw` must be finite and non-negative (kW), got {pmpp_kw!r}.")
+    return pmpp
 
 
 class PVElement(NamedTuple):
@@ -817,14 +837,9 @@ def pv_output(dss, el: PVElement, hours: np.ndarray) -> np.ndarray:
     return np.where(on, np.minimum(np.minimum(panel, el.pmpp * el.pct_pmpp / 100.0), el.kva), 0.0)
 
 
-def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | None = None,
-                 pmpp_kw: np.ndarray | None = None) -> dict:  # fmt: skip
-    """The circuit's own time series (see [`neogrid_jax.profiles_from_opendss`][]):
-    `load_scale` `(T, L)`, `der_p` `(T, d)` (MW) and `step_seconds`."""
-    dss = _engine()
-    _compile(dss, path)
-    c = dss.ActiveCircuit
-    _run_setup(dss, setup)
+def _year_axis(c, feeder) -> tuple[list, dict, int, float]:
+    """The compiled circuit's year: each load's `(kind, shape)`, the shapes read, the
+    number of steps and the step (hours), the finest interval of its yearly shapes."""
     names, kinds = [], []
     ld = c.Loads
     i = ld.First
@@ -848,7 +863,28 @@ def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | Non
     yearly = [s for s in shapes.values() if s[0] == "yearly"]
     span = max(len(s[1]) * s[3] for s in (yearly or shapes.values()))
     step = min(s[3] for s in (yearly or shapes.values()))
-    n_t = int(round(span / step))
+    return kinds, shapes, int(round(span / step)), step
+
+
+def year_length(path, feeder, *, setup: Sequence[str] = ()) -> tuple[int, int]:
+    """`(steps, step_seconds)` of the circuit's own year (as
+    [`neogrid_jax.profiles_from_opendss`][] reads it)."""
+    dss = _engine()
+    _compile(dss, path)
+    _run_setup(dss, setup)
+    _, _, n_t, step = _year_axis(dss.ActiveCircuit, feeder)
+    return n_t, int(round(step * 3600))
+
+
+def opendss_year(path, feeder, *, setup: Sequence[str] = (), pv_shape: str | None = None,
+                 pmpp_kw: np.ndarray | None = None) -> dict:  # fmt: skip
+    """The circuit's own time series (see [`neogrid_jax.profiles_from_opendss`][]):
+    `load_scale` `(T, L)`, `der_p` `(T, d)` (MW) and `step_seconds`."""
+    dss = _engine()
+    _compile(dss, path)
+    c = dss.ActiveCircuit
+    _run_setup(dss, setup)
+    kinds, shapes, n_t, step = _year_axis(c, feeder)
     hours = (np.arange(n_t) + 1) * step  # OpenDSS's time after each step's increment
     sampled = {k: shape_at(s[1], s[3], hours) for k, s in shapes.items()}
     scale = np.stack([sampled[s.lower()] for _, s in kinds], axis=1)
@@ -933,8 +969,7 @@ def profiles_from_opendss(feeder: MultiphaseFeeder, path: str | os.PathLike | No
         setup = [f'redirect "{year_script(feeder.name)}"'] if packaged else []
     if pv_shape is None and packaged:
         pv_shape = CIRCUIT_YEARS[feeder.name][1]
-    pmpp = (np.asarray(feeder.q_hat) * 1e3 * PMPP_PER_VAR if pmpp_kw is None
-            else np.broadcast_to(np.asarray(pmpp_kw, float), (feeder.n_der,)))  # fmt: skip
+    pmpp = check_pmpp(feeder, pmpp_kw)
     year = opendss_year(path, feeder, setup=setup, pv_shape=pv_shape, pmpp_kw=pmpp)
     scale = year["load_scale"]
     change = np.asarray(load_change(feeder, jnp.asarray(scale)))  # (scale - 1) S0 per port

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import functools
 import warnings
+from collections.abc import Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +22,7 @@ from .pandapower import (
     _check_statics,
     _element_frames,
     _sgen_feeder,
+    idle_sgens,
 )
 from .radial import Feeder
 
@@ -56,6 +58,12 @@ def simbench_net(code: str):
             f"({len(codes)} codes in simbench.collect_all_simbench_codes())."
         )
     return copy.deepcopy(_parsed_net(code))  # the caller's own copy, to change at will
+
+
+def simbench_idle_sgens(code: str) -> list[int]:
+    """The static generators of SimBench grid `code` left out as no DER site
+    (`idle_sgens`), read from the parsed net without a copy."""
+    return idle_sgens(_parsed_net(code))
 
 
 @functools.lru_cache(maxsize=2)
@@ -148,13 +156,16 @@ def _start(net) -> str:
 
 
 def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None,
-             factored: bool | None = None) -> tuple[Feeder, Profiles]:  # fmt: skip
+             factored: bool | None = None, der_buses: Sequence[int] | None = None,
+             q_hat: float | Sequence[float] | None = None) -> tuple[Feeder, Profiles]:  # fmt: skip
     """A SimBench grid and its year of load, PV, wind and storage profiles.
 
     The grid must be radial once its open switches are out. DERs: one inverter at every
     bus with in-service static generators, with IEEE 1547 Category B var capability
     `q_hat = var_ratio * (sum of the generators' sn_mva at that bus)` and VVO limits
-    `[-q_hat, +q_hat]`.
+    `[-q_hat, +q_hat]`. A generator rated zero that produces nothing (a placeholder, as
+    one whole MV+LV grid has) is no DER site: it is left out, with one logged line naming
+    it ([`neogrid_jax.sgen_feeder`][]).
 
     **Arguments:**
 
@@ -168,6 +179,9 @@ def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None
         is 3 GB), dense otherwise (so the small grids' numbers stay those of the dense
         aggregation, to the bit). A window of a factored year is `profiles.subset(rows)`
         or `profiles.window(start, stop)`, and its `p`, `q` are dense.
+    - `der_buses`, `q_hat`: choose the DER sites (pandapower bus indices) and their var
+        capability (MVAr) explicitly where the data's generators are poor (see
+        [`neogrid_jax.sgen_feeder`][]).
 
     **Returns:**
 
@@ -186,7 +200,8 @@ def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None
     net = simbench_net(code)
     sb = _import_simbench()
     try:
-        feeder, bus_map = _sgen_feeder(net, f"simbench:{code}", var_ratio)
+        feeder, bus_map = _sgen_feeder(net, f"simbench:{code}", var_ratio,
+                                       der_buses=der_buses, q_hat=q_hat)  # fmt: skip
     except (ValueError, KeyError) as e:
         raise ValueError(f"SimBench grid {code!r} cannot be used: {e}") from e
     _check_statics(net)

@@ -81,6 +81,8 @@ def _profiles_digest(profiles: Profiles | None) -> str | None:
         arrays = (np.asarray(profiles.p), np.asarray(profiles.q), np.asarray(profiles.step))
     if profiles.load_scale is not None:
         arrays += (np.asarray(profiles.load_scale),)
+    if profiles.der_p is not None:
+        arrays += (np.asarray(profiles.der_p),)
     return json_digest(dict(arrays=array_digest(*arrays), start=profiles.start,
                             step_seconds=int(profiles.step_seconds)))  # fmt: skip
 
