@@ -15,7 +15,9 @@
    accuracy.
 3. pandapower: `ng.to_pandapower` on the original SimBench net (its ConstControls kept),
    `run_timeseries(recycle=False)` over a held-out day, against the library's closed loop
-   over the same steps. Bar: 1e-7 p.u. at every step.
+   over the same steps, with pandapower's own `DERController` and with
+   `absolute_tolerance=True` (the same controller, its convergence test absolute). Bar:
+   1e-7 p.u. at every step.
 4. The pandapower JSON round trip: `neogrid reproduce --quick` on a SimBench grid and on
    the same net saved with `to_json` plus its year as a CSV table give the same tables.
 
@@ -180,9 +182,13 @@ def pandapower_day(codes):
 
     print("## pandapower: DERControllers from ng.to_pandapower in run_timeseries, a held-out "
           "day\n")  # fmt: skip
-    print("| grid | DERs | steps | max abs dv (p.u.) | vmax ours (p.u.) | pandapower (s per "
-          "step) | ours (ms per step) | ratio |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("pandapower's own `DERController` tests convergence with `np.allclose(target, q, "
+          "atol=max_q_error)`, whose relative tolerance (1e-5) dominates; "
+          "`absolute_tolerance=True` adds the same controller with an absolute test.\n")  # fmt: skip
+    print("| grid | DERs | steps | max abs dv, pandapower's test (p.u.) | max abs dv, absolute "
+          "test (p.u.) | vmax ours (p.u.) | pandapower (s per step, absolute) | ours (ms per "
+          "step) | ratio |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for code in codes:
         feeder, profiles = ng.simbench(code)
         _, test = profiles.split_weeks()
@@ -199,27 +205,29 @@ def pandapower_day(codes):
         ours = ng.closed_loop("ac", feeder, rule, profiles.p[day], profiles.q[day])
         jax.block_until_ready(ours.v)
         ours_s = time.perf_counter() - t1
-        net = ngi.simbench_net(code)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
-            sb.apply_const_controllers(net, absolute)
-        ng.to_pandapower(net, feeder, rule)
-        writer = OutputWriter(net, time_steps=[int(s) for s in day], output_path=None,
-                              log_variables=[("res_bus", "vm_pu")])  # fmt: skip
-        t2 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            run_timeseries(net, time_steps=[int(s) for s in day], recycle=False, verbose=False,
-                           tolerance_mva=1e-10, max_iter=300)  # fmt: skip
-        pp_s = time.perf_counter() - t2
-        vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
-        dv = np.abs(vm - np.asarray(ours.v))
-        print(f"| {code} (day {int(hottest)}) | {feeder.n_der} | {len(day)} | {dv.max():.1e} | "
-              f"{np.asarray(ours.v).max():.4f} | {pp_s / len(day):.3f} | "
+        dvs, pp_s = [], 0.0
+        for absolute in (False, True):
+            net = ngi.simbench_net(code)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                absolute_values = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
+                sb.apply_const_controllers(net, absolute_values)
+            ng.to_pandapower(net, feeder, rule, absolute_tolerance=absolute, var_ratio=0.44)
+            writer = OutputWriter(net, time_steps=[int(s) for s in day], output_path=None,
+                                  log_variables=[("res_bus", "vm_pu")])  # fmt: skip
+            t2 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                run_timeseries(net, time_steps=[int(s) for s in day], recycle=False,
+                               verbose=False, tolerance_mva=1e-10, max_iter=300)  # fmt: skip
+            pp_s = time.perf_counter() - t2
+            vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
+            dvs.append(np.abs(vm - np.asarray(ours.v)).max())
+        print(f"| {code} (day {int(hottest)}) | {feeder.n_der} | {len(day)} | {dvs[0]:.1e} | "
+              f"{dvs[1]:.1e} | {np.asarray(ours.v).max():.4f} | {pp_s / len(day):.3f} | "
               f"{1e3 * ours_s / len(day):.2f} | {pp_s / ours_s:,.0f}x |")  # fmt: skip
     print("\n(bar 1e-7 p.u.; ours timed on a second, compiled call; the first call took "
-          f"{t1 - t0:.1f} s on the last grid)")  # fmt: skip
+          f"{t1 - t0:.1f} s on the last grid; the ratio against the absolute test's run)")  # fmt: skip
 
 
 def ieee123_year(steps):

@@ -28,7 +28,8 @@ YEAR_CODE = "1-LV-rural1--2-sw"
 
 def year_voltages(feeder, p, q, mesh=None):
     """The year `(p, q)` through the exact closed loop (default rule), the time axis over
-    `mesh`: `(v at every step and bus, seconds)`, `v` gathered to every process."""
+    `mesh`: `(v at every step and bus, seconds, rows)`, `v` gathered to every process and
+    `rows` the `[start, stop)` ranges of the steps this process's devices hold."""
     import time
 
     import numpy as np
@@ -38,8 +39,11 @@ def year_voltages(feeder, p, q, mesh=None):
     rule = ng.ieee1547_default(feeder)
     t0 = time.perf_counter()
     sol = ng.closed_loop("ac", feeder, rule, p, q, mesh=mesh)
+    n = sol.v.shape[0]
+    rows = sorted({(sh.index[0].start or 0, n if sh.index[0].stop is None else sh.index[0].stop)
+                   for sh in sol.v.addressable_shards})  # fmt: skip
     v = np.asarray(ng.gather(sol.v))
-    return v, time.perf_counter() - t0
+    return v, time.perf_counter() - t0, np.asarray(rows, np.int64)
 
 
 def write_case(path: str, feeder, year) -> None:
@@ -87,13 +91,14 @@ def worker(process_id: int, port: int, out_path: str, case: str) -> None:
     sol = ng.power_flow(feeder, p, q, mesh=mesh)
     v = ng.gather(sol.v)
     data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
-    year_v, year_s = year_voltages(*read_case(case), mesh)
+    year_v, year_s, year_rows = year_voltages(*read_case(case), mesh)
     meta = dict(process=jax.process_index(), processes=jax.process_count(),
                 devices=jax.device_count(), local_devices=jax.local_device_count(),
                 fully_addressable=bool(sol.v.is_fully_addressable), year_s=year_s)  # fmt: skip
     from neogrid_jax.internal import atomic_savez
 
-    atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v), year_v=year_v)
+    atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v), year_v=year_v,
+                 year_rows=year_rows)  # fmt: skip
     jax.distributed.shutdown()
 
 
@@ -145,7 +150,7 @@ def main() -> None:
     p, q = internal.sample_loads(feeder, N_SCENARIOS, seed=0)
     ref = np.asarray(ng.power_flow(feeder, p, q).v)
     ref_data = np.asarray(ng.make_dataset(feeder, N_SCENARIOS, seed=0).v)
-    ref_year, year_s = year_voltages(grid, year.p, year.q)
+    ref_year, year_s, _ = year_voltages(grid, year.p, year.q)
     for r in results:
         dv = np.max(np.abs(np.asarray(r["v"]) - ref))
         dd = np.max(np.abs(np.asarray(r["dataset_v"]) - ref_data))
@@ -156,6 +161,15 @@ def main() -> None:
             f"max |v - single-process v| = {dv:.1e} (power flow), {dd:.1e} (dataset), "
             f"{dy:.1e} (year)"
         )
+    # Each process's devices held a part of the year's steps, the parts disjoint and
+    # together the whole year: the time axis was split, not solved twice.
+    held = [sorted(map(tuple, np.asarray(r["year_rows"]).tolist())) for r in results]
+    steps = [set().union(*(range(a, b) for a, b in h)) for h in held]
+    split = (all(0 < len(s) < ref_year.shape[0] for s in steps) and not (steps[0] & steps[1])
+             and len(steps[0] | steps[1]) == ref_year.shape[0])  # fmt: skip
+    for r, h in zip(results, held):
+        print(f"process {r['process']} held the year's steps {h}")
+    print(f"the year split over the two processes: {split}")
     same = all(np.array_equal(r["year_v"], ref_year) for r in results)
     print(f"the {code} year ({ref_year.shape[0]} quarter-hours x {ref_year.shape[1]} buses) "
           f"through the closed loop: {float(results[0]['year_s']):.1f} s on two processes, "

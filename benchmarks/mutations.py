@@ -9,9 +9,14 @@ harness errors, reported as such and never as caught. Before any mutation, every
 selection is collected (it must hold at least one test) and run once on the clean copy
 (it must pass).
 
+Every edit's original text must occur exactly once in its file: the harness checks them
+all first and exits 2, naming each, if one matches nowhere (the code moved on) or more
+than once (the edit would break more than it names). `--check` does only that (the test
+suite runs it: tests/test_mutations.py).
+
 Prints a Markdown table; exits non-zero unless every entry is caught.
 
-    python benchmarks/mutations.py [words to select entries by name]
+    python benchmarks/mutations.py [--check] [words to select entries by name]
 """
 
 import os
@@ -60,8 +65,12 @@ MUTATIONS = [
         "neogrid_jax/_vvc.py",
         [
             (
-                "        return v, result, sol.stats.steps\n",
-                "        return v, RESULTS.where(True, RESULTS.successful, result), sol.stats.steps\n",
+                "        return v, finish(v, loop.check(sol.result, sol.value)), sol.stats.steps\n",
+                "        return v, RESULTS.where(True, RESULTS.successful, sol.result), sol.stats.steps\n",
+            ),
+            (
+                "        return v, finish(v, jax.vmap(loop.check)(sol.result, sol.value)), sol.stats.steps\n",
+                "        return v, RESULTS.where(True, RESULTS.successful, sol.result), sol.stats.steps\n",
             ),
         ],
         "tests/test_vvc.py -k without_equilibrium",
@@ -71,8 +80,8 @@ MUTATIONS = [
         "neogrid_jax/_powerflow/radial.py",
         [
             (
-                "        return jax.lax.complex(x[0], x[1])[np.asarray(self.inv)]",
-                "        return jax.lax.complex(x[0], -x[1])[np.asarray(self.inv)]",
+                "        return jax.lax.complex(x[:n], x[n:])[np.asarray(self.inv)]",
+                "        return jax.lax.complex(x[:n], -x[n:])[np.asarray(self.inv)]",
             ),
         ],
         "tests/test_powerflow.py -k 'tree_agrees'",
@@ -82,8 +91,8 @@ MUTATIONS = [
         "neogrid_jax/_powerflow/radial.py",
         [
             (
-                "        s_o = (jax.lax.complex(p, q) / self.base_mva)[np.asarray(self.order)]",
-                "        s_o = jax.lax.stop_gradient(jax.lax.complex(p, q) / self.base_mva)[np.asarray(self.order)]",
+                "        ir, ii = _load_currents((p / self.base_mva)[order], (q / self.base_mva)[order],",
+                "        ir, ii = _load_currents(jax.lax.stop_gradient(p / self.base_mva)[order], jax.lax.stop_gradient(q / self.base_mva)[order],",
             ),
         ],
         "tests/test_powerflow.py -k 'tree_gradient'",
@@ -126,8 +135,8 @@ MUTATIONS = [
         "neogrid_jax/_vvo/milp.py",
         [
             (
-                "        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):",
-                "        if False:",
+                "        if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):\n            raise FastPathError(\"the MILP's objective exceeds the incumbent's\")",
+                "        if False:\n            raise FastPathError(\"the MILP's objective exceeds the incumbent's\")",
             ),
         ],
         "tests/test_vvo.py -k alone",
@@ -511,8 +520,8 @@ MUTATIONS = [
         "neogrid_jax/_vvc.py",
         [
             (
-                "        return model(p, q.at[der].add(-rule(v[der])))",
-                "        return model(p, q.at[der].add(-jax.lax.stop_gradient(rule(v[der]))))",
+                "        return model(p, q.at[der].add(-rule(z)))",
+                "        return model(p, q.at[der].add(-jax.lax.stop_gradient(rule(z))))",
             ),
         ],
         "tests/test_vvc.py -k mlp_deq_gradient",
@@ -846,8 +855,8 @@ MUTATIONS = [
         "neogrid_jax/_field.py",
         [
             (
-                'f"Edit {el.name} enabled=yes kV={float(kv[k])!r} {rating}"',
-                'f"Edit {el.name} enabled=yes {rating}"',
+                'f"Edit {el_name} enabled=yes kV={float(kv[k])!r} {rating}"',
+                'f"Edit {el_name} enabled=yes {rating}"',
             )
         ],
         "tests/test_field.py -k own_pvsystems_in",
@@ -893,6 +902,153 @@ MUTATIONS = [
             )
         ],
         "tests/test_field.py -k settings_table",
+    ),
+    (
+        "field: to_pandapower ignores the sgens' scaling (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [("        rated = float(sn @ scaling)\n", "        rated = float(sn.sum())\n")],
+        "tests/test_field.py -k divides_the_sgen_scaling_out",
+    ),
+    (
+        "field: pandapower's relative convergence test in AbsoluteDERController (added 2026-12-25)",
+        "neogrid_jax/_vvc.py",
+        [
+            (
+                "            return bool(np.all(dq <= self.max_q_error) and np.all(dp <= self.max_p_error))",
+                "            return bool(np.allclose(self.target_q_mvar, self.q_mvar, atol=self.max_q_error))",
+            )
+        ],
+        "tests/test_field.py -k divides_the_sgen_scaling_out",
+    ),
+    (
+        "field: to_pandapower compares bus names only (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "    bus_map = pandapower_bus_map(net, feeder, check_network=True)",
+                "    bus_map = pandapower_bus_map(net, feeder)",
+            )
+        ],
+        "tests/test_field.py -k not_built_from",
+    ),
+    (
+        "field: to_pandapower twice adds a second DERController (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [("        again = sorted(set(idx) & controlled)\n", "        again = []\n")],
+        "tests/test_field.py -k not_built_from",
+    ),
+    (
+        "field: settings distance without the branch from the source (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "        dist[i] = (dist[parent[i]] if parent[i] >= 0 else 0.0) + z[i]",
+                "        dist[i] = (dist[parent[i]] + z[i]) if parent[i] >= 0 else 0.0",
+            )
+        ],
+        "tests/test_field.py -k distance_counts",
+    ),
+    (
+        "field: export writes a rule outside its bounds (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "    _check_exportable(rule, feeder)\n    table = settings_table(rule, feeder)",
+                "    table = settings_table(rule, feeder)",
+            )
+        ],
+        "tests/test_field.py -k outside_its_bounds",
+    ),
+    (
+        "field: the script's label unchecked (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [("    d = feeder.n_der\n    _check_label(label)\n", "    d = feeder.n_der\n")],
+        "tests/test_field.py -k would_run_wrong",
+    ),
+    (
+        "field: OpenDSS year loop steps past the year's end (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [("    if np.any((out < 0) | (out >= n_steps)):", "    if np.any(out < 0):")],
+        "tests/test_field.py -k would_run_wrong",
+    ),
+    (
+        "opendss: a negative PV rating accepted (added 2026-12-25)",
+        "neogrid_jax/_grids/opendss.py",
+        [
+            (
+                "    if not np.all(np.isfinite(pmpp) & (pmpp >= 0)):\n        raise ValueError(f\"`pmpp_kw` must be finite and non-negative (kW)",
+                "    if False:\n        raise ValueError(f\"`pmpp_kw` must be finite and non-negative (kW)",
+            )
+        ],
+        "tests/test_field.py -k would_run_wrong",
+    ),
+    (
+        "opendss: an unknown load shape raises the engine's own error (added 2026-12-25)",
+        "neogrid_jax/_grids/opendss.py",
+        [
+            (
+                "    except Exception:  # the engine's DSSException: no such load shape",
+                "    except ZeroDivisionError:  # the engine's DSSException: no such load shape",
+            )
+        ],
+        "tests/test_field.py -k would_run_wrong",
+    ),
+    (
+        "profile table: two columns for one element, the second silently wins (added 2026-12-25)",
+        "neogrid_jax/_grids/pandapower.py",
+        [("        if int(parts[2]) in group:\n", "        if False:\n")],
+        "tests/test_profiles.py -k bad_profile_tables",
+    ),
+    (
+        "profile table: seconds cut from the written stamps (added 2026-12-25)",
+        "neogrid_jax/_grids/pandapower.py",
+        [
+            (
+                'np.datetime_as_string(times, unit="m" if whole_minutes else "s")',
+                'np.datetime_as_string(times, unit="m")',
+            )
+        ],
+        "tests/test_profiles.py -k writes_only",
+    ),
+    (
+        "simbench: a zero-rated placeholder sgen makes the grid unusable (added 2026-12-25)",
+        "neogrid_jax/_grids/pandapower.py",
+        [
+            (
+                "    return [int(g) for g in sgen.index[(sn == 0) & (p == 0) & (q == 0)]]",
+                "    return []",
+            )
+        ],
+        "tests/test_profiles.py -k idle_sgens",
+    ),
+    (
+        "closed loop: float32 runs into max_steps without a word (added 2026-12-25)",
+        "neogrid_jax/_vvc.py",
+        [("    _check_solver_precision(solver, p.dtype)\n", "")],
+        "tests/test_vvc.py -k float32",
+    ),
+    (
+        "cache: the profiles' digest without the DER powers (added 2026-12-25)",
+        "neogrid_jax/_job/cache.py",
+        [("    if profiles.der_p is not None:\n        arrays += (np.asarray(profiles.der_p),)\n", "")],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "cache: the profiles' digest without the start (added 2026-12-25)",
+        "neogrid_jax/_job/cache.py",
+        [("array_digest(*arrays), start=profiles.start,", "array_digest(*arrays), start=None,")],
+        "tests/test_reproduce.py -k every_cache_key_field",
+    ),
+    (
+        "sharding: each process solves the whole year (added 2026-12-25)",
+        "benchmarks/multihost_cpu.py",
+        [
+            (
+                "    year_v, year_s, year_rows = year_voltages(*read_case(case), mesh)",
+                "    year_v, year_s, year_rows = year_voltages(*read_case(case), None)",
+            )
+        ],
+        "tests/test_sharding.py -k two_processes",
     ),
 ]
 
@@ -940,9 +1096,42 @@ def verdict(code: int, counts: dict) -> str:
     return f"HARNESS ERROR: pytest exit {code} ({counts['tail']})"
 
 
+def anchor_problems(entries, root: str = SRC) -> list[str]:
+    """Every edit of `entries` whose original text is not in its file exactly once (in the
+    tree at `root`): an entry that matches nowhere breaks nothing, and one that matches
+    twice breaks more than it names, so neither may run as if it counted."""
+    problems = []
+    for name, path, edits, _ in entries:
+        try:
+            text = open(os.path.join(root, path)).read()
+        except OSError as e:
+            problems.append(f"{name}: cannot read {path}: {e}")
+            continue
+        for old, _ in edits:
+            n = text.count(old)
+            if n != 1:
+                where = "nowhere" if n == 0 else f"{n} times"
+                problems.append(f"{name}: {path} holds the original text {where}: "
+                                f"{old.strip().splitlines()[0][:80]!r}")  # fmt: skip
+    return problems
+
+
 def main():
-    only = sys.argv[1:]
+    args = sys.argv[1:]
+    check_only = "--check" in args
+    only = [a for a in args if a != "--check"]
     entries = [m for m in MUTATIONS if not only or any(o in m[0] for o in only)]
+    if not entries:
+        sys.exit(f"no entry's name holds any of {only}")
+    problems = anchor_problems(entries)
+    if problems:  # loudly, before anything runs
+        print(f"HARNESS ERROR: {len(problems)} edits do not match exactly once:", file=sys.stderr)
+        for line in problems:
+            print(f"  {line}", file=sys.stderr)
+        sys.exit(2)
+    if check_only:
+        print(f"{len(entries)} entries: every edit matches exactly once")
+        return
     _copy()
     report = os.path.join(ROOT, "report.xml")
     selections, problems = {}, {}
