@@ -976,8 +976,8 @@ MUTATIONS = [
         "neogrid_jax/_grids/opendss.py",
         [
             (
-                "    if not np.all(np.isfinite(pmpp) & (pmpp >= 0)):\n        raise ValueError(f\"`pmpp_kw` must be finite and non-negative (kW)",
-                "    if False:\n        raise ValueError(f\"`pmpp_kw` must be finite and non-negative (kW)",
+                '    if not np.all(np.isfinite(pmpp) & (pmpp >= 0)):\n        raise ValueError(f"`pmpp_kw` must be finite and non-negative (kW)',
+                '    if False:\n        raise ValueError(f"`pmpp_kw` must be finite and non-negative (kW)',
             )
         ],
         "tests/test_field.py -k would_run_wrong",
@@ -1030,7 +1030,12 @@ MUTATIONS = [
     (
         "cache: the profiles' digest without the DER powers (added 2026-12-25)",
         "neogrid_jax/_job/cache.py",
-        [("    if profiles.der_p is not None:\n        arrays += (np.asarray(profiles.der_p),)\n", "")],
+        [
+            (
+                "    if profiles.der_p is not None:\n        arrays += (np.asarray(profiles.der_p),)\n",
+                "",
+            )
+        ],
         "tests/test_reproduce.py -k every_cache_key_field",
     ),
     (

@@ -12,8 +12,8 @@ By default the `-2-sw` codes (scenario 2, switches as shipped: the ones the job 
 
 import argparse
 import logging
-import time
 import multiprocessing
+import time
 
 
 def open_code(code: str) -> tuple[str, str, str, str, str, float]:
