@@ -744,7 +744,7 @@ MUTATIONS = [
                 "import cvxpy  # noqa: F401\nimport jax\nimport jax.numpy as jnp\n",
             ),
         ],
-        "tests/test_layers.py -k optional_packages",
+        "tests/test_layers.py -k optional_and_slow_packages",
     ),
     (
         "field: OpenDSS's default var reference (VARAVAL)",

@@ -665,8 +665,7 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
         whose convergence test `np.allclose` also has a relative tolerance of 1e-5 of the
         vars, so that `max_q_error` below that does nothing (its loop stops 1e-8..1e-7 p.u.
         short of the equilibrium); `True` adds `neogrid_jax._vvc.AbsoluteDERController`,
-        the same controller with an absolute test (a network saved with it then needs
-        neogrid-jax installed to load).
+        the same controller with an absolute test `|target - q| <= max_q_error`.
     - `var_ratio`: if given, the var capability per MVA of generation the feeder was built
         with ([`neogrid_jax.sgen_feeder`][], [`neogrid_jax.simbench`][]): each DER's
         `q_hat` must then be `var_ratio x sum(sn_mva)` of its static generators.

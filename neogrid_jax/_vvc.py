@@ -688,8 +688,9 @@ def _absolute_der_controller():
         pandapower's own test is `np.allclose(target, value, atol=max_q_error)`, whose
         default relative tolerance (1e-5 of the value) dominates any `max_q_error` below
         about 1e-5 of the vars: a loop stops 1e-8..1e-7 p.u. short of its equilibrium. This
-        class is importable as `neogrid_jax._vvc.AbsoluteDERController`, so a network
-        saved with `pandapower.to_json` loads again where neogrid-jax is installed.
+        class is importable as `neogrid_jax._vvc.AbsoluteDERController`, so that
+        `pandapower.from_json` finds it where neogrid-jax is installed (pandapower 3.5.6
+        does not restore a `DERController`'s Q model from JSON, this one's or its own).
         """
 
         def is_converged(self, net):

@@ -511,30 +511,36 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
                         year.feeder_name, year.feeder_hash)  # fmt: skip
     target = dataclasses.replace(target, profiles=other)
     assert rerun("simbench:fake") == stages
-    # ... and each other part of the year: its start, its step, its rows' steps, its load
-    # scalings and DER powers, and (a factored year) its basis and weights
+    # ... and each other part of the year, one at a time against a year equal in all else:
+    # its start, its step, its rows' steps, its load scalings and DER powers, and (a
+    # factored year) its basis and weights
     kw = dict(feeder_name=year.feeder_name, feeder_hash=year.feeder_hash)
     scale, der_p = jnp.ones((8, 3)), jnp.zeros((8, feeder.n_der))
     factors = ng.ProfileFactors(jnp.ones((8, 1)), feeder.p_nom[None], feeder.q_nom[None])
-    variants = [
-        ng.Profiles(year.p, year.q, year.step, 900, "2016-01-01T00:15", **kw),
-        ng.Profiles(year.p, year.q, year.step, 1800, year.start, **kw),
-        ng.Profiles(year.p, year.q, year.step + 1, 900, year.start, **kw),
-        ng.Profiles(year.p, year.q, year.step, 900, year.start, load_scale=scale, **kw),
-        ng.Profiles(year.p, year.q, year.step, 900, year.start, load_scale=scale.at[2, 1].add(1e-9),
-                    **kw),  # fmt: skip
-        ng.Profiles(year.p, year.q, year.step, 900, year.start, der_p=der_p, **kw),
-        ng.Profiles(year.p, year.q, year.step, 900, year.start, der_p=der_p.at[1, 0].add(1e-9),
-                    **kw),  # fmt: skip
-        ng.Profiles(None, None, year.step, 900, year.start, factors=factors, **kw),
-        ng.Profiles(None, None, year.step, 900, year.start, **kw,
-                    factors=ng.ProfileFactors(factors.basis.at[4, 0].add(1e-9),
-                                              factors.p_weights, factors.q_weights)),
-        ng.Profiles(None, None, year.step, 900, year.start, **kw,
-                    factors=ng.ProfileFactors(factors.basis, factors.p_weights,
-                                              factors.q_weights.at[0, 7].add(1e-9))),
+
+    def dense(**over):
+        args = dict(step=year.step, step_seconds=900, start=year.start) | over
+        return ng.Profiles(year.p, year.q, args.pop("step"), args.pop("step_seconds"),
+                           args.pop("start"), **kw, **args)  # fmt: skip
+
+    def factored(f):
+        return ng.Profiles(None, None, year.step, 900, year.start, factors=f, **kw)
+
+    pairs = [
+        (dense(), dense(start="2016-01-01T00:15")),
+        (dense(), dense(step_seconds=1800)),
+        (dense(), dense(step=year.step + 1)),
+        (dense(load_scale=scale), dense(load_scale=scale.at[2, 1].add(1e-9))),
+        (dense(der_p=der_p), dense(der_p=der_p.at[1, 0].add(1e-9))),
+        (factored(factors), factored(ng.ProfileFactors(factors.basis.at[4, 0].add(1e-9),
+                                                       factors.p_weights, factors.q_weights))),
+        (factored(factors), factored(ng.ProfileFactors(factors.basis, factors.p_weights,
+                                                       factors.q_weights.at[0, 7].add(1e-9)))),
     ]  # fmt: skip
-    for k, changed in enumerate(variants):
+    for k, (before, changed) in enumerate(pairs):
+        target = dataclasses.replace(target, profiles=before)
+        rerun("simbench:fake")
+        assert rerun("simbench:fake") == [], k  # cached
         target = dataclasses.replace(target, profiles=changed)
         assert rerun("simbench:fake") == stages, k
     # a multiphase feeder's load fields (laws, connections, bases, CVR exponents)
