@@ -1055,6 +1055,12 @@ MUTATIONS = [
         ],
         "tests/test_sharding.py -k two_processes",
     ),
+    (
+        "profiles: simbench's empty storage frame refuses a scenario-0 grid (added 2026-12-25)",
+        "neogrid_jax/_grids/pandapower.py",
+        [("        if n_cols == 0 and len(frame) == 0:\n", "        if False:\n")],
+        "tests/test_profiles.py -k empty_storage",
+    ),
 ]
 
 

@@ -499,3 +499,20 @@ def test_zero_rated_idle_sgens_are_no_der_sites(caplog):
         ng.sgen_feeder(net, name="chosen", der_buses=[b[2], b[3]])
     with pytest.raises(ValueError, match="`q_hat`"):
         ng.sgen_feeder(net, name="chosen", der_buses=[b[2]], q_hat=-1.0)
+
+
+def test_an_empty_storage_frame_changes_nothing(lv, absolute):
+    """simbench's scenario-0 grids have no storage, and `get_absolute_values` gives a
+    (0, 0) storage frame: it carries nothing, so the year is the one without it, to the bit
+    (it refused all 32 scenario-0 radial grids: "has no rows"). A frame with elements but
+    no rows is still refused."""
+    feeder, profiles, net = lv
+    frames = {k: f.iloc[:50] for k, f in absolute.items() if len(f.columns) and k[0] != "storage"}
+    empty = {**frames, ("storage", "p_mw"): pd.DataFrame()}  # the storage keeps its statics
+    a = ng.profiles_from_pandapower(net, frames, feeder=feeder)
+    b = ng.profiles_from_pandapower(net, empty, feeder=feeder)
+    np.testing.assert_array_equal(np.asarray(a.p), np.asarray(b.p))
+    np.testing.assert_array_equal(np.asarray(a.q), np.asarray(b.q))
+    rowless = {**frames, ("load", "q_mvar"): frames[("load", "q_mvar")].iloc[:0]}
+    with pytest.raises(ValueError, match="no rows"):
+        ng.profiles_from_pandapower(net, rowless, feeder=feeder)

@@ -485,6 +485,10 @@ def _element_frames(net, element_profiles: Mapping) -> dict[tuple[str, str], Any
             )
         if not hasattr(frame, "columns") or not hasattr(frame, "to_numpy"):
             raise ValueError(f"The profile {key!r} must be a pandas DataFrame (time x element).")
+        if n_cols == 0 and len(frame) == 0:
+            # no element and no step: what simbench gives for a grid without storage (its
+            # scenario-0 grids), which carries nothing and so changes nothing
+            continue
         unknown = [c for c in frame.columns if c not in net[kind].index]
         if unknown:
             raise ValueError(
