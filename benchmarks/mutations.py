@@ -1061,6 +1061,28 @@ MUTATIONS = [
         [("        if n_cols == 0 and len(frame) == 0:\n", "        if False:\n")],
         "tests/test_profiles.py -k empty_storage",
     ),
+    (
+        "field: every settings row with the first inverter's phases (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                '"phases": ["".join(letters.get(x, x) for x in n.split(".")[1:]) for n in names],',
+                '"phases": ["".join(letters.get(x, x) for x in names[0].split(".")[1:]) for n in names],',
+            )
+        ],
+        "tests/test_field.py -k settings_table_holds_the_rule",
+    ),
+    (
+        "field: the multiphase job writes no InvControl scripts (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                '        if isinstance(feeder, MultiphaseFeeder):\n            out["dss"]',
+                '        if False:\n            out["dss"]',
+            )
+        ],
+        "tests/test_reproduce.py -k multiphase_on_the_circuits_own_year",
+    ),
 ]
 
 
