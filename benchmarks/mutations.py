@@ -1083,6 +1083,17 @@ MUTATIONS = [
         ],
         "tests/test_reproduce.py -k multiphase_on_the_circuits_own_year",
     ),
+    (
+        "field: to_pandapower counts a placeholder sgen into its DER (added 2026-12-25)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "    sgen = net.sgen[net.sgen.in_service.astype(bool) & ~net.sgen.index.isin(idle_sgens(net))]",
+                "    sgen = net.sgen[net.sgen.in_service.astype(bool)]",
+            )
+        ],
+        "tests/test_field.py -k divides_the_sgen_scaling_out",
+    ),
 ]
 
 

@@ -37,7 +37,7 @@ from ._grids.opendss import (
     year_length,
     year_script,
 )
-from ._grids.pandapower import pandapower_bus_map
+from ._grids.pandapower import idle_sgens, pandapower_bus_map
 from ._grids.radial import Feeder
 from ._io import atomic_write_text
 from ._rules import VoltVarRule, check_rule, stability_row_sums
@@ -641,7 +641,8 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
     """Add a rule's volt-var controllers to the user's own pandapower network.
 
     Per DER: one `DERController` with a `QModelQVCurve` (the rule's curve, flat beyond V1
-    and V4) over the network's in-service static generators at the DER's bus (buses
+    and V4) over the network's in-service static generators at the DER's bus, placeholders
+    rated zero that produce nothing left out as [`neogrid_jax.sgen_feeder`][] does (buses
     fused by closed bus-bus switches count as one), the curve's vars shared in proportion
     to their `sn_mva x scaling`; a DER bus without a static generator gets a new var-only
     one (`p_mw = 0`, named `neogrid var source`). pandapower injects an sgen's `q_mvar`
@@ -694,7 +695,9 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
         var_ratio = check_positive(var_ratio, "var_ratio")
     bus_map = pandapower_bus_map(net, feeder, check_network=True)
     v_pts, q_pts = (np.asarray(a) for a in rule.curve())
-    sgen = net.sgen[net.sgen.in_service.astype(bool)]
+    # the DER sites' generators as `sgen_feeder` counts them: a placeholder rated zero
+    # that produces nothing is no part of a DER
+    sgen = net.sgen[net.sgen.in_service.astype(bool) & ~net.sgen.index.isin(idle_sgens(net))]
     at = sgen.bus.map(lambda b: bus_map.get(int(b), -1))
     drivers = _p_drivers(net)
     controlled = _der_controlled(net)

@@ -352,6 +352,9 @@ def _scaled_net(*, switch: bool = False):
     pp.create_sgen(net, b[2], p_mw=0.01, sn_mva=0.015, scaling=2.0)
     pp.create_sgen(net, b[3], p_mw=0.025, sn_mva=0.03, scaling=1.0)
     pp.create_load(net, b[1], p_mw=0.02, q_mvar=0.006, scaling=0.7)
+    # a placeholder rated zero that produces nothing, beside rated generators: no part of
+    # the DER (sgen_feeder leaves it out, and so must the export)
+    pp.create_sgen(net, b[2], p_mw=0.0, sn_mva=0.0, name="placeholder")
     if switch:
         extra = pp.create_bus(net, vn_kv=0.4)
         pp.create_switch(net, b[3], extra, et="b", closed=True)
@@ -409,7 +412,7 @@ def test_to_pandapower_refuses_a_network_it_was_not_built_from():
         ng.to_pandapower(net, feeder, rule)
     assert (len(net.controller), len(net.sgen)) == (n_ctrl, n_sgen)
     zero = _scaled_net()
-    zero.sgen.loc[[0, 1], "scaling"] = 0.0
+    zero.sgen.loc[[0, 1], "scaling"] = 0.0  # the DER at bus 2: all its rated generators
     with pytest.raises(ValueError, match="positive total"):
         ng.to_pandapower(zero, feeder, rule)
 

@@ -499,6 +499,10 @@ def test_zero_rated_idle_sgens_are_no_der_sites(caplog):
         ng.sgen_feeder(net, name="chosen", der_buses=[b[2], b[3]])
     with pytest.raises(ValueError, match="`q_hat`"):
         ng.sgen_feeder(net, name="chosen", der_buses=[b[2]], q_hat=-1.0)
+    with pytest.raises(ValueError, match=r"`q_hat` must be one value or one per DER site \(2\)"):
+        ng.sgen_feeder(net, name="chosen", der_buses=[b[2], b[3]], q_hat=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="`der_buses`"):
+        ng.sgen_feeder(net, name="chosen", der_buses=[9999], q_hat=1.0)
 
 
 def test_an_empty_storage_frame_changes_nothing(lv, absolute):

@@ -880,7 +880,11 @@ def _sgen_feeder(net, name: str, var_ratio: float, *, der_buses=None,
                              "`q_hat`, their var capability.")  # fmt: skip
         q_hat = var_ratio * rated
     else:
-        q_hat = np.broadcast_to(np.asarray(q_hat, float), (len(der),)).copy()
+        try:
+            q_hat = np.broadcast_to(np.asarray(q_hat, float), (len(der),)).copy()
+        except (ValueError, TypeError):
+            raise ValueError(f"`q_hat` must be one value or one per DER site ({len(der)}), "
+                             f"got {q_hat!r}.") from None  # fmt: skip
         if not np.all(np.isfinite(q_hat) & (q_hat > 0)):
             raise ValueError(f"`q_hat` must be positive and finite (MVAr), got {q_hat.tolist()}.")
     feeder = _make_feeder(name=name, **imp.fields, der_buses=der,
