@@ -111,6 +111,13 @@ from ._surrogates import (
     fit_least_squares as fit_least_squares,
     fit_mlp as fit_mlp,
 )
+from ._tree_mlp import (
+    TreeIndex as TreeIndex,
+    TreeMLP as TreeMLP,
+    feeder_tree as feeder_tree,
+    fit_tree_mlp as fit_tree_mlp,
+    tree_partition as tree_partition,
+)
 from ._vvc import (
     ClosedLoopSolution as ClosedLoopSolution,
     active_constraints as active_constraints,

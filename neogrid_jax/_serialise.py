@@ -19,6 +19,7 @@ from ._io import array_digest, atomic_savez, read_npz
 from ._powerflow.linear import LinDistFlow, MultiphaseLinear
 from ._rules import VoltVarRule
 from ._surrogates import MLP, LeastSquares
+from ._tree_mlp import TreeIndex, TreeMLP
 
 FORMAT_VERSION = 1
 
@@ -29,6 +30,15 @@ def _mlp_skeleton(meta: dict, h: str) -> MLP:
     ws = tuple(jnp.zeros((b, a)) for a, b in zip(sizes[:-1], sizes[1:]))
     bs = tuple(jnp.zeros(b) for b in sizes[1:])
     return MLP(ws, bs, jnp.zeros(2 * n), jnp.ones(2 * n), jnp.zeros(n), jnp.ones(n), h)
+
+
+def _tree_skeleton(meta: dict, h: str) -> TreeMLP:
+    n, k, w, u = (int(meta[key]) for key in ("n_bus", "blocks", "width", "hidden"))
+    i = lambda *s: jnp.zeros(s, dtype=int)  # noqa: E731
+    tree = TreeIndex(i(n), i(n), i(n), i(2 * n), jnp.zeros(2 * n), i(n), i(k, w), i(n))
+    linear = LeastSquares(jnp.zeros((n, 2 * n)), jnp.zeros(n), meta.get("linear_hash", h))
+    return TreeMLP(linear, tree, jnp.zeros(2 * n), jnp.zeros(2 * n), jnp.zeros((k, u, 2 * w)),
+                   jnp.zeros((k, u)), jnp.zeros((k, w, u)), jnp.zeros(()), h)  # fmt: skip
 
 
 def _zeros(meta: dict, *shape: str):
@@ -62,6 +72,16 @@ _KINDS: dict[str, tuple[Callable, Callable]] = {
         ),  # fmt: skip
     ),
     "MLP": (lambda m: dict(n_bus=m.n_bus, hidden=list(m.hidden)), _mlp_skeleton),
+    "TreeMLP": (
+        lambda m: dict(
+            n_bus=m.n_bus,
+            blocks=m.n_blocks,
+            width=int(m.tree.members.shape[1]),
+            hidden=m.hidden,
+            linear_hash=m.linear.feeder_hash,
+        ),
+        _tree_skeleton,
+    ),  # fmt: skip
     "VoltVarRule": (
         lambda m: dict(n_der=m.n_der),
         lambda meta, h: VoltVarRule(*(_zeros(meta, "n_der") for _ in range(4))),
@@ -70,7 +90,7 @@ _KINDS: dict[str, tuple[Callable, Callable]] = {
 
 
 def save_model(path: str | os.PathLike, model) -> None:
-    """Save a model (LinDistFlow, MultiphaseLinear, LeastSquares, MLP) or a VoltVarRule,
+    """Save a model (LinDistFlow, MultiphaseLinear, LeastSquares, MLP, TreeMLP) or a VoltVarRule,
     atomically.
 
     **Arguments:**

@@ -22,6 +22,7 @@ from .spec import (
     AC_REFERENCE,
     MSE_COLUMN,
     NN,
+    NN_DENSE,
     PAPER_TABLE1,
     PAPER_TABLE2,
     PAPER_TABLE3,
@@ -55,10 +56,12 @@ def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
     plot_rules({t.default_rule: rules[t.default_rule], NN: rules[NN],
                 AC_REFERENCE: rules[AC_REFERENCE]}, out / "vvc_rules.png",
                reference=t.default_rule)  # fmt: skip
-    plot_parity(sc.test1.v, models[NN](sc.test1.p, sc.test1.q), out / "nn_parity.png")
-    plot_curves({"NN surrogate (scaled MSE per 1000 steps)": rec1["nn_history"]},
-                out / "nn_training.png", xlabel="thousand steps", ylabel="scaled MSE",
-                title="NN surrogate training")  # fmt: skip
+    plot_parity(sc.test1.v, models[NN](sc.test1.p, sc.test1.q), out / "nn_parity.png",
+                title=f"{NN} vs exact AC voltages")  # fmt: skip
+    plot_curves({f"{NN_DENSE} (min-max scaled MSE)": rec1["nn_history"],
+                 f"{NN} (residual MSE in units of its scale^2)": rec1["tree_history"]},
+                out / "nn_training.png", xlabel="thousand steps", ylabel="training loss",
+                title="NN surrogates' training (mean loss per 1000 steps)")  # fmt: skip
     plot_curves({f"VVC {k}": v for k, v in rec3["histories"].items()}, out / "vvc_training.png",
                 ylabel="mean ||v* - 1||^2 (model's own equilibrium)", title="VVC rule training")  # fmt: skip
     names = ["voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
@@ -135,7 +138,7 @@ def results_json(run, rec1, rec2, rec3, cache, versions, device, field=None) -> 
         tables=dict(table1=rec1["table"], table2=rec2["table"], table3=rec3["table"]),
         vvo_scenarios=rec2["scenarios"], vvo_gap_to_reference_pct=rec2["gap_to_reference_pct"],
         vvo_binaries=rec2["binaries"], vvo_fallbacks=rec2["fallbacks"],
-        vvo_reference=rec2.get("reference"),
+        vvo_reference=rec2.get("reference"), surrogates=dict(tree=rec1.get("tree")),
         vvc_gap_to_ac_trained_pct=rec3["gap_to_ac_trained_pct"], vvc_rules=rec3["rules"],
         vvc_train_seconds=rec3["train_seconds"], default_rule=t.default_rule,
         versions=versions, device=device, timings=dict(cache.timings), cached=dict(cache.cached),
@@ -171,6 +174,29 @@ def _feeder_line(f: dict) -> str:
     return f"{f['description']}. DERs at {where} {buses}; VVO limits {lim}."
 
 
+def _tree_lines(tree: dict | None) -> list[str]:
+    """What the topology-aware network is on this grid, beside the dense one."""
+    if not tree:
+        return []
+    par = tree["parameters"]
+    return [
+        f"{NN}: the least-squares map plus {tree['blocks']} blocks of at most "
+        f"{tree['largest_block']} buses, {tree['hidden']} ReLU units each ({tree['units']} "
+        f"units, {par['correction']:,} correction parameters on top of the linear part's "
+        f"{par['linear']:,}); {NN_DENSE}: {tree['dense_parameters']:,} parameters.", "",
+    ]  # fmt: skip
+
+
+def _binaries_lines(results: dict) -> list[str]:
+    """Each ReLU network's MILP: free binaries, and fallbacks to the plain MILP."""
+    return [
+        f"{label} MILP: {b['interval']:.1f} binaries free under interval bounds, "
+        f"{b['solved']:.1f} after bound tightening (mean per scenario); fallbacks to the plain "
+        f"MILP: {results['vvo_fallbacks'].get(label, 0)}."
+        for label, b in results["vvo_binaries"].items()
+    ]
+
+
 def _reference_line(ref: dict | None) -> list[str]:
     """The exact-AC reference's reproducibility, when the record has it."""
     if ref is None:
@@ -202,13 +228,12 @@ def report(results: dict) -> str:
         _feeder_line(f), "",
         "## Table 1: surrogate test-set voltage MSE (p.u.^2)", "",
         t1.markdown(_paper_cells(PAPER_TABLE1 if paper else None, ".2e")), "",
+        *_tree_lines(results.get("surrogates", {}).get("tree")),
         f"## Table 2: VVO ({results['vvo_scenarios']})", "",
         t2.markdown(_paper_cells(PAPER_TABLE2 if paper else None, ".2f")), "",
         "Gap of each row's mean deviation to the exact-AC optimum (percentage points): "
         + ", ".join(f"{k} {v:+.3f}" for k, v in gaps2.items()) + ".",
-        f"NN MILP: {results['vvo_binaries']['interval']:.1f} binaries free under interval bounds, "
-        f"{results['vvo_binaries']['solved']:.1f} after bound tightening (mean per scenario); "
-        f"fallbacks to the plain MILP: {results['vvo_fallbacks'].get(NN, 0)}.",
+        *_binaries_lines(results),
         *_reference_line(results.get("vvo_reference")), "",
         f"## Table 3: VVC ({s['vvc_epochs']} epochs)", "",
         t3.markdown(_paper_cells(PAPER_TABLE3 if paper else None, ".2f")), "",

@@ -32,6 +32,7 @@ from .._profiles import Profiles
 from .._rules import check_rule, ieee1547_default, spectral_radius
 from .._serialise import load_model, save_model
 from .._surrogates import fit_least_squares, fit_mlp
+from .._tree_mlp import fit_tree_mlp
 from .._vvc import active_constraints, evaluate_vvc, train_vvc
 from .._vvo.batch import evaluate_vvo
 from . import reporting
@@ -42,7 +43,10 @@ from .spec import (
     LS,
     MSE_COLUMN,
     NN,
+    NN_DENSE,
+    RELU_LABELS,
     RULE_KEYS,
+    SURROGATES,
     Target,
     file_key,
     prepare_output,
@@ -210,23 +214,37 @@ def _load_simbench(run: Run, record: dict) -> Scenarios:
 def _surrogates(run: Run, sc: Scenarios) -> tuple[dict, dict]:
     s = run.settings
     models = {run.target.linear_label: linear_model(run.feeder), LS: fit_least_squares(sc.train1)}
-    hist = []
-    models[NN] = fit_mlp(sc.train1, hidden=s["mlp_hidden"], key=jax.random.PRNGKey(run.seed),
-                         steps=s["mlp_steps"], batch_size=s["mlp_batch"],
-                         learning_rate=s["mlp_lr"], progress=run.progress,
-                         callback=lambda step, loss: hist.append(loss))  # fmt: skip
+    hist, tree_hist = [], []
+    models[NN_DENSE] = fit_mlp(sc.train1, hidden=s["mlp_hidden"], key=jax.random.PRNGKey(run.seed),
+                               steps=s["mlp_steps"], batch_size=s["mlp_batch"],
+                               learning_rate=s["mlp_lr"], progress=run.progress,
+                               callback=lambda step, loss: hist.append(loss))  # fmt: skip
+    # The topology-aware network contains the least-squares fit as its linear part.
+    models[NN] = fit_tree_mlp(sc.train1, run.feeder, key=jax.random.PRNGKey(run.seed),
+                              linear=models[LS], block_size=s["tree_block"],
+                              hidden=s["tree_hidden"], steps=s["tree_steps"],
+                              batch_size=s["tree_batch"], learning_rate=s["tree_lr"],
+                              progress=run.progress,
+                              callback=lambda step, loss: tree_hist.append(loss))  # fmt: skip
     for label, m in models.items():
         save_model(run.out / f"model_{file_key(label)}.npz", m)
     table = surrogate_table(models, sc.test1)
     mse = table.column("voltage MSE (p.u.^2)")
+    tree = models[NN]
     rec = dict(table=table.as_dict(), nn_history=[float(h) for h in hist],
+               tree_history=[float(h) for h in tree_hist],
+               tree=dict(blocks=tree.n_blocks, hidden=tree.hidden, units=tree.n_units,
+                         largest_block=int(max(b.size for b in tree.partition())),
+                         parameters=tree.n_parameters(),
+                         dense_parameters=int(sum(w.size + b.size for w, b in zip(
+                             models[NN_DENSE].weights, models[NN_DENSE].biases)))),
                files=[f"model_{k}.npz" for k in _FILE_KEYS.values()],
                summary="test MSE " + ", ".join(f"{k} {v:.2e}" for k, v in mse.items()))  # fmt: skip
     return rec, models
 
 
 def _load_surrogates(run: Run, record: dict) -> dict:
-    labels = (run.target.linear_label, LS, NN)
+    labels = (run.target.linear_label, *SURROGATES[1:])
     return {label: load_model(run.out / f"model_{file_key(label)}.npz", run.feeder)
             for label in labels}  # fmt: skip
 
@@ -238,7 +256,8 @@ def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
     simbench_run = run.target.profiles is not None
     lin = run.target.linear_label
     p, q, *scale = sc.vvo
-    table, details = evaluate_vvo(run.feeder, {lin: models[lin], LS: models[LS], NN: models[NN]},
+    table, details = evaluate_vvo(run.feeder, {lin: models[lin], LS: models[LS],
+                                               NN_DENSE: models[NN_DENSE], NN: models[NN]},
                                   p, q, workers=run.settings["vvo_workers"],
                                   limits=simbench_run, progress=run.progress,
                                   load_scale=scale[0] if scale else None,
@@ -248,11 +267,12 @@ def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
         arrays[f"q_g_{i}"], arrays[f"v_{i}"] = np.asarray(dd["q_g"]), np.asarray(dd["v"])
     atomic_savez(run.out / "vvo.npz", {"labels": list(details)}, **arrays)
     mean = table.column("mean |v-1| (%)")
-    nn = details[NN]
     rec = dict(table=table.as_dict(), scenarios=sc.note, files=["vvo.npz"],
                gap_to_reference_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
-               binaries=dict(interval=float(np.mean(nn["n_binary_interval"])),
-                             solved=float(np.mean(nn["n_binary"]))),
+               binaries={k: dict(interval=float(np.mean(details[k]["n_binary_interval"])),
+                                 solved=float(np.mean(details[k]["n_binary"])),
+                                 median_seconds=float(np.median(details[k]["solve_time"])))
+                         for k in RELU_LABELS},
                fallbacks={k: d["fallbacks"] for k, d in details.items()},
                reference=dict(not_reproducible=details[AC_REFERENCE]["not_reproducible"],
                               max_start_gap=details[AC_REFERENCE]["max_start_gap"]),
@@ -271,7 +291,8 @@ def _load_vvo(run: Run, record: dict) -> dict:
 def _vvc_rules(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict, dict]:
     s = run.settings
     lin = run.target.linear_label
-    rule_models = {NN: models[NN], LS: models[LS], lin: models[lin], AC_REFERENCE: "ac"}
+    rule_models = {NN: models[NN], NN_DENSE: models[NN_DENSE], LS: models[LS], lin: models[lin],
+                   AC_REFERENCE: "ac"}  # fmt: skip
     rules, histories, seconds = {}, {}, {}
     for label, m in rule_models.items():
         rules[label], hist = train_vvc(m, run.feeder, sc.vvc_train, epochs=s["vvc_epochs"],
@@ -333,7 +354,7 @@ def _bands(labels, arrays) -> dict:
 
 
 def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
-    labels = (NN, LS, run.target.linear_label, AC_REFERENCE)
+    labels = (NN, NN_DENSE, LS, run.target.linear_label, AC_REFERENCE)
     rules = {label: load_model(run.out / f"rule_{file_key(label)}.npz") for label in labels}
     rules[run.target.default_rule] = ieee1547_default(run.feeder, run.settings["vvc_eps"])
     meta, arrays = read_npz(run.out / "vvc.npz", "VVC results")

@@ -12,24 +12,29 @@ from .._grids.multiphase import MultiphaseFeeder
 from .._powerflow.linear import linear_model
 from .._vvo.batch import AC_REFERENCE
 
-CACHE_FORMAT = 4
-PAPER_TABLE1 = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5, "NEO-Grid (NN)": 1.81e-6}
+CACHE_FORMAT = 5
+# The paper's numbers; its network is the dense one ("NEO-Grid (NN, dense)" here).
+PAPER_TABLE1 = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5,
+                "NEO-Grid (NN, dense)": 1.81e-6}  # fmt: skip
 PAPER_TABLE2 = {
-    "NEO-Grid (NN)": (0.94, 28.13, 5.47, 0.00),
+    "NEO-Grid (NN, dense)": (0.94, 28.13, 5.47, 0.00),
     "Linear Regression (LS)": (0.97, 31.25, 10.78, 0.00),
     "LinDistFlow": (1.04, 30.47, 11.72, 0.00),
     "No correction": (5.32, 84.38, 71.88, 65.31),
 }
 PAPER_TABLE3 = {
-    "NEO-Grid (NN)": (3.63, 38.59, 0.00),
+    "NEO-Grid (NN, dense)": (3.63, 38.59, 0.00),
     "LinDistFlow": (4.66, 53.12, 28.12),
     "Linear Regression (LS)": (4.55, 50.00, 26.56),
     "Initial weights": (4.76, 53.12, 18.75),
     "No correction": (5.32, 65.31, 43.59),
 }
-NN, LS, LIN = "NEO-Grid (NN)", "Linear Regression (LS)", "LinDistFlow"
-SURROGATES = (LIN, LS, NN)
-_FILE_KEYS = {LIN: "lin", LS: "ls", NN: "nn"}
+# NN: the topology-aware network (the job's NEO-Grid model); NN_DENSE: the paper's dense one.
+NN, NN_DENSE = "NEO-Grid (NN, tree)", "NEO-Grid (NN, dense)"
+LS, LIN = "Linear Regression (LS)", "LinDistFlow"
+SURROGATES = (LIN, LS, NN_DENSE, NN)
+RELU_LABELS = (NN_DENSE, NN)
+_FILE_KEYS = {LIN: "lin", LS: "ls", NN_DENSE: "nn", NN: "tree"}
 # Trained rules and their file keys (`rule_<key>.npz`): one per surrogate plus the exact AC.
 RULE_KEYS = {**_FILE_KEYS, AC_REFERENCE: "ac"}
 PAPER_DEFAULT = "Initial weights"
@@ -62,7 +67,7 @@ class Target(Grid):
 
 def file_key(label: str) -> str:
     """The file key (`model_<key>.npz`, `rule_<key>.npz`) of a row label."""
-    return {NN: "nn", LS: "ls", AC_REFERENCE: "ac"}.get(label, "lin")
+    return {NN: "tree", NN_DENSE: "nn", LS: "ls", AC_REFERENCE: "ac"}.get(label, "lin")
 
 
 def resolve_target(name: str, profiles=None, scenarios=None) -> Target:
@@ -80,7 +85,8 @@ def resolve_target(name: str, profiles=None, scenarios=None) -> Target:
 
 # The settings of each recipe on top of the common ones: (quick, full) where they differ.
 _COMMON = dict(mlp_hidden=64, mlp_steps=(3000, 20_000), mlp_batch=512, mlp_lr=1e-3,
-               vvc_lr=1e-3, vvc_eps=0.1)  # fmt: skip
+               tree_block=32, tree_hidden=64, tree_steps=(3000, 20_000), tree_batch=512,
+               tree_lr=3e-3, vvc_lr=1e-3, vvc_eps=0.1)  # fmt: skip
 _RECIPES = {
     "year": dict(
         n_train_steps=(3000, 20_000),  # surrogate data, from training weeks

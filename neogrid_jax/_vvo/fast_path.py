@@ -154,6 +154,14 @@ class _Relaxation(HighsLP):
         return np.maximum(best, at(np.where(np.isfinite(b_star), b_star, 1.0)))
 
 
+def _linear_block(net: ReluNet) -> sp.csr_matrix:
+    """The voltage rows' `q_g` columns: the network's linear term `G` (empty for the dense
+    network)."""
+    if net.g is None:
+        return sp.csr_matrix((net.n, net.d))
+    return sp.csr_matrix(net.g)
+
+
 def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
     """The big-M MILP with its binaries relaxed (per free unit the triangle `h >= 0, h >= z,
     h <= U (z - L) / (U - L)`), over `[q_g, h, t+, t-]` with `v - 1 = t+ - t-` (one dense
@@ -170,7 +178,7 @@ def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
         sp.hstack([sp.csr_matrix(-net.a[on]), eye_k[on], zeros(on.size, 2 * n)]),  # h - A q >= z0
         # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
         sp.hstack([sp.csr_matrix(-s[:, None] * net.a[fr]), eye_k[fr], zeros(fr.size, 2 * n)]),
-        sp.hstack([zeros(n, d), sp.csr_matrix(net.w2), -sp.eye(n), sp.eye(n)]),  # v - 1 = t+ - t-
+        sp.hstack([_linear_block(net), sp.csr_matrix(net.w2), -sp.eye(n), sp.eye(n)]),  # v - 1 = t+ - t-
         sp.hstack([zeros(1, d + k), np.ones((1, 2 * n))]),  # sum t <= cutoff
     ], format="csr")  # fmt: skip
     rlo = np.concatenate([z0[on], np.full(fr.size, -np.inf), 1 - net.b2, [-np.inf]])
@@ -263,12 +271,12 @@ class IncumbentSearch:
         net = self.net
         n, d, k = net.n, net.d, net.k
         s = pattern.astype(np.float64)
-        # over [q, y, t+, t-] with y = A q: v = W2 (s (z0 + y)) + b2, and the piece's
+        # over [q, y, t+, t-] with y = A q: v = W2 (s (z0 + y)) + G q + b2, and the piece's
         # inequalities s_j (z0_j + y_j) >= 0 (active) or <= 0 (inactive) as bounds on y
         c = net.w2 @ (s * z0) + net.b2
         a = sp.vstack([
             sp.hstack([sp.csr_matrix(-net.a), sp.eye(k), sp.csr_matrix((k, 2 * n))]),
-            sp.hstack([sp.csr_matrix((n, d)), sp.csr_matrix(net.w2 * s), -sp.eye(n), sp.eye(n)]),
+            sp.hstack([_linear_block(net), sp.csr_matrix(net.w2 * s), -sp.eye(n), sp.eye(n)]),
         ], format="csc")  # fmt: skip
         rows = np.concatenate([np.zeros(k), 1 - c])
         y_lo = np.where(free & pattern, -z0, -np.inf)

@@ -30,6 +30,7 @@ from .._grids.base import AbstractFeeder
 from .._highs import INF, HighsLP, silence_highs_banner
 from .._powerflow.linear import LinDistFlow, LinearModel
 from .._surrogates import MLP, LeastSquares
+from .._tree_mlp import TreeMLP
 from .fast_path import (
     BOUND_MARGIN,
     ENUMERATE_MAX_FREE,
@@ -385,7 +386,7 @@ class ReluVVO(VVOProblem):
         super().__init__(model, feeder, big_m=big_m, incumbent=incumbent,
                          tighten_rounds=tighten_rounds, dual_bounds=dual_bounds,
                          heuristics=heuristics)  # fmt: skip
-        if len(model.weights) != 2:
+        if isinstance(model, MLP) and len(model.weights) != 2:
             raise ValueError(
                 f"The VVO MILP supports a ReLU MLP with exactly one hidden layer; got "
                 f"hidden={model.hidden}."
@@ -411,7 +412,13 @@ class ReluVVO(VVOProblem):
             h <= cp.multiply(self.upar, b), b >= self.blo, b <= self.bhi,
         ]  # fmt: skip
         self.heuristics = (not self.fast) if heuristics is None else bool(heuristics)
-        self._finish(net.w2 @ h + net.b2, cons)
+        # the output offset: a constant for the dense network, the linear part's voltages
+        # at each scenario's loads for the topology-aware one
+        self.b2 = cp.Parameter(feeder.n_bus, name="b2")
+        v = net.w2 @ h + self.b2
+        if net.g is not None:
+            v = v + net.g @ self.qg
+        self._finish(v, cons)
 
     def _set_bounds(self, z0, low, up) -> int:
         """Set the MILP's parameters; returns the number of free binaries."""
@@ -427,6 +434,7 @@ class ReluVVO(VVOProblem):
             self.blo.value = active.astype(float)
             self.bhi.value = (~inactive).astype(float)
         self.z0.value = z0
+        self.b2.value = self.net.b2
         self.lpar.value = np.minimum(low, 0.0)
         self.upar.value = np.maximum(up, 0.0)
         return int(free.sum())
@@ -527,8 +535,7 @@ class ReluVVO(VVOProblem):
         q_g, obj = best
         if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
             raise FastPathError("the best region's objective exceeds the incumbent's")
-        net = self.net
-        v = net.w2 @ np.maximum(z0 + net.a @ q_g, 0.0) + net.b2
+        v = self.net.voltages(z0, q_g)
         sol = VVOSolution(q_g, v, obj, "optimal", time.perf_counter() - t0, n_free, 0.0,
                           n_interval, False, times, *counts)  # fmt: skip
         return self._checked(p, q, sol, verify)
@@ -537,6 +544,7 @@ class ReluVVO(VVOProblem):
 _problem_kind.register(LinearModel, lambda model: LinearVVO)
 _problem_kind.register(LeastSquares, lambda model: LinearVVO)
 _problem_kind.register(MLP, lambda model: ReluVVO)
+_problem_kind.register(TreeMLP, lambda model: ReluVVO)
 
 
 def solve_vvo(model, feeder: AbstractFeeder, p, q, *, cvxpy_solver: str = "HIGHS",
