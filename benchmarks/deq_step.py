@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
 
-LABELS = {"lin": "LinDistFlow", "ls": "Linear Regression (LS)", "nn": "NEO-Grid (NN)",
+LABELS = {"lin": "LinDistFlow", "ls": "Linear Regression (LS)", "nn": "NEO-Grid (NN, dense)",
           "ac": "exact AC"}  # fmt: skip
 
 

@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 
 import neogrid_jax as ng  # noqa: E402
 
-PAPER = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5, "NEO-Grid (NN)": 1.81e-6}
+PAPER = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5, "NEO-Grid (NN, dense)": 1.81e-6}
 
 
 def main():
@@ -37,11 +37,11 @@ def main():
     fits["Linear Regression (LS)"] = ng.fit_least_squares(train)
     times["Linear Regression (LS)"] = time.perf_counter() - t
     t = time.perf_counter()
-    fits["NEO-Grid (NN)"] = ng.fit_mlp(
+    fits["NEO-Grid (NN, dense)"] = ng.fit_mlp(
         train, hidden=64, key=jax.random.PRNGKey(args.seed), steps=args.steps, batch_size=512,
         learning_rate=1e-3,
     )  # fmt: skip
-    times["NEO-Grid (NN)"] = time.perf_counter() - t
+    times["NEO-Grid (NN, dense)"] = time.perf_counter() - t
     table = ng.surrogate_table(fits, test)
     print(
         f"dataset 1: 20,000 scenarios in {t_data:.1f} s (exact AC power flow); device {jax.devices()[0]}"

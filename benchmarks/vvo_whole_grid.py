@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import neogrid_jax as ng  # noqa: E402
 from neogrid_jax import internal  # noqa: E402
 
-LABELS = {"ls": "Linear Regression (LS)", "nn": "NEO-Grid (NN)"}
+LABELS = {"ls": "Linear Regression (LS)", "nn": "NEO-Grid (NN, dense)"}
 
 
 def _surrogate_objective(model, feeder, p, q, q_g) -> float:

@@ -42,7 +42,7 @@ from ._rules import (
     _project_delta_sigma as project_delta_sigma,  # noqa: F401
     stability_row_sums as stability_row_sums,
 )
-from ._surrogates import _box_bounds as box_bounds  # noqa: F401
+from ._surrogates import _box_bounds as box_bounds, der_response as der_response  # noqa: F401
 from ._vvc import _pandapower_der_net as pandapower_der_net  # noqa: F401
 from ._vvo import fast_path as fast_path, milp as milp  # noqa: F401
 from ._vvo.relu import ReluNet as ReluNet

@@ -112,7 +112,8 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
         for row in table.values():
             assert all(np.isfinite(v) for v in row.values())
     mse = {k: v["voltage MSE (p.u.^2)"] for k, v in t1.items()}
-    assert min(mse, key=mse.get) == "NEO-Grid (NN)"
+    assert min(mse, key=mse.get) == "NEO-Grid (NN, tree)"  # the topology-aware network
+    assert mse["NEO-Grid (NN, tree)"] < mse["NEO-Grid (NN, dense)"]
     for table in (t2, t3):
         mean = {k: v["mean |v-1| (%)"] for k, v in table.items()}
         assert max(mean, key=mean.get) == "No correction"
@@ -121,7 +122,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
             im.verify()
     report = (out / "report.md").read_text()
     assert "Table 3" in report and "## Inverter settings" in report
-    for key in ("nn", "ls", "lin", "ac", "default"):  # every rule's settings, one row per DER
+    for key in ("tree", "nn", "ls", "lin", "ac", "default"):  # every rule's settings, one row per DER
         rows = (out / "settings" / f"settings_{key}.csv").read_text().splitlines()
         assert len(rows) == 1 + res["feeder"]["n_der"]
     nn = ng.load_model(out / "rule_nn.npz")
@@ -234,7 +235,8 @@ def test_reproduce_quick_cigre_mv(tmp_path, monkeypatch):
         k: {r["model"]: r for r in res["tables"][k]["rows"]} for k in ("table1", "table2", "table3")
     }
     mse = {k: v["voltage MSE (p.u.^2)"] for k, v in tables["table1"].items()}
-    assert mse["NEO-Grid (NN)"] < mse["Linear Regression (LS)"] < mse["LinDistFlow"]
+    assert mse["NEO-Grid (NN, tree)"] < mse["Linear Regression (LS)"] < mse["LinDistFlow"]
+    assert mse["NEO-Grid (NN, dense)"] < mse["Linear Regression (LS)"]
     for k in ("table2", "table3"):
         mean = {m: r["mean |v-1| (%)"] for m, r in tables[k].items()}
         assert max(mean, key=mean.get) == "No correction"
@@ -364,9 +366,10 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     tables = {k: {r["model"]: r for r in res["tables"][k]["rows"]}
               for k in ("table1", "table2", "table3")}  # fmt: skip
     assert set(tables["table1"]) == {"Linear (fixed point)", "Linear Regression (LS)",
-                                     "NEO-Grid (NN)"}  # fmt: skip
-    assert res["vvo_fallbacks"]["NEO-Grid (NN)"] == 0
-    assert res["vvo_binaries"]["interval"] >= res["vvo_binaries"]["solved"]
+                                     "NEO-Grid (NN, dense)", "NEO-Grid (NN, tree)"}  # fmt: skip
+    for label in ("NEO-Grid (NN, dense)", "NEO-Grid (NN, tree)"):
+        assert res["vvo_fallbacks"][label] == 0
+        assert res["vvo_binaries"][label]["interval"] >= res["vvo_binaries"][label]["solved"]
     for k in ("table2", "table3"):
         mean = {m: r["mean |v-1| (%)"] for m, r in tables[k].items()}
         assert max(mean, key=mean.get) == "No correction"
