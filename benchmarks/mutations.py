@@ -35,6 +35,39 @@ IGNORE = shutil.ignore_patterns(".venv", ".ci-venv", ".git", "results", "__pycac
 
 MUTATIONS = [
     (
+        "topology-aware surrogate: the ReLU correction dropped",
+        "neogrid_jax/_tree_mlp.py",
+        [
+            (
+                "        return self.linear(p, q) + self.corrections(h)\n",
+                "        return self.linear(p, q) + 0.0 * self.corrections(h)\n",
+            ),
+        ],
+        "tests/test_tree_mlp.py -k beats_least_squares_and_contains",
+    ),
+    (
+        "topology-aware surrogate: each block sees the next block's buses",
+        "neogrid_jax/_tree_mlp.py",
+        [
+            (
+                "        zb = jnp.concatenate([zb[..., 0, :, :], zb[..., 1, :, :]], axis=-1)\n",
+                "        zb = jnp.roll(jnp.concatenate([zb[..., 0, :, :], zb[..., 1, :, :]], axis=-1), 1, axis=-2)\n",
+            ),
+        ],
+        "tests/test_tree_mlp.py -k sees_its_own",
+    ),
+    (
+        "topology-aware surrogate: the MILP embedding without its linear part",
+        "neogrid_jax/_vvo/relu.py",
+        [
+            (
+                "        self.g = -np.asarray(model.linear.W)[:, n + der]\n",
+                "        self.g = 0.0 * np.asarray(model.linear.W)[:, n + der]\n",
+            ),
+        ],
+        "tests/test_tree_mlp.py -k embedding_equals",
+    ),
+    (
         "relative-to-iterate convergence, no divergence check",
         "neogrid_jax/_fixed_point.py",
         [

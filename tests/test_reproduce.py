@@ -14,7 +14,7 @@ from neogrid_jax import internal
 from neogrid_jax.internal import main
 
 PNGS = ("voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
-        "vvc_training.png", "settings_curves.png")  # fmt: skip
+        "vvc_training.png", "settings_curves.png", "tree_partition.png")  # fmt: skip
 
 
 def _numbers(results):
@@ -92,11 +92,11 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
     # Killed runs first (in a folder of their own): after dataset1.npz but before
     # dataset2.npz; then, recomputing the data stage (dataset 1, dataset 2, its record),
     # after two of the three surrogate models; then, reusing the data stage, right after
-    # the surrogates stage's record (its three models and the record: four writes). The
+    # the surrogates stage's record (its four models and the record: five writes). The
     # resumed stages must have written the clean run's bytes, under the clean run's cache
     # keys: every later stage's key chains those, so the later stages are the clean run's.
     _with_settings(monkeypatch, E2E_SETTINGS)
-    last = _killed_runs(tmp_path / "killed", kills=(1, 5, 4))
+    last = _killed_runs(tmp_path / "killed", kills=(1, 5, 5))
     assert "[data] reused from cache" in last, last
     assert not (tmp_path / "killed" / "stage_vvo.json").exists()  # stopped at the boundary
     out = tmp_path / "run"
@@ -122,7 +122,14 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys, monkeypatch):
             im.verify()
     report = (out / "report.md").read_text()
     assert "Table 3" in report and "## Inverter settings" in report
-    for key in ("tree", "nn", "ls", "lin", "ac", "default"):  # every rule's settings, one row per DER
+    for key in (
+        "tree",
+        "nn",
+        "ls",
+        "lin",
+        "ac",
+        "default",
+    ):  # every rule's settings, one row per DER
         rows = (out / "settings" / f"settings_{key}.csv").read_text().splitlines()
         assert len(rows) == 1 + res["feeder"]["n_der"]
     nn = ng.load_model(out / "rule_nn.npz")

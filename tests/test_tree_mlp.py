@@ -128,6 +128,16 @@ def test_never_worse_than_its_linear_part(ieee33_data):
     )
 
 
+def test_each_block_sees_its_own_buses_flows(tree33):
+    """Block k's units depend on the flows P_j, Q_j of its own buses j, and on no other."""
+    n = tree33.n_bus
+    z = jnp.asarray(np.random.default_rng(0).uniform(0, 1, 2 * n))
+    jac = np.asarray(jax.jacrev(tree33.pre_activations)(z))  # (blocks, hidden, 2N)
+    for k, buses in enumerate(tree33.partition()):
+        seen = np.nonzero(np.any(jac[k] != 0, axis=0))[0]
+        assert seen.tolist() == sorted([*buses.tolist(), *(buses + n).tolist()])
+
+
 def test_gradient_against_finite_differences(tree33, ieee33_data):
     _, (_, test) = ieee33_data
     p0, q0 = np.asarray(test.p[0]), np.asarray(test.q[0])

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 from matplotlib import cm, colormaps, colors
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
 from .._grids.base import AbstractFeeder
@@ -251,3 +252,44 @@ def plot_settings(table: Mapping[str, list], path, *, title: str, distance_unit:
         title=title,
         legend=0,
     )
+
+
+def plot_partition(parent, blocks, path, *, title: str) -> None:
+    """A tree drawn from the source down (depth against leaf order), each bus coloured by
+    its block of the topology-aware surrogate ([`neogrid_jax.tree_partition`][])."""
+    parent = np.asarray(parent)
+    n = parent.size
+    children: list[list[int]] = [[] for _ in range(n)]
+    roots = []
+    for j, p in enumerate(parent.tolist()):
+        (roots if p < 0 else children[p]).append(j)
+    x, depth = np.zeros(n), np.zeros(n)
+    leaf = 0
+    stack = [(r, 0, False) for r in reversed(roots)]
+    while stack:  # depth first: a leaf takes the next slot, a bus the mean of its children
+        j, d, done = stack.pop()
+        if done:
+            x[j] = np.mean(x[children[j]])
+            continue
+        depth[j] = d
+        if not children[j]:
+            x[j], leaf = leaf, leaf + 1
+            continue
+        stack.append((j, d, True))
+        stack.extend((c, d + 1, False) for c in reversed(children[j]))
+    block = np.empty(n, dtype=int)
+    for k, b in enumerate(blocks):
+        block[np.asarray(b)] = k
+    fig, ax = new_figure(figsize=(9, 4.5))
+    segs = [
+        ((x[j], depth[j]), (x[parent[j]], depth[parent[j]])) for j in range(n) if parent[j] >= 0
+    ]
+    ax.add_collection(LineCollection(segs, colors="0.75", linewidths=0.6, zorder=1))
+    order = np.random.default_rng(0).permutation(len(blocks))  # neighbours in distinct colours
+    ax.scatter(x, depth, c=order[block], cmap="tab20", s=max(2.0, 600.0 / np.sqrt(n)), zorder=2)
+    ax.invert_yaxis()
+    ax.set_xticks([])
+    ax.set_ylabel("depth (branches from the source)")
+    sizes = [len(b) for b in blocks]
+    ax.set_title(f"{title}\n{len(blocks)} blocks of {min(sizes)} to {max(sizes)} buses", fontsize=9)
+    save_figure(fig, path)

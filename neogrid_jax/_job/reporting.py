@@ -8,11 +8,13 @@ import numpy as np
 
 from .._field import COLUMNS, distance_unit, export_settings, settings_table
 from .._metrics import Table
+from .._tree_mlp import feeder_tree
 from .._vvo.exact import REFERENCE_RTOL
 from .plots import (
     plot_curves,
     plot_duration_curves,
     plot_parity,
+    plot_partition,
     plot_profile,
     plot_rules,
     plot_settings,
@@ -64,8 +66,11 @@ def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
                 title="NN surrogates' training (mean loss per 1000 steps)")  # fmt: skip
     plot_curves({f"VVC {k}": v for k, v in rec3["histories"].items()}, out / "vvc_training.png",
                 ylabel="mean ||v* - 1||^2 (model's own equilibrium)", title="VVC rule training")  # fmt: skip
+    tree = models[NN]
+    plot_partition(feeder_tree(feeder), tree.partition(), out / "tree_partition.png",
+                   title=f"{feeder.name}: the blocks of {NN} ({tree.hidden} units each)")  # fmt: skip
     names = ["voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
-             "vvc_training.png"]  # fmt: skip
+             "vvc_training.png", "tree_partition.png"]  # fmt: skip
     if t.profiles is not None:
         plot_duration_curves({lab: b["vmax"] for lab, b in bands.items()},
                              out / "voltage_duration.png",
