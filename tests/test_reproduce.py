@@ -30,7 +30,7 @@ def _numbers(results):
 # The end-to-end and CIGRE MV tests' settings on top of --quick's: fewer VVC epochs (20
 # by default) and VVO scenarios (4), for the suite's time; the resumed, cached and clean
 # runs all use them.
-E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2}
+E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2, "tree_steps": 1500}
 
 
 def _with_settings(monkeypatch, extra):
@@ -272,8 +272,8 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
         monkeypatch.setattr(ng.Profiles, name, property(guarded))
     # Smaller than --quick's (the suite's time): the same stages, and Table 3 still on the
     # whole held-out year.
-    _with_settings(monkeypatch, dict(n_train_steps=1000, mlp_steps=1000, vvo_hot_steps=4,
-                                     vvo_random_steps=4, vvc_epochs=2))  # fmt: skip
+    _with_settings(monkeypatch, dict(n_train_steps=1000, mlp_steps=1000, tree_steps=1000,
+                                     vvo_hot_steps=4, vvo_random_steps=4, vvc_epochs=2))  # fmt: skip
     out = tmp_path / "lv"
     assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
                  str(out)]) == 0  # fmt: skip
@@ -359,7 +359,8 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
                                atol=5e-7)  # fmt: skip
     assert float(-np.asarray(year.p)[12, np.asarray(feeder.der_port)].sum()) > 0  # sun at noon
     small = dict(n_train_steps=400, n_test_steps=100, vvo_hot_steps=2, vvo_random_steps=1,
-                 vvc_train_steps=16, vvc_epochs=1, vvc_batch=8, mlp_steps=300)  # fmt: skip
+                 vvc_train_steps=16, vvc_epochs=1, vvc_batch=8, mlp_steps=300,
+                 tree_steps=300, tree_hidden=16)  # fmt: skip
     _with_settings(monkeypatch, small)
     out = tmp_path / "out"
     assert main(["reproduce", "--feeder", f"opendss:{master}", "--quick", "--out", str(out),
