@@ -258,3 +258,15 @@ def test_beats_least_squares_where_the_dense_network_cannot():
            for k, m in (("ls", ls), ("dense", dense), ("tree", tree))}  # fmt: skip
     # measured: dense 7.4e-6, least squares 1.2e-6, the topology-aware network 4.2e-7
     assert mse["dense"] > 2 * mse["ls"] and mse["ls"] > 2 * mse["tree"], mse
+
+
+def test_a_grid_with_one_bus():
+    feeder = ng.radial_feeder([-1], [0.01], [0.02], [0.5], [0.2], der_buses=[0])
+    train = ng.make_dataset(feeder, 300, seed=0)
+    m = ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), hidden=4, steps=200)
+    assert m.n_blocks == 1 and m.partition()[0].tolist() == [0]
+    ls = ng.fit_least_squares(train)
+    err = lambda f: float(np.mean((np.asarray(f(train.p, train.q)) - np.asarray(train.v)) ** 2))  # noqa: E731
+    assert err(m) <= err(ls)
+    sol = ng.solve_vvo(m, feeder, np.asarray(train.p[0]), np.asarray(train.q[0]))
+    assert sol.status == "optimal"
