@@ -68,6 +68,28 @@ MUTATIONS = [
         "tests/test_tree_mlp.py -k embedding_equals",
     ),
     (
+        "hinge fit: the output layer stops at the per-branch start (no path refinement)",
+        "neogrid_jax/_tree_mlp.py",
+        [
+            (
+                "        if rel <= tol:\n            break\n",
+                "        if True:\n            break\n",
+            ),
+        ],
+        "tests/test_tree_mlp.py -k output_layer_is_the_least_squares",
+    ),
+    (
+        "hinge fit: the tree form's linear part with its P and Q columns swapped",
+        "neogrid_jax/_tree_mlp.py",
+        [
+            (
+                "    alpha_p, alpha_q = a / span[:n], b / span[n:]\n",
+                "    alpha_q, alpha_p = a / span[:n], b / span[n:]\n",
+            ),
+        ],
+        "tests/test_tree_mlp.py -k exact_branch_linear",
+    ),
+    (
         "relative-to-iterate convergence, no divergence check",
         "neogrid_jax/_fixed_point.py",
         [

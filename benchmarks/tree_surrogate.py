@@ -39,6 +39,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--dense", action="store_true", help="also fit the dense network")
+    ap.add_argument("--fit", choices=("adam", "hinges"), default="adam")
+    ap.add_argument("--knots", type=int, default=4, help="--fit hinges: kinks per direction")
+    ap.add_argument("--iterations", type=int, default=60, help="--fit hinges: CG iterations")
     args = ap.parse_args()
     target = resolve_target(args.feeder)
     settings = settings_for(args.feeder, 0, args.quick, target.recipe)
@@ -66,20 +69,31 @@ def main() -> None:
         size = int(sum(w.size + b.size for w, b in zip(nn.weights, nn.biases)))
         rows.append(("dense network", nn, time.perf_counter() - t0, size))
     t0 = time.perf_counter()
-    tree = ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), linear=ls,
-                           block_size=args.block_size, hidden=args.hidden, steps=args.steps,
-                           batch_size=args.batch, learning_rate=args.lr)  # fmt: skip
+    if args.fit == "adam":
+        tree = ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), linear=ls,
+                               block_size=args.block_size, hidden=args.hidden, steps=args.steps,
+                               batch_size=args.batch, learning_rate=args.lr)  # fmt: skip
+        how = (f"{tree.n_blocks} blocks, {tree.hidden} units each, {args.steps} steps of "
+               f"batch {args.batch}")  # fmt: skip
+    else:
+        tree = ng.fit_tree_hinges(train, feeder, knots=args.knots, iterations=args.iterations)
+        how = (f"one block per bus, {tree.hidden} hinge units each, {args.iterations} "
+               "conjugate-gradient iterations")  # fmt: skip
+        rows.append(("fitted LinDistFlow tree form", tree.linear, float("nan"), 3 * feeder.n_bus))
     rows.append(("tree network", tree, time.perf_counter() - t0, tree.n_parameters()["correction"]))
     print(f"{feeder.name}: {feeder.n_bus} buses, {len(train)} training / {len(test)} test rows; "
-          f"tree: {tree.n_blocks} blocks, {tree.hidden} units each, {args.steps} steps of "
-          f"batch {args.batch}")  # fmt: skip
+          f"tree: {how}")  # fmt: skip
     print("\n| model | test MSE | training MSE | test / LS | fit (s) | parameters |")
     print("|---|---:|---:|---:|---:|---:|")
     base = _mse(ls, test)
     for label, m, sec, size in rows:
-        extra = " (correction; + least squares)" if label == "tree network" else ""
+        extra = ""
+        if label == "tree network":
+            extra = " (correction; + " + (
+                "least squares)" if args.fit == "adam" else "the tree form)"
+            )
         print(f"| {label} | {_mse(m, test):.3e} | {_mse(m, train):.3e} | "
-              f"{_mse(m, test) / base:.3f} | {sec:.1f} | {size:,}{extra} |")  # fmt: skip
+              f"{_mse(m, test) / base:.3f} | {sec:.1f} | {size:,}{extra} |".replace("| nan |", "| (in the tree network's) |"))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -114,7 +114,9 @@ from ._surrogates import (
 from ._tree_mlp import (
     TreeIndex as TreeIndex,
     TreeMLP as TreeMLP,
+    feeder_partition as feeder_partition,
     feeder_tree as feeder_tree,
+    fit_tree_hinges as fit_tree_hinges,
     fit_tree_mlp as fit_tree_mlp,
     tree_partition as tree_partition,
 )

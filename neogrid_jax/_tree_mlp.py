@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -75,8 +76,8 @@ def _(feeder: Feeder) -> np.ndarray:
     return np.asarray(feeder.parent_static, dtype=np.int64)
 
 
-@feeder_tree.register
-def _(feeder: MultiphaseFeeder) -> np.ndarray:
+def _port_buses(feeder: MultiphaseFeeder) -> tuple[np.ndarray, np.ndarray]:
+    """Each port's bus (of the bus tree the power flow eliminates) and each bus's parent."""
     if feeder.bus_tree is None:
         raise ValueError(
             f"The multiphase feeder {feeder.name!r} has no bus tree (its buses do not form a "
@@ -88,15 +89,21 @@ def _(feeder: MultiphaseFeeder) -> np.ndarray:
         for node in nodes:
             if node >= 0:
                 node_block[int(node)] = b
-    port_a = np.asarray(feeder.port_a)
+    port_bus = np.array([node_block[int(a)] for a in np.asarray(feeder.port_a)], dtype=np.int64)
+    return port_bus, np.asarray(block_parent, dtype=np.int64)
+
+
+@feeder_tree.register
+def _(feeder: MultiphaseFeeder) -> np.ndarray:
+    port_bus, block_parent = _port_buses(feeder)
     names = feeder.port_names
     phases = [".".join(name.split("#")[0].split(".")[1:]) for name in names]
     ports_of: dict[int, list[int]] = {}
-    for k, a in enumerate(port_a):
-        ports_of.setdefault(node_block[int(a)], []).append(k)
-    parent = np.full(port_a.size, -1, dtype=np.int64)
-    for k, a in enumerate(port_a):
-        b = block_parent[node_block[int(a)]]
+    for k, b in enumerate(port_bus):
+        ports_of.setdefault(int(b), []).append(k)
+    parent = np.full(port_bus.size, -1, dtype=np.int64)
+    for k, b0 in enumerate(port_bus):
+        b = block_parent[b0]
         while b >= 0 and b not in ports_of:
             b = block_parent[b]
         if b < 0:
@@ -142,22 +149,26 @@ def _check_parent(parent, n: int | None = None) -> np.ndarray:
     return parent
 
 
-def tree_partition(parent, block_size: int = 32) -> tuple[np.ndarray, ...]:
+def tree_partition(parent, block_size: int = 32, *, weights=None) -> tuple[np.ndarray, ...]:
     """Split a tree's buses into blocks of at most `block_size` buses, each a connected
     part of the tree or a few sibling subtrees.
 
     The rule, from the leaves up: each bus collects itself and the open parts of its
     children's subtrees, the smallest first, while they fit in `block_size`; the parts that
-    do not fit are closed as blocks, packed together where several fit in one. What is left
-    open at the source's children is closed there, packed the same way. So every block is the lower part of a subtree (or of a
-    few sibling subtrees), cut where a block boundary lies, and every bus belongs to one
-    block. An LV grid behind its transformer smaller than `block_size` lies in one block;
-    a larger one is split along its feeders.
+    do not fit are closed as blocks, packed together where several fit in one. What is
+    left open at the source's children is closed there, packed the same way. So every
+    block is the lower part of a subtree (or of a few sibling subtrees), cut where a block
+    boundary lies, and every bus belongs to one block. An LV grid behind its transformer
+    smaller than `block_size` lies in one block; a larger one is split along its feeders.
 
     **Arguments:**
 
     - `parent`: each bus's parent (`-1` at the source), for example [`feeder_tree`][]`(feeder)`.
-    - `block_size`: the largest block (buses); at least 1.
+    - `block_size`: the largest block (buses, or total weight); at least 1.
+    - `weights`: optional non-negative integer sizes of the buses (default 1 each): a block
+        holds at most `block_size` of weight (a bus heavier than that is a block alone).
+        [`feeder_partition`][] partitions a multiphase feeder's buses weighted by their
+        ports.
 
     **Returns:**
 
@@ -170,42 +181,88 @@ def tree_partition(parent, block_size: int = 32) -> tuple[np.ndarray, ...]:
     parent = _check_parent(parent)
     order, _ = _preorder(parent)
     n = parent.size
-    open_part: list[list[int]] = [[] for _ in range(n)]
+    if weights is None:
+        weight = np.ones(n, dtype=np.int64)
+    else:
+        weight = np.asarray(weights)
+        if (
+            weight.shape != (n,)
+            or not np.issubdtype(weight.dtype, np.integer)
+            or np.any(weight < 0)
+        ):
+            raise ValueError(f"`weights` must be {n} non-negative integers, one per bus.")
+        weight = weight.astype(np.int64)
+    # An open part is (its weight, its buses).
+    open_part: list[tuple[int, list[int]]] = [(0, []) for _ in range(n)]
     children: list[list[int]] = [[] for _ in range(n)]
     for j in order:
         if parent[j] >= 0:
             children[parent[j]].append(int(j))
     blocks: list[list[int]] = []
 
-    def close(parts: list[list[int]]) -> None:
-        # first-fit packing of parts (each of at most block_size buses) into blocks
-        bins: list[list[int]] = []
-        for part in sorted(parts, key=len, reverse=True):
+    def close(parts: list[tuple[int, list[int]]]) -> None:
+        # first-fit packing of parts (each of at most block_size) into blocks
+        bins: list[list] = []
+        for w, part in sorted(parts, key=lambda wp: wp[0], reverse=True):
             for b in bins:
-                if len(b) + len(part) <= block_size:
-                    b.extend(part)
+                if b[0] + w <= block_size:
+                    b[0] += w
+                    b[1].extend(part)
                     break
             else:
-                bins.append(list(part))
-        blocks.extend(bins)
+                bins.append([w, list(part)])
+        blocks.extend(b[1] for b in bins)
 
     at_roots = []
     for j in order[::-1]:
-        mine, spill = [int(j)], []
-        for part in sorted((open_part[c] for c in children[j]), key=len):
-            if len(mine) + len(part) <= block_size:
-                mine.extend(part)
+        mine, spill = (int(weight[j]), [int(j)]), []
+        for part in sorted((open_part[c] for c in children[j]), key=lambda wp: wp[0]):
+            if mine[0] + part[0] <= block_size:
+                mine = (mine[0] + part[0], mine[1] + part[1])
             else:
                 spill.append(part)
         close(spill)
         for c in children[j]:
-            open_part[c] = []
+            open_part[c] = (0, [])
         open_part[j] = mine
         if parent[j] < 0:  # the source's children: packed together where they fit
             at_roots.append(mine)
-            open_part[j] = []
+            open_part[j] = (0, [])
     close(at_roots)
     return tuple(np.sort(np.asarray(b, dtype=np.int64)) for b in blocks)
+
+
+@functools.singledispatch
+def feeder_partition(feeder, block_size: int = 32) -> tuple[np.ndarray, ...]:
+    """The topology-aware surrogate's default blocks on a feeder's per-bus vectors.
+
+    - Radial feeders: [`tree_partition`][] of [`feeder_tree`][].
+    - Multiphase feeders: whole buses, never a bus's phases apart (their lines couple
+        them): [`tree_partition`][] of the bus tree, each bus weighted by its ports, so
+        that a block holds at most `block_size` ports.
+
+    **Returns:**
+
+    The blocks, each a sorted array of indices into the per-bus vectors (ports).
+    """
+    raise ValueError(
+        f"The topology-aware surrogate needs a radial or multiphase feeder; got "
+        f"{type(feeder).__name__}."
+    )
+
+
+@feeder_partition.register
+def _(feeder: Feeder, block_size: int = 32) -> tuple[np.ndarray, ...]:
+    return tree_partition(feeder_tree(feeder), block_size)
+
+
+@feeder_partition.register
+def _(feeder: MultiphaseFeeder, block_size: int = 32) -> tuple[np.ndarray, ...]:
+    port_bus, bus_parent = _port_buses(feeder)
+    weights = np.bincount(port_bus, minlength=bus_parent.size)
+    blocks = tree_partition(bus_parent, block_size, weights=weights)
+    parts = (np.nonzero(np.isin(port_bus, b))[0] for b in blocks)
+    return tuple(p.astype(np.int64) for p in parts if p.size)
 
 
 def check_partition(blocks, n: int) -> tuple[np.ndarray, ...]:
@@ -495,6 +552,64 @@ def _batched_sse(model, fz, r, rows: int = 4096) -> float:
                      for i in range(0, fz.shape[0], rows)))  # fmt: skip
 
 
+class _Prepared(NamedTuple):
+    model: TreeMLP  # the tree, the flows' scaling, the linear part and `scale` set
+    flows: Array  # the training data's scaled flows `z`, `(rows, 2 N)`
+    resid: Array  # the linear part's residual in units of `scale`, `(rows, N)`
+    blocks: tuple[np.ndarray, ...]
+    members: np.ndarray
+    parent: np.ndarray
+
+
+def _prepare(train, feeder, linear, hidden: int, make_blocks, fit_linear) -> _Prepared:
+    """The checks and the data both fits share. `make_blocks(parent)` gives the blocks;
+    `fit_linear(model, z, y)` the linear part where `linear` is `None`."""
+    x, y = _training_arrays(train)
+    n = feeder.n_bus
+    if x.shape[1] != 2 * n:
+        raise ValueError(f"`feeder` has {n} buses but `train` has {x.shape[1] // 2}.")
+    if train.feeder_hash and not feeder.made_for(train.feeder_hash):
+        raise ValueError(
+            "`feeder` is not the feeder `train` was made for (its fingerprint differs)."
+        )
+    if linear is not None:
+        if not isinstance(linear, LeastSquares):
+            raise ValueError(f"`linear` must be a LeastSquares model, got {type(linear).__name__}.")
+        if linear.n_bus != n or (linear.feeder_hash and not feeder.made_for(linear.feeder_hash)):
+            raise ValueError(
+                "`linear` was made for another feeder (its buses or fingerprint differ)."
+            )
+    parent = _check_parent(feeder_tree(feeder), n)
+    blocks = make_blocks(parent)
+    tree = TreeIndex.build(parent, blocks)
+    width = int(tree.members.shape[1])
+    k = len(blocks)
+    model = TreeMLP(linear, tree, jnp.zeros(2 * n), jnp.ones(2 * n),
+                    jnp.zeros((k, hidden, 2 * width)), jnp.zeros((k, hidden)),
+                    jnp.zeros((k, width, hidden)), jnp.asarray(1.0), train.feeder_hash)  # fmt: skip
+    xj = jnp.asarray(x)
+    flows = np.array(model.flows(xj))
+    f_min, f_max = flows.min(0), flows.max(0)
+    f_max = np.where(f_max > f_min, f_max, f_min + 1.0)
+    flows -= f_min
+    flows /= f_max - f_min
+    model = eqx.tree_at(lambda m: (m.f_min, m.f_max), model,
+                        (jnp.asarray(f_min), jnp.asarray(f_max)))  # fmt: skip
+    fz = jnp.asarray(flows)
+    del flows
+    if linear is None:
+        linear = fit_linear(model, parent, fz, y)
+    resid = np.array(y - np.asarray(linear(xj[:, :n], xj[:, n:])))
+    del xj, x, y
+    scale = float(np.sqrt(np.mean(resid**2)))
+    scale = scale if scale > 0 else 1.0
+    resid /= scale
+    model = eqx.tree_at(lambda m: (m.linear, m.scale), model, (linear, jnp.asarray(scale)),
+                        is_leaf=lambda a: a is None)  # fmt: skip
+    return _Prepared(model, fz, jnp.asarray(resid), tuple(blocks), np.asarray(tree.members),
+                     parent)  # fmt: skip
+
+
 def fit_tree_mlp(
     train: Dataset,
     feeder: AbstractFeeder,
@@ -525,7 +640,8 @@ def fit_tree_mlp(
     - `train`: the training [`neogrid_jax.Dataset`][].
     - `feeder`: the feeder `train` was made for (its tree: [`feeder_tree`][]).
     - `key`: a `jax.random` key (keyword-only).
-    - `block_size`: the largest block of buses ([`tree_partition`][]); default 32.
+    - `block_size`: the largest block of buses, or ports of a multiphase feeder
+        ([`feeder_partition`][]); default 32.
     - `hidden`: hidden units per block; default 16.
     - `partition`: the blocks by hand (sequences of bus indices that hold every bus
         exactly once, e.g. one block per LV grid); overrides `block_size`.
@@ -542,49 +658,17 @@ def fit_tree_mlp(
 
     A [`neogrid_jax.TreeMLP`][].
     """
-    x, y = _training_arrays(train)
-    n = feeder.n_bus
-    if x.shape[1] != 2 * n:
-        raise ValueError(f"`feeder` has {n} buses but `train` has {x.shape[1] // 2}.")
-    if train.feeder_hash and not feeder.made_for(train.feeder_hash):
-        raise ValueError(
-            "`feeder` is not the feeder `train` was made for (its fingerprint differs)."
-        )
     if int(hidden) != hidden or hidden < 1:
         raise ValueError(f"`hidden` (units per block) must be a positive integer, got {hidden!r}.")
     if steps < 1 or batch_size < 1:
         raise ValueError("`steps` and `batch_size` must be positive.")
     hidden = int(hidden)
-    parent = _check_parent(feeder_tree(feeder), n)
-    if partition is None:
-        blocks = tree_partition(parent, block_size)
-    else:
-        blocks = check_partition(partition, n)
-    if linear is None:
-        linear = fit_least_squares(train)
-    elif not isinstance(linear, LeastSquares):
-        raise ValueError(f"`linear` must be a LeastSquares model, got {type(linear).__name__}.")
-    elif linear.n_bus != n or (linear.feeder_hash and not feeder.made_for(linear.feeder_hash)):
-        raise ValueError("`linear` was made for another feeder (its buses or fingerprint differ).")
-    tree = TreeIndex.build(parent, blocks)
-    width = int(tree.members.shape[1])
-    members = np.asarray(tree.members)
-    skeleton = TreeMLP(linear, tree, jnp.zeros(2 * n), jnp.ones(2 * n),
-                       jnp.zeros((len(blocks), hidden, 2 * width)), jnp.zeros((len(blocks), hidden)),
-                       jnp.zeros((len(blocks), width, hidden)), jnp.asarray(1.0),
-                       train.feeder_hash)  # fmt: skip
-    # The residual of the linear part, and the flows, on the training data.
-    xj = jnp.asarray(x)
-    resid = np.array(y - np.asarray(linear(xj[:, :n], xj[:, n:])))
-    flows = np.array(skeleton.flows(xj))
-    del xj, x, y
-    f_min, f_max = flows.min(0), flows.max(0)
-    f_max = np.where(f_max > f_min, f_max, f_min + 1.0)
-    flows -= f_min
-    flows /= f_max - f_min
-    scale = float(np.sqrt(np.mean(resid**2)))
-    scale = scale if scale > 0 else 1.0
-    resid /= scale
+    prep = _prepare(train, feeder, linear, hidden,
+                    lambda parent: feeder_partition(feeder, block_size) if partition is None
+                    else check_partition(partition, parent.size),
+                    lambda *_: fit_least_squares(train))  # fmt: skip
+    skeleton, flows, resid, blocks = prep.model, prep.flows, prep.resid, prep.blocks
+    n, width, members = skeleton.n_bus, int(skeleton.tree.members.shape[1]), prep.members
     # Units: weights uniform in +-1/sqrt(fan-in) (fan-in: the block's own flows, padding
     # weights zero), biases so that each unit switches inside the flows' box.
     k_w, k_b, batch_key = jax.random.split(key, 3)
@@ -595,11 +679,9 @@ def fit_tree_mlp(
                                        maxval=1.0)) * lim * real  # fmt: skip
     centre = np.asarray(jax.random.uniform(k_b, (len(blocks), hidden, 2 * width)))
     b1 = -np.sum(w1 * centre, axis=-1)  # the unit's kink passes through a random point
-    model = eqx.tree_at(lambda m: (m.f_min, m.f_max, m.w1, m.b1, m.scale), skeleton,
-                        (jnp.asarray(f_min), jnp.asarray(f_max), jnp.asarray(w1),
-                         jnp.asarray(b1), jnp.asarray(scale)))  # fmt: skip
-    fz, r = jnp.asarray(flows), jnp.asarray(resid)
-    del flows, resid
+    model = eqx.tree_at(lambda m: (m.w1, m.b1), skeleton, (jnp.asarray(w1), jnp.asarray(b1)))
+    fz, r = flows, resid
+    del prep, flows, resid
     schedule = dict(learning_rate=float(learning_rate), steps=int(steps),
                     alpha=float(final_learning_rate / learning_rate))  # fmt: skip
     trainable = (model.w1, model.b1, model.w2)
@@ -619,6 +701,240 @@ def fit_tree_mlp(
     model = eqx.tree_at(lambda m: (m.w1, m.b1, m.w2), model, trainable)
     # Never worse than the linear part on the training data: its squared error is
     # sum(r^2), the correction's at zero output weights.
+    if not _batched_sse(model, fz, r) < float(jnp.sum(r**2)):
+        model = eqx.tree_at(lambda m: m.w2, model, jnp.zeros_like(model.w2))
+    return model
+
+
+# ---- fitting with fixed hinges: the output layer by linear least squares ---------------------
+#
+# With the hidden units fixed, the model is linear in its output weights `w2`, and the
+# training loss is a linear least-squares problem in them: `min |r - J w2|^2`, with `J w2`
+# the corrections the units' activations give. It is solved by conjugate gradients on the
+# normal equations `J^T J w2 = J^T r` (each product one pass over the data, in chunks of
+# rows), preconditioned by the blocks of `J^T J` that belong to one bus's output weights:
+# `size_j G_k`, with `G_k` the Gram matrix of block `k`'s activations and `size_j` the
+# number of buses whose path crosses branch `j` (the diagonal of `T^T T`).
+
+# The directions in a bus's own (P, Q) plane its hinge units lie across.
+_DIRECTIONS = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, -1.0]])
+
+
+def _row_chunks(a, rows: int):
+    pad = -a.shape[0] % rows
+    a = jnp.concatenate([a, jnp.zeros((pad, *a.shape[1:]), a.dtype)])
+    return a.reshape(-1, rows, *a.shape[1:])
+
+
+def _output_map(model: TreeMLP, fz):
+    """`w2 -> J w2` on the rows `fz` (the corrections in units of `scale`)."""
+    h = jax.nn.relu(model.pre_activations(fz))
+    return lambda w2: eqx.tree_at(lambda m: m.w2, model, w2).corrections(h) / model.scale
+
+
+@eqx.filter_jit
+def _normal_rhs_gram(model: TreeMLP, up, fzc, rc, mc):
+    """`J^T r`, each block's Gram matrix of activations, and each bus's regression of its
+    own drop `r_j - r_parent(j)` on its block's activations (the start: `up` holds each
+    bus's parent, `N` at the source)."""
+
+    def body(acc, xs):
+        fz, r, m = xs
+        _, vjp = jax.vjp(_output_map(model, fz), model.w2)
+        h = jax.nn.relu(model.pre_activations(fz)) * m[:, None, None]
+        rm = r * m[:, None]
+        drop = to_blocks(
+            rm - jnp.concatenate([rm, jnp.zeros_like(rm[:, :1])], 1)[:, up], model.tree
+        )
+        return (acc[0] + vjp(rm)[0], acc[1] + jnp.einsum("bkh,bkg->khg", h, h),
+                acc[2] + jnp.einsum("bkh,bkw->kwh", h, drop)), None  # fmt: skip
+
+    k, h = model.b1.shape
+    init = (
+        jnp.zeros_like(model.w2),
+        jnp.zeros((k, h, h), model.w2.dtype),
+        jnp.zeros_like(model.w2),
+    )
+    return jax.lax.scan(body, init, (fzc, rc, mc))[0]
+
+
+@eqx.filter_jit
+def _normal_matvec(model: TreeMLP, fzc, mc, w2):
+    def body(acc, xs):
+        fz, m = xs
+        y, vjp = jax.vjp(_output_map(model, fz), w2)
+        return acc + vjp(y * m[:, None])[0], None
+
+    return jax.lax.scan(body, jnp.zeros_like(w2), (fzc, mc))[0]
+
+
+def _fit_output_layer(model: TreeMLP, parent, fz, r, *, iterations: int, tol: float, ridge: float,
+                      progress, callback, desc: str) -> tuple[TreeMLP, int, float]:  # fmt: skip
+    """`model` with the least-squares output weights for targets `r` (units of `scale`) on
+    the rows `fz`, by preconditioned conjugate gradients; the iterations run and the
+    relative residual of the normal equations at the end.
+
+    The start is the better (on the training loss) of zero and the per-branch fit: each
+    bus's own drop regressed on its block's activations, which ignores how the drops add
+    up along the paths but is close where each drop depends on its own branch."""
+    n, units = model.n_bus, model.hidden
+    rows = int(max(1, min(fz.shape[0], (1 << 22) // max(1, n * units))))
+    fzc, rc = _row_chunks(fz, rows), _row_chunks(r, rows)
+    mc = _row_chunks(jnp.ones(fz.shape[0], fz.dtype), rows)
+    up = jnp.asarray(np.where(parent < 0, n, parent))
+    rhs, gram, local = _normal_rhs_gram(model, up, fzc, rc, mc)
+    members = np.asarray(model.tree.members)
+    size = np.asarray(model.tree.stop - model.tree.start, dtype=np.float64)
+    size = np.concatenate([size, [1.0]])[members]  # (blocks, width); padding: 1
+    diag = size[..., None, None] * np.asarray(gram)[:, None]  # (blocks, width, h, h)
+    lam = ridge * max(float(np.mean(np.trace(diag, axis1=-2, axis2=-1))) / units, 1e-300)
+    eye = np.eye(units)
+    m_inv = jnp.asarray(np.linalg.pinv(diag + lam * eye, hermitian=True))
+    precond = lambda g: jnp.einsum("kwhg,kwg->kwh", m_inv, g)  # noqa: E731
+    dot = lambda a, b: float(jnp.vdot(a, b))  # noqa: E731
+    # The start: the loss at x is |r|^2 - 2 x.rhs + x.(A x), against |r|^2 at zero.
+    x = jnp.einsum(
+        "khg,kwg->kwh",
+        jnp.asarray(np.linalg.pinv(np.asarray(gram) + lam * eye, hermitian=True)),
+        local,
+    )
+    ax = _normal_matvec(model, fzc, mc, x) + lam * x
+    if not dot(x, ax) - 2 * dot(x, rhs) < 0:
+        x, ax = jnp.zeros_like(x), jnp.zeros_like(x)
+    res = rhs - ax
+    z = precond(res)
+    d, rz = z, dot(res, z)
+    norm0 = np.sqrt(dot(rhs, rhs))
+    rel, done = (0.0 if norm0 == 0 else float(np.sqrt(dot(res, res)) / norm0)), 0
+    bar = progress_bar(range(iterations), progress=progress, desc=desc, unit="it")
+    for it in bar:
+        if rel <= tol:
+            break
+        ad = _normal_matvec(model, fzc, mc, d) + lam * d
+        alpha = rz / dot(d, ad)
+        x = x + alpha * d
+        res = res - alpha * ad
+        z = precond(res)
+        rz, rz_old = dot(res, z), rz
+        d = z + (rz / rz_old) * d
+        rel, done = float(np.sqrt(dot(res, res)) / norm0), it + 1
+        bar.set_postfix(residual=f"{rel:.1e}")
+        if callback is not None:
+            callback(done, rel)
+    return eqx.tree_at(lambda m: m.w2, model, x), done, rel
+
+
+def _branch_linear(model: TreeMLP, parent, fz, y, *, iterations: int, tol: float, ridge: float,
+                   progress) -> LeastSquares:  # fmt: skip
+    """LinDistFlow's tree form with fitted branch parameters: `v = T (c + a P + b Q)`
+    (each bus's drop linear in its own branch flows, summed along its path), fitted to the
+    voltages `y` by least squares and written as a [`neogrid_jax.LeastSquares`][] model."""
+    n = model.n_bus
+    # Three units per bus that are linear on the training data (there z lies in [0, 1]).
+    w1 = jnp.broadcast_to(jnp.asarray([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), (n, 3, 2))
+    lin = TreeMLP(None, model.tree, model.f_min, model.f_max, w1,
+                  jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0]), (n, 3)), jnp.zeros((n, 1, 3)),
+                  jnp.asarray(1.0), model.feeder_hash)  # fmt: skip
+    lin, _, _ = _fit_output_layer(lin, parent, fz, jnp.asarray(y), iterations=iterations, tol=tol,
+                                  ridge=ridge, progress=progress, callback=None,
+                                  desc="branch-linear")  # fmt: skip
+    c, a, b = (np.asarray(lin.w2[:, 0, i]) for i in range(3))
+    span = np.asarray(model.f_max - model.f_min)
+    f_min = np.asarray(model.f_min)
+    alpha_p, alpha_q = a / span[:n], b / span[n:]
+    const = c - alpha_p * f_min[:n] - alpha_q * f_min[n:]
+    tree = model.tree
+    bias = np.asarray(path_sum(jnp.asarray(const), tree))
+    W = np.empty((n, 2 * n))
+    step = 512
+    for i in range(0, n, step):  # W_p = T diag(alpha_p) T^T, column block by column block
+        j = min(i + step, n)
+        s = subtree_sum(jnp.eye(n)[i:j], tree)  # rows e_j: subtree_sum(e_j) marks j's path
+        W[:, i:j] = np.asarray(path_sum(s * alpha_p, tree)).T
+        W[:, n + i : n + j] = np.asarray(path_sum(s * alpha_q, tree)).T
+    return LeastSquares(jnp.asarray(W), jnp.asarray(bias), model.feeder_hash)
+
+
+def fit_tree_hinges(
+    train: Dataset,
+    feeder: AbstractFeeder,
+    *,
+    knots: int = 4,
+    linear: LeastSquares | None = None,
+    iterations: int = 200,
+    tol: float = 1e-6,
+    ridge: float = 1e-8,
+    progress: bool | None = None,
+    callback: Callable[[int, float], None] | None = None,
+) -> TreeMLP:
+    """Fit the topology-aware ReLU surrogate [`neogrid_jax.TreeMLP`][] with one block per
+    bus and fixed hinge units, its output layer by linear least squares: no gradient
+    descent, and a cost linear in the buses.
+
+    Each bus's units see only its own branch flows `(P_j, Q_j)` (scaled): hinges
+    `relu(d . z_j - t)` across the four directions `P`, `Q`, `P + Q`, `P - Q`, with `knots`
+    kinks each: the first at the training data's minimum (a unit that is linear there),
+    the others at its quantiles `1/knots, ..., (knots - 1)/knots`. With the units fixed,
+    the model is linear in its output weights; they are fitted to the linear part's
+    residual on the voltages (every bus's path sum, not each branch alone) by
+    preconditioned conjugate gradients, which lowers the training error at every
+    iteration from the linear part's. The same guard as [`fit_tree_mlp`][] switches the
+    correction off should it not lower it.
+
+    This is the fit for grids of thousands of buses, where a branch's voltage drop
+    depends mostly on its own flows: on small, heavily loaded or multiphase feeders
+    (losses and coupling across branches) [`fit_tree_mlp`][]'s trained blocks do better.
+
+    **Arguments:**
+
+    - `train`: the training [`neogrid_jax.Dataset`][].
+    - `feeder`: the feeder `train` was made for (its tree: [`feeder_tree`][]).
+    - `knots`: kinks per direction (so `4 knots` units per bus); default 4.
+    - `linear`: the linear part, a [`neogrid_jax.LeastSquares`][] model fitted to the same
+        feeder. Default: LinDistFlow's tree form with fitted branch parameters,
+        `v = T (c + a P + b Q)` (three parameters per bus, fitted by least squares the
+        same way), written as a `LeastSquares` model.
+    - `iterations`, `tol`: the conjugate-gradient iterations at most (default 200), and
+        the relative residual of the normal equations to stop at (default 1e-6).
+    - `ridge`: a relative Tikhonov term on the output weights (default 1e-8).
+    - `progress`: show a progress bar (default: only on a terminal).
+    - `callback`: called as `callback(iteration, relative_residual)` after every iteration.
+
+    **Returns:**
+
+    A [`neogrid_jax.TreeMLP`][] (one block per bus, `4 knots` hidden units each).
+    """
+    if int(knots) != knots or knots < 1:
+        raise ValueError(
+            f"`knots` (kinks per direction) must be a positive integer, got {knots!r}."
+        )
+    if int(iterations) != iterations or iterations < 1:
+        raise ValueError(f"`iterations` must be a positive integer, got {iterations!r}.")
+    if not (tol >= 0 and ridge >= 0):
+        raise ValueError("`tol` and `ridge` must be non-negative.")
+    knots, iterations = int(knots), int(iterations)
+    solve = dict(iterations=iterations, tol=float(tol), ridge=float(ridge))
+    prep = _prepare(train, feeder, linear, 4 * knots,
+                    lambda parent: tuple(np.array([j]) for j in range(parent.size)),
+                    lambda m, up, fz, y: _branch_linear(m, up, fz, y, progress=progress,
+                                                        **solve))  # fmt: skip
+    model, fz, r, parent = prep.model, prep.flows, prep.resid, prep.parent
+    del prep
+    n = model.n_bus
+    # Each bus's hinges: (direction, knot) -> weight row and kink, on its own (P, Q).
+    zp, zq = fz[:, :n], fz[:, n:]
+    w1 = np.empty((n, 4 * knots, 2))
+    b1 = np.empty((n, 4 * knots))
+    levels = np.arange(1, knots) / knots
+    for d, (a, b) in enumerate(_DIRECTIONS):
+        s = np.asarray(a * zp + b * zq)
+        kinks = np.concatenate([s.min(0)[None], np.quantile(s, levels, axis=0)])  # (knots, n)
+        w1[:, d * knots : (d + 1) * knots] = (a, b)
+        b1[:, d * knots : (d + 1) * knots] = -kinks.T
+        del s
+    model = eqx.tree_at(lambda m: (m.w1, m.b1), model, (jnp.asarray(w1), jnp.asarray(b1)))
+    model, _, _ = _fit_output_layer(model, parent, fz, r, progress=progress, callback=callback,
+                                    desc="fit_tree_hinges", **solve)  # fmt: skip
     if not _batched_sse(model, fz, r) < float(jnp.sum(r**2)):
         model = eqx.tree_at(lambda m: m.w2, model, jnp.zeros_like(model.w2))
     return model

@@ -241,6 +241,36 @@ def test_multiphase_tree(ieee13):
             assert bus(p) != bus(k)
     same = sum(phase(p) == phase(k) for k, p in enumerate(parent) if p >= 0)
     assert same >= 0.8 * int(np.sum(parent >= 0))
+    # the default blocks hold whole buses (a bus's phases together), at most 8 ports each
+    # unless one bus has more
+    parts = ng.feeder_partition(ieee13, 8)
+    assert np.array_equal(np.sort(np.concatenate(parts)), np.arange(ieee13.n_bus))
+    block_of = {int(k): i for i, b in enumerate(parts) for k in b}
+    for k in range(ieee13.n_bus):
+        for j in range(ieee13.n_bus):
+            if bus(j) == bus(k):
+                assert block_of[j] == block_of[k], (names[j], names[k])
+    ports = {
+        b: sum(bus(k) == b for k in range(ieee13.n_bus)) for b in map(bus, range(ieee13.n_bus))
+    }
+    for b in parts:
+        assert b.size <= max(8, max(ports[bus(int(k))] for k in b))
+    assert len(parts) > 1
+
+
+def test_weighted_partition():
+    # a path 0-1-2-3-4 with weights 3, 1, 1, 1, 3: blocks of weight at most 4
+    parent = np.array([-1, 0, 1, 2, 3])
+    blocks = ng.tree_partition(parent, 4, weights=np.array([3, 1, 1, 1, 3]))
+    w = np.array([3, 1, 1, 1, 3])
+    assert all(w[b].sum() <= 4 for b in blocks)
+    assert np.array_equal(np.sort(np.concatenate(blocks)), np.arange(5))
+    # unit weights are the default
+    assert [b.tolist() for b in ng.tree_partition(parent, 2, weights=np.ones(5, int))] == [
+        b.tolist() for b in ng.tree_partition(parent, 2)
+    ]
+    with pytest.raises(ValueError, match="`weights` must be 5 non-negative integers"):
+        ng.tree_partition(parent, 4, weights=np.array([1, 1, -1, 1, 1]))
 
 
 def test_beats_least_squares_where_the_dense_network_cannot():
@@ -270,3 +300,104 @@ def test_a_grid_with_one_bus():
     assert err(m) <= err(ls)
     sol = ng.solve_vvo(m, feeder, np.asarray(train.p[0]), np.asarray(train.q[0]))
     assert sol.status == "optimal"
+
+
+# ---- the fit with fixed hinges ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def hinges33(ieee33_data):
+    feeder, (train, _) = ieee33_data
+    return ng.fit_tree_hinges(train, feeder, knots=2, iterations=100)
+
+
+def _sse(model, data):
+    return float(np.sum((np.asarray(model(data.p, data.q)) - np.asarray(data.v)) ** 2))
+
+
+def test_hinges_recover_an_exact_branch_linear_map():
+    """Voltages made by a known LinDistFlow tree form `v = 1 + T (c + a P + b Q)`: the
+    fitted linear part is that map, to the solver's precision (a closed form)."""
+    feeder = ng.ieee33()
+    parent = np.asarray(feeder.parent_static)
+    t = _path_matrix(parent)
+    rng = np.random.default_rng(0)
+    a, b, c = -rng.uniform(0.01, 0.05, 32), -rng.uniform(0.01, 0.05, 32), rng.normal(0, 1e-3, 32)
+    p = rng.uniform(0, 1, (400, 32)) * np.asarray(feeder.p_nom)
+    q = rng.uniform(-1, 1, (400, 32)) * np.asarray(feeder.q_nom)
+    v = 1.0 + (c + (p @ t) * a + (q @ t) * b) @ t.T  # P = T^T p per row: p @ T
+    train = ng.Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), feeder.name,
+                       feeder.fingerprint(), 0, ())  # fmt: skip
+    m = ng.fit_tree_hinges(train, feeder, knots=1, iterations=200, tol=1e-12, ridge=0.0)
+    w_true = np.concatenate([t @ np.diag(a) @ t.T, t @ np.diag(b) @ t.T], axis=1)
+    assert np.max(np.abs(np.asarray(m.linear.W) - w_true)) < 1e-8 * np.max(np.abs(w_true))
+    assert np.max(np.abs(np.asarray(m.linear.b) - (1.0 + t @ c))) < 1e-9
+    x_new = rng.uniform(0, 1, (5, 32)) * np.asarray(feeder.p_nom)
+    q_new = rng.uniform(-1, 1, (5, 32)) * np.asarray(feeder.q_nom)
+    v_new = 1.0 + (c + (x_new @ t) * a + (q_new @ t) * b) @ t.T
+    assert np.max(np.abs(np.asarray(m.linear(x_new, q_new)) - v_new)) < 1e-9
+
+
+def test_hinges_output_layer_is_the_least_squares_solution(ieee33_data, hinges33):
+    """The conjugate-gradient output weights against numpy's least squares on the explicit
+    design matrix (a second solver): the same training error to 1e-6."""
+    feeder, (train, _) = ieee33_data
+    m = hinges33
+    x = jnp.concatenate([train.p, train.q], axis=1)
+    h = jax.nn.relu(m.pre_activations(m.scaled_flows(x)))  # (rows, blocks, hidden)
+    k = m.w2.size
+    basis = jnp.eye(k).reshape(k, *m.w2.shape)
+    design = jax.vmap(lambda w: eqx.tree_at(lambda mm: mm.w2, m, w).corrections(h))(basis)
+    design = np.asarray(design).reshape(k, -1).T  # (rows * N, k)
+    r = (np.asarray(train.v) - np.asarray(m.linear(train.p, train.q))).reshape(-1)
+    w, *_ = np.linalg.lstsq(design, r, rcond=None)
+    best = float(np.sum((design @ w - r) ** 2))
+    ours = _sse(m, train)
+    assert ours <= best * (1 + 1e-6) and best < 0.8 * float(np.sum(r**2))
+
+
+def test_hinges_never_worse_than_their_linear_part(ieee33_data, hinges33):
+    feeder, (train, test) = ieee33_data
+    assert _sse(hinges33, train) < _sse(hinges33.linear, train)
+    ls = ng.fit_least_squares(train)
+    on_ls = ng.fit_tree_hinges(train, feeder, knots=2, iterations=100, linear=ls)
+    assert on_ls.linear is ls or np.array_equal(on_ls.linear.W, ls.W)
+    assert _sse(on_ls, train) < _sse(ls, train) and _sse(on_ls, test) < _sse(ls, test)
+    # the units: one block per bus, each unit on its own bus's flows only
+    assert hinges33.n_blocks == 32 and hinges33.hidden == 8
+    assert [b.tolist() for b in hinges33.partition()] == [[j] for j in range(32)]
+
+
+def test_hinges_milp_embedding_and_files(tmp_path, ieee33_data, hinges33):
+    feeder, (_, test) = ieee33_data
+    net = internal.ReluNet(hinges33, feeder)
+    rng = np.random.default_rng(5)
+    der = np.asarray(feeder.der_buses)
+    worst = 0.0
+    for i in range(3):
+        p, q = np.asarray(test.p[i]), np.asarray(test.q[i])
+        z0 = net.z0(p, q)
+        for _ in range(4):
+            qg = rng.uniform(np.asarray(feeder.q_min), np.asarray(feeder.q_max))
+            qn = q.copy()
+            qn[der] -= qg
+            v = np.asarray(hinges33(jnp.asarray(p), jnp.asarray(qn)))
+            worst = max(worst, float(np.max(np.abs(net.voltages(z0, qg) - v))))
+    assert worst < 1e-9
+    sol = ng.solve_vvo(hinges33, feeder, np.asarray(test.p[0]), np.asarray(test.q[0]))
+    assert sol.status == "optimal" and not sol.fallback
+    ng.save_model(tmp_path / "h.npz", hinges33)
+    back = ng.load_model(tmp_path / "h.npz", feeder)
+    for a, b in zip(jax.tree_util.tree_leaves(hinges33), jax.tree_util.tree_leaves(back)):
+        assert np.array_equal(a, b)
+
+
+def test_hinges_bad_inputs_name_the_argument(ieee33_data):
+    feeder, (train, _) = ieee33_data
+    with pytest.raises(ValueError, match="`knots` \\(kinks per direction\\)"):
+        ng.fit_tree_hinges(train, feeder, knots=0)
+    with pytest.raises(ValueError, match="`iterations` must be a positive integer"):
+        ng.fit_tree_hinges(train, feeder, iterations=0)
+    other = ng.make_dataset(ng.cigre_mv(), 50, seed=0)
+    with pytest.raises(ValueError, match="`linear` was made for another feeder"):
+        ng.fit_tree_hinges(train, feeder, linear=ng.fit_least_squares(other))

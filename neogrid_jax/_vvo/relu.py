@@ -51,8 +51,13 @@ class ReluNet:
 
         eye_q = jnp.zeros((der.size, 2 * n)).at[jnp.arange(der.size), n + der].set(1.0)
         self.a = -np.asarray(jax.vmap(pre)(eye_q)).T  # (k, d)
-        units = jnp.eye(k).reshape(k, model.n_blocks, model.hidden)
-        self.w2 = np.asarray(jax.vmap(model.corrections)(units)).T  # (n, k)
+        self.w2 = np.empty((n, k))  # (n, k), a chunk of unit basis vectors at a time
+        corrections = jax.jit(jax.vmap(model.corrections))
+        for i in range(0, k, 1024):
+            c = min(1024, k - i)
+            units = jnp.zeros((c, k)).at[jnp.arange(c), i + jnp.arange(c)].set(1.0)
+            units = units.reshape(c, model.n_blocks, model.hidden)
+            self.w2[:, i : i + c] = np.asarray(corrections(units)).T
         self.g = -np.asarray(model.linear.W)[:, n + der]
         self.b2 = np.asarray(model.linear.b, dtype=np.float64)
 
