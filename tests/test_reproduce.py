@@ -30,7 +30,7 @@ def _numbers(results):
 # The end-to-end and CIGRE MV tests' settings on top of --quick's: fewer VVC epochs (20
 # by default) and VVO scenarios (4), for the suite's time; the resumed, cached and clean
 # runs all use them.
-E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2, "tree_steps": 1500}
+E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2, "tree_steps": 1000, "mlp_steps": 1500}
 
 
 def _with_settings(monkeypatch, extra):

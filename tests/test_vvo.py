@@ -356,8 +356,12 @@ def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
         ng.verify_vvo(model, feeder, p, q, wrong)
     # a misreported objective is caught too (tolerance: 1e-6 per bus, 3.2e-5 here)
     off = ng.VVOSolution(sol.q_g, sol.v_model, sol.objective + 1e-4, "optimal", 0.0, 0, 0.0)
-    with pytest.raises(ng.VVOError, match="objective differing"):
+    with pytest.raises(ng.VVOError, match="objective differing.*wrong 'optimal'"):
         ng.verify_vvo(model, feeder, p, q, off)
+    # a solver stopped short of an optimum (a time limit) is named as such, with its status
+    stopped = ng.VVOSolution(sol.q_g, sol.v_model, sol.objective + 1e-4, "user_limit", 0.0, 0, 0.0)
+    with pytest.raises(ng.VVOError, match="solver status 'user_limit': it stopped before"):
+        ng.verify_vvo(model, feeder, p, q, stopped)
     # the original case: an LP written with `X @ q / 10`, solved through cvxpy + HiGHS
     x = np.asarray(model.X)[:, np.asarray(feeder.der_buses)]
     qv = cp.Variable(x.shape[1])

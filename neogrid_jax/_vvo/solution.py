@@ -87,5 +87,7 @@ def verify_vvo(model, feeder: AbstractFeeder, p, q, sol: VVOSolution,
         raise VVOError(
             f"Verification failed: at the returned q_g the model gives voltages differing by "
             f"{err_v:.2e} p.u. and an objective differing by {err_obj:.2e} from the solver's "
-            "answer (a wrong 'optimal' from the solver interface?)."
-        )
+            + ("answer (a wrong 'optimal' from the solver interface?)." if sol.status == "optimal"
+               else f"answer (solver status {sol.status!r}: it stopped before an optimum, "
+               "for example at its time limit).")
+        )  # fmt: skip
