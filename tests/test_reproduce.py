@@ -272,7 +272,7 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
         monkeypatch.setattr(ng.Profiles, name, property(guarded))
     # Smaller than --quick's (the suite's time): the same stages, and Table 3 still on the
     # whole held-out year.
-    _with_settings(monkeypatch, dict(n_train_steps=1000, mlp_steps=1000, tree_steps=1000,
+    _with_settings(monkeypatch, dict(n_train_steps=1000, mlp_steps=300, tree_steps=300,
                                      vvo_hot_steps=4, vvo_random_steps=4, vvc_epochs=2))  # fmt: skip
     out = tmp_path / "lv"
     assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
