@@ -557,13 +557,13 @@ class _Prepared(NamedTuple):
     flows: Array  # the training data's scaled flows `z`, `(rows, 2 N)`
     resid: Array  # the linear part's residual in units of `scale`, `(rows, N)`
     blocks: tuple[np.ndarray, ...]
-    members: np.ndarray
     parent: np.ndarray
 
 
 def _prepare(train, feeder, linear, hidden: int, make_blocks, fit_linear) -> _Prepared:
     """The checks and the data both fits share. `make_blocks(parent)` gives the blocks;
-    `fit_linear(model, z, y)` the linear part where `linear` is `None`."""
+    `fit_linear(model, parent, z, y)` the linear part where `linear` is `None` (`model`
+    has the tree and the flows' scaling set, `z` the scaled flows, `y` the voltages)."""
     x, y = _training_arrays(train)
     n = feeder.n_bus
     if x.shape[1] != 2 * n:
@@ -606,8 +606,7 @@ def _prepare(train, feeder, linear, hidden: int, make_blocks, fit_linear) -> _Pr
     resid /= scale
     model = eqx.tree_at(lambda m: (m.linear, m.scale), model, (linear, jnp.asarray(scale)),
                         is_leaf=lambda a: a is None)  # fmt: skip
-    return _Prepared(model, fz, jnp.asarray(resid), tuple(blocks), np.asarray(tree.members),
-                     parent)  # fmt: skip
+    return _Prepared(model, fz, jnp.asarray(resid), tuple(blocks), parent)
 
 
 def fit_tree_mlp(
@@ -668,7 +667,8 @@ def fit_tree_mlp(
                     else check_partition(partition, parent.size),
                     lambda *_: fit_least_squares(train))  # fmt: skip
     skeleton, flows, resid, blocks = prep.model, prep.flows, prep.resid, prep.blocks
-    n, width, members = skeleton.n_bus, int(skeleton.tree.members.shape[1]), prep.members
+    members = np.asarray(skeleton.tree.members)
+    n, width = skeleton.n_bus, members.shape[1]
     # Units: weights uniform in +-1/sqrt(fan-in) (fan-in: the block's own flows, padding
     # weights zero), biases so that each unit switches inside the flows' box.
     k_w, k_b, batch_key = jax.random.split(key, 3)
@@ -726,9 +726,8 @@ def _row_chunks(a, rows: int):
     return a.reshape(-1, rows, *a.shape[1:])
 
 
-def _output_map(model: TreeMLP, fz):
-    """`w2 -> J w2` on the rows `fz` (the corrections in units of `scale`)."""
-    h = jax.nn.relu(model.pre_activations(fz))
+def _output_map(model: TreeMLP, h):
+    """`w2 -> J w2` at the units' activations `h` (the corrections in units of `scale`)."""
     return lambda w2: eqx.tree_at(lambda m: m.w2, model, w2).corrections(h) / model.scale
 
 
@@ -740,8 +739,8 @@ def _normal_rhs_gram(model: TreeMLP, up, fzc, rc, mc):
 
     def body(acc, xs):
         fz, r, m = xs
-        _, vjp = jax.vjp(_output_map(model, fz), model.w2)
-        h = jax.nn.relu(model.pre_activations(fz)) * m[:, None, None]
+        h = jax.nn.relu(model.pre_activations(fz)) * m[:, None, None]  # padding rows: 0
+        _, vjp = jax.vjp(_output_map(model, h), model.w2)
         rm = r * m[:, None]
         drop = to_blocks(
             rm - jnp.concatenate([rm, jnp.zeros_like(rm[:, :1])], 1)[:, up], model.tree
@@ -762,17 +761,18 @@ def _normal_rhs_gram(model: TreeMLP, up, fzc, rc, mc):
 def _normal_matvec(model: TreeMLP, fzc, mc, w2):
     def body(acc, xs):
         fz, m = xs
-        y, vjp = jax.vjp(_output_map(model, fz), w2)
-        return acc + vjp(y * m[:, None])[0], None
+        h = jax.nn.relu(model.pre_activations(fz)) * m[:, None, None]  # padding rows: 0
+        y, vjp = jax.vjp(_output_map(model, h), w2)
+        return acc + vjp(y)[0], None
 
     return jax.lax.scan(body, jnp.zeros_like(w2), (fzc, mc))[0]
 
 
 def _fit_output_layer(model: TreeMLP, parent, fz, r, *, iterations: int, tol: float, ridge: float,
-                      progress, callback, desc: str) -> tuple[TreeMLP, int, float]:  # fmt: skip
+                      progress, callback, desc: str) -> TreeMLP:  # fmt: skip
     """`model` with the least-squares output weights for targets `r` (units of `scale`) on
-    the rows `fz`, by preconditioned conjugate gradients; the iterations run and the
-    relative residual of the normal equations at the end.
+    the rows `fz`, by preconditioned conjugate gradients (until the relative residual of
+    the normal equations is at most `tol`, or `iterations`).
 
     The start is the better (on the training loss) of zero and the per-branch fit: each
     bus's own drop regressed on its block's activations, which ignores how the drops add
@@ -805,7 +805,7 @@ def _fit_output_layer(model: TreeMLP, parent, fz, r, *, iterations: int, tol: fl
     z = precond(res)
     d, rz = z, dot(res, z)
     norm0 = np.sqrt(dot(rhs, rhs))
-    rel, done = (0.0 if norm0 == 0 else float(np.sqrt(dot(res, res)) / norm0)), 0
+    rel = 0.0 if norm0 == 0 else float(np.sqrt(dot(res, res)) / norm0)
     bar = progress_bar(range(iterations), progress=progress, desc=desc, unit="it")
     for it in bar:
         if rel <= tol:
@@ -817,11 +817,11 @@ def _fit_output_layer(model: TreeMLP, parent, fz, r, *, iterations: int, tol: fl
         z = precond(res)
         rz, rz_old = dot(res, z), rz
         d = z + (rz / rz_old) * d
-        rel, done = float(np.sqrt(dot(res, res)) / norm0), it + 1
+        rel = float(np.sqrt(dot(res, res)) / norm0)
         bar.set_postfix(residual=f"{rel:.1e}")
         if callback is not None:
-            callback(done, rel)
-    return eqx.tree_at(lambda m: m.w2, model, x), done, rel
+            callback(it + 1, rel)
+    return eqx.tree_at(lambda m: m.w2, model, x)
 
 
 def _branch_linear(model: TreeMLP, parent, fz, y, *, iterations: int, tol: float, ridge: float,
@@ -835,7 +835,7 @@ def _branch_linear(model: TreeMLP, parent, fz, y, *, iterations: int, tol: float
     lin = TreeMLP(None, model.tree, model.f_min, model.f_max, w1,
                   jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0]), (n, 3)), jnp.zeros((n, 1, 3)),
                   jnp.asarray(1.0), model.feeder_hash)  # fmt: skip
-    lin, _, _ = _fit_output_layer(lin, parent, fz, jnp.asarray(y), iterations=iterations, tol=tol,
+    lin = _fit_output_layer(lin, parent, fz, jnp.asarray(y), iterations=iterations, tol=tol,
                                   ridge=ridge, progress=progress, callback=None,
                                   desc="branch-linear")  # fmt: skip
     c, a, b = (np.asarray(lin.w2[:, 0, i]) for i in range(3))
@@ -933,7 +933,7 @@ def fit_tree_hinges(
         b1[:, d * knots : (d + 1) * knots] = -kinks.T
         del s
     model = eqx.tree_at(lambda m: (m.w1, m.b1), model, (jnp.asarray(w1), jnp.asarray(b1)))
-    model, _, _ = _fit_output_layer(model, parent, fz, r, progress=progress, callback=callback,
+    model = _fit_output_layer(model, parent, fz, r, progress=progress, callback=callback,
                                     desc="fit_tree_hinges", **solve)  # fmt: skip
     if not _batched_sse(model, fz, r) < float(jnp.sum(r**2)):
         model = eqx.tree_at(lambda m: m.w2, model, jnp.zeros_like(model.w2))

@@ -160,22 +160,29 @@ def test_der_response_is_the_model(tree33, ieee33_data):
     assert np.max(np.abs(np.asarray(step(prepare(p, q), dq) - full))) < 1e-13
 
 
-def test_milp_embedding_equals_the_forward_pass(tree33, ieee33_data):
-    feeder, (_, test) = ieee33_data
-    net = internal.ReluNet(tree33, feeder)
-    rng = np.random.default_rng(4)
+def _embedding_error(model, feeder, test, *, scenarios, points, seed):
+    """The largest gap between the MILP embedding's voltages and the model's, at random
+    points of the VVO box around the first `scenarios` rows of `test`."""
+    net = internal.ReluNet(model, feeder)
+    rng = np.random.default_rng(seed)
     lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
     der = np.asarray(feeder.der_buses)
     worst = 0.0
-    for i in range(4):
+    for i in range(scenarios):
         p, q = np.asarray(test.p[i]), np.asarray(test.q[i])
         z0 = net.z0(p, q)
-        for _ in range(5):
+        for _ in range(points):
             qg = rng.uniform(lo, hi)
             qn = q.copy()
             qn[der] -= qg
-            v = np.asarray(tree33(jnp.asarray(p), jnp.asarray(qn)))
+            v = np.asarray(model(jnp.asarray(p), jnp.asarray(qn)))
             worst = max(worst, float(np.max(np.abs(net.voltages(z0, qg) - v))))
+    return worst, net
+
+
+def test_milp_embedding_equals_the_forward_pass(tree33, ieee33_data):
+    feeder, (_, test) = ieee33_data
+    worst, net = _embedding_error(tree33, feeder, test, scenarios=4, points=5, seed=4)
     assert worst < 1e-9
     # the embedding without its linear term is not the model (what the test guards)
     assert np.max(np.abs(net.g)) > 1e-3
@@ -371,19 +378,7 @@ def test_hinges_never_worse_than_their_linear_part(ieee33_data, hinges33):
 
 def test_hinges_milp_embedding_and_files(tmp_path, ieee33_data, hinges33):
     feeder, (_, test) = ieee33_data
-    net = internal.ReluNet(hinges33, feeder)
-    rng = np.random.default_rng(5)
-    der = np.asarray(feeder.der_buses)
-    worst = 0.0
-    for i in range(3):
-        p, q = np.asarray(test.p[i]), np.asarray(test.q[i])
-        z0 = net.z0(p, q)
-        for _ in range(4):
-            qg = rng.uniform(np.asarray(feeder.q_min), np.asarray(feeder.q_max))
-            qn = q.copy()
-            qn[der] -= qg
-            v = np.asarray(hinges33(jnp.asarray(p), jnp.asarray(qn)))
-            worst = max(worst, float(np.max(np.abs(net.voltages(z0, qg) - v))))
+    worst, _ = _embedding_error(hinges33, feeder, test, scenarios=3, points=4, seed=5)
     assert worst < 1e-9
     sol = ng.solve_vvo(hinges33, feeder, np.asarray(test.p[0]), np.asarray(test.q[0]))
     assert sol.status == "optimal" and not sol.fallback
