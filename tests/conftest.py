@@ -11,7 +11,11 @@ os.environ.setdefault(
 # XLA's backend optimization (LLVM at -O2) costs more than it saves: the tests compile with
 # JAX's `jax_disable_most_optimizations` (the HLO passes still run), in this process and in
 # the subprocesses that inherit the environment. `JAX_DISABLE_MOST_OPTIMIZATIONS=0 pytest`
-# runs the suite on the optimizing compiler that users get; both pass.
+# runs the suite on the optimizing compiler that users get; both pass. The exceptions are
+# tests marked `optimized` (and fixtures inside `helpers.optimized()`): a network trained
+# for hundreds of steps runs about 3x faster optimized, which repays the longer compile
+# (measured per test with both settings: IEEE 33's tree network, 600 steps, 9.5 s
+# against 18.2 s).
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
@@ -51,7 +55,22 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.nodeid.split("/")[-1], len(rank)))
 
 
+@pytest.fixture(autouse=True)
+def _optimized_marker(request):
+    """`@pytest.mark.optimized`: the test compiles with XLA's optimizations
+    (`helpers.optimized`)."""
+    if request.node.get_closest_marker("optimized") is None:
+        yield
+        return
+    from helpers import optimized
+
+    with optimized():
+        yield
+
+
 def pytest_configure(config):
+    config.addinivalue_line("markers", "optimized: compile this test's programs with XLA's "
+                                       "optimizations (a long training loop)")  # fmt: skip
     # The controller names the run, so that it can remove the workers' cache at the end.
     if not hasattr(config, "workerinput") and getattr(config.option, "numprocesses", None):
         config.option.testrunuid = config.option.testrunuid or uuid.uuid4().hex

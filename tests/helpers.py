@@ -28,6 +28,23 @@ def pandapower_voltages(net, feeder, p, q, tolerance_mva=1e-10):
     return net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy()
 
 
+@contextlib.contextmanager
+def optimized():
+    """Compile with XLA's optimizations inside the block (the suite compiles without them,
+    see conftest.py): for the few tests whose run time is a long loop of one program (a
+    network trained for hundreds of steps), where the optimized program's speed (about 3x
+    here) repays its longer compile. The numbers are the same to rounding; both settings
+    pass the suite."""
+    import jax
+
+    before = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
+
+
 def central_difference(f, x, i, h=1e-6):
     e = np.zeros_like(np.asarray(x))
     e.flat[i] = h

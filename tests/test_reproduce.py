@@ -30,7 +30,9 @@ def _numbers(results):
 # The end-to-end and CIGRE MV tests' settings on top of --quick's: fewer VVC epochs (20
 # by default) and VVO scenarios (4), for the suite's time; the resumed, cached and clean
 # runs all use them.
-E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2, "tree_steps": 1000, "mlp_steps": 1500}
+# The networks train for fewer steps too (measured on IEEE 33 at these settings: tree
+# 7.9e-08, dense 8.1e-07, least squares 9.1e-07; on CIGRE MV 6.1e-07, 3.2e-06, 6.2e-06).
+E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2, "tree_steps": 300, "mlp_steps": 500}
 
 
 def _with_settings(monkeypatch, extra):
@@ -71,9 +73,12 @@ def _killed_runs(out, kills):
     import sys
 
     args = ["reproduce", "--quick", "--out", str(out), "--no-progress"]
+    # This process's CPU device count (the stage cache keys on it; the command would
+    # otherwise take one device per core).
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               NEOGRID_TEST_SETTINGS=json.dumps(E2E_SETTINGS))  # fmt: skip
+               NEOGRID_TEST_SETTINGS=json.dumps(E2E_SETTINGS),
+               JAX_NUM_CPU_DEVICES=str(jax.local_device_count()))  # fmt: skip
     for k in kills:
         proc = subprocess.run([sys.executable, "-c", KILLER, str(k), *args],
                               capture_output=True, text=True, env=env)  # fmt: skip

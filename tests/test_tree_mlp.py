@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference
+from helpers import central_difference, optimized
 
 import neogrid_jax as ng
 from neogrid_jax import internal
@@ -53,8 +53,9 @@ def ieee33_data():
 @pytest.fixture(scope="module")
 def tree33(ieee33_data):
     feeder, (train, _) = ieee33_data
-    return ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), block_size=12, hidden=8,
-                           steps=1500, learning_rate=3e-3)  # fmt: skip
+    with optimized():  # a training loop: the optimized program repays its compile
+        return ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), block_size=12,
+                               hidden=8, steps=600, learning_rate=3e-3)  # fmt: skip
 
 
 def test_tree_maps_match_the_path_matrix():
@@ -280,6 +281,7 @@ def test_weighted_partition():
         ng.tree_partition(parent, 4, weights=np.array([1, 1, -1, 1, 1]))
 
 
+@pytest.mark.optimized
 def test_beats_least_squares_where_the_dense_network_cannot():
     """Four copies of IEEE 33 on one slack: 128 buses with independent loads, so least
     squares spans 256 input directions, more than the dense network's 64 units. The dense
@@ -298,6 +300,7 @@ def test_beats_least_squares_where_the_dense_network_cannot():
     assert mse["dense"] > 2 * mse["ls"] and mse["ls"] > 2 * mse["tree"], mse
 
 
+@pytest.mark.optimized
 def test_a_grid_with_one_bus():
     feeder = ng.radial_feeder([-1], [0.01], [0.02], [0.5], [0.2], der_buses=[0])
     train = ng.make_dataset(feeder, 300, seed=0)
@@ -316,7 +319,8 @@ def test_a_grid_with_one_bus():
 @pytest.fixture(scope="module")
 def hinges33(ieee33_data):
     feeder, (train, _) = ieee33_data
-    return ng.fit_tree_hinges(train, feeder, knots=2, iterations=100)
+    with optimized():
+        return ng.fit_tree_hinges(train, feeder, knots=2, iterations=100)
 
 
 def _sse(model, data):
@@ -346,6 +350,7 @@ def test_hinges_recover_an_exact_branch_linear_map():
     assert np.max(np.abs(np.asarray(m.linear(x_new, q_new)) - v_new)) < 1e-9
 
 
+@pytest.mark.optimized
 def test_hinges_output_layer_is_the_least_squares_solution(ieee33_data, hinges33):
     """The conjugate-gradient output weights against numpy's least squares on the explicit
     design matrix (a second solver): the same training error to 1e-6."""
@@ -364,6 +369,7 @@ def test_hinges_output_layer_is_the_least_squares_solution(ieee33_data, hinges33
     assert ours <= best * (1 + 1e-6) and best < 0.8 * float(np.sum(r**2))
 
 
+@pytest.mark.optimized
 def test_hinges_never_worse_than_their_linear_part(ieee33_data, hinges33):
     feeder, (train, test) = ieee33_data
     assert _sse(hinges33, train) < _sse(hinges33.linear, train)
