@@ -1149,6 +1149,23 @@ MUTATIONS = [
         ],
         "tests/test_field.py -k divides_the_sgen_scaling_out",
     ),
+    (
+        "every core: the user's device count overridden",
+        "neogrid_jax/_devices.py",
+        [
+            (
+                "    if int(jax.config.jax_num_cpu_devices) > 0 or os.environ.get(_USER_ENV):",
+                "    if False:",
+            ),
+        ],
+        "tests/test_sharding.py -k one_cpu_device",
+    ),
+    (
+        "every core: the command line never asks for them",
+        "neogrid_jax/_cli.py",
+        [("        args.devices = use_every_core()", "        args.devices = 'left alone'")],
+        "tests/test_sharding.py -k one_cpu_device",
+    ),
 ]
 
 

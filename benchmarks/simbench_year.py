@@ -56,10 +56,14 @@ def main():
         default=61,
         help="rows solved together (the year is 366 days; memory is bounded by it)",
     )
-    ap.add_argument("--cpu-devices", type=int, default=1,
-                    help="JAX CPU devices (one per core); the default mesh uses them all")  # fmt: skip
+    ap.add_argument("--cpu-devices", type=int, default=None,
+                    help="JAX CPU devices (default: one per core, ng.use_every_core); the "
+                         "default mesh uses them all")  # fmt: skip
     args = ap.parse_args()
-    jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before JAX's backend starts
+    if args.cpu_devices is None:  # before JAX's backend starts
+        print(ng.use_every_core())
+    else:
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     feeder, year = ng.simbench(args.code)
     net = simbench_net(args.code)
     rule = ng.ieee1547_default(feeder) if args.rule is None else ng.load_model(args.rule)

@@ -15,6 +15,9 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
+from neogrid_jax import use_every_core  # noqa: E402
+
+print(use_every_core())  # one CPU device per core, before JAX starts
 
 import neogrid_jax as ng  # noqa: E402
 from neogrid_jax._grids.catalogue import grid_by_name  # noqa: E402

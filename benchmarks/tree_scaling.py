@@ -31,6 +31,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
+from neogrid_jax import use_every_core  # noqa: E402
+
+print(use_every_core())  # one CPU device per core, before JAX starts
 import numpy as np  # noqa: E402
 from scaling import bench_milp, fit_exponent, synthetic_feeder  # noqa: E402
 

@@ -24,6 +24,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)  # as `neogrid reproduce`
+from neogrid_jax import use_every_core  # noqa: E402
+
+print(use_every_core())  # one CPU device per core, before JAX starts
 from neogrid_jax._io import atomic_write_text  # noqa: E402
 from neogrid_jax._job import reproduce as job  # noqa: E402
 from neogrid_jax._job.cache import StageCache, _reset_peak_rss, cache_key, peak_rss_bytes  # noqa: E402

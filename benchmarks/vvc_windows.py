@@ -24,6 +24,9 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)  # as `neogrid reproduce`
+from neogrid_jax import use_every_core  # noqa: E402
+
+print(use_every_core())  # one CPU device per core, before JAX starts
 import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402

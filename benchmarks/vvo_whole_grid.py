@@ -28,6 +28,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
+from neogrid_jax import use_every_core  # noqa: E402
+
+print(use_every_core())  # one CPU device per core, before JAX starts
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -10,6 +10,7 @@ from ._data import (
     profile_dataset as profile_dataset,
     scenario_dataset as scenario_dataset,
 )
+from ._devices import use_every_core as use_every_core
 from ._errors import OutputError as OutputError, SolveError as SolveError, VVOError as VVOError
 from ._field import (
     export_settings as export_settings,

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib.metadata
 import sys
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from ._devices import use_every_core
 from ._errors import OutputError, SolveError
 from ._grids.base import AbstractFeeder
 from ._grids.catalogue import FEEDERS, MULTIPHASE_NAMES, feeder_by_name
@@ -136,9 +138,41 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_info(args) -> int:
+    for pkg in (
+        "neogrid-jax",
+        "jax",
+        "jaxlib",
+        "equinox",
+        "optimistix",
+        "cvxpy",
+        "highspy",
+        "pandapower",
+    ):
+        try:
+            version = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            version = "not installed"
+        print(f"{pkg}: {version}")
+    print(f"devices: {jax.local_device_count()} x {jax.devices()[0].platform} ({args.devices})")
+    return 0
+
+
+def _packaged(args) -> bool:
+    """Whether the command runs on one of the packaged feeders (by name)."""
+    return getattr(args, "feeder", None) in (*FEEDERS, *MULTIPHASE_NAMES)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The `neogrid` command. Before JAX starts it gives JAX one CPU device per core
+    ([`neogrid_jax.use_every_core`][]), unless the user set the count, JAX is already
+    running, or the command runs on a packaged feeder: their batches are small, and the
+    IEEE 33 job took 217 s on two CPU devices against 183 s on one (the tables identical
+    to the printed digits; docs/parallel.md)."""
     parser = argparse.ArgumentParser(prog="neogrid", description="neogrid-jax command line")
     sub = parser.add_subparsers(dest="command", required=True)
+    info = sub.add_parser("info", help="versions and the devices JAX runs on")
+    info.set_defaults(func=_cmd_info)
     pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")
     pf.add_argument("--feeder", default="ieee33",
                     help=f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)} (multiphase, "
@@ -169,6 +203,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="no progress bars (they show only on a terminal anyway)")  # fmt: skip
     rp.set_defaults(func=_cmd_reproduce)
     args = parser.parse_args(argv)
+    if _packaged(args):
+        args.devices = "a packaged feeder: JAX's default CPU devices"
+    else:
+        args.devices = use_every_core()
     return int(args.func(args))
 
 

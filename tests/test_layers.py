@@ -12,7 +12,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "neogrid_jax"  # read, never imp
 
 # Bottom to top. A module's layer is that of the longest prefix listed.
 LAYERS = [
-    ["_errors", "_io", "_progress", "_highs", "_sharding", "_checks", "_fixed_point"],
+    ["_errors", "_io", "_progress", "_highs", "_sharding", "_checks", "_fixed_point", "_devices"],
     ["_grids", "_profiles"],
     ["_powerflow"],
     ["_data", "_surrogates", "_tree_mlp", "_rules", "_metrics", "_serialise"],

@@ -1,5 +1,6 @@
 """Sharded batches across two (forced) host devices give the single-device numbers."""
 
+import argparse
 import json
 import os
 import re
@@ -96,3 +97,38 @@ def test_bad_mesh_and_shard_batch_errors():
     assert x.sharding == ng.batch_sharding(mesh)
     with pytest.raises(ValueError, match="divisible"):
         ng.shard_batch(np.zeros((mesh.size * 3 + 1, 4)) if mesh.size > 1 else np.zeros(()), mesh)
+
+
+def _cli_devices(**env):
+    """`neogrid info` in a fresh interpreter: the JAX devices the command ran on."""
+    base = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    base["XLA_FLAGS"] = " ".join(f for f in base.get("XLA_FLAGS", "").split()
+                                 if "device_count" not in f)  # fmt: skip
+    proc = subprocess.run([sys.executable, "-m", "neogrid_jax._cli", "info"], capture_output=True,
+                          text=True, env={**base, "JAX_PLATFORMS": "cpu", **env}, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("devices: "))
+    return int(line.split()[1]), line
+
+
+def test_the_command_line_gives_jax_one_cpu_device_per_core():
+    cores = len(os.sched_getaffinity(0))
+    n, line = _cli_devices()
+    assert n == cores, line
+    assert ("one per core" if cores > 1 else "one core") in line
+    # a count the user set is kept, whichever way it was set
+    assert _cli_devices(JAX_NUM_CPU_DEVICES="3")[0] == 3
+    n, line = _cli_devices(XLA_FLAGS="--xla_force_host_platform_device_count=3")
+    assert n == 3 and "XLA_FLAGS" in line
+    # the packaged feeders keep JAX's default (their batches are small)
+    parse = lambda *a: argparse.Namespace(**dict(zip(("command", "feeder"), a)))  # noqa: E731
+    assert internal.cli._packaged(parse("reproduce", "ieee33"))
+    assert internal.cli._packaged(parse("powerflow", "ieee123"))
+    assert not internal.cli._packaged(parse("reproduce", "simbench:1-MV-rural--2-sw"))
+    assert not internal.cli._packaged(parse("info"))
+    # JAX already running (this process, with an array made): nothing changes, and the
+    # line says so
+    jax.numpy.zeros(()).block_until_ready()
+    before = jax.config.jax_num_cpu_devices
+    assert ng.use_every_core().startswith("JAX was already running")
+    assert jax.config.jax_num_cpu_devices == before
