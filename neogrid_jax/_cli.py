@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import importlib.metadata
 import sys
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from ._grids.base import AbstractFeeder
 from ._grids.catalogue import FEEDERS, MULTIPHASE_NAMES, feeder_by_name
 from ._grids.multiphase import MultiphaseFeeder
 from ._grids.radial import Feeder
+from ._job.cache import _versions
 from ._job.plots import plot_phase_profiles, plot_voltage_profile
 from ._job.reproduce import run_reproduce
 from ._powerflow.multiphase import power_flow_3ph
@@ -139,21 +139,8 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    for pkg in (
-        "neogrid-jax",
-        "jax",
-        "jaxlib",
-        "equinox",
-        "optimistix",
-        "cvxpy",
-        "highspy",
-        "pandapower",
-    ):
-        try:
-            version = importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            version = "not installed"
-        print(f"{pkg}: {version}")
+    for pkg, version in _versions().items():  # the packages a job's results record
+        print(f"{pkg}: {version or 'not installed'}")
     print(f"devices: {jax.local_device_count()} x {jax.devices()[0].platform} ({args.devices})")
     return 0
 
