@@ -15,7 +15,7 @@ LAYERS = [
     ["_errors", "_io", "_progress", "_highs", "_sharding", "_checks", "_fixed_point", "_devices"],
     ["_grids", "_profiles"],
     ["_powerflow"],
-    ["_data", "_surrogates", "_tree_mlp", "_rules", "_metrics", "_serialise"],
+    ["_data", "_surrogates", "_tree_mlp", "_rules", "_metrics", "_serialise", "_forecast"],
     ["_vvo", "_vvc", "_field"],
     ["_job"],
     ["_cli"],
