@@ -1166,6 +1166,36 @@ MUTATIONS = [
         [("        args.devices = use_every_core()", "        args.devices = 'left alone'")],
         "tests/test_sharding.py -k one_cpu_device",
     ),
+    (
+        "uncertainty: a forecast that sees the future",
+        "neogrid_jax/_forecast.py",
+        [("    k0 = math.ceil(horizon / per_day)\n", "    k0 = 0\n")],
+        "tests/test_uncertainty.py -k never_sees_the_future",
+    ),
+    (
+        "uncertainty: error scenarios drawn from the held-out weeks",
+        "neogrid_jax/_forecast.py",
+        [
+            (
+                "        pred, ok = _predict(method, x, kind, train, train_rows, horizon, per_day)\n"
+                "        e_rows, e = train_rows[ok], x[train_rows[ok]] - pred[ok]\n",
+                "        pred, ok = _predict(method, x, kind, everything, test_rows, horizon, per_day)\n"
+                "        e_rows, e = test_rows[ok], x[test_rows[ok]] - pred[ok]\n",
+            ),
+        ],
+        "tests/test_uncertainty.py -k training_weeks_only",
+    ),
+    (
+        "uncertainty: a chance constraint that ignores one scenario",
+        "neogrid_jax/_vvo/stochastic.py",
+        [
+            (
+                "            for k in range(s):\n                for sign, bound, reach in",
+                "            for k in range(1, s):\n                for sign, bound, reach in",
+            ),
+        ],
+        "tests/test_uncertainty.py -k binding_chance_constraint",
+    ),
 ]
 
 

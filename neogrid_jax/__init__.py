@@ -30,6 +30,11 @@ from ._fixed_point import (
     fixed_point as fixed_point,
     fixed_point_vjp as fixed_point_vjp,
 )
+from ._forecast import (
+    Forecast as Forecast,
+    forecast as forecast,
+    synthetic_forecast as synthetic_forecast,
+)
 from ._grids.base import AbstractFeeder as AbstractFeeder
 from ._grids.catalogue import (
     Grid as Grid,
@@ -136,6 +141,12 @@ from ._vvo.batch import evaluate_vvo as evaluate_vvo, solve_vvo_batch as solve_v
 from ._vvo.exact import ExactVVO as ExactVVO, vvo_reference as vvo_reference
 from ._vvo.milp import VVOProblem as VVOProblem, solve_vvo as solve_vvo
 from ._vvo.solution import VVOSolution as VVOSolution, verify_vvo as verify_vvo
+from ._vvo.stochastic import (
+    ExactStochasticVVO as ExactStochasticVVO,
+    StochasticSolution as StochasticSolution,
+    StochasticVVO as StochasticVVO,
+)
+from ._vvo.uncertain import evaluate_uncertainty as evaluate_uncertainty
 
 try:
     __version__ = importlib.metadata.version("neogrid-jax")
