@@ -8,6 +8,7 @@ nav:
   - Real grids (SimBench): simbench.md
   - Multiphase feeders (OpenDSS): multiphase.md
   - From study to field: field.md
+  - Decisions under forecast error: uncertainty.md
   - Devices and sharding: parallel.md
   - Design: design.md
   - API: api.md
