@@ -381,8 +381,6 @@ class StochasticVVO:
         if model_n is not None and model_n != feeder.n_bus:
             raise ValueError(f"The model has {model_n} buses but the feeder has {feeder.n_bus}.")
         self.model, self.feeder, self.v_min, self.v_max = model, feeder, v_min, v_max
-        self._base = None if self.epsilon is None else StochasticVVO(model, feeder, v_min=v_min,
-                                                                     v_max=v_max)  # fmt: skip
         self.lo, self.hi = var_limits(feeder)
         if isinstance(model, LinearModel | LeastSquares):
             self.net, self.g, self._c = None, _affine_g(model, feeder), model_voltages(model)
@@ -461,7 +459,8 @@ class StochasticVVO:
         # it solves the chance-constrained problem too (same objective, a larger set).
         base = sample_average
         if base is None:
-            base = self._base.solve(p, q, time_limit=time_limit, mip_gap=mip_gap, verify=verify)
+            # the same problem without the constraint (its binaries and rows)
+            base = self._sample_average(p, q, t0, time_limit, mip_gap, verify)
         elif base.epsilon is not None or np.shape(base.v_model) != p.shape:
             raise ValueError("`sample_average` must be the sample-average solution of these "
                              "scenarios.")  # fmt: skip
@@ -523,15 +522,19 @@ class StochasticVVO:
             x, obj, gap = prob.point(start), f_loc, float("nan")
         if x is None:
             raise VVOError(f"The stochastic VVO problem ended {status!r} without a schedule.")
-        return self._finish(p, q, prob, x, obj, status, gap, t0, times, verify, n_steps=n_steps)
+        return self._finish(p, q, prob, x, obj, status, gap, t0, times, verify, n_steps=n_steps,
+                            epsilon=None)  # fmt: skip
 
     def _finish(self, p, q, prob, x, obj, status, gap, t0, times, verify, *, allowed=0,
-                relaxed=False, n_steps=0) -> StochasticSolution:  # fmt: skip
+                relaxed=False, n_steps=0, epsilon="own") -> StochasticSolution:  # fmt: skip
+        """The verified solution at `x`; `epsilon` its chance constraint (the problem's own,
+        or `None` for the sample average a chance-constrained solve starts from)."""
+        epsilon = self.epsilon if epsilon == "own" else epsilon
         q_g = np.clip(x[: prob.d], self.lo, self.hi)
         v = self.voltages(p, q, q_g)
         sol = StochasticSolution(
             q_g, v, float(np.mean(np.abs(v - 1).sum(1))), status, time.perf_counter() - t0,
-            int(prob.integer.size), prob.n_rows, prob.ncol, gap, self.epsilon,
+            int(prob.integer.size), prob.n_rows, prob.ncol, gap, epsilon,
             n_violating(v, self.v_min, self.v_max), allowed, relaxed, n_steps, times,
         )  # fmt: skip
         if verify:
@@ -545,7 +548,7 @@ class StochasticVVO:
                 f"Verification failed: at the returned q_g the model's mean deviation is "
                 f"{sol.objective:.9g}, the solver's {solver_objective:.9g} (a wrong 'optimal'?)."
             )
-        if self.epsilon is not None and sol.status == "optimal":
+        if sol.epsilon is not None and sol.status == "optimal":
             loose = n_violating(sol.v_model, self.v_min - VERIFY_TOL, self.v_max + VERIFY_TOL)
             if loose > sol.allowed:
                 raise VVOError(f"Verification failed: {loose} of {s} scenarios leave the band at "
