@@ -281,6 +281,18 @@ def test_stochastic_bad_inputs_name_the_argument(feeder):
     with pytest.raises(ValueError, match="`n_scenarios`"):
         fc = ng.synthetic_forecast(feeder, np.zeros((1, n)), np.zeros((1, n)))
         evaluate_uncertainty(feeder, {"lin": model}, fc, n_scenarios=0)
+    with pytest.raises(ValueError, match="`rows`"):
+        evaluate_uncertainty(feeder, {"lin": model}, fc, rows=[1])  # one row only
+    with pytest.raises(ValueError, match="`forecast`"):
+        evaluate_uncertainty(ng.ieee33(), {"lin": model}, fc)  # made for another feeder
+    with pytest.raises(ValueError, match="`q0`"):
+        ng.ExactStochasticVVO(feeder).solve(np.zeros((1, n)), np.zeros((1, n)), q0=np.zeros(3))
+    bad = np.zeros((2, n))
+    bad[1, 3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        ng.StochasticVVO(model, feeder).solve(bad, np.zeros((2, n)))
+    with pytest.raises(ValueError, match="`p` holds NaN"):
+        ng.synthetic_forecast(feeder, bad, np.zeros((2, n)))
 
 
 def test_the_exact_sample_average_is_the_exact_reference_for_one_scenario(feeder, forecast33):

@@ -602,12 +602,16 @@ class ExactStochasticVVO:
 
         **Raises:**
 
-        `VVOError` if a power flow or step LP fails.
+        `ValueError` for scenarios of the wrong shape or a bad `q0`; `VVOError` if a power
+        flow or step LP fails.
         """
         p, q = check_scenarios(p, q, self.feeder.n_bus)
         t0 = time.perf_counter()
         pj, qj = jnp.asarray(p), jnp.asarray(q)
         start = np.zeros(self.lo.size) if q0 is None else np.asarray(q0, dtype=np.float64)
+        if start.shape != self.lo.shape or not np.all(np.isfinite(start)):
+            raise ValueError(f"`q0` must be finite, of shape ({self.lo.size},) (one setpoint per "
+                             f"DER); got shape {start.shape}.")  # fmt: skip
 
         def objective(qg):
             return self._objective(qg, pj, qj)

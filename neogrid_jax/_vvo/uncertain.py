@@ -85,8 +85,8 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
 
     **Raises:**
 
-    `ValueError` for `epsilon` outside (0, 1), `n_scenarios < 1`, or a forecast of another
-    feeder; [`neogrid_jax.VVOError`][] if a solve or a power flow at its setpoints fails.
+    `ValueError` for `epsilon` outside (0, 1), `n_scenarios < 1`, `rows` outside the
+    forecast, or a forecast of another feeder; [`neogrid_jax.VVOError`][] if a solve or a power flow at its setpoints fails.
     """
     epsilons = tuple(check_epsilon(e) for e in epsilons)
     if int(n_scenarios) != n_scenarios or n_scenarios < 1:
@@ -97,6 +97,8 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
         raise ValueError(f"`forecast` was made for feeder {forecast.realised.feeder_name!r}, not "
                          f"for {feeder.name!r}.")  # fmt: skip
     rows = np.arange(len(forecast)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if rows.ndim != 1 or rows.size == 0 or rows.min() < 0 or rows.max() >= len(forecast):
+        raise ValueError(f"`rows` must be indices into the forecast's {len(forecast)} rows.")
     b, s = rows.size, int(n_scenarios)
     real = forecast.realised.subset(rows)
     pred = forecast.predicted.subset(rows)
