@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import importlib.metadata
 import io
 import json
 import math
@@ -50,21 +51,34 @@ DSS_DELTA_Q = 0.5
 DSS_VAR_TOL = 1e-9
 DSS_VOLT_TOL = 1e-10
 DSS_MAX_CONTROL_ITER = 1000
-COLUMNS = (
-    "inverter", "bus", "phases", "distance", "q_hat_kvar",
-    "V1_pu", "V2_pu", "V3_pu", "V4_pu",
-    "Q1_kvar", "Q2_kvar", "Q3_kvar", "Q4_kvar",
-    "Q1_pct", "Q2_pct", "Q3_pct", "Q4_pct",
-    "v_ref", "delta", "sigma", "q_bar_kvar", "stability_margin",
-)  # fmt: skip
+SETTINGS_VERSION = 2
+# Every column's unit ("1": a plain number); `distance_*` takes its feeder kind's unit.
+CURVE = tuple(f"{q}{k}_{u}" for q, u in (("V", "pu"), ("Q", "kvar"), ("Q", "pct_kVA"),
+                                         ("Q", "pct_q_hat")) for k in range(1, 5))  # fmt: skip
+UNITS = {
+    "device": "", "device_name": "", "device_share": "1", "controlled_element": "",
+    "der_index": "", "site": "", "bus": "", "phases": "", "nominal_kV": "kV",
+    "rating_kVA": "kVA", "distance_km": "km", "distance_pu_z": "p.u. impedance",
+    "q_hat_kvar": "kvar", **{c: {"pu": "p.u.", "kvar": "kvar", "kVA": "% of rating_kVA",
+                                 "hat": "% of q_hat_kvar"}[c.rsplit("_", 1)[1]] for c in CURVE},
+    "v_ref_pu": "p.u.", "delta_pu": "p.u.", "sigma_pu": "p.u.", "q_bar_kvar": "kvar",
+    "stability_margin": "1",
+}  # fmt: skip
+# Columns that a site's devices share (the rest scale with each device's share).
+_SITE_COLUMNS = ("v_ref_pu", "delta_pu", "sigma_pu")
 
 
 @functools.singledispatch
-def inverter_sites(feeder: AbstractFeeder) -> dict[str, list]:
-    """Each inverter's `inverter` name, `bus`, `phases` and `distance` from the source, per
-    feeder kind (the distance in km on a multiphase feeder, as the path's series
-    impedance in p.u. on a radial one: the sum of `|r + jx|` over every branch from the
-    slack to the bus, the slack's own branch included)."""
+def inverter_sites(feeder: AbstractFeeder, pmpp_kw=None) -> dict[str, list]:
+    """Each DER site's `site` name, `bus`, `phases`, `distance` from the source,
+    `nominal_kV` (`None` where the network does not say) and `devices`, per feeder kind.
+
+    The distance is in km on a multiphase feeder, as the path's series impedance in p.u.
+    on a radial one (the sum of `|r + jx|` over every branch from the slack to the bus,
+    the slack's own branch included). `devices` lists, per site, the field devices behind
+    it as `(device, name, kva, controlled)`: `kva` is `None` where no rating is known, and
+    `controlled` the element an exported OpenDSS script's InvControl drives (`""`
+    elsewhere)."""
     raise ValueError(f"`feeder` must be a feeder, got {type(feeder).__name__}.")
 
 
@@ -84,76 +98,209 @@ def _(feeder: MultiphaseFeeder) -> str:
     return "km"
 
 
+def settings_columns(feeder: AbstractFeeder) -> tuple[str, ...]:
+    """The settings table's columns for this feeder (only `distance_*` depends on its kind:
+    `distance_km` on a multiphase feeder, `distance_pu_z` on a radial one)."""
+    dist = "distance_km" if distance_unit(feeder) == "km" else "distance_pu_z"
+    return ("device", "device_name", "device_share", "controlled_element", "der_index", "site",
+            "bus", "phases", "nominal_kV", "rating_kVA", dist, "q_hat_kvar", *CURVE,
+            "v_ref_pu", "delta_pu", "sigma_pu", "q_bar_kvar", "stability_margin")  # fmt: skip
+
+
 @inverter_sites.register
-def _(feeder: Feeder) -> dict[str, list]:
+def _(feeder: Feeder, pmpp_kw=None) -> dict[str, list]:
     parent = np.asarray(feeder.parent)
     z = np.abs(np.asarray(feeder.r) + 1j * np.asarray(feeder.x))
     dist = np.zeros(feeder.n_bus)
     for i in feeder.order:  # breadth first: a parent comes before its children
         # the whole path from the source: a bus fed by the slack is its branch's length
         dist[i] = (dist[parent[i]] if parent[i] >= 0 else 0.0) + z[i]
-    buses = [feeder.bus_names[int(i)] for i in np.asarray(feeder.der_buses)]
-    return {"inverter": [f"der_{b}" for b in buses], "bus": buses, "phases": ["abc"] * len(buses),
-            "distance": [float(dist[int(i)]) for i in np.asarray(feeder.der_buses)]}  # fmt: skip
+    at = [int(i) for i in np.asarray(feeder.der_buses)]
+    buses = [feeder.bus_names[i] for i in at]
+    devices = [[(d, n, kva, "") for d, n, kva in site] for site in feeder.der_devices] or [
+        [(f"der_{b}", "", None, "")] for b in buses]  # fmt: skip
+    kv = [feeder.bus_kv[i] for i in at] if feeder.bus_kv else [None] * len(at)
+    return {"site": [f"der_{b}" for b in buses], "bus": buses, "phases": ["abc"] * len(buses),
+            "distance": [float(dist[i]) for i in at], "nominal_kV": kv, "devices": devices}  # fmt: skip
 
 
 @inverter_sites.register
-def _(feeder: MultiphaseFeeder) -> dict[str, list]:
+def _(feeder: MultiphaseFeeder, pmpp_kw=None) -> dict[str, list]:
     letters = {"1": "a", "2": "b", "3": "c"}
     names = list(feeder.der_names)
     dist = np.asarray(feeder.distance)[np.asarray(feeder.der_nodes)]
+    kv = np.asarray(feeder.port_base)[np.asarray(feeder.der_port)] / 1e3
+    controlled = [f"pvsystem.{n}" for n in _pv_names(feeder, True)]
+    if feeder.der_devices:
+        devices = [[(d, n, kva, c) for d, n, kva in site]
+                   for site, c in zip(feeder.der_devices, controlled)]  # fmt: skip
+    else:  # sites on load nodes: the PVSystem the exported script adds, rated `pmpp_kw`
+        pmpp = check_pmpp(feeder, pmpp_kw)
+        devices = [[(c, c.split(".", 1)[1], float(p), c)] for c, p in zip(controlled, pmpp)]
     return {
-        "inverter": names,
+        "site": names,
         "bus": [n.split(".")[0] for n in names],
         "phases": ["".join(letters.get(x, x) for x in n.split(".")[1:]) for n in names],
         "distance": [float(d) for d in dist],
+        "nominal_kV": [float(x) for x in kv],
+        "devices": devices,
     }
 
 
-def settings_table(rule: VoltVarRule, feeder: AbstractFeeder) -> dict[str, list]:
-    """The per-inverter IEEE 1547-2018 volt-var settings of a rule, as columns.
+def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *,
+                   pmpp_kw=None) -> dict[str, list]:  # fmt: skip
+    """The IEEE 1547-2018 volt-var settings of a rule, one row per field device.
 
     **Arguments:**
 
     - `rule`: the [`neogrid_jax.VoltVarRule`][].
     - `feeder`: the feeder it was trained for.
+    - `pmpp_kw`: on a multiphase feeder whose sites are load nodes, the rating of the
+        PVSystem an exported script adds at each site (default `q_hat / 0.44`).
 
     **Returns:**
 
-    A dict of equal-length lists keyed by `COLUMNS`: the inverter's name, bus, phases and
-    distance from the source; its var capability `q_hat_kvar`; the curve points V1..V4
-    (p.u. of the node's nominal voltage: the port's, line to neutral or line to line) and
-    Q1..Q4 (kvar, injection positive, and in % of `q_hat`); the paper's `v_ref`, `delta`,
-    `sigma` (p.u.) and `q_bar_kvar`; and the stability margin `1 - alpha_i sum_j |X_ij|`
-    (positive for a contractive linear-model loop; the projection keeps it at least `eps`).
+    A dict of equal-length lists keyed by [`settings_columns`][]`(feeder)`, one row per
+    field device, named as its network names it: a pandapower `sgen.<index>` and its
+    `name`, split per sgen where several share a bus (each row carries its
+    `device_share` of the site's rating and of every kvar); an OpenDSS element, or the
+    PVSystem the exported script adds (`controlled_element`: what its InvControl
+    drives). A site with no known device is one row named after its bus (`der_<bus>`).
+    Then: `der_index` and `site` (the library's DER), bus, phases, `nominal_kV` (the
+    voltage every p.u. value refers to: a pandapower bus's line-to-line `vn_kv`, an
+    OpenDSS port's base, line to neutral or line to line), `rating_kVA`, the distance
+    from the source, `q_hat_kvar`, the curve points V1..V4 (p.u.) and Q1..Q4 (kvar,
+    injection positive; in % of `rating_kVA` as IEEE 1547 states them, and of
+    `q_hat_kvar`), the paper's `v_ref_pu`, `delta_pu`, `sigma_pu` and `q_bar_kvar`, and
+    the stability margin `1 - alpha_i sum_j |X_ij|` (positive for a contractive
+    linear-model loop; the projection keeps it at least `eps`). Unknown values are
+    `None` (blank in the CSV, `null` in the JSON).
     """
     _check_rule_feeder(rule, feeder)
     r = jax.tree.map(np.asarray, rule)
     v_pts, q_pts = (np.asarray(a) for a in rule.curve())
     q_hat = np.asarray(feeder.q_hat) * 1e3
     margin = 1.0 - np.asarray(rule.alpha * stability_row_sums(feeder))
-    pct = np.divide(1e3 * q_pts * 100.0, q_hat[:, None], out=np.zeros_like(q_pts),
-                    where=q_hat[:, None] > 0)  # fmt: skip
-    cols = {**inverter_sites(feeder), "q_hat_kvar": q_hat.tolist()}
-    for k in range(4):
-        cols[f"V{k + 1}_pu"] = v_pts[:, k].tolist()
-    for k in range(4):
-        cols[f"Q{k + 1}_kvar"] = (1e3 * q_pts[:, k]).tolist()
-    for k in range(4):
-        cols[f"Q{k + 1}_pct"] = pct[:, k].tolist()
-    cols |= {"v_ref": r.v_ref.tolist(), "delta": r.delta.tolist(), "sigma": r.sigma.tolist(),
-             "q_bar_kvar": (1e3 * r.q_bar).tolist(), "stability_margin": margin.tolist()}  # fmt: skip
-    return {k: cols[k] for k in COLUMNS}
+    pct_hat = np.divide(1e3 * q_pts * 100.0, q_hat[:, None], out=np.zeros_like(q_pts),
+                        where=q_hat[:, None] > 0)  # fmt: skip
+    sites = inverter_sites(feeder, pmpp_kw)
+    columns = settings_columns(feeder)
+    cols: dict[str, list] = {k: [] for k in columns}
+    for i, devices in enumerate(sites["devices"]):
+        known = [kva for _, _, kva, _ in devices if kva is not None]
+        total = sum(known) if len(known) == len(devices) and sum(known) > 0 else None
+        for device, name, kva, controlled in devices:
+            share = 1.0 if len(devices) == 1 else (kva / total if total else 1.0 / len(devices))
+            q_kvar = share * 1e3 * q_pts[i]
+            row = {"device": device, "device_name": name, "device_share": share,
+                   "controlled_element": controlled, "der_index": i,
+                   "site": sites["site"][i], "bus": sites["bus"][i],
+                   "phases": sites["phases"][i], "nominal_kV": sites["nominal_kV"][i],
+                   "rating_kVA": kva, columns[10]: sites["distance"][i],
+                   "q_hat_kvar": share * float(q_hat[i]),
+                   "v_ref_pu": float(r.v_ref[i]), "delta_pu": float(r.delta[i]),
+                   "sigma_pu": float(r.sigma[i]), "q_bar_kvar": share * 1e3 * float(r.q_bar[i]),
+                   "stability_margin": float(margin[i])}  # fmt: skip
+            for k in range(4):
+                row[f"V{k + 1}_pu"] = float(v_pts[i, k])
+                row[f"Q{k + 1}_kvar"] = float(q_kvar[k])
+                row[f"Q{k + 1}_pct_kVA"] = None if not kva else float(100.0 * q_kvar[k] / kva)
+                row[f"Q{k + 1}_pct_q_hat"] = float(pct_hat[i, k])
+            for k in columns:
+                cols[k].append(row[k])
+    return cols
+
+
+def settings_header(feeder: AbstractFeeder, label: str) -> dict:
+    """The provenance and units every settings file carries: format, version, library,
+    feeder, fingerprint, rule label, standard, conventions, each column's unit."""
+    try:
+        library = f"neogrid-jax {importlib.metadata.version('neogrid-jax')}"
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a source tree without metadata
+        library = "neogrid-jax (unknown version)"
+    columns = settings_columns(feeder)
+    return {"format": SETTINGS_FORMAT, "version": SETTINGS_VERSION, "library": library,
+            "feeder": feeder.name, "fingerprint": feeder.fingerprint(), "rule": label,
+            "standard": "IEEE 1547-2018 volt-var (Q(V)), injection positive",
+            "voltage": "p.u. of each device's nominal_kV at its terminals",
+            "rows": "one per field device; kvar columns are the device's share of its site",
+            "distance_unit": distance_unit(feeder), "columns": list(columns),
+            "units": {k: UNITS[k] for k in columns}}  # fmt: skip
 
 
 def settings_csv(table: dict[str, list]) -> str:
-    """The settings table as CSV text (full precision, one row per inverter)."""
+    """The settings table as CSV text (full precision, one row per device, `None` blank)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
-    for row in zip(*(table[k] for k in COLUMNS)):
-        w.writerow([repr(x) if isinstance(x, float) else x for x in row])
+    w.writerow(list(table))
+    for row in zip(*table.values()):
+        w.writerow(["" if x is None else repr(x) if isinstance(x, float) else x for x in row])
     return buf.getvalue()
+
+
+def _settings_rows(path: Path) -> tuple[dict, list[dict]]:
+    """`(header, rows)` of a settings file: the JSON's header and `inverters`, or a CSV's
+    rows (numbers parsed, blanks `None`) and its `.meta.json` sidecar."""
+    try:
+        if path.suffix == ".json":
+            data = json.loads(path.read_text())
+            rows = data.pop("inverters")
+            return data, rows
+        header = json.loads(path.with_suffix(".meta.json").read_text())
+        text = path.read_text()
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"`path`: {str(path)!r} is not a settings file of this library "
+                         f"(with its .meta.json sidecar for a CSV): {e}") from e  # fmt: skip
+    text_cols = {"device", "device_name", "controlled_element", "site", "bus", "phases"}
+    rows = []
+    for rec in csv.DictReader(io.StringIO(text)):
+        rows.append({k: v if k in text_cols else (None if v == "" else float(v))
+                     for k, v in rec.items()})  # fmt: skip
+    return header, rows
+
+
+def read_settings(path: str | os.PathLike, feeder: AbstractFeeder | None = None
+                  ) -> tuple[VoltVarRule, dict]:  # fmt: skip
+    """Read a settings file written by [`export_settings`][] back into its rule.
+
+    **Arguments:**
+
+    - `path`: `settings_<label>.json`, or `settings_<label>.csv` with its
+        `settings_<label>.meta.json` sidecar beside it.
+    - `feeder`: if given, the feeder the rule must be for (its fingerprint is checked).
+
+    **Returns:**
+
+    `(rule, header)`: the [`neogrid_jax.VoltVarRule`][] (one DER per `der_index`, its
+    `q_bar` the sum of its devices' shares) and the file's provenance header.
+
+    **Raises:**
+
+    `ValueError` naming `path` for a file that is not a settings file of this format, or
+    one with a DER missing; naming `feeder` for a file written for another feeder.
+    """
+    header, rows = _settings_rows(Path(path))
+    if header.get("format") != SETTINGS_FORMAT or header.get("version") != SETTINGS_VERSION:
+        raise ValueError(f"`path`: {str(path)!r} is not a version-{SETTINGS_VERSION} "
+                         f"{SETTINGS_FORMAT!r} file.")  # fmt: skip
+    if feeder is not None and not feeder.made_for(str(header.get("fingerprint"))):
+        raise ValueError(f"`feeder`: {str(path)!r} holds settings for {header.get('feeder')!r} "
+                         f"(fingerprint {header.get('fingerprint')}), not {feeder.name!r}.")  # fmt: skip
+    index = [int(r["der_index"]) for r in rows]
+    d = max(index, default=-1) + 1
+    if d == 0 or sorted(set(index)) != list(range(d)):
+        raise ValueError(f"`path`: {str(path)!r} does not list DERs 0..{d - 1} each.")
+    if feeder is not None and d != feeder.n_der:
+        raise ValueError(f"`feeder`: {feeder.name!r} has {feeder.n_der} DERs, the file {d}.")
+    first = {}
+    q_bar = np.zeros(d)
+    for i, r in zip(index, rows):
+        first.setdefault(i, r)
+        q_bar[i] += float(r["q_bar_kvar"]) / 1e3
+    site = {k: jnp.asarray([float(first[i][k]) for i in range(d)]) for k in _SITE_COLUMNS}
+    rule = VoltVarRule(v_ref=site["v_ref_pu"], delta=site["delta_pu"], sigma=site["sigma_pu"],
+                       q_bar=jnp.asarray(q_bar))  # fmt: skip
+    return rule, header
 
 
 def _dss_names(feeder: MultiphaseFeeder) -> list[str]:
@@ -392,21 +539,26 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
                     setup: Sequence[str] | None = None) -> dict[str, Path]:  # fmt: skip
     """Write a rule's per-inverter settings in the forms the field uses.
 
-    Writes, atomically, into the folder `path`: `settings_<label>.csv` and `.json` (one
-    row per inverter, [`settings_table`][]'s columns) and, for a feeder read from OpenDSS
-    whose DERs are sites by node, `invcontrol_<label>.dss` ([`invcontrol_script`][]). For
-    pandapower, add the rule to your own network with [`neogrid_jax.to_pandapower`][].
+    Writes, atomically, into the folder `path`: `settings_<label>.json` (a provenance
+    header, [`settings_header`][], and one record per field device with
+    [`settings_table`][]'s columns), `settings_<label>.csv` (the same rows, for
+    spreadsheets) with its provenance in the sidecar `settings_<label>.meta.json`, and,
+    for a feeder read from OpenDSS, `invcontrol_<label>.dss` ([`invcontrol_script`][]).
+    [`read_settings`][] reads either table back into the rule. For pandapower, add the
+    rule to your own network with [`neogrid_jax.to_pandapower`][].
 
     **Arguments:**
 
     - `rule`, `feeder`: the rule and its feeder.
     - `path`: the output folder (created if missing).
     - `label`: a file-name-safe name of the rule.
-    - `pmpp_kw`, `circuit`, `setup`: for the OpenDSS script (see [`invcontrol_script`][]).
+    - `pmpp_kw`, `circuit`, `setup`: for the OpenDSS script (see [`invcontrol_script`][];
+        `pmpp_kw` is also the `rating_kVA` of the PVSystems the script adds).
 
     **Returns:**
 
-    `{"csv": ..., "json": ..., "dss": ...}` the written files (`"dss"` only where written).
+    `{"csv": ..., "meta": ..., "json": ..., "dss": ...}` the written files (`"dss"` only
+    where written).
 
     **Raises:**
 
@@ -417,19 +569,17 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
     """
     _check_label(label)
     _check_exportable(rule, feeder)
-    table = settings_table(rule, feeder)
+    table = settings_table(rule, feeder, pmpp_kw=pmpp_kw)
     folder = _writable(Path(path))
-    meta = {"format": SETTINGS_FORMAT, "version": 1, "feeder": feeder.name, "rule": label,
-            "standard": "IEEE 1547-2018 volt-var (Q(V)), injection positive",
-            "voltage": "p.u. of each inverter's nominal voltage at its terminals",
-            "distance_unit": distance_unit(feeder),
-            "fingerprint": feeder.fingerprint(), "columns": list(COLUMNS)}  # fmt: skip
-    rows = [dict(zip(COLUMNS, row)) for row in zip(*(table[k] for k in COLUMNS))]
+    header = settings_header(feeder, label)
+    rows = [dict(zip(table, row)) for row in zip(*table.values())]
     out = {}
     try:
         out["csv"] = atomic_write_text(folder / f"settings_{label}.csv", settings_csv(table))
+        out["meta"] = atomic_write_text(folder / f"settings_{label}.meta.json",
+                                        json.dumps(header, indent=1))  # fmt: skip
         out["json"] = atomic_write_text(folder / f"settings_{label}.json",
-                                        json.dumps({**meta, "inverters": rows}, indent=1))  # fmt: skip
+                                        json.dumps({**header, "inverters": rows}, indent=1))  # fmt: skip
         if isinstance(feeder, MultiphaseFeeder):
             out["dss"] = atomic_write_text(
                 folder / f"invcontrol_{label}.dss",

@@ -95,13 +95,17 @@ def fields_digest(module) -> str:
     Any field added later is covered without a change here, so a cache keyed on it can
     never miss a field that changes a result. A field declared with
     `metadata={"digest": "omit-default"}` is left out while it holds its default, so that
-    adding it keeps the fingerprints (and files) of everything that does not use it.
+    adding it keeps the fingerprints (and files) of everything that does not use it; one
+    declared with `metadata={"digest": "omit"}` (a label that changes no result: device
+    names, nominal kV) is always left out.
     """
 
     h = hashlib.sha256(type(module).__name__.encode())
     for f in dataclasses.fields(module):
         value = getattr(module, f.name)
-        if f.metadata.get("digest") == "omit-default" and value == f.default:
+        if f.metadata.get("digest") == "omit" or (
+            f.metadata.get("digest") == "omit-default" and value == f.default
+        ):
             continue
         h.update(f"\0{f.name}\0".encode())
         if hasattr(value, "dtype") and hasattr(value, "shape"):

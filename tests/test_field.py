@@ -40,20 +40,28 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
     np.testing.assert_allclose(np.array([table[f"Q{k}_kvar"] for k in range(1, 5)]).T,
                                1e3 * q_pts, rtol=1e-15)  # fmt: skip
     q_hat = 1e3 * np.asarray(ieee13.q_hat)
-    np.testing.assert_allclose(table["Q1_pct"], 100 * 1e3 * np.asarray(rule.q_bar) / q_hat)
+    np.testing.assert_allclose(table["Q1_pct_q_hat"], 100 * 1e3 * np.asarray(rule.q_bar) / q_hat)
+    # IEEE 1547 states Q in % of the nameplate: the script's PVSystems, rated q_hat / 0.44
+    np.testing.assert_allclose(table["Q1_pct_kVA"], 44 * 1e3 * np.asarray(rule.q_bar) / q_hat)
+    np.testing.assert_allclose(table["rating_kVA"], q_hat / 0.44, rtol=1e-15)
+    port = np.asarray(ieee13.port_base)[np.asarray(ieee13.der_port)] / 1e3
+    np.testing.assert_array_equal(table["nominal_kV"], port)
     margin = 1 - np.asarray(rule.alpha * ngi.stability_row_sums(ieee13))
     np.testing.assert_allclose(table["stability_margin"], margin, rtol=1e-14)
     assert min(table["stability_margin"]) >= 0.1 - 1e-12  # the projection's eps
-    assert table["inverter"] == list(ieee13.der_names)
+    assert table["site"] == list(ieee13.der_names)
+    assert table["der_index"] == list(range(ieee13.n_der))
+    named = [f"pvsystem.ng_{n.replace('.', '_')}" for n in ieee13.der_names]
+    assert table["device"] == table["controlled_element"] == named
     letters = {"1": "a", "2": "b", "3": "c"}
     for k, site in enumerate(ieee13.der_names):  # every row, not only the first
         bus, *nodes = site.split(".")
         assert table["bus"][k] == bus and table["phases"][k] == "".join(letters[n] for n in nodes)
         node = list(ieee13.node_names).index(f"{bus}.{nodes[0]}")
-        assert table["distance"][k] == float(np.asarray(ieee13.distance)[node])
+        assert table["distance_km"][k] == float(np.asarray(ieee13.distance)[node])
 
     files = ng.export_settings(rule, ieee13, tmp_path / "out", label="nn")
-    assert sorted(files) == ["csv", "dss", "json"]
+    assert sorted(files) == ["csv", "dss", "json", "meta"]
     with open(files["csv"]) as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == ieee13.n_der
@@ -66,12 +74,16 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
     meta = json.loads(files["json"].read_text())
     assert meta["feeder"] == "ieee13" and len(meta["inverters"]) == ieee13.n_der
     assert meta["fingerprint"] == ieee13.fingerprint()
+    assert meta["library"] == f"neogrid-jax {ng.__version__}" and meta["rule"] == "nn"
+    assert set(meta["units"]) == set(table) and meta["units"]["nominal_kV"] == "kV"
+    sidecar = json.loads(files["meta"].read_text())
+    assert sidecar == {k: v for k, v in meta.items() if k != "inverters"}
     for k, (row, inv) in enumerate(zip(rows, meta["inverters"])):  # every row, every column
         for col, values in table.items():
             assert inv[col] == values[k], (k, col)
             text = row[col]
             assert (float(text) == values[k]) if isinstance(values[k], float) else (
-                text == str(values[k])), (k, col)  # fmt: skip
+                text == ("" if values[k] is None else str(values[k]))), (k, col)  # fmt: skip
     script = files["dss"].read_text()
     assert script.count("New InvControl.") == ieee13.n_der
     assert "RefReactivePower=VARMAX" in script and "voltage_curvex_ref=rated" in script
@@ -89,7 +101,7 @@ def test_export_refuses_bad_targets(ieee13, tmp_path):
         ng.export_settings(ng.ieee1547_default(ng.ieee33()), ieee13, tmp_path)
     radial = ng.ieee33()
     files = ng.export_settings(ng.ieee1547_default(radial), radial, tmp_path / "r")
-    assert sorted(files) == ["csv", "json"]  # no OpenDSS script for a pandapower feeder
+    assert sorted(files) == ["csv", "json", "meta"]  # no OpenDSS script for a pandapower feeder
     with pytest.raises(ValueError, match="OpenDSS"):
         ng.invcontrol_script(ng.ieee1547_default(radial), radial)
 
@@ -271,6 +283,14 @@ def test_own_pvsystems_give_the_year_their_own_output(pv13):
     ports."""
     feeder = ng.from_opendss(pv13)
     assert feeder.der_elements == ("pvsystem.pv1", *["pvsystem.pv3"] * 3, "pvsystem.pvd")
+    # the settings table names the circuit's elements, each site's share of its kVA, and
+    # the PVSystem each exported InvControl drives (pv3's phases get one of their own)
+    table = ng.settings_table(ng.ieee1547_default(feeder), feeder)
+    assert table["device"] == list(feeder.der_elements)
+    np.testing.assert_allclose(table["rating_kVA"], [300, 200, 200, 200, 100], rtol=1e-15)
+    assert table["controlled_element"][0] == "pvsystem.pv1"
+    assert table["controlled_element"][1] == "pvsystem.ng_" + feeder.der_names[1].replace(".", "_")
+    np.testing.assert_allclose(table["nominal_kV"], [2.4, 2.4, 2.4, 2.4, 4.16], rtol=1e-3)
     year = ng.profiles_from_opendss(feeder, pv13)
     der_p = np.asarray(year.der_p) * 1e3  # kW per site
     ours = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
@@ -435,10 +455,13 @@ def test_settings_distance_counts_the_branch_from_the_source(name):
     feeder = ng.feeder_by_name(name)
     table = ng.settings_table(ng.ieee1547_default(feeder), feeder)
     ref = [_path_length(feeder, int(i)) for i in np.asarray(feeder.der_buses)]
-    np.testing.assert_allclose(table["distance"], ref, rtol=1e-14)
-    assert min(table["distance"]) > 0
+    np.testing.assert_allclose(table["distance_pu_z"], ref, rtol=1e-14)
+    assert min(table["distance_pu_z"]) > 0
     if name == "ieee33":
-        assert table["distance"][0] == pytest.approx(0.0065, abs=5e-5)
+        assert table["distance_pu_z"][0] == pytest.approx(0.0065, abs=5e-5)
+        assert set(table["nominal_kV"]) == {12.66}  # case33bw's vn_kv
+        assert table["rating_kVA"] == [None] * feeder.n_der  # no device, no nameplate
+        assert table["device"] == [f"der_{b}" for b in table["bus"]]
 
 
 def test_export_refuses_a_rule_outside_its_bounds(tmp_path):
@@ -502,3 +525,59 @@ def test_dss_names_are_quoted_where_not_plain():
     assert _dss_name("pvsystem.my pv", "x") == '"pvsystem.my pv"'
     with pytest.raises(ValueError, match="line break"):
         _dss_name("pv\nclear", "The PVSystem name")
+
+
+def _rule_error(a, b) -> float:
+    return max(float(np.max(np.abs(np.asarray(getattr(a, k)) - np.asarray(getattr(b, k)))))
+               for k in ("v_ref", "delta", "sigma", "q_bar"))  # fmt: skip
+
+
+def test_settings_name_each_sgen_and_read_back(tmp_path):
+    """One row per pandapower sgen, named by its index and name, with its share of the
+    site's rating and vars (the placeholder sgen, rated zero, is no device); nominal kV,
+    kVA and Q in % of kVA per row; both files read back into the rule to 1e-12 (fails
+    where the rows are per site, where a share is dropped on reading, or where the CSV
+    loses digits)."""
+    net = _scaled_net(switch=True)
+    net.sgen.loc[0, "name"] = "roof A"
+    feeder = ng.sgen_feeder(net, name="scaled")
+    rule = _varied_rule(feeder, seed=3)
+    table = ng.settings_table(rule, feeder)
+    assert table["device"] == ["sgen.0", "sgen.1", "sgen.2", "sgen.4"]
+    assert table["device_name"][0] == "roof A" and table["der_index"] == [0, 0, 1, 1]
+    np.testing.assert_allclose(table["rating_kVA"], [40.0, 15.0, 30.0, 20.0], rtol=1e-15)
+    np.testing.assert_allclose(table["device_share"], [40 / 55, 15 / 55, 30 / 50, 20 / 50],
+                               rtol=1e-15)  # fmt: skip
+    assert table["nominal_kV"] == [0.4] * 4
+    share, site = np.asarray(table["device_share"]), np.asarray(table["der_index"])
+    q_bar = 1e3 * np.asarray(rule.q_bar)[site]
+    np.testing.assert_allclose(table["Q1_kvar"], share * q_bar, rtol=1e-14)
+    np.testing.assert_allclose(table["Q1_pct_kVA"], 100 * share * q_bar / np.asarray(
+        table["rating_kVA"]), rtol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(table["q_hat_kvar"], share * 1e3 * np.asarray(feeder.q_hat)[site],
+                               rtol=1e-14)  # fmt: skip
+    files = ng.export_settings(rule, feeder, tmp_path, label="nn")
+    for kind in ("json", "csv"):
+        back, header = ng.read_settings(files[kind], feeder)
+        assert _rule_error(back, rule) <= 1e-12, kind
+        assert header["fingerprint"] == feeder.fingerprint()
+
+
+def test_read_settings_refuses_other_feeders_and_files(ieee13, tmp_path):
+    rule = _varied_rule(ieee13)
+    files = ng.export_settings(rule, ieee13, tmp_path, label="nn")
+    back, _ = ng.read_settings(files["csv"])  # no feeder: no check, same rule
+    assert _rule_error(back, rule) <= 1e-12
+    with pytest.raises(ValueError, match="`feeder`.*ieee13"):
+        ng.read_settings(files["json"], ng.ieee33())
+    files["meta"].unlink()
+    with pytest.raises(ValueError, match="`path`.*meta.json"):
+        ng.read_settings(files["csv"])
+    (tmp_path / "other.json").write_text('{"format": "something else", "inverters": []}')
+    with pytest.raises(ValueError, match="`path`.*version-2"):
+        ng.read_settings(tmp_path / "other.json")
+    data = json.loads(files["json"].read_text())
+    data["inverters"] = [r for r in data["inverters"] if r["der_index"] != 2]
+    (tmp_path / "gap.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="`path`.*does not list DERs"):
+        ng.read_settings(tmp_path / "gap.json")

@@ -405,9 +405,9 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
         assert script.count("New XYCurve.") == feeder.n_der
         with open(path) as fh:
             rows = list(csv.DictReader(fh))
-        assert [r["inverter"] for r in rows] == list(feeder.der_names)
+        assert [r["site"] for r in rows] == list(feeder.der_names)
         for r in rows:
-            name = "ng_" + r["inverter"].replace(".", "_")
+            name = "ng_" + r["site"].replace(".", "_")
             line = next(ln for ln in script.splitlines()
                         if ln.startswith(f"New XYCurve.{name}_vv "))  # fmt: skip
             xs = [float(x) for x in line.split("Xarray=[")[1].rstrip("]").split()]

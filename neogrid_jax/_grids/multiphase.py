@@ -58,6 +58,9 @@ class MultiphaseFeeder(AbstractFeeder):
         line to line); `der_elements`, where the sites are the circuit's own PVSystems or
         Generators, each site's element (`"pvsystem.name"`; a three-phase element is three
         sites), else empty (sites on load nodes).
+        `der_devices`: per site, `((element, name, kva),)` with the site's share of the
+        element's kVA, where the sites are the circuit's elements, else empty (a label: it
+        changes no result and no fingerprint).
     - `taps`: the frozen regulator taps `(transformer, tap)`.
     - `source_nodes`, `y_source`: the source bus's nodes and the source's own admittance
         there (its series impedance to the EMF), so that `replicate` can copy the network
@@ -102,6 +105,9 @@ class MultiphaseFeeder(AbstractFeeder):
     bus_tree: tuple | None = eqx.field(static=True, default=None)
     der_elements: tuple[str, ...] = eqx.field(static=True, default=(),
                                               metadata={"digest": "omit-default"})  # fmt: skip
+    der_devices: tuple[tuple[tuple[str, str, float], ...], ...] = eqx.field(
+        static=True, default=(), metadata={"digest": "omit"}
+    )
 
     @property
     def n_node(self) -> int:

@@ -266,11 +266,12 @@ def _site_capacity(loads: dict, a, b, var_ratio: float) -> np.ndarray:
 
 
 def _generator_sites(dss, index: dict[str, int], var_ratio: float):
-    """`(a, b, q_hat, names)` of the circuit's PVSystem and Generator elements as DER sites:
-    a wye element gives one node-to-ground site per phase, a delta one a line-to-line site
-    per phase pair, each with `q_hat = var_ratio x` its share of the element's kVA."""
+    """`(a, b, q_hat, names, kva)` of the circuit's PVSystem and Generator elements as DER
+    sites: a wye element gives one node-to-ground site per phase, a delta one a line-to-line
+    site per phase pair, each with its share `kva` of the element's kVA and
+    `q_hat = var_ratio x` that share."""
     c = dss.ActiveCircuit
-    a, b, cap, names = [], [], [], []
+    a, b, cap, names, kva = [], [], [], [], []
     for kind, coll in (("pvsystem", c.PVSystems), ("generator", c.Generators)):
         i = coll.First
         while i:
@@ -290,9 +291,10 @@ def _generator_sites(dss, index: dict[str, int], var_ratio: float):
                 b.append(index[f"{bus}.{pb}"] if pb is not None else -1)
                 cap.append(var_ratio * coll.kVArated / 1e3 / len(pairs))
                 names.append(f"{kind}.{coll.Name.lower()}")
+                kva.append(float(coll.kVArated) / len(pairs))
             i = coll.Next
     return (np.array(a, dtype=np.int64), np.array(b, dtype=np.int64), np.array(cap),
-            tuple(names))  # fmt: skip
+            tuple(names), tuple(kva))  # fmt: skip
 
 
 def _der_sites(der, order):
@@ -400,9 +402,10 @@ def from_opendss(
     y = np.asarray(c.SystemY).view(complex).reshape(len(order), len(order))[np.ix_(perm, perm)]
     v0 = np.asarray(c.YNodeVarray).view(complex)[perm]
     src_nodes, y_src = _source(c, index)
-    elements = ()
+    elements, devices = (), ()
     if der is None and generators[0].size:
-        nodes, nodes_b, cap, elements = generators
+        nodes, nodes_b, cap, elements, kva = generators
+        devices = tuple(((e, e.split(".", 1)[1], k),) for e, k in zip(elements, kva))
     else:
         nodes, nodes_b = _default_ders(loads) if der is None else _der_sites(der, order)
         cap = _site_capacity(loads, nodes, nodes_b, var_ratio)
@@ -428,7 +431,7 @@ def from_opendss(
         q_hat=jnp.asarray(cap), q_min=jnp.asarray(-cap), q_max=jnp.asarray(cap),
         der_names=names, taps=frozen, source_nodes=jnp.asarray(src_nodes),
         y_source=jnp.asarray(y_src), bus_tree=bus_tree(order, y, src_nodes),
-        der_elements=elements,
+        der_elements=elements, der_devices=devices,
     )  # fmt: skip
 
 

@@ -193,6 +193,7 @@ def _import_pandapower(net) -> _PandapowerImport:
         y_down=y_down, p_nom=bus[rows, PD].real.astype(np.float64),
         q_nom=bus[rows, QD].real.astype(np.float64), base_mva=base_mva,
         v0=float(bus[slack, VM].real), v0_angle=float(np.deg2rad(bus[slack, VA].real)),
+        bus_kv=net.bus.vn_kv.loc[[pp_names[k] for k in rows]].to_numpy(np.float64),
     )  # fmt: skip
     bus_map = {b: pos[idx[k]] for b, k in ppc_of_pp.items() if k in idx and idx[k] in pos}
     return _PandapowerImport(fields, bus_map)
@@ -887,9 +888,20 @@ def _sgen_feeder(net, name: str, var_ratio: float, *, der_buses=None,
                              f"got {q_hat!r}.") from None  # fmt: skip
         if not np.all(np.isfinite(q_hat) & (q_hat > 0)):
             raise ValueError(f"`q_hat` must be positive and finite (MVAr), got {q_hat.tolist()}.")
-    feeder = _make_feeder(name=name, **imp.fields, der_buses=der,
-                          q_min=-q_hat, q_max=q_hat, q_hat=q_hat)  # fmt: skip
+    feeder = _make_feeder(name=name, **imp.fields, der_buses=der, q_min=-q_hat, q_max=q_hat,
+                          q_hat=q_hat, der_devices=_sgen_devices(sgen, at, der))  # fmt: skip
     return feeder, imp.bus_map
+
+
+def _sgen_devices(sgen, at, der) -> tuple:
+    """Per DER site, its static generators as `("sgen.<index>", name, kVA)`."""
+    names = sgen.name if "name" in sgen else pd.Series("", index=sgen.index)
+    sites: dict[int, list] = {int(i): [] for i in der}
+    for g, site, nm, sn in zip(sgen.index, at, names, sgen.sn_mva.to_numpy(float)):
+        if int(site) in sites:
+            label = "" if nm is None or (isinstance(nm, float) and np.isnan(nm)) else str(nm)
+            sites[int(site)].append((f"sgen.{int(g)}", label, 1e3 * float(sn)))
+    return tuple(tuple(sites[int(i)]) for i in der)
 
 
 def read_pandapower(path: str | os.PathLike):

@@ -50,6 +50,12 @@ class Feeder(AbstractFeeder):
         (MVAr, injection positive); `q_hat`: VVC var capacity per DER (MVAr).
     - `order`, `levels`: the breadth-first order of the buses and the offsets of each
         depth level in it (used by the linear-time tree sweeps).
+    - `bus_kv`: each bus's nominal voltage (kV, line to line), where the source network
+        gives it (pandapower's `vn_kv`), else empty. A label: it changes no result and no
+        fingerprint.
+    - `der_devices`: per DER, the field devices behind it as `(device, name, kva)`
+        (pandapower: `("sgen.12", the sgen's name, its rating in kVA)`), where the reader
+        knows them, else empty. A label like `bus_kv`.
     """
 
     name: str = eqx.field(static=True)
@@ -72,6 +78,11 @@ class Feeder(AbstractFeeder):
     order: tuple[int, ...] = eqx.field(static=True)
     levels: tuple[int, ...] = eqx.field(static=True)
     parent_static: tuple[int, ...] = eqx.field(static=True)
+    bus_kv: tuple[float, ...] = eqx.field(static=True, default=(),
+                                          metadata={"digest": "omit"})  # fmt: skip
+    der_devices: tuple[tuple[tuple[str, str, float], ...], ...] = eqx.field(
+        static=True, default=(), metadata={"digest": "omit"}
+    )
 
     @property
     def n_bus(self) -> int:
@@ -190,6 +201,8 @@ def _make_feeder(
     q_min,
     q_max,
     q_hat,
+    bus_kv=(),
+    der_devices=(),
 ) -> Feeder:
     parent = np.asarray(parent, dtype=np.int64)
     n = parent.size
@@ -215,6 +228,16 @@ def _make_feeder(
         raise ValueError(f"`v0` must be positive, got {v0}.")
     der = check_der_buses(n, der_buses)
     qmin, qmax, qhat = check_var_limits(q_min, q_max, q_hat, der.size)
+    bus_kv = tuple(float(v) for v in np.asarray(bus_kv, dtype=np.float64).ravel())
+    if bus_kv and len(bus_kv) != n:
+        raise ValueError(
+            f"`bus_kv` must hold one nominal voltage per bus ({n}), got {len(bus_kv)}."
+        )
+    der_devices = tuple(tuple((str(d), str(nm), float(kva)) for d, nm, kva in site)
+                        for site in der_devices)  # fmt: skip
+    if der_devices and len(der_devices) != der.size:
+        raise ValueError(f"`der_devices` must list the devices of each DER ({der.size}), got "
+                         f"{len(der_devices)}.")  # fmt: skip
     order, ptr = levels(parent.tolist())
     return Feeder(
         name=str(name),
@@ -237,6 +260,8 @@ def _make_feeder(
         order=tuple(order),
         levels=tuple(ptr),
         parent_static=tuple(int(p) for p in parent),
+        bus_kv=bus_kv,
+        der_devices=der_devices,
     )
 
 

@@ -233,13 +233,13 @@ def plot_settings(table: Mapping[str, list], path, *, title: str, distance_unit:
     """Every inverter's volt-var curve (Q in % of its capability against V), coloured by
     its distance from the source."""
     fig, ax = new_figure(figsize=(6.5, 4))
-    dist = np.asarray(table["distance"], float)
+    dist = np.asarray(next(v for k, v in table.items() if k.startswith("distance")), float)
     span = (float(dist.min()), float(dist.max()) if dist.max() > dist.min() else dist.min() + 1)
     norm = colors.Normalize(*span)
     cmap = colormaps["viridis"]
     for k in range(len(dist)):
         v = [0.85] + [table[f"V{j}_pu"][k] for j in range(1, 5)] + [1.15]
-        q = [table["Q1_pct"][k]] + [table[f"Q{j}_pct"][k] for j in range(1, 5)]
+        q = [table["Q1_pct_q_hat"][k]] + [table[f"Q{j}_pct_q_hat"][k] for j in range(1, 5)]
         ax.plot(v, q + [q[-1]], color=cmap(norm(dist[k])), lw=0.9, alpha=0.8)
     fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
                  label=f"distance from the source ({distance_unit})")  # fmt: skip

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from .._field import COLUMNS, distance_unit, export_settings, settings_table
+from .._field import distance_unit, export_settings, settings_table
 from .._metrics import Table
 from .._tree_mlp import feeder_tree
 from .._vvo.exact import REFERENCE_RTOL
@@ -92,8 +92,8 @@ def plots(run, sc, models, vvo_v, rules, bands, rec1, rec3) -> list[str]:
 
 
 SETTINGS_HEAD = 5  # rows of the NN rule's settings table in the report
-HEAD_COLUMNS = ("inverter", "phases", "q_hat_kvar", "V1_pu", "V2_pu", "V3_pu", "V4_pu",
-                "Q1_kvar", "Q4_kvar", "stability_margin")  # fmt: skip
+HEAD_COLUMNS = ("device", "phases", "nominal_kV", "q_hat_kvar", "V1_pu", "V2_pu", "V3_pu",
+                "V4_pu", "Q1_kvar", "Q4_kvar", "stability_margin")  # fmt: skip
 
 
 def settings(run, rules) -> dict:
@@ -109,7 +109,7 @@ def settings(run, rules) -> dict:
         files[label] = [f"settings/{p.name}" for p in written.values()]
         if label == NN:
             table = settings_table(rule, run.feeder)
-            head = {k: table[k][:SETTINGS_HEAD] for k in COLUMNS}
+            head = {k: v[:SETTINGS_HEAD] for k, v in table.items()}
             plot_settings(table, run.out / "settings_curves.png",
                           distance_unit=distance_unit(run.feeder),
                           title=f"{run.feeder.name}: {NN} rule, every inverter's curve")  # fmt: skip
@@ -119,7 +119,7 @@ def settings(run, rules) -> dict:
 def _settings_lines(st: dict) -> list[str]:
     head = st["head"]
     rows = list(zip(*(head[k] for k in HEAD_COLUMNS)))
-    fmt = lambda x: f"{x:.4g}" if isinstance(x, float) else str(x)  # noqa: E731
+    fmt = lambda x: f"{x:.4g}" if isinstance(x, float) else "" if x is None else str(x)  # noqa: E731
     lines = ["## Inverter settings (IEEE 1547-2018 volt-var)", "",
              f"Every rule's settings for all {st['n']} inverters are in `settings/`: "
              + "; ".join(f"{k}: " + ", ".join(f"`{p}`" for p in v) for k, v in st["files"].items())
