@@ -1008,11 +1008,50 @@ MUTATIONS = [
         "neogrid_jax/_field.py",
         [
             (
-                "    _check_exportable(rule, feeder)\n    table = settings_table(rule, feeder)",
-                "    table = settings_table(rule, feeder)",
+                "    _check_exportable(rule, feeder)\n    table = settings_table(rule, feeder, pmpp_kw=pmpp_kw)",
+                "    table = settings_table(rule, feeder, pmpp_kw=pmpp_kw)",
             )
         ],
         "tests/test_field.py -k outside_its_bounds",
+    ),
+    (
+        "field: settings rows per site, not per sgen (added 2026-12-25, issue 48)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                '    devices = [[(d, n, kva, "") for d, n, kva in site] for site in feeder.der_devices] or [',
+                '    devices = [[(d, n, kva, "") for d, n, kva in site[:1]] for site in feeder.der_devices] or [',
+            )
+        ],
+        "tests/test_field.py -k name_each_sgen",
+    ),
+    (
+        "field: read_settings keeps one device's q_bar, not the site's (added 2026-12-25, issue 48)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                '        q_bar[i] += float(r["q_bar_kvar"]) / 1e3\n',
+                '        q_bar[i] = float(r["q_bar_kvar"]) / 1e3\n',
+            )
+        ],
+        "tests/test_field.py -k name_each_sgen",
+    ),
+    (
+        "registry: a feeder kind without one of its operations (added 2026-12-25, issue 48)",
+        "neogrid_jax/_field.py",
+        [
+            (
+                "@distance_unit.register\ndef _(feeder: MultiphaseFeeder) -> str:",
+                "def _(feeder: MultiphaseFeeder) -> str:",
+            )
+        ],
+        "tests/test_registry.py",
+    ),
+    (
+        "vvo: a surrogate's solve takes load_scale silently (added 2026-12-25, issue 48)",
+        "neogrid_jax/_vvo/milp.py",
+        [("        no_load_scale(load_scale)\n", "")],
+        "tests/test_vvo.py -k one_interface",
     ),
     (
         "field: the script's label unchecked (added 2026-12-25)",

@@ -182,7 +182,7 @@ def bench_deq_step(f, nn, p, q):
 def bench_milp(f, nn, p, q, time_limit):
     """Median over the scenarios (rows of p, q) of one MILP solve each."""
     t0 = time.perf_counter()
-    problem = ng.VVOProblem(nn, f)
+    problem = ng.vvo_problem(nn, f)
     build = time.perf_counter() - t0
     sols = [problem.solve(pi, qi, time_limit=time_limit) for pi, qi in zip(p, q)]
     data, _, _ = problem.problem.get_problem_data("HIGHS")

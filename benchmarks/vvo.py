@@ -11,7 +11,7 @@ answer over the plain MILP's answer:
 - + cutoff bound tightening: two rounds of LP bound tightening under that cutoff;
 - + bounds from the LPs' duals: each tightening LP's duals bound the other units' LPs
   (Lagrangian bounds), settling some units without their own LP;
-- full default (`ng.VVOProblem(nn, feeder)`): the above with HiGHS's primal heuristics
+- full default (`ng.vvo_problem(nn, feeder)`): the above with HiGHS's primal heuristics
   off (RENS, RINS, root reduced cost, feasibility jump, ZI round, shifting);
 - Pyomo + OMLT (`ReluBigMFormulation`) with CBC (the paper's toolchain) and with HiGHS
   (appsi), model build included.
@@ -143,7 +143,7 @@ def main():
 
     rows, plain_obj, plain_true = [], None, None
     for label, options in STAGES:
-        prob = ng.VVOProblem(nn, feeder, **options)
+        prob = ng.vvo_problem(nn, feeder, **options)
         sols = [prob.solve(p[k], q[k]) for k in range(p.shape[0])]
         times = np.array([s.solve_time for s in sols])
         objs = np.array([s.objective for s in sols])

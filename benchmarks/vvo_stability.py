@@ -49,8 +49,8 @@ def main():
                         feeder=feeder)  # fmt: skip
         train_s = time.perf_counter() - t0
         err = np.asarray(nn(test.p, test.q)) - np.asarray(test.v)
-        fast = ng.VVOProblem(nn, feeder)
-        plain = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0)
+        fast = ng.vvo_problem(nn, feeder)
+        plain = ng.vvo_problem(nn, feeder, incumbent=False, tighten_rounds=0)
         f = [fast.solve(p[k], q[k]) for k in range(p.shape[0])]
         g = [plain.solve(p[k], q[k]) for k in range(p.shape[0])]
         diff = max(abs(a.objective - b.objective) / b.objective for a, b in zip(f, g))

@@ -100,7 +100,7 @@ def main():
         for path in args.paths:
             with _path(path):
                 t0 = time.perf_counter()
-                problems[path] = ng.VVOProblem(model, feeder)
+                problems[path] = ng.vvo_problem(model, feeder)
                 builds[path] = time.perf_counter() - t0
         sols = {path: [None] * len(p) for path in args.paths}
         for i in range(len(p)):

@@ -17,6 +17,9 @@ from ._field import (
     invcontrol_script as invcontrol_script,
     opendss_loop as opendss_loop,
     opendss_year_loop as opendss_year_loop,
+    read_settings as read_settings,
+    settings_columns as settings_columns,
+    settings_header as settings_header,
     settings_table as settings_table,
     to_pandapower as to_pandapower,
 )
@@ -137,10 +140,24 @@ from ._vvc import (
     unrolled_loop as unrolled_loop,
     vvc_loss as vvc_loss,
 )
-from ._vvo.batch import evaluate_vvo as evaluate_vvo, solve_vvo_batch as solve_vvo_batch
+from ._vvo.batch import (
+    evaluate_vvo as evaluate_vvo,
+    solve_vvo_batch as solve_vvo_batch,
+    vvo_method as vvo_method,
+)
 from ._vvo.exact import ExactVVO as ExactVVO, vvo_reference as vvo_reference
-from ._vvo.milp import VVOProblem as VVOProblem, solve_vvo as solve_vvo
-from ._vvo.solution import VVOSolution as VVOSolution, verify_vvo as verify_vvo
+from ._vvo.milp import (
+    LinearVVO as LinearVVO,
+    ReluVVO as ReluVVO,
+    VVOProblem as VVOProblem,
+    solve_vvo as solve_vvo,
+    vvo_problem as vvo_problem,
+)
+from ._vvo.solution import (
+    AbstractVVO as AbstractVVO,
+    VVOSolution as VVOSolution,
+    verify_vvo as verify_vvo,
+)
 from ._vvo.stochastic import (
     ExactStochasticVVO as ExactStochasticVVO,
     StochasticSolution as StochasticSolution,
@@ -152,3 +169,5 @@ try:
     __version__ = importlib.metadata.version("neogrid-jax")
 except importlib.metadata.PackageNotFoundError:  # pragma: no cover - source checkout
     __version__ = "0.0.0+unknown"
+
+del importlib  # the version lookup only: not part of the public namespace

@@ -66,7 +66,11 @@ def test_solver_is_cvxpy_solver(feeder, scenario):
         old = ng.solve_vvo(model, feeder, p[0], q[0], solver="HIGHS")
     np.testing.assert_allclose(old.q_g, new.q_g, atol=1e-9)
     with _warns("solve(cvxpy_solver=...)"):
-        ng.VVOProblem(model, feeder).solve(p[0], q[0], solver="HIGHS")
+        ng.vvo_problem(model, feeder).solve(p[0], q[0], solver="HIGHS")
+    with _warns("vvo_problem(model, feeder)"):  # the old factory, and still the same problem
+        old_problem = ng.VVOProblem(model, feeder)
+    assert type(old_problem) is ng.LinearVVO
+    np.testing.assert_allclose(old_problem.solve(p[0], q[0]).q_g, new.q_g, atol=1e-9)
     with _warns("solve_vvo_batch(cvxpy_solver=...)"):
         ng.solve_vvo_batch(model, feeder, p, q, solver="HIGHS", workers=1)
     with pytest.raises(ValueError, match="not both"):

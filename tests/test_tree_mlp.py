@@ -191,8 +191,8 @@ def test_milp_embedding_equals_the_forward_pass(tree33, ieee33_data):
 
 def test_vvo_fast_path_agrees_with_the_plain_milp(tree33, ieee33_data):
     feeder, (_, test) = ieee33_data
-    fast = ng.VVOProblem(tree33, feeder)
-    plain = ng.VVOProblem(tree33, feeder, incumbent=False, tighten_rounds=0)
+    fast = ng.vvo_problem(tree33, feeder)
+    plain = ng.vvo_problem(tree33, feeder, incumbent=False, tighten_rounds=0)
     for i in range(3):
         p, q = np.asarray(test.p[i]), np.asarray(test.q[i])
         a, b = fast.solve(p, q), plain.solve(p, q)  # each verified against the model

@@ -61,8 +61,8 @@ def _brute_force(model, feeder, p, q):
 
 
 def test_milp_equals_brute_force_over_activation_patterns(feeder, small_nn, scenarios):
-    fast = ng.VVOProblem(small_nn, feeder)
-    plain = ng.VVOProblem(small_nn, feeder, incumbent=False, tighten_rounds=0)
+    fast = ng.vvo_problem(small_nn, feeder)
+    plain = ng.vvo_problem(small_nn, feeder, incumbent=False, tighten_rounds=0)
     free = []
     for k in range(5):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
@@ -80,8 +80,8 @@ def test_whole_grid_region_enumeration_equals_brute_force(feeder, small_nn, scen
     # the units tightening leaves free), forced on IEEE 33 with its 6 hidden units.
     monkeypatch.setattr(internal.fast_path, "LARGE_ROWS", 0)
     monkeypatch.setattr(internal.milp, "ENUMERATE_MAX_FREE", 6)
-    prob = ng.VVOProblem(small_nn, feeder)
-    untightened = ng.VVOProblem(small_nn, feeder, tighten_rounds=0)  # more units left free
+    prob = ng.vvo_problem(small_nn, feeder)
+    untightened = ng.vvo_problem(small_nn, feeder, tighten_rounds=0)  # more units left free
     free = []
     for k in range(3):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
@@ -95,8 +95,8 @@ def test_whole_grid_region_enumeration_equals_brute_force(feeder, small_nn, scen
     assert max(free) > 0  # some scenario enumerated more than one region
     for seed, hidden in ((0, 12), (2, 8)):  # random networks with optima in mixed patterns
         nn = _random_mlp(jax.random.PRNGKey(seed), feeder, hidden)
-        fast = ng.VVOProblem(nn, feeder, tighten_rounds=0)
-        plain = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0)
+        fast = ng.vvo_problem(nn, feeder, tighten_rounds=0)
+        plain = ng.vvo_problem(nn, feeder, incumbent=False, tighten_rounds=0)
         for k in range(2):
             p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
             a, b = fast.solve(p, q), plain.solve(p, q, mip_gap=1e-9)
@@ -161,7 +161,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenari
 
     for seed in range(3):
         nn = _random_mlp(jax.random.PRNGKey(seed), feeder, 10)
-        fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
+        fast, plain = ng.vvo_problem(nn, feeder), ng.vvo_problem(nn, feeder, incumbent=False,
                                                                   tighten_rounds=0)  # fmt: skip
         for k in range(2):
             p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
@@ -178,7 +178,7 @@ def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenari
 
     feeder = ng.ieee33()  # 32 DERs: the setting where units are free over the q_g box
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
-    fast, plain = ng.VVOProblem(nn, feeder), ng.VVOProblem(nn, feeder, incumbent=False,
+    fast, plain = ng.vvo_problem(nn, feeder), ng.vvo_problem(nn, feeder, incumbent=False,
                                                               tighten_rounds=0)  # fmt: skip
     for k in range(2):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
@@ -194,7 +194,7 @@ def test_lagrangian_bounds_are_valid_and_tight_at_the_optimal_duals(feeder, scen
     # The bound-tightening LPs of the free units, solved exactly, against the weak-duality
     # bounds that stage 2 uses to settle units without their own LP.
     nn = _random_mlp(jax.random.PRNGKey(2), feeder, 10)
-    prob = ng.VVOProblem(nn, feeder)
+    prob = ng.vvo_problem(nn, feeder)
     net = prob.net
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
     z0 = net.z0(p, q)
@@ -231,7 +231,7 @@ def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scena
     fp = internal.fast_path
     nn = _random_mlp(jax.random.PRNGKey(1), feeder, 10)
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
-    truth = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
+    truth = ng.vvo_problem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
     honest_tighten, honest_find = fp.BoundTightening.tighten, fp.IncumbentSearch.find
 
     def bad_bounds(self, z0, low, up, incumbent, cutoff):
@@ -258,7 +258,7 @@ def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scena
                              (fp.BoundTightening, "tighten", subtle_bounds),
                              (fp.IncumbentSearch, "find", bad_incumbent)):  # fmt: skip
         monkeypatch.setattr(cls, name, patch)
-        sol = ng.VVOProblem(nn, feeder).solve(p, q, mip_gap=1e-9)
+        sol = ng.vvo_problem(nn, feeder).solve(p, q, mip_gap=1e-9)
         assert sol.fallback, patch.__name__
         assert abs(sol.objective - truth.objective) <= 1e-9 * max(1.0, truth.objective), name
         monkeypatch.undo()
@@ -304,7 +304,7 @@ def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios, w
     der = np.asarray(feeder.der_buses)
     n, d = feeder.n_bus, der.size
     for model in (ng.LinDistFlow(feeder), ng.fit_least_squares(data)):
-        problem = ng.VVOProblem(model, feeder)
+        problem = ng.vvo_problem(model, feeder)
         dual = whole_grid and isinstance(model, ng.LeastSquares)
         assert (problem.dual is not None) == dual
         for k in range(3):
@@ -333,7 +333,7 @@ def test_highs_agrees_with_scip(feeder, data, scenarios):
     import pyscipopt  # noqa: F401 - in the test extras: a missing SCIP fails, never skips
 
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
-    prob = ng.VVOProblem(nn, feeder)
+    prob = ng.vvo_problem(nn, feeder)
     for k in range(2):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
         a = prob.solve(p, q, mip_gap=1e-9)
@@ -351,15 +351,20 @@ def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
     sol = ng.solve_vvo(model, feeder, p, q)
     ng.verify_vvo(model, feeder, p, q, sol)  # the genuine answer passes
-    wrong = ng.VVOSolution(sol.q_g / 10, sol.v_model, sol.objective, "optimal", 0.0, 0, 0.0)
+    fields = dict(v_model=sol.v_model, status="optimal", solve_time=0.0, n_binary=0, gap=0.0)
+    wrong = ng.VVOSolution(**fields, q_g=sol.q_g / 10, objective=sol.objective)
     with pytest.raises(ng.VVOError, match="Verification failed"):
         ng.verify_vvo(model, feeder, p, q, wrong)
     # a misreported objective is caught too (tolerance: 1e-6 per bus, 3.2e-5 here)
-    off = ng.VVOSolution(sol.q_g, sol.v_model, sol.objective + 1e-4, "optimal", 0.0, 0, 0.0)
+    off = ng.VVOSolution(**fields, q_g=sol.q_g, objective=sol.objective + 1e-4)
     with pytest.raises(ng.VVOError, match="objective differing.*wrong 'optimal'"):
         ng.verify_vvo(model, feeder, p, q, off)
     # a solver stopped short of an optimum (a time limit) is named as such, with its status
-    stopped = ng.VVOSolution(sol.q_g, sol.v_model, sol.objective + 1e-4, "user_limit", 0.0, 0, 0.0)
+    stopped = ng.VVOSolution(**(fields | {"status": "user_limit"}), q_g=sol.q_g,
+                             objective=sol.objective + 1e-4)  # fmt: skip
+    with pytest.warns(DeprecationWarning, match="VVOSolution"):  # positional: one more release
+        old = ng.VVOSolution(sol.q_g, sol.v_model, sol.objective, "optimal", 0.0, 0, 0.0)
+    assert old.objective == sol.objective and old.stage_times == {} and old.n_bound_lp == 0
     with pytest.raises(ng.VVOError, match="solver status 'user_limit': it stopped before"):
         ng.verify_vvo(model, feeder, p, q, stopped)
     # the original case: an LP written with `X @ q / 10`, solved through cvxpy + HiGHS
@@ -370,8 +375,9 @@ def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
     v = c + 10 * (x @ qv / 10)
     prob = cp.Problem(cp.Minimize(cp.sum(t)), [t >= v - 1, t >= 1 - v, qv >= -0.1, qv <= 0.6])
     prob.solve(solver=cp.HIGHS)
-    answer = ng.VVOSolution(np.asarray(qv.value), np.asarray(v.value), float(prob.value),
-                            prob.status, 0.0, 0, 0.0)  # fmt: skip
+    answer = ng.VVOSolution(q_g=np.asarray(qv.value), v_model=np.asarray(v.value),
+                            objective=float(prob.value), status=prob.status, solve_time=0.0,
+                            n_binary=0, gap=0.0)  # fmt: skip
     if tuple(int(a) for a in cp.__version__.split(".")[:2]) >= (1, 9):
         with pytest.raises(ng.VVOError):
             ng.verify_vvo(model, feeder, p, q, answer)
@@ -529,8 +535,8 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
     assert unstable[0.0] >= 1.0 and unstable[1e-2] < 0.5 * unstable[0.0], unstable
     # The fast path on the penalised network still equals the plain MILP.
     stable = nets[1e-2]
-    fast = ng.VVOProblem(stable, feeder)
-    plain = ng.VVOProblem(stable, feeder, incumbent=False, tighten_rounds=0)
+    fast = ng.vvo_problem(stable, feeder)
+    plain = ng.vvo_problem(stable, feeder, incumbent=False, tighten_rounds=0)
     for k in range(2):
         p, q = np.asarray(train.p[k]), np.asarray(train.q[k])
         a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
@@ -558,9 +564,9 @@ def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monke
     fp = internal.fast_path
     nn = _random_mlp(jax.random.PRNGKey(1), feeder, 10)
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
-    prob = ng.VVOProblem(nn, feeder)
+    prob = ng.vvo_problem(nn, feeder)
     net = prob.net
-    truth = ng.VVOProblem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
+    truth = ng.vvo_problem(nn, feeder, incumbent=False, tighten_rounds=0).solve(p, q, mip_gap=1e-9)
     z0 = net.z0(p, q)
     low, up = net.interval_bounds(z0, prob.lo, prob.hi)
     ub = prob.search.find(z0, low, up).objective
@@ -586,17 +592,17 @@ def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monke
     with monkeypatch.context() as m:
         m.setattr(fp.BoundTightening, "tighten", excluding)
         m.setattr(ng.VVOProblem, "_run", answer(truth.q_g))
-        assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
+        assert ng.vvo_problem(nn, feeder).solve(p, q).fallback
     # 2. a MILP objective above the incumbent's (a feasible, consistent, worse point)
     worse = np.clip(truth.q_g + 0.3 * (prob.hi - prob.lo), prob.lo, prob.hi)
     assert answer(worse)(None, None, None)[2] > ub + 1e-3
     with monkeypatch.context() as m:
         m.setattr(ng.VVOProblem, "_run", answer(worse))
-        assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
+        assert ng.vvo_problem(nn, feeder).solve(p, q).fallback
     # 3. a MILP that does not end "optimal"
     with monkeypatch.context() as m:
         m.setattr(ng.VVOProblem, "_run", answer(truth.q_g, "optimal_inaccurate"))
-        assert ng.VVOProblem(nn, feeder).solve(p, q).fallback
+        assert ng.vvo_problem(nn, feeder).solve(p, q).fallback
     # 4. the cutoff: the incumbent's objective (plus a margin) is HiGHS's objective bound
     seen = []
     honest_run = ng.VVOProblem._run
@@ -607,7 +613,7 @@ def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monke
 
     with monkeypatch.context() as m:
         m.setattr(ng.VVOProblem, "_run", spy)
-        assert not ng.VVOProblem(nn, feeder).solve(p, q).fallback
+        assert not ng.vvo_problem(nn, feeder).solve(p, q).fallback
     assert len(seen) == 1 and seen[0]["objective_bound"] == pytest.approx(ub, rel=1e-6)
     assert seen[0]["objective_bound"] >= ub
 
@@ -646,3 +652,25 @@ def test_exact_reference_sparse_linearisation_is_the_jacobian(feeder, scenarios)
     np.testing.assert_allclose(a.q_g, b.q_g, atol=1e-8)
     with pytest.raises(ValueError, match="method"):
         ng.ExactVVO(feeder, method="newton")
+
+
+def test_every_vvo_method_shares_one_interface(feeder, scenarios, small_nn):
+    """LP, MILP and the exact-AC optimum answer one scenario through the same
+    `solve(p, q, *, load_scale=None)`, `vvo_method` picks each, and the batch solves
+    each without knowing which it is; a surrogate refuses `load_scale` and `q0`, by name."""
+    p, q = np.asarray(scenarios.p[:2]), np.asarray(scenarios.q[:2])
+    kinds = {"lin": ng.LinDistFlow(feeder), "nn": small_nn, "ac": "ac"}
+    expected = {"lin": ng.LinearVVO, "nn": ng.ReluVVO, "ac": ng.ExactVVO}
+    for key, model in kinds.items():
+        method = ng.vvo_method(model, feeder)
+        assert isinstance(method, ng.AbstractVVO) and type(method) is expected[key]
+        one = method.solve(p[0], q[0], load_scale=None)
+        assert isinstance(one, ng.VVOSolution) and one.converged
+        batch = ng.solve_vvo_batch(model, feeder, p, q, progress=False)
+        np.testing.assert_allclose(batch[0].q_g, one.q_g, atol=1e-7)
+    with pytest.raises(ValueError, match="`load_scale`"):
+        ng.vvo_method(small_nn, feeder).solve(p[0], q[0], load_scale=np.ones(3))
+    with pytest.raises(ValueError, match="`q0`"):
+        ng.solve_vvo_batch(small_nn, feeder, p, q, q0=np.zeros((2, feeder.n_der)))
+    with pytest.raises(ValueError, match="`model`"):
+        ng.vvo_method("exact", feeder)

@@ -19,23 +19,32 @@ from .._powerflow.base import exact_power_flow
 from .._progress import progress_bar
 from .._serialise import load_model, save_model
 from .exact import ExactVVO
-from .milp import VVOProblem
-from .solution import VVOSolution
+from .milp import vvo_problem
+from .solution import AbstractVVO, VVOSolution
+
+
+def vvo_method(model, feeder: AbstractFeeder, **options) -> AbstractVVO:
+    """The VVO method for `model` on `feeder`: `"ac"` for the exact-AC optimum
+    ([`neogrid_jax.ExactVVO`][]), else the surrogate's problem
+    ([`neogrid_jax.vvo_problem`][]). `options` go to its constructor."""
+    if isinstance(model, str):
+        if model != "ac":
+            raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
+        return ExactVVO(feeder, **options)
+    return vvo_problem(model, feeder, **options)
 
 
 class _BatchSolver:
-    """What one process solves scenarios with: a VVO problem, or the exact-AC reference."""
+    """What one process solves scenarios with: one VVO method and its solve options."""
 
     def __init__(self, model, feeder: AbstractFeeder, options: dict):
         self.options = dict(options)
-        self.throw = self.options.pop("throw", True)
-        self.problem = ExactVVO(feeder) if isinstance(model, str) else VVOProblem(model, feeder)
+        self.method = vvo_method(model, feeder)
 
     def __call__(self, scenario) -> VVOSolution:
         p, q, q0, scale = scenario
-        if isinstance(self.problem, ExactVVO):
-            return self.problem.solve(p, q, q0=q0, load_scale=scale, throw=self.throw)
-        return self.problem.solve(p, q, **self.options)
+        start = {} if q0 is None else {"q0": q0}
+        return self.method.solve(p, q, load_scale=scale, **start, **self.options)
 
 
 _worker_solver: _BatchSolver | None = None  # the solver of a worker process (see below)
@@ -101,14 +110,18 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
         raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
     if q0 is not None and np.shape(q0) != (p.shape[0], feeder.n_der):
         raise ValueError(f"`q0` must have shape ({p.shape[0]}, {feeder.n_der}).")
-    options = dict(
-        cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap, throw=bool(throw)
-    )
+    if q0 is not None and not isinstance(model, str):
+        raise ValueError("`q0`: starting setpoints are for the exact-AC reference ('ac'); a "
+                         "surrogate's problem is solved to its optimum from any start.")  # fmt: skip
+    options = (dict(throw=bool(throw)) if isinstance(model, str)
+               else dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap))  # fmt: skip
     starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
     scales = ([None] * p.shape[0] if load_scale is None
               else list(np.asarray(load_scale, dtype=np.float64)))  # fmt: skip
     if len(scales) != p.shape[0]:
         raise ValueError(f"`load_scale` must have one row per scenario ({p.shape[0]}).")
+    if not isinstance(model, str):
+        scales = [None] * p.shape[0]  # surrogates see `p`, `q` only (documented above)
     scenarios = list(zip(p, q, starts, scales))
     bar = progress_bar(total=len(scenarios), progress=progress,
                        desc=f"solve_vvo[{'ac' if isinstance(model, str) else type(model).__name__}]")  # fmt: skip

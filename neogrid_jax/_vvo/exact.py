@@ -16,7 +16,7 @@ from .._grids.radial import Feeder
 from .._highs import HighsLP
 from .._powerflow.base import exact_power_flow
 from .._powerflow.radial import DENSE_MAX_BUSES
-from .solution import VVOSolution, check_inputs, var_limits
+from .solution import AbstractVVO, VVOSolution, check_inputs, var_limits
 
 REFERENCE_RTOL = 1e-6  # how far the exact-AC reference's two starts may disagree
 METHODS = ("auto", "dense", "sparse")
@@ -78,7 +78,7 @@ def sparse_linearisation(feeder: AbstractFeeder):
 sparse_linearisation.register(Feeder, _RadialLinearisation)
 
 
-class ExactVVO:
+class ExactVVO(AbstractVVO):
     """The VVO optimum on the exact AC power flow, built once per feeder.
 
     Sequential LPs with a trust region: each step linearises the exact voltages `v(q_g)`
@@ -251,7 +251,15 @@ class ExactVVO:
         if f2 < f:
             qg, f, v, f2 = qg2, f2, v2, f
         status = "optimal" if agree else "not_reproducible"
-        return VVOSolution(qg, v, f, status, time.perf_counter() - t0, 0, abs(f2 - f))
+        return VVOSolution(
+            q_g=qg,
+            v_model=v,
+            objective=f,
+            status=status,
+            solve_time=time.perf_counter() - t0,
+            n_binary=0,
+            gap=abs(f2 - f),
+        )
 
 
 def _phasors(sol):

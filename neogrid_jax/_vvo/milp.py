@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .._errors import VVOError, renamed
+from .._errors import VVOError, deprecated, renamed
 from .._grids.base import AbstractFeeder
 from .._highs import INF, HighsLP, silence_highs_banner
 from .._powerflow.linear import LinDistFlow, LinearModel
@@ -40,7 +40,15 @@ from .fast_path import (
     whole_grid,
 )
 from .relu import ReluNet
-from .solution import VERIFY_TOL, VVOSolution, check_inputs, var_limits, verify_vvo
+from .solution import (
+    VERIFY_TOL,
+    AbstractVVO,
+    VVOSolution,
+    check_inputs,
+    no_load_scale,
+    var_limits,
+    verify_vvo,
+)
 
 MIP_ABS_GAP = 1e-10
 DUAL_GAP_TOL = 1e-8  # the most a DenseDualLP answer may lie above its dual bound (relative)
@@ -186,12 +194,13 @@ def _affine(model, g):
     return model_voltages(model), DenseMap(g)
 
 
-class VVOProblem:
+class VVOProblem(AbstractVVO):
     """A VVO problem for one model and feeder, built once and re-solved per scenario.
 
-    `VVOProblem(model, feeder, ...)` builds the problem of the model's kind: an LP
+    [`vvo_problem`][]`(model, feeder, ...)` builds the problem of the model's kind: an LP
     ([`LinearVVO`][]) for `LinDistFlow`, `MultiphaseLinear` and `LeastSquares`, a big-M MILP
-    ([`ReluVVO`][]) for a one-hidden-layer ReLU `MLP`.
+    ([`ReluVVO`][]) for a one-hidden-layer ReLU `MLP` or a `TreeMLP`. (`VVOProblem(model,
+    feeder)` did the same and is deprecated; the subclasses are built directly.)
 
     For the ReLU network the solve has three stages, each of which can be switched off:
 
@@ -230,7 +239,8 @@ class VVOProblem:
     """
 
     def __new__(cls, model, feeder: AbstractFeeder, **options):
-        if cls is VVOProblem:
+        if cls is VVOProblem:  # the old factory: `vvo_problem` is the plain one
+            deprecated("VVOProblem(model, feeder)", "vvo_problem(model, feeder)", stacklevel=3)
             cls = _problem_kind(model)
         return super().__new__(cls)
 
@@ -302,11 +312,13 @@ class VVOProblem:
     def _gap(self) -> float:
         return 0.0
 
-    def solve(self, p, q, *, cvxpy_solver: str = "HIGHS", time_limit: float | None = None,
-              mip_gap: float = 1e-7, verify: bool = True,
+    def solve(self, p, q, *, load_scale=None, cvxpy_solver: str = "HIGHS",
+              time_limit: float | None = None, mip_gap: float = 1e-7, verify: bool = True,
               solver: str | None = None) -> VVOSolution:  # fmt: skip
         """Solve for one scenario; see [`neogrid_jax.solve_vvo`][] (`solver` is the
-        deprecated old name of `cvxpy_solver`)."""
+        deprecated old name of `cvxpy_solver`; `load_scale` is refused: a surrogate sees
+        per-bus net loads)."""
+        no_load_scale(load_scale)
         cvxpy_solver = renamed(cvxpy_solver, solver, "solve(solver=...)",
                                "solve(cvxpy_solver=...)", "HIGHS")  # fmt: skip
         p, q = check_inputs(self.model, self.feeder, p, q)
@@ -361,7 +373,8 @@ class LinearVVO(VVOProblem):
             if out is not None:
                 q_g, obj = out
                 t = time.perf_counter() - t0
-                sol = VVOSolution(q_g, c + self._g.g @ q_g, obj, "optimal", t, 0, 0.0,
+                sol = VVOSolution(q_g=q_g, v_model=c + self._g.g @ q_g, objective=obj,
+                                  status="optimal", solve_time=t, n_binary=0, gap=0.0,
                                   stage_times={"dual": t})  # fmt: skip
                 return self._checked(p, q, sol, verify)
         fallback = self.dual is not None and solver == "HIGHS"
@@ -369,7 +382,8 @@ class LinearVVO(VVOProblem):
             self._build()
         self.c.value = c
         q_g, v, obj, status, gap = self._run(solver, self._options(solver, time_limit, 0, True))
-        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, 0, gap,
+        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status=status,
+                          solve_time=time.perf_counter() - t0, n_binary=0, gap=gap,
                           fallback=fallback)  # fmt: skip
         return self._checked(p, q, sol, verify)
 
@@ -498,8 +512,10 @@ class ReluVVO(VVOProblem):
             solver, self._options(solver, time_limit, mip_gap, self.heuristics or self.fast)
         )
         times["milp"] = time.perf_counter() - t1
-        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, n_bin, gap, n_interval,
-                          self.fast, times)  # fmt: skip
+        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status=status,
+                          solve_time=time.perf_counter() - t0, n_binary=n_bin, gap=gap,
+                          n_binary_interval=n_interval, fallback=self.fast,
+                          stage_times=times)  # fmt: skip
         return self._checked(p, q, sol, verify)
 
     def _solve_fast(self, p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval,
@@ -519,8 +535,10 @@ class ReluVVO(VVOProblem):
             raise FastPathError(f"the MILP ended {status!r}")
         if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
             raise FastPathError("the MILP's objective exceeds the incumbent's")
-        sol = VVOSolution(q_g, v, obj, status, time.perf_counter() - t0, n_bin, gap, n_interval,
-                          False, times, *counts)  # fmt: skip
+        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status=status,
+                          solve_time=time.perf_counter() - t0, n_binary=n_bin, gap=gap,
+                          n_binary_interval=n_interval, stage_times=times,
+                          n_bound_lp=counts[0], n_dual_settled=counts[1])  # fmt: skip
         return self._checked(p, q, sol, verify)
 
     def _solve_by_regions(self, p, q, z0, low, up, ub, inc, verify, t0, n_free, n_interval,
@@ -536,8 +554,10 @@ class ReluVVO(VVOProblem):
         if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
             raise FastPathError("the best region's objective exceeds the incumbent's")
         v = self.net.voltages(z0, q_g)
-        sol = VVOSolution(q_g, v, obj, "optimal", time.perf_counter() - t0, n_free, 0.0,
-                          n_interval, False, times, *counts)  # fmt: skip
+        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status="optimal",
+                          solve_time=time.perf_counter() - t0, n_binary=n_free, gap=0.0,
+                          n_binary_interval=n_interval, stage_times=times,
+                          n_bound_lp=counts[0], n_dual_settled=counts[1])  # fmt: skip
         return self._checked(p, q, sol, verify)
 
 
@@ -545,6 +565,24 @@ _problem_kind.register(LinearModel, lambda model: LinearVVO)
 _problem_kind.register(LeastSquares, lambda model: LinearVVO)
 _problem_kind.register(MLP, lambda model: ReluVVO)
 _problem_kind.register(TreeMLP, lambda model: ReluVVO)
+
+
+def vvo_problem(model, feeder: AbstractFeeder, **options) -> VVOProblem:
+    """The VVO problem of a surrogate's kind, built once and re-solved per scenario.
+
+    **Arguments:**
+
+    - `model`: `LinDistFlow`, `MultiphaseLinear`, `LeastSquares` (an LP,
+        [`LinearVVO`][]), a one-hidden-layer ReLU `MLP` or a `TreeMLP` (the big-M MILP,
+        [`ReluVVO`][]).
+    - `feeder`: the feeder (DER buses and var limits).
+    - `options`: the problem's own (see [`VVOProblem`][]).
+
+    **Raises:**
+
+    `ValueError` for a model of another kind.
+    """
+    return _problem_kind(model)(model, feeder, **options)
 
 
 def solve_vvo(model, feeder: AbstractFeeder, p, q, *, cvxpy_solver: str = "HIGHS",
@@ -571,5 +609,5 @@ def solve_vvo(model, feeder: AbstractFeeder, p, q, *, cvxpy_solver: str = "HIGHS
     """
     cvxpy_solver = renamed(cvxpy_solver, solver, "solve_vvo(solver=...)",
                            "solve_vvo(cvxpy_solver=...)", "HIGHS")  # fmt: skip
-    return VVOProblem(model, feeder).solve(p, q, cvxpy_solver=cvxpy_solver,
+    return vvo_problem(model, feeder).solve(p, q, cvxpy_solver=cvxpy_solver,
                                            time_limit=time_limit, mip_gap=mip_gap)  # fmt: skip

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_pq, check_var_limits
-from .._errors import VVOError, renamed
+from .._errors import VVOError, deprecated, renamed
 from .._fixed_point import RESULTS, ResultCoded
 from .._grids.base import AbstractFeeder
 
@@ -28,6 +30,8 @@ class VVOSolution(ResultCoded, eqx.Module):
 
     **Properties:** `result` ([`neogrid_jax.RESULTS`][]: `successful` for a proven optimum,
     `not_optimal` otherwise) and `converged`, as every solution has.
+
+    Build one with keywords; positional fields are deprecated (kept for one release).
     """
 
     q_g: np.ndarray
@@ -43,9 +47,70 @@ class VVOSolution(ResultCoded, eqx.Module):
     n_bound_lp: int = 0
     n_dual_settled: int = 0
 
+    def __init__(self, *args, q_g=None, v_model=None, objective=None, status=None,
+                 solve_time=None, n_binary=None, gap=None, n_binary_interval=0,
+                 fallback=False, stage_times=None, n_bound_lp=0, n_dual_settled=0):  # fmt: skip
+        given = dict(q_g=q_g, v_model=v_model, objective=objective, status=status,
+                     solve_time=solve_time, n_binary=n_binary, gap=gap,
+                     n_binary_interval=n_binary_interval, fallback=fallback,
+                     stage_times=stage_times, n_bound_lp=n_bound_lp,
+                     n_dual_settled=n_dual_settled)  # fmt: skip
+        if args:
+            deprecated("VVOSolution(q_g, v_model, ...)", "VVOSolution(q_g=..., v_model=..., ...)")
+            if len(args) > len(given):
+                raise TypeError(f"VVOSolution takes {len(given)} fields, got {len(args)}.")
+            given.update(zip(given, args))
+        missing = [k for k in ("q_g", "v_model", "objective", "status", "solve_time",
+                               "n_binary", "gap") if given[k] is None]  # fmt: skip
+        if missing:
+            raise TypeError(f"VVOSolution needs {missing}.")
+        given["stage_times"] = {} if given["stage_times"] is None else given["stage_times"]
+        for k, v in given.items():
+            setattr(self, k, v)
+
     @property
     def result(self) -> RESULTS:
         return RESULTS.successful if self.status == "optimal" else RESULTS.not_optimal
+
+
+class AbstractVVO(abc.ABC):
+    """A VVO method for one feeder: built once, solved per scenario.
+
+    Every method answers one scenario the same way, as optimistix gives every minimiser
+    one interface: `solve(p, q, *, load_scale=None, **options)` returns a
+    [`neogrid_jax.VVOSolution`][]. A new method is one subclass: what every scenario
+    shares is built in `__init__`, the scenario is answered in `solve`, and
+    [`neogrid_jax.vvo_method`][] (with [`neogrid_jax.solve_vvo_batch`][]) takes it once
+    its model kind is registered. The library's methods: [`neogrid_jax.LinearVVO`][] (an
+    LP), [`neogrid_jax.ReluVVO`][] (the big-M MILP) and [`neogrid_jax.ExactVVO`][] (the
+    exact-AC optimum).
+    """
+
+    feeder: AbstractFeeder
+
+    @abc.abstractmethod
+    def solve(self, p, q, *, load_scale=None, **options) -> VVOSolution:
+        """The setpoints for one scenario.
+
+        **Arguments:**
+
+        - `p`, `q`: the scenario's net loads (MW / MVAr, `(N,)`).
+        - `load_scale`: multipliers of a multiphase feeder's own loads, for methods on
+            the exact power flow; a surrogate's method takes per-bus loads only and
+            refuses it.
+        - `options`: the method's own (a time limit, a start, ...).
+
+        **Returns:**
+
+        A [`neogrid_jax.VVOSolution`][].
+        """
+
+
+def no_load_scale(load_scale) -> None:
+    """Refuse `load_scale` where a method sees per-bus net loads only (a surrogate)."""
+    if load_scale is not None:
+        raise ValueError("`load_scale`: a surrogate's VVO sees the per-bus net loads `p`, `q` "
+                         "only; put the loads' change into them.")  # fmt: skip
 
 
 def var_limits(feeder: AbstractFeeder) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ from .._grids.base import AbstractFeeder
 from .._metrics import Table
 from .._powerflow.base import exact_power_flow
 from .._progress import progress_bar
-from .milp import VVOProblem
+from .milp import vvo_problem
 from .stochastic import V_MAX, V_MIN, ExactStochasticVVO, StochasticVVO, check_epsilon
 
 COLUMNS = ("mean |v-1| (%)", "> 1.05 p.u. (%)", "< 0.95 p.u. (%)", "P(violation) (%)",
@@ -122,7 +122,7 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
     problems = {}
     for label, m in models.items():
         problems[label] = dict(
-            det=VVOProblem(m, feeder), saa=StochasticVVO(m, feeder),
+            det=vvo_problem(m, feeder), saa=StochasticVVO(m, feeder),
             cc={e: StochasticVVO(m, feeder, epsilon=e) for e in epsilons},
         )  # fmt: skip
     ac = ExactStochasticVVO(feeder) if exact else None
