@@ -57,6 +57,7 @@ class Dataset(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses N (the dataset's columns)."""
         return int(np.shape(self.p)[1])
 
     def subset(self, index) -> Dataset:

@@ -216,7 +216,9 @@ def settings_header(feeder: AbstractFeeder, label: str) -> dict:
     feeder, fingerprint, rule label, standard, conventions, each column's unit."""
     try:
         library = f"neogrid-jax {importlib.metadata.version('neogrid-jax')}"
-    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a source tree without metadata
+    except (
+        importlib.metadata.PackageNotFoundError
+    ):  # pragma: no cover - a source tree without metadata
         library = "neogrid-jax (unknown version)"
     columns = settings_columns(feeder)
     return {"format": SETTINGS_FORMAT, "version": SETTINGS_VERSION, "library": library,

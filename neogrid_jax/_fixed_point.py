@@ -273,10 +273,12 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
     # ---- the optimistix interface ---------------------------------------------------------
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        """optimistix's interface: the loop state at the start `y`."""
         del fn, args, options, f_struct, aux_struct, tags
         return self._first_state(ravel_pytree(y)[0])
 
     def step(self, fn, y, args, options, state, tags):
+        """optimistix's interface: one iteration from `y`."""
         del options, tags
         x, unravel = ravel_pytree(y)
         aux = []
@@ -290,6 +292,7 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
         return unravel(state.x), state, aux[0]
 
     def terminate(self, fn, y, args, options, state, tags):
+        """optimistix's interface: whether to stop, and optimistix's result code."""
         del fn, y, args, options, tags
         failed = state.failure != RESULTS.successful
         code = optx.RESULTS.where(
@@ -300,6 +303,7 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
         return state.converged | failed, code
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        """optimistix's interface: the solution as it stands."""
         del fn, args, options, state, tags, result
         return y, aux, {}
 

@@ -145,6 +145,7 @@ class Profiles(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses N."""
         if self.factors is not None:
             return int(np.shape(self.factors.p_weights)[1])
         return int(np.shape(self.dense_p)[1])

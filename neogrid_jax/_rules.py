@@ -39,6 +39,7 @@ class VoltVarRule(eqx.Module):
 
     @property
     def n_der(self) -> int:
+        """Number of DERs."""
         return int(jnp.shape(self.v_ref)[0])
 
     @property

@@ -38,6 +38,7 @@ class LeastSquares(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses N (its outputs)."""
         return int(self.b.shape[0])
 
     def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):
@@ -62,10 +63,12 @@ class MLP(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses N (its outputs)."""
         return int(self.y_min.shape[0])
 
     @property
     def hidden(self) -> tuple[int, ...]:
+        """The hidden layers' widths."""
         return tuple(int(w.shape[0]) for w in self.weights[:-1])
 
     def scaled(self, z: Float[Array, "*batch two_n"]) -> Float[Array, "*batch n"]:

@@ -317,6 +317,7 @@ class TreeIndex(eqx.Module):
 
     @classmethod
     def build(cls, parent: np.ndarray, blocks: Sequence[np.ndarray]) -> TreeIndex:
+        """The index of a tree (`parent`, `-1` for roots) partitioned into `blocks`."""
         n = parent.size
         order, size = _preorder(parent)
         pos = np.empty(n, dtype=np.int64)
@@ -345,6 +346,7 @@ class TreeIndex(eqx.Module):
 
     @property
     def n(self) -> int:
+        """Number of buses of the tree."""
         return int(self.order.shape[0])
 
 
@@ -431,10 +433,12 @@ class TreeMLP(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses N."""
         return self.tree.n
 
     @property
     def n_blocks(self) -> int:
+        """Number of blocks of the partition."""
         return int(self.tree.members.shape[0])
 
     @property
@@ -469,6 +473,7 @@ class TreeMLP(eqx.Module):
         return f.reshape(*x.shape[:-1], 2 * n)
 
     def scaled_flows(self, x: Float[Array, "*batch two_n"]) -> Float[Array, "*batch two_n"]:
+        """The branch flows of the scaled injections `x`, scaled to [0, 1] by their training range."""
         return (self.flows(x) - self.f_min) / (self.f_max - self.f_min)
 
     def pre_activations(self, z: Float[Array, "*batch two_n"]) -> Float[Array, "*batch k h"]:

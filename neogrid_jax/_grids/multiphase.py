@@ -111,17 +111,21 @@ class MultiphaseFeeder(AbstractFeeder):
 
     @property
     def n_node(self) -> int:
+        """Number of nodes (phase conductors of every bus)."""
         return len(self.node_names)
 
     @property
     def n_load(self) -> int:
+        """Number of load branches (one per phase of every load)."""
         return len(self.load_names)
 
     @property
     def n_port(self) -> int:
+        """Number of ports: the per-bus vectors' length (`n_bus`)."""
         return len(self.port_names)
 
     def summary(self) -> str:
+        """A human-readable summary."""
         s = np.asarray(self.load_s)
         n_ll = int(np.sum(np.asarray(self.port_b) >= 0))
         ports = f", {n_ll} of {self.n_port} ports line to line" if n_ll else ""
@@ -155,6 +159,7 @@ class MultiphaseFeeder(AbstractFeeder):
 
     @property
     def bus_names(self) -> tuple[str, ...]:
+        """The ports' names (`port_names`): the per-bus vectors' entries."""
         return self.port_names
 
     def port_voltages(self, v: Complex[Array, "*batch n"]) -> Float[Array, "*batch k"]:

@@ -112,6 +112,7 @@ class ExactPowerFlow(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses (ports) of the feeder."""
         return self.feeder.n_bus
 
     def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):

@@ -37,6 +37,7 @@ class LinearModel(eqx.Module):
 
     @property
     def n_bus(self) -> int:
+        """Number of buses (ports) N."""
         return int(self.R.shape[0])
 
     def __call__(self, p: Float[Array, "*batch n"], q: Float[Array, "*batch n"]):

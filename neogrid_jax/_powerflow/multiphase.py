@@ -74,11 +74,13 @@ class MultiphaseSolution(ResultCoded, eqx.Module):
 
     @property
     def v_pu(self):
+        """Deprecated: `v_node`."""
         deprecated("MultiphaseSolution.v_pu", "MultiphaseSolution.v_node")
         return self.v_node
 
     @property
     def v_port(self):
+        """Deprecated: `v`."""
         deprecated("MultiphaseSolution.v_port", "MultiphaseSolution.v")
         return self.v
 

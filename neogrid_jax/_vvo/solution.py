@@ -70,6 +70,7 @@ class VVOSolution(ResultCoded, eqx.Module):
 
     @property
     def result(self) -> RESULTS:
+        """`successful` for a proven optimum, `not_optimal` otherwise."""
         return RESULTS.successful if self.status == "optimal" else RESULTS.not_optimal
 
 
