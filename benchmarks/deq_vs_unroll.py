@@ -49,7 +49,9 @@ def rss_mb():
 
 def grad_fn(model, feeder, method, t, solver):
     def loss(rule, p, q):
-        return ng.vvc_loss(model, feeder, rule, p, q, method=method, unroll_steps=t, solver=solver)
+        return ng.vvc_loss(
+            model, feeder, rule, p, q, gradient=method, unroll_steps=t, solver=solver
+        )
 
     return jax.jit(jax.value_and_grad(loss))
 
@@ -104,7 +106,7 @@ def main():
     train = d2.subset(slice(0, 80))
     for method, t in [("deq", None), *[("unroll", t) for t in TS]]:
         t0 = time.perf_counter()
-        trained, hist = ng.train_vvc(model, feeder, train, method=method, unroll_steps=t or 1,
+        trained, hist = ng.train_vvc(model, feeder, train, gradient=method, unroll_steps=t or 1,
                                      epochs=args.epochs, key=jax.random.PRNGKey(0), progress=False)  # fmt: skip
         final = float(ng.vvc_loss(model, feeder, trained, train.p, train.q))
         budget.append(dict(method=method, T=t, epochs=args.epochs, deq_loss=final,

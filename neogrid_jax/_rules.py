@@ -258,16 +258,17 @@ def _project_rule(rule: VoltVarRule, q_hat, row_sums, eps: float) -> VoltVarRule
     return VoltVarRule(v_ref, delta, sigma, q_bar)
 
 
-def check_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1, slack: float = 1e-9,
-               *, tol: float | None = None) -> dict:  # fmt: skip
+def check_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1, atol: float = 1e-9,
+               *, slack: float | None = None, tol: float | None = None) -> dict:  # fmt: skip
     """Which IEEE 1547 bounds and stability constraints a rule violates (by more than
-    `slack`, in the constraint's own unit; `tol` is its deprecated old name).
+    `atol`, in the constraint's own unit; `slack` and `tol` are its deprecated old names).
 
     **Returns:**
 
     A dict `name -> number of DERs violating it`; all zero for a feasible rule.
     """
-    tol = renamed(slack, tol, "check_rule(tol=...)", "check_rule(slack=...)", 1e-9)
+    atol = renamed(atol, slack, "check_rule(slack=...)", "check_rule(atol=...)", 1e-9)
+    tol = renamed(atol, tol, "check_rule(tol=...)", "check_rule(atol=...)", 1e-9)
     r = jax.tree.map(np.asarray, rule)
     qh = np.asarray(feeder.q_hat)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))

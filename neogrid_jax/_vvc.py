@@ -329,25 +329,26 @@ def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps:
     return one(p, q, load_scale)
 
 
-def _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver, scale=None):
-    if method == "deq":
+def _scenario_losses(model, feeder, rule, p, q, gradient, unroll_steps, solver, scale=None):
+    if gradient == "deq":
         v, _, _ = _equilibria(model, feeder, rule, p, q, solver, True, p.shape[0], scale)
-    elif method == "unroll":
+    elif gradient == "unroll":
         v = unrolled_loop(model, feeder, rule, p, q, unroll_steps, scale)
     else:
-        raise ValueError(f"`method` must be 'deq' or 'unroll', got {method!r}.")
+        raise ValueError(f"`gradient` must be 'deq' or 'unroll', got {gradient!r}.")
     return jnp.sum((v - 1.0) ** 2, axis=-1)
 
 
-def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver=None, mesh=None,
-             load_scale=None):  # fmt: skip
+def vvc_loss(model, feeder, rule, p, q, *, gradient="deq", unroll_steps=50, solver=None,
+             mesh=None, load_scale=None, method=None):  # fmt: skip
     """Mean over scenarios of `||v* - 1||^2` (the paper's DEQ loss).
 
     **Arguments:**
 
     - `model`, `feeder`, `rule`, `p`, `q`, `solver`: as in [`neogrid_jax.closed_loop`][].
-    - `method`: `"deq"` (equilibrium, implicit adjoint) or `"unroll"` (`unroll_steps`
-        closed-loop iterations from a flat start).
+    - `gradient`: how the loss is differentiated: `"deq"` (at the equilibrium, by the
+        implicit adjoint) or `"unroll"` (through `unroll_steps` closed-loop iterations
+        from a flat start). `method` is its deprecated old name.
     - `mesh`: a `jax.sharding.Mesh` whose devices share a `(B, N)` batch (default: every
         local device); per-device sums are all-reduced.
 
@@ -355,13 +356,14 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
 
     A scalar.
     """
+    gradient = renamed(gradient, method, "vvc_loss(method=...)", "vvc_loss(gradient=...)", "deq")
     exact = _is_exact(model)
     p, q = check_pq(p, q, feeder.n_bus)
     solver = CLOSED_LOOP_SOLVER if solver is None else solver
     scale = None if (load_scale is None or not exact) else jnp.asarray(load_scale, p.dtype)
     if p.ndim != 2:
         return jnp.mean(
-            _scenario_losses(model, feeder, rule, p, q, method, unroll_steps, solver, scale)
+            _scenario_losses(model, feeder, rule, p, q, gradient, unroll_steps, solver, scale)
         )  # fmt: skip
 
     # The model and feeder are replicated parameters with the rule (see `closed_loop`).
@@ -370,7 +372,7 @@ def vvc_loss(model, feeder, rule, p, q, *, method="deq", unroll_steps=50, solver
     def losses(params, pp, qq, ss=None):
         r, shared = params
         m, f = eqx.combine(shared, static)
-        return _scenario_losses(m, f, r, pp, qq, method, unroll_steps, solver, ss)
+        return _scenario_losses(m, f, r, pp, qq, gradient, unroll_steps, solver, ss)
 
     extra = () if scale is None else (scale,)
     return sharded_mean(losses, resolve_mesh(mesh), (rule, arrays), p, q, *extra)
@@ -408,16 +410,19 @@ def _scenarios(scenarios):
 
 
 def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1,
-                       slack: float = 1e-9, *, tol: float | None = None) -> dict[str, int]:  # fmt: skip
+                       atol: float = 1e-9, *, slack: float | None = None,
+                       tol: float | None = None) -> dict[str, int]:  # fmt: skip
     """How many DERs of `rule` sit on each kind of bound of the feasible set (within
-    `slack`; `tol` is its deprecated old name).
+    `atol`; `slack` and `tol` are its deprecated old names).
 
     **Returns:**
 
     A dict: `v_ref` (at 0.95 or 1.05), `delta` (at 0 or 0.03), `sigma` (at `delta + 0.02`
     or 0.18), `q_bar` (at 0 or `q_hat`), `stability` (on `q_bar = c_i (sigma - delta)`).
     """
-    tol = renamed(slack, tol, "active_constraints(tol=...)", "active_constraints(slack=...)",
+    atol = renamed(atol, slack, "active_constraints(slack=...)", "active_constraints(atol=...)",
+                   1e-9)  # fmt: skip
+    tol = renamed(atol, tol, "active_constraints(tol=...)", "active_constraints(atol=...)",
                   1e-9)  # fmt: skip
     r = jax.tree.map(np.asarray, rule)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))
@@ -439,10 +444,10 @@ def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0
 # the feeder shares: inside the step it added about a third to the step's compile time,
 # once per kind, for the same numbers (the trained rules are the same to the bit).
 @eqx.filter_jit
-def _train_step(model, feeder, rule, state, p, q, s, learning_rate, *, method, unroll_steps,
+def _train_step(model, feeder, rule, state, p, q, s, learning_rate, *, gradient, unroll_steps,
                 solver, mesh):  # fmt: skip
     def loss(r):
-        return vvc_loss(model, feeder, r, p, q, method=method, unroll_steps=unroll_steps,
+        return vvc_loss(model, feeder, r, p, q, gradient=gradient, unroll_steps=unroll_steps,
                         solver=solver, mesh=mesh, load_scale=s)  # fmt: skip
 
     value, grads = eqx.filter_value_and_grad(loss)(rule)
@@ -455,7 +460,7 @@ def train_vvc(
     feeder: AbstractFeeder,
     scenarios,
     *,
-    method: str = "deq",
+    gradient: str = "deq",
     unroll_steps: int = 50,
     epochs: int = 500,
     batch_size: int = 16,
@@ -466,13 +471,14 @@ def train_vvc(
     solver: AbstractFixedPointSolver | None = None,
     progress: bool | None = None,
     mesh: Mesh | None = None,
+    method: str | None = None,
 ):
     """Train volt-var rules (the paper's Algorithm 1), projected after every Adam step.
 
     Mini-batches of scenarios are solved to their closed-loop equilibria (vmapped), the loss
     is the mean `||v* - 1||^2`, and its gradient comes from the implicit adjoint
-    (`method="deq"`) or from backpropagation through `unroll_steps` closed-loop iterations
-    from a flat start (`method="unroll"`, the RNN-style baseline).
+    (`gradient="deq"`) or from backpropagation through `unroll_steps` closed-loop
+    iterations from a flat start (`gradient="unroll"`, the RNN-style baseline).
 
     **Arguments:**
 
@@ -481,7 +487,8 @@ def train_vvc(
     - `scenarios`: a [`neogrid_jax.Dataset`][], a `(p, q)` pair of `(B, N)` arrays, or a
         `(p, q, load_scale)` triple (`load_scale` `(B, L)`: a multiphase feeder's own
         loads scaled, for `model="ac"`; see [`neogrid_jax.closed_loop`][]).
-    - `method`, `unroll_steps`, `epochs`, `batch_size`, `learning_rate`: as in the paper.
+    - `gradient` (`"deq"` or `"unroll"`), `unroll_steps`, `epochs`, `batch_size`,
+        `learning_rate`: as in the paper.
     - `key`: shuffles the mini-batches (keyword-only).
     - `init`: the initial rule (default [`neogrid_jax.ieee1547_default`][]).
     - `eps`: stability margin of the projection.
@@ -489,6 +496,7 @@ def train_vvc(
     - `progress`: show a progress bar (default: only on a terminal).
     - `mesh`: a `jax.sharding.Mesh` whose devices share each mini-batch of scenarios
         (default: every local device); the rule is replicated, the loss all-reduced.
+    - `method`: the deprecated old name of `gradient`.
 
     **Returns:**
 
@@ -497,11 +505,13 @@ def train_vvc(
 
     **Raises:**
 
-    `ValueError` for an unknown `method`, non-positive sizes or learning rate, scenarios
+    `ValueError` for an unknown `gradient`, non-positive sizes or learning rate, scenarios
     of the wrong shape or with NaN, or a rule of another size.
     """
-    if method not in ("deq", "unroll"):
-        raise ValueError(f"`method` must be 'deq' or 'unroll', got {method!r}.")
+    gradient = renamed(gradient, method, "train_vvc(method=...)", "train_vvc(gradient=...)",
+                       "deq")  # fmt: skip
+    if gradient not in ("deq", "unroll"):
+        raise ValueError(f"`gradient` must be 'deq' or 'unroll', got {gradient!r}.")
     if epochs < 1 or batch_size < 1 or unroll_steps < 1:
         raise ValueError("`epochs`, `batch_size` and `unroll_steps` must be positive.")
     if not (learning_rate > 0):
@@ -515,11 +525,11 @@ def train_vvc(
     _check_rule_feeder(rule, feeder)
     state = optax.adam(learning_rate).init(rule)
     lr = jnp.asarray(learning_rate, dtype=rule.v_ref.dtype)
-    static = dict(method=method, unroll_steps=unroll_steps, solver=solver, mesh=mesh)
+    static = dict(gradient=gradient, unroll_steps=unroll_steps, solver=solver, mesh=mesh)
     n = p_all.shape[0]
     history = {"loss": [], "active_constraints": []}
     t0 = time.perf_counter()
-    bar = progress_bar(range(epochs), progress=progress, desc=f"train_vvc[{method}]")
+    bar = progress_bar(range(epochs), progress=progress, desc=f"train_vvc[{gradient}]")
     for _ in bar:
         key, sub = jax.random.split(key)
         perm = np.asarray(jax.random.permutation(sub, n))

@@ -106,5 +106,5 @@ def test_q_scale_errors_and_effect():
 def test_der_load_scale_and_var_ratio_errors():
     with pytest.raises(ValueError, match="feeder"):
         ng.der_load_scale("ieee33")
-    with pytest.raises(ValueError, match="var_ratio"):
-        ng.cigre_mv(var_ratio="large")
+    with pytest.raises(ValueError, match="var_per_load"):
+        ng.cigre_mv(var_per_load="large")

@@ -41,18 +41,24 @@ def test_power_flow_method_sweep_is_tree(feeder, scenario):
 
 
 def test_tolerance_and_slack_names(feeder, scenario):
+    """`tol` and then `slack` were the tolerance's names; `atol` is (slack is the bus)."""
     p, q = scenario
     rule = ng.ieee1547_default(feeder)
-    with _warns("check_rule(slack=...)"):
-        assert ng.check_rule(rule, feeder, tol=1e-9) == ng.check_rule(rule, feeder, slack=1e-9)
+    new = ng.check_rule(rule, feeder, atol=1e-9)
+    for old_name in ("tol", "slack"):
+        with _warns("check_rule(atol=...)"):
+            assert ng.check_rule(rule, feeder, **{old_name: 1e-9}) == new
+        with _warns("active_constraints(atol=...)"):
+            old = ng.active_constraints(rule, feeder, **{old_name: 1e-6})
+        assert old == ng.active_constraints(rule, feeder, atol=1e-6)
     with pytest.raises(ValueError, match="not both"):
         ng.check_rule(rule, feeder, tol=1e-9, slack=1e-3)
-    with _warns("active_constraints(slack=...)"):
-        old = ng.active_constraints(rule, feeder, tol=1e-6)
-    assert old == ng.active_constraints(rule, feeder, slack=1e-6)
+    with pytest.raises(ValueError, match="not both"):
+        ng.check_rule(rule, feeder, atol=1e-3, slack=1e-6)
     sol = ng.solve_vvo(ng.LinDistFlow(feeder), feeder, p[0], q[0])
-    with _warns("verify_vvo(slack=...)"):
-        ng.verify_vvo(ng.LinDistFlow(feeder), feeder, p[0], q[0], sol, tol=1e-6)
+    for old_name in ("tol", "slack"):
+        with _warns("verify_vvo(atol=...)"):
+            ng.verify_vvo(ng.LinDistFlow(feeder), feeder, p[0], q[0], sol, **{old_name: 1e-6})
     with _warns("ExactVVO(radius_tol=...)"):
         old = ng.ExactVVO(feeder, tol=1e-9)
     assert old.radius_tol == ng.ExactVVO(feeder, radius_tol=1e-9).radius_tol
@@ -143,3 +149,28 @@ def test_files_stamped_by_0_1_0_still_load(feeder, tmp_path):
     model = ng.fit_least_squares(old)
     ng.save_model(tmp_path / "ls.npz", model)
     assert ng.load_model(tmp_path / "ls.npz", full).feeder_hash == full.fingerprint()
+
+
+def test_one_meaning_per_word(feeder, scenario):
+    """The renames of issue 48: each old name still works, with a warning, and gives what
+    the new one gives (`var_ratio` of the load-scaled limits, `method` of the gradient and
+    of the exact VVO's linearisation, `throw` of the reference's agreement)."""
+    with _warns("cigre_lv(var_per_load=...)"):
+        old = ng.cigre_lv(var_ratio=2.0)
+    np.testing.assert_array_equal(old.q_hat, ng.cigre_lv(var_per_load=2.0).q_hat)
+    with _warns("cigre_mv(var_per_load=...)"):
+        ng.cigre_mv(var_ratio=2.0)
+    p, q = scenario
+    rule, model = ng.ieee1547_default(feeder), ng.LinDistFlow(feeder)
+    new = ng.vvc_loss(model, feeder, rule, p, q, gradient="unroll", unroll_steps=5)
+    with _warns("vvc_loss(gradient=...)"):
+        assert ng.vvc_loss(model, feeder, rule, p, q, method="unroll", unroll_steps=5) == new
+    with _warns("train_vvc(gradient=...)"), pytest.raises(ValueError, match="`gradient`"):
+        ng.train_vvc(model, feeder, (p, q), method="rnn", key=jax.random.PRNGKey(0))
+    with _warns("ExactVVO(linearisation=...)"):
+        exact = ng.ExactVVO(feeder, method="dense", max_steps=1)
+    with _warns("ExactVVO.solve(require_agreement=...)"):
+        kept = exact.solve(p[0], q[0], throw=False)
+    assert kept.status == "not_reproducible"
+    with pytest.raises(ValueError, match="not both"):
+        ng.solve_vvo_batch("ac", feeder, p[:1], q[:1], throw=False, require_agreement=False)

@@ -131,8 +131,8 @@ def test_load_scaled_limits_rejects_unloaded_der_bus():
     net = quiet_pandapower_network(pn.create_cigre_network_mv, with_der=False)
     with pytest.raises(ValueError, match="carry no load"):
         ng.load_scaled_limits(net, [2, 3], name="x")  # bus 2 has no load
-    with pytest.raises(ValueError, match="var_ratio"):
-        ng.load_scaled_limits(net, [3], var_ratio=0.0, name="x")
+    with pytest.raises(ValueError, match="var_per_load"):
+        ng.load_scaled_limits(net, [3], var_per_load=0.0, name="x")
 
 
 def test_stability_row_sums_match_dense():

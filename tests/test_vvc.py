@@ -149,7 +149,7 @@ def test_unrolled_gradient_approaches_deq(feeder, scenarios):
     rule = ng.ieee1547_default(feeder)
     p, q = scenarios.p[:4], scenarios.q[:4]
     g = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q))(rule)
-    gu = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, method="unroll",
+    gu = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, gradient="unroll",
                                         unroll_steps=300))(rule)  # fmt: skip
     a = jnp.concatenate(jax.tree.leaves(g))
     b = jnp.concatenate(jax.tree.leaves(gu))
@@ -249,8 +249,8 @@ def test_bad_inputs(feeder, scenarios):
                      progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="NaN"):
         ng.evaluate_vvc(feeder, {}, (nan_p, scenarios.q))
-    with pytest.raises(ValueError, match="method"):
-        ng.train_vvc("ac", feeder, scenarios, method="rnn", key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="`gradient`"):
+        ng.train_vvc("ac", feeder, scenarios, gradient="rnn", key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="learning_rate"):
         ng.train_vvc("ac", feeder, scenarios, learning_rate=-1.0, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="'ac'"):
@@ -364,7 +364,7 @@ def test_deq_gradient_memory_does_not_grow_with_the_solver_iterations(feeder, sc
 
     def temp_bytes(method, steps):
         solver = ng.Anderson(history=3, max_steps=steps, rtol=1e-10, atol=1e-12)
-        f = jax.jit(jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, method=method,
+        f = jax.jit(jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, gradient=method,
                                                    unroll_steps=steps, solver=solver)))  # fmt: skip
         return f.lower(rule).compile().memory_analysis().temp_size_in_bytes
 

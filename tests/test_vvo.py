@@ -427,7 +427,7 @@ def test_exact_reference_that_does_not_reproduce_raises_or_is_kept_and_counted(
     short = ng.ExactVVO(feeder, max_steps=1)  # one step from two starts: they disagree
     with pytest.raises(ng.VVOError, match="not reproducible"):
         short.solve(p, q)
-    kept = short.solve(p, q, throw=False)
+    kept = short.solve(p, q, require_agreement=False)
     assert kept.status == "not_reproducible" and not kept.converged
     assert kept.gap > 1e-6 * max(1.0, kept.objective)
     qn = q.copy()
@@ -441,7 +441,9 @@ def test_exact_reference_that_does_not_reproduce_raises_or_is_kept_and_counted(
     models = {"lin": ng.LinDistFlow(feeder)}
     with pytest.raises(ng.VVOError, match="Scenario 0: The exact-AC reference"):
         ng.evaluate_vvo(feeder, models, scenarios.p[:2], scenarios.q[:2])
-    _, details = ng.evaluate_vvo(feeder, models, scenarios.p[:2], scenarios.q[:2], throw=False)
+    _, details = ng.evaluate_vvo(
+        feeder, models, scenarios.p[:2], scenarios.q[:2], require_agreement=False
+    )
     ref = details["Exact AC (reference)"]
     assert ref["not_reproducible"] == 2 and ref["max_start_gap"] >= 0.0
 
@@ -635,7 +637,10 @@ def test_exact_reference_sparse_linearisation_is_the_jacobian(feeder, scenarios)
     from scipy.sparse.linalg import spsolve
 
     p, q = np.asarray(scenarios.p[2]), np.asarray(scenarios.q[2])
-    sparse, dense = ng.ExactVVO(feeder, method="sparse"), ng.ExactVVO(feeder, method="dense")
+    sparse, dense = (
+        ng.ExactVVO(feeder, linearisation="sparse"),
+        ng.ExactVVO(feeder, linearisation="dense"),
+    )
     der = np.asarray(feeder.der_buses)
     qg = np.random.default_rng(1).uniform(feeder.q_min, feeder.q_max)
     args = (jnp.asarray(qg), jnp.asarray(p), jnp.asarray(q), None)
@@ -650,8 +655,8 @@ def test_exact_reference_sparse_linearisation_is_the_jacobian(feeder, scenarios)
     a, b = sparse.solve(p, q), dense.solve(p, q)
     assert abs(a.objective - b.objective) <= 1e-9 * b.objective
     np.testing.assert_allclose(a.q_g, b.q_g, atol=1e-8)
-    with pytest.raises(ValueError, match="method"):
-        ng.ExactVVO(feeder, method="newton")
+    with pytest.raises(ValueError, match="`linearisation`"):
+        ng.ExactVVO(feeder, linearisation="newton")
 
 
 def test_every_vvo_method_shares_one_interface(feeder, scenarios, small_nn):

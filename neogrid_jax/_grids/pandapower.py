@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from .._checks import check_positive
+from .._errors import renamed
 from .._io import atomic_savez, atomic_write_bytes, atomic_write_text, read_npz
 from .._profiles import STEP_SECONDS, Profiles
 from .radial import IEEE33_Q_HAT, IEEE33_Q_MAX, IEEE33_Q_MIN, Feeder, _make_feeder, radial_parents
@@ -403,61 +404,76 @@ def der_load_scale(feeder: Feeder) -> np.ndarray:
 
 
 def load_scaled_limits(
-    net, der_buses: Sequence[int], *, var_ratio: float = VAR_PER_LOAD_MVA, name: str
+    net,
+    der_buses: Sequence[int],
+    *,
+    var_per_load: float = VAR_PER_LOAD_MVA,
+    name: str,
+    var_ratio: float | None = None,
 ) -> Feeder:
     """A feeder from pandapower with DER var limits proportional to each DER bus's load.
 
-    Per DER at a bus of nominal apparent load `|S|` (MVA): `q_hat = q_max = var_ratio |S|`
-    and `q_min = -q_hat / 6`, the IEEE 33 defaults' shape (-0.1 / +0.6 MVAr) and, with the
-    default `var_ratio = 0.6 / 0.142142 = 4.22` MVAr per MVA, their size on average.
+    Per DER at a bus of nominal apparent load `|S|` (MVA): `q_hat = q_max = var_per_load
+    |S|` and `q_min = -q_hat / 6`, the IEEE 33 defaults' shape (-0.1 / +0.6 MVAr) and, with
+    the default `var_per_load = 0.6 / 0.142142 = 4.22` MVAr per MVA, their size on average.
 
     **Arguments:**
 
     - `net`: a radial pandapower network (see [`neogrid_jax.from_pandapower`][]).
     - `der_buses`: pandapower bus indices of the DERs; each must carry a nonzero load.
-    - `var_ratio`: MVAr of var capacity per MVA of the bus's nominal load.
+    - `var_per_load`: MVAr of var capacity per MVA of the bus's nominal load.
     - `name`: the feeder's label.
+    - `var_ratio`: the deprecated old name of `var_per_load` (`var_ratio` is a rating's
+        var share, 0.44, everywhere else).
 
     **Returns:**
 
     A [`neogrid_jax.Feeder`][].
     """
-    return _load_scaled(_import_pandapower(net), der_buses, var_ratio, name)
+    var_per_load = renamed(var_per_load, var_ratio, "load_scaled_limits(var_ratio=...)",
+                           "load_scaled_limits(var_per_load=...)", VAR_PER_LOAD_MVA)  # fmt: skip
+    return _load_scaled(_import_pandapower(net), der_buses, var_per_load, name)
 
 
-def _load_scaled(imp: _PandapowerImport, der_buses, var_ratio: float, name: str) -> Feeder:
-    check_positive(var_ratio, "var_ratio")
+def _load_scaled(imp: _PandapowerImport, der_buses, var_per_load: float, name: str) -> Feeder:
+    check_positive(var_per_load, "var_per_load")
     der = np.asarray(_place_ders(imp, der_buses), dtype=np.int64)
     s = np.abs(imp.fields["p_nom"] + 1j * imp.fields["q_nom"])[der]
     if np.any(s == 0):
         bad = [imp.fields["bus_names"][i] for i in der[s == 0]]
         raise ValueError(f"`der_buses` {bad} carry no load; their var limits would be zero.")
-    q_hat = var_ratio * s
+    q_hat = var_per_load * s
     return _make_feeder(name=name, **imp.fields, der_buses=der, q_min=-q_hat / 6, q_max=q_hat,
                         q_hat=q_hat)  # fmt: skip
 
 
-def cigre_mv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
+def cigre_mv(*, var_per_load: float = VAR_PER_LOAD_MVA, var_ratio: float | None = None) -> Feeder:
     """The CIGRE MV benchmark feeder (pandapower `create_cigre_network_mv`, no DER).
 
     14 buses behind two 110/20 kV transformers, switches S1-S3 open as shipped (radial).
     DERs at the 11 customer load buses 3-11, 13, 14 (pandapower indices); buses 1 and
     12, whose 20 MW loads stand for the rest of the substation, carry none. Var limits
-    scale with each DER bus's load ([`neogrid_jax.load_scaled_limits`][]).
+    scale with each DER bus's load ([`neogrid_jax.load_scaled_limits`][]): `var_per_load`
+    MVAr per MVA of it (`var_ratio` is its deprecated old name).
     """
-    return _load_scaled(_packaged("cigre-mv"), CIGRE_MV_DER_BUSES, var_ratio, "cigre-mv")
+    var_per_load = renamed(var_per_load, var_ratio, "cigre_mv(var_ratio=...)",
+                           "cigre_mv(var_per_load=...)", VAR_PER_LOAD_MVA)  # fmt: skip
+    return _load_scaled(_packaged("cigre-mv"), CIGRE_MV_DER_BUSES, var_per_load, "cigre-mv")
 
 
-def cigre_lv(*, var_ratio: float = VAR_PER_LOAD_MVA) -> Feeder:
+def cigre_lv(*, var_per_load: float = VAR_PER_LOAD_MVA, var_ratio: float | None = None) -> Feeder:
     """The CIGRE LV benchmark network (pandapower `create_cigre_network_lv`).
 
     40 buses: residential, industrial and commercial 0.4 kV feeders behind three
     20/0.4 kV transformers. DERs at the 13 customer buses (pandapower indices 12, 16-19,
     22, 35-37, 40-43); the transformer busbars R1 and C1, whose loads aggregate other
     customers, carry none. Var limits scale with each DER bus's load
-    ([`neogrid_jax.load_scaled_limits`][]).
+    ([`neogrid_jax.load_scaled_limits`][]): `var_per_load` MVAr per MVA of it (`var_ratio`
+    is its deprecated old name).
     """
-    return _load_scaled(_packaged("cigre-lv"), CIGRE_LV_DER_BUSES, var_ratio, "cigre-lv")
+    var_per_load = renamed(var_per_load, var_ratio, "cigre_lv(var_ratio=...)",
+                           "cigre_lv(var_per_load=...)", VAR_PER_LOAD_MVA)  # fmt: skip
+    return _load_scaled(_packaged("cigre-lv"), CIGRE_LV_DER_BUSES, var_per_load, "cigre-lv")
 
 
 # Elements whose power pandapower adds to a bus's demand, with the sign of consumption.

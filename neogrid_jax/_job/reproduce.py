@@ -261,7 +261,7 @@ def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
                                   p, q, workers=run.settings["vvo_workers"],
                                   limits=simbench_run, progress=run.progress,
                                   load_scale=scale[0] if scale else None,
-                                  throw=False)  # fmt: skip
+                                  require_agreement=False)  # fmt: skip
     arrays = {}
     for i, dd in enumerate(details.values()):
         arrays[f"q_g_{i}"], arrays[f"v_{i}"] = np.asarray(dd["q_g"]), np.asarray(dd["v"])

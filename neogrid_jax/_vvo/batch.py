@@ -68,7 +68,8 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
                     cvxpy_solver: str = "HIGHS", time_limit: float | None = None,
                     mip_gap: float = 1e-7, q0=None, progress: bool | None = None,
                     solver: str | None = None, load_scale=None,
-                    throw: bool = True) -> list[VVOSolution]:  # fmt: skip
+                    require_agreement: bool = True,
+                    throw: bool | None = None) -> list[VVOSolution]:  # fmt: skip
     """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
 
     One problem is built per process and re-solved for every scenario.
@@ -87,9 +88,9 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own loads for the
         exact-AC reference (see [`neogrid_jax.exact_power_flow`][]); surrogates see `p`,
         `q` only.
-    - `throw`: for `"ac"`, raise if a scenario's two starts disagree (default); with
-        `False` keep the better one, its status "not_reproducible" (see
-        [`neogrid_jax.ExactVVO`][]).
+    - `require_agreement`: for `"ac"`, raise if a scenario's two starts disagree
+        (default); with `False` keep the better one, its status "not_reproducible" (see
+        [`neogrid_jax.ExactVVO`][]). `throw` is its deprecated old name.
 
     **Returns:**
 
@@ -98,11 +99,13 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     **Raises:**
 
     `ValueError` for scenarios of the wrong shape or a bad `workers`; `VVOError` (naming
-    the scenario) unless every solve is optimal (or, with `throw=False`, a
+    the scenario) unless every solve is optimal (or, with `require_agreement=False`, a
     non-reproducible reference) and verified.
     """
     cvxpy_solver = renamed(cvxpy_solver, solver, "solve_vvo_batch(solver=...)",
                            "solve_vvo_batch(cvxpy_solver=...)", "HIGHS")  # fmt: skip
+    require_agreement = renamed(require_agreement, throw, "solve_vvo_batch(throw=...)",
+                                "solve_vvo_batch(require_agreement=...)", True)  # fmt: skip
     p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
     if int(workers) != workers or workers < 1:
         raise ValueError(f"`workers` must be a positive integer, got {workers}.")
@@ -113,7 +116,7 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     if q0 is not None and not isinstance(model, str):
         raise ValueError("`q0`: starting setpoints are for the exact-AC reference ('ac'); a "
                          "surrogate's problem is solved to its optimum from any start.")  # fmt: skip
-    options = (dict(throw=bool(throw)) if isinstance(model, str)
+    options = (dict(require_agreement=bool(require_agreement)) if isinstance(model, str)
                else dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap))  # fmt: skip
     starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
     scales = ([None] * p.shape[0] if load_scale is None
@@ -152,7 +155,7 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
                         raise VVOError(f"Scenario {k}: {e}") from e
                     bar.update()
     bar.close()
-    allowed = ("optimal",) if throw else ("optimal", "not_reproducible")
+    allowed = ("optimal",) if require_agreement else ("optimal", "not_reproducible")
     for k, sol in enumerate(sols):
         if sol.status not in allowed:
             raise VVOError(f"Scenario {k} ended with status {sol.status!r}.")
@@ -164,7 +167,8 @@ AC_REFERENCE = "Exact AC (reference)"
 
 def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool = True,
                  workers: int = 1, limits: bool = False, progress: bool | None = None,
-                 load_scale=None, throw: bool = True) -> tuple[Table, dict]:  # fmt: skip
+                 load_scale=None, require_agreement: bool = True,
+                 throw: bool | None = None) -> tuple[Table, dict]:  # fmt: skip
     """Paper Table 2: exact AC voltages at each method's VVO setpoints.
 
     **Arguments:**
@@ -181,8 +185,9 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     - `progress`: show progress bars (default: only on a terminal).
     - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own loads, for every
         exact power flow here (see [`neogrid_jax.exact_power_flow`][]).
-    - `throw`: raise if the reference's two starts disagree in a scenario (default); with
-        `False` the better one is kept and counted in `not_reproducible`.
+    - `require_agreement`: raise if the reference's two starts disagree in a scenario
+        (default); with `False` the better one is kept and counted in `not_reproducible`.
+        `throw` is its deprecated old name.
 
     **Returns:**
 
@@ -190,7 +195,8 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     1 %, 3 %, 5 %, the limit columns, median and max solve time per scenario), and per
     label the setpoints `q_g`, exact voltages `v`, objectives, solve times, free
     binaries, `fallbacks` (MILPs answered by the plain interval-bound MILP) and, for the
-    reference, `not_reproducible` (scenarios whose two starts disagreed, `throw=False`)
+    reference, `not_reproducible` (scenarios whose two starts disagreed,
+    `require_agreement=False`)
     and `max_start_gap` (the largest absolute gap between two starts' objectives).
 
     **Raises:**
@@ -198,6 +204,8 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     `ValueError` for scenarios of the wrong shape; [`neogrid_jax.VVOError`][] (a
     [`neogrid_jax.SolveError`][]) if a solve or a power flow at its setpoints fails.
     """
+    require_agreement = renamed(require_agreement, throw, "evaluate_vvo(throw=...)",
+                                "evaluate_vvo(require_agreement=...)", True)  # fmt: skip
     p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
     der = np.asarray(feeder.der_buses)
     scale = {} if load_scale is None else {"load_scale": jnp.asarray(load_scale)}
@@ -207,7 +215,8 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     for label, model in runs:
         sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
                                q0=q0 if isinstance(model, str) else None,
-                               load_scale=load_scale, throw=throw)  # fmt: skip
+                               load_scale=load_scale,
+                               require_agreement=require_agreement)  # fmt: skip
         qg = np.stack([s.q_g for s in sols])
         qn = q.copy()
         qn[:, der] -= qg

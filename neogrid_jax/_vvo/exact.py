@@ -93,28 +93,32 @@ class ExactVVO(AbstractVVO):
 
     - `feeder`: the feeder (DER buses, var limits).
     - `max_steps`: LP steps per run; `radius_tol`: the final trust-region radius (MVAr).
-    - `method`: how each step linearises the power flow: `"dense"` (the Jacobian of the
+    - `linearisation`: how each step linearises the power flow: `"dense"` (the Jacobian of the
         differentiable power flow, one adjoint solve per bus), `"sparse"` (the power flow
         equations linearised at the current solution, as sparse LP rows: radial feeders)
         or `"auto"` (sparse for radial feeders of more than 128 buses). Both give the
         same LP.
-    - `tol`: the deprecated old name of `radius_tol`.
+    - `tol`: the deprecated old name of `radius_tol`; `method` of `linearisation`.
     """
 
     def __init__(self, feeder: AbstractFeeder, *, max_steps: int = 200, radius_tol: float = 1e-10,
-                 method: str = "auto", tol: float | None = None):  # fmt: skip
+                 linearisation: str = "auto", tol: float | None = None,
+                 method: str | None = None):  # fmt: skip
         der = jnp.asarray(feeder.der_buses)
         radius_tol = renamed(radius_tol, tol, "ExactVVO(tol=...)", "ExactVVO(radius_tol=...)",
                              1e-10)  # fmt: skip
+        method = renamed(linearisation, method, "ExactVVO(method=...)",
+                         "ExactVVO(linearisation=...)", "auto")  # fmt: skip
         if method not in METHODS:
-            raise ValueError(f"`method` must be one of {', '.join(METHODS)}; got {method!r}.")
+            raise ValueError(f"`linearisation` must be one of {', '.join(METHODS)}; got "
+                             f"{method!r}.")  # fmt: skip
         self.feeder, self.max_steps, self.radius_tol = feeder, int(max_steps), float(radius_tol)
         self.lo, self.hi = var_limits(feeder)
         self._linear = None
         if method != "dense" and (method == "sparse" or feeder.n_bus > DENSE_MAX_BUSES):
             self._linear = sparse_linearisation(feeder)
             if self._linear is None and method == "sparse":
-                raise ValueError(f"`method='sparse'` needs a radial feeder; got "
+                raise ValueError(f"`linearisation='sparse'` needs a radial feeder; got "
                                  f"{type(feeder).__name__}.")  # fmt: skip
 
         def solution(qg, p, q, scale):
@@ -214,25 +218,31 @@ class ExactVVO(AbstractVVO):
                 break
         return qg, f, v
 
-    def solve(self, p, q, *, q0=None, load_scale=None, throw: bool = True) -> VVOSolution:
+    def solve(self, p, q, *, q0=None, load_scale=None, require_agreement: bool = True,
+              throw: bool | None = None) -> VVOSolution:  # fmt: skip
         """The exact-AC optimum for one scenario (net loads `(N,)`), from `q0` (default 0);
         `load_scale` scales a multiphase feeder's own loads (see
         [`neogrid_jax.exact_power_flow`][]).
 
-        With `throw=False` two runs that disagree do not raise: the better one is returned
-        with `status` "not_reproducible" (a local optimum, not a proven reference).
+        With `require_agreement=False` two runs that disagree do not raise: the better one
+        is returned with `status` "not_reproducible" (a local optimum, not a proven
+        reference). `throw` is its deprecated old name (`throw` means a failed solve
+        everywhere else).
 
         **Returns:**
 
         A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage; `status`
         is "optimal" and `gap` the difference of the two runs' objectives (at most 1e-6
-        relative), or "not_reproducible" (only with `throw=False`) with the larger gap.
+        relative), or "not_reproducible" (only with `require_agreement=False`) with the
+        larger gap.
 
         **Raises:**
 
         [`neogrid_jax.VVOError`][] if a power flow or step LP fails, or (with
-        `throw=True`) the two runs disagree.
+        `require_agreement=True`) the two runs disagree.
         """
+        require_agreement = renamed(require_agreement, throw, "ExactVVO.solve(throw=...)",
+                                    "ExactVVO.solve(require_agreement=...)", True)  # fmt: skip
         p, q = check_inputs(None, self.feeder, p, q)
         t0 = time.perf_counter()
         pj, qj = jnp.asarray(p), jnp.asarray(q)
@@ -242,10 +252,10 @@ class ExactVVO(AbstractVVO):
         mid = 0.5 * (self.lo + self.hi)
         qg2, f2, v2 = self._run(mid - 0.25 * (qg - mid), pj, qj, sj)
         agree = abs(f2 - f) <= REFERENCE_RTOL * max(1.0, f)
-        if not agree and throw:
+        if not agree and require_agreement:
             raise VVOError(
                 f"The exact-AC reference is not reproducible: two starts found {f:.9f} and "
-                f"{f2:.9f} (more than {REFERENCE_RTOL:g} relative apart); `throw=False` "
+                f"{f2:.9f} (more than {REFERENCE_RTOL:g} relative apart); `require_agreement=False` "
                 "keeps the better one."
             )
         if f2 < f:

@@ -130,16 +130,18 @@ def check_inputs(model, feeder: AbstractFeeder, p, q):
 
 
 def verify_vvo(model, feeder: AbstractFeeder, p, q, sol: VVOSolution,
-               slack: float = VERIFY_TOL, *, tol: float | None = None) -> None:  # fmt: skip
+               atol: float = VERIFY_TOL, *, slack: float | None = None,
+               tol: float | None = None) -> None:  # fmt: skip
     """Re-evaluate the surrogate at `sol.q_g`; raise `VVOError` unless it matches.
 
     Checks the var limits, that the optimiser's voltages equal the model's at `q_g` (to
-    `slack` p.u.), and that the reported objective equals `sum |v - 1|` of the model's
-    voltages to `slack` per bus (`N slack` in all: each of the N absolute-value terms may
-    sit within the solver's feasibility tolerance). `tol` is the deprecated old name of
-    `slack`.
+    `atol` p.u.), and that the reported objective equals `sum |v - 1|` of the model's
+    voltages to `atol` per bus (`N atol` in all: each of the N absolute-value terms may
+    sit within the solver's feasibility tolerance). `slack` and `tol` are deprecated old
+    names of `atol`.
     """
-    tol = renamed(slack, tol, "verify_vvo(tol=...)", "verify_vvo(slack=...)", VERIFY_TOL)
+    atol = renamed(atol, slack, "verify_vvo(slack=...)", "verify_vvo(atol=...)", VERIFY_TOL)
+    tol = renamed(atol, tol, "verify_vvo(tol=...)", "verify_vvo(atol=...)", VERIFY_TOL)
     der = np.asarray(feeder.der_buses)
     lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
     if np.any(sol.q_g < lo - tol) or np.any(sol.q_g > hi + tol):
