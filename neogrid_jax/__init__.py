@@ -4,6 +4,7 @@ import importlib.metadata
 
 from ._data import (
     Dataset as Dataset,
+    Scenarios as Scenarios,
     load_dataset as load_dataset,
     make_dataset as make_dataset,
     multiphase_dataset as multiphase_dataset,

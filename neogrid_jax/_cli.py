@@ -124,7 +124,7 @@ def _cmd_reproduce(args) -> int:
     try:
         run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
                       progress=False if args.no_progress else None,
-                      profiles=args.profiles, scenarios=args.scenarios)  # fmt: skip
+                      profiles=args.profiles, source=args.scenarios)  # fmt: skip
     except (ValueError, ImportError, OutputError, SolveError) as e:
         print(f"neogrid: {e}", file=sys.stderr)
         return 2

@@ -24,6 +24,45 @@ from ._sharding import gather
 FORMAT_VERSION = 1
 
 
+class Scenarios(eqx.Module):
+    """Scenarios of net loads: the one form the VVC functions take.
+
+    **Fields:**
+
+    - `p`, `q`: net loads (MW / MVAr, consumption positive), `(B, N)`.
+    - `load_scale`: `(B, L)` multipliers of a multiphase feeder's own load elements, for
+        the exact power flow (see [`neogrid_jax.exact_power_flow`][]); `None` elsewhere.
+
+    [`Scenarios.of`][neogrid_jax.Scenarios.of] makes one from the other forms the
+    functions accept as well: a [`neogrid_jax.Dataset`][] (its `p`, `q`), a `(p, q)` pair,
+    a `(p, q, load_scale)` triple, or a [`neogrid_jax.Profiles`][] (its rows).
+    """
+
+    p: Float[Array, "batch n"]
+    q: Float[Array, "batch n"]
+    load_scale: Float[Array, "batch l"] | None = None
+
+    @classmethod
+    def of(cls, scenarios) -> Scenarios:
+        """`scenarios` as `Scenarios`: itself, a `Dataset`'s or `Profiles`' loads, or a
+        `(p, q)` pair or `(p, q, load_scale)` triple; `ValueError` naming `scenarios` for
+        anything else."""
+        if isinstance(scenarios, Scenarios):
+            return scenarios
+        if isinstance(scenarios, Dataset):
+            return cls(scenarios.p, scenarios.q)
+        if isinstance(scenarios, Profiles):
+            return cls(scenarios.p, scenarios.q, scenarios.load_scale)
+        try:
+            p, q, *rest = scenarios
+        except (TypeError, ValueError):
+            rest = [None, None]
+        if len(rest) > 1:
+            raise ValueError("`scenarios` must be a Scenarios, a Dataset, a Profiles, a (p, q) "
+                             "pair or a (p, q, load_scale) triple.")  # fmt: skip
+        return cls(p, q, rest[0] if rest else None)
+
+
 class Dataset(eqx.Module):
     """Scenarios of net loads with their exact AC power-flow voltages.
 

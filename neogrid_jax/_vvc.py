@@ -19,7 +19,7 @@ from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._checks import check_pq, check_tol
-from ._data import Dataset
+from ._data import Scenarios
 from ._errors import SolveError, deprecated, renamed
 from ._fixed_point import (
     RESULTS,
@@ -379,22 +379,10 @@ def vvc_loss(model, feeder, rule, p, q, *, gradient="deq", unroll_steps=50, solv
 
 
 def _scenarios(scenarios):
-    """`(p, q, load_scale)` of a Dataset, a `(p, q)` pair or a `(p, q, load_scale)` triple
+    """`(p, q, load_scale)` of anything [`neogrid_jax.Scenarios.of`][] takes, checked
     (`load_scale` `None` unless given)."""
-    scale = None
-    if isinstance(scenarios, Dataset):
-        p, q = scenarios.p, scenarios.q
-    else:
-        try:
-            p, q, *rest = scenarios
-        except (TypeError, ValueError) as e:
-            raise ValueError("`scenarios` must be a Dataset, a (p, q) pair or a "
-                             "(p, q, load_scale) triple.") from e  # fmt: skip
-        if len(rest) > 1:
-            raise ValueError("`scenarios` must be a Dataset, a (p, q) pair or a "
-                             "(p, q, load_scale) triple.")  # fmt: skip
-        scale = rest[0] if rest else None
-    p, q = jnp.asarray(p), jnp.asarray(q)
+    s = Scenarios.of(scenarios)
+    p, q, scale = jnp.asarray(s.p), jnp.asarray(s.q), s.load_scale
     if p.ndim != 2 or p.shape != q.shape or p.shape[0] == 0:
         raise ValueError(
             f"`scenarios` must hold (B, N) arrays with B >= 1; got {p.shape}, {q.shape}."
@@ -482,11 +470,13 @@ def train_vvc(
 
     **Arguments:**
 
-    - `model`: the surrogate `f` (or `"ac"` for the exact power flow).
+    - `model`: the surrogate `f`, or the exact power flow ([`neogrid_jax.ExactPowerFlow`][],
+        or `"ac"` for short).
     - `feeder`: the feeder.
-    - `scenarios`: a [`neogrid_jax.Dataset`][], a `(p, q)` pair of `(B, N)` arrays, or a
-        `(p, q, load_scale)` triple (`load_scale` `(B, L)`: a multiphase feeder's own
-        loads scaled, for `model="ac"`; see [`neogrid_jax.closed_loop`][]).
+    - `scenarios`: the training scenarios, [`neogrid_jax.Scenarios`][] or any form
+        [`neogrid_jax.Scenarios.of`][] takes (a `Dataset`, `(p, q)`, `(p, q, load_scale)`;
+        `load_scale` `(B, L)`: a multiphase feeder's own loads scaled, for `model="ac"`;
+        see [`neogrid_jax.closed_loop`][]).
     - `gradient` (`"deq"` or `"unroll"`), `unroll_steps`, `epochs`, `batch_size`,
         `learning_rate`: as in the paper.
     - `key`: shuffles the mini-batches (keyword-only).
@@ -560,9 +550,9 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
     - `feeder`: the feeder.
     - `rules`: label -> [`neogrid_jax.VoltVarRule`][] (each must satisfy the IEEE bounds
         and the stability constraint: pass rules through `project_rule`).
-    - `scenarios`: a [`neogrid_jax.Dataset`][], `(p, q)` or `(p, q, load_scale)` of the
-        test scenarios (see `train_vvc`), or [`neogrid_jax.Profiles`][] (a factored
-        year's rows are then built one `window` at a time).
+    - `scenarios`: the test scenarios, [`neogrid_jax.Scenarios`][] or any form
+        [`neogrid_jax.Scenarios.of`][] takes; a [`neogrid_jax.Profiles`][] of a factored
+        year has its rows built one `window` at a time.
     - `eps`: the stability margin the rules must meet.
     - `limits`: add max v and the shares of entries above 1.03 / 1.05 and below 0.97 /
         0.95 p.u. to the table.
@@ -664,7 +654,7 @@ def _count(scenarios) -> int:
     if isinstance(scenarios, Profiles):
         return len(scenarios)
     try:
-        shape = np.shape(scenarios.p if isinstance(scenarios, Dataset) else scenarios[0])
+        shape = np.shape(Scenarios.of(scenarios).p)
     except (TypeError, IndexError, KeyError, ValueError):
         shape = ()
     if len(shape) != 2 or shape[0] == 0:
@@ -679,9 +669,9 @@ def _rows(scenarios, start: int, stop: int):
         rows = scenarios.window(start, stop)  # a factored year builds only these rows
         out = (rows.p, rows.q)
         return out if rows.load_scale is None else (*out, rows.load_scale)
-    if isinstance(scenarios, Dataset):
-        return scenarios.p[start:stop], scenarios.q[start:stop]
-    return tuple(a[start:stop] for a in scenarios)
+    s = Scenarios.of(scenarios)
+    out = (s.p[start:stop], s.q[start:stop])
+    return out if s.load_scale is None else (*out, s.load_scale[start:stop])
 
 
 @functools.cache

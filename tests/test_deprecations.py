@@ -174,3 +174,9 @@ def test_one_meaning_per_word(feeder, scenario):
     assert kept.status == "not_reproducible"
     with pytest.raises(ValueError, match="not both"):
         ng.solve_vvo_batch("ac", feeder, p[:1], q[:1], throw=False, require_agreement=False)
+
+
+def test_grid_source_was_scenarios(tmp_path):
+    with _warns("grid_by_name(source=...)"):
+        old = ng.grid_by_name("ieee13", scenarios="random")
+    assert old.recipe == ng.grid_by_name("ieee13", source="random").recipe == "multiphase"

@@ -426,8 +426,8 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     assert abs(none["mean |v-1| (%)"] - mean(held.v)) < 1e-9
     assert abs(mean(flat.v) - mean(held.v)) > 1e-4  # the models matter at these scalings
     with pytest.raises(ValueError, match="no yearly or daily load shape"):
-        ng.grid_by_name("ieee13", scenarios="year")
-    assert ng.grid_by_name(f"opendss:{master}", scenarios="random").recipe == "multiphase"
+        ng.grid_by_name("ieee13", source="year")
+    assert ng.grid_by_name(f"opendss:{master}", source="random").recipe == "multiphase"
 
 
 def _fake_stages(monkeypatch, content):
@@ -450,7 +450,7 @@ def _fake_stages(monkeypatch, content):
 
         return compute, load
 
-    scenarios = rp.Scenarios(None, None, None, None, None, "")  # the job drops train1
+    scenarios = rp.StageData(None, None, None, None, None, "")  # the job drops train1
     for name, (compute, load) in {
         ("_data_paper", "_load_paper"): stage("data", scenarios),
         ("_data_simbench", "_load_simbench"): stage("data", scenarios),

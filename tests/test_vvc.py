@@ -445,3 +445,22 @@ def test_closed_loop_in_float32_says_so_up_front():
                          timeout=300, env=env)  # fmt: skip
     assert "REFUSED `solver.rtol`=1e-10 cannot be met in float32" in out.stdout, out.stderr[-2000:]
     assert "jax_enable_x64" in out.stdout
+
+
+def test_scenarios_is_the_one_form(feeder, scenarios):
+    """Every form the VVC functions take becomes one `Scenarios` with the same loads, and
+    `evaluate_vvc` gives the same table from each (fails where a form is read otherwise)."""
+    p, q = scenarios.p[:3], scenarios.q[:3]
+    forms = [scenarios, (scenarios.p, scenarios.q), ng.Scenarios(scenarios.p, scenarios.q)]
+    for form in forms:
+        s = ng.Scenarios.of(form)
+        np.testing.assert_array_equal(np.asarray(s.p), np.asarray(scenarios.p))
+        assert s.load_scale is None
+    scale = jnp.ones((3, 2))
+    assert ng.Scenarios.of((p, q, scale)).load_scale is scale
+    rules = {"default": ng.ieee1547_default(feeder)}
+    tables = [ng.evaluate_vvc(feeder, rules, form)[0].as_dict() for form in
+              ((p, q), ng.Scenarios(p, q))]  # fmt: skip
+    assert tables[0] == tables[1]
+    with pytest.raises(ValueError, match="`scenarios` must be"):
+        ng.Scenarios.of((p, q, scale, scale))

@@ -679,3 +679,14 @@ def test_every_vvo_method_shares_one_interface(feeder, scenarios, small_nn):
         ng.solve_vvo_batch(small_nn, feeder, p, q, q0=np.zeros((2, feeder.n_der)))
     with pytest.raises(ValueError, match="`model`"):
         ng.vvo_method("exact", feeder)
+
+
+def test_the_exact_power_flow_is_a_model_like_the_surrogates(feeder, scenarios):
+    """`ng.ExactPowerFlow(feeder)` is the exact model everywhere `"ac"` is its short name:
+    the batch gives the same optimum from either (fails where the object is taken for a
+    surrogate)."""
+    p, q = np.asarray(scenarios.p[:1]), np.asarray(scenarios.q[:1])
+    assert type(ng.vvo_method(ng.ExactPowerFlow(feeder), feeder)) is ng.ExactVVO
+    a = ng.solve_vvo_batch(ng.ExactPowerFlow(feeder), feeder, p, q, progress=False)
+    b = ng.solve_vvo_batch("ac", feeder, p, q, progress=False)
+    np.testing.assert_array_equal(a[0].q_g, b[0].q_g)

@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .._errors import renamed
 from .._profiles import Profiles
 from .base import AbstractFeeder
 from .multiphase import MultiphaseFeeder
@@ -125,7 +126,7 @@ def known_names() -> str:
 
 
 def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
-                 scenarios: str | None = None) -> Grid:  # fmt: skip
+                 source: str | None = None, scenarios: str | None = None) -> Grid:  # fmt: skip
     """The [`Grid`][] of a name or prefix (see the module's table).
 
     **Arguments:**
@@ -134,15 +135,16 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
     - `profiles`: with `pandapower:PATH`, a profile table (CSV or Parquet, see
         [`neogrid_jax.profiles_from_pandapower`][]) of the network's elements: the grid
         then runs on its year, as a SimBench grid does.
-    - `scenarios`: for an OpenDSS circuit, `"year"` (its own load shapes, see
+    - `source`: where an OpenDSS circuit's scenarios come from: `"year"` (its own load shapes, see
         [`neogrid_jax.profiles_from_opendss`][]) or `"random"` (per-port random
         snapshots); default: the year where the circuit has load shapes (the packaged
-        IEEE 123 does), else random.
+        IEEE 123 does), else random. `scenarios` is its deprecated old name (a
+        `Scenarios` is net loads everywhere else).
 
     **Raises:**
 
     `ValueError` naming the known grids for an unknown `name`, for `profiles` with any
-    other grid, `scenarios` with a grid that is not an OpenDSS circuit or `"year"` for a
+    other grid, `source` with a grid that is not an OpenDSS circuit or `"year"` for a
     circuit without load shapes, or for what the network's or the table's reader refuses.
     """
     if not isinstance(name, str):
@@ -150,10 +152,11 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
     if profiles is not None and not name.startswith(PANDAPOWER_PREFIX):
         raise ValueError(f"`profiles` goes with a {PANDAPOWER_PREFIX}PATH network, not {name!r} "
                          f"({SIMBENCH_PREFIX}CODE brings its own year).")  # fmt: skip
-    if scenarios not in (None, "year", "random"):
-        raise ValueError(f"`scenarios` must be 'year' or 'random', got {scenarios!r}.")
-    if scenarios is not None and not (name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX)):
-        raise ValueError(f"`scenarios` chooses an OpenDSS circuit's recipe; {name!r} is not one.")
+    source = renamed(source, scenarios, "grid_by_name(scenarios=...)", "grid_by_name(source=...)")
+    if source not in (None, "year", "random"):
+        raise ValueError(f"`source` must be 'year' or 'random', got {source!r}.")
+    if source is not None and not (name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX)):
+        raise ValueError(f"`source` chooses an OpenDSS circuit's recipe; {name!r} is not one.")
     if name.startswith(PANDAPOWER_PREFIX):
         return _pandapower_grid(name, profiles)
     if name.startswith(SIMBENCH_PREFIX):
@@ -164,7 +167,7 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
                 + _idle_note(simbench_idle_sgens(code)))  # fmt: skip
         return Grid(name, feeder, desc, profiles=profiles, recipe="year")
     if name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX):
-        return _opendss_grid(name, scenarios)
+        return _opendss_grid(name, source)
     if name not in FEEDERS:
         raise ValueError(f"Unknown feeder {name!r}; known feeders: {known_names()}.")
     return FEEDERS[name].grid(name)
@@ -181,12 +184,12 @@ def _idle_note(idle: list[int]) -> str:
     )
 
 
-def _opendss_grid(name: str, scenarios: str | None) -> Grid:
+def _opendss_grid(name: str, source: str | None) -> Grid:
     path = circuit_path(name) if name in MULTIPHASE_NAMES else name[len(OPENDSS_PREFIX) :]
     feeder = from_opendss(path, name=name) if name in MULTIPHASE_NAMES else from_opendss(path)
     desc = multiphase_description(feeder)
-    if scenarios == "random" or (
-        scenarios is None
+    if source == "random" or (
+        source is None
         and not (
             name in CIRCUIT_YEARS or (name.startswith(OPENDSS_PREFIX) and circuit_has_year(path))
         )
@@ -229,4 +232,4 @@ def feeder_by_name(name: str) -> AbstractFeeder:
     `ValueError` naming the known feeders for an unknown `name`.
     """
     opendss = name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX)
-    return grid_by_name(name, scenarios="random" if opendss else None).feeder
+    return grid_by_name(name, source="random" if opendss else None).feeder

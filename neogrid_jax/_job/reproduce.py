@@ -74,7 +74,7 @@ class Run:
 
 
 @dataclasses.dataclass(frozen=True)
-class Scenarios:
+class StageData:
     """What the data stage hands on: surrogate data, and the VVO and VVC scenarios.
 
     `vvc_test_steps` (SimBench) are the held-out rows' time steps; `profile_vvo` and
@@ -95,7 +95,7 @@ class Scenarios:
 # ---- stage: data ---------------------------------------------------------------------------
 
 
-def _data_paper(run: Run) -> tuple[dict, Scenarios]:
+def _data_paper(run: Run) -> tuple[dict, StageData]:
     # The feeder kind's own recipe (`scenario_dataset`): the paper's for a radial feeder,
     # per-port load variation and PV for a multiphase one; exact voltages either way.
     s, feeder = run.settings, run.feeder
@@ -111,17 +111,17 @@ def _data_paper(run: Run) -> tuple[dict, Scenarios]:
     return rec, _paper_scenarios(run, d1, d2)
 
 
-def _paper_scenarios(run: Run, d1: Dataset, d2: Dataset) -> Scenarios:
+def _paper_scenarios(run: Run, d1: Dataset, d2: Dataset) -> StageData:
     train1, test1 = d1.split(int(round(0.8 * len(d1))))
     train2, test2 = d2.split(80)
     if run.settings["quick"]:
         test2 = test2.subset(slice(0, run.settings["vvo_scenarios"]))
     pq = (np.asarray(test2.p), np.asarray(test2.q))
     note = f"{len(test2)} test scenarios of dataset 2 (samples 80..{79 + len(test2)})"
-    return Scenarios(train1, test1, pq, (np.asarray(train2.p), np.asarray(train2.q)), pq, note)
+    return StageData(train1, test1, pq, (np.asarray(train2.p), np.asarray(train2.q)), pq, note)
 
 
-def _load_paper(run: Run, record: dict) -> Scenarios:
+def _load_paper(run: Run, record: dict) -> StageData:
     feeder = run.feeder
     return _paper_scenarios(run, load_dataset(run.out / "dataset1.npz", feeder),
                             load_dataset(run.out / "dataset2.npz", feeder))  # fmt: skip
@@ -164,7 +164,7 @@ def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.
     )  # fmt: skip
 
 
-def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) -> Scenarios:
+def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) -> StageData:
     year = run.target.profiles
 
     def pq(idx):  # (p, q), and each element's load multiplier where the year has them
@@ -180,12 +180,12 @@ def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) ->
     # The held-out year stays factored where the year is (one whole grid's is 766 MB dense);
     # Table 3 builds it a window at a time.
     test = year.subset(sel["vvc_test"]) if year.factors is not None else pq(sel["vvc_test"])
-    return Scenarios(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), test,
+    return StageData(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), test,
                      note, hot, int(np.searchsorted(sel["vvc_test"], sel["vvo"][hot])),
                      sel["vvc_test"])  # fmt: skip
 
 
-def _data_simbench(run: Run) -> tuple[dict, Scenarios]:
+def _data_simbench(run: Run) -> tuple[dict, StageData]:
     s, feeder, year = run.settings, run.feeder, run.target.profiles
     train, test = year.split_weeks(s["hold_out_every"], s["hold_out_offset"])
     sel = _select_simbench(run, train, test)
@@ -202,7 +202,7 @@ def _data_simbench(run: Run) -> tuple[dict, Scenarios]:
     return rec, _simbench_scenarios(run, sel, d1, t1)
 
 
-def _load_simbench(run: Run, record: dict) -> Scenarios:
+def _load_simbench(run: Run, record: dict) -> StageData:
     _, sel = read_npz(run.out / "selection.npz", "selection")
     return _simbench_scenarios(run, sel, load_dataset(run.out / "dataset1.npz", run.feeder),
                                load_dataset(run.out / "test1.npz", run.feeder))  # fmt: skip
@@ -211,7 +211,7 @@ def _load_simbench(run: Run, record: dict) -> Scenarios:
 # ---- stage: surrogates (Table 1) ---------------------------------------------------------
 
 
-def _surrogates(run: Run, sc: Scenarios) -> tuple[dict, dict]:
+def _surrogates(run: Run, sc: StageData) -> tuple[dict, dict]:
     s = run.settings
     models = {run.target.linear_label: linear_model(run.feeder), LS: fit_least_squares(sc.train1)}
     hist, tree_hist = [], []
@@ -252,7 +252,7 @@ def _load_surrogates(run: Run, record: dict) -> dict:
 # ---- stage: VVO (Table 2) ----------------------------------------------------------------
 
 
-def _vvo(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
+def _vvo(run: Run, sc: StageData, models: dict) -> tuple[dict, dict]:
     simbench_run = run.target.profiles is not None
     lin = run.target.linear_label
     p, q, *scale = sc.vvo
@@ -288,7 +288,7 @@ def _load_vvo(run: Run, record: dict) -> dict:
 # ---- stage: VVC (Table 3) ----------------------------------------------------------------
 
 
-def _vvc_rules(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict, dict]:
+def _vvc_rules(run: Run, sc: StageData, models: dict) -> tuple[dict, dict, dict]:
     s = run.settings
     lin = run.target.linear_label
     rule_models = {NN: models[NN], NN_DENSE: models[NN_DENSE], LS: models[LS], lin: models[lin],
@@ -305,7 +305,7 @@ def _vvc_rules(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict, dict]
     return rules, histories, seconds
 
 
-def _vvc(run: Run, sc: Scenarios, models: dict) -> tuple[dict, dict]:
+def _vvc(run: Run, sc: StageData, models: dict) -> tuple[dict, dict]:
     eps, simbench_run = run.settings["vvc_eps"], run.target.profiles is not None
     rules, histories, seconds = _vvc_rules(run, sc, models)
     stats = {label: dict(spectral_radius=float(spectral_radius(r, run.feeder)),
@@ -367,7 +367,7 @@ def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
 def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, seed: int = 0,
                   quick: bool = False, force: bool = False, progress: bool | None = None,
                   log: Callable[[str], None] = print, profiles=None,
-                  scenarios: str | None = None) -> dict:  # fmt: skip
+                  source: str | None = None) -> dict:  # fmt: skip
     """Run the whole pipeline; returns the `results.json` content.
 
     **Arguments:**
@@ -381,7 +381,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     - `progress`: progress bars (default: only on a terminal).
     - `log`: where the one line per stage (and the summary) goes.
     - `profiles`: a profile table (CSV or Parquet) for a `pandapower:PATH` network.
-    - `scenarios`: an OpenDSS circuit's recipe: `"year"` (its own load shapes; the
+    - `source`: an OpenDSS circuit's recipe: `"year"` (its own load shapes; the
         default where it has them) or `"random"` (per-port random snapshots).
 
     **Raises:**
@@ -389,7 +389,7 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     `ValueError` for an unknown feeder; [`OutputError`][] if `out` is not writable.
     """
     t_start = time.perf_counter()
-    target = resolve_target(feeder_name, profiles, scenarios)
+    target = resolve_target(feeder_name, profiles, source)
     out = prepare_output(out)
     settings = settings_for(feeder_name, seed, quick, target.recipe)
     run = Run(target, settings, out, progress)

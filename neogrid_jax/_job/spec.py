@@ -70,16 +70,16 @@ def file_key(label: str) -> str:
     return {NN: "tree", NN_DENSE: "nn", LS: "ls", AC_REFERENCE: "ac"}.get(label, "lin")
 
 
-def resolve_target(name: str, profiles=None, scenarios=None) -> Target:
+def resolve_target(name: str, profiles=None, source=None) -> Target:
     """The catalogue's grid of `name` (see [`neogrid_jax.feeder_by_name`][]; `profiles` a
-    profile table for a `pandapower:PATH` network; `scenarios` an OpenDSS circuit's
+    profile table for a `pandapower:PATH` network; `source` an OpenDSS circuit's
     recipe, `"year"` or `"random"`) as a target.
 
     **Raises:**
 
     `ValueError` naming the known feeders for an unknown name.
     """
-    grid = grid_by_name(name, profiles=profiles, scenarios=scenarios)
+    grid = grid_by_name(name, profiles=profiles, source=source)
     return Target(**{f.name: getattr(grid, f.name) for f in dataclasses.fields(grid)})
 
 

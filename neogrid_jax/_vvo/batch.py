@@ -15,7 +15,7 @@ from .._errors import VVOError, renamed
 from .._grids.base import AbstractFeeder, feeder_fields, feeder_from_fields
 from .._highs import silence_highs_banner
 from .._metrics import Table, deviation_table
-from .._powerflow.base import exact_power_flow
+from .._powerflow.base import ExactPowerFlow, exact_power_flow
 from .._progress import progress_bar
 from .._serialise import load_model, save_model
 from .exact import ExactVVO
@@ -23,10 +23,18 @@ from .milp import vvo_problem
 from .solution import AbstractVVO, VVOSolution
 
 
+def _exact_as_name(model):
+    """`model`, with the exact power flow as a model object (`ExactPowerFlow`) given its
+    short name `"ac"`, which worker processes rebuild without a file."""
+    return "ac" if isinstance(model, ExactPowerFlow) else model
+
+
 def vvo_method(model, feeder: AbstractFeeder, **options) -> AbstractVVO:
-    """The VVO method for `model` on `feeder`: `"ac"` for the exact-AC optimum
+    """The VVO method for `model` on `feeder`: for the exact power flow
+    ([`neogrid_jax.ExactPowerFlow`][], or `"ac"` for short) the exact-AC optimum
     ([`neogrid_jax.ExactVVO`][]), else the surrogate's problem
     ([`neogrid_jax.vvo_problem`][]). `options` go to its constructor."""
+    model = _exact_as_name(model)
     if isinstance(model, str):
         if model != "ac":
             raise ValueError(f"`model` must be a surrogate or 'ac', got {model!r}.")
@@ -76,8 +84,9 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
 
     **Arguments:**
 
-    - `model`: a surrogate as for [`neogrid_jax.solve_vvo`][], or `"ac"` for the exact-AC
-        optimum ([`neogrid_jax.ExactVVO`][]).
+    - `model`: a surrogate as for [`neogrid_jax.solve_vvo`][], or the exact power flow
+        ([`neogrid_jax.ExactPowerFlow`][], or `"ac"` for short) for the exact-AC optimum
+        ([`neogrid_jax.ExactVVO`][]).
     - `feeder`: the feeder; `p`, `q`: `(B, N)` scenarios.
     - `workers`: number of worker processes (spawned; each loads the model from a
         temporary `.npz` written by `save_model`, so no model object is pickled).
@@ -107,6 +116,7 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     require_agreement = renamed(require_agreement, throw, "solve_vvo_batch(throw=...)",
                                 "solve_vvo_batch(require_agreement=...)", True)  # fmt: skip
     p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
+    model = _exact_as_name(model)
     if int(workers) != workers or workers < 1:
         raise ValueError(f"`workers` must be a positive integer, got {workers}.")
     if isinstance(model, str) and model != "ac":
