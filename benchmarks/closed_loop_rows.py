@@ -18,8 +18,10 @@ import sys
 import time
 
 if "--xla-single-thread" in sys.argv:  # before JAX starts: XLA's CPU thread pool off
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen"
-                               "=false intra_op_parallelism_threads=1").strip()  # fmt: skip
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen"
+        "=false intra_op_parallelism_threads=1"
+    ).strip()
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -55,8 +57,9 @@ def main():
     def per_scenario_solves(feeder, rule, p, q):
         return jax.lax.map(
             lambda pq: ng.closed_loop("ac", feeder, rule, pq[0], pq[1], throw=False),
-            (p, q), batch_size=chunk,
-        )  # fmt: skip
+            (p, q),
+            batch_size=chunk,
+        )
 
     def per_scenario():
         return per_scenario_solves(feeder, rule, p, q)
@@ -72,14 +75,18 @@ def main():
             t = time.perf_counter()
             jax.block_until_ready(f().v)
             best[k] = min(best[k], time.perf_counter() - t)
-    print(f"SimBench {args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs; quarter-hours "
-          f"{args.start}..{args.start + args.steps}; chunks of {chunk}; IEEE 1547 default "
-          f"rule; XLA single-threaded: {args.xla_single_thread}")  # fmt: skip
+    print(
+        f"SimBench {args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs; quarter-hours "
+        f"{args.start}..{args.start + args.steps}; chunks of {chunk}; IEEE 1547 default "
+        f"rule; XLA single-threaded: {args.xla_single_thread}"
+    )
     for k in runs:
         s = np.asarray(out[k].steps)
-        print(f"{k}: best {best[k]:.3f} s ({best[k] / args.steps * 1e3:.3f} ms per quarter-hour;"
-              f" first call {first[k]:.1f} s), steps mean {s.mean():.2f} max {s.max()}, "
-              f"converged {bool(np.all(np.asarray(out[k].converged)))}")  # fmt: skip
+        print(
+            f"{k}: best {best[k]:.3f} s ({best[k] / args.steps * 1e3:.3f} ms per quarter-hour;"
+            f" first call {first[k]:.1f} s), steps mean {s.mean():.2f} max {s.max()}, "
+            f"converged {bool(np.all(np.asarray(out[k].converged)))}"
+        )
     a, b = (out[k] for k in runs)
     print(
         f"speed-up {best['vmap of per-scenario solves'] / best['rows (closed_loop)']:.2f}x; "

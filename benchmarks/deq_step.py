@@ -29,8 +29,12 @@ import numpy as np  # noqa: E402
 
 import neogrid_jax as ng  # noqa: E402
 
-LABELS = {"lin": "LinDistFlow", "ls": "Linear Regression (LS)", "nn": "NEO-Grid (NN, dense)",
-          "ac": "exact AC"}  # fmt: skip
+LABELS = {
+    "lin": "LinDistFlow",
+    "ls": "Linear Regression (LS)",
+    "nn": "NEO-Grid (NN, dense)",
+    "ac": "exact AC",
+}
 
 
 def _median_time(fn, *args, repeats: int) -> tuple[float, float]:
@@ -48,8 +52,12 @@ def _median_time(fn, *args, repeats: int) -> tuple[float, float]:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--code", default="1-MVLV-rural-all-2-sw")
-    ap.add_argument("--models", type=Path, default=None,
-                    help="the main job's output folder with model_{lin,ls,nn}.npz")  # fmt: skip
+    ap.add_argument(
+        "--models",
+        type=Path,
+        default=None,
+        help="the main job's output folder with model_{lin,ls,nn}.npz",
+    )
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
@@ -62,11 +70,14 @@ def main():
     rule = ng.ieee1547_default(feeder)
     models = {"lin": ng.LinDistFlow(feeder)}
     if args.models is not None:
-        models = {k: ng.load_model(args.models / f"model_{k}.npz", feeder)
-                  for k in ("lin", "ls", "nn")}  # fmt: skip
+        models = {
+            k: ng.load_model(args.models / f"model_{k}.npz", feeder) for k in ("lin", "ls", "nn")
+        }
     models["ac"] = "ac"
-    print(f"{args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, batch {args.batch}, "
-          f"{jax.default_backend()}")  # fmt: skip
+    print(
+        f"{args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, batch {args.batch}, "
+        f"{jax.default_backend()}"
+    )
     print("| model | loss only (ms) | loss and gradient (ms) | compile (s) | loop steps |")
     print("|---|---:|---:|---:|---:|")
     for key, model in models.items():
@@ -80,8 +91,11 @@ def main():
         t_loss, _ = _median_time(loss, model, feeder, rule, p, q, repeats=args.repeats)
         t_grad, first = _median_time(grad, model, feeder, rule, p, q, repeats=args.repeats)
         steps = float(np.mean(np.asarray(ng.closed_loop(model, feeder, rule, p, q).steps)))
-        print(f"| {LABELS[key]} | {1e3 * t_loss:.1f} | {1e3 * t_grad:.1f} | "
-              f"{first - t_grad:.1f} | {steps:.1f} |", flush=True)  # fmt: skip
+        print(
+            f"| {LABELS[key]} | {1e3 * t_loss:.1f} | {1e3 * t_grad:.1f} | "
+            f"{first - t_grad:.1f} | {steps:.1f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

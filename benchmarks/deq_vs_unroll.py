@@ -68,8 +68,14 @@ def main():
     out = Path(args.out)
     feeder = ng.ieee33()
     d1 = ng.make_dataset(feeder, 4000, seed=0)
-    model = ng.fit_mlp(d1, key=jax.random.PRNGKey(0), steps=4000, batch_size=512,
-                       learning_rate=1e-3, progress=False)  # fmt: skip
+    model = ng.fit_mlp(
+        d1,
+        key=jax.random.PRNGKey(0),
+        steps=4000,
+        batch_size=512,
+        learning_rate=1e-3,
+        progress=False,
+    )
     d2 = ng.make_dataset(feeder, 256, seed=1, q_perturbation=None)
     rule = ng.ieee1547_default(feeder)
     tight = ng.Anderson(rtol=1e-12, atol=1e-13, max_steps=1000)
@@ -92,9 +98,18 @@ def main():
                     times.append(time.perf_counter() - t0)
                 gv = flat(g)
                 cos = float(gv @ g_ref / (jnp.linalg.norm(gv) * jnp.linalg.norm(g_ref)))
-                rows.append(dict(batch=b, T=t, method=method, temp_mb=temp / 2**20,
-                                 rss_mb=rss_mb(), ms=1e3 * float(np.median(times)),
-                                 cosine=cos, loss=float(loss)))  # fmt: skip
+                rows.append(
+                    dict(
+                        batch=b,
+                        T=t,
+                        method=method,
+                        temp_mb=temp / 2**20,
+                        rss_mb=rss_mb(),
+                        ms=1e3 * float(np.median(times)),
+                        cosine=cos,
+                        loss=float(loss),
+                    )
+                )
                 r = rows[-1]
                 print(
                     f"B={b:3d} T={t:3d} {method:6s}  temp {r['temp_mb']:9.2f} MB  "
@@ -106,11 +121,26 @@ def main():
     train = d2.subset(slice(0, 80))
     for method, t in [("deq", None), *[("unroll", t) for t in TS]]:
         t0 = time.perf_counter()
-        trained, hist = ng.train_vvc(model, feeder, train, gradient=method, unroll_steps=t or 1,
-                                     epochs=args.epochs, key=jax.random.PRNGKey(0), progress=False)  # fmt: skip
+        trained, hist = ng.train_vvc(
+            model,
+            feeder,
+            train,
+            gradient=method,
+            unroll_steps=t or 1,
+            epochs=args.epochs,
+            key=jax.random.PRNGKey(0),
+            progress=False,
+        )
         final = float(ng.vvc_loss(model, feeder, trained, train.p, train.q))
-        budget.append(dict(method=method, T=t, epochs=args.epochs, deq_loss=final,
-                           seconds=time.perf_counter() - t0))  # fmt: skip
+        budget.append(
+            dict(
+                method=method,
+                T=t,
+                epochs=args.epochs,
+                deq_loss=final,
+                seconds=time.perf_counter() - t0,
+            )
+        )
     print("\n| batch | T | method | XLA temp memory (MB) | RSS (MB) | ms / step | cosine to DEQ |")
     print("|---:|---:|---|---:|---:|---:|---:|")
     for r in rows:

@@ -50,17 +50,21 @@ import neogrid_jax.internal as ngi  # noqa: E402
 
 LEVELS = [(load, pv) for load in (0.3, 0.7, 1.0, 1.4) for pv in (0.0, 0.5, 1.5, 2.5)]
 # OpenDSS's defaults: the settings the export tunes, taken out again.
-TUNED = re.compile(r" (RefReactivePower|voltage_curvex_ref|deltaQ_factor|VarChangeTolerance|"
-                   r"VoltageChangeTolerance|hysteresis_offset)=\S+")  # fmt: skip
+TUNED = re.compile(
+    r" (RefReactivePower|voltage_curvex_ref|deltaQ_factor|VarChangeTolerance|"
+    r"VoltageChangeTolerance|hysteresis_offset)=\S+"
+)
 
 
 def varied_rule(feeder, seed=0):
     rng = np.random.default_rng(seed)
     d = feeder.n_der
-    rule = ng.VoltVarRule(jnp.asarray(rng.uniform(0.97, 1.03, d)),
-                          jnp.asarray(rng.uniform(0.0, 0.03, d)),
-                          jnp.asarray(rng.uniform(0.05, 0.12, d)),
-                          jnp.asarray(np.asarray(feeder.q_hat) * rng.uniform(0.5, 1.0, d)))  # fmt: skip
+    rule = ng.VoltVarRule(
+        jnp.asarray(rng.uniform(0.97, 1.03, d)),
+        jnp.asarray(rng.uniform(0.0, 0.03, d)),
+        jnp.asarray(rng.uniform(0.05, 0.12, d)),
+        jnp.asarray(np.asarray(feeder.q_hat) * rng.uniform(0.5, 1.0, d)),
+    )
     return ng.project_rule(rule, feeder)
 
 
@@ -83,23 +87,33 @@ def defaults_script(feeder, rule):
             line = TUNED.sub("", line)
         if line.startswith("New XYCurve."):
             xs = line.split("Xarray=[")[1].rstrip("]").split()[1:-1]
-            line = (line.split(" npts=")[0] + " npts=4 Yarray=[1 0 0 -1] Xarray=["
-                    + " ".join(xs) + "]")  # fmt: skip
+            line = (
+                line.split(" npts=")[0] + " npts=4 Yarray=[1 0 0 -1] Xarray=[" + " ".join(xs) + "]"
+            )
         lines.append(line.replace("Set MaxControlIter=1000", "Set MaxControlIter=100"))
     return "\n".join(lines) + "\n"
 
 
 def opendss_snapshots(rules_dir):
     print("## OpenDSS snapshots: InvControl in OpenDSS's own loop vs ng.closed_loop('ac')\n")
-    print(f"{len(LEVELS)} scenarios per rule: load x {{0.3, 0.7, 1.0, 1.4}} of nominal, PV x "
-          "{0, 0.5, 1.5, 2.5} of each site's load kVA (0 = night).\n")  # fmt: skip
-    print("| feeder | rule | max abs dv (p.u.) | max abs dq (kvar) | OpenDSS control iterations "
-          "(mean) | ours (s; the first row compiles) | OpenDSS (s) | defaults: max abs dq (kvar) |")  # fmt: skip
+    print(
+        f"{len(LEVELS)} scenarios per rule: load x {{0.3, 0.7, 1.0, 1.4}} of nominal, PV x "
+        "{0, 0.5, 1.5, 2.5} of each site's load kVA (0 = night).\n"
+    )
+    print(
+        "| feeder | rule | max abs dv (p.u.) | max abs dq (kvar) | OpenDSS control iterations "
+        "(mean) | ours (s; the first row compiles) | OpenDSS (s) | defaults: max abs dq (kvar) |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     worst_v = worst_q = 0.0
-    feeders = {"ieee13": ng.ieee13(), "ieee13, line-to-line on two-phase buses": ng.ieee13(
-        der=["646.2.3", "684.1.3", "671.1.2", "675.1"], q_hat=0.05), "ieee37": ng.ieee37(),
-        "ieee123": ng.ieee123()}  # fmt: skip
+    feeders = {
+        "ieee13": ng.ieee13(),
+        "ieee13, line-to-line on two-phase buses": ng.ieee13(
+            der=["646.2.3", "684.1.3", "671.1.2", "675.1"], q_hat=0.05
+        ),
+        "ieee37": ng.ieee37(),
+        "ieee123": ng.ieee123(),
+    }
     for name, feeder in feeders.items():
         p, q, der_p = ngi.level_scenarios(feeder, LEVELS)
         for label, rule in rules_for(feeder, name, rules_dir).items():
@@ -111,14 +125,17 @@ def opendss_snapshots(rules_dir):
             t2 = time.perf_counter()
             dv = np.abs(np.asarray(ours.v) - np.asarray(theirs.v))
             dq = 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g))
-            dflt = ng.opendss_loop(feeder, rule, p, q, der_p=der_p,
-                                   script=defaults_script(feeder, rule))  # fmt: skip
+            dflt = ng.opendss_loop(
+                feeder, rule, p, q, der_p=der_p, script=defaults_script(feeder, rule)
+            )
             dflt = 1e3 * np.abs(np.asarray(dflt.q_g) - np.asarray(ours.q_g))
             worst_v, worst_q = max(worst_v, dv.max()), max(worst_q, dq.max())
             ok = bool(np.all(np.asarray(theirs.result._value) == 0))
-            print(f"| {name} | {label} | {dv.max():.1e} | {dq.max():.1e} | "
-                  f"{np.mean(np.asarray(theirs.steps)):.0f}{'' if ok else ' (not all settled)'} | "
-                  f"{t1 - t0:.2f} | {t2 - t1:.2f} | {dflt.max():.2g} |")  # fmt: skip
+            print(
+                f"| {name} | {label} | {dv.max():.1e} | {dq.max():.1e} | "
+                f"{np.mean(np.asarray(theirs.steps)):.0f}{'' if ok else ' (not all settled)'} | "
+                f"{t1 - t0:.2f} | {t2 - t1:.2f} | {dflt.max():.2g} |"
+            )
     print(f"\nworst: {worst_v:.1e} p.u. (bar 1e-8), {worst_q:.1e} kvar (bar 1e-5)\n")
 
 
@@ -149,33 +166,44 @@ def own_pvsystems(days):
             "Tdaily=temp P-TCurve=pt %Pmpp=95\n"
             "New PVSystem.pvd phases=1 bus1=646.2.3 conn=delta kV=4.16 kVA=150 Pmpp=140 irradiance=1 "
             "yearly=pvshape\n"
-        )  # fmt: skip
+        )
         feeder = ng.from_opendss(master)
         year = ng.profiles_from_opendss(feeder, master)
         _, test = year.split_weeks()
         idx = np.asarray(test.step)[: 24 * days]  # the first held-out days
-        print(f"## Own PVSystems: IEEE 13 with {feeder.n_der} DER sites on 3 PVSystems, "
-              f"{len(idx)} held-out hours of IEEE 123's year\n")  # fmt: skip
+        print(
+            f"## Own PVSystems: IEEE 13 with {feeder.n_der} DER sites on 3 PVSystems, "
+            f"{len(idx)} held-out hours of IEEE 123's year\n"
+        )
         der_p = np.asarray(year.der_p)[idx] * 1e3
         ours_kw = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
-        theirs_kw = ngi.opendss.opendss_control(
-            master, ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],
+        theirs_kw = ngi.opendss_engine.opendss_control(
+            master,
+            ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],
             read=["pvsystem.pv1", "pvsystem.pv3", "pvsystem.pvd"],
-            steps=[[f"set hour={int(k)} sec=0"] for k in idx]).kw  # fmt: skip
+            steps=[[f"set hour={int(k)} sec=0"] for k in idx],
+        ).kw
         print("| check | max abs difference | note |\n|---|---:|---|")
-        print(f"| PV read into the year vs OpenDSS's own PVSystems (kW) | "
-              f"{np.abs(ours_kw - theirs_kw).max():.1e} | peak {theirs_kw.max(axis=0).round(1)} kW |")  # fmt: skip
-        for label, rule in (("IEEE 1547 default", ng.ieee1547_default(feeder)),
-                            ("varied", varied_rule(feeder))):  # fmt: skip
-            ours = ng.closed_loop("ac", feeder, rule, year.p[idx], year.q[idx],
-                                  load_scale=year.load_scale[idx])  # fmt: skip
+        print(
+            f"| PV read into the year vs OpenDSS's own PVSystems (kW) | "
+            f"{np.abs(ours_kw - theirs_kw).max():.1e} | peak {theirs_kw.max(axis=0).round(1)} kW |"
+        )
+        for label, rule in (
+            ("IEEE 1547 default", ng.ieee1547_default(feeder)),
+            ("varied", varied_rule(feeder)),
+        ):
+            ours = ng.closed_loop(
+                "ac", feeder, rule, year.p[idx], year.q[idx], load_scale=year.load_scale[idx]
+            )
             theirs = ng.opendss_year_loop(feeder, rule, idx, path=master)
             dv = np.abs(np.asarray(ours.v) - np.asarray(theirs.v)).max()
             dq = 1e3 * np.abs(np.asarray(ours.q_g) - np.asarray(theirs.q_g)).max()
             ok = bool(np.all(np.asarray(theirs.result._value) == 0))
-            print(f"| OpenDSS yearly loop, {label} rule: port voltages (p.u.) / vars (kvar) | "
-                  f"{dv:.1e} / {dq:.1e} | {'all settled' if ok else 'NOT ALL SETTLED'}, vmax "
-                  f"{np.asarray(ours.v).max():.4f} |")  # fmt: skip
+            print(
+                f"| OpenDSS yearly loop, {label} rule: port voltages (p.u.) / vars (kvar) | "
+                f"{dv:.1e} / {dq:.1e} | {'all settled' if ok else 'NOT ALL SETTLED'}, vmax "
+                f"{np.asarray(ours.v).max():.4f} |"
+            )
     print("\n(bar 1e-7 p.u., as for the OpenDSS day)\n")
 
 
@@ -183,14 +211,17 @@ def pandapower_day(codes):
     import simbench as sb
     from pandapower.timeseries import OutputWriter, run_timeseries
 
-    print("## pandapower: DERControllers from ng.to_pandapower in run_timeseries, a held-out "
-          "day\n")  # fmt: skip
-    print("pandapower's own `DERController` tests convergence with `np.allclose(target, q, "
-          "atol=max_q_error)`, whose relative tolerance (1e-5) dominates; "
-          "`absolute_tolerance=True` adds the same controller with an absolute test.\n")  # fmt: skip
-    print("| grid | DERs | steps | max abs dv, pandapower's test (p.u.) | max abs dv, absolute "
-          "test (p.u.) | vmax ours (p.u.) | pandapower (s per step, absolute) | ours (ms per "
-          "step) | ratio |")  # fmt: skip
+    print("## pandapower: DERControllers from ng.to_pandapower in run_timeseries, a held-out day\n")
+    print(
+        "pandapower's own `DERController` tests convergence with `np.allclose(target, q, "
+        "atol=max_q_error)`, whose relative tolerance (1e-5) dominates; "
+        "`absolute_tolerance=True` adds the same controller with an absolute test.\n"
+    )
+    print(
+        "| grid | DERs | steps | max abs dv, pandapower's test (p.u.) | max abs dv, absolute "
+        "test (p.u.) | vmax ours (p.u.) | pandapower (s per step, absolute) | ours (ms per "
+        "step) | ratio |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for code in codes:
         feeder, profiles = ng.simbench(code)
@@ -216,21 +247,35 @@ def pandapower_day(codes):
                 absolute_values = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
                 sb.apply_const_controllers(net, absolute_values)
             ng.to_pandapower(net, feeder, rule, absolute_tolerance=absolute, var_ratio=0.44)
-            writer = OutputWriter(net, time_steps=[int(s) for s in day], output_path=None,
-                                  log_variables=[("res_bus", "vm_pu")])  # fmt: skip
+            writer = OutputWriter(
+                net,
+                time_steps=[int(s) for s in day],
+                output_path=None,
+                log_variables=[("res_bus", "vm_pu")],
+            )
             t2 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                run_timeseries(net, time_steps=[int(s) for s in day], recycle=False,
-                               verbose=False, tolerance_mva=1e-10, max_iter=300)  # fmt: skip
+                run_timeseries(
+                    net,
+                    time_steps=[int(s) for s in day],
+                    recycle=False,
+                    verbose=False,
+                    tolerance_mva=1e-10,
+                    max_iter=300,
+                )
             pp_s = time.perf_counter() - t2
             vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
             dvs.append(np.abs(vm - np.asarray(ours.v)).max())
-        print(f"| {code} (day {int(hottest)}) | {feeder.n_der} | {len(day)} | {dvs[0]:.1e} | "
-              f"{dvs[1]:.1e} | {np.asarray(ours.v).max():.4f} | {pp_s / len(day):.3f} | "
-              f"{1e3 * ours_s / len(day):.2f} | {pp_s / ours_s:,.0f}x |")  # fmt: skip
-    print("\n(bar 1e-7 p.u.; ours timed on a second, compiled call; the first call took "
-          f"{t1 - t0:.1f} s on the last grid; the ratio against the absolute test's run)")  # fmt: skip
+        print(
+            f"| {code} (day {int(hottest)}) | {feeder.n_der} | {len(day)} | {dvs[0]:.1e} | "
+            f"{dvs[1]:.1e} | {np.asarray(ours.v).max():.4f} | {pp_s / len(day):.3f} | "
+            f"{1e3 * ours_s / len(day):.2f} | {pp_s / ours_s:,.0f}x |"
+        )
+    print(
+        "\n(bar 1e-7 p.u.; ours timed on a second, compiled call; the first call took "
+        f"{t1 - t0:.1f} s on the last grid; the ratio against the absolute test's run)"
+    )
 
 
 def ieee123_year(steps):
@@ -241,8 +286,10 @@ def ieee123_year(steps):
     year = ng.profiles_from_opendss(feeder)
     idx = np.arange(len(year))[:steps]
     rule = varied_rule(feeder)
-    print(f"## A year of IEEE 123 ({len(idx)} hourly steps, {feeder.n_der} DERs): the library's "
-          "closed loop vs OpenDSS's yearly solution with the exported InvControls\n")  # fmt: skip
+    print(
+        f"## A year of IEEE 123 ({len(idx)} hourly steps, {feeder.n_der} DERs): the library's "
+        "closed loop vs OpenDSS's yearly solution with the exported InvControls\n"
+    )
     args = (year.p[idx], year.q[idx])
     t0 = time.perf_counter()
     ours = ng.closed_loop("ac", feeder, rule, *args, load_scale=year.load_scale[idx])
@@ -253,8 +300,10 @@ def ieee123_year(steps):
     jax.block_until_ready(ours.v)
     ours_s = time.perf_counter() - t0
     rows = [("library, exact closed loop (compiled)", ours_s, 0.0, 0.0, float(np.mean(ours.steps)))]
-    for label, script in (("OpenDSS, exported settings", None),
-                          ("OpenDSS, its default InvControl settings", defaults_script(feeder, rule))):  # fmt: skip
+    for label, script in (
+        ("OpenDSS, exported settings", None),
+        ("OpenDSS, its default InvControl settings", defaults_script(feeder, rule)),
+    ):
         t0 = time.perf_counter()
         theirs = ng.opendss_year_loop(feeder, rule, idx, script=script)
         sec = time.perf_counter() - t0
@@ -264,15 +313,21 @@ def ieee123_year(steps):
         per_step = np.abs(np.asarray(theirs.v) - np.asarray(ours.v)).max(axis=1)
         note = ""
         if bad.any():
-            note = (f" ({int(bad.sum())} steps unsettled: {idx[bad][:5].tolist()}; max abs dv "
-                    f"over the settled ones {per_step[~bad].max():.1e})")  # fmt: skip
+            note = (
+                f" ({int(bad.sum())} steps unsettled: {idx[bad][:5].tolist()}; max abs dv "
+                f"over the settled ones {per_step[~bad].max():.1e})"
+            )
         rows.append((label + note, sec, dv, dq, float(np.mean(np.asarray(theirs.steps)))))
-    print("| run | seconds | ms per step | max abs dv to the library (p.u.) | max abs dq (kvar) "
-          "| loop iterations (mean) | library's speed-up |")  # fmt: skip
+    print(
+        "| run | seconds | ms per step | max abs dv to the library (p.u.) | max abs dq (kvar) "
+        "| loop iterations (mean) | library's speed-up |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
     for label, sec, dv, dq, it in rows:
-        print(f"| {label} | {sec:.2f} | {1e3 * sec / len(idx):.3f} | {dv:.1e} | {dq:.1e} | "
-              f"{it:.1f} | {sec / ours_s:.1f}x |")  # fmt: skip
+        print(
+            f"| {label} | {sec:.2f} | {1e3 * sec / len(idx):.3f} | {dv:.1e} | {dq:.1e} | "
+            f"{it:.1f} | {sec / ours_s:.1f}x |"
+        )
     print(f"\n(the library's first call, compiling, took {first:.1f} s)\n")
 
 
@@ -292,22 +347,30 @@ def json_round_trip(code):
             warnings.simplefilter("ignore")
             absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
         pp.to_json(net, f"{tmp}/net.json")
-        ng.save_profile_table(absolute, f"{tmp}/year.csv", start="2016-01-01T00:00",
-                              step_seconds=900)  # fmt: skip
+        ng.save_profile_table(
+            absolute, f"{tmp}/year.csv", start="2016-01-01T00:00", step_seconds=900
+        )
         runs = {}
-        for label, args in (("simbench", ["--feeder", f"simbench:{code}"]),
-                            ("json + csv", ["--feeder", f"pandapower:{tmp}/net.json",
-                                            "--profiles", f"{tmp}/year.csv"])):  # fmt: skip
+        for label, args in (
+            ("simbench", ["--feeder", f"simbench:{code}"]),
+            (
+                "json + csv",
+                ["--feeder", f"pandapower:{tmp}/net.json", "--profiles", f"{tmp}/year.csv"],
+            ),
+        ):
             t0 = time.perf_counter()
-            code_ = ngi.main(["reproduce", *args, "--quick", "--out", f"{tmp}/{label[:4]}",
-                              "--no-progress"])  # fmt: skip
+            code_ = ngi.main(
+                ["reproduce", *args, "--quick", "--out", f"{tmp}/{label[:4]}", "--no-progress"]
+            )
             assert code_ == 0, label
             with open(f"{tmp}/{label[:4]}/results.json") as fh:
                 runs[label] = (json.load(fh)["tables"], time.perf_counter() - t0)
 
     def numbers(tables):  # the tables without their wall-clock columns
-        return [[{k: v for k, v in row.items() if "solve (s)" not in k} for row in t["rows"]]
-                for t in tables.values()]  # fmt: skip
+        return [
+            [{k: v for k, v in row.items() if "solve (s)" not in k} for row in t["rows"]]
+            for t in tables.values()
+        ]
 
     same = numbers(runs["simbench"][0]) == numbers(runs["json + csv"][0])
     print("| run | seconds | tables |\n|---|---:|---|")
@@ -320,8 +383,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rules", default=None, help="a folder of reproduce runs, per feeder")
     ap.add_argument("--codes", default="1-LV-rural1--2-sw,1-MV-rural--2-sw")
-    ap.add_argument("--only", choices=("opendss", "pvsystems", "year", "pandapower",
-                                        "roundtrip"), default=None)  # fmt: skip
+    ap.add_argument(
+        "--only", choices=("opendss", "pvsystems", "year", "pandapower", "roundtrip"), default=None
+    )
     ap.add_argument("--pv-days", type=int, default=7)
     ap.add_argument("--year-steps", type=int, default=8760)
     args = ap.parse_args()

@@ -82,8 +82,14 @@ def main():
             return out.params, out.state.iter_num
 
         (value, steps), dt = timed(jaxopt_run, A)
-        rows.append(("jaxopt AndersonAcceleration(m=5)", int(jnp.max(steps)), dt,
-                     float(jnp.max(jnp.abs(value - ref)))))  # fmt: skip
+        rows.append(
+            (
+                "jaxopt AndersonAcceleration(m=5)",
+                int(jnp.max(steps)),
+                dt,
+                float(jnp.max(jnp.abs(value - ref))),
+            )
+        )
     except ImportError:
         print("(jaxopt not installed: skipped)")
     print(

@@ -110,12 +110,17 @@ def measure(device, wl, repeats, quick):
     put = lambda *xs: [jax.device_put(jnp.asarray(x), device) for x in xs]  # noqa: E731
     for n in (10_000, 100_000) if quick else (100_000, 1_000_000):
         pp, qq = put(p[:n], q[:n])
-        t = best_time(lambda pp=pp, qq=qq: ng.power_flow(feeder, pp, qq, chunk_size=4096).v,
-                      repeats)  # fmt: skip
+        t = best_time(
+            lambda pp=pp, qq=qq: ng.power_flow(feeder, pp, qq, chunk_size=4096).v, repeats
+        )
         out[f"power_flow_{n}_per_s"] = n / t
     steps = len(train) // 512
-    t = best_time(lambda: ng.fit_mlp(train, key=jax.random.PRNGKey(1), steps=steps,
-                                     batch_size=512, progress=False).weights[0], repeats)  # fmt: skip
+    t = best_time(
+        lambda: ng.fit_mlp(
+            train, key=jax.random.PRNGKey(1), steps=steps, batch_size=512, progress=False
+        ).weights[0],
+        repeats,
+    )
     out["nn_epoch_s"] = t
     rule = ng.ieee1547_default(feeder)
     grad = jax.jit(jax.value_and_grad(lambda r, pp, qq: ng.vvc_loss(nn, feeder, r, pp, qq)))
@@ -155,10 +160,13 @@ def main():
         print(f"[{name}] {device.device_kind}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     result = dict(
         devices={k: dict(platform=d.platform, kind=d.device_kind) for k, d in found.items()},
-        figures=figures, quick=args.quick, host=platform.node(), cpu=platform.processor(),
+        figures=figures,
+        quick=args.quick,
+        host=platform.node(),
+        cpu=platform.processor(),
         versions=dict(jax=jax.__version__, neogrid_jax=ng.__version__),
         seconds=time.perf_counter() - t0,
-    )  # fmt: skip
+    )
     atomic_write_text(Path(args.out), json.dumps(result, indent=2, sort_keys=True))
     keys = sorted({k for f in figures.values() for k in f})
     print("| figure | " + " | ".join(figures) + " |")

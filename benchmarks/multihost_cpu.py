@@ -40,8 +40,12 @@ def year_voltages(feeder, p, q, mesh=None):
     t0 = time.perf_counter()
     sol = ng.closed_loop("ac", feeder, rule, p, q, mesh=mesh)
     n = sol.v.shape[0]
-    rows = sorted({(sh.index[0].start or 0, n if sh.index[0].stop is None else sh.index[0].stop)
-                   for sh in sol.v.addressable_shards})  # fmt: skip
+    rows = sorted(
+        {
+            (sh.index[0].start or 0, n if sh.index[0].stop is None else sh.index[0].stop)
+            for sh in sol.v.addressable_shards
+        }
+    )
     v = np.asarray(ng.gather(sol.v))
     return v, time.perf_counter() - t0, np.asarray(rows, np.int64)
 
@@ -57,8 +61,9 @@ def write_case(path: str, feeder, year) -> None:
     kind, fields = feeder_fields(feeder)
     arrays = {f"feeder_{k}": v for k, v in fields.items() if isinstance(v, np.ndarray)}
     static = {k: v for k, v in fields.items() if f"feeder_{k}" not in arrays}
-    atomic_savez(path, dict(kind=kind, static=static), **arrays, p=np.asarray(year.p),
-                 q=np.asarray(year.q))  # fmt: skip
+    atomic_savez(
+        path, dict(kind=kind, static=static), **arrays, p=np.asarray(year.p), q=np.asarray(year.q)
+    )
 
 
 def read_case(path: str):
@@ -77,8 +82,12 @@ def worker(process_id: int, port: int, out_path: str, case: str) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
-                               process_id=process_id, local_device_ids=[0])  # fmt: skip
+    jax.distributed.initialize(
+        coordinator_address=f"127.0.0.1:{port}",
+        num_processes=2,
+        process_id=process_id,
+        local_device_ids=[0],
+    )
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
@@ -92,13 +101,24 @@ def worker(process_id: int, port: int, out_path: str, case: str) -> None:
     v = ng.gather(sol.v)
     data = ng.make_dataset(feeder, N_SCENARIOS, seed=0, mesh=mesh)
     year_v, year_s, year_rows = year_voltages(*read_case(case), mesh)
-    meta = dict(process=jax.process_index(), processes=jax.process_count(),
-                devices=jax.device_count(), local_devices=jax.local_device_count(),
-                fully_addressable=bool(sol.v.is_fully_addressable), year_s=year_s)  # fmt: skip
+    meta = dict(
+        process=jax.process_index(),
+        processes=jax.process_count(),
+        devices=jax.device_count(),
+        local_devices=jax.local_device_count(),
+        fully_addressable=bool(sol.v.is_fully_addressable),
+        year_s=year_s,
+    )
     from neogrid_jax.internal import atomic_savez
 
-    atomic_savez(out_path, meta, v=np.asarray(v), dataset_v=np.asarray(data.v), year_v=year_v,
-                 year_rows=year_rows)  # fmt: skip
+    atomic_savez(
+        out_path,
+        meta,
+        v=np.asarray(v),
+        dataset_v=np.asarray(data.v),
+        year_v=year_v,
+        year_rows=year_rows,
+    )
     jax.distributed.shutdown()
 
 
@@ -126,7 +146,7 @@ def main() -> None:
             env=env,
             stdout=logs[i],
             stderr=subprocess.STDOUT,
-        )  # fmt: skip
+        )
         for i in range(2)
     ]
     from neogrid_jax.internal import read_npz
@@ -165,15 +185,20 @@ def main() -> None:
     # together the whole year: the time axis was split, not solved twice.
     held = [sorted(map(tuple, np.asarray(r["year_rows"]).tolist())) for r in results]
     steps = [set().union(*(range(a, b) for a, b in h)) for h in held]
-    split = (all(0 < len(s) < ref_year.shape[0] for s in steps) and not (steps[0] & steps[1])
-             and len(steps[0] | steps[1]) == ref_year.shape[0])  # fmt: skip
+    split = (
+        all(0 < len(s) < ref_year.shape[0] for s in steps)
+        and not (steps[0] & steps[1])
+        and len(steps[0] | steps[1]) == ref_year.shape[0]
+    )
     for r, h in zip(results, held):
         print(f"process {r['process']} held the year's steps {h}")
     print(f"the year split over the two processes: {split}")
     same = all(np.array_equal(r["year_v"], ref_year) for r in results)
-    print(f"the {code} year ({ref_year.shape[0]} quarter-hours x {ref_year.shape[1]} buses) "
-          f"through the closed loop: {float(results[0]['year_s']):.1f} s on two processes, "
-          f"{year_s:.1f} s on one (with compilation); bit-identical: {same}")  # fmt: skip
+    print(
+        f"the {code} year ({ref_year.shape[0]} quarter-hours x {ref_year.shape[1]} buses) "
+        f"through the closed loop: {float(results[0]['year_s']):.1f} s on two processes, "
+        f"{year_s:.1f} s on one (with compilation); bit-identical: {same}"
+    )
 
 
 if __name__ == "__main__":

@@ -92,15 +92,21 @@ def run_pgm(net, p, q):
     batch["q_specified"] = 1e6 * q[:, col]
     model = PowerGridModel(input_data)
     results = {}
-    for method, mname in ((CalculationMethod.newton_raphson, "Newton-Raphson"),
-                          (CalculationMethod.iterative_current, "iterative current")):  # fmt: skip
+    for method, mname in (
+        (CalculationMethod.newton_raphson, "Newton-Raphson"),
+        (CalculationMethod.iterative_current, "iterative current"),
+    ):
         for threading, tname in ((-1, "1 thread"), (0, "all threads")):
 
             def calc(method=method, threading=threading):
                 return model.calculate_power_flow(
-                    update_data={"sym_load": batch}, symmetric=True, error_tolerance=1e-10,
-                    max_iterations=50, calculation_method=method, threading=threading,
-                )  # fmt: skip
+                    update_data={"sym_load": batch},
+                    symmetric=True,
+                    error_tolerance=1e-10,
+                    max_iterations=50,
+                    calculation_method=method,
+                    threading=threading,
+                )
 
             out, dt = best_of(calc, repeat=2)
             u = out["node"]["u_pu"][:, 1:]
@@ -142,9 +148,15 @@ def synthetic(copies):
     parent = np.concatenate([np.where(par0 < 0, -1, par0 + 32 * c) for c in range(copies)])
     r = np.tile(np.asarray(base.r), copies)
     x = np.tile(np.asarray(base.x), copies)
-    return ng.radial_feeder(parent, r, x, np.tile(np.asarray(base.p_nom), copies),
-                            np.tile(np.asarray(base.q_nom), copies), base_mva=base.base_mva,
-                            name=f"synthetic-{32 * copies}")  # fmt: skip
+    return ng.radial_feeder(
+        parent,
+        r,
+        x,
+        np.tile(np.asarray(base.p_nom), copies),
+        np.tile(np.asarray(base.q_nom), copies),
+        base_mva=base.base_mva,
+        name=f"synthetic-{32 * copies}",
+    )
 
 
 def main():

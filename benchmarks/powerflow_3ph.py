@@ -36,8 +36,9 @@ FEEDERS = {"IEEE 13": "ieee13", "IEEE 34": "ieee34", "IEEE 37": "ieee37", "IEEE 
 
 def reference(path, feeder, scale=None, der=None, p=None, q=None):
     """OpenDSS's node voltages (V), in the feeder's node order."""
-    names, v = ng.opendss_voltages(path, taps=feeder.taps, load_scale=scale, der=der, der_p=p,
-                                   der_q=q)  # fmt: skip
+    names, v = ng.opendss_voltages(
+        path, taps=feeder.taps, load_scale=scale, der=der, der_p=p, der_q=q
+    )
     pos = {n: i for i, n in enumerate(names)}
     return v[[pos[n] for n in feeder.node_names]]
 
@@ -65,8 +66,11 @@ def validate(n_scenarios):
         refs, failed = [], 0
         for k, s in enumerate(sites):
             try:
-                refs.append(reference(path, feeder, scale[k], [feeder.der_names[i] for i in s],
-                                      p[k, s], q[k, s]))  # fmt: skip
+                refs.append(
+                    reference(
+                        path, feeder, scale[k], [feeder.der_names[i] for i in s], p[k, s], q[k, s]
+                    )
+                )
             except RuntimeError:  # OpenDSS itself did not converge at tolerance 1e-12
                 refs.append(None)
                 failed += 1
@@ -91,24 +95,42 @@ def validate(n_scenarios):
                 e.append(err)
             errs[method] = (err0, max(e, default=np.nan), bool(np.all(batch.converged)))
             second = max(second, other)
-        rows.append((name, feeder.n_node, feeder.n_load, feeder.n_der,
-                     "line-line" if np.all(np.asarray(feeder.der_b) >= 0) else "node-ground",
-                     errs, n_scenarios - failed, second, flagged))  # fmt: skip
-    print("Max relative |dV| per port against OpenDSS (tolerance 1e-12, same frozen taps, "
-          "controls off), at nominal and on random scenarios:")  # fmt: skip
-    print("| feeder | nodes | loads | DER sites | dense: nominal | dense: random | "
-          "tree: nominal | tree: random | scenarios | OpenDSS elsewhere | flagged by "
-          "check_unique | all converged |")  # fmt: skip
+        rows.append(
+            (
+                name,
+                feeder.n_node,
+                feeder.n_load,
+                feeder.n_der,
+                "line-line" if np.all(np.asarray(feeder.der_b) >= 0) else "node-ground",
+                errs,
+                n_scenarios - failed,
+                second,
+                flagged,
+            )
+        )
+    print(
+        "Max relative |dV| per port against OpenDSS (tolerance 1e-12, same frozen taps, "
+        "controls off), at nominal and on random scenarios:"
+    )
+    print(
+        "| feeder | nodes | loads | DER sites | dense: nominal | dense: random | "
+        "tree: nominal | tree: random | scenarios | OpenDSS elsewhere | flagged by "
+        "check_unique | all converged |"
+    )
     print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|")
     for name, n, nl, nd, kind, e, m, other, flagged in rows:
-        print(f"| {name} | {n} | {nl} | {nd} {kind} | {e['dense'][0]:.1e} | {e['dense'][1]:.1e} "
-              f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | {other} | {flagged} | "
-              f"{e['dense'][2] and e['tree'][2]} |")  # fmt: skip
-    print("'OpenDSS elsewhere': scenarios where OpenDSS lands on another solution of the same "
-          "equations (the two differ by more than 1e-6, yet its voltages meet our KCL to "
-          "1e-6 A: a load sits at the Vminpu switch of its law, where the law jumps), left "
-          "out of the maxima; 'flagged': those where a second start from the solution "
-          "scaled by 1.02 or 0.98 finds another solution.")  # fmt: skip
+        print(
+            f"| {name} | {n} | {nl} | {nd} {kind} | {e['dense'][0]:.1e} | {e['dense'][1]:.1e} "
+            f"| {e['tree'][0]:.1e} | {e['tree'][1]:.1e} | {m} | {other} | {flagged} | "
+            f"{e['dense'][2] and e['tree'][2]} |"
+        )
+    print(
+        "'OpenDSS elsewhere': scenarios where OpenDSS lands on another solution of the same "
+        "equations (the two differ by more than 1e-6, yet its voltages meet our KCL to "
+        "1e-6 A: a load sits at the Vminpu switch of its law, where the law jumps), left "
+        "out of the maxima; 'flagged': those where a second start from the solution "
+        "scaled by 1.02 or 0.98 finds another solution."
+    )
 
 
 def kcl_residual(feeder, scale, p, q, v):
@@ -171,16 +193,19 @@ def speed(n):
         t = time.perf_counter() - t0
         v = np.asarray(sol.voltage)
         exact = v if exact is None else exact
-        rows.append((f"ng.power_flow_3ph (dense, batched), tol {tol:g}", t, v,
-                     bool(np.all(sol.converged))))  # fmt: skip
+        rows.append(
+            (f"ng.power_flow_3ph (dense, batched), tol {tol:g}", t, v, bool(np.all(sol.converged)))
+        )
     for tol, label in ((None, "default tolerance 1e-4"), (1e-12, "tolerance 1e-12")):
         t, names, v = opendss_loop(path, feeder, scales, tol)
         pos = [names.index(nm) for nm in feeder.node_names]
         rows.append((f"OpenDSS snap solves in a loop (dss-python), {label}", t, v[:, pos], True))
     t_ref = rows[-1][1]
     t_default = next(t for label, t, _, _ in rows if "default tolerance" in label)
-    print(f"\nIEEE 123, {n:,} scenarios (each load scaled by U(0.5, 1.5)), one run, 2 cores; "
-          "error: max relative |dV| against ng at tol 1e-12:")  # fmt: skip
+    print(
+        f"\nIEEE 123, {n:,} scenarios (each load scaled by U(0.5, 1.5)), one run, 2 cores; "
+        "error: max relative |dV| against ng at tol 1e-12:"
+    )
     print(
         "| tool | power flows / s | vs OpenDSS at 1e-12 | vs OpenDSS at 1e-4 | error | converged |"
     )

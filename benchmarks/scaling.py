@@ -76,14 +76,30 @@ def synthetic_feeder(copies: int, seed: int = 0) -> ng.Feeder:
         parent.extend(attach if p < 0 else p + k * n0 for p in par0)
     tile = lambda a: np.tile(np.asarray(a), copies)  # noqa: E731
     p, q = tile(base.p_nom), tile(base.q_nom)
-    f = ng.radial_feeder(parent, tile(base.r), tile(base.x), p, q, base_mva=base.base_mva,
-                         name=f"synthetic-{copies * n0}")  # fmt: skip
+    f = ng.radial_feeder(
+        parent,
+        tile(base.r),
+        tile(base.x),
+        p,
+        q,
+        base_mva=base.base_mva,
+        name=f"synthetic-{copies * n0}",
+    )
     drop = np.asarray(f.R @ f.p_nom + f.X @ f.q_nom)
     s = 0.08 / drop.max()
     q_hat = VAR_PER_LOAD_MVA * np.abs(p + 1j * q) * s
-    return ng.radial_feeder(parent, tile(base.r), tile(base.x), p * s, q * s,
-                            base_mva=base.base_mva, q_min=-q_hat / 6, q_max=q_hat,
-                            q_hat=q_hat, name=f"synthetic-{copies * n0}")  # fmt: skip
+    return ng.radial_feeder(
+        parent,
+        tile(base.r),
+        tile(base.x),
+        p * s,
+        q * s,
+        base_mva=base.base_mva,
+        q_min=-q_hat / 6,
+        q_max=q_hat,
+        q_hat=q_hat,
+        name=f"synthetic-{copies * n0}",
+    )
 
 
 def _median_time(fn, repeats=5):
@@ -108,8 +124,11 @@ def bench_power_flow(f, p, q):
         sol = ng.power_flow(f, p, q, method=method)
         assert bool(np.all(sol.converged)), "a benchmark power flow did not converge"
         mem = _bytes(ng.power_flow.lower(f, p, q, method=method).compile().compiled)
-        out[method] = dict(us_per_scenario=1e6 * t / p.shape[0], bytes_per_scenario=mem / p.shape[0],
-                           iterations=float(np.mean(sol.steps)))  # fmt: skip
+        out[method] = dict(
+            us_per_scenario=1e6 * t / p.shape[0],
+            bytes_per_scenario=mem / p.shape[0],
+            iterations=float(np.mean(sol.steps)),
+        )
     return out
 
 
@@ -121,15 +140,26 @@ def bench_closed_loop(f, p, q):
     assert bool(np.all(sol.converged)), "a benchmark closed loop did not converge"
     steps = float(np.mean(sol.steps))
     mem = _bytes(ng.closed_loop.lower("ac", f, rule, p, q, throw=False).compile().compiled)
-    return dict(us_per_scenario=1e6 * t / p.shape[0], steps=steps,
-                us_per_step=1e6 * t / (p.shape[0] * steps), bytes_per_scenario=mem / p.shape[0])  # fmt: skip
+    return dict(
+        us_per_scenario=1e6 * t / p.shape[0],
+        steps=steps,
+        us_per_step=1e6 * t / (p.shape[0] * steps),
+        bytes_per_scenario=mem / p.shape[0],
+    )
 
 
 def bench_nn_epoch(train, fit_steps=1000):
     import optax
 
-    nn = ng.fit_mlp(train, hidden=64, key=jax.random.PRNGKey(0), steps=fit_steps,
-                    batch_size=NN_BATCH, learning_rate=1e-3, progress=False)  # fmt: skip
+    nn = ng.fit_mlp(
+        train,
+        hidden=64,
+        key=jax.random.PRNGKey(0),
+        steps=fit_steps,
+        batch_size=NN_BATCH,
+        learning_rate=1e-3,
+        progress=False,
+    )
     # One epoch = EPOCH_SCENARIOS / NN_BATCH Adam steps on scaled mini-batches, the same
     # arithmetic as fit_mlp's inner loop (gathered batch, MSE, gradient, Adam update).
     n_steps = EPOCH_SCENARIOS // NN_BATCH
@@ -157,10 +187,17 @@ def bench_nn_epoch(train, fit_steps=1000):
     with jax.numpy_dtype_promotion("standard"):
         state = opt.init(tr)
         t = _median_time(lambda: epoch(tr, state, idx), repeats=3)
-        mem = _bytes(eqx.filter_jit(jax.value_and_grad(loss)).lower(tr, zx[idx[0]], zy[idx[0]])
-                     .compile().compiled)  # fmt: skip
-    return nn, dict(epoch_seconds=t, us_per_scenario=1e6 * t / (n_steps * NN_BATCH),
-                    bytes_per_scenario=mem / NN_BATCH)  # fmt: skip
+        mem = _bytes(
+            eqx.filter_jit(jax.value_and_grad(loss))
+            .lower(tr, zx[idx[0]], zy[idx[0]])
+            .compile()
+            .compiled
+        )
+    return nn, dict(
+        epoch_seconds=t,
+        us_per_scenario=1e6 * t / (n_steps * NN_BATCH),
+        bytes_per_scenario=mem / NN_BATCH,
+    )
 
 
 def bench_deq_step(f, nn, p, q):
@@ -188,13 +225,18 @@ def bench_milp(f, nn, p, q, time_limit):
     data, _, _ = problem.problem.get_problem_data("HIGHS")
     nnz = int(data["A"].nnz) if "A" in data else None
     stages = sorted({k for s in sols for k in s.stage_times})
-    return dict(seconds=float(np.median([s.solve_time for s in sols])), build_seconds=build,
-                status=",".join(sorted({s.status for s in sols})),
-                binaries=float(np.median([s.n_binary for s in sols])),
-                gap=max(s.gap for s in sols), nonzeros=nnz,
-                fallbacks=int(sum(s.fallback for s in sols)),
-                stage_seconds={k: float(np.median([s.stage_times.get(k, 0.0) for s in sols]))
-                               for k in stages})  # fmt: skip
+    return dict(
+        seconds=float(np.median([s.solve_time for s in sols])),
+        build_seconds=build,
+        status=",".join(sorted({s.status for s in sols})),
+        binaries=float(np.median([s.n_binary for s in sols])),
+        gap=max(s.gap for s in sols),
+        nonzeros=nnz,
+        fallbacks=int(sum(s.fallback for s in sols)),
+        stage_seconds={
+            k: float(np.median([s.stage_times.get(k, 0.0) for s in sols])) for k in stages
+        },
+    )
 
 
 def fit_exponent(n, y):
@@ -205,13 +247,23 @@ def fit_exponent(n, y):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="results")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 3, 32, 96],
-                    help="numbers of IEEE 33 copies")  # fmt: skip
+    ap.add_argument(
+        "--sizes", type=int, nargs="+", default=[1, 3, 32, 96], help="numbers of IEEE 33 copies"
+    )
     ap.add_argument("--milp-time-limit", type=float, default=300.0)
-    ap.add_argument("--simbench", nargs="+", default=None, metavar="CODE",
-                    help="real SimBench grids instead of the synthetic feeders")  # fmt: skip
-    ap.add_argument("--nn-fit-steps", type=int, default=1000,
-                    help="Adam steps of the NN that the MILP and DEQ step embed")  # fmt: skip
+    ap.add_argument(
+        "--simbench",
+        nargs="+",
+        default=None,
+        metavar="CODE",
+        help="real SimBench grids instead of the synthetic feeders",
+    )
+    ap.add_argument(
+        "--nn-fit-steps",
+        type=int,
+        default=1000,
+        help="Adam steps of the NN that the MILP and DEQ step embed",
+    )
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -242,10 +294,12 @@ def main():
         pf = row["power_flow"]
         if "closed_loop" in row:
             cl = row["closed_loop"]
-            print(f"{f.name}: {f.n_der} DERs | closed loop {cl['us_per_scenario']:.1f} us/scenario, "
-                  f"{cl['steps']:.1f} steps, {cl['us_per_step']:.2f} us/step "
-                  f"({1e3 * cl['us_per_step'] / n:.1f} ns per bus and step) | peak RSS "
-                  f"{row['peak_rss_gib']:.2f} GiB")  # fmt: skip
+            print(
+                f"{f.name}: {f.n_der} DERs | closed loop {cl['us_per_scenario']:.1f} us/scenario, "
+                f"{cl['steps']:.1f} steps, {cl['us_per_step']:.2f} us/step "
+                f"({1e3 * cl['us_per_step'] / n:.1f} ns per bus and step) | peak RSS "
+                f"{row['peak_rss_gib']:.2f} GiB"
+            )
         print(
             f"N={n:5d} depth={f.depth:3d} | PF tree {pf['tree']['us_per_scenario']:9.2f} us "
             f"{pf['tree']['bytes_per_scenario'] / 1e3:8.1f} kB | PF auto "
@@ -253,27 +307,43 @@ def main():
             f" | DEQ step {row['deq_step']['seconds'] * 1e3:8.1f} ms | MILP "
             f"{row['milp']['seconds']:7.2f} s ({row['milp']['status']}, {row['milp']['binaries']} bin, "
             f"{row['milp']['fallbacks']} fallbacks; stages "
-            + ", ".join(f"{k} {v:.2f} s" for k, v in row["milp"]["stage_seconds"].items()) + ")",
+            + ", ".join(f"{k} {v:.2f} s" for k, v in row["milp"]["stage_seconds"].items())
+            + ")",
             flush=True,
-        )  # fmt: skip
+        )
     ns = [r["n_bus"] for r in rows]
     series = {
-        "power flow (tree), us/scenario": [r["power_flow"]["tree"]["us_per_scenario"] for r in rows],
-        "power flow (auto), us/scenario": [r["power_flow"]["auto"]["us_per_scenario"] for r in rows],
+        "power flow (tree), us/scenario": [
+            r["power_flow"]["tree"]["us_per_scenario"] for r in rows
+        ],
+        "power flow (auto), us/scenario": [
+            r["power_flow"]["auto"]["us_per_scenario"] for r in rows
+        ],
         "NN epoch, us/scenario": [r["nn_epoch"]["us_per_scenario"] for r in rows],
         "DEQ step, us/scenario": [r["deq_step"]["us_per_scenario"] for r in rows],
         "VVO MILP, s/scenario": [r["milp"]["seconds"] for r in rows],
-        **({"closed-loop step, us/scenario": [r["closed_loop"]["us_per_step"] for r in rows],
-            "closed loop, bytes/scenario": [r["closed_loop"]["bytes_per_scenario"] for r in rows]}
-           if args.simbench else {}),
-        "power flow (tree), bytes/scenario": [r["power_flow"]["tree"]["bytes_per_scenario"] for r in rows],
+        **(
+            {
+                "closed-loop step, us/scenario": [r["closed_loop"]["us_per_step"] for r in rows],
+                "closed loop, bytes/scenario": [
+                    r["closed_loop"]["bytes_per_scenario"] for r in rows
+                ],
+            }
+            if args.simbench
+            else {}
+        ),
+        "power flow (tree), bytes/scenario": [
+            r["power_flow"]["tree"]["bytes_per_scenario"] for r in rows
+        ],
         "NN epoch, bytes/scenario": [r["nn_epoch"]["bytes_per_scenario"] for r in rows],
         "DEQ step, bytes/scenario": [r["deq_step"]["bytes_per_scenario"] for r in rows],
         "VVO MILP, constraint nonzeros": [r["milp"]["nonzeros"] for r in rows],
-    }  # fmt: skip
+    }
     exponents = {k: fit_exponent(ns, v) for k, v in series.items() if len(ns) > 1 and all(v)}
-    print("\n| N | depth | PF tree (us) | PF auto (us) | PF tree (kB) | NN epoch (s) | NN (kB) | "
-          "DEQ step (ms) | DEQ (kB) | MILP (s) | MILP binaries | MILP nonzeros |")  # fmt: skip
+    print(
+        "\n| N | depth | PF tree (us) | PF auto (us) | PF tree (kB) | NN epoch (s) | NN (kB) | "
+        "DEQ step (ms) | DEQ (kB) | MILP (s) | MILP binaries | MILP nonzeros |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         pf = r["power_flow"]
@@ -283,17 +353,23 @@ def main():
             f"{r['nn_epoch']['epoch_seconds']:.3f} | {r['nn_epoch']['bytes_per_scenario'] / 1e3:.1f} | "
             f"{r['deq_step']['seconds'] * 1e3:.1f} | {r['deq_step']['bytes_per_scenario'] / 1e3:.1f} | "
             f"{r['milp']['seconds']:.2f} | {r['milp']['binaries']} | {r['milp']['nonzeros']} |"
-        )  # fmt: skip
+        )
     print("\nper bus (ns per bus and scenario): power flow (tree) / closed-loop step:")
     for r in rows:
         cl = r.get("closed_loop", {}).get("us_per_step", float("nan"))
-        print(f"  N={r['n_bus']}: {1e3 * r['power_flow']['tree']['us_per_scenario'] / r['n_bus']:.1f}"
-              f" / {1e3 * cl / r['n_bus']:.1f}")  # fmt: skip
+        print(
+            f"  N={r['n_bus']}: {1e3 * r['power_flow']['tree']['us_per_scenario'] / r['n_bus']:.1f}"
+            f" / {1e3 * cl / r['n_bus']:.1f}"
+        )
     print("\nfitted growth exponents (cost ~ N^k):")
     for k, e in exponents.items():
         print(f"  {k}: k = {e:.2f}")
-    result = dict(rows=rows, exponents=exponents, device=str(jax.devices()[0]),
-                  device_count=jax.device_count())  # fmt: skip
+    result = dict(
+        rows=rows,
+        exponents=exponents,
+        device=str(jax.devices()[0]),
+        device_count=jax.device_count(),
+    )
     atomic_write_text(out / "scaling.json", json.dumps(result, indent=2))
     _plot(ns, series, exponents, out / "scaling.png")
     print(f"wrote {out / 'scaling.json'} and {out / 'scaling.png'}")

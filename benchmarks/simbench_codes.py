@@ -34,8 +34,14 @@ def open_code(code: str) -> tuple[str, str, str, str, str, float]:
         return code, f"refused: {reason.splitlines()[0]}", "", "", "", time.perf_counter() - t0
     idle = simbench_idle_sgens(code)
     left = ", ".join(f"sgen {g}" for g in idle) if idle else ""
-    return (code, f"opens ({len(profiles)} steps)", str(feeder.n_bus), str(feeder.n_der), left,
-            time.perf_counter() - t0)  # fmt: skip
+    return (
+        code,
+        f"opens ({len(profiles)} steps)",
+        str(feeder.n_bus),
+        str(feeder.n_der),
+        left,
+        time.perf_counter() - t0,
+    )
 
 
 def main():

@@ -46,19 +46,43 @@ def timeseries_loop(net, feeder, rule, p, q):
     from pandapower.timeseries.data_sources.frame_data import DFData
 
     net, loads, _ = _pandapower_der_net(net, feeder, rule, damping=1.5)
-    source = DFData(pd.DataFrame(np.hstack([p, q]),
-                                 columns=[f"p{i}" for i in loads] + [f"q{i}" for i in loads]))  # fmt: skip
-    ConstControl(net, "load", "p_mw", loads, data_source=source,
-                 profile_name=[f"p{i}" for i in loads], order=0)  # fmt: skip
-    ConstControl(net, "load", "q_mvar", loads, data_source=source,
-                 profile_name=[f"q{i}" for i in loads], order=0)  # fmt: skip
+    source = DFData(
+        pd.DataFrame(np.hstack([p, q]), columns=[f"p{i}" for i in loads] + [f"q{i}" for i in loads])
+    )
+    ConstControl(
+        net,
+        "load",
+        "p_mw",
+        loads,
+        data_source=source,
+        profile_name=[f"p{i}" for i in loads],
+        order=0,
+    )
+    ConstControl(
+        net,
+        "load",
+        "q_mvar",
+        loads,
+        data_source=source,
+        profile_name=[f"q{i}" for i in loads],
+        order=0,
+    )
     writer = OutputWriter(net, time_steps=range(p.shape[0]), output_path=None)
     writer.log_variable("res_bus", "vm_pu")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run_timeseries(net, time_steps=range(p.shape[0]), verbose=False, run=pp.runpp,
-                       algorithm="nr", tolerance_mva=1e-10, init="auto", max_iteration=50,
-                       max_iter=300, recycle=False)  # fmt: skip
+        run_timeseries(
+            net,
+            time_steps=range(p.shape[0]),
+            verbose=False,
+            run=pp.runpp,
+            algorithm="nr",
+            tolerance_mva=1e-10,
+            init="auto",
+            max_iteration=50,
+            max_iter=300,
+            recycle=False,
+        )
     vm = writer.output["res_bus.vm_pu"]
     return vm[list(feeder.bus_names)].to_numpy()
 
@@ -95,18 +119,24 @@ def main():
     t0 = time.perf_counter()
     ts = timeseries_loop(net, feeder, rule, p, q)
     t_ts = (time.perf_counter() - t0) / len(rows)
-    result = dict(code=args.code, rule=label, day=day, quarter_hours=len(rows),
-                  max_dv_der_controller=float(np.max(np.abs(ref - v))),
-                  max_dv_run_timeseries=float(np.max(np.abs(ts - v))),
-                  seconds_per_quarter_hour=dict(neogrid=t_ng, der_controller=t_pp,
-                                                run_timeseries=t_ts),
-                  max_v=float(v.max()))  # fmt: skip
+    result = dict(
+        code=args.code,
+        rule=label,
+        day=day,
+        quarter_hours=len(rows),
+        max_dv_der_controller=float(np.max(np.abs(ref - v))),
+        max_dv_run_timeseries=float(np.max(np.abs(ts - v))),
+        seconds_per_quarter_hour=dict(neogrid=t_ng, der_controller=t_pp, run_timeseries=t_ts),
+        max_v=float(v.max()),
+    )
     print(json.dumps(result, indent=2))
-    print(f"| method | s per quarter-hour | max abs dv vs neogrid-jax (p.u.) |\n|---|---:|---:|\n"
-          f"| ng.closed_loop('ac') | {t_ng:.2e} | - |\n"
-          f"| pandapower DERController (runpp per step) | {t_pp:.3f} | "
-          f"{result['max_dv_der_controller']:.1e} |\n"
-          f"| pandapower run_timeseries | {t_ts:.3f} | {result['max_dv_run_timeseries']:.1e} |")  # fmt: skip
+    print(
+        f"| method | s per quarter-hour | max abs dv vs neogrid-jax (p.u.) |\n|---|---:|---:|\n"
+        f"| ng.closed_loop('ac') | {t_ng:.2e} | - |\n"
+        f"| pandapower DERController (runpp per step) | {t_pp:.3f} | "
+        f"{result['max_dv_der_controller']:.1e} |\n"
+        f"| pandapower run_timeseries | {t_ts:.3f} | {result['max_dv_run_timeseries']:.1e} |"
+    )
 
 
 if __name__ == "__main__":

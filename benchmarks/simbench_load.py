@@ -22,8 +22,12 @@ import sys
 import time
 import warnings
 
-CODES = ("1-MV-rural--2-sw", "1-MVLV-rural-all-2-sw", "1-MVLV-semiurb-all-2-sw",
-         "1-MVLV-urban-all-2-sw")  # fmt: skip
+CODES = (
+    "1-MV-rural--2-sw",
+    "1-MVLV-rural-all-2-sw",
+    "1-MVLV-semiurb-all-2-sw",
+    "1-MVLV-urban-all-2-sw",
+)
 
 
 def one(code: str, steps: int) -> dict:
@@ -44,12 +48,20 @@ def one(code: str, steps: int) -> dict:
     seconds = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # GiB (Linux: KiB)
     f = year.factors
-    out = dict(code=code, buses=feeder.n_bus, ders=feeder.n_der, steps=len(year),
-               seconds=seconds, peak_rss_gib=rss, factored=f is not None,
-               rank=None if f is None else int(f.basis.shape[1]),
-               factors_mib=None if f is None else sum(np.asarray(a).nbytes for a in (
-                   f.basis, f.p_weights, f.q_weights)) / 2**20,
-               dense_gib=2 * 8 * len(year) * feeder.n_bus / 2**30)  # fmt: skip
+    out = dict(
+        code=code,
+        buses=feeder.n_bus,
+        ders=feeder.n_der,
+        steps=len(year),
+        seconds=seconds,
+        peak_rss_gib=rss,
+        factored=f is not None,
+        rank=None if f is None else int(f.basis.shape[1]),
+        factors_mib=None
+        if f is None
+        else sum(np.asarray(a).nbytes for a in (f.basis, f.p_weights, f.q_weights)) / 2**20,
+        dense_gib=2 * 8 * len(year) * feeder.n_bus / 2**30,
+    )
     net = ngi.simbench_net(code)
     rows = np.sort(np.random.default_rng(0).choice(len(year), steps, replace=False))
     worst = 0.0
@@ -57,13 +69,24 @@ def one(code: str, steps: int) -> dict:
         case = copy.deepcopy(net)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            for kind, col, table in (("load", "p_mw", "load"), ("load", "q_mvar", "load"),
-                                     ("sgen", "p_mw", None), ("storage", "p_mw", "storage")):  # fmt: skip
+            for kind, col, table in (
+                ("load", "p_mw", "load"),
+                ("load", "q_mvar", "load"),
+                ("sgen", "p_mw", None),
+                ("storage", "p_mw", "storage"),
+            ):
                 if not len(case[kind]):
                     continue
-                rel = (net.profiles[table].iloc[[k]] if table else
-                       sb.merge_dataframes([net.profiles["powerplants"].iloc[[k]],
-                                            net.profiles["renewables"].iloc[[k]]]))  # fmt: skip
+                rel = (
+                    net.profiles[table].iloc[[k]]
+                    if table
+                    else sb.merge_dataframes(
+                        [
+                            net.profiles["powerplants"].iloc[[k]],
+                            net.profiles["renewables"].iloc[[k]],
+                        ]
+                    )
+                )
                 value = sb.get_absolute_profiles_from_relative_profiles(
                     case, kind, col, relative_profiles=rel
                 )
@@ -86,18 +109,28 @@ def main():
     if args.one:
         print(json.dumps(one(args.one, args.steps)))
         return
-    print("| grid | buses | DERs | ng.simbench (s) | peak RSS (GiB) | year kept as | dense year "
-          "(GiB, not built) | max abs dv vs runpp (p.u.), steps |")  # fmt: skip
+    print(
+        "| grid | buses | DERs | ng.simbench (s) | peak RSS (GiB) | year kept as | dense year "
+        "(GiB, not built) | max abs dv vs runpp (p.u.), steps |"
+    )
     print("|---|---:|---:|---:|---:|---|---:|---:|")
     for code in [c for c in args.codes.split(",") if c]:
-        run = subprocess.run([sys.executable, __file__, "--one", code, "--steps", str(args.steps)],
-                             capture_output=True, text=True, check=True)  # fmt: skip
+        run = subprocess.run(
+            [sys.executable, __file__, "--one", code, "--steps", str(args.steps)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         r = json.loads(run.stdout.strip().splitlines()[-1])
-        kept = (f"factors, rank {r['rank']} ({r['factors_mib']:.0f} MiB)" if r["factored"]
-                else "dense")  # fmt: skip
-        print(f"| {r['code']} | {r['buses']:,} | {r['ders']:,} | {r['seconds']:.1f} | "
-              f"{r['peak_rss_gib']:.2f} | {kept} | {r['dense_gib']:.2f} | "
-              f"{r['runpp_max_dv']:.1e}, {r['runpp_steps']} |", flush=True)  # fmt: skip
+        kept = (
+            f"factors, rank {r['rank']} ({r['factors_mib']:.0f} MiB)" if r["factored"] else "dense"
+        )
+        print(
+            f"| {r['code']} | {r['buses']:,} | {r['ders']:,} | {r['seconds']:.1f} | "
+            f"{r['peak_rss_gib']:.2f} | {kept} | {r['dense_gib']:.2f} | "
+            f"{r['runpp_max_dv']:.1e}, {r['runpp_steps']} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

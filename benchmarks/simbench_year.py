@@ -40,8 +40,14 @@ def year_through(fn, year, window):
         w = year.window(start, min(start + window, len(year)))
         sol = fn(w.p, w.q)
         v = np.asarray(jax.block_until_ready(sol.v))
-        out.append((v.max(axis=1), (v > 1.03).sum(axis=1), np.asarray(sol.steps),
-                    np.asarray(sol.converged)))  # fmt: skip
+        out.append(
+            (
+                v.max(axis=1),
+                (v > 1.03).sum(axis=1),
+                np.asarray(sol.steps),
+                np.asarray(sol.converged),
+            )
+        )
     return [np.concatenate(x) for x in zip(*out)]
 
 
@@ -56,9 +62,13 @@ def main():
         default=61,
         help="rows solved together (the year is 366 days; memory is bounded by it)",
     )
-    ap.add_argument("--cpu-devices", type=int, default=None,
-                    help="JAX CPU devices (default: one per core, ng.use_every_core); the "
-                         "default mesh uses them all")  # fmt: skip
+    ap.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="JAX CPU devices (default: one per core, ng.use_every_core); the "
+        "default mesh uses them all",
+    )
     args = ap.parse_args()
     if args.cpu_devices is None:  # before JAX's backend starts
         print(ng.use_every_core())
@@ -92,21 +102,31 @@ def main():
     vmax0 = year_through(lambda p, q: ng.power_flow(feeder, p, q), year, window)[0]
     t_pf = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(f"SimBench {args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, {len(year)} "
-          f"quarter-hours; rule {'IEEE 1547 default' if args.rule is None else args.rule}; "
-          f"windows of {window} rows; {jax.device_count()} CPU device(s), chunks of "
-          f"{default_chunk(None, feeder.n_bus, 256)} scenarios per device")  # fmt: skip
-    print(f"all equilibria converged: {bool(np.all(ok))}; mean steps "
-          f"{float(np.mean(steps_used)):.1f}, max {int(np.max(steps_used))}")  # fmt: skip
-    print(f"the year through the exact AC closed loop: {warm:.2f} s ({first:.2f} s compiling "
-          f"the first window), {per_qh * 1e3:.3f} ms per quarter-hour")  # fmt: skip
-    print(f"pandapower DERController loop on {len(steps)} of the same quarter-hours: "
-          f"{t_pp:.2f} s per quarter-hour")  # fmt: skip
+    print(
+        f"SimBench {args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, {len(year)} "
+        f"quarter-hours; rule {'IEEE 1547 default' if args.rule is None else args.rule}; "
+        f"windows of {window} rows; {jax.device_count()} CPU device(s), chunks of "
+        f"{default_chunk(None, feeder.n_bus, 256)} scenarios per device"
+    )
+    print(
+        f"all equilibria converged: {bool(np.all(ok))}; mean steps "
+        f"{float(np.mean(steps_used)):.1f}, max {int(np.max(steps_used))}"
+    )
+    print(
+        f"the year through the exact AC closed loop: {warm:.2f} s ({first:.2f} s compiling "
+        f"the first window), {per_qh * 1e3:.3f} ms per quarter-hour"
+    )
+    print(
+        f"pandapower DERController loop on {len(steps)} of the same quarter-hours: "
+        f"{t_pp:.2f} s per quarter-hour"
+    )
     print(f"max |v - v_pandapower| there: {np.max(np.abs(ref - ours)):.1e} p.u.")
     print(f"ratio per quarter-hour: {t_pp / per_qh:,.0f}x")
-    print(f"no control (the power flow alone, {t_pf:.1f} s for the year with its compile): max v "
-          f"{float(vmax0.max()):.4f}; with the rule: max v {vmax.max():.4f}, share of bus-steps "
-          f"> 1.03 p.u. {100 * hot.sum() / (len(year) * feeder.n_bus):.2f} %")  # fmt: skip
+    print(
+        f"no control (the power flow alone, {t_pf:.1f} s for the year with its compile): max v "
+        f"{float(vmax0.max()):.4f}; with the rule: max v {vmax.max():.4f}, share of bus-steps "
+        f"> 1.03 p.u. {100 * hot.sum() / (len(year) * feeder.n_bus):.2f} %"
+    )
     print(f"peak RSS {rss:.2f} GiB")
 
 

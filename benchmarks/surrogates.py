@@ -41,9 +41,13 @@ def main():
     times["Linear Regression (LS)"] = time.perf_counter() - t
     t = time.perf_counter()
     fits["NEO-Grid (NN, dense)"] = ng.fit_mlp(
-        train, hidden=64, key=jax.random.PRNGKey(args.seed), steps=args.steps, batch_size=512,
+        train,
+        hidden=64,
+        key=jax.random.PRNGKey(args.seed),
+        steps=args.steps,
+        batch_size=512,
         learning_rate=1e-3,
-    )  # fmt: skip
+    )
     times["NEO-Grid (NN, dense)"] = time.perf_counter() - t
     table = ng.surrogate_table(fits, test)
     print(

@@ -37,16 +37,24 @@ def main() -> None:
     seconds = time.perf_counter() - t0
     sizes = np.array([b.size for b in blocks])
     n = feeder.n_bus
-    print(f"{args.feeder}: {n} buses, {len(blocks)} blocks of at most {args.block_size} "
-          f"(sizes {sizes.min()} to {sizes.max()}, median {np.median(sizes):g}), partitioned in "
-          f"{seconds * 1e3:.1f} ms")  # fmt: skip
+    print(
+        f"{args.feeder}: {n} buses, {len(blocks)} blocks of at most {args.block_size} "
+        f"(sizes {sizes.min()} to {sizes.max()}, median {np.median(sizes):g}), partitioned in "
+        f"{seconds * 1e3:.1f} ms"
+    )
     # per hidden unit: the dense network's unit has 2N inputs and N outputs; a block's unit
     # has 2 inputs and 1 output per bus of its block
-    print(f"parameters per unit of width: dense {3 * n + 1:,}; per block, 3 x its buses + 1 "
-          f"(mean {3 * sizes.mean() + 1:.0f})")  # fmt: skip
-    plot_partition(parent, blocks, args.out,
-                   title=f"{feeder.name}: blocks of the topology-aware surrogate "
-                         f"(block_size={args.block_size})")  # fmt: skip
+    print(
+        f"parameters per unit of width: dense {3 * n + 1:,}; per block, 3 x its buses + 1 "
+        f"(mean {3 * sizes.mean() + 1:.0f})"
+    )
+    plot_partition(
+        parent,
+        blocks,
+        args.out,
+        title=f"{feeder.name}: blocks of the topology-aware surrogate "
+        f"(block_size={args.block_size})",
+    )
     print(f"wrote {args.out}")
 
 

@@ -48,9 +48,16 @@ def _mse(model, data) -> float:
 def _fit(name, train, f, ls, args):
     t0 = time.perf_counter()
     if name == "blocks":
-        model = ng.fit_tree_mlp(train, f, key=jax.random.PRNGKey(0), linear=ls,
-                                hidden=args.hidden, steps=args.steps, learning_rate=3e-3,
-                                progress=False)  # fmt: skip
+        model = ng.fit_tree_mlp(
+            train,
+            f,
+            key=jax.random.PRNGKey(0),
+            linear=ls,
+            hidden=args.hidden,
+            steps=args.steps,
+            learning_rate=3e-3,
+            progress=False,
+        )
     else:
         model = ng.fit_tree_hinges(train, f, iterations=args.iterations, progress=False)
     return model, time.perf_counter() - t0
@@ -58,14 +65,19 @@ def _fit(name, train, f, ls, args):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 3, 32, 96],
-                    help="numbers of IEEE 33 copies")  # fmt: skip
+    ap.add_argument(
+        "--sizes", type=int, nargs="+", default=[1, 3, 32, 96], help="numbers of IEEE 33 copies"
+    )
     ap.add_argument("--steps", type=int, default=1000, help="fit_tree_mlp's Adam steps")
     ap.add_argument("--hidden", type=int, default=64, help="fit_tree_mlp's units per block")
     ap.add_argument("--iterations", type=int, default=60, help="fit_tree_hinges' iterations")
     ap.add_argument("--milp-time-limit", type=float, default=60.0)
-    ap.add_argument("--milp-max-bus", type=int, default=3072,
-                    help="solve the MILPs only on feeders up to this many buses")  # fmt: skip
+    ap.add_argument(
+        "--milp-max-bus",
+        type=int,
+        default=3072,
+        help="solve the MILPs only on feeders up to this many buses",
+    )
     ap.add_argument("--out", default="results")
     args = ap.parse_args()
     rows = []
@@ -77,12 +89,19 @@ def main() -> None:
         ls = ng.fit_least_squares(train)
         t_ls = time.perf_counter() - t0
         base = _mse(ls, test)
-        row = dict(n_bus=n, n_der=f.n_der,
-                   ls=dict(fit_seconds=t_ls, mse=base, parameters=int(ls.W.size + ls.b.size)))  # fmt: skip
+        row = dict(
+            n_bus=n,
+            n_der=f.n_der,
+            ls=dict(fit_seconds=t_ls, mse=base, parameters=int(ls.W.size + ls.b.size)),
+        )
         for name in ("blocks", "hinges"):
             model, sec = _fit(name, train, f, ls, args)
-            r = dict(fit_seconds=sec, parameters=model.n_parameters()["correction"],
-                     units=model.n_units, mse=_mse(model, test))  # fmt: skip
+            r = dict(
+                fit_seconds=sec,
+                parameters=model.n_parameters()["correction"],
+                units=model.n_units,
+                mse=_mse(model, test),
+            )
             r["mse_over_ls"] = r["mse"] / base
             if n <= args.milp_max_bus:
                 p, q = np.asarray(test.p[:3]), np.asarray(test.q[:3])
@@ -92,11 +111,14 @@ def main() -> None:
                     r["milp_error"] = str(e)
             row[name] = r
             milp = r.get("milp", {})
-            print(f"N={n:5d} {name:6s}: fit {sec:7.1f} s, {r['parameters']:8,d} parameters, "
-                  f"test MSE {r['mse']:.3e} ({r['mse_over_ls']:.3f} x LS {base:.3e}); MILP "
-                  f"{milp.get('seconds', float('nan')):.2f} s, "
-                  f"{milp.get('binaries', float('nan')):.0f} free binaries, "
-                  f"{milp.get('status', r.get('milp_error', '-'))}", flush=True)  # fmt: skip
+            print(
+                f"N={n:5d} {name:6s}: fit {sec:7.1f} s, {r['parameters']:8,d} parameters, "
+                f"test MSE {r['mse']:.3e} ({r['mse_over_ls']:.3f} x LS {base:.3e}); MILP "
+                f"{milp.get('seconds', float('nan')):.2f} s, "
+                f"{milp.get('binaries', float('nan')):.0f} free binaries, "
+                f"{milp.get('status', r.get('milp_error', '-'))}",
+                flush=True,
+            )
         rows.append(row)
     ns = [r["n_bus"] for r in rows]
     print(
@@ -106,9 +128,11 @@ def main() -> None:
     for r in rows:
         for name in ("blocks", "hinges"):
             m, milp = r[name], r[name].get("milp", {})
-            print(f"| {r['n_bus']} | {r['ls']['mse']:.2e} | {name} | {m['mse_over_ls']:.3f} | "
-                  f"{m['fit_seconds']:.1f} | {m['parameters']:,} | "
-                  f"{milp.get('seconds', float('nan')):.2f} | {milp.get('binaries', float('nan')):.0f} |")  # fmt: skip
+            print(
+                f"| {r['n_bus']} | {r['ls']['mse']:.2e} | {name} | {m['mse_over_ls']:.3f} | "
+                f"{m['fit_seconds']:.1f} | {m['parameters']:,} | "
+                f"{milp.get('seconds', float('nan')):.2f} | {milp.get('binaries', float('nan')):.0f} |"
+            )
     exponents = {}
     if len(rows) > 1:
         print("\ngrowth exponents k (cost ~ N^k):")
@@ -134,8 +158,9 @@ def main() -> None:
             print(f"  {k}: {v:.2f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "tree_scaling.json",
-                      json.dumps(dict(rows=rows, exponents=exponents), indent=1))  # fmt: skip
+    atomic_write_text(
+        out / "tree_scaling.json", json.dumps(dict(rows=rows, exponents=exponents), indent=1)
+    )
     print(f"\nwrote {out / 'tree_scaling.json'}")
 
 

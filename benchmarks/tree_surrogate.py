@@ -66,26 +66,45 @@ def main() -> None:
     rows = [("least squares", ls, time.perf_counter() - t0, int(ls.W.size + ls.b.size))]
     if args.dense:
         t0 = time.perf_counter()
-        nn = ng.fit_mlp(train, hidden=settings["mlp_hidden"], key=jax.random.PRNGKey(0),
-                        steps=settings["mlp_steps"], batch_size=settings["mlp_batch"],
-                        learning_rate=settings["mlp_lr"])  # fmt: skip
+        nn = ng.fit_mlp(
+            train,
+            hidden=settings["mlp_hidden"],
+            key=jax.random.PRNGKey(0),
+            steps=settings["mlp_steps"],
+            batch_size=settings["mlp_batch"],
+            learning_rate=settings["mlp_lr"],
+        )
         size = int(sum(w.size + b.size for w, b in zip(nn.weights, nn.biases)))
         rows.append(("dense network", nn, time.perf_counter() - t0, size))
     t0 = time.perf_counter()
     if args.fit == "adam":
-        tree = ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), linear=ls,
-                               block_size=args.block_size, hidden=args.hidden, steps=args.steps,
-                               batch_size=args.batch, learning_rate=args.lr)  # fmt: skip
-        how = (f"{tree.n_blocks} blocks, {tree.hidden} units each, {args.steps} steps of "
-               f"batch {args.batch}")  # fmt: skip
+        tree = ng.fit_tree_mlp(
+            train,
+            feeder,
+            key=jax.random.PRNGKey(0),
+            linear=ls,
+            block_size=args.block_size,
+            hidden=args.hidden,
+            steps=args.steps,
+            batch_size=args.batch,
+            learning_rate=args.lr,
+        )
+        how = (
+            f"{tree.n_blocks} blocks, {tree.hidden} units each, {args.steps} steps of "
+            f"batch {args.batch}"
+        )
     else:
         tree = ng.fit_tree_hinges(train, feeder, knots=args.knots, iterations=args.iterations)
-        how = (f"one block per bus, {tree.hidden} hinge units each, {args.iterations} "
-               "conjugate-gradient iterations")  # fmt: skip
+        how = (
+            f"one block per bus, {tree.hidden} hinge units each, {args.iterations} "
+            "conjugate-gradient iterations"
+        )
         rows.append(("fitted LinDistFlow tree form", tree.linear, float("nan"), 3 * feeder.n_bus))
     rows.append(("tree network", tree, time.perf_counter() - t0, tree.n_parameters()["correction"]))
-    print(f"{feeder.name}: {feeder.n_bus} buses, {len(train)} training / {len(test)} test rows; "
-          f"tree: {how}")  # fmt: skip
+    print(
+        f"{feeder.name}: {feeder.n_bus} buses, {len(train)} training / {len(test)} test rows; "
+        f"tree: {how}"
+    )
     print("\n| model | test MSE | training MSE | test / LS | fit (s) | parameters |")
     print("|---|---:|---:|---:|---:|---:|")
     base = _mse(ls, test)
@@ -95,8 +114,12 @@ def main() -> None:
             extra = " (correction; + " + (
                 "least squares)" if args.fit == "adam" else "the tree form)"
             )
-        print(f"| {label} | {_mse(m, test):.3e} | {_mse(m, train):.3e} | "
-              f"{_mse(m, test) / base:.3f} | {sec:.1f} | {size:,}{extra} |".replace("| nan |", "| (in the tree network's) |"))  # fmt: skip
+        print(
+            f"| {label} | {_mse(m, test):.3e} | {_mse(m, train):.3e} | "
+            f"{_mse(m, test) / base:.3f} | {sec:.1f} | {size:,}{extra} |".replace(
+                "| nan |", "| (in the tree network's) |"
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -36,8 +36,9 @@ from neogrid_jax._vvo import uncertain as U  # noqa: E402
 
 def _models(run, sc, out: Path) -> dict:
     cache = StageCache(out, cache_key(run.target, run.settings), False, print)
-    _, models = cache.run("surrogates", lambda: R._surrogates(run, sc),
-                          lambda r: R._load_surrogates(run, r))  # fmt: skip
+    _, models = cache.run(
+        "surrogates", lambda: R._surrogates(run, sc), lambda r: R._load_surrogates(run, r)
+    )
     return models
 
 
@@ -66,8 +67,7 @@ def _calibration(details: dict, models: dict, epsilons, scenarios: int, path: Pa
     eps = np.asarray(epsilons)
     for label in models:
         rows = [details[f"{U.chance_label(e)} ({label})"] for e in eps]
-        oos = [100 * np.mean(np.any((d["v"] > U.V_MAX) | (d["v"] < U.V_MIN), axis=1))
-               for d in rows]  # fmt: skip
+        oos = [100 * np.mean(np.any((d["v"] > U.V_MAX) | (d["v"] < U.V_MIN), axis=1)) for d in rows]
         ins = [100 * np.mean(np.asarray(d["violating"]) / scenarios) for d in rows]
         (line,) = ax.plot(100 * eps, oos, "o-", label=f"{label}: held-out, exact AC")
         ax.plot(100 * eps, ins, "x:", color=line.get_color(), label=f"{label}: in sample")
@@ -106,48 +106,73 @@ def main() -> None:
     year = target.recipe == "year"
     t0 = time.perf_counter()
     cache = StageCache(out, cache_key(target, settings), False, print)
-    _, sc = cache.run("data", lambda: (R._data_simbench if year else R._data_paper)(run),
-                      lambda r: (R._load_simbench if year else R._load_paper)(run, r))  # fmt: skip
+    _, sc = cache.run(
+        "data",
+        lambda: (R._data_simbench if year else R._data_paper)(run),
+        lambda r: (R._load_simbench if year else R._load_paper)(run, r),
+    )
     models = _models(run, sc, out)
     print(f"data and surrogates: {time.perf_counter() - t0:.1f} s")
     t1 = time.perf_counter()
     if year:
         fc = ng.forecast(target.profiles, horizon=args.horizon, method=args.method)
         for method in ("seasonal-naive", "regression"):
-            f = fc if method == args.method else ng.forecast(target.profiles,
-                                                             horizon=args.horizon, method=method)  # fmt: skip
+            f = (
+                fc
+                if method == args.method
+                else ng.forecast(target.profiles, horizon=args.horizon, method=method)
+            )
             err = np.asarray(f.realised.p) - np.asarray(f.predicted.p)
-            print(f"forecast {method}, {args.horizon} steps ahead: held-out RMSE of p "
-                  f"{np.sqrt(np.mean(err**2)):.4f} MW per bus, training-week RMSE "
-                  f"{np.sqrt(np.mean(f.error[:, : feeder.n_bus] ** 2)):.4f}")  # fmt: skip
+            print(
+                f"forecast {method}, {args.horizon} steps ahead: held-out RMSE of p "
+                f"{np.sqrt(np.mean(err**2)):.4f} MW per bus, training-week RMSE "
+                f"{np.sqrt(np.mean(f.error[:, : feeder.n_bus] ** 2)):.4f}"
+            )
         rows = _rows(fc, feeder, args.hot, args.random, args.seed)
-        what = (f"{rows.size} held-out {target.profiles.step_name} ({args.hot} of the hottest "
-                f"held-out day, {args.random} random), {args.method} forecasts "
-                f"{args.horizon} steps ahead")  # fmt: skip
+        what = (
+            f"{rows.size} held-out {target.profiles.step_name} ({args.hot} of the hottest "
+            f"held-out day, {args.random} random), {args.method} forecasts "
+            f"{args.horizon} steps ahead"
+        )
     else:
         # the 20 test scenarios of the job's dataset 2 (samples 80..99; --quick's Table 2
         # takes the first 4 of them)
         d2 = ng.load_dataset(out / "dataset2.npz", feeder).subset(slice(80, 100))
         fc = ng.synthetic_forecast(feeder, d2.p, d2.q, sigma=args.sigma, seed=args.seed)
         rows = np.arange(len(fc))
-        what = (f"{rows.size} test scenarios of the job's dataset 2 as forecasts, synthetic errors "
-                f"(sigma {args.sigma:g}, correlation 0.5)")  # fmt: skip
+        what = (
+            f"{rows.size} test scenarios of the job's dataset 2 as forecasts, synthetic errors "
+            f"(sigma {args.sigma:g}, correlation 0.5)"
+        )
     print(f"forecasts: {time.perf_counter() - t1:.1f} s; {what}")
     t2 = time.perf_counter()
     table, details = U.evaluate_uncertainty(
-        feeder, models, fc, rows=rows, n_scenarios=args.scenarios, epsilons=args.epsilons,
-        seed=args.seed, exact=not args.no_exact, time_limit=args.time_limit, progress=True,
-    )  # fmt: skip
+        feeder,
+        models,
+        fc,
+        rows=rows,
+        n_scenarios=args.scenarios,
+        epsilons=args.epsilons,
+        seed=args.seed,
+        exact=not args.no_exact,
+        time_limit=args.time_limit,
+        progress=True,
+    )
     print(f"Table 4: {time.perf_counter() - t2:.1f} s")
-    print(f"\n{table.title} ({feeder.name}, {feeder.n_bus} buses, {feeder.n_der} DERs; {what}; "
-          f"S = {args.scenarios})\n")  # fmt: skip
+    print(
+        f"\n{table.title} ({feeder.name}, {feeder.n_bus} buses, {feeder.n_der} DERs; {what}; "
+        f"S = {args.scenarios})\n"
+    )
     print(table.markdown())
     mean = table.column("mean |v-1| (%)")
     print("\nGap of each row's mean deviation to its surrogate's in-hindsight row (points):")
     for label in models:
         ref = mean[f"{U.HINDSIGHT} ({label})"]
-        gaps = ", ".join(f"{k.split(' (')[0]} {v - ref:+.3f}" for k, v in mean.items()
-                         if k.endswith(f"({label})"))  # fmt: skip
+        gaps = ", ".join(
+            f"{k.split(' (')[0]} {v - ref:+.3f}"
+            for k, v in mean.items()
+            if k.endswith(f"({label})")
+        )
         print(f"- {label}: {gaps}")
     print(
         "\nChance constraints, violation probability (%): in sample (scenarios, on the "
@@ -164,12 +189,16 @@ def main() -> None:
     print("\nReLU solves: status and gap of the sample-average MILPs:")
     for label in models:
         d = details[f"{U.STOCHASTIC} ({label})"]
-        print(f"- {label}: " + ", ".join(f"{k} {v}" for k, v in sorted(d["status"].items()))
-              + f"; median gap {np.nanmedian(d['gap']) if np.isfinite(d['gap']).any() else float('nan'):.3g}")  # fmt: skip
+        print(
+            f"- {label}: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(d["status"].items()))
+            + f"; median gap {np.nanmedian(d['gap']) if np.isfinite(d['gap']).any() else float('nan'):.3g}"
+        )
     png = out / "uncertainty_calibration.png"
     _calibration(details, models, args.epsilons, args.scenarios, png)
-    (out / "table4.json").write_text(json.dumps(dict(table=table.as_dict(), what=what,
-                                                     scenarios=args.scenarios), indent=2))  # fmt: skip
+    (out / "table4.json").write_text(
+        json.dumps(dict(table=table.as_dict(), what=what, scenarios=args.scenarios), indent=2)
+    )
     print(f"\nwrote {png} and {out / 'table4.json'} ({time.perf_counter() - t0:.1f} s in all)")
 
 

@@ -46,8 +46,15 @@ def main():
     for label, rule in rules.items():
         t0 = time.perf_counter()
         sol = ng.closed_loop("ac", feeder, rule, test.p, test.q, throw=False)
-        diffs = [np.max(np.abs(ng.pandapower_loop(net, feeder, rule, test.p[k], test.q[k]).v
-                               - np.asarray(sol.v[k]))) for k in range(len(test))]  # fmt: skip
+        diffs = [
+            np.max(
+                np.abs(
+                    ng.pandapower_loop(net, feeder, rule, test.p[k], test.q[k]).v
+                    - np.asarray(sol.v[k])
+                )
+            )
+            for k in range(len(test))
+        ]
         worst = max(worst, max(diffs))
         print(
             f"| {label} | {len(test)} | {bool(np.all(sol.converged))} | {max(diffs):.1e} | "

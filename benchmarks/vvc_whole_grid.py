@@ -49,32 +49,49 @@ def main():
     settings = settings_for(name, args.seed, args.quick, target.recipe)
     run = job.Run(target, settings, out, False if args.no_progress else None)
     cache = StageCache(out, cache_key(target, settings), False)
-    _, sc = cache.run("data", lambda: job._data_simbench(run),
-                      lambda r: job._load_simbench(run, r))  # fmt: skip
-    _, models = cache.run("surrogates", lambda: job._surrogates(run, sc),
-                          lambda r: job._load_surrogates(run, r))  # fmt: skip
+    _, sc = cache.run("data", lambda: job._data_simbench(run), lambda r: job._load_simbench(run, r))
+    _, models = cache.run(
+        "surrogates", lambda: job._surrogates(run, sc), lambda r: job._load_surrogates(run, r)
+    )
     _reset_peak_rss()
     t0 = time.perf_counter()
     rec, _ = job._vvc(run, sc, models)
     seconds, peak = time.perf_counter() - t0, peak_rss_bytes()
-    stages = {k: dict(seconds=cache.timings[k], cached=cache.cached[k],
-                      peak_rss_gib=None if cache.peak_rss.get(k) is None
-                      else cache.peak_rss[k] / 2**30) for k in cache.timings}  # fmt: skip
-    stages["vvc"] = dict(seconds=seconds, cached=False,
-                         peak_rss_gib=None if peak is None else peak / 2**30)  # fmt: skip
+    stages = {
+        k: dict(
+            seconds=cache.timings[k],
+            cached=cache.cached[k],
+            peak_rss_gib=None if cache.peak_rss.get(k) is None else cache.peak_rss[k] / 2**30,
+        )
+        for k in cache.timings
+    }
+    stages["vvc"] = dict(
+        seconds=seconds, cached=False, peak_rss_gib=None if peak is None else peak / 2**30
+    )
     print("| stage | time (s) | peak RSS (GiB) | from the cache |\n|---|---:|---:|---|")
     for k, st in stages.items():
         rss = "" if st["peak_rss_gib"] is None else f"{st['peak_rss_gib']:.2f}"
         print(f"| {k} | {st['seconds']:.1f} | {rss} | {'yes' if st['cached'] else 'no'} |")
     print("\n" + Table.from_dict(rec["table"]).markdown())
-    print("\nGap to the AC-trained rule (points): "
-          + ", ".join(f"{k} {v:+.3f}" for k, v in rec["gap_to_ac_trained_pct"].items()))  # fmt: skip
+    print(
+        "\nGap to the AC-trained rule (points): "
+        + ", ".join(f"{k} {v:+.3f}" for k, v in rec["gap_to_ac_trained_pct"].items())
+    )
     print("Training (s): " + ", ".join(f"{k} {v:.0f}" for k, v in rec["train_seconds"].items()))
-    print("Spectral radius: "
-          + ", ".join(f"{k} {v['spectral_radius']:.3f}" for k, v in rec["rules"].items()))  # fmt: skip
-    result = dict(code=args.code, quick=args.quick, seed=args.seed, stages=stages,
-                  table3=rec["table"], gap_to_ac_trained_pct=rec["gap_to_ac_trained_pct"],
-                  train_seconds=rec["train_seconds"], rules=rec["rules"])  # fmt: skip
+    print(
+        "Spectral radius: "
+        + ", ".join(f"{k} {v['spectral_radius']:.3f}" for k, v in rec["rules"].items())
+    )
+    result = dict(
+        code=args.code,
+        quick=args.quick,
+        seed=args.seed,
+        stages=stages,
+        table3=rec["table"],
+        gap_to_ac_trained_pct=rec["gap_to_ac_trained_pct"],
+        train_seconds=rec["train_seconds"],
+        rules=rec["rules"],
+    )
     atomic_write_text(out / "vvc_whole_grid.json", json.dumps(result, indent=2, sort_keys=True))
 
 

@@ -51,8 +51,10 @@ def main() -> None:
     dense = (rows.p, rows.q) if rows.load_scale is None else (rows.p, rows.q, rows.load_scale)
     del rows
     rules = {"default": ng.ieee1547_default(feeder)}
-    ways = [("dense, all at once", dense, None), (f"factored, window {args.window}", test,
-            args.window)]  # fmt: skip
+    ways = [
+        ("dense, all at once", dense, None),
+        (f"factored, window {args.window}", test, args.window),
+    ]
     if args.windowed_first:
         ways.reverse()
     print(f"{args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, {len(test)} scenarios")
@@ -60,8 +62,14 @@ def main() -> None:
     for rep in range(args.repeats):
         for name, scenarios, window in ways:
             t = time.perf_counter()
-            out[name] = ng.evaluate_vvc(feeder, rules, scenarios, limits=True, window=window,
-                                        reduce=lambda v: (v.max(axis=1), v.min(axis=1)))  # fmt: skip
+            out[name] = ng.evaluate_vvc(
+                feeder,
+                rules,
+                scenarios,
+                limits=True,
+                window=window,
+                reduce=lambda v: (v.max(axis=1), v.min(axis=1)),
+            )
             print(f"{name:>24}, call {rep}: {time.perf_counter() - t:7.1f} s", flush=True)
     (a, ka), (b, kb) = out.values()
     dt = max(abs(x - y) for (_, r1), (_, r2) in zip(a.rows, b.rows) for x, y in zip(r1, r2))

@@ -121,8 +121,14 @@ def setting(args):
     spec = internal.FEEDERS[args.feeder]
     scale = ng.der_load_scale(feeder) if spec.scaled_perturbation else None
     train, _ = ng.make_dataset(feeder, 20_000, seed=0, q_scale=scale).split(16_000)
-    nn = ng.fit_mlp(train, key=jax.random.PRNGKey(0), steps=args.steps, batch_size=512,
-                    learning_rate=1e-3, progress=False)  # fmt: skip
+    nn = ng.fit_mlp(
+        train,
+        key=jax.random.PRNGKey(0),
+        steps=args.steps,
+        batch_size=512,
+        learning_rate=1e-3,
+        progress=False,
+    )
     test = ng.make_dataset(feeder, 100, seed=1, q_perturbation=None).subset(slice(80, 100))
     k = args.scenarios
     return feeder, nn, np.asarray(test.p)[:k], np.asarray(test.q)[:k], f"{k} test scenarios"
@@ -150,10 +156,18 @@ def main():
         true = np.array([at_answer(k, s.q_g) for k, s in enumerate(sols)])
         plain_obj = objs if plain_obj is None else plain_obj
         plain_true = true if plain_true is None else plain_true
-        rows.append((label, np.median(times), times.max(), np.mean([s.n_binary for s in sols]),
-                     np.mean([s.n_bound_lp for s in sols]), sum(s.fallback for s in sols),
-                     np.max(np.abs(objs - plain_obj) / np.abs(plain_obj)),
-                     np.max((true - plain_true) / plain_true)))  # fmt: skip
+        rows.append(
+            (
+                label,
+                np.median(times),
+                times.max(),
+                np.mean([s.n_binary for s in sols]),
+                np.mean([s.n_bound_lp for s in sols]),
+                sum(s.fallback for s in sols),
+                np.max(np.abs(objs - plain_obj) / np.abs(plain_obj)),
+                np.max((true - plain_true) / plain_true),
+            )
+        )
     for solver_name in ("cbc", "appsi_highs"):
         try:
             import pyomo.environ as pyo
@@ -165,24 +179,40 @@ def main():
             out = [omlt_solve(nn, feeder, p[k], q[k], solver_name) for k in range(p.shape[0])]
             objs, times = np.array([o[0] for o in out]), np.array([o[1] for o in out])
             true = np.array([at_answer(k, o[2]) for k, o in enumerate(out)])
-            rows.append((f"Pyomo + OMLT + {solver_name} (incl. build)", np.median(times),
-                         times.max(), float("nan"), float("nan"), 0,
-                         np.max(np.abs(objs - plain_obj) / np.abs(plain_obj)),
-                         np.max((true - plain_true) / plain_true)))  # fmt: skip
+            rows.append(
+                (
+                    f"Pyomo + OMLT + {solver_name} (incl. build)",
+                    np.median(times),
+                    times.max(),
+                    float("nan"),
+                    float("nan"),
+                    0,
+                    np.max(np.abs(objs - plain_obj) / np.abs(plain_obj)),
+                    np.max((true - plain_true) / plain_true),
+                )
+            )
         except ImportError as e:
             print(f"(Pyomo + OMLT + {solver_name} skipped: {e})")
-    print(f"VVO MILP on {feeder.name}: {feeder.n_der} DERs, {nn.hidden[0]} hidden units, {desc}; "
-          f"device cpu")  # fmt: skip
-    print("| method | median solve (s) | max solve (s) | free binaries (mean) | bound LPs (mean) "
-          "| fallbacks | max rel. objective diff to plain | worst rel. excess at the answer "
-          "over plain |")  # fmt: skip
+    print(
+        f"VVO MILP on {feeder.name}: {feeder.n_der} DERs, {nn.hidden[0]} hidden units, {desc}; "
+        f"device cpu"
+    )
+    print(
+        "| method | median solve (s) | max solve (s) | free binaries (mean) | bound LPs (mean) "
+        "| fallbacks | max rel. objective diff to plain | worst rel. excess at the answer "
+        "over plain |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for label, med, mx, nb, nlp, fb, diff, excess in rows:
-        print(f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {nlp:.1f} | {fb} | {diff:.1e} | "
-              f"{excess:+.1e} |")  # fmt: skip
-    print("'objective diff': the solvers' reported objectives; 'excess at the answer': the "
-          "network's sum |v - 1| recomputed at each answer's q_g, minus plain's (negative: "
-          "better than the plain MILP's answer).")  # fmt: skip
+        print(
+            f"| {label} | {med:.3f} | {mx:.3f} | {nb:.1f} | {nlp:.1f} | {fb} | {diff:.1e} | "
+            f"{excess:+.1e} |"
+        )
+    print(
+        "'objective diff': the solvers' reported objectives; 'excess at the answer': the "
+        "network's sum |v - 1| recomputed at each answer's q_g, minus plain's (negative: "
+        "better than the plain MILP's answer)."
+    )
     med = {r[0]: r[1] for r in rows}
     default = med["full default"]
     for label, m in med.items():

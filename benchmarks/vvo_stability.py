@@ -44,9 +44,16 @@ def main():
     rows = []
     for weight in (float(w) for w in args.weights.split(",")):
         t0 = time.perf_counter()
-        nn = ng.fit_mlp(train, key=jax.random.PRNGKey(0), steps=args.steps, batch_size=512,
-                        learning_rate=1e-3, progress=False, stability=weight,
-                        feeder=feeder)  # fmt: skip
+        nn = ng.fit_mlp(
+            train,
+            key=jax.random.PRNGKey(0),
+            steps=args.steps,
+            batch_size=512,
+            learning_rate=1e-3,
+            progress=False,
+            stability=weight,
+            feeder=feeder,
+        )
         train_s = time.perf_counter() - t0
         err = np.asarray(nn(test.p, test.q)) - np.asarray(test.v)
         fast = ng.vvo_problem(nn, feeder)
@@ -60,22 +67,40 @@ def main():
         v_ac, ok = ac.v, ac.converged
         assert bool(jnp.all(ok)), "the AC power flow at the VVO setpoints did not converge"
         ac_dev = 100 * float(np.mean(np.abs(np.asarray(v_ac) - 1)))
-        rows.append((weight, np.mean(err**2), np.abs(err).max(), train_s,
-                     np.mean([s.n_binary_interval for s in f]), np.mean([s.n_binary for s in f]),
-                     np.mean([s.n_bound_lp for s in f]), np.median([s.solve_time for s in g]),
-                     np.median([s.solve_time for s in f]), np.mean([s.objective for s in f]),
-                     ac_dev, diff, sum(s.fallback for s in f)))  # fmt: skip
-    print(f"ReLU-stability penalty on {feeder.name}: {feeder.n_der} DERs, 64 hidden units, "
-          f"{args.steps} steps; VVO over the 20 test scenarios; device cpu")  # fmt: skip
-    print("| stability weight | test MSE (p.u.^2) | max error (p.u.) | training (s) | unstable "
-          "units over the VVO box (mean) | free binaries after tightening (mean) | bound LPs "
-          "(mean) | plain MILP median (s) | fast path median (s) | mean VVO objective | exact "
-          "AC mean abs(v-1) at the answers (%) | max rel. objective diff fast vs plain | "
-          "fallbacks |")  # fmt: skip
+        rows.append(
+            (
+                weight,
+                np.mean(err**2),
+                np.abs(err).max(),
+                train_s,
+                np.mean([s.n_binary_interval for s in f]),
+                np.mean([s.n_binary for s in f]),
+                np.mean([s.n_bound_lp for s in f]),
+                np.median([s.solve_time for s in g]),
+                np.median([s.solve_time for s in f]),
+                np.mean([s.objective for s in f]),
+                ac_dev,
+                diff,
+                sum(s.fallback for s in f),
+            )
+        )
+    print(
+        f"ReLU-stability penalty on {feeder.name}: {feeder.n_der} DERs, 64 hidden units, "
+        f"{args.steps} steps; VVO over the 20 test scenarios; device cpu"
+    )
+    print(
+        "| stability weight | test MSE (p.u.^2) | max error (p.u.) | training (s) | unstable "
+        "units over the VVO box (mean) | free binaries after tightening (mean) | bound LPs "
+        "(mean) | plain MILP median (s) | fast path median (s) | mean VVO objective | exact "
+        "AC mean abs(v-1) at the answers (%) | max rel. objective diff fast vs plain | "
+        "fallbacks |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for w, mse, mx, ts, nb, nbt, nlp, tp, tf, obj, ac, diff, fb in rows:
-        print(f"| {w:g} | {mse:.3e} | {mx:.2e} | {ts:.1f} | {nb:.1f} | {nbt:.1f} | {nlp:.1f} | "
-              f"{tp:.3f} | {tf:.3f} | {obj:.5f} | {ac:.3f} | {diff:.1e} | {fb} |")  # fmt: skip
+        print(
+            f"| {w:g} | {mse:.3e} | {mx:.2e} | {ts:.1f} | {nb:.1f} | {nbt:.1f} | {nlp:.1f} | "
+            f"{tp:.3f} | {tf:.3f} | {obj:.5f} | {ac:.3f} | {diff:.1e} | {fb} |"
+        )
 
 
 if __name__ == "__main__":

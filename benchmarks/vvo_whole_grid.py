@@ -71,12 +71,19 @@ def _path(path):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--code", default="1-MVLV-rural-all-2-sw")
-    ap.add_argument("--models", type=Path, required=True,
-                    help="the main job's output folder with model_ls.npz and model_nn.npz")  # fmt: skip
+    ap.add_argument(
+        "--models",
+        type=Path,
+        required=True,
+        help="the main job's output folder with model_ls.npz and model_nn.npz",
+    )
     ap.add_argument("--scenarios", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--table2", action="store_true",
-                    help="the run's own Table 2 quarter-hours (its selection.npz), not random ones")  # fmt: skip
+    ap.add_argument(
+        "--table2",
+        action="store_true",
+        help="the run's own Table 2 quarter-hours (its selection.npz), not random ones",
+    )
     ap.add_argument("--only", choices=sorted(LABELS), nargs="+", default=sorted(LABELS))
     ap.add_argument("--paths", nargs="+", choices=list(PATHS), default=list(PATHS))
     args = ap.parse_args()
@@ -91,8 +98,10 @@ def main():
     p, q = np.asarray(window.p), np.asarray(window.q)
     print(f"{args.code}: {feeder.n_bus} buses, {feeder.n_der} DERs, quarter-hours {rows.tolist()}")
     print("Each quarter-hour is solved by every path in turn (the order rotating), in one process.")
-    print("| model | path | median solve (s) | max solve (s) | build (s) | max objective "
-          "difference to the first path | max binaries | fallbacks |")  # fmt: skip
+    print(
+        "| model | path | median solve (s) | max solve (s) | build (s) | max objective "
+        "difference to the first path | max binaries | fallbacks |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for key in args.only:
         model = ng.load_model(args.models / f"model_{key}.npz", feeder)
@@ -108,15 +117,25 @@ def main():
             for path in args.paths[k:] + args.paths[:k]:
                 with _path(path):
                     sols[path][i] = problems[path].solve(p[i], q[i])
-        f = {path: np.asarray([_surrogate_objective(model, feeder, p[i], q[i], s.q_g)
-                               for i, s in enumerate(sols[path])]) for path in args.paths}  # fmt: skip
+        f = {
+            path: np.asarray(
+                [
+                    _surrogate_objective(model, feeder, p[i], q[i], s.q_g)
+                    for i, s in enumerate(sols[path])
+                ]
+            )
+            for path in args.paths
+        }
         first = f[args.paths[0]]
         for path in args.paths:
             times = [s.solve_time for s in sols[path]]
-            print(f"| {LABELS[key]} | {path} | {np.median(times):.2f} | {np.max(times):.2f} | "
-                  f"{builds[path]:.2f} | {np.max(f[path] - first):+.2e} | "
-                  f"{max(s.n_binary for s in sols[path])} | "
-                  f"{sum(s.fallback for s in sols[path])} |", flush=True)  # fmt: skip
+            print(
+                f"| {LABELS[key]} | {path} | {np.median(times):.2f} | {np.max(times):.2f} | "
+                f"{builds[path]:.2f} | {np.max(f[path] - first):+.2e} | "
+                f"{max(s.n_binary for s in sols[path])} | "
+                f"{sum(s.fallback for s in sols[path])} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

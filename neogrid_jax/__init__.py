@@ -16,8 +16,6 @@ from ._errors import OutputError as OutputError, SolveError as SolveError, VVOEr
 from ._field import (
     export_settings as export_settings,
     invcontrol_script as invcontrol_script,
-    opendss_loop as opendss_loop,
-    opendss_year_loop as opendss_year_loop,
     read_settings as read_settings,
     settings_columns as settings_columns,
     settings_header as settings_header,
@@ -45,6 +43,11 @@ from ._grids.catalogue import (
     feeder_by_name as feeder_by_name,
     grid_by_name as grid_by_name,
 )
+from ._grids.der_limits import (
+    der_load_scale as der_load_scale,
+    load_scaled_limits as load_scaled_limits,
+    sgen_feeder as sgen_feeder,
+)
 from ._grids.multiphase import MultiphaseFeeder as MultiphaseFeeder, replicate as replicate
 from ._grids.opendss import (
     circuit_path as circuit_path,
@@ -53,21 +56,18 @@ from ._grids.opendss import (
     ieee34 as ieee34,
     ieee37 as ieee37,
     ieee123 as ieee123,
-    opendss_voltages as opendss_voltages,
-    profiles_from_opendss as profiles_from_opendss,
 )
+from ._grids.opendss_engine import opendss_voltages as opendss_voltages
+from ._grids.opendss_year import profiles_from_opendss as profiles_from_opendss
+from ._grids.packaged import cigre_lv as cigre_lv, cigre_mv as cigre_mv, ieee33 as ieee33
 from ._grids.pandapower import (
-    cigre_lv as cigre_lv,
-    cigre_mv as cigre_mv,
-    der_load_scale as der_load_scale,
     from_pandapower as from_pandapower,
-    ieee33 as ieee33,
-    load_scaled_limits as load_scaled_limits,
     pandapower_bus_map as pandapower_bus_map,
+)
+from ._grids.pandapower_profiles import (
     profiles_from_pandapower as profiles_from_pandapower,
     read_profile_table as read_profile_table,
     save_profile_table as save_profile_table,
-    sgen_feeder as sgen_feeder,
 )
 from ._grids.radial import Feeder as Feeder, radial_feeder as radial_feeder
 from ._grids.simbench import simbench as simbench
@@ -121,6 +121,12 @@ from ._surrogates import (
     fit_least_squares as fit_least_squares,
     fit_mlp as fit_mlp,
 )
+from ._tool_loops import (
+    opendss_loop as opendss_loop,
+    opendss_year_loop as opendss_year_loop,
+    pandapower_closed_loop as pandapower_closed_loop,
+    pandapower_loop as pandapower_loop,
+)
 from ._tree_mlp import (
     TreeIndex as TreeIndex,
     TreeMLP as TreeMLP,
@@ -135,8 +141,6 @@ from ._vvc import (
     active_constraints as active_constraints,
     closed_loop as closed_loop,
     evaluate_vvc as evaluate_vvc,
-    pandapower_closed_loop as pandapower_closed_loop,
-    pandapower_loop as pandapower_loop,
     train_vvc as train_vvc,
     unrolled_loop as unrolled_loop,
     vvc_loss as vvc_loss,

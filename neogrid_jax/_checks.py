@@ -41,8 +41,17 @@ def check_tol(tol: float, dtype, label: str = "tol") -> None:
         )
 
 
-def check_pq(p, q, n: int, *, batch: bool | None = None, leading: bool = False,
-             finite: bool = False, numpy: bool = False, what: str = ""):  # fmt: skip
+def check_pq(
+    p,
+    q,
+    n: int,
+    *,
+    batch: bool | None = None,
+    leading: bool = False,
+    finite: bool = False,
+    numpy: bool = False,
+    what: str = "",
+):
     """Net loads `p`, `q` of `n` buses, checked: one shape, floating point, no empty batch.
 
     **Arguments:**
@@ -71,8 +80,9 @@ def check_pq(p, q, n: int, *, batch: bool | None = None, leading: bool = False,
         ok = p.ndim in ndims and p.shape[-1:] == (n,)
         want = " or ".join({1: f"({n},)", 2: f"(B, {n})"}[d] for d in ndims)
     if p.shape != q.shape or not ok:
-        raise ValueError(f"`p` and `q` must have one shape {want}{where}; got {p.shape} and "
-                         f"{q.shape}.")  # fmt: skip
+        raise ValueError(
+            f"`p` and `q` must have one shape {want}{where}; got {p.shape} and {q.shape}."
+        )
     if p.ndim == 2 and p.shape[0] == 0 and not leading:
         raise ValueError(f"`p` and `q` have an empty batch: shape {p.shape}.")
     for label, a in (("p", p), ("q", q)):
@@ -91,11 +101,13 @@ def per_der(value, d: int, label: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"`{label}` must be a number or one number per DER, got "
-                         f"{value!r}.") from None  # fmt: skip
+        raise ValueError(
+            f"`{label}` must be a number or one number per DER, got {value!r}."
+        ) from None
     if a.ndim > 1 or (a.ndim == 1 and a.size not in (1, d)):
-        raise ValueError(f"`{label}` must be a scalar or one value per DER ({d}); got shape "
-                         f"{a.shape}.")  # fmt: skip
+        raise ValueError(
+            f"`{label}` must be a scalar or one value per DER ({d}); got shape {a.shape}."
+        )
     a = np.broadcast_to(a.reshape(-1) if a.ndim else a, (d,)).copy()
     if not np.all(np.isfinite(a)):
         raise ValueError(f"`{label}` must be finite; got {a.tolist()[:5]}.")

@@ -54,9 +54,11 @@ def _(feeder: MultiphaseFeeder, out: Path) -> int:
     v, vport = np.asarray(sol.v_node), np.asarray(sol.v)
     print(feeder.summary())
     print(f"power flow: converged in {int(sol.steps)} steps, residual {float(sol.residual):.1e}")
-    print(f"ports: mean |v - 1| = {100 * np.mean(np.abs(vport - 1)):.2f} %, min v = "
-          f"{vport.min():.4f} p.u. at {feeder.port_names[int(vport.argmin())]}, max v = "
-          f"{vport.max():.4f} p.u. at {feeder.port_names[int(vport.argmax())]}")  # fmt: skip
+    print(
+        f"ports: mean |v - 1| = {100 * np.mean(np.abs(vport - 1)):.2f} %, min v = "
+        f"{vport.min():.4f} p.u. at {feeder.port_names[int(vport.argmin())]}, max v = "
+        f"{vport.max():.4f} p.u. at {feeder.port_names[int(vport.argmax())]}"
+    )
     print()
     print("| node | v (p.u.) | angle (deg) | distance (km) |")
     print("|---|---:|---:|---:|")
@@ -67,9 +69,13 @@ def _(feeder: MultiphaseFeeder, out: Path) -> int:
 
     def draw(folder):
         png = folder / f"{feeder.name}_nominal_profile.png"
-        plot_phase_profiles(feeder.port_distance, feeder.port_phases, {"nominal load": vport},
-                            png, title=f"{feeder.name}: exact unbalanced port voltages at "
-                                       "nominal load")  # fmt: skip
+        plot_phase_profiles(
+            feeder.port_distance,
+            feeder.port_phases,
+            {"nominal load": vport},
+            png,
+            title=f"{feeder.name}: exact unbalanced port voltages at nominal load",
+        )
         return png
 
     return _wrote(_write_plot(out, draw))
@@ -100,8 +106,12 @@ def _(feeder: Feeder, out: Path) -> int:
 
     def draw(folder):
         png = folder / f"{feeder.name}_nominal_profile.png"
-        plot_voltage_profile({"nominal load": v}, png, bus_labels=list(feeder.bus_names),
-                             title=f"{feeder.name}: exact AC voltage profile at nominal load")  # fmt: skip
+        plot_voltage_profile(
+            {"nominal load": v},
+            png,
+            bus_labels=list(feeder.bus_names),
+            title=f"{feeder.name}: exact AC voltage profile at nominal load",
+        )
         return png
 
     return _wrote(_write_plot(out, draw))
@@ -122,9 +132,16 @@ def _cmd_powerflow(args) -> int:
 def _cmd_reproduce(args) -> int:
     jax.config.update("jax_enable_x64", True)
     try:
-        run_reproduce(args.feeder, args.out, seed=args.seed, quick=args.quick, force=args.force,
-                      progress=False if args.no_progress else None,
-                      profiles=args.profiles, source=args.scenarios)  # fmt: skip
+        run_reproduce(
+            args.feeder,
+            args.out,
+            seed=args.seed,
+            quick=args.quick,
+            force=args.force,
+            progress=False if args.no_progress else None,
+            profiles=args.profiles,
+            source=args.scenarios,
+        )
     except (ValueError, ImportError, OutputError, SolveError) as e:
         print(f"neogrid: {e}", file=sys.stderr)
         return 2
@@ -161,33 +178,49 @@ def main(argv: list[str] | None = None) -> int:
     info = sub.add_parser("info", help="versions and the devices JAX runs on")
     info.set_defaults(func=_cmd_info)
     pf = sub.add_parser("powerflow", help="nominal power flow of a feeder: table and PNG")
-    pf.add_argument("--feeder", default="ieee33",
-                    help=f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)} (multiphase, "
-                         "OpenDSS), simbench:CODE or opendss:PATH (default ieee33)")  # fmt: skip
+    pf.add_argument(
+        "--feeder",
+        default="ieee33",
+        help=f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)} (multiphase, "
+        "OpenDSS), simbench:CODE or opendss:PATH (default ieee33)",
+    )
     pf.add_argument("--out", default="results")
     pf.set_defaults(func=_cmd_powerflow)
     rp = sub.add_parser("reproduce", help="regenerate the paper's three tables with plots")
-    rp.add_argument("--feeder", default="ieee33",
-                    help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
-                         "cigre-mv or cigre-lv (var limits scaled to load), simbench:CODE "
-                         "(a SimBench grid with its year of profiles), ieee13, ieee34, ieee37 "
-                         "or ieee123 (the packaged unbalanced IEEE feeders, OpenDSS), "
-                         "pandapower:PATH (a network saved by pandapower.to_json; with "
-                         "--profiles, its year), or opendss:PATH (any unbalanced OpenDSS "
-                         "circuit)")  # fmt: skip
-    rp.add_argument("--profiles", default=None,
-                    help="with --feeder pandapower:PATH: a CSV or Parquet table, a 'time' "
-                         "column and one column per element and quantity named like "
-                         "load.p_mw.3 (MW / MVAr)")  # fmt: skip
-    rp.add_argument("--scenarios", choices=("year", "random"), default=None,
-                    help="for an OpenDSS circuit: its own year of load shapes (the default "
-                         "where it has them, as ieee123) or random per-port snapshots")  # fmt: skip
+    rp.add_argument(
+        "--feeder",
+        default="ieee33",
+        help="ieee33 (default; a DER at every load bus), ieee33-paper8 (8 DERs), "
+        "cigre-mv or cigre-lv (var limits scaled to load), simbench:CODE "
+        "(a SimBench grid with its year of profiles), ieee13, ieee34, ieee37 "
+        "or ieee123 (the packaged unbalanced IEEE feeders, OpenDSS), "
+        "pandapower:PATH (a network saved by pandapower.to_json; with "
+        "--profiles, its year), or opendss:PATH (any unbalanced OpenDSS "
+        "circuit)",
+    )
+    rp.add_argument(
+        "--profiles",
+        default=None,
+        help="with --feeder pandapower:PATH: a CSV or Parquet table, a 'time' "
+        "column and one column per element and quantity named like "
+        "load.p_mw.3 (MW / MVAr)",
+    )
+    rp.add_argument(
+        "--scenarios",
+        choices=("year", "random"),
+        default=None,
+        help="for an OpenDSS circuit: its own year of load shapes (the default "
+        "where it has them, as ieee123) or random per-port snapshots",
+    )
     rp.add_argument("--out", default="results", help="output and cache directory")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--quick", action="store_true", help="small data, few epochs (< 3 min)")
     rp.add_argument("--force", action="store_true", help="recompute every stage")
-    rp.add_argument("--no-progress", action="store_true",
-                    help="no progress bars (they show only on a terminal anyway)")  # fmt: skip
+    rp.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bars (they show only on a terminal anyway)",
+    )
     rp.set_defaults(func=_cmd_reproduce)
     args = parser.parse_args(argv)
     if _packaged(args):

@@ -58,8 +58,10 @@ class Scenarios(eqx.Module):
         except (TypeError, ValueError):
             rest = [None, None]
         if len(rest) > 1:
-            raise ValueError("`scenarios` must be a Scenarios, a Dataset, a Profiles, a (p, q) "
-                             "pair or a (p, q, load_scale) triple.")  # fmt: skip
+            raise ValueError(
+                "`scenarios` must be a Scenarios, a Dataset, a Profiles, a (p, q) "
+                "pair or a (p, q, load_scale) triple."
+            )
         return cls(p, q, rest[0] if rest else None)
 
 
@@ -102,9 +104,14 @@ class Dataset(eqx.Module):
     def subset(self, index) -> Dataset:
         """The samples selected by `index` (a slice or integer array)."""
         return Dataset(
-            self.p[index], self.q[index], self.v[index], self.feeder_name,
-            self.feeder_hash, self.seed, self.recipe,
-        )  # fmt: skip
+            self.p[index],
+            self.q[index],
+            self.v[index],
+            self.feeder_name,
+            self.feeder_hash,
+            self.seed,
+            self.recipe,
+        )
 
     def split(self, n_train: int | float = 0.8) -> tuple[Dataset, Dataset]:
         """Split in order into (train, test).
@@ -151,8 +158,18 @@ def _recipe(d: dict) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
 
 
-def _solved(feeder: AbstractFeeder, p, q, *, seed: int, recipe: dict, mesh, what: str,
-            hint: str = "", load_scale=None) -> Dataset:  # fmt: skip
+def _solved(
+    feeder: AbstractFeeder,
+    p,
+    q,
+    *,
+    seed: int,
+    recipe: dict,
+    mesh,
+    what: str,
+    hint: str = "",
+    load_scale=None,
+) -> Dataset:
     """The exact voltages of every scenario, checked, packed with the recipe: the one tail
     of every dataset builder."""
     p, q = jnp.asarray(p), jnp.asarray(q)
@@ -161,8 +178,9 @@ def _solved(feeder: AbstractFeeder, p, q, *, seed: int, recipe: dict, mesh, what
     ok = gather(sol.converged)
     if not ok.all():
         raise ValueError(f"{int((~ok).sum())} of {p.shape[0]} {what} did not converge{hint}.")
-    return Dataset(p, q, _local(sol.v), feeder.name, feeder.fingerprint(), int(seed),
-                   _recipe(recipe))  # fmt: skip
+    return Dataset(
+        p, q, _local(sol.v), feeder.name, feeder.fingerprint(), int(seed), _recipe(recipe)
+    )
 
 
 def load_dataset(path: str | os.PathLike, feeder: AbstractFeeder | None = None) -> Dataset:
@@ -183,9 +201,14 @@ def load_dataset(path: str | os.PathLike, feeder: AbstractFeeder | None = None) 
     """
     meta, (p, q, v) = read_checked(path, "dataset", "neogrid-dataset", ("p", "q", "v"), feeder)
     return Dataset(
-        jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), meta["feeder_name"],
-        meta["feeder_hash"], int(meta["seed"]), _recipe(meta["recipe"]),
-    )  # fmt: skip
+        jnp.asarray(p),
+        jnp.asarray(q),
+        jnp.asarray(v),
+        meta["feeder_name"],
+        meta["feeder_hash"],
+        int(meta["seed"]),
+        _recipe(meta["recipe"]),
+    )
 
 
 def sample_loads(
@@ -271,9 +294,13 @@ def make_dataset(
     if q_scale is not None:
         q_scale = _q_scale(q_scale, feeder.n_bus)
     p, q = sample_loads(
-        feeder, n_samples, seed=seed, load_spread=load_spread, q_perturbation=q_perturbation,
+        feeder,
+        n_samples,
+        seed=seed,
+        load_spread=load_spread,
+        q_perturbation=q_perturbation,
         q_scale=q_scale,
-    )  # fmt: skip
+    )
     recipe = dict(
         load_spread=float(load_spread),
         q_perturbation=None if q_perturbation is None else tuple(float(a) for a in q_perturbation),
@@ -281,8 +308,16 @@ def make_dataset(
     )
     if q_scale is not None and q_perturbation is not None:
         recipe["q_scale"] = tuple(float(a) for a in q_scale)
-    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="scenarios",
-                   hint="; reduce the perturbation or check the feeder")  # fmt: skip
+    return _solved(
+        feeder,
+        p,
+        q,
+        seed=seed,
+        recipe=recipe,
+        mesh=mesh,
+        what="scenarios",
+        hint="; reduce the perturbation or check the feeder",
+    )
 
 
 def profile_dataset(
@@ -333,10 +368,23 @@ def profile_dataset(
         rng = np.random.default_rng(seed)
         lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
         q[:, np.asarray(feeder.der_buses)] -= rng.uniform(lo, hi, size=(len(profiles), lo.size))
-    recipe = dict(source="profiles", random_vars=bool(random_vars), n_samples=len(profiles),
-                  first_step=int(np.asarray(profiles.step)[0]), start=profiles.start)  # fmt: skip
-    return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="power flows",
-                   load_scale=profiles.load_scale)  # fmt: skip
+    recipe = dict(
+        source="profiles",
+        random_vars=bool(random_vars),
+        n_samples=len(profiles),
+        first_step=int(np.asarray(profiles.step)[0]),
+        start=profiles.start,
+    )
+    return _solved(
+        feeder,
+        p,
+        q,
+        seed=seed,
+        recipe=recipe,
+        mesh=mesh,
+        what="power flows",
+        load_scale=profiles.load_scale,
+    )
 
 
 def multiphase_dataset(
@@ -385,14 +433,20 @@ def multiphase_dataset(
     if random_vars:
         lo, hi = np.asarray(feeder.q_min), np.asarray(feeder.q_max)
         q[:, der] -= rng.uniform(lo, hi, (n_samples, der.size))
-    recipe = dict(source="multiphase", load_spread=float(load_spread), pv_ratio=float(pv_ratio),
-                  random_vars=bool(random_vars), n_samples=int(n_samples))  # fmt: skip
+    recipe = dict(
+        source="multiphase",
+        load_spread=float(load_spread),
+        pv_ratio=float(pv_ratio),
+        random_vars=bool(random_vars),
+        n_samples=int(n_samples),
+    )
     return _solved(feeder, p, q, seed=seed, recipe=recipe, mesh=mesh, what="power flows")
 
 
 @functools.singledispatch
-def scenario_dataset(feeder: AbstractFeeder, n_samples: int, *, seed: int, surrogate: bool,
-                     recipe: dict) -> Dataset:  # fmt: skip
+def scenario_dataset(
+    feeder: AbstractFeeder, n_samples: int, *, seed: int, surrogate: bool, recipe: dict
+) -> Dataset:
     """The feeder kind's own dataset recipe: what the main job trains surrogates on
     (`surrogate=True`: with the reactive perturbation, or random DER vars) or controls
     (`surrogate=False`: loads alone). `recipe` holds the kind's options (`q_scale` for a
@@ -408,7 +462,14 @@ def _(feeder: Feeder, n_samples: int, *, seed: int, surrogate: bool, recipe: dic
 
 
 @scenario_dataset.register
-def _(feeder: MultiphaseFeeder, n_samples: int, *, seed: int, surrogate: bool,
-      recipe: dict) -> Dataset:  # fmt: skip
-    return multiphase_dataset(feeder, n_samples, seed=seed, random_vars=surrogate,
-                              load_spread=recipe["load_spread"], pv_ratio=recipe["pv_ratio"])  # fmt: skip
+def _(
+    feeder: MultiphaseFeeder, n_samples: int, *, seed: int, surrogate: bool, recipe: dict
+) -> Dataset:
+    return multiphase_dataset(
+        feeder,
+        n_samples,
+        seed=seed,
+        random_vars=surrogate,
+        load_spread=recipe["load_spread"],
+        pv_ratio=recipe["pv_ratio"],
+    )

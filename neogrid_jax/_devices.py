@@ -65,8 +65,10 @@ def use_every_core() -> str:
     One line for a log: the count set, or why it was left alone.
     """
     if _backends_running():
-        return (f"JAX was already running with {jax.local_device_count()} local device(s): "
-                "left as it is")  # fmt: skip
+        return (
+            f"JAX was already running with {jax.local_device_count()} local device(s): "
+            "left as it is"
+        )
     if int(jax.config.jax_num_cpu_devices) > 0 or os.environ.get(_USER_ENV):
         return "CPU devices: the count the user set"
     if _XLA_FLAG in os.environ.get("XLA_FLAGS", ""):

@@ -22,27 +22,20 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
 
-from ._checks import check_positive, check_pq
+from ._checks import check_positive
 from ._errors import OutputError
 from ._grids.base import AbstractFeeder
-from ._grids.multiphase import MultiphaseFeeder, branch_sites
-from ._grids.opendss import (
-    CIRCUIT_YEARS,
-    CIRCUITS,
-    check_pmpp,
-    circuit_path,
-    opendss_control,
-    read_pv_elements,
-    year_length,
-    year_script,
-)
-from ._grids.pandapower import idle_sgens, pandapower_bus_map
+from ._grids.der_limits import idle_sgens
+from ._grids.multiphase import MultiphaseFeeder
+from ._grids.opendss import CIRCUITS, circuit_path
+from ._grids.opendss_year import check_pmpp, read_pv_elements
+from ._grids.pandapower import pandapower_bus_map
+from ._grids.pandapower_control import add_der_controller
 from ._grids.radial import Feeder
 from ._io import atomic_write_text
 from ._rules import VoltVarRule, check_rule, stability_row_sums
-from ._vvc import ClosedLoopSolution, _absolute_der_controller, _check_rule_feeder, tool_solution
+from ._vvc import _check_rule_feeder
 
 SETTINGS_FORMAT = "neogrid-jax inverter settings"
 # OpenDSS InvControl settings under which its loop settles on the library's equilibrium.
@@ -53,17 +46,37 @@ DSS_VOLT_TOL = 1e-10
 DSS_MAX_CONTROL_ITER = 1000
 SETTINGS_VERSION = 2
 # Every column's unit ("1": a plain number); `distance_*` takes its feeder kind's unit.
-CURVE = tuple(f"{q}{k}_{u}" for q, u in (("V", "pu"), ("Q", "kvar"), ("Q", "pct_kVA"),
-                                         ("Q", "pct_q_hat")) for k in range(1, 5))  # fmt: skip
+CURVE = tuple(
+    f"{q}{k}_{u}"
+    for q, u in (("V", "pu"), ("Q", "kvar"), ("Q", "pct_kVA"), ("Q", "pct_q_hat"))
+    for k in range(1, 5)
+)
 UNITS = {
-    "device": "", "device_name": "", "device_share": "1", "controlled_element": "",
-    "der_index": "", "site": "", "bus": "", "phases": "", "nominal_kV": "kV",
-    "rating_kVA": "kVA", "distance_km": "km", "distance_pu_z": "p.u. impedance",
-    "q_hat_kvar": "kvar", **{c: {"pu": "p.u.", "kvar": "kvar", "kVA": "% of rating_kVA",
-                                 "hat": "% of q_hat_kvar"}[c.rsplit("_", 1)[1]] for c in CURVE},
-    "v_ref_pu": "p.u.", "delta_pu": "p.u.", "sigma_pu": "p.u.", "q_bar_kvar": "kvar",
+    "device": "",
+    "device_name": "",
+    "device_share": "1",
+    "controlled_element": "",
+    "der_index": "",
+    "site": "",
+    "bus": "",
+    "phases": "",
+    "nominal_kV": "kV",
+    "rating_kVA": "kVA",
+    "distance_km": "km",
+    "distance_pu_z": "p.u. impedance",
+    "q_hat_kvar": "kvar",
+    **{
+        c: {"pu": "p.u.", "kvar": "kvar", "kVA": "% of rating_kVA", "hat": "% of q_hat_kvar"}[
+            c.rsplit("_", 1)[1]
+        ]
+        for c in CURVE
+    },
+    "v_ref_pu": "p.u.",
+    "delta_pu": "p.u.",
+    "sigma_pu": "p.u.",
+    "q_bar_kvar": "kvar",
     "stability_margin": "1",
-}  # fmt: skip
+}
 # Columns that a site's devices share (the rest scale with each device's share).
 _SITE_COLUMNS = ("v_ref_pu", "delta_pu", "sigma_pu")
 
@@ -102,9 +115,26 @@ def settings_columns(feeder: AbstractFeeder) -> tuple[str, ...]:
     """The settings table's columns for this feeder (only `distance_*` depends on its kind:
     `distance_km` on a multiphase feeder, `distance_pu_z` on a radial one)."""
     dist = "distance_km" if distance_unit(feeder) == "km" else "distance_pu_z"
-    return ("device", "device_name", "device_share", "controlled_element", "der_index", "site",
-            "bus", "phases", "nominal_kV", "rating_kVA", dist, "q_hat_kvar", *CURVE,
-            "v_ref_pu", "delta_pu", "sigma_pu", "q_bar_kvar", "stability_margin")  # fmt: skip
+    return (
+        "device",
+        "device_name",
+        "device_share",
+        "controlled_element",
+        "der_index",
+        "site",
+        "bus",
+        "phases",
+        "nominal_kV",
+        "rating_kVA",
+        dist,
+        "q_hat_kvar",
+        *CURVE,
+        "v_ref_pu",
+        "delta_pu",
+        "sigma_pu",
+        "q_bar_kvar",
+        "stability_margin",
+    )
 
 
 @inverter_sites.register
@@ -118,10 +148,17 @@ def _(feeder: Feeder, pmpp_kw=None) -> dict[str, list]:
     at = [int(i) for i in np.asarray(feeder.der_buses)]
     buses = [feeder.bus_names[i] for i in at]
     devices = [[(d, n, kva, "") for d, n, kva in site] for site in feeder.der_devices] or [
-        [(f"der_{b}", "", None, "")] for b in buses]  # fmt: skip
+        [(f"der_{b}", "", None, "")] for b in buses
+    ]
     kv = [feeder.bus_kv[i] for i in at] if feeder.bus_kv else [None] * len(at)
-    return {"site": [f"der_{b}" for b in buses], "bus": buses, "phases": ["abc"] * len(buses),
-            "distance": [float(dist[i]) for i in at], "nominal_kV": kv, "devices": devices}  # fmt: skip
+    return {
+        "site": [f"der_{b}" for b in buses],
+        "bus": buses,
+        "phases": ["abc"] * len(buses),
+        "distance": [float(dist[i]) for i in at],
+        "nominal_kV": kv,
+        "devices": devices,
+    }
 
 
 @inverter_sites.register
@@ -132,8 +169,10 @@ def _(feeder: MultiphaseFeeder, pmpp_kw=None) -> dict[str, list]:
     kv = np.asarray(feeder.port_base)[np.asarray(feeder.der_port)] / 1e3
     controlled = [f"pvsystem.{n}" for n in _pv_names(feeder, True)]
     if feeder.der_devices:
-        devices = [[(d, n, kva, c) for d, n, kva in site]
-                   for site, c in zip(feeder.der_devices, controlled)]  # fmt: skip
+        devices = [
+            [(d, n, kva, c) for d, n, kva in site]
+            for site, c in zip(feeder.der_devices, controlled)
+        ]
     else:  # sites on load nodes: the PVSystem the exported script adds, rated `pmpp_kw`
         pmpp = check_pmpp(feeder, pmpp_kw)
         devices = [[(c, c.split(".", 1)[1], float(p), c)] for c, p in zip(controlled, pmpp)]
@@ -147,8 +186,7 @@ def _(feeder: MultiphaseFeeder, pmpp_kw=None) -> dict[str, list]:
     }
 
 
-def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *,
-                   pmpp_kw=None) -> dict[str, list]:  # fmt: skip
+def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *, pmpp_kw=None) -> dict[str, list]:
     """The IEEE 1547-2018 volt-var settings of a rule, one row per field device.
 
     **Arguments:**
@@ -181,8 +219,9 @@ def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *,
     v_pts, q_pts = (np.asarray(a) for a in rule.curve())
     q_hat = np.asarray(feeder.q_hat) * 1e3
     margin = 1.0 - np.asarray(rule.alpha * stability_row_sums(feeder))
-    pct_hat = np.divide(1e3 * q_pts * 100.0, q_hat[:, None], out=np.zeros_like(q_pts),
-                        where=q_hat[:, None] > 0)  # fmt: skip
+    pct_hat = np.divide(
+        1e3 * q_pts * 100.0, q_hat[:, None], out=np.zeros_like(q_pts), where=q_hat[:, None] > 0
+    )
     sites = inverter_sites(feeder, pmpp_kw)
     columns = settings_columns(feeder)
     cols: dict[str, list] = {k: [] for k in columns}
@@ -192,15 +231,25 @@ def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *,
         for device, name, kva, controlled in devices:
             share = 1.0 if len(devices) == 1 else (kva / total if total else 1.0 / len(devices))
             q_kvar = share * 1e3 * q_pts[i]
-            row = {"device": device, "device_name": name, "device_share": share,
-                   "controlled_element": controlled, "der_index": i,
-                   "site": sites["site"][i], "bus": sites["bus"][i],
-                   "phases": sites["phases"][i], "nominal_kV": sites["nominal_kV"][i],
-                   "rating_kVA": kva, columns[10]: sites["distance"][i],
-                   "q_hat_kvar": share * float(q_hat[i]),
-                   "v_ref_pu": float(r.v_ref[i]), "delta_pu": float(r.delta[i]),
-                   "sigma_pu": float(r.sigma[i]), "q_bar_kvar": share * 1e3 * float(r.q_bar[i]),
-                   "stability_margin": float(margin[i])}  # fmt: skip
+            row = {
+                "device": device,
+                "device_name": name,
+                "device_share": share,
+                "controlled_element": controlled,
+                "der_index": i,
+                "site": sites["site"][i],
+                "bus": sites["bus"][i],
+                "phases": sites["phases"][i],
+                "nominal_kV": sites["nominal_kV"][i],
+                "rating_kVA": kva,
+                columns[10]: sites["distance"][i],
+                "q_hat_kvar": share * float(q_hat[i]),
+                "v_ref_pu": float(r.v_ref[i]),
+                "delta_pu": float(r.delta[i]),
+                "sigma_pu": float(r.sigma[i]),
+                "q_bar_kvar": share * 1e3 * float(r.q_bar[i]),
+                "stability_margin": float(margin[i]),
+            }
             for k in range(4):
                 row[f"V{k + 1}_pu"] = float(v_pts[i, k])
                 row[f"Q{k + 1}_kvar"] = float(q_kvar[k])
@@ -221,13 +270,20 @@ def settings_header(feeder: AbstractFeeder, label: str) -> dict:
     ):  # pragma: no cover - a source tree without metadata
         library = "neogrid-jax (unknown version)"
     columns = settings_columns(feeder)
-    return {"format": SETTINGS_FORMAT, "version": SETTINGS_VERSION, "library": library,
-            "feeder": feeder.name, "fingerprint": feeder.fingerprint(), "rule": label,
-            "standard": "IEEE 1547-2018 volt-var (Q(V)), injection positive",
-            "voltage": "p.u. of each device's nominal_kV at its terminals",
-            "rows": "one per field device; kvar columns are the device's share of its site",
-            "distance_unit": distance_unit(feeder), "columns": list(columns),
-            "units": {k: UNITS[k] for k in columns}}  # fmt: skip
+    return {
+        "format": SETTINGS_FORMAT,
+        "version": SETTINGS_VERSION,
+        "library": library,
+        "feeder": feeder.name,
+        "fingerprint": feeder.fingerprint(),
+        "rule": label,
+        "standard": "IEEE 1547-2018 volt-var (Q(V)), injection positive",
+        "voltage": "p.u. of each device's nominal_kV at its terminals",
+        "rows": "one per field device; kvar columns are the device's share of its site",
+        "distance_unit": distance_unit(feeder),
+        "columns": list(columns),
+        "units": {k: UNITS[k] for k in columns},
+    }
 
 
 def settings_csv(table: dict[str, list]) -> str:
@@ -251,18 +307,22 @@ def _settings_rows(path: Path) -> tuple[dict, list[dict]]:
         header = json.loads(path.with_suffix(".meta.json").read_text())
         text = path.read_text()
     except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"`path`: {str(path)!r} is not a settings file of this library "
-                         f"(with its .meta.json sidecar for a CSV): {e}") from e  # fmt: skip
+        raise ValueError(
+            f"`path`: {str(path)!r} is not a settings file of this library "
+            f"(with its .meta.json sidecar for a CSV): {e}"
+        ) from e
     text_cols = {"device", "device_name", "controlled_element", "site", "bus", "phases"}
     rows = []
     for rec in csv.DictReader(io.StringIO(text)):
-        rows.append({k: v if k in text_cols else (None if v == "" else float(v))
-                     for k, v in rec.items()})  # fmt: skip
+        rows.append(
+            {k: v if k in text_cols else (None if v == "" else float(v)) for k, v in rec.items()}
+        )
     return header, rows
 
 
-def read_settings(path: str | os.PathLike, feeder: AbstractFeeder | None = None
-                  ) -> tuple[VoltVarRule, dict]:  # fmt: skip
+def read_settings(
+    path: str | os.PathLike, feeder: AbstractFeeder | None = None
+) -> tuple[VoltVarRule, dict]:
     """Read a settings file written by [`export_settings`][] back into its rule.
 
     **Arguments:**
@@ -283,11 +343,14 @@ def read_settings(path: str | os.PathLike, feeder: AbstractFeeder | None = None
     """
     header, rows = _settings_rows(Path(path))
     if header.get("format") != SETTINGS_FORMAT or header.get("version") != SETTINGS_VERSION:
-        raise ValueError(f"`path`: {str(path)!r} is not a version-{SETTINGS_VERSION} "
-                         f"{SETTINGS_FORMAT!r} file.")  # fmt: skip
+        raise ValueError(
+            f"`path`: {str(path)!r} is not a version-{SETTINGS_VERSION} {SETTINGS_FORMAT!r} file."
+        )
     if feeder is not None and not feeder.made_for(str(header.get("fingerprint"))):
-        raise ValueError(f"`feeder`: {str(path)!r} holds settings for {header.get('feeder')!r} "
-                         f"(fingerprint {header.get('fingerprint')}), not {feeder.name!r}.")  # fmt: skip
+        raise ValueError(
+            f"`feeder`: {str(path)!r} holds settings for {header.get('feeder')!r} "
+            f"(fingerprint {header.get('fingerprint')}), not {feeder.name!r}."
+        )
     index = [int(r["der_index"]) for r in rows]
     d = max(index, default=-1) + 1
     if d == 0 or sorted(set(index)) != list(range(d)):
@@ -300,8 +363,12 @@ def read_settings(path: str | os.PathLike, feeder: AbstractFeeder | None = None
         first.setdefault(i, r)
         q_bar[i] += float(r["q_bar_kvar"]) / 1e3
     site = {k: jnp.asarray([float(first[i][k]) for i in range(d)]) for k in _SITE_COLUMNS}
-    rule = VoltVarRule(v_ref=site["v_ref_pu"], delta=site["delta_pu"], sigma=site["sigma_pu"],
-                       q_bar=jnp.asarray(q_bar))  # fmt: skip
+    rule = VoltVarRule(
+        v_ref=site["v_ref_pu"],
+        delta=site["delta_pu"],
+        sigma=site["sigma_pu"],
+        q_bar=jnp.asarray(q_bar),
+    )
     return rule, header
 
 
@@ -317,8 +384,10 @@ def _pv_names(feeder: MultiphaseFeeder, own: bool) -> list[str]:
     elements = list(feeder.der_elements)
     if not own or not elements:
         return names
-    return [e.split(".", 1)[1] if e.startswith("pvsystem.") and elements.count(e) == 1 else n
-            for n, e in zip(names, elements)]  # fmt: skip
+    return [
+        e.split(".", 1)[1] if e.startswith("pvsystem.") and elements.count(e) == 1 else n
+        for n, e in zip(names, elements)
+    ]
 
 
 def _mon_bus(feeder: MultiphaseFeeder, site: str) -> str:
@@ -333,8 +402,10 @@ def _mon_bus(feeder: MultiphaseFeeder, site: str) -> str:
 
 def _check_dss_feeder(feeder) -> MultiphaseFeeder:
     if not isinstance(feeder, MultiphaseFeeder):
-        raise ValueError("An InvControl script needs a feeder read from OpenDSS "
-                         f"(a MultiphaseFeeder), got {type(feeder).__name__}.")  # fmt: skip
+        raise ValueError(
+            "An InvControl script needs a feeder read from OpenDSS "
+            f"(a MultiphaseFeeder), got {type(feeder).__name__}."
+        )
     return feeder
 
 
@@ -359,8 +430,10 @@ def _dss_text(text, what: str) -> str:
     """`text` (a name or a comment's words) checked for what would break a script line."""
     text = str(text)
     if any(ord(ch) < 32 or ch in '"\x7f' for ch in text):
-        raise ValueError(f"{what} {text!r} holds a line break, a control character or a "
-                         "double quote, which would break the OpenDSS script.")  # fmt: skip
+        raise ValueError(
+            f"{what} {text!r} holds a line break, a control character or a "
+            "double quote, which would break the OpenDSS script."
+        )
     return text
 
 
@@ -380,15 +453,22 @@ def _check_exportable(rule: VoltVarRule, feeder: AbstractFeeder) -> None:
     bad = {k: n for k, n in check_rule(rule, feeder, eps=0.0).items() if n}
     if bad:
         what = ", ".join(f"{k} at {n} of {feeder.n_der} DERs" for k, n in bad.items())
-        raise ValueError(f"`rule` violates its bounds on feeder {feeder.name!r} ({what}; see "
-                         "check_rule): project it first (project_rule), or check that it "
-                         "was trained for this feeder.")  # fmt: skip
+        raise ValueError(
+            f"`rule` violates its bounds on feeder {feeder.name!r} ({what}; see "
+            "check_rule): project it first (project_rule), or check that it "
+            "was trained for this feeder."
+        )
 
 
-def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
-                      pmpp_kw: float | Sequence[float] | None = None, label: str = "rule",
-                      circuit: str | os.PathLike | None = None,
-                      setup: Sequence[str] | None = None) -> str:  # fmt: skip
+def invcontrol_script(
+    rule: VoltVarRule,
+    feeder: MultiphaseFeeder,
+    *,
+    pmpp_kw: float | Sequence[float] | None = None,
+    label: str = "rule",
+    circuit: str | os.PathLike | None = None,
+    setup: Sequence[str] | None = None,
+) -> str:
     """An OpenDSS script of the rule's volt-var settings, to `redirect` after the circuit.
 
     Per inverter: an `XYCurve` with the curve points and flat ends
@@ -445,13 +525,15 @@ def invcontrol_script(rule: VoltVarRule, feeder: MultiphaseFeeder, *,
     _check_rule_feeder(rule, feeder)
     pv = None
     if any(e.startswith("pvsystem.") for e in feeder.der_elements):
-        pv = read_pv_elements(_circuit(feeder, circuit, "circuit"), setup or (),
-                              feeder.der_elements)  # fmt: skip
+        pv = read_pv_elements(
+            _circuit(feeder, circuit, "circuit"), setup or (), feeder.der_elements
+        )
     return _script(rule, feeder, pmpp_kw=pmpp_kw, label=label, pv=pv)
 
 
-def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
-            pv: dict | None) -> str:  # fmt: skip
+def _script(
+    rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str, pv: dict | None
+) -> str:
     """The settings script; `pv` the circuit's own PVSystems behind the sites (`None`: a new
     PVSystem of rating `pmpp_kw` at every site, its output set by `irradiance`)."""
     d = feeder.n_der
@@ -485,34 +567,54 @@ def _script(rule: VoltVarRule, feeder: MultiphaseFeeder, *, pmpp_kw, label: str,
         el_name = None if el is None else _dss_name(el.name, "The PVSystem name")
         if el is None:
             kva = 1.0001 * math.hypot(pmpp[k], q_bar[k]) + 1e-6
-            lines += [f"! {site}",
-                      f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
-                      head + f"Pmpp={float(pmpp[k])!r} irradiance=1 kVA={kva!r} "
-                      f"kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} %cutin=0 "
-                      "%cutout=0 VarFollowInverter=no Vminpu=0.5 Vmaxpu=1.5"]  # fmt: skip
+            lines += [
+                f"! {site}",
+                f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]",
+                head + f"Pmpp={float(pmpp[k])!r} irradiance=1 kVA={kva!r} "
+                f"kvarMax={float(q_bar[k])!r} kvarMaxAbs={float(q_bar[k])!r} %cutin=0 "
+                "%cutout=0 VarFollowInverter=no Vminpu=0.5 Vmaxpu=1.5",
+            ]
         else:
             n = elements.count(elements[k])
             cap = min(el.pmpp * el.pct_pmpp / 100.0, el.kva)  # the element's largest kW
             kva = 1.0001 * math.hypot(cap / n, q_bar[k]) + 1e-6
             cut = el.cutin * (el.kva / n) / kva  # the same cut-in kW, per site
-            shapes = " ".join(f"{key}={_dss_name(v, 'The shape')}" for key, v in (
-                ("yearly", el.yearly), ("daily", el.daily), ("Tyearly", el.tyearly),
-                ("Tdaily", el.tdaily), ("P-TCurve", el.pt_curve)) if v not in ("", "none"))  # fmt: skip
-            rating = (f"%Pmpp={100.0 * cap / el.pmpp!r} kVA={kva!r} kvarMax={float(q_bar[k])!r} "
-                      f"kvarMaxAbs={float(q_bar[k])!r} %cutin={cut!r} %cutout={cut!r} "
-                      "VarFollowInverter=no Vminpu=0.5 Vmaxpu=1.5")  # fmt: skip
+            shapes = " ".join(
+                f"{key}={_dss_name(v, 'The shape')}"
+                for key, v in (
+                    ("yearly", el.yearly),
+                    ("daily", el.daily),
+                    ("Tyearly", el.tyearly),
+                    ("Tdaily", el.tdaily),
+                    ("P-TCurve", el.pt_curve),
+                )
+                if v not in ("", "none")
+            )
+            rating = (
+                f"%Pmpp={100.0 * cap / el.pmpp!r} kVA={kva!r} kvarMax={float(q_bar[k])!r} "
+                f"kvarMaxAbs={float(q_bar[k])!r} %cutin={cut!r} %cutout={cut!r} "
+                "VarFollowInverter=no Vminpu=0.5 Vmaxpu=1.5"
+            )
             curve = f"New XYCurve.{name}_vv npts=6 Yarray=[1 1 0 0 -1 -1] Xarray=[{xs}]"
             if n == 1:  # the circuit's own single-phase PVSystem, controlled in place
-                lines += [f"! {site}: the circuit's {el.name}, controlled in place", curve,
-                          f"Edit {el_name} enabled=yes kV={float(kv[k])!r} {rating}"]  # fmt: skip
+                lines += [
+                    f"! {site}: the circuit's {el.name}, controlled in place",
+                    curve,
+                    f"Edit {el_name} enabled=yes kV={float(kv[k])!r} {rating}",
+                ]
             else:  # one element, several sites with rules of their own: one PVSystem each
-                lines.append(f"! {site}: one of {n} phases of the circuit's {el.name}, which "
-                             "this script replaces")  # fmt: skip
+                lines.append(
+                    f"! {site}: one of {n} phases of the circuit's {el.name}, which "
+                    "this script replaces"
+                )
                 if elements[k] not in done:
                     done.add(elements[k])
                     lines.append(f"Edit {el_name} enabled=no")
-                lines += [curve, head + f"Pmpp={el.pmpp / n!r} irradiance={el.irradiance!r} "
-                          f"{shapes} temperature={el.temperature!r} {rating}"]  # fmt: skip
+                lines += [
+                    curve,
+                    head + f"Pmpp={el.pmpp / n!r} irradiance={el.irradiance!r} "
+                    f"{shapes} temperature={el.temperature!r} {rating}",
+                ]
         # A delta PVSystem's InvControl reads its first node to ground in this engine;
         # monitoring the phase pair itself (its base in volts) gives the port voltage.
         mon = ll and f" monBus=[{_mon_bus(feeder, site)}] MonBusesVbase=[{1e3 * float(kv[k])!r}]"
@@ -536,9 +638,16 @@ def _writable(folder: Path) -> Path:
     return folder
 
 
-def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.PathLike, *,
-                    label: str = "rule", pmpp_kw=None, circuit=None,
-                    setup: Sequence[str] | None = None) -> dict[str, Path]:  # fmt: skip
+def export_settings(
+    rule: VoltVarRule,
+    feeder: AbstractFeeder,
+    path: str | os.PathLike,
+    *,
+    label: str = "rule",
+    pmpp_kw=None,
+    circuit=None,
+    setup: Sequence[str] | None = None,
+) -> dict[str, Path]:
     """Write a rule's per-inverter settings in the forms the field uses.
 
     Writes, atomically, into the folder `path`: `settings_<label>.json` (a provenance
@@ -578,16 +687,18 @@ def export_settings(rule: VoltVarRule, feeder: AbstractFeeder, path: str | os.Pa
     out = {}
     try:
         out["csv"] = atomic_write_text(folder / f"settings_{label}.csv", settings_csv(table))
-        out["meta"] = atomic_write_text(folder / f"settings_{label}.meta.json",
-                                        json.dumps(header, indent=1))  # fmt: skip
-        out["json"] = atomic_write_text(folder / f"settings_{label}.json",
-                                        json.dumps({**header, "inverters": rows}, indent=1))  # fmt: skip
+        out["meta"] = atomic_write_text(
+            folder / f"settings_{label}.meta.json", json.dumps(header, indent=1)
+        )
+        out["json"] = atomic_write_text(
+            folder / f"settings_{label}.json", json.dumps({**header, "inverters": rows}, indent=1)
+        )
         if isinstance(feeder, MultiphaseFeeder):
             out["dss"] = atomic_write_text(
                 folder / f"invcontrol_{label}.dss",
                 invcontrol_script(
                     rule, feeder, pmpp_kw=pmpp_kw, label=label, circuit=circuit, setup=setup
-                ),  # fmt: skip
+                ),
             )
     except OSError as e:
         raise OutputError(f"`path`: cannot write the settings into {str(folder)!r}: {e}") from e
@@ -606,190 +717,16 @@ def _circuit(feeder: MultiphaseFeeder, path, what: str = "path") -> Path:
     raise ValueError(f"`{what}`: give the circuit file of feeder {feeder.name!r}.")
 
 
-def _net_load_commands(feeder: MultiphaseFeeder, p, q) -> list[str]:
-    """Constant-power loads carrying per-port net loads (MW / MVAr, drawn positive)."""
-    out = []
-    base = np.asarray(feeder.port_base) / 1e3
-    for k, port in enumerate(feeder.port_names):
-        if p[k] == 0 and q[k] == 0:
-            continue
-        conn = "delta" if port.count(".") == 2 else "wye"
-        out.append(f"new load.ng_net_{k} bus1={port} phases=1 conn={conn} model=1 "
-                   f"kv={float(base[k])!r} kw={1e3 * float(p[k])!r} kvar={1e3 * float(q[k])!r} "
-                   "vminpu=0 vlowpu=0 vmaxpu=1000")  # fmt: skip
-    return out
-
-
-def level_scenarios(feeder: MultiphaseFeeder, levels) -> tuple[np.ndarray, ...]:
-    """Per-port snapshots `(p, q, der_p)` of a multiphase feeder, one row per `(load, pv)`
-    level: every port's load at `load` x its nominal (as a constant-power change on top of
-    the feeder's own loads), each DER producing `pv` x the apparent power of its port's
-    loads (`pv = 0`: night), `der_p` already subtracted from `p` at the DER's port."""
-    which = branch_sites(feeder.load_a, feeder.load_b, feeder.port_a, feeder.port_b)
-    s0 = np.zeros(feeder.n_port, complex)
-    np.add.at(s0, which[which >= 0], np.asarray(feeder.load_s)[which >= 0] / 1e6)
-    port = np.asarray(feeder.der_port)
-    rows = []
-    for load, pv in levels:
-        der_p = pv * np.abs(s0[port])
-        p, q = (load - 1) * s0.real, (load - 1) * s0.imag
-        np.add.at(p, port, -der_p)
-        rows.append((p, q, der_p))
-    return tuple(np.array(x) for x in zip(*rows))
-
-
-def opendss_loop(feeder: MultiphaseFeeder, rule: VoltVarRule,
-                 p: Float[Array, "*batch k"], q: Float[Array, "*batch k"], *,
-                 der_p: Float[Array, "*batch d"] | None = None, path=None,
-                 pmpp_kw=None, script: str | None = None) -> ClosedLoopSolution:  # fmt: skip
-    """The closed loop run by OpenDSS's own control loop with the exported settings.
-
-    The cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"` in the tool that
-    runs the user's studies: the circuit (its regulators frozen at the feeder's taps, its
-    loads at nominal with their own models), plus constant-power loads carrying each
-    port's net load, plus the [`invcontrol_script`][] of the rule (one PVSystem per DER
-    producing `der_p`, one InvControl each), solved with `ControlMode=STATIC`.
-
-    **Arguments:**
-
-    - `feeder`, `rule`: as for `closed_loop`.
-    - `p`, `q`: per-port net loads (MW / MVAr), `(K,)` or `(B, K)`, as `closed_loop` takes
-        them: `der_p` already subtracted at the DER's port.
-    - `der_p`: each DER's active power (MW), which its PVSystem produces (default zero);
-        it is added back to the net load at its port, so the scenario is the same.
-    - `path`: the circuit file (default: the packaged circuit of that name).
-    - `pmpp_kw`: PV ratings, as for the script.
-    - `script`: the settings script to redirect (default: [`invcontrol_script`][] of the
-        rule), for trying other InvControl settings; its PVSystems must keep the names
-        and ratings of the default one.
-
-    **Returns:**
-
-    A [`neogrid_jax.ClosedLoopSolution`][]: OpenDSS's port voltages (p.u.) and its
-    inverters' vars (MVAr, injection positive); `result` `successful` where OpenDSS's
-    loop settled within `MaxControlIter`, `max_steps_reached` where not; `steps` OpenDSS's
-    control iterations.
-    """
-    feeder = _check_dss_feeder(feeder)
-    _check_rule_feeder(rule, feeder)
-    p, q = check_pq(p, q, feeder.n_port, numpy=True, what=f"feeder {feeder.name!r}")
-    one = p.ndim == 1
-    p, q = np.atleast_2d(p), np.atleast_2d(q)
-    dp = np.zeros((p.shape[0], feeder.n_der)) if der_p is None else np.atleast_2d(
-        np.asarray(der_p, float))  # fmt: skip
-    if dp.shape != (p.shape[0], feeder.n_der) or not np.all(np.isfinite(dp) & (dp >= 0)):
-        raise ValueError(f"`der_p` must be finite, non-negative and of shape "
-                         f"({p.shape[0]}, {feeder.n_der}), got {dp.shape}.")  # fmt: skip
-    pmpp = check_pmpp(feeder, pmpp_kw)
-    if np.any((1e3 * dp > pmpp + 1e-9) & (pmpp >= 0)):
-        pmpp = np.maximum(pmpp, 1e3 * dp.max(axis=0))
-    names = _dss_names(feeder)
-    if script is None:  # a new PVSystem at every site: the scenario sets its output
-        script = _script(rule, feeder, pmpp_kw=pmpp, label="rule", pv=None)
-    circuit = _circuit(feeder, path)
-    port = np.asarray(feeder.der_port)
-    vs, qs, ok, iters = [], [], [], []
-    for k in range(p.shape[0]):  # each scenario from the circuit's own start
-        pk = p[k].copy()
-        np.add.at(pk, port, dp[k])
-        steps = [_net_load_commands(feeder, pk, q[k])
-                 + [f"PVSystem.{n}.irradiance={float(1e3 * dp[k, i] / pmpp[i]) if pmpp[i] else 0.0!r}"
-                    for i, n in enumerate(names)]]  # fmt: skip
-        run = opendss_control(circuit, script.splitlines(), read=[f"pvsystem.{n}" for n in names],
-                              steps=steps, taps=feeder.taps)  # fmt: skip
-        vs.append(_port_voltages(feeder, run)[0])
-        qs.append(run.kvar[0] / 1e3)
-        ok.append(bool(run.converged[0]))
-        iters.append(int(run.iterations[0]))
-    pick = (lambda a: a[0]) if one else np.stack
-    return tool_solution(pick(vs), pick(qs), pick(ok), pick(iters))
-
-
-def _port_voltages(feeder: MultiphaseFeeder, run) -> np.ndarray:
-    """The port voltages (p.u.) per step of an OpenDSS `ControlRun`."""
-    pos = {n: i for i, n in enumerate(run.node_names)}
-    order = [pos[n] for n in feeder.node_names]
-    return np.stack([np.asarray(feeder.port_voltages(jnp.asarray(x[order]))) for x in run.v])
-
-
-def opendss_year_loop(feeder: MultiphaseFeeder, rule: VoltVarRule, steps, *, path=None,
-                      setup: Sequence[str] | None = None, pv_shape: str | None = None,
-                      pmpp_kw=None, script: str | None = None) -> ClosedLoopSolution:  # fmt: skip
-    """OpenDSS's own `yearly` solution with the exported settings, over steps of the
-    circuit's year: the cross-check of `ng.closed_loop("ac", ..., load_scale=...)` on
-    [`neogrid_jax.profiles_from_opendss`][]`(feeder)`.
-
-    The circuit (regulators frozen at the feeder's taps), its year's `setup` (for the
-    packaged IEEE 123: `IEEE123Year.dss`), the [`invcontrol_script`][] of the rule with
-    every PVSystem following `pv_shape`, in `yearly` mode with the circuit's step; each
-    step is solved in OpenDSS's control loop (`ControlMode=STATIC`) from the time before it.
-
-    **Arguments:**
-
-    - `feeder`, `rule`: the feeder read from the circuit and the rule.
-    - `steps`: indices into the year (`Profiles.step` of `profiles_from_opendss`).
-    - `path`, `setup`, `pv_shape`, `pmpp_kw`: as for `profiles_from_opendss` (the same
-        defaults).
-    - `script`: another settings script (default: the rule's).
-
-    **Returns:**
-
-    A [`neogrid_jax.ClosedLoopSolution`][] over the steps: OpenDSS's port voltages (p.u.)
-    and inverter vars (MVAr); `result` `max_steps_reached` where OpenDSS's loop did not
-    settle; `steps` OpenDSS's control iterations.
-    """
-    feeder = _check_dss_feeder(feeder)
-    _check_rule_feeder(rule, feeder)
-    circuit = _circuit(feeder, path)
-    packaged = feeder.name in CIRCUIT_YEARS and circuit == circuit_path(feeder.name)
-    if setup is None:
-        setup = [f'redirect "{year_script(feeder.name)}"'] if packaged else []
-    if pv_shape is None and packaged:
-        pv_shape = CIRCUIT_YEARS[feeder.name][1]
-    steps = _year_steps(steps, *year_length(circuit, feeder, setup=setup))
-    names = _pv_names(feeder, pv_shape is None)
-    if script is None and pv_shape is not None:  # every site's PV follows `pv_shape`
-        script = _script(rule, feeder, pmpp_kw=pmpp_kw, label="rule", pv=None)
-    elif script is None:
-        script = invcontrol_script(rule, feeder, pmpp_kw=pmpp_kw, circuit=circuit, setup=setup)
-    # Sites on the circuit's own PVSystems follow their elements' shapes (in the script).
-    own = [e.startswith("pvsystem.") and pv_shape is None
-           for e in (feeder.der_elements or [""] * feeder.n_der)]  # fmt: skip
-    plain = [n for n, o in zip(names, own) if not o]
-    follow = ([f"PVSystem.{n}.irradiance=0" for n in plain] if pv_shape is None
-              else [f"PVSystem.{n}.yearly={pv_shape}" for n in plain])  # fmt: skip
-    commands = [*setup, *script.splitlines(), *follow, "set mode=yearly number=1"]
-    run = opendss_control(circuit, commands, read=[f"pvsystem.{n}" for n in names],
-                          steps=[[f"set hour={int(k)} sec=0"] for k in steps],
-                          taps=feeder.taps)  # fmt: skip
-    return tool_solution(_port_voltages(feeder, run), run.kvar / 1e3, run.converged,
-                         run.iterations)  # fmt: skip
-
-
-def _year_steps(steps, n_steps: int, step_seconds: int) -> np.ndarray:
-    """`steps` as indices into a year of `n_steps` hourly steps; `ValueError` naming
-    `steps` for a fraction, a negative index or one past the year's end (OpenDSS would
-    wrap its shapes round, or run step 1.7 as step 1, without a word)."""
-    raw = np.atleast_1d(np.asarray(steps))
-    if raw.ndim != 1 or raw.size == 0 or not (np.issubdtype(raw.dtype, np.integer) or (
-            np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
-            and np.all(raw == np.round(raw)))):  # fmt: skip
-        raise ValueError("`steps` must be a non-empty list of whole indices into the year, got "
-                         f"{raw.tolist()!r}.")  # fmt: skip
-    out = raw.astype(np.int64)
-    if np.any((out < 0) | (out >= n_steps)):
-        bad = out[(out < 0) | (out >= n_steps)]
-        raise ValueError(f"`steps` {bad[:5].tolist()} lie outside the circuit's year of "
-                         f"{n_steps} steps (0 ... {n_steps - 1}).")  # fmt: skip
-    if step_seconds != 3600:
-        raise ValueError(f"The circuit's year steps by {step_seconds} s; OpenDSS's yearly loop "
-                         "is run in hourly steps here, so only hourly years are supported.")  # fmt: skip
-    return out
-
-
-def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.5,
-                  max_q_error: float = 1e-10, absolute_tolerance: bool = False,
-                  var_ratio: float | None = None):  # fmt: skip
+def to_pandapower(
+    net,
+    feeder: Feeder,
+    rule: VoltVarRule,
+    *,
+    damping: float = 1.5,
+    max_q_error: float = 1e-10,
+    absolute_tolerance: bool = False,
+    var_ratio: float | None = None,
+):
     """Add a rule's volt-var controllers to the user's own pandapower network.
 
     Per DER: one `DERController` with a `QModelQVCurve` (the rule's curve, flat beyond V1
@@ -835,12 +772,6 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
     a positive total, or for a rule of another size.
     """
     import pandapower as pp
-    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
-
-    if absolute_tolerance:
-        DERController = _absolute_der_controller()
-    else:
-        from pandapower.control import DERController
 
     _check_rule_feeder(rule, feeder)
     if var_ratio is not None:
@@ -860,42 +791,64 @@ def to_pandapower(net, feeder: Feeder, rule: VoltVarRule, *, damping: float = 1.
         bus_name = feeder.bus_names[i]
         if not idx:
             if var_ratio is not None:
-                raise ValueError(f"`net`: DER bus {bus_name} has no in-service static "
-                                 f"generator, so `var_ratio` {var_ratio} rates nothing there.")  # fmt: skip
+                raise ValueError(
+                    f"`net`: DER bus {bus_name} has no in-service static "
+                    f"generator, so `var_ratio` {var_ratio} rates nothing there."
+                )
             plan.append((k, i, None, None))
             continue
         again = sorted(set(idx) & controlled)
         if again:
-            raise ValueError(f"`net`: static generators {again} at DER bus {bus_name} already "
-                             "have a DERController (from an earlier to_pandapower?); remove "
-                             "it from net.controller first.")  # fmt: skip
+            raise ValueError(
+                f"`net`: static generators {again} at DER bus {bus_name} already "
+                "have a DERController (from an earlier to_pandapower?); remove "
+                "it from net.controller first."
+            )
         sn = net.sgen.sn_mva.loc[idx].to_numpy(float)
         scaling = net.sgen.scaling.loc[idx].to_numpy(float)
         if not np.all(np.isfinite(sn) & (sn > 0)):
-            raise ValueError(f"`net`: static generators {idx} at DER bus "
-                             f"{bus_name} need a positive sn_mva.")  # fmt: skip
+            raise ValueError(
+                f"`net`: static generators {idx} at DER bus {bus_name} need a positive sn_mva."
+            )
         if not np.all(np.isfinite(scaling) & (scaling >= 0)) or not (sn @ scaling) > 0:
-            raise ValueError(f"`net`: static generators {idx} at DER bus {bus_name} need "
-                             f"finite, non-negative scalings with a positive total, got "
-                             f"{scaling.tolist()}.")  # fmt: skip
+            raise ValueError(
+                f"`net`: static generators {idx} at DER bus {bus_name} need "
+                f"finite, non-negative scalings with a positive total, got "
+                f"{scaling.tolist()}."
+            )
         rated = float(sn @ scaling)
-        if var_ratio is not None and not math.isclose(q_hat[k], var_ratio * sn.sum(),
-                                                      rel_tol=1e-9):  # fmt: skip
-            raise ValueError(f"`feeder` {feeder.name!r} was not built from this network: DER "
-                             f"bus {bus_name}'s q_hat {q_hat[k]!r} MVAr is not var_ratio "
-                             f"{var_ratio} x its static generators' sn_mva {sn.sum()!r}.")  # fmt: skip
+        if var_ratio is not None and not math.isclose(q_hat[k], var_ratio * sn.sum(), rel_tol=1e-9):
+            raise ValueError(
+                f"`feeder` {feeder.name!r} was not built from this network: DER "
+                f"bus {bus_name}'s q_hat {q_hat[k]!r} MVAr is not var_ratio "
+                f"{var_ratio} x its static generators' sn_mva {sn.sum()!r}."
+            )
         plan.append((k, i, idx, rated))
     for k, i, idx, rated in plan:  # every check passed: only now is `net` changed
         if idx is None:
             bus = next(b for b, j in bus_map.items() if j == i)
-            idx = [int(pp.create_sgen(net, bus=bus, p_mw=0.0, q_mvar=0.0, sn_mva=1.0,
-                                      name="neogrid var source"))]  # fmt: skip
+            idx = [
+                int(
+                    pp.create_sgen(
+                        net, bus=bus, p_mw=0.0, q_mvar=0.0, sn_mva=1.0, name="neogrid var source"
+                    )
+                )
+            ]
             rated = 1.0
-        curve = QVCurve(vm_points_pu=list(v_pts[k]), q_points_pu=list(q_pts[k] / rated))
         source, profiles, scale = _take_profiles(net, drivers, idx)
-        DERController(net, idx, q_model=QModelQVCurve(curve), damping_coef=damping,
-                      max_q_error=max_q_error, max_p_error=1e-10, data_source=source,
-                      p_profile=profiles, profile_scale=scale, order=1)  # fmt: skip
+        add_der_controller(
+            net,
+            idx,
+            v_pts[k],
+            q_pts[k] / rated,
+            damping=damping,
+            max_q_error=max_q_error,
+            absolute=absolute_tolerance,
+            data_source=source,
+            p_profile=profiles,
+            profile_scale=scale,
+            order=1,
+        )
     return net
 
 
@@ -916,9 +869,14 @@ def _p_drivers(net) -> list:
     """The ConstControls that set static generators' `p_mw` from a data source."""
     if "controller" not in net or len(net.controller) == 0:
         return []
-    return [c for c in net.controller.object
-            if type(c).__name__ == "ConstControl" and getattr(c, "element", None) == "sgen"
-            and getattr(c, "variable", None) == "p_mw" and c.data_source is not None]  # fmt: skip
+    return [
+        c
+        for c in net.controller.object
+        if type(c).__name__ == "ConstControl"
+        and getattr(c, "element", None) == "sgen"
+        and getattr(c, "variable", None) == "p_mw"
+        and c.data_source is not None
+    ]
 
 
 def _take_profiles(net, drivers, idx):

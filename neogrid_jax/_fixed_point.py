@@ -173,9 +173,15 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
 
     def _first_state(self, x0: Float[Array, "*b n"]) -> _LoopState:
         zero = jnp.zeros(x0.shape[:-1], x0.dtype)
-        return _LoopState(x0, jnp.zeros(x0.shape[:-1], int), zero + jnp.inf, zero,
-                          jnp.zeros(x0.shape[:-1], bool), _successful(x0.shape[:-1]),
-                          self._init_memory(x0))  # fmt: skip
+        return _LoopState(
+            x0,
+            jnp.zeros(x0.shape[:-1], int),
+            zero + jnp.inf,
+            zero,
+            jnp.zeros(x0.shape[:-1], bool),
+            _successful(x0.shape[:-1]),
+            self._init_memory(x0),
+        )
 
     def _advance(self, fn: Callable[[Array], Array], state: _LoopState, counter=None) -> _LoopState:
         """One step. `x` is `(n,)`, or `(b, n)` rows each with its own test; `counter` (rows
@@ -200,8 +206,15 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
             RESULTS.nonfinite,
             results_where(diverged, RESULTS.diverged, RESULTS.successful),
         )
-        return _LoopState(jnp.where(converged[..., None], f, x_next), state.steps + 1, res,
-                          scale, converged, failure, memory)  # fmt: skip
+        return _LoopState(
+            jnp.where(converged[..., None], f, x_next),
+            state.steps + 1,
+            res,
+            scale,
+            converged,
+            failure,
+            memory,
+        )
 
     def run(
         self, fn: Callable[[Float[Array, " n"]], Float[Array, " n"]], x0: Float[Array, " n"]
@@ -262,10 +275,14 @@ class AbstractFixedPointSolver(optx.AbstractFixedPointSolver):
                 return jnp.where(run.reshape(run.shape + (1,) * (a.ndim - 1)), a, b)
 
             return k + 1, _LoopState(
-                keep(new.x, s.x), keep(new.steps, s.steps), keep(new.residual, s.residual),
-                keep(new.scale, s.scale), keep(new.converged, s.converged),
-                results_where(run, new.failure, s.failure), new.memory,
-            )  # fmt: skip
+                keep(new.x, s.x),
+                keep(new.steps, s.steps),
+                keep(new.residual, s.residual),
+                keep(new.scale, s.scale),
+                keep(new.converged, s.converged),
+                results_where(run, new.failure, s.failure),
+                new.memory,
+            )
 
         _, s = lax.while_loop(cond, body, (jnp.array(0), self._first_state(x0)))
         return s.x, _final_result(s), FixedPointStats(s.steps, s.residual)
@@ -414,8 +431,13 @@ class Anderson(AbstractFixedPointSolver):
     def _init_memory(self, x0):
         m, rows = self.history, x0.shape[:-1]
         z = jnp.zeros(rows + (m, x0.shape[-1]), x0.dtype)
-        return _AndersonMemory(z, z, jnp.zeros(rows + (m, m), x0.dtype), jnp.zeros(rows + (m,), bool),
-                               jnp.full(rows, jnp.inf, x0.dtype))  # fmt: skip
+        return _AndersonMemory(
+            z,
+            z,
+            jnp.zeros(rows + (m, m), x0.dtype),
+            jnp.zeros(rows + (m,), bool),
+            jnp.full(rows, jnp.inf, x0.dtype),
+        )
 
     def _next(self, x, f, residual, steps, memory):
         # `x` is `(n,)`, or `(b, n)` rows with a shared `steps`; the memory is `(*b, m, n)`.
@@ -460,8 +482,9 @@ class Anderson(AbstractFixedPointSolver):
         mixed = mix(fs)
         if self.mixing != 1.0:
             mixed = self.mixing * mixed + (1 - self.mixing) * mix(fs - rs)
-        return mixed, _AndersonMemory(fs, rs, gram_raw, jnp.where(ok[..., None], valid, onehot),
-                                      best)  # fmt: skip
+        return mixed, _AndersonMemory(
+            fs, rs, gram_raw, jnp.where(ok[..., None], valid, onehot), best
+        )
 
 
 AdjointSolver = AbstractFixedPointSolver | lx.AbstractLinearSolver
@@ -491,8 +514,9 @@ def _forward(fn, x0, solver: AbstractFixedPointSolver, throw: bool, batched: boo
     return unravel(value), result, stats
 
 
-def _adjoint_solve(fn, value, cotangent, solver: AdjointSolver, batched: bool = False
-                   ) -> FixedPointSolution:  # fmt: skip
+def _adjoint_solve(
+    fn, value, cotangent, solver: AdjointSolver, batched: bool = False
+) -> FixedPointSolution:
     """Solve `(I - J^T) lambda = cotangent` at the fixed point `value` of `fn(x)` (for
     `batched` rows, each row's own system with a fixed-point solver)."""
     _, vjp_x = jax.vjp(fn, value)
@@ -561,8 +585,9 @@ def _solve_bwd(residuals, grad_obj, perturbed, fn, x0, solver, adjoint_solver, t
         # A gradient at a point that is not a fixed point (or from a failed adjoint) is
         # never returned as a number.
         grads = _where_leaves(grads, failed | (forward_result != RESULTS.successful))
-    return jtu.tree_map(lambda g, p: g if p else None, grads, perturbed,
-                        is_leaf=lambda z: z is None)  # fmt: skip
+    return jtu.tree_map(
+        lambda g, p: g if p else None, grads, perturbed, is_leaf=lambda z: z is None
+    )
 
 
 class _Closure(eqx.Module):
@@ -708,8 +733,10 @@ def fixed_point(
     if batched:
         rows = {jnp.shape(a)[0] if jnp.ndim(a) else None for a in jax.tree.leaves(x0)}
         if len(rows) != 1 or None in rows:
-            raise ValueError("With `batched=True` every leaf of `x0` needs the same leading "
-                             f"(batch) axis; got leading sizes {sorted(map(str, rows))}.")  # fmt: skip
+            raise ValueError(
+                "With `batched=True` every leaf of `x0` needs the same leading "
+                f"(batch) axis; got leading sizes {sorted(map(str, rows))}."
+            )
     closed = _closure_convert(lambda x: fn(x, args), x0)
     value, result, stats = _solve(closed, x0, solver, adjoint_solver, throw, batched)
     return FixedPointSolution(value, result, stats)

@@ -102,13 +102,17 @@ class Forecast(eqx.Module):
         x = _series(self.predicted.subset(rows))
         err = np.asarray(self.error)[picks]  # (R, n, C)
         draws = (x[:, None, :] + err).reshape(rows.size * int(n), -1)
-        return _profiles_from(draws, self.predicted, np.repeat(steps, int(n)), self.columns,
-                              dense=True)  # fmt: skip
+        return _profiles_from(
+            draws, self.predicted, np.repeat(steps, int(n)), self.columns, dense=True
+        )
 
 
 def _layout(profiles: Profiles) -> tuple[int, int, int]:
-    core = (int(np.shape(profiles.factors.basis)[1]) if profiles.factors is not None
-            else 2 * profiles.n_bus)  # fmt: skip
+    core = (
+        int(np.shape(profiles.factors.basis)[1])
+        if profiles.factors is not None
+        else 2 * profiles.n_bus
+    )
     n_scale = 0 if profiles.load_scale is None else int(np.shape(profiles.load_scale)[1])
     n_der = 0 if profiles.der_p is None else int(np.shape(profiles.der_p)[1])
     return core, n_scale, n_der
@@ -135,14 +139,34 @@ def _profiles_from(x: np.ndarray, like: Profiles, step, columns, *, dense: bool 
         f = like.factors
         factors = ProfileFactors(main, np.asarray(f.p_weights), np.asarray(f.q_weights))
         if not dense:
-            return Profiles(None, None, step, like.step_seconds, like.start, like.feeder_name,
-                            like.feeder_hash, scale, factors, der)  # fmt: skip
+            return Profiles(
+                None,
+                None,
+                step,
+                like.step_seconds,
+                like.start,
+                like.feeder_name,
+                like.feeder_hash,
+                scale,
+                factors,
+                der,
+            )
         p, q = main @ np.asarray(f.p_weights), main @ np.asarray(f.q_weights)
     else:
         n = like.n_bus
         p, q = main[:, :n], main[:, n:]
-    return Profiles(p, q, step, like.step_seconds, like.start, like.feeder_name,
-                    like.feeder_hash, scale, None, der)  # fmt: skip
+    return Profiles(
+        p,
+        q,
+        step,
+        like.step_seconds,
+        like.start,
+        like.feeder_name,
+        like.feeder_hash,
+        scale,
+        None,
+        der,
+    )
 
 
 def _check(profiles, horizon: int, method: str, every: int, offset: int):
@@ -152,20 +176,25 @@ def _check(profiles, horizon: int, method: str, every: int, offset: int):
         raise ValueError(f"`method` must be one of {', '.join(METHODS)}; got {method!r}.")
     step = np.asarray(profiles.step)
     if len(profiles) < 2 or np.any(np.diff(step) != 1):
-        raise ValueError("`profiles` must hold consecutive steps (an unbroken time axis) to be "
-                         "forecast.")  # fmt: skip
+        raise ValueError(
+            "`profiles` must hold consecutive steps (an unbroken time axis) to be forecast."
+        )
     secs = int(profiles.step_seconds)
     if DAY_SECONDS % secs:
         raise ValueError(f"`profiles`' step ({secs} s) must divide a day to be forecast.")
     weeks = np.unique(profiles.week())
     if weeks.size < 2:
-        raise ValueError(f"`profiles` span {weeks.size} week: forecasts need training weeks and "
-                         "held-out weeks, so at least two weeks.")  # fmt: skip
+        raise ValueError(
+            f"`profiles` span {weeks.size} week: forecasts need training weeks and "
+            "held-out weeks, so at least two weeks."
+        )
     block = (int(every) - 1) * WEEK_SECONDS // secs  # steps in one run of training weeks
     if int(horizon) != horizon or not (1 <= horizon < block):
-        raise ValueError(f"`horizon` must be an integer of 1 to {block - 1} steps (shorter than "
-                         f"the {every - 1} training weeks between two held-out ones), got "
-                         f"{horizon}.")  # fmt: skip
+        raise ValueError(
+            f"`horizon` must be an integer of 1 to {block - 1} steps (shorter than "
+            f"the {every - 1} training weeks between two held-out ones), got "
+            f"{horizon}."
+        )
 
 
 def _naive(x, kind, visible, rows, horizon, per_day):
@@ -217,8 +246,14 @@ def _predict(method, x, kind, visible, rows, horizon, per_day, beta=None):
     return np.einsum("rcf,cf->rc", phi, beta), ok
 
 
-def forecast(profiles: Profiles, *, horizon: int = 96, method: str = "seasonal-naive",
-             every: int = 4, offset: int = 3) -> Forecast:  # fmt: skip
+def forecast(
+    profiles: Profiles,
+    *,
+    horizon: int = 96,
+    method: str = "seasonal-naive",
+    every: int = 4,
+    offset: int = 3,
+) -> Forecast:
     """Forecast every held-out row of a year, and measure the forecast errors on its
     training weeks.
 
@@ -294,8 +329,9 @@ def forecast(profiles: Profiles, *, horizon: int = 96, method: str = "seasonal-n
         pred, ok = _predict(method, x, kind, train, train_rows, horizon, per_day)
         e_rows, e = train_rows[ok], x[train_rows[ok]] - pred[ok]
     if e_rows.size == 0:
-        raise ValueError(f"`horizon` {horizon}: no training-week row has a forecast to learn "
-                         "errors from.")  # fmt: skip
+        raise ValueError(
+            f"`horizon` {horizon}: no training-week row has a forecast to learn errors from."
+        )
     pred, ok = _predict(method, x, kind, everything, test_rows, horizon, per_day, beta)
     if not ok.any():
         raise ValueError("`profiles`: no held-out row has enough history for a forecast.")
@@ -304,8 +340,9 @@ def forecast(profiles: Profiles, *, horizon: int = 96, method: str = "seasonal-n
     columns = _layout(profiles)
     step = np.asarray(profiles.step)
     predicted = _profiles_from(pred[ok], profiles, step[rows], columns)
-    return Forecast(predicted, profiles.subset(rows), e[order], step[e_rows[order]], horizon,
-                    method, columns)  # fmt: skip
+    return Forecast(
+        predicted, profiles.subset(rows), e[order], step[e_rows[order]], horizon, method, columns
+    )
 
 
 def _held(profiles: Profiles, every: int, offset: int):
@@ -315,8 +352,16 @@ def _held(profiles: Profiles, every: int, offset: int):
     return ~held, held
 
 
-def synthetic_forecast(feeder, p, q, *, sigma: float = 0.1, correlation: float = 0.5,
-                       n_errors: int = 2000, seed: int = 0) -> Forecast:  # fmt: skip
+def synthetic_forecast(
+    feeder,
+    p,
+    q,
+    *,
+    sigma: float = 0.1,
+    correlation: float = 0.5,
+    n_errors: int = 2000,
+    seed: int = 0,
+) -> Forecast:
     """Forecast errors for scenarios without a year (the paper's feeder): the scenarios are
     the forecasts, and the values that came are `forecast + e`.
 
@@ -357,7 +402,21 @@ def synthetic_forecast(feeder, p, q, *, sigma: float = 0.1, correlation: float =
     errors = draw(int(n_errors))
     n = feeder.n_bus
     steps = np.zeros(p.shape[0], dtype=np.int64)  # one time of day: every error is near
-    make = lambda a: Profiles(a[:, :n], a[:, n:], steps, 900, "2000-01-01T00:00",  # noqa: E731
-                              feeder.name, feeder.fingerprint())  # fmt: skip
-    return Forecast(make(np.concatenate([p, q], axis=1)), make(realised), errors,
-                    np.zeros(int(n_errors), dtype=np.int64), 0, "synthetic", (2 * n, 0, 0))  # fmt: skip
+    make = lambda a: Profiles(
+        a[:, :n],
+        a[:, n:],
+        steps,
+        900,
+        "2000-01-01T00:00",  # noqa: E731
+        feeder.name,
+        feeder.fingerprint(),
+    )
+    return Forecast(
+        make(np.concatenate([p, q], axis=1)),
+        make(realised),
+        errors,
+        np.zeros(int(n_errors), dtype=np.int64),
+        0,
+        "synthetic",
+        (2 * n, 0, 0),
+    )

@@ -98,8 +98,11 @@ class HighsLP:
         h.changeColsCost(self.n_col, self._all, np.asarray(cost, dtype=np.float64))
         h.run()
         status = h.getModelStatus()
-        verdicts = (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kInfeasible,
-                     highspy.HighsModelStatus.kUnbounded)  # fmt: skip
+        verdicts = (
+            highspy.HighsModelStatus.kOptimal,
+            highspy.HighsModelStatus.kInfeasible,
+            highspy.HighsModelStatus.kUnbounded,
+        )
         if status not in verdicts:
             h.clearSolver()  # drop the basis and factorisation, keep the model
             h.run()

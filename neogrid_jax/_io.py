@@ -123,8 +123,7 @@ def json_digest(record: dict) -> str:
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def read_checked(path, what: str, kind: str, names, feeder=None,
-                 optional: tuple[str, ...] = ()):  # fmt: skip
+def read_checked(path, what: str, kind: str, names, feeder=None, optional: tuple[str, ...] = ()):
     """Read a neogrid-jax `.npz` of `kind`: its arrays `names` (and those of `optional`
     present in the file) must match the metadata's digest, and (if `feeder` is given) it
     must have been made for that feeder. `names` is a tuple, or a function of the

@@ -75,8 +75,12 @@ def surrogate_table(models: dict, test: Dataset) -> Table:
     for label, m in models.items():
         err = np.asarray(m(test.p, test.q)) - np.asarray(test.v)
         rows.append((label, (float(np.mean(err**2)), float(np.max(np.abs(err))))))
-    return Table("Test-set voltage error", ("voltage MSE (p.u.^2)", "max |error| (p.u.)"),
-                 tuple(rows), (".3e", ".2e"))  # fmt: skip
+    return Table(
+        "Test-set voltage error",
+        ("voltage MSE (p.u.^2)", "max |error| (p.u.)"),
+        tuple(rows),
+        (".3e", ".2e"),
+    )
 
 
 def deviation_stats(v, thresholds=(0.01, 0.03, 0.05)) -> dict:

@@ -39,8 +39,10 @@ class ProfileFactors(eqx.Module):
     def __check_init__(self):
         b, wp, wq = (np.shape(a) for a in (self.basis, self.p_weights, self.q_weights))
         if len(b) != 2 or len(wp) != 2 or wp != wq or b[1] != wp[0]:
-            raise ValueError(f"`basis` (T, K) and `p_weights`, `q_weights` (K, N) must agree; "
-                             f"got {b}, {wp}, {wq}.")  # fmt: skip
+            raise ValueError(
+                f"`basis` (T, K) and `p_weights`, `q_weights` (K, N) must agree; "
+                f"got {b}, {wp}, {wq}."
+            )
         for label in ("basis", "p_weights", "q_weights"):
             if not np.all(np.isfinite(np.asarray(getattr(self, label)))):
                 raise ValueError(f"`{label}` holds NaN or inf.")
@@ -83,8 +85,19 @@ class Profiles(eqx.Module):
     factors: ProfileFactors | None = None
     der_p: Float[Array, "t d"] | None = None
 
-    def __init__(self, p, q, step, step_seconds, start, feeder_name, feeder_hash,
-                 load_scale=None, factors=None, der_p=None):  # fmt: skip
+    def __init__(
+        self,
+        p,
+        q,
+        step,
+        step_seconds,
+        start,
+        feeder_name,
+        feeder_hash,
+        load_scale=None,
+        factors=None,
+        der_p=None,
+    ):
         if (factors is None) == (p is None or q is None):
             raise ValueError("Give dense `p` and `q`, or `factors` (with `p = q = None`).")
         self.dense_p, self.dense_q, self.step = p, q, step
@@ -110,8 +123,10 @@ class Profiles(eqx.Module):
         t = np.shape(self.step)
         if self.factors is None:
             if np.ndim(self.dense_p) != 2 or np.shape(self.dense_p) != np.shape(self.dense_q):
-                raise ValueError(f"`p` and `q` must be (T, N) arrays of one shape; got "
-                                 f"{np.shape(self.dense_p)}, {np.shape(self.dense_q)}.")  # fmt: skip
+                raise ValueError(
+                    f"`p` and `q` must be (T, N) arrays of one shape; got "
+                    f"{np.shape(self.dense_p)}, {np.shape(self.dense_q)}."
+                )
             for label, a in (("p", self.dense_p), ("q", self.dense_q)):
                 bad = ~np.isfinite(np.asarray(a))
                 if bad.any():
@@ -132,8 +147,9 @@ class Profiles(eqx.Module):
                 raise ValueError(f"`load_scale` must have shape ({t[0]}, L), got {ls.shape}.")
             if not np.all(np.isfinite(ls) & (ls >= 0)):
                 row, col = np.argwhere(~(np.isfinite(ls) & (ls >= 0)))[0]
-                raise ValueError(f"`load_scale` must be finite and non-negative (row {row}, "
-                                 f"load element {col}).")  # fmt: skip
+                raise ValueError(
+                    f"`load_scale` must be finite and non-negative (row {row}, load element {col})."
+                )
 
     @property
     def step_name(self) -> str:
@@ -170,11 +186,30 @@ class Profiles(eqx.Module):
         der_p = None if self.der_p is None else self.der_p[index]
         if self.factors is not None:
             f = self.factors
-            return Profiles(None, None, self.step[index], self.step_seconds, self.start,
-                            self.feeder_name, self.feeder_hash, scale,
-                            ProfileFactors(f.basis[index], f.p_weights, f.q_weights), der_p)  # fmt: skip
-        return Profiles(self.p[index], self.q[index], self.step[index], self.step_seconds,
-                        self.start, self.feeder_name, self.feeder_hash, scale, None, der_p)  # fmt: skip
+            return Profiles(
+                None,
+                None,
+                self.step[index],
+                self.step_seconds,
+                self.start,
+                self.feeder_name,
+                self.feeder_hash,
+                scale,
+                ProfileFactors(f.basis[index], f.p_weights, f.q_weights),
+                der_p,
+            )
+        return Profiles(
+            self.p[index],
+            self.q[index],
+            self.step[index],
+            self.step_seconds,
+            self.start,
+            self.feeder_name,
+            self.feeder_hash,
+            scale,
+            None,
+            der_p,
+        )
 
     def window(self, start: int, stop: int) -> Profiles:
         """Rows `start:stop` (the dense view of a stretch of a factored year).
@@ -184,10 +219,14 @@ class Profiles(eqx.Module):
         `ValueError` for a window that is empty or outside the rows `0..len - 1`.
         """
         n = len(self)
-        if not (isinstance(start, int | np.integer) and isinstance(stop, int | np.integer)
-                and 0 <= start < stop <= n):  # fmt: skip
-            raise ValueError(f"The window [{start}, {stop}) is empty or outside the profiles' "
-                             f"{n} rows [0, {n}).")  # fmt: skip
+        if not (
+            isinstance(start, int | np.integer)
+            and isinstance(stop, int | np.integer)
+            and 0 <= start < stop <= n
+        ):
+            raise ValueError(
+                f"The window [{start}, {stop}) is empty or outside the profiles' {n} rows [0, {n})."
+            )
         return self.subset(slice(int(start), int(stop)))
 
     def split_weeks(self, every: int = 4, offset: int = 3) -> tuple[Profiles, Profiles]:
@@ -231,12 +270,22 @@ class Profiles(eqx.Module):
         else:
             arrays = dict(p=self.dense_p, q=self.dense_q)
         arrays = {k: np.asarray(a) for k, a in (arrays | {"step": self.step}).items()}
-        extra = {k: np.asarray(a) for k, a in (("load_scale", self.load_scale),
-                                                ("der_p", self.der_p)) if a is not None}  # fmt: skip
-        meta = dict(kind="neogrid-profiles", format=FORMAT_VERSION, step_seconds=int(self.step_seconds),
-                    start=self.start, feeder_name=self.feeder_name, feeder_hash=self.feeder_hash,
-                    digest=array_digest(*arrays.values(), *extra.values()),
-                    load_scale="load_scale" in extra, factored=self.factors is not None)  # fmt: skip
+        extra = {
+            k: np.asarray(a)
+            for k, a in (("load_scale", self.load_scale), ("der_p", self.der_p))
+            if a is not None
+        }
+        meta = dict(
+            kind="neogrid-profiles",
+            format=FORMAT_VERSION,
+            step_seconds=int(self.step_seconds),
+            start=self.start,
+            feeder_name=self.feeder_name,
+            feeder_hash=self.feeder_hash,
+            digest=array_digest(*arrays.values(), *extra.values()),
+            load_scale="load_scale" in extra,
+            factored=self.factors is not None,
+        )
         atomic_savez(path, meta, **arrays, **extra)
 
 
@@ -254,11 +303,15 @@ def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
     """
 
     def layout(meta):
-        return ("basis", "p_weights", "q_weights", "step") if meta.get("factored") else (
-            "p", "q", "step")  # fmt: skip
+        return (
+            ("basis", "p_weights", "q_weights", "step")
+            if meta.get("factored")
+            else ("p", "q", "step")
+        )
 
-    meta, arrays = read_checked(path, "profiles", "neogrid-profiles", layout, feeder,
-                                ("load_scale", "der_p"))  # fmt: skip
+    meta, arrays = read_checked(
+        path, "profiles", "neogrid-profiles", layout, feeder, ("load_scale", "der_p")
+    )
     *main, step, scale, der_p = arrays
     if meta.get("factored"):
         p = q = None
@@ -270,5 +323,15 @@ def load_profiles(path: str | os.PathLike, feeder=None) -> Profiles:
     def arr(a):
         return None if a is None else jnp.asarray(a)
 
-    return Profiles(p, q, jnp.asarray(step), int(meta["step_seconds"]), meta["start"],
-                    meta["feeder_name"], meta["feeder_hash"], arr(scale), factors, arr(der_p))  # fmt: skip
+    return Profiles(
+        p,
+        q,
+        jnp.asarray(step),
+        int(meta["step_seconds"]),
+        meta["start"],
+        meta["feeder_name"],
+        meta["feeder_hash"],
+        arr(scale),
+        factors,
+        arr(der_p),
+    )

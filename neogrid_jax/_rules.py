@@ -63,9 +63,14 @@ class VoltVarRule(eqx.Module):
     def curve(self) -> tuple[Float[Array, "d 4"], Float[Array, "d 4"]]:
         """The standard's curve points: V1..V4 (p.u.) and Q1..Q4 (MVAr, injection +)."""
         v = jnp.stack(
-            [self.v_ref - self.sigma, self.v_ref - self.delta, self.v_ref + self.delta,
-             self.v_ref + self.sigma], axis=-1,
-        )  # fmt: skip
+            [
+                self.v_ref - self.sigma,
+                self.v_ref - self.delta,
+                self.v_ref + self.delta,
+                self.v_ref + self.sigma,
+            ],
+            axis=-1,
+        )
         z = jnp.zeros_like(self.q_bar)
         q = jnp.stack([self.q_bar, z, z, -self.q_bar], axis=-1)
         return v, q
@@ -128,10 +133,15 @@ def _project_delta_sigma(delta, sigma):
 # normals can be independent (the two bounds of delta, or of q_bar, are parallel).
 _PARALLEL = ({0, 1}, {4, 5})
 _FACES = {
-    k: np.array([f for f in itertools.combinations(range(7), k)
-                 if not any(pair <= set(f) for pair in _PARALLEL)])
+    k: np.array(
+        [
+            f
+            for f in itertools.combinations(range(7), k)
+            if not any(pair <= set(f) for pair in _PARALLEL)
+        ]
+    )
     for k in (1, 2, 3)
-}  # fmt: skip
+}
 
 
 def _constraints(q_hat, c):
@@ -139,14 +149,18 @@ def _constraints(q_hat, c):
     d = q_hat.shape[0]
     one, zero = jnp.ones(d), jnp.zeros(d)
     rows = [
-        (-one, zero, zero), (one, zero, zero),  # 0 <= delta <= 0.03
-        (one, -one, zero), (zero, one, zero),  # delta + 0.02 <= sigma <= 0.18
-        (zero, zero, -one), (zero, zero, one),  # 0 <= q_bar <= q_hat
+        (-one, zero, zero),
+        (one, zero, zero),  # 0 <= delta <= 0.03
+        (one, -one, zero),
+        (zero, one, zero),  # delta + 0.02 <= sigma <= 0.18
+        (zero, zero, -one),
+        (zero, zero, one),  # 0 <= q_bar <= q_hat
         (c, -c, one),  # q_bar <= c (sigma - delta): the stability half-space
-    ]  # fmt: skip
+    ]
     a = jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=1)
-    b = jnp.stack([zero, zero + DELTA_MAX, zero - RAMP_MIN, zero + SIGMA_MAX, zero, q_hat, zero],
-                  axis=1)  # fmt: skip
+    b = jnp.stack(
+        [zero, zero + DELTA_MAX, zero - RAMP_MIN, zero + SIGMA_MAX, zero, q_hat, zero], axis=1
+    )
     return a, b
 
 
@@ -258,8 +272,15 @@ def _project_rule(rule: VoltVarRule, q_hat, row_sums, eps: float) -> VoltVarRule
     return VoltVarRule(v_ref, delta, sigma, q_bar)
 
 
-def check_rule(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1, atol: float = 1e-9,
-               *, slack: float | None = None, tol: float | None = None) -> dict:  # fmt: skip
+def check_rule(
+    rule: VoltVarRule,
+    feeder: AbstractFeeder,
+    eps: float = 0.1,
+    atol: float = 1e-9,
+    *,
+    slack: float | None = None,
+    tol: float | None = None,
+) -> dict:
     """Which IEEE 1547 bounds and stability constraints a rule violates (by more than
     `atol`, in the constraint's own unit; `slack` and `tol` are its deprecated old names).
 
@@ -290,6 +311,7 @@ def ieee1547_default(feeder: AbstractFeeder, eps: float = 0.1) -> VoltVarRule:
     d, dtype = feeder.n_der, feeder.q_hat.dtype
     # Strongly typed (not weak like `jnp.full(d, 0.02)`), as a trained rule's leaves are:
     # leaves that differ only in weak type compiled the projection twice per feeder.
-    rule = VoltVarRule(jnp.ones(d, dtype), jnp.full(d, 0.02, dtype), jnp.full(d, 0.08, dtype),
-                       feeder.q_hat)  # fmt: skip
+    rule = VoltVarRule(
+        jnp.ones(d, dtype), jnp.full(d, 0.02, dtype), jnp.full(d, 0.08, dtype), feeder.q_hat
+    )
     return project_rule(rule, feeder, eps)

@@ -37,8 +37,17 @@ def _tree_skeleton(meta: dict, h: str) -> TreeMLP:
     i = lambda *s: jnp.zeros(s, dtype=int)  # noqa: E731
     tree = TreeIndex(i(n), i(n), i(n), i(2 * n), jnp.zeros(2 * n), i(n), i(k, w), i(n))
     linear = LeastSquares(jnp.zeros((n, 2 * n)), jnp.zeros(n), meta.get("linear_hash", h))
-    return TreeMLP(linear, tree, jnp.zeros(2 * n), jnp.zeros(2 * n), jnp.zeros((k, u, 2 * w)),
-                   jnp.zeros((k, u)), jnp.zeros((k, w, u)), jnp.zeros(()), h)  # fmt: skip
+    return TreeMLP(
+        linear,
+        tree,
+        jnp.zeros(2 * n),
+        jnp.zeros(2 * n),
+        jnp.zeros((k, u, 2 * w)),
+        jnp.zeros((k, u)),
+        jnp.zeros((k, w, u)),
+        jnp.zeros(()),
+        h,
+    )
 
 
 def _zeros(meta: dict, *shape: str):
@@ -54,7 +63,7 @@ _KINDS: dict[str, tuple[Callable, Callable]] = {
             X=_zeros(meta, "n_bus", "n_bus"),
             v0=meta["v0"],
             feeder_hash=h,
-        ),  # fmt: skip
+        ),
     ),
     "MultiphaseLinear": (
         lambda m: dict(n_bus=m.n_bus),
@@ -63,13 +72,13 @@ _KINDS: dict[str, tuple[Callable, Callable]] = {
             R=_zeros(meta, "n_bus", "n_bus"),
             X=_zeros(meta, "n_bus", "n_bus"),
             feeder_hash=h,
-        ),  # fmt: skip
+        ),
     ),
     "LeastSquares": (
         lambda m: dict(n_bus=m.n_bus),
         lambda meta, h: LeastSquares(
             jnp.zeros((int(meta["n_bus"]), 2 * int(meta["n_bus"]))), _zeros(meta, "n_bus"), h
-        ),  # fmt: skip
+        ),
     ),
     "MLP": (lambda m: dict(n_bus=m.n_bus, hidden=list(m.hidden)), _mlp_skeleton),
     "TreeMLP": (
@@ -81,7 +90,7 @@ _KINDS: dict[str, tuple[Callable, Callable]] = {
             linear_hash=m.linear.feeder_hash,
         ),
         _tree_skeleton,
-    ),  # fmt: skip
+    ),
     "VoltVarRule": (
         lambda m: dict(n_der=m.n_der),
         lambda meta, h: VoltVarRule(*(_zeros(meta, "n_der") for _ in range(4))),
@@ -101,8 +110,12 @@ def save_model(path: str | os.PathLike, model) -> None:
     kind = type(model).__name__
     if kind not in _KINDS:
         raise ValueError(f"save_model does not know how to save a {kind}.")
-    meta = dict(_KINDS[kind][0](model), kind=kind, kind_format=FORMAT_VERSION,
-                feeder_hash=getattr(model, "feeder_hash", ""))  # fmt: skip
+    meta = dict(
+        _KINDS[kind][0](model),
+        kind=kind,
+        kind_format=FORMAT_VERSION,
+        feeder_hash=getattr(model, "feeder_hash", ""),
+    )
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, model)
     leaves = np.frombuffer(buf.getvalue(), dtype=np.uint8)

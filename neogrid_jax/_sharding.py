@@ -127,8 +127,13 @@ def sharded_map(fn: Callable, mesh: Mesh, *batched, shared=None):
         return fn(shared, *batched)
     _, args = _split(batched, mesh)
     spec = batch_spec(mesh)
-    out = jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(args),
-                        out_specs=spec, check_vma=False)(shared, *args)  # fmt: skip
+    out = jax.shard_map(
+        fn,
+        mesh=mesh,
+        in_specs=(PartitionSpec(),) + (spec,) * len(args),
+        out_specs=spec,
+        check_vma=False,
+    )(shared, *args)
     return jax.tree.map(lambda a: _unpad(a, n, mesh), out)
 
 
@@ -176,8 +181,9 @@ def map_chunks(fn: Callable, chunk: int, *batched):
     return outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
 
 
-def chunked(fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bool = False,
-            shared=None):  # fmt: skip
+def chunked(
+    fn: Callable, mesh: Mesh | None, chunk_size: int, *batched, rows: bool = False, shared=None
+):
     """Map `fn` over the leading axis in chunks of `chunk_size`, split across `mesh`.
 
     Each chunk is one vectorised solve that stops when its own scenarios are done: `fn`
@@ -201,8 +207,12 @@ def _concrete_rows(x) -> bool:
     `jax.Array`), not a tracer."""
     if isinstance(x, np.ndarray):
         return x.ndim >= 2
-    return (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer)
-            and x.ndim >= 2 and x.is_fully_addressable)  # fmt: skip
+    return (
+        isinstance(x, jax.Array)
+        and not isinstance(x, jax.core.Tracer)
+        and x.ndim >= 2
+        and x.is_fully_addressable
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -217,11 +227,13 @@ def _device_ops(mesh: Mesh):
         return jax.lax.dynamic_update_slice_in_dim(buf, block, i * block.shape[0], 0)
 
     def head(buf, m0: int):
-        return jax.shard_map(lambda b: b[:m0], mesh=mesh, in_specs=spec, out_specs=spec,
-                             check_vma=False)(buf)  # fmt: skip
+        return jax.shard_map(
+            lambda b: b[:m0], mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
+        )(buf)
 
-    put = jax.shard_map(put, mesh=mesh, in_specs=(spec, spec, PartitionSpec()),
-                        out_specs=spec, check_vma=False)  # fmt: skip
+    put = jax.shard_map(
+        put, mesh=mesh, in_specs=(spec, spec, PartitionSpec()), out_specs=spec, check_vma=False
+    )
     return jax.jit(put, donate_argnums=0), jax.jit(head, static_argnums=1)
 
 
@@ -290,9 +302,12 @@ def top_level_blocks(batched: tuple[str, ...], rows_per_device: Callable[[dict],
             arguments = bound.arguments
             xs = {k: arguments[k] for k in batched if arguments[k] is not None}
             mesh = arguments.get("mesh")
-            if (not xs or not all(_concrete_rows(x) for x in xs.values())
-                    or len({x.shape[0] for x in xs.values()}) != 1
-                    or (mesh is not None and (not isinstance(mesh, Mesh) or _is_explicit(mesh)))):  # fmt: skip
+            if (
+                not xs
+                or not all(_concrete_rows(x) for x in xs.values())
+                or len({x.shape[0] for x in xs.values()}) != 1
+                or (mesh is not None and (not isinstance(mesh, Mesh) or _is_explicit(mesh)))
+            ):
                 return jitted(*args, **kwargs)
             mesh = resolve_mesh(mesh)
             chunk = rows_per_device(arguments)
@@ -317,11 +332,15 @@ def top_level_blocks(batched: tuple[str, ...], rows_per_device: Callable[[dict],
                 if bufs is None:
                     if not all(leaf.shape[:1] == (k * rows,) for leaf in leaves):
                         raise AssertionError("every output needs the batch as its leading axis")
-                    bufs = [jnp.zeros((k * count * rows,) + leaf.shape[1:], leaf.dtype,
-                                      device=sharding) for leaf in leaves]  # fmt: skip
+                    bufs = [
+                        jnp.zeros((k * count * rows,) + leaf.shape[1:], leaf.dtype, device=sharding)
+                        for leaf in leaves
+                    ]
                 # (a model that carries another placement may take the output there)
-                bufs = [put(b, jax.device_put(leaf, sharding), jnp.asarray(i))
-                        for b, leaf in zip(bufs, leaves)]  # fmt: skip
+                bufs = [
+                    put(b, jax.device_put(leaf, sharding), jnp.asarray(i))
+                    for b, leaf in zip(bufs, leaves)
+                ]
             out = [head(b, m0) if count * rows != m0 else b for b in bufs]
             return jax.tree.unflatten(treedef, [_unpad(b, n, mesh) for b in out])
 

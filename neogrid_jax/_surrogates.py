@@ -355,8 +355,9 @@ def _mlp_optimiser(*, learning_rate: float, steps: int, alpha: float):
 # the training data would be copied into the program, 2.6 GB for 20,000 samples of a
 # 5,478-bus grid; and a chunk defined per call would be traced and compiled per call.)
 @eqx.filter_jit
-def _mlp_chunk(model, tr, state, keys, zx, zy, box, *, batch_size, mesh, stability,
-               learning_rate, steps, alpha):  # fmt: skip
+def _mlp_chunk(
+    model, tr, state, keys, zx, zy, box, *, batch_size, mesh, stability, learning_rate, steps, alpha
+):
     opt = _mlp_optimiser(learning_rate=learning_rate, steps=steps, alpha=alpha)
     n = zx.shape[0]
 
@@ -480,10 +481,20 @@ def fit_mlp(
         weights, biases = _affine_start(zx_np, zy_np, weights, biases, ls_units)
     zx, zy = jnp.asarray(zx_np), jnp.asarray(zy_np)  # one transfer of the training data
     del zx_np, zy_np
-    model = MLP(weights, biases, jnp.asarray(x_min), jnp.asarray(x_max), jnp.asarray(y_min),
-                jnp.asarray(y_max), train.feeder_hash)  # fmt: skip
-    schedule = dict(learning_rate=float(learning_rate), steps=int(steps),
-                    alpha=float(final_learning_rate / learning_rate))  # fmt: skip
+    model = MLP(
+        weights,
+        biases,
+        jnp.asarray(x_min),
+        jnp.asarray(x_max),
+        jnp.asarray(y_min),
+        jnp.asarray(y_max),
+        train.feeder_hash,
+    )
+    schedule = dict(
+        learning_rate=float(learning_rate),
+        steps=int(steps),
+        alpha=float(final_learning_rate / learning_rate),
+    )
     trainable = (model.weights, model.biases)
     state = _mlp_optimiser(**schedule).init(trainable)
     mesh = resolve_mesh(mesh)
@@ -492,8 +503,11 @@ def fit_mlp(
         # The VVO box in scaled inputs: q at a DER bus moves by -q_g, q_g in [q_min, q_max].
         cols = feeder.n_bus + np.asarray(feeder.der_buses)
         span = (x_max - x_min)[cols]
-        box = (jnp.asarray(cols), jnp.asarray(-np.asarray(feeder.q_max) / span),
-               jnp.asarray(-np.asarray(feeder.q_min) / span))  # fmt: skip
+        box = (
+            jnp.asarray(cols),
+            jnp.asarray(-np.asarray(feeder.q_max) / span),
+            jnp.asarray(-np.asarray(feeder.q_min) / span),
+        )
     static = dict(batch_size=int(batch_size), mesh=mesh, stability=float(stability), **schedule)
 
     chunk = min(1000, steps)
@@ -505,8 +519,9 @@ def fit_mlp(
     for c in bar:
         # optax's schedules mix integer step counts with floats internally.
         with jax.numpy_dtype_promotion("standard"):
-            trainable, state, loss = _mlp_chunk(model, trainable, state, keys[c], zx, zy, box,
-                                                **static)  # fmt: skip
+            trainable, state, loss = _mlp_chunk(
+                model, trainable, state, keys[c], zx, zy, box, **static
+            )
         history.append(float(loss))
         bar.set_postfix(scaled_mse=f"{history[-1]:.2e}")
         if callback is not None:

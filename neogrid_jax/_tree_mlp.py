@@ -341,8 +341,21 @@ class TreeIndex(eqx.Module):
         for k, b in enumerate(blocks):
             members[k, : b.size] = b
             slot[b] = k * width + np.arange(b.size)
-        return cls(*(jnp.asarray(a) for a in (order, pos, pos + size, np.asarray(tour),
-                                              np.asarray(sign), entry, members, slot)))  # fmt: skip
+        return cls(
+            *(
+                jnp.asarray(a)
+                for a in (
+                    order,
+                    pos,
+                    pos + size,
+                    np.asarray(tour),
+                    np.asarray(sign),
+                    entry,
+                    members,
+                    slot,
+                )
+            )
+        )
 
     @property
     def n(self) -> int:
@@ -553,8 +566,12 @@ def _residual_sse(model, fz, r):
 
 
 def _batched_sse(model, fz, r, rows: int = 4096) -> float:
-    return float(sum(_residual_sse(model, fz[i : i + rows], r[i : i + rows])
-                     for i in range(0, fz.shape[0], rows)))  # fmt: skip
+    return float(
+        sum(
+            _residual_sse(model, fz[i : i + rows], r[i : i + rows])
+            for i in range(0, fz.shape[0], rows)
+        )
+    )
 
 
 class _Prepared(NamedTuple):
@@ -589,17 +606,26 @@ def _prepare(train, feeder, linear, hidden: int, make_blocks, fit_linear) -> _Pr
     tree = TreeIndex.build(parent, blocks)
     width = int(tree.members.shape[1])
     k = len(blocks)
-    model = TreeMLP(linear, tree, jnp.zeros(2 * n), jnp.ones(2 * n),
-                    jnp.zeros((k, hidden, 2 * width)), jnp.zeros((k, hidden)),
-                    jnp.zeros((k, width, hidden)), jnp.asarray(1.0), train.feeder_hash)  # fmt: skip
+    model = TreeMLP(
+        linear,
+        tree,
+        jnp.zeros(2 * n),
+        jnp.ones(2 * n),
+        jnp.zeros((k, hidden, 2 * width)),
+        jnp.zeros((k, hidden)),
+        jnp.zeros((k, width, hidden)),
+        jnp.asarray(1.0),
+        train.feeder_hash,
+    )
     xj = jnp.asarray(x)
     flows = np.array(model.flows(xj))
     f_min, f_max = flows.min(0), flows.max(0)
     f_max = np.where(f_max > f_min, f_max, f_min + 1.0)
     flows -= f_min
     flows /= f_max - f_min
-    model = eqx.tree_at(lambda m: (m.f_min, m.f_max), model,
-                        (jnp.asarray(f_min), jnp.asarray(f_max)))  # fmt: skip
+    model = eqx.tree_at(
+        lambda m: (m.f_min, m.f_max), model, (jnp.asarray(f_min), jnp.asarray(f_max))
+    )
     fz = jnp.asarray(flows)
     del flows
     if linear is None:
@@ -609,8 +635,12 @@ def _prepare(train, feeder, linear, hidden: int, make_blocks, fit_linear) -> _Pr
     scale = float(np.sqrt(np.mean(resid**2)))
     scale = scale if scale > 0 else 1.0
     resid /= scale
-    model = eqx.tree_at(lambda m: (m.linear, m.scale), model, (linear, jnp.asarray(scale)),
-                        is_leaf=lambda a: a is None)  # fmt: skip
+    model = eqx.tree_at(
+        lambda m: (m.linear, m.scale),
+        model,
+        (linear, jnp.asarray(scale)),
+        is_leaf=lambda a: a is None,
+    )
     return _Prepared(model, fz, jnp.asarray(resid), tuple(blocks), parent)
 
 
@@ -667,10 +697,18 @@ def fit_tree_mlp(
     if steps < 1 or batch_size < 1:
         raise ValueError("`steps` and `batch_size` must be positive.")
     hidden = int(hidden)
-    prep = _prepare(train, feeder, linear, hidden,
-                    lambda parent: feeder_partition(feeder, block_size) if partition is None
-                    else check_partition(partition, parent.size),
-                    lambda *_: fit_least_squares(train))  # fmt: skip
+    prep = _prepare(
+        train,
+        feeder,
+        linear,
+        hidden,
+        lambda parent: (
+            feeder_partition(feeder, block_size)
+            if partition is None
+            else check_partition(partition, parent.size)
+        ),
+        lambda *_: fit_least_squares(train),
+    )
     skeleton, flows, resid, blocks = prep.model, prep.flows, prep.resid, prep.blocks
     members = np.asarray(skeleton.tree.members)
     n, width = skeleton.n_bus, members.shape[1]
@@ -680,15 +718,23 @@ def fit_tree_mlp(
     fan = np.array([2 * b.size for b in blocks], dtype=np.float64)
     lim = 1.0 / np.sqrt(fan)[:, None, None]
     real = np.concatenate([members < n, members < n], axis=1)[:, None, :]
-    w1 = np.asarray(jax.random.uniform(k_w, (len(blocks), hidden, 2 * width), minval=-1.0,
-                                       maxval=1.0)) * lim * real  # fmt: skip
+    w1 = (
+        np.asarray(
+            jax.random.uniform(k_w, (len(blocks), hidden, 2 * width), minval=-1.0, maxval=1.0)
+        )
+        * lim
+        * real
+    )
     centre = np.asarray(jax.random.uniform(k_b, (len(blocks), hidden, 2 * width)))
     b1 = -np.sum(w1 * centre, axis=-1)  # the unit's kink passes through a random point
     model = eqx.tree_at(lambda m: (m.w1, m.b1), skeleton, (jnp.asarray(w1), jnp.asarray(b1)))
     fz, r = flows, resid
     del prep, flows, resid
-    schedule = dict(learning_rate=float(learning_rate), steps=int(steps),
-                    alpha=float(final_learning_rate / learning_rate))  # fmt: skip
+    schedule = dict(
+        learning_rate=float(learning_rate),
+        steps=int(steps),
+        alpha=float(final_learning_rate / learning_rate),
+    )
     trainable = (model.w1, model.b1, model.w2)
     state = _optimiser(**schedule).init(trainable)
     static = dict(batch_size=int(batch_size), mesh=resolve_mesh(mesh), **schedule)
@@ -750,8 +796,11 @@ def _normal_rhs_gram(model: TreeMLP, up, fzc, rc, mc):
         drop = to_blocks(
             rm - jnp.concatenate([rm, jnp.zeros_like(rm[:, :1])], 1)[:, up], model.tree
         )
-        return (acc[0] + vjp(rm)[0], acc[1] + jnp.einsum("bkh,bkg->khg", h, h),
-                acc[2] + jnp.einsum("bkh,bkw->kwh", h, drop)), None  # fmt: skip
+        return (
+            acc[0] + vjp(rm)[0],
+            acc[1] + jnp.einsum("bkh,bkg->khg", h, h),
+            acc[2] + jnp.einsum("bkh,bkw->kwh", h, drop),
+        ), None
 
     k, h = model.b1.shape
     init = (
@@ -773,8 +822,19 @@ def _normal_matvec(model: TreeMLP, fzc, mc, w2):
     return jax.lax.scan(body, jnp.zeros_like(w2), (fzc, mc))[0]
 
 
-def _fit_output_layer(model: TreeMLP, parent, fz, r, *, iterations: int, tol: float, ridge: float,
-                      progress, callback, desc: str) -> TreeMLP:  # fmt: skip
+def _fit_output_layer(
+    model: TreeMLP,
+    parent,
+    fz,
+    r,
+    *,
+    iterations: int,
+    tol: float,
+    ridge: float,
+    progress,
+    callback,
+    desc: str,
+) -> TreeMLP:
     """`model` with the least-squares output weights for targets `r` (units of `scale`) on
     the rows `fz`, by preconditioned conjugate gradients (until the relative residual of
     the normal equations is at most `tol`, or `iterations`).
@@ -829,20 +889,38 @@ def _fit_output_layer(model: TreeMLP, parent, fz, r, *, iterations: int, tol: fl
     return eqx.tree_at(lambda m: m.w2, model, x)
 
 
-def _branch_linear(model: TreeMLP, parent, fz, y, *, iterations: int, tol: float, ridge: float,
-                   progress) -> LeastSquares:  # fmt: skip
+def _branch_linear(
+    model: TreeMLP, parent, fz, y, *, iterations: int, tol: float, ridge: float, progress
+) -> LeastSquares:
     """LinDistFlow's tree form with fitted branch parameters: `v = T (c + a P + b Q)`
     (each bus's drop linear in its own branch flows, summed along its path), fitted to the
     voltages `y` by least squares and written as a [`neogrid_jax.LeastSquares`][] model."""
     n = model.n_bus
     # Three units per bus that are linear on the training data (there z lies in [0, 1]).
     w1 = jnp.broadcast_to(jnp.asarray([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), (n, 3, 2))
-    lin = TreeMLP(None, model.tree, model.f_min, model.f_max, w1,
-                  jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0]), (n, 3)), jnp.zeros((n, 1, 3)),
-                  jnp.asarray(1.0), model.feeder_hash)  # fmt: skip
-    lin = _fit_output_layer(lin, parent, fz, jnp.asarray(y), iterations=iterations, tol=tol,
-                                  ridge=ridge, progress=progress, callback=None,
-                                  desc="branch-linear")  # fmt: skip
+    lin = TreeMLP(
+        None,
+        model.tree,
+        model.f_min,
+        model.f_max,
+        w1,
+        jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0]), (n, 3)),
+        jnp.zeros((n, 1, 3)),
+        jnp.asarray(1.0),
+        model.feeder_hash,
+    )
+    lin = _fit_output_layer(
+        lin,
+        parent,
+        fz,
+        jnp.asarray(y),
+        iterations=iterations,
+        tol=tol,
+        ridge=ridge,
+        progress=progress,
+        callback=None,
+        desc="branch-linear",
+    )
     c, a, b = (np.asarray(lin.w2[:, 0, i]) for i in range(3))
     span = np.asarray(model.f_max - model.f_min)
     f_min = np.asarray(model.f_min)
@@ -919,10 +997,14 @@ def fit_tree_hinges(
         raise ValueError("`tol` and `ridge` must be non-negative.")
     knots, iterations = int(knots), int(iterations)
     solve = dict(iterations=iterations, tol=float(tol), ridge=float(ridge))
-    prep = _prepare(train, feeder, linear, 4 * knots,
-                    lambda parent: tuple(np.array([j]) for j in range(parent.size)),
-                    lambda m, up, fz, y: _branch_linear(m, up, fz, y, progress=progress,
-                                                        **solve))  # fmt: skip
+    prep = _prepare(
+        train,
+        feeder,
+        linear,
+        4 * knots,
+        lambda parent: tuple(np.array([j]) for j in range(parent.size)),
+        lambda m, up, fz, y: _branch_linear(m, up, fz, y, progress=progress, **solve),
+    )
     model, fz, r, parent = prep.model, prep.flows, prep.resid, prep.parent
     del prep
     n = model.n_bus
@@ -938,8 +1020,9 @@ def fit_tree_hinges(
         b1[:, d * knots : (d + 1) * knots] = -kinks.T
         del s
     model = eqx.tree_at(lambda m: (m.w1, m.b1), model, (jnp.asarray(w1), jnp.asarray(b1)))
-    model = _fit_output_layer(model, parent, fz, r, progress=progress, callback=callback,
-                                    desc="fit_tree_hinges", **solve)  # fmt: skip
+    model = _fit_output_layer(
+        model, parent, fz, r, progress=progress, callback=callback, desc="fit_tree_hinges", **solve
+    )
     if not _batched_sse(model, fz, r) < float(jnp.sum(r**2)):
         model = eqx.tree_at(lambda m: m.w2, model, jnp.zeros_like(model.w2))
     return model

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import functools
 import time
-import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -20,7 +17,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._checks import check_pq, check_tol
 from ._data import Scenarios
-from ._errors import SolveError, deprecated, renamed
+from ._errors import SolveError, renamed
 from ._fixed_point import (
     RESULTS,
     AbstractFixedPointSolver,
@@ -31,7 +28,6 @@ from ._fixed_point import (
     results_where,
 )
 from ._grids.base import AbstractFeeder
-from ._grids.radial import Feeder
 from ._metrics import Table, deviation_table
 from ._powerflow.base import ExactPowerFlow, exact_power_flow, power_flow_map
 from ._profiles import Profiles
@@ -85,8 +81,12 @@ def tool_solution(v, q_g, converged, steps) -> ClosedLoopSolution:
         return RESULTS.where(good, RESULTS.successful, RESULTS.max_steps_reached)
 
     result = jax.vmap(code)(ok) if ok.ndim else code(ok)
-    return ClosedLoopSolution(jnp.asarray(np.asarray(v)), jnp.asarray(np.asarray(q_g)), result,
-                              jnp.asarray(np.asarray(steps), jnp.int32))  # fmt: skip
+    return ClosedLoopSolution(
+        jnp.asarray(np.asarray(v)),
+        jnp.asarray(np.asarray(q_g)),
+        result,
+        jnp.asarray(np.asarray(steps), jnp.int32),
+    )
 
 
 def _is_exact(model) -> bool:
@@ -143,8 +143,9 @@ def _loop(model, feeder: AbstractFeeder) -> _Loop:
             rule, p, q, scale = args
             return pmap.step(x, p, q.at[der].add(-rule(pmap.volts(x)[der])), scale)
 
-        return _Loop(lambda *args: args, fn, pmap.start, lambda x, args: pmap.volts(x),
-                     pmap.result, 0)  # fmt: skip
+        return _Loop(
+            lambda *args: args, fn, pmap.start, lambda x, args: pmap.volts(x), pmap.result, 0
+        )
 
     prepare_state, step = der_response(model, der)
 
@@ -159,12 +160,14 @@ def _loop(model, feeder: AbstractFeeder) -> _Loop:
         rule, _, p, q = args
         return model(p, q.at[der].add(-rule(z)))
 
-    return _Loop(prepare, fn_model, lambda: jnp.ones(der.shape[0]), volts,
-                 lambda result, v: result, 1)  # fmt: skip
+    return _Loop(
+        prepare, fn_model, lambda: jnp.ones(der.shape[0]), volts, lambda result, v: result, 1
+    )
 
 
-def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None, *,
-                rows: bool = False):  # fmt: skip
+def _equilibria(
+    model, feeder, rule, p, q, solver, throw, chunk_size, scale=None, *, rows: bool = False
+):
     """Closed-loop equilibria of `(N,)` or `(B, N)` scenarios, on this device: with `rows`
     the `B` scenarios in one batched solve (`fixed_point`'s `batched`), else in
     chunks of `chunk_size`, each a `vmap` of one scenario's solve."""
@@ -185,8 +188,9 @@ def _equilibria(model, feeder, rule, p, q, solver, throw, chunk_size, scale=None
         args = jax.vmap(loop.prepare, in_axes=(None, 0, 0, None if sb is None else 0))(
             rule, pb, qb, sb
         )
-        sol = fixed_point_rows(loop.fn, loop.start().astype(pb.dtype), args, solver=solver,
-                               throw=throw)  # fmt: skip
+        sol = fixed_point_rows(
+            loop.fn, loop.start().astype(pb.dtype), args, solver=solver, throw=throw
+        )
         v = jax.vmap(loop.volts)(sol.value, args)
         return v, finish(v, jax.vmap(loop.check)(sol.result, sol.value)), sol.stats.steps
 
@@ -277,12 +281,16 @@ def closed_loop(
     if load_scale is not None:
         n_scale = power_flow_map(feeder).n_scale if exact else 0
         if not n_scale:
-            raise ValueError("`load_scale` needs model='ac' on a feeder with its own load "
-                             "elements (a multiphase feeder); here the loads are `p`, `q`.")  # fmt: skip
+            raise ValueError(
+                "`load_scale` needs model='ac' on a feeder with its own load "
+                "elements (a multiphase feeder); here the loads are `p`, `q`."
+            )
         load_scale = jnp.asarray(load_scale, p.dtype)
         if load_scale.shape != p.shape[:-1] + (n_scale,):
-            raise ValueError(f"`load_scale` must have shape {p.shape[:-1] + (n_scale,)} (one "
-                             f"per load element and scenario), got {load_scale.shape}.")  # fmt: skip
+            raise ValueError(
+                f"`load_scale` must have shape {p.shape[:-1] + (n_scale,)} (one "
+                f"per load element and scenario), got {load_scale.shape}."
+            )
 
     chunk_size = default_chunk(chunk_size, feeder.n_bus, 256, mesh)
 
@@ -296,15 +304,15 @@ def closed_loop(
 
     if p.ndim == 2:
         extra = () if load_scale is None else (load_scale,)
-        v, result, steps = chunked(chunk, mesh, chunk_size, p, q, *extra, rows=True,
-                                   shared=arrays)  # fmt: skip
+        v, result, steps = chunked(chunk, mesh, chunk_size, p, q, *extra, rows=True, shared=arrays)
     else:
         v, result, steps = chunk(arrays, p, q, load_scale)
     return ClosedLoopSolution(v, rule(v[..., feeder.der_buses]), result, steps)
 
 
-def unrolled_loop(model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps: int,
-                  load_scale=None):  # fmt: skip
+def unrolled_loop(
+    model, feeder: AbstractFeeder, rule: VoltVarRule, p, q, steps: int, load_scale=None
+):
     """`steps` iterations of the closed loop from a flat start (the RNN-style baseline).
 
     With `model="ac"` each iteration is one power-flow sweep of the joint iteration that
@@ -339,8 +347,20 @@ def _scenario_losses(model, feeder, rule, p, q, gradient, unroll_steps, solver, 
     return jnp.sum((v - 1.0) ** 2, axis=-1)
 
 
-def vvc_loss(model, feeder, rule, p, q, *, gradient="deq", unroll_steps=50, solver=None,
-             mesh=None, load_scale=None, method=None):  # fmt: skip
+def vvc_loss(
+    model,
+    feeder,
+    rule,
+    p,
+    q,
+    *,
+    gradient="deq",
+    unroll_steps=50,
+    solver=None,
+    mesh=None,
+    load_scale=None,
+    method=None,
+):
     """Mean over scenarios of `||v* - 1||^2` (the paper's DEQ loss).
 
     **Arguments:**
@@ -364,7 +384,7 @@ def vvc_loss(model, feeder, rule, p, q, *, gradient="deq", unroll_steps=50, solv
     if p.ndim != 2:
         return jnp.mean(
             _scenario_losses(model, feeder, rule, p, q, gradient, unroll_steps, solver, scale)
-        )  # fmt: skip
+        )
 
     # The model and feeder are replicated parameters with the rule (see `closed_loop`).
     arrays, static = eqx.partition((model, feeder), eqx.is_array)
@@ -392,14 +412,21 @@ def _scenarios(scenarios):
     if scale is not None:
         scale = jnp.asarray(scale, p.dtype)
         if scale.ndim != 2 or scale.shape[0] != p.shape[0]:
-            raise ValueError(f"`scenarios`' load_scale must be (B, L) with B = {p.shape[0]}, "
-                             f"got {scale.shape}.")  # fmt: skip
+            raise ValueError(
+                f"`scenarios`' load_scale must be (B, L) with B = {p.shape[0]}, got {scale.shape}."
+            )
     return p, q, scale
 
 
-def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0.1,
-                       atol: float = 1e-9, *, slack: float | None = None,
-                       tol: float | None = None) -> dict[str, int]:  # fmt: skip
+def active_constraints(
+    rule: VoltVarRule,
+    feeder: AbstractFeeder,
+    eps: float = 0.1,
+    atol: float = 1e-9,
+    *,
+    slack: float | None = None,
+    tol: float | None = None,
+) -> dict[str, int]:
     """How many DERs of `rule` sit on each kind of bound of the feasible set (within
     `atol`; `slack` and `tol` are its deprecated old names).
 
@@ -408,10 +435,10 @@ def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0
     A dict: `v_ref` (at 0.95 or 1.05), `delta` (at 0 or 0.03), `sigma` (at `delta + 0.02`
     or 0.18), `q_bar` (at 0 or `q_hat`), `stability` (on `q_bar = c_i (sigma - delta)`).
     """
-    atol = renamed(atol, slack, "active_constraints(slack=...)", "active_constraints(atol=...)",
-                   1e-9)  # fmt: skip
-    tol = renamed(atol, tol, "active_constraints(tol=...)", "active_constraints(atol=...)",
-                  1e-9)  # fmt: skip
+    atol = renamed(
+        atol, slack, "active_constraints(slack=...)", "active_constraints(atol=...)", 1e-9
+    )
+    tol = renamed(atol, tol, "active_constraints(tol=...)", "active_constraints(atol=...)", 1e-9)
     r = jax.tree.map(np.asarray, rule)
     stab = np.asarray(rule.alpha * stability_row_sums(feeder))
     act = dict(
@@ -420,7 +447,7 @@ def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0
         sigma=(np.abs(r.sigma - r.delta - RAMP_MIN) < tol) | (np.abs(r.sigma - SIGMA_MAX) < tol),
         q_bar=(r.q_bar < tol) | (np.abs(r.q_bar - np.asarray(feeder.q_hat)) < tol),
         stability=np.abs(stab - (1 - eps)) < 1e-7,
-    )  # fmt: skip
+    )
     return {k: int(v.sum()) for k, v in act.items()}
 
 
@@ -432,11 +459,22 @@ def active_constraints(rule: VoltVarRule, feeder: AbstractFeeder, eps: float = 0
 # the feeder shares: inside the step it added about a third to the step's compile time,
 # once per kind, for the same numbers (the trained rules are the same to the bit).
 @eqx.filter_jit
-def _train_step(model, feeder, rule, state, p, q, s, learning_rate, *, gradient, unroll_steps,
-                solver, mesh):  # fmt: skip
+def _train_step(
+    model, feeder, rule, state, p, q, s, learning_rate, *, gradient, unroll_steps, solver, mesh
+):
     def loss(r):
-        return vvc_loss(model, feeder, r, p, q, gradient=gradient, unroll_steps=unroll_steps,
-                        solver=solver, mesh=mesh, load_scale=s)  # fmt: skip
+        return vvc_loss(
+            model,
+            feeder,
+            r,
+            p,
+            q,
+            gradient=gradient,
+            unroll_steps=unroll_steps,
+            solver=solver,
+            mesh=mesh,
+            load_scale=s,
+        )
 
     value, grads = eqx.filter_value_and_grad(loss)(rule)
     updates, state = optax.adam(learning_rate).update(grads, state, rule)
@@ -498,8 +536,7 @@ def train_vvc(
     `ValueError` for an unknown `gradient`, non-positive sizes or learning rate, scenarios
     of the wrong shape or with NaN, or a rule of another size.
     """
-    gradient = renamed(gradient, method, "train_vvc(method=...)", "train_vvc(gradient=...)",
-                       "deq")  # fmt: skip
+    gradient = renamed(gradient, method, "train_vvc(method=...)", "train_vvc(gradient=...)", "deq")
     if gradient not in ("deq", "unroll"):
         raise ValueError(f"`gradient` must be 'deq' or 'unroll', got {gradient!r}.")
     if epochs < 1 or batch_size < 1 or unroll_steps < 1:
@@ -527,9 +564,17 @@ def train_vvc(
         for start in range(0, n, batch_size):
             idx = perm[start : start + batch_size]
             with jax.numpy_dtype_promotion("standard"):  # optax mixes int counters and floats
-                rule, state, loss = _train_step(model, feeder, rule, state, p_all[idx],
-                                                q_all[idx], None if s_all is None else s_all[idx],
-                                                lr, **static)  # fmt: skip
+                rule, state, loss = _train_step(
+                    model,
+                    feeder,
+                    rule,
+                    state,
+                    p_all[idx],
+                    q_all[idx],
+                    None if s_all is None else s_all[idx],
+                    lr,
+                    **static,
+                )
             rule = project_rule(rule, feeder, eps)
             losses.append(loss)
         history["loss"].append(float(np.mean(jax.device_get(losses))))
@@ -539,10 +584,17 @@ def train_vvc(
     return rule, history
 
 
-def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float = 0.1,
-                 limits: bool = False, mesh: Mesh | None = None,
-                 reduce: Callable[[np.ndarray], Any] | None = None,
-                 window: int | None = None) -> tuple[Table, dict]:  # fmt: skip
+def evaluate_vvc(
+    feeder: AbstractFeeder,
+    rules: dict,
+    scenarios,
+    *,
+    eps: float = 0.1,
+    limits: bool = False,
+    mesh: Mesh | None = None,
+    reduce: Callable[[np.ndarray], Any] | None = None,
+    window: int | None = None,
+) -> tuple[Table, dict]:
     """Paper Table 3: closed-loop equilibria of each rule on the exact AC power flow.
 
     **Arguments:**
@@ -583,8 +635,9 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
     [`neogrid_jax.SolveError`][] if an equilibrium or power flow does not converge.
     """
     n = _count(scenarios)
-    if window is not None and (isinstance(window, bool) or not (
-            isinstance(window, int | np.integer) and window >= 1)):  # fmt: skip
+    if window is not None and (
+        isinstance(window, bool) or not (isinstance(window, int | np.integer) and window >= 1)
+    ):
         raise ValueError(f"`window` must be a positive integer or None, got {window!r}.")
     if reduce is not None and not callable(reduce):
         raise ValueError(f"`reduce` must be a function of (B, N) voltages, got {reduce!r}.")
@@ -637,14 +690,21 @@ def evaluate_vvc(feeder: AbstractFeeder, rules: dict, scenarios, *, eps: float =
         voltages[label] = keep(v)
 
     for label, rule in rules.items():
-        solve_row(label,
-                  lambda p, q, extra, rule=rule: closed_loop("ac", feeder, rule, p, q, throw=False,
-                                                             mesh=mesh, **extra),
-                  lambda k, r, label=label: f"Rule {label!r}: the closed-loop AC equilibrium of "
-                                            f"scenario {k} did not converge: {RESULTS[r]}")  # fmt: skip
-    solve_row("No correction",
-              lambda p, q, extra: exact_power_flow(feeder, p, q, mesh=mesh, **extra),
-              lambda k, r: "The uncontrolled AC power flow of a scenario did not converge.")  # fmt: skip
+        solve_row(
+            label,
+            lambda p, q, extra, rule=rule: closed_loop(
+                "ac", feeder, rule, p, q, throw=False, mesh=mesh, **extra
+            ),
+            lambda k, r, label=label: (
+                f"Rule {label!r}: the closed-loop AC equilibrium of "
+                f"scenario {k} did not converge: {RESULTS[r]}"
+            ),
+        )
+    solve_row(
+        "No correction",
+        lambda p, q, extra: exact_power_flow(feeder, p, q, mesh=mesh, **extra),
+        lambda k, r: "The uncontrolled AC power flow of a scenario did not converge.",
+    )
     table = dataclasses.replace(rows[0], rows=tuple(r for t in rows for r in t.rows))
     return table, voltages
 
@@ -672,129 +732,3 @@ def _rows(scenarios, start: int, stop: int):
     s = Scenarios.of(scenarios)
     out = (s.p[start:stop], s.q[start:stop])
     return out if s.load_scale is None else (*out, s.load_scale[start:stop])
-
-
-@functools.cache
-def _absolute_der_controller():
-    """pandapower's `DERController` with an absolute convergence test (see
-    `AbsoluteDERController`), made at the first use so that importing this module does not
-    import pandapower."""
-    from pandapower.control import DERController
-
-    class AbsoluteDERController(DERController):
-        """A pandapower `DERController` that has converged only where every target is
-        within `max_q_error` MVAr and `max_p_error` MW of its element's value.
-
-        pandapower's own test is `np.allclose(target, value, atol=max_q_error)`, whose
-        default relative tolerance (1e-5 of the value) dominates any `max_q_error` below
-        about 1e-5 of the vars: a loop stops 1e-8..1e-7 p.u. short of its equilibrium. This
-        class is importable as `neogrid_jax._vvc.AbsoluteDERController`, so that
-        `pandapower.from_json` finds it where neogrid-jax is installed (pandapower 3.5.6
-        does not restore a `DERController`'s Q model from JSON, this one's or its own).
-        """
-
-        def is_converged(self, net):
-            self._determine_target_powers(net)
-            dq = np.abs(np.asarray(self.target_q_mvar, float) - np.asarray(self.q_mvar, float))
-            dp = np.abs(np.asarray(self.target_p_mw, float) - np.asarray(self.p_mw, float))
-            return bool(np.all(dq <= self.max_q_error) and np.all(dp <= self.max_p_error))
-
-    AbsoluteDERController.__module__ = __name__
-    AbsoluteDERController.__qualname__ = "AbsoluteDERController"
-    return AbsoluteDERController
-
-
-def __getattr__(name: str):
-    # `AbsoluteDERController` is made on first use (it subclasses a pandapower class), and
-    # looked up here by name when pandapower loads a network that holds one.
-    if name == "AbsoluteDERController":
-        return _absolute_der_controller()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def _pandapower_der_net(net, feeder: Feeder, rule: VoltVarRule, *, damping: float):
-    """A copy of `net` with one load per feeder bus and a `DERController` per DER (its
-    convergence test absolute: `AbsoluteDERController`)."""
-    import pandapower as pp
-    from pandapower.control.controller.DERController import QModelQVCurve, QVCurve
-
-    DERController = _absolute_der_controller()
-
-    net = copy.deepcopy(net)
-    # Every element that injects or draws power is replaced by the per-bus net loads:
-    # loads, static generators and storage (a storage unit left in place would count
-    # twice, since the per-bus loads already include it).
-    for element in ("load", "sgen", "storage"):
-        net[element] = net[element].iloc[0:0]
-    if "controller" in net:
-        net.controller = net.controller.iloc[0:0]
-    loads = [pp.create_load(net, bus=b, p_mw=0.0, q_mvar=0.0) for b in feeder.bus_names]
-    vp, qp = (np.asarray(a) for a in rule.curve())
-    sgens = []
-    for k, i in enumerate(np.asarray(feeder.der_buses)):
-        sg = pp.create_sgen(net, bus=feeder.bus_names[int(i)], p_mw=0.0, q_mvar=0.0, sn_mva=1.0)
-        curve = QVCurve(vm_points_pu=list(vp[k]), q_points_pu=list(qp[k]))
-        DERController(net, [sg], q_model=QModelQVCurve(curve), damping_coef=damping,
-                      max_q_error=1e-10, max_p_error=1e-10)  # fmt: skip
-        sgens.append(sg)
-    return net, loads, sgens
-
-
-def _controllers_converged(net) -> bool:
-    """Whether every controller of `net` reports convergence after `run_control`."""
-    return all(bool(ctrl.is_converged(net)) for ctrl in net.controller.object)
-
-
-def pandapower_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *, damping: float = 1.5,
-                    max_steps: int = 300) -> ClosedLoopSolution:  # fmt: skip
-    """The same closed loop run by pandapower's own `DERController` with a `QVCurve`.
-
-    An independent cross-check of [`neogrid_jax.closed_loop`][] with `model="ac"`: DERs
-    become static generators (p = 0, sn_mva = 1 so curve values are MVAr) at the feeder's
-    DER buses; the network's loads, static generators and storage are replaced by one load
-    per feeder bus carrying its net load; and pandapower iterates its controllers with
-    Newton power flows (tolerance 1e-10 MVA, `init="auto"`, which also converges behind
-    phase-shifting transformers) to convergence.
-
-    **Arguments:**
-
-    - `net`: the pandapower network the (radial) feeder was built from.
-    - `feeder`, `rule`: as for `closed_loop`.
-    - `p`, `q`: net loads (MW / MVAr), `(N,)` for one scenario or `(T, N)` for several,
-        each solved from pandapower's own start.
-    - `damping`, `max_steps`: pandapower's controller damping and iteration limit.
-
-    **Returns:**
-
-    A [`neogrid_jax.ClosedLoopSolution`][]: pandapower's equilibrium voltages in feeder
-    order and its DERs' vars, `(N,)` or `(T, N)`; `result` `successful` where pandapower's
-    controllers converged, `max_steps_reached` where they did not (with `steps` pandapower's
-    own count, not kept: zero).
-    """
-    import pandapower as pp
-
-    _check_rule_feeder(rule, feeder)
-    p, q = check_pq(p, q, feeder.n_bus, numpy=True, what=f"feeder {feeder.name!r}")
-    net, loads, sgens = _pandapower_der_net(net, feeder, rule, damping=damping)
-    volts, vars_, ok = [], [], []
-    for pk, qk in zip(np.atleast_2d(p), np.atleast_2d(q)):
-        net.load.loc[loads, "p_mw"] = pk
-        net.load.loc[loads, "q_mvar"] = qk
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, init="auto", max_iteration=50,
-                     run_control=True, max_iter=max_steps)  # fmt: skip
-        volts.append(net.res_bus.vm_pu.loc[list(feeder.bus_names)].to_numpy())
-        vars_.append(net.res_sgen.q_mvar.loc[sgens].to_numpy())
-        ok.append(bool(net.converged) and _controllers_converged(net))
-    pick = (lambda a: a[0]) if p.ndim == 1 else np.stack
-    return tool_solution(pick(volts), pick(vars_), pick(ok), pick([0] * len(ok)))
-
-
-def pandapower_closed_loop(net, feeder: Feeder, rule: VoltVarRule, p, q, *,
-                           damping: float = 1.5, max_steps: int = 300) -> np.ndarray:  # fmt: skip
-    """Deprecated: [`neogrid_jax.pandapower_loop`][] returns a `ClosedLoopSolution`; this
-    returns only its voltages, as an array."""
-    deprecated("pandapower_closed_loop", "pandapower_loop")
-    return np.asarray(pandapower_loop(net, feeder, rule, p, q, damping=damping,
-                                      max_steps=max_steps).v)  # fmt: skip

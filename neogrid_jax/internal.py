@@ -10,15 +10,23 @@ from . import (
 )
 from ._cli import main as main
 from ._data import sample_loads as sample_loads
-from ._field import level_scenarios as level_scenarios
-from ._grids import opendss as opendss, pandapower as pandapower, simbench as simbench  # noqa: F401
+from ._grids import (  # noqa: F401
+    der_limits as der_limits,
+    opendss as opendss,
+    opendss_engine as opendss_engine,
+    opendss_year as opendss_year,
+    packaged as packaged,
+    pandapower as pandapower,
+    pandapower_profiles as pandapower_profiles,
+    simbench as simbench,
+)
 from ._grids.catalogue import FEEDERS as FEEDERS
-from ._grids.multiphase import branch_sites as branch_sites, bus_tree as bus_tree
-from ._grids.pandapower import (
-    IEEE33_ALT_DER_BUSES as IEEE33_ALT_DER_BUSES,
+from ._grids.der_limits import (
     IEEE33_MEAN_BUS_MVA as IEEE33_MEAN_BUS_MVA,
     VAR_PER_LOAD_MVA as VAR_PER_LOAD_MVA,
 )
+from ._grids.multiphase import branch_sites as branch_sites, bus_tree as bus_tree
+from ._grids.packaged import IEEE33_ALT_DER_BUSES as IEEE33_ALT_DER_BUSES
 from ._grids.simbench import simbench_net as simbench_net
 from ._grids.tree import BlockTree as BlockTree, levels as levels, spanning_tree as spanning_tree
 from ._highs import HighsLP as HighsLP
@@ -43,6 +51,9 @@ from ._rules import (
     stability_row_sums as stability_row_sums,
 )
 from ._surrogates import _box_bounds as box_bounds, der_response as der_response  # noqa: F401
-from ._vvc import _pandapower_der_net as pandapower_der_net  # noqa: F401
+from ._tool_loops import (
+    _pandapower_der_net as pandapower_der_net,  # noqa: F401
+    level_scenarios as level_scenarios,
+)
 from ._vvo import fast_path as fast_path, milp as milp  # noqa: F401
 from ._vvo.relu import ReluNet as ReluNet

@@ -29,8 +29,12 @@ PANDAPOWER_AT_IMPORT = "pandapower" in sys.modules
 
 
 def maxdiff(a, b):
-    return float(max(np.max(np.abs(np.asarray(x) - np.asarray(y)))
-                     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))))  # fmt: skip
+    return float(
+        max(
+            np.max(np.abs(np.asarray(x) - np.asarray(y)))
+            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
+        )
+    )
 
 
 def main():
@@ -38,14 +42,19 @@ def main():
     assert len(devices) == 2, devices
     one = Mesh(np.asarray(devices[:1]), ("batch",))
     two = ng.default_mesh()
-    out = {"devices": len(devices), "default_mesh_size": int(two.size),
-           "pandapower_at_import": PANDAPOWER_AT_IMPORT}  # fmt: skip
+    out = {
+        "devices": len(devices),
+        "default_mesh_size": int(two.size),
+        "pandapower_at_import": PANDAPOWER_AT_IMPORT,
+    }
     # Default chunks per device (rural and urban MVLV sizes, and IEEE 33's): the host's
     # budget is shared by its two CPU devices.
     from neogrid_jax._sharding import default_chunk
 
-    out["chunks"] = {name: [default_chunk(None, n, 256, mesh) for n in (5478, 10452, 32)]
-                     for name, mesh in (("one", one), ("two", two), ("default", None))}  # fmt: skip
+    out["chunks"] = {
+        name: [default_chunk(None, n, 256, mesh) for n in (5478, 10452, 32)]
+        for name, mesh in (("one", one), ("two", two), ("default", None))
+    }
     feeder = ng.ieee33()
     # the packaged feeders' data ships with the package: building one imports no pandapower
     out["pandapower_after_ieee33"] = "pandapower" in sys.modules
@@ -54,8 +63,9 @@ def main():
     # sharding is the same, and the sweeps compile in a fraction of the time.
     parents = [-1] * 4 + [i % 4 for i in range(12)] + [4 + i % 12 for i in range(16)]
     m = len(parents)
-    shallow = ng.radial_feeder(parents, [0.004] * m, [0.006] * m, [0.03] * m, [0.015] * m,
-                               base_mva=1.0)  # fmt: skip
+    shallow = ng.radial_feeder(
+        parents, [0.004] * m, [0.006] * m, [0.03] * m, [0.015] * m, base_mva=1.0
+    )
     cases = {
         "dense": (feeder, p, q),
         "tree": (shallow, *internal.sample_loads(shallow, 301, seed=3)),
@@ -91,17 +101,24 @@ def main():
     m1 = ng.fit_mlp(d1, hidden=16, key=key, steps=1, batch_size=63, progress=False, mesh=one)
     m2 = ng.fit_mlp(d1, hidden=16, key=key, steps=1, batch_size=63, progress=False, mesh=two)
     out["mlp_step"] = maxdiff((m1.weights, m1.biases), (m2.weights, m2.biases))
-    m0 = ng.fit_mlp(d1, hidden=16, key=key, steps=1, batch_size=63, progress=False,
-                    learning_rate=1e-12, final_learning_rate=1e-12, mesh=one)  # fmt: skip
+    m0 = ng.fit_mlp(
+        d1,
+        hidden=16,
+        key=key,
+        steps=1,
+        batch_size=63,
+        progress=False,
+        learning_rate=1e-12,
+        final_learning_rate=1e-12,
+        mesh=one,
+    )
     out["mlp_step_size"] = maxdiff((m1.weights, m1.biases), (m0.weights, m0.biases))
     d = ng.make_dataset(feeder, 15, seed=6, q_perturbation=None)  # odd batch
     # The NN trained on the two-device mesh (its arrays carry that mesh's sharding): one
     # DEQ training step on each mesh (the DEQ loss and its adjoint) and the closed loop.
     # It enters each device's part as an input; a closure would keep the outer mesh.
-    r1, _ = ng.train_vvc(m2, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
-                         mesh=one)  # fmt: skip
-    r2, _ = ng.train_vvc(m2, feeder, d, epochs=1, batch_size=15, key=key, progress=False,
-                         mesh=two)  # fmt: skip
+    r1, _ = ng.train_vvc(m2, feeder, d, epochs=1, batch_size=15, key=key, progress=False, mesh=one)
+    r2, _ = ng.train_vvc(m2, feeder, d, epochs=1, batch_size=15, key=key, progress=False, mesh=two)
     out["vvc_step"] = maxdiff(r1, r2)
     rule = ng.ieee1547_default(feeder)
     c1, c2 = (ng.closed_loop(m2, feeder, rule, d.p, d.q, mesh=m) for m in (one, two))

@@ -32,8 +32,10 @@ def _cache_dir(run: str) -> str:
     return os.path.join(tempfile.gettempdir(), f"neogrid-jax-tests-{run}")
 
 
-jax.config.update("jax_compilation_cache_dir",
-                  _cache_dir(os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"))  # fmt: skip
+jax.config.update(
+    "jax_compilation_cache_dir",
+    _cache_dir(os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"),
+)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
@@ -69,8 +71,10 @@ def _optimized_marker(request):
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "optimized: compile this test's programs with XLA's "
-                                       "optimizations (a long training loop)")  # fmt: skip
+    config.addinivalue_line(
+        "markers",
+        "optimized: compile this test's programs with XLA's optimizations (a long training loop)",
+    )
     # The controller names the run, so that it can remove the workers' cache at the end.
     if not hasattr(config, "workerinput") and getattr(config.option, "numprocesses", None):
         config.option.testrunuid = config.option.testrunuid or uuid.uuid4().hex

@@ -86,11 +86,18 @@ def test_solver_is_cvxpy_solver(feeder, scenario):
 def test_closed_loop_and_training_names(feeder):
     data = ng.make_dataset(feeder, 200, seed=0)
     with _warns("fit_mlp(callback=...)"):
-        model, history = ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=20,
-                                    progress=False, return_history=True)  # fmt: skip
+        model, history = ng.fit_mlp(
+            data, hidden=4, key=jax.random.PRNGKey(0), steps=20, progress=False, return_history=True
+        )
     seen = []
-    again = ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=20, progress=False,
-                       callback=lambda step, loss: seen.append((step, loss)))  # fmt: skip
+    again = ng.fit_mlp(
+        data,
+        hidden=4,
+        key=jax.random.PRNGKey(0),
+        steps=20,
+        progress=False,
+        callback=lambda step, loss: seen.append((step, loss)),
+    )
     assert [loss for _, loss in seen] == list(history)
     assert jax.tree.all(jax.tree.map(jnp.array_equal, model, again))
 
@@ -139,8 +146,9 @@ def test_files_stamped_by_0_1_0_still_load(feeder, tmp_path):
     assert full.fingerprint() != "1f39d350cda0061f" and full.made_for("1f39d350cda0061f")
     assert not feeder.made_for("1f39d350cda0061f")  # another feeder's stamp
     data = ng.make_dataset(full, 80, seed=0)
-    old = type(data)(data.p, data.q, data.v, data.feeder_name, "1f39d350cda0061f", data.seed,
-                     data.recipe)  # fmt: skip
+    old = type(data)(
+        data.p, data.q, data.v, data.feeder_name, "1f39d350cda0061f", data.seed, data.recipe
+    )
     old.save(tmp_path / "old.npz")
     again = ng.load_dataset(tmp_path / "old.npz", full)
     assert again.feeder_hash == full.fingerprint()  # restamped with today's fingerprint

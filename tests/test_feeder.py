@@ -22,8 +22,8 @@ def test_packaged_networks_are_pandapowers_own(name, tmp_path):
     """The feeder data that ships with the package (read without importing pandapower) is
     pandapower's own network, imported from its constructor now, to the bit; and
     `write_packaged_networks` writes those files."""
-    pdp = internal.pandapower
-    stored, live = pdp._packaged(name), pdp.pandapower_packaged(name)
+    pdp = internal.packaged
+    stored, live = pdp._packaged_network(name), pdp.pandapower_packaged(name)
     assert stored.bus_map == live.bus_map
     assert stored.fields.keys() == live.fields.keys()
     for key, value in live.fields.items():
@@ -34,8 +34,9 @@ def test_packaged_networks_are_pandapowers_own(name, tmp_path):
             assert stored.fields[key] == (tuple(value) if key == "bus_names" else value), key
     paths = pdp.write_packaged_networks(tmp_path)
     for path in paths:
-        (meta, arrays), (meta0, arrays0) = (internal.read_npz(f, "network")
-                                            for f in (path, pdp.PACKAGED_NETWORKS / path.name))  # fmt: skip
+        (meta, arrays), (meta0, arrays0) = (
+            internal.read_npz(f, "network") for f in (path, pdp.PACKAGED_NETWORKS / path.name)
+        )
         del meta["source"], meta0["source"]  # the pandapower releases that wrote them
         assert meta == meta0 and arrays.keys() == arrays0.keys()
         for key in arrays:

@@ -37,8 +37,9 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
     table = ng.settings_table(rule, ieee13)
     v_pts, q_pts = (np.asarray(a) for a in rule.curve())
     np.testing.assert_array_equal(np.array([table[f"V{k}_pu"] for k in range(1, 5)]).T, v_pts)
-    np.testing.assert_allclose(np.array([table[f"Q{k}_kvar"] for k in range(1, 5)]).T,
-                               1e3 * q_pts, rtol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(
+        np.array([table[f"Q{k}_kvar"] for k in range(1, 5)]).T, 1e3 * q_pts, rtol=1e-15
+    )
     q_hat = 1e3 * np.asarray(ieee13.q_hat)
     np.testing.assert_allclose(table["Q1_pct_q_hat"], 100 * 1e3 * np.asarray(rule.q_bar) / q_hat)
     # IEEE 1547 states Q in % of the nameplate: the script's PVSystems, rated q_hat / 0.44
@@ -68,8 +69,10 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
     v = np.array([[float(r[f"V{k}_pu"]) for k in range(1, 5)] for r in rows])
     q = np.array([[float(r[f"Q{k}_kvar"]) / 1e3 for k in range(1, 5)] for r in rows])
     back = ng.VoltVarRule.from_curve(v, q)  # the CSV gives the rule back, to the bit
-    for a, b in zip((back.v_ref, back.delta, back.sigma, back.q_bar),
-                    (rule.v_ref, rule.delta, rule.sigma, rule.q_bar)):  # fmt: skip
+    for a, b in zip(
+        (back.v_ref, back.delta, back.sigma, back.q_bar),
+        (rule.v_ref, rule.delta, rule.sigma, rule.q_bar),
+    ):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-15)
     meta = json.loads(files["json"].read_text())
     assert meta["feeder"] == "ieee13" and len(meta["inverters"]) == ieee13.n_der
@@ -82,8 +85,11 @@ def test_settings_table_holds_the_rule(ieee13, tmp_path):
         for col, values in table.items():
             assert inv[col] == values[k], (k, col)
             text = row[col]
-            assert (float(text) == values[k]) if isinstance(values[k], float) else (
-                text == ("" if values[k] is None else str(values[k]))), (k, col)  # fmt: skip
+            assert (
+                (float(text) == values[k])
+                if isinstance(values[k], float)
+                else (text == ("" if values[k] is None else str(values[k])))
+            ), (k, col)
     script = files["dss"].read_text()
     assert script.count("New InvControl.") == ieee13.n_der
     assert "RefReactivePower=VARMAX" in script and "voltage_curvex_ref=rated" in script
@@ -149,12 +155,22 @@ def test_to_pandapower_runs_in_pandapowers_own_time_series():
     n_ctrl = len(net.controller)
     assert ng.to_pandapower(net, feeder, rule) is net  # the user's own net, changed in place
     assert len(net.controller) == n_ctrl + feeder.n_der
-    writer = OutputWriter(net, time_steps=[int(s) for s in noon], output_path=None,
-                          log_variables=[("res_bus", "vm_pu")])  # fmt: skip
+    writer = OutputWriter(
+        net,
+        time_steps=[int(s) for s in noon],
+        output_path=None,
+        log_variables=[("res_bus", "vm_pu")],
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run_timeseries(net, time_steps=[int(s) for s in noon], recycle=False, verbose=False,
-                       tolerance_mva=1e-10, max_iter=300)  # fmt: skip
+        run_timeseries(
+            net,
+            time_steps=[int(s) for s in noon],
+            recycle=False,
+            verbose=False,
+            tolerance_mva=1e-10,
+            max_iter=300,
+        )
     vm = writer.output["res_bus.vm_pu"].loc[:, list(feeder.bus_names)].to_numpy()
     assert np.abs(vm - np.asarray(ours.v)).max() <= 1e-7
     assert np.asarray(ours.v).max() > 1.0  # the PV raises the voltages at noon
@@ -187,15 +203,15 @@ def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_pa
     np.testing.assert_allclose(
         np.asarray(year.p).sum(axis=1), (paper - 1) * s0.real - expected * pmpp.sum(), rtol=1e-12
     )
-    np.testing.assert_allclose(np.asarray(year.q).sum(axis=1), (paper - 1) * s0.imag,
-                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(year.q).sum(axis=1), (paper - 1) * s0.imag, rtol=1e-12)
     # the exact power flow at the year's steps is the closed loop of a rule with no vars
     rows = slice(4000, 4006)
     sol = ng.exact_power_flow(feeder, year.p[rows], year.q[rows], load_scale=year.load_scale[rows])
     idle = ng.ieee1547_default(feeder)
     idle = ng.VoltVarRule(idle.v_ref, idle.delta, idle.sigma, 0 * idle.q_bar)
-    loop = ng.closed_loop("ac", feeder, idle, year.p[rows], year.q[rows],
-                          load_scale=year.load_scale[rows])  # fmt: skip
+    loop = ng.closed_loop(
+        "ac", feeder, idle, year.p[rows], year.q[rows], load_scale=year.load_scale[rows]
+    )
     np.testing.assert_allclose(np.asarray(sol.v), np.asarray(loop.v), atol=1e-10)
     train, test = year.split_weeks()
     assert train.load_scale.shape[0] + test.load_scale.shape[0] == 8760
@@ -203,8 +219,9 @@ def test_profiles_from_opendss_read_the_circuits_own_shapes(ieee123_year, tmp_pa
     back = ng.load_profiles(tmp_path / "y.npz", feeder)
     np.testing.assert_array_equal(np.asarray(back.load_scale), np.asarray(year.load_scale[:48]))
     np.testing.assert_array_equal(np.asarray(back.der_p), np.asarray(year.der_p[:48]))
-    np.testing.assert_allclose(np.asarray(year.der_p), expected[:, None] * pmpp[None, :],
-                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(year.der_p), expected[:, None] * pmpp[None, :], rtol=1e-12
+    )
     with pytest.raises(ValueError, match="no yearly or daily load shape"):
         ng.profiles_from_opendss(ng.ieee13())
 
@@ -219,8 +236,9 @@ def test_opendss_yearly_day_matches_the_scaled_closed_loop(ieee123_year):
     day = held[held // 24 == 7 * 27 + 3]  # a day of held-out week 27 (July)
     assert len(day) == 24
     rule = _varied_rule(feeder, seed=5)
-    ours = ng.closed_loop("ac", feeder, rule, year.p[day], year.q[day],
-                          load_scale=year.load_scale[day])  # fmt: skip
+    ours = ng.closed_loop(
+        "ac", feeder, rule, year.p[day], year.q[day], load_scale=year.load_scale[day]
+    )
     theirs = ng.opendss_year_loop(feeder, rule, day)
     assert np.all(np.asarray(theirs.result._value) == 0)
     assert np.abs(np.asarray(ours.v) - np.asarray(theirs.v)).max() <= 1e-7
@@ -236,8 +254,14 @@ def test_load_scale_is_refused_where_it_means_nothing(ieee13):
         ng.closed_loop("ac", ieee13, rule, p, p, load_scale=np.ones(3))
     radial = ng.ieee33()
     with pytest.raises(ValueError, match="own load"):
-        ng.closed_loop("ac", radial, ng.ieee1547_default(radial), np.zeros(32), np.zeros(32),
-                       load_scale=np.ones(1))  # fmt: skip
+        ng.closed_loop(
+            "ac",
+            radial,
+            ng.ieee1547_default(radial),
+            np.zeros(32),
+            np.zeros(32),
+            load_scale=np.ones(1),
+        )
     lin = ng.linear_model(ieee13)
     with pytest.raises(ValueError, match="model='ac'"):
         ng.closed_loop(lin, ieee13, rule, p, p, load_scale=np.ones(ieee13.n_load))
@@ -272,7 +296,7 @@ def pv13(tmp_path_factory):
         "Tdaily=tmp P-TCurve=pt %Pmpp=95\n"
         "New PVSystem.pvd phases=1 bus1=646.2.3 conn=delta kV=4.16 kVA=100 Pmpp=90 irradiance=1 "
         "yearly=irr\n"
-    )  # fmt: skip
+    )
     return master
 
 
@@ -294,11 +318,12 @@ def test_own_pvsystems_give_the_year_their_own_output(pv13):
     year = ng.profiles_from_opendss(feeder, pv13)
     der_p = np.asarray(year.der_p) * 1e3  # kW per site
     ours = np.stack([der_p[:, 0], der_p[:, 1:4].sum(axis=1), der_p[:, 4]], axis=1)
-    theirs = ngi.opendss.opendss_control(
-        pv13, ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],
+    theirs = ngi.opendss_engine.opendss_control(
+        pv13,
+        ["batchedit pvsystem..* enabled=yes", "set mode=yearly number=1"],
         read=["pvsystem.pv1", "pvsystem.pv3", "pvsystem.pvd"],
         steps=[[f"set hour={k} sec=0"] for k in range(len(year))],
-    ).kw  # fmt: skip
+    ).kw
     assert np.abs(ours - theirs).max() <= 1e-8
     assert np.any(np.isclose(theirs[:, 1], 600.0))  # pv3 clipped at its kVA
     assert np.any((theirs[:, 2] == 0) & (theirs[:, 0] > 0))  # pvd below its cut-in in the sun
@@ -337,17 +362,24 @@ def test_own_pvsystems_in_opendss_yearly_loop(pv13):
     ("element", "match"),
     [
         ("New Generator.g1 phases=1 bus1=675.1 kV=2.4 kW=100", "Generators"),
-        ("New XYCurve.eff npts=2 xarray=[0 1] yarray=[0.95 0.97]\n"
-         "New PVSystem.p phases=1 bus1=675.1 kV=2.4 kVA=100 Pmpp=90 EffCurve=eff", "efficiency"),
-        ("New PVSystem.p phases=1 bus1=675.1 kV=2.4 kVA=100 Pmpp=90 %cutin=10 %cutout=5",
-         "hysteresis"),
+        (
+            "New XYCurve.eff npts=2 xarray=[0 1] yarray=[0.95 0.97]\n"
+            "New PVSystem.p phases=1 bus1=675.1 kV=2.4 kVA=100 Pmpp=90 EffCurve=eff",
+            "efficiency",
+        ),
+        (
+            "New PVSystem.p phases=1 bus1=675.1 kV=2.4 kVA=100 Pmpp=90 %cutin=10 %cutout=5",
+            "hysteresis",
+        ),
     ],
-)  # fmt: skip
+)
 def test_own_der_elements_the_year_cannot_read_are_refused(element, match, tmp_path):
     master = tmp_path / "c.dss"
-    master.write_text(f'redirect "{ng.circuit_path("ieee13")}"\n'
-                      f"New Loadshape.flat npts=24 interval=1 mult={_shape_text([1.0] * 24)}\n"
-                      f"Batchedit Load..* daily=flat\n{element}\n")  # fmt: skip
+    master.write_text(
+        f'redirect "{ng.circuit_path("ieee13")}"\n'
+        f"New Loadshape.flat npts=24 interval=1 mult={_shape_text([1.0] * 24)}\n"
+        f"Batchedit Load..* daily=flat\n{element}\n"
+    )
     feeder = ng.from_opendss(master)
     with pytest.raises(ValueError, match=match):
         ng.profiles_from_opendss(feeder, master)
@@ -366,8 +398,16 @@ def _scaled_net(*, switch: bool = False):
     b = [pp.create_bus(net, vn_kv=0.4) for _ in range(4)]
     pp.create_ext_grid(net, b[0], vm_pu=1.0)
     for f, t in ((0, 1), (1, 2), (2, 3)):
-        pp.create_line_from_parameters(net, b[f], b[t], length_km=0.15, r_ohm_per_km=0.2,
-                                       x_ohm_per_km=0.08, c_nf_per_km=0.0, max_i_ka=0.4)  # fmt: skip
+        pp.create_line_from_parameters(
+            net,
+            b[f],
+            b[t],
+            length_km=0.15,
+            r_ohm_per_km=0.2,
+            x_ohm_per_km=0.08,
+            c_nf_per_km=0.0,
+            max_i_ka=0.4,
+        )
     pp.create_sgen(net, b[2], p_mw=0.03, sn_mva=0.04, scaling=0.5)
     pp.create_sgen(net, b[2], p_mw=0.01, sn_mva=0.015, scaling=2.0)
     pp.create_sgen(net, b[3], p_mw=0.025, sn_mva=0.03, scaling=1.0)
@@ -393,8 +433,12 @@ def test_to_pandapower_divides_the_sgen_scaling_out(switch):
     net = _scaled_net(switch=switch)
     feeder = ng.sgen_feeder(net, name="scaled")
     assert feeder.n_der == 2
-    rule = ng.VoltVarRule(jnp.asarray([1.0, 1.0]), jnp.asarray([0.0, 0.0]),
-                          jnp.asarray([0.05, 0.05]), jnp.asarray(np.asarray(feeder.q_hat)))  # fmt: skip
+    rule = ng.VoltVarRule(
+        jnp.asarray([1.0, 1.0]),
+        jnp.asarray([0.0, 0.0]),
+        jnp.asarray([0.05, 0.05]),
+        jnp.asarray(np.asarray(feeder.q_hat)),
+    )
     rule = ng.project_rule(rule, feeder)
     ours = ng.closed_loop("ac", feeder, rule, feeder.p_nom, feeder.q_nom)
     frac = np.asarray(ours.q_g) / np.asarray(rule.q_bar)
@@ -476,8 +520,9 @@ def test_export_refuses_a_rule_outside_its_bounds(tmp_path):
     with pytest.raises(ValueError, match="`rule` violates its bounds.*q_bar"):
         ng.export_settings(big, feeder, tmp_path / "out", label="nn")
     assert not (tmp_path / "out").exists()
-    steep = ng.VoltVarRule(good.v_ref, jnp.zeros(feeder.n_der), jnp.full(feeder.n_der, 0.02),
-                           feeder.q_hat)  # fmt: skip
+    steep = ng.VoltVarRule(
+        good.v_ref, jnp.zeros(feeder.n_der), jnp.full(feeder.n_der, 0.02), feeder.q_hat
+    )
     assert ng.check_rule(steep, feeder, eps=0.0)["stability"] == feeder.n_der
     with pytest.raises(ValueError, match="stability at 13 of 13"):
         ng.export_settings(steep, feeder, tmp_path / "out", label="nn")
@@ -493,8 +538,13 @@ def test_opendss_inputs_that_would_run_wrong_are_refused(ieee123_year, tmp_path)
     feeder, year = ieee123_year
     rule = ng.ieee1547_default(feeder)
     n = len(year)
-    for steps, match in (([n], "outside the circuit's year"), ([0, n + 5], "outside"),
-                         ([-1], "outside"), ([1.7], "whole indices"), ([], "non-empty")):  # fmt: skip
+    for steps, match in (
+        ([n], "outside the circuit's year"),
+        ([0, n + 5], "outside"),
+        ([-1], "outside"),
+        ([1.7], "whole indices"),
+        ([], "non-empty"),
+    ):
         with pytest.raises(ValueError, match=match):
             ng.opendss_year_loop(feeder, rule, steps)
     for label in ("x\nclear", "a b", "x;clear", ""):
@@ -528,8 +578,10 @@ def test_dss_names_are_quoted_where_not_plain():
 
 
 def _rule_error(a, b) -> float:
-    return max(float(np.max(np.abs(np.asarray(getattr(a, k)) - np.asarray(getattr(b, k)))))
-               for k in ("v_ref", "delta", "sigma", "q_bar"))  # fmt: skip
+    return max(
+        float(np.max(np.abs(np.asarray(getattr(a, k)) - np.asarray(getattr(b, k)))))
+        for k in ("v_ref", "delta", "sigma", "q_bar")
+    )
 
 
 def test_settings_name_each_sgen_and_read_back(tmp_path):
@@ -546,16 +598,19 @@ def test_settings_name_each_sgen_and_read_back(tmp_path):
     assert table["device"] == ["sgen.0", "sgen.1", "sgen.2", "sgen.4"]
     assert table["device_name"][0] == "roof A" and table["der_index"] == [0, 0, 1, 1]
     np.testing.assert_allclose(table["rating_kVA"], [40.0, 15.0, 30.0, 20.0], rtol=1e-15)
-    np.testing.assert_allclose(table["device_share"], [40 / 55, 15 / 55, 30 / 50, 20 / 50],
-                               rtol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(
+        table["device_share"], [40 / 55, 15 / 55, 30 / 50, 20 / 50], rtol=1e-15
+    )
     assert table["nominal_kV"] == [0.4] * 4
     share, site = np.asarray(table["device_share"]), np.asarray(table["der_index"])
     q_bar = 1e3 * np.asarray(rule.q_bar)[site]
     np.testing.assert_allclose(table["Q1_kvar"], share * q_bar, rtol=1e-14)
-    np.testing.assert_allclose(table["Q1_pct_kVA"], 100 * share * q_bar / np.asarray(
-        table["rating_kVA"]), rtol=1e-14)  # fmt: skip
-    np.testing.assert_allclose(table["q_hat_kvar"], share * 1e3 * np.asarray(feeder.q_hat)[site],
-                               rtol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(
+        table["Q1_pct_kVA"], 100 * share * q_bar / np.asarray(table["rating_kVA"]), rtol=1e-14
+    )
+    np.testing.assert_allclose(
+        table["q_hat_kvar"], share * 1e3 * np.asarray(feeder.q_hat)[site], rtol=1e-14
+    )
     files = ng.export_settings(rule, feeder, tmp_path, label="nn")
     for kind in ("json", "csv"):
         back, header = ng.read_settings(files[kind], feeder)

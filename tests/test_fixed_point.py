@@ -109,9 +109,12 @@ def test_matches_optimistix():
     w, u = _problem(3)
     ours = ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, A0)).value
     theirs = optx.fixed_point(
-        tanh_map, optx.FixedPointIteration(rtol=1e-12, atol=1e-12), jnp.zeros(N), (w, u, A0),
+        tanh_map,
+        optx.FixedPointIteration(rtol=1e-12, atol=1e-12),
+        jnp.zeros(N),
+        (w, u, A0),
         max_steps=10_000,
-    ).value  # fmt: skip
+    ).value
     assert float(jnp.max(jnp.abs(ours - theirs))) <= 1e-10
 
 
@@ -126,8 +129,11 @@ def test_vmap_reports_per_sample_codes():
     )(cs)
     assert np.asarray(sols.result == ng.RESULTS.successful).tolist() == [True, False, True, False]
     assert np.asarray(sols.result == ng.RESULTS.max_steps_reached).tolist() == [
-        False, True, False, False,
-    ]  # fmt: skip
+        False,
+        True,
+        False,
+        False,
+    ]
     assert np.asarray(sols.result == ng.RESULTS.diverged).tolist() == [False, False, False, True]
     assert int(sols.stats.steps[1]) == 300 and int(sols.stats.steps[0]) < 300
     assert int(sols.stats.steps[3]) < 100  # divergence is detected early, not at max_steps
@@ -214,8 +220,9 @@ def test_bad_samples_inside_vmap_and_grad(solver):
 
     g = jax.grad(lambda a: loss(a, False))(a)
     assert bool(jnp.isnan(g[1])) and bool(jnp.all(jnp.isfinite(g[jnp.array([0, 2])])))
-    fd = central_difference(lambda s: jnp.sum(solve(jnp.zeros(2), s, True).value ** 2),
-                            jnp.asarray(0.0), 0)  # fmt: skip
+    fd = central_difference(
+        lambda s: jnp.sum(solve(jnp.zeros(2), s, True).value ** 2), jnp.asarray(0.0), 0
+    )
     assert abs(float(g[0]) - fd) <= 1e-6 * abs(fd)
     with pytest.raises(eqx.EquinoxRuntimeError):
         jax.block_until_ready(jax.grad(lambda a: loss(a, True))(a))
@@ -297,17 +304,24 @@ def test_optimistix_fixed_point_with_our_solvers(solver):
     # the same iteration under optimistix's loop: same iterate, same number of steps
     assert float(jnp.max(jnp.abs(ours.value - theirs.value))) <= 1e-14
     assert int(theirs.stats["num_steps"]) == int(ours.stats.steps)
-    g_ours = jax.grad(lambda a: jnp.sum(ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a),
-                                                       solver=solver).value ** 2))(A0)  # fmt: skip
-    g_optx = jax.grad(lambda a: jnp.sum(optx.fixed_point(tanh_map, solver, jnp.zeros(N),
-                                                         (w, u, a)).value ** 2))(A0)  # fmt: skip
+    g_ours = jax.grad(
+        lambda a: jnp.sum(
+            ng.fixed_point(tanh_map, jnp.zeros(N), (w, u, a), solver=solver).value ** 2
+        )
+    )(A0)
+    g_optx = jax.grad(
+        lambda a: jnp.sum(optx.fixed_point(tanh_map, solver, jnp.zeros(N), (w, u, a)).value ** 2)
+    )(A0)
     assert np.allclose(np.asarray(g_ours), np.asarray(g_optx), rtol=1e-8)
     # a map without a fixed point is a failure in optimistix's codes too
     bad = optx.fixed_point(_drift, solver, jnp.zeros(1), max_steps=300, throw=False)
     assert not bool(bad.result == optx.RESULTS.successful)
     # pytree iterates work through optimistix as well
-    tree = optx.fixed_point(lambda y, _: {"a": 0.5 * y["a"] + 1.0, "b": jnp.cos(y["b"])},
-                            solver, {"a": jnp.zeros(2), "b": jnp.zeros(())})  # fmt: skip
+    tree = optx.fixed_point(
+        lambda y, _: {"a": 0.5 * y["a"] + 1.0, "b": jnp.cos(y["b"])},
+        solver,
+        {"a": jnp.zeros(2), "b": jnp.zeros(())},
+    )
     assert np.allclose(np.asarray(tree.value["a"]), 2.0)
     assert abs(float(tree.value["b"]) - 0.7390851332151607) <= 1e-9
 
@@ -349,19 +363,26 @@ def test_batched_rows_match_vmap(solver):
         return s * jnp.tanh(x @ w.T + a @ u.T)
 
     x0 = jnp.zeros((5, N)).at[3, 0].set(jnp.nan)
-    rows = ng.fixed_point(lambda x, args: fn(x, args), x0, (scales[:, None], a),
-                          solver=solver, throw=False, batched=True)  # fmt: skip
-    each = jax.vmap(
-        lambda x, s, a: ng.fixed_point(fn, x, (s, a), solver=solver, throw=False)
-    )(x0, scales[:, None], a)  # fmt: skip
+    rows = ng.fixed_point(
+        lambda x, args: fn(x, args),
+        x0,
+        (scales[:, None], a),
+        solver=solver,
+        throw=False,
+        batched=True,
+    )
+    each = jax.vmap(lambda x, s, a: ng.fixed_point(fn, x, (s, a), solver=solver, throw=False))(
+        x0, scales[:, None], a
+    )
     ok = [True, True, True, False, True]
     assert np.asarray(rows.result == ng.RESULTS.successful).tolist() == ok
     assert np.asarray(rows.result == each.result).all()
     assert np.asarray(rows.result == ng.RESULTS.nonfinite).tolist()[3]
     np.testing.assert_array_equal(np.asarray(rows.stats.steps), np.asarray(each.stats.steps))
     good = np.asarray(ok)
-    np.testing.assert_allclose(np.asarray(rows.value)[good], np.asarray(each.value)[good],
-                               rtol=0, atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(rows.value)[good], np.asarray(each.value)[good], rtol=0, atol=1e-12
+    )
     steps = np.asarray(rows.stats.steps)
     assert steps[0] < steps[2]  # the fast row stopped early, its value kept
     res = fn(rows.value, (scales[:, None], a)) - rows.value
@@ -369,11 +390,13 @@ def test_batched_rows_match_vmap(solver):
 
     def loss(a, batched):
         if batched:
-            v = ng.fixed_point(fn, jnp.zeros((5, N)), (scales[:, None], a), solver=solver,
-                               batched=True).value  # fmt: skip
+            v = ng.fixed_point(
+                fn, jnp.zeros((5, N)), (scales[:, None], a), solver=solver, batched=True
+            ).value
         else:
-            v = jax.vmap(lambda s, a: ng.fixed_point(fn, jnp.zeros(N), (s, a), solver=solver).value
-                         )(scales[:, None], a)  # fmt: skip
+            v = jax.vmap(
+                lambda s, a: ng.fixed_point(fn, jnp.zeros(N), (s, a), solver=solver).value
+            )(scales[:, None], a)
         return jnp.sum(v**2 + jnp.sin(v))
 
     g_rows, g_each = jax.grad(lambda a: loss(a, True))(a), jax.grad(lambda a: loss(a, False))(a)
@@ -391,18 +414,23 @@ def test_batched_failures_raise_and_poison_the_gradient():
     sol = ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver, throw=False, batched=True)
     assert np.asarray(sol.result == ng.RESULTS.max_steps_reached).tolist() == [False, True, False]
     assert np.asarray(sol.stats.steps).tolist()[1] == 200
-    np.testing.assert_allclose(np.asarray(sol.value)[[0, 2]], [[2.0, 2.0], [1 / 0.7, 1 / 0.7]],
-                               rtol=1e-8)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(sol.value)[[0, 2]], [[2.0, 2.0], [1 / 0.7, 1 / 0.7]], rtol=1e-8
+    )
     with pytest.raises(eqx.EquinoxRuntimeError, match="max_steps"):
         jax.block_until_ready(
             ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver, batched=True).value
         )
-    g = jax.grad(lambda c: jnp.sum(ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver,
-                                                  throw=False, batched=True).value))(c)  # fmt: skip
+    g = jax.grad(
+        lambda c: jnp.sum(
+            ng.fixed_point(fn, jnp.zeros((3, 2)), c, solver=solver, throw=False, batched=True).value
+        )
+    )(c)
     assert bool(jnp.all(jnp.isnan(g)))  # one failed row: never a silent number
     with pytest.raises(ValueError, match="leading"):
-        ng.fixed_point(lambda x, _: x, {"a": jnp.zeros((3, 2)), "b": jnp.zeros((4, 2))}, None,
-                       batched=True)  # fmt: skip
+        ng.fixed_point(
+            lambda x, _: x, {"a": jnp.zeros((3, 2)), "b": jnp.zeros((4, 2))}, None, batched=True
+        )
     with pytest.raises(ValueError, match="rows"):
         ng.Anderson().run_rows(lambda x: x, jnp.zeros(3))
     with pytest.raises(ValueError, match="batched"):

@@ -16,7 +16,7 @@ LAYERS = [
     ["_grids", "_profiles"],
     ["_powerflow"],
     ["_data", "_surrogates", "_tree_mlp", "_rules", "_metrics", "_serialise", "_forecast"],
-    ["_vvo", "_vvc", "_field"],
+    ["_vvo", "_vvc", "_field", "_tool_loops"],
     ["_job"],
     ["_cli"],
     ["__init__", "internal"],
@@ -26,9 +26,16 @@ LAYERS = [
 # OpenDSS never needs it, so `import neogrid_jax` does not import it).
 LAZY = {
     "cvxpy": ("_vvo.milp",),
-    "dss": ("_grids.opendss",),
+    "dss": ("_grids.opendss_engine",),
     "simbench": ("_grids.simbench",),
-    "pandapower": ("_grids.pandapower", "_vvc", "_field"),
+    "pandapower": (
+        "_grids.pandapower",
+        "_grids.packaged",
+        "_grids.pandapower_profiles",
+        "_grids.pandapower_control",
+        "_tool_loops",
+        "_field",
+    ),
 }
 
 

@@ -53,24 +53,35 @@ def test_agrees_with_opendss(name):
         sol = ng.power_flow_3ph(feeder, method=method)
         assert bool(sol.converged), method
         assert _rel(_ports(feeder, sol.voltage), ref) <= 1e-8, method
-        np.testing.assert_allclose(np.asarray(sol.v), np.abs(ref) / feeder.port_base,
-                                   rtol=1e-8)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(sol.v), np.abs(ref) / feeder.port_base, rtol=1e-8)
     rng = np.random.default_rng(1)
     scenarios = [_scenario(feeder, rng) for _ in range(3)]
-    batch = ng.power_flow_3ph(feeder, np.stack([s[0] for s in scenarios]),
-                              np.stack([s[2] for s in scenarios]),
-                              np.stack([s[3] for s in scenarios]))  # fmt: skip
+    batch = ng.power_flow_3ph(
+        feeder,
+        np.stack([s[0] for s in scenarios]),
+        np.stack([s[2] for s in scenarios]),
+        np.stack([s[3] for s in scenarios]),
+    )
     assert bool(jnp.all(batch.converged))
     for row, (scale, k, p, q) in enumerate(scenarios):
-        ref = opendss_ports(path, feeder, load_scale=scale,
-                            der=[feeder.der_names[i] for i in k], der_p=p[k], der_q=q[k])  # fmt: skip
+        ref = opendss_ports(
+            path,
+            feeder,
+            load_scale=scale,
+            der=[feeder.der_names[i] for i in k],
+            der_p=p[k],
+            der_q=q[k],
+        )
         assert _rel(_ports(feeder, batch.voltage[row]), ref) <= 1e-8
 
 
 def test_feeder_data(ieee13):
     assert ieee13.n_node == 41 and ieee13.n_load == 15 and ieee13.name == "ieee13"
-    assert dict(ieee13.taps) == {"reg1": pytest.approx(1.05625), "reg2": pytest.approx(1.0375),
-                                 "reg3": pytest.approx(1.05625)}  # fmt: skip
+    assert dict(ieee13.taps) == {
+        "reg1": pytest.approx(1.05625),
+        "reg2": pytest.approx(1.0375),
+        "reg3": pytest.approx(1.05625),
+    }
     # delta loads draw between two nodes, wye loads from a node to ground
     assert np.sum(np.asarray(ieee13.load_b) >= 0) == 5 and np.all(np.asarray(ieee13.load_a) >= 0)
     assert set(np.asarray(ieee13.load_model).tolist()) == {1, 2, 5}
@@ -138,18 +149,27 @@ def test_gradients_match_finite_differences(ieee13, method):
     w = jnp.linspace(0.5, 1.5, ieee13.n_node)
     # strongly typed inputs (not weak like `jnp.full(n, 1.1)`), as the differences' shifted
     # points are: one compilation of `loss` serves every evaluation
-    x0 = dict(scale=jnp.full(ieee13.n_load, 1.1, jnp.float64), der_q=jnp.zeros(d).at[3].set(0.05),
-              net_p=jnp.zeros(n).at[20].set(0.02), net_q=jnp.zeros(n).at[30].set(-0.01))  # fmt: skip
+    x0 = dict(
+        scale=jnp.full(ieee13.n_load, 1.1, jnp.float64),
+        der_q=jnp.zeros(d).at[3].set(0.05),
+        net_p=jnp.zeros(n).at[20].set(0.02),
+        net_q=jnp.zeros(n).at[30].set(-0.01),
+    )
 
     @jax.jit
     def loss(x):
-        sol = ng.power_flow_3ph(ieee13, x["scale"], jnp.zeros(d), x["der_q"], x["net_p"],
-                                x["net_q"], method=method)  # fmt: skip
+        sol = ng.power_flow_3ph(
+            ieee13, x["scale"], jnp.zeros(d), x["der_q"], x["net_p"], x["net_q"], method=method
+        )
         return jnp.sum(w * sol.v_node**2)
 
     grads = jax.grad(loss)(x0)
-    for key, idx, h in (("scale", (0, 4, 11), 1e-5), ("der_q", (0, 3, 9), 1e-6),
-                        ("net_p", (5, 20, 33), 1e-4), ("net_q", (5, 30, 38), 1e-4)):  # fmt: skip
+    for key, idx, h in (
+        ("scale", (0, 4, 11), 1e-5),
+        ("der_q", (0, 3, 9), 1e-6),
+        ("net_p", (5, 20, 33), 1e-4),
+        ("net_q", (5, 30, 38), 1e-4),
+    ):
         for i in idx:
 
             def along(t, key=key):
@@ -198,7 +218,8 @@ def test_replicated_copies_see_the_original_voltages(ieee13, ieee37):
                 if key in by_name:
                     assert abs(by_name[key] - v) <= 1e-8
         assert [big.port_names[k].split("#")[0] for k in np.asarray(big.der_port)] == [
-            feeder.port_names[k] for k in np.asarray(feeder.der_port)] * 4  # fmt: skip
+            feeder.port_names[k] for k in np.asarray(feeder.der_port)
+        ] * 4
 
 
 def _edited(tmp_path, name, text):
@@ -231,10 +252,16 @@ def test_bad_opendss_files(tmp_path):
             ng.from_opendss(path)
     text = IEEE13.read_text()
     nobase = tmp_path / "nobase.dss"
-    lines = [ln for ln in text.splitlines() if not ln.lower().startswith(("set voltagebases",
-                                                                         "calcv", "buscoords"))]  # fmt: skip
-    nobase.write_text("\n".join(lines).replace("redirect IEEELineCodes.DSS",
-                                               f'redirect "{IEEE13.parent / "IEEELineCodes.DSS"}"'))  # fmt: skip
+    lines = [
+        ln
+        for ln in text.splitlines()
+        if not ln.lower().startswith(("set voltagebases", "calcv", "buscoords"))
+    ]
+    nobase.write_text(
+        "\n".join(lines).replace(
+            "redirect IEEELineCodes.DSS", f'redirect "{IEEE13.parent / "IEEELineCodes.DSS"}"'
+        )
+    )
     with pytest.raises(ValueError, match="no voltage base"):
         ng.from_opendss(nobase)
     stuck = _edited(tmp_path, "stuck.dss", "set maxcontroliter=1")
@@ -260,9 +287,11 @@ def test_bad_import_options(ieee13):
     # docstring says (675.1: load 675a, 485 + j190 kVA; 671.1.2: a third of load 671,
     # 1155 + j660 kVA, delta), and a site on no load is refused rather than left at zero.
     f = ng.from_opendss(IEEE13, der=["675.1", "671.1.2"])
-    np.testing.assert_allclose(np.asarray(f.q_hat),
-                               0.44 * np.array([abs(485 + 190j), abs(1155 + 660j) / 3]) / 1e3,
-                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(f.q_hat),
+        0.44 * np.array([abs(485 + 190j), abs(1155 + 660j) / 3]) / 1e3,
+        rtol=1e-12,
+    )
     with pytest.raises(ValueError, match=r"\['633.1'\] carry no load.*give `q_hat`"):
         ng.from_opendss(IEEE13, der=["675.1", "633.1"])
     assert float(ng.from_opendss(IEEE13, der=["633.1"], q_hat=0.2).q_hat[0]) == 0.2
@@ -333,17 +362,20 @@ def test_a_der_injection_is_a_net_load_at_its_port(feeder_name):
     np.testing.assert_allclose(np.asarray(b.v), np.asarray(a.v), rtol=1e-11)
 
 
-@pytest.mark.parametrize("edit, region", [
-    ("vminpu=1.2", "interpolated"),  # every law between Vlowpu and Vminpu
-    ("vlowpu=1.15 vminpu=1.2", "low"),  # every law below Vlowpu: a plain impedance
-    ("vmaxpu=0.93", "high"),  # above Vmaxpu: the impedance over vmax^2
-    ("model=4 cvrwatts=0.8 cvrvars=3", "band"),  # CVR inside its band
-    ("model=4 cvrwatts=0.8 cvrvars=3 vminpu=1.2", "interpolated"),  # CVR below its band
-    ("model=4 cvrwatts=0.8 cvrvars=3 vmaxpu=0.94", "high"),  # CVR above its band
-    ("model=4 cvrwatts=0.8 cvrvars=2", "band"),  # CVR with cvrvars=2: an impedance for Q
-    ("model=5 vminpu=1.2 vlowpu=0.85", "interpolated"),  # constant |I| below Vminpu
-    ("model=5 vmaxpu=0.93", "high"),  # constant |I| above Vmaxpu
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "edit, region",
+    [
+        ("vminpu=1.2", "interpolated"),  # every law between Vlowpu and Vminpu
+        ("vlowpu=1.15 vminpu=1.2", "low"),  # every law below Vlowpu: a plain impedance
+        ("vmaxpu=0.93", "high"),  # above Vmaxpu: the impedance over vmax^2
+        ("model=4 cvrwatts=0.8 cvrvars=3", "band"),  # CVR inside its band
+        ("model=4 cvrwatts=0.8 cvrvars=3 vminpu=1.2", "interpolated"),  # CVR below its band
+        ("model=4 cvrwatts=0.8 cvrvars=3 vmaxpu=0.94", "high"),  # CVR above its band
+        ("model=4 cvrwatts=0.8 cvrvars=2", "band"),  # CVR with cvrvars=2: an impedance for Q
+        ("model=5 vminpu=1.2 vlowpu=0.85", "interpolated"),  # constant |I| below Vminpu
+        ("model=5 vmaxpu=0.93", "high"),  # constant |I| above Vmaxpu
+    ],
+)
 def test_load_laws_in_every_voltage_region_match_opendss(ieee13, tmp_path, edit, region):
     # Push every load into each region of its law: OpenDSS's own answer is the reference,
     # and the branch voltages show that every load really sits in that region. The taps
@@ -357,8 +389,12 @@ def test_load_laws_in_every_voltage_region_match_opendss(ieee13, tmp_path, edit,
     v = np.asarray(sol.voltage)
     vm = np.abs(v[a] - np.where(b >= 0, v[np.maximum(b, 0)], 0.0)) / np.asarray(feeder.load_vbase)
     lo, vmin, vmax = (np.asarray(x) for x in (feeder.load_vlow, feeder.load_vmin, feeder.load_vmax))
-    inside = {"low": vm < lo, "interpolated": (vm > lo) & (vm < vmin), "high": vm > vmax,
-              "band": (vm > vmin) & (vm < vmax)}[region]  # fmt: skip
+    inside = {
+        "low": vm < lo,
+        "interpolated": (vm > lo) & (vm < vmin),
+        "high": vm > vmax,
+        "band": (vm > vmin) & (vm < vmax),
+    }[region]
     assert np.all(inside), (region, vm.min(), vm.max())
 
 
@@ -379,8 +415,7 @@ def test_linear_model_is_the_derivative_at_no_load(feeder_name):
     empty = dataclasses.replace(feeder, load_s=jnp.zeros_like(feeder.load_s))
     v0, r, x = ng.linear_model_3ph(empty)
     zero = jnp.zeros(feeder.n_port)
-    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v,
-                               atol=1e-10)  # fmt: skip
+    np.testing.assert_allclose(v0, ng.power_flow_3ph(empty, net_p=zero, net_q=zero).v, atol=1e-10)
     for i in np.linspace(5, feeder.n_port - 5, 3).astype(int):
         for mat, which in ((r, 0), (x, 1)):
 
@@ -408,8 +443,11 @@ def test_pvsystems_and_generators_become_der_sites(ieee13, tmp_path):
         np.asarray(feeder.q_hat), 0.44 * np.array([100, *[350 / 3] * 3, 60]) / 1e3
     )
     # They leave the network (their output is der_p, der_q): the same voltages at zero.
-    np.testing.assert_allclose(np.asarray(ng.power_flow_3ph(feeder).voltage),
-                               np.asarray(ng.power_flow_3ph(ieee13).voltage), rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(ng.power_flow_3ph(feeder).voltage),
+        np.asarray(ng.power_flow_3ph(ieee13).voltage),
+        rtol=1e-12,
+    )
     p, q = np.array([0.08, 0.1, 0.1, 0.1, 0.05]), np.array([0.0, 0.02, -0.01, 0.0, 0.01])
     sol = ng.power_flow_3ph(feeder, None, p, q)
     ref = opendss_ports(path, feeder, der=list(feeder.der_names), der_p=p, der_q=q)

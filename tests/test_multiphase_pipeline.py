@@ -21,8 +21,9 @@ def _recipe(feeder, n, seed, load_spread=0.5, pv_ratio=1.0, random_vars=True):
     for k, (a, b) in enumerate(zip(np.asarray(feeder.port_a), np.asarray(feeder.port_b))):
         ports[(int(a), int(b))] = ports[(int(b), int(a))] = k
     s0 = np.zeros(feeder.n_port, complex)
-    for a, b, s in zip(np.asarray(feeder.load_a), np.asarray(feeder.load_b),
-                       np.asarray(feeder.load_s)):  # fmt: skip
+    for a, b, s in zip(
+        np.asarray(feeder.load_a), np.asarray(feeder.load_b), np.asarray(feeder.load_s)
+    ):
         s0[ports.get((int(a), int(b)), ports.get((int(a), -1)))] += s / 1e6
     rng = np.random.default_rng(seed)
     p = s0.real * rng.uniform(-load_spread, load_spread, (n, feeder.n_port))
@@ -30,8 +31,7 @@ def _recipe(feeder, n, seed, load_spread=0.5, pv_ratio=1.0, random_vars=True):
     der = np.asarray(feeder.der_port)
     p[:, der] -= rng.uniform(0.0, pv_ratio, (n, der.size)) * np.abs(s0[der])
     if random_vars:
-        q[:, der] -= rng.uniform(np.asarray(feeder.q_min), np.asarray(feeder.q_max),
-                                 (n, der.size))  # fmt: skip
+        q[:, der] -= rng.uniform(np.asarray(feeder.q_min), np.asarray(feeder.q_max), (n, der.size))
     return p, q, s0
 
 
@@ -63,10 +63,12 @@ def test_dataset_follows_its_recipe_with_exact_voltages(name):
     assert not np.allclose(np.asarray(off.q), q)
     # voltages: OpenDSS's, with the net loads as single-phase loads at the ports
     for row in (0, 5):
-        ref = opendss_ports(ng.circuit_path(name), feeder,
-                            **_net_as_opendss_injections(feeder, p[row], q[row]))  # fmt: skip
-        np.testing.assert_allclose(np.asarray(data.v[row]), np.abs(ref) / feeder.port_base,
-                                   rtol=1e-8)  # fmt: skip
+        ref = opendss_ports(
+            ng.circuit_path(name), feeder, **_net_as_opendss_injections(feeder, p[row], q[row])
+        )
+        np.testing.assert_allclose(
+            np.asarray(data.v[row]), np.abs(ref) / feeder.port_base, rtol=1e-8
+        )
 
 
 @pytest.mark.parametrize("name", ["ieee13", "ieee37"])
@@ -79,19 +81,24 @@ def test_closed_loop_is_the_power_flow_at_its_own_vars(name):
     rule = ng.ieee1547_default(ieee37)
     sol = ng.closed_loop("ac", ieee37, rule, data.p, data.q)
     assert bool(jnp.all(sol.converged)) and float(jnp.max(jnp.abs(sol.q_g))) > 1e-3
-    np.testing.assert_allclose(np.asarray(sol.q_g), np.asarray(rule(sol.v[:, ieee37.der_port])),
-                               atol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(sol.q_g), np.asarray(rule(sol.v[:, ieee37.der_port])), atol=1e-14
+    )
     check = ng.power_flow_3ph(ieee37, None, jnp.zeros_like(sol.q_g), sol.q_g, data.p, data.q)
     np.testing.assert_allclose(np.asarray(check.v), np.asarray(sol.v), atol=1e-9)
-    ref = opendss_ports(ng.circuit_path(name), ieee37,
-                        **_net_as_opendss_injections(ieee37, data.p[0], data.q[0], sol.q_g[0]))  # fmt: skip
+    ref = opendss_ports(
+        ng.circuit_path(name),
+        ieee37,
+        **_net_as_opendss_injections(ieee37, data.p[0], data.q[0], sol.q_g[0]),
+    )
     np.testing.assert_allclose(np.asarray(sol.v[0]), np.abs(ref) / ieee37.port_base, atol=1e-9)
     # the surrogate loop on the same ports: the linear model's own equilibrium
     lin = ng.MultiphaseLinear(ieee37)
     eq = ng.closed_loop(lin, ieee37, rule, data.p, data.q)
     der = ieee37.der_port
-    np.testing.assert_allclose(np.asarray(lin(data.p, data.q.at[:, der].add(-eq.q_g))),
-                               np.asarray(eq.v), atol=1e-10)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(lin(data.p, data.q.at[:, der].add(-eq.q_g))), np.asarray(eq.v), atol=1e-10
+    )
 
 
 def test_line_to_line_vvo_setpoints_are_evaluated_at_their_sites(ieee37):
@@ -134,8 +141,9 @@ def test_line_to_line_training_and_evaluation(ieee37):
             checked += abs(fd) > 1e-4
     assert checked >= 2  # the derivatives checked are not all zero
     lin = ng.MultiphaseLinear(ieee37)
-    trained, hist = ng.train_vvc(lin, ieee37, data, epochs=3, batch_size=4,
-                                 key=jax.random.PRNGKey(0), progress=False)  # fmt: skip
+    trained, hist = ng.train_vvc(
+        lin, ieee37, data, epochs=3, batch_size=4, key=jax.random.PRNGKey(0), progress=False
+    )
     assert hist["loss"][-1] < hist["loss"][0]
     assert not any(ng.check_rule(trained, ieee37).values())
     table, volts = ng.evaluate_vvc(ieee37, {"default": base, "trained": trained}, data)

@@ -74,10 +74,10 @@ def test_chunk_rows_are_the_scenarios_solved_alone(feeder, method):
     assert len(set(steps[np.arange(10) != 6].tolist())) > 1  # rows of different lengths
     for k in range(10):
         alone = ng.power_flow(feeder, p[k], q[k], method=method)
-        np.testing.assert_allclose(np.asarray(batch.v[k]), np.asarray(alone.v), rtol=0,
-                                   atol=1e-15)  # fmt: skip
-        np.testing.assert_allclose(np.asarray(batch.angle[k]), np.asarray(alone.angle),
-                                   rtol=0, atol=1e-15)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(batch.v[k]), np.asarray(alone.v), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(
+            np.asarray(batch.angle[k]), np.asarray(alone.angle), rtol=0, atol=1e-15
+        )
         assert int(batch.steps[k]) == int(alone.steps)
 
 
@@ -93,8 +93,9 @@ def test_top_level_batches_share_one_compiled_block(feeder, caplog):
         b = ng.power_flow(feeder, p, q, method="dense", chunk_size=9)
     compiles = [r for r in caplog.records if "Compiling jit(power_flow)" in r.getMessage()]
     assert len(compiles) == 1, [r.getMessage()[:120] for r in compiles]
-    ref = ng.power_flow.__wrapped__(feeder, jnp.asarray(p), jnp.asarray(q), method="dense",
-                                    chunk_size=9)  # fmt: skip
+    ref = ng.power_flow.__wrapped__(
+        feeder, jnp.asarray(p), jnp.asarray(q), method="dense", chunk_size=9
+    )
     whole = 100 // 9 * 9
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(ref), strict=True):
         np.testing.assert_array_equal(np.asarray(x)[:whole], np.asarray(y)[:whole])
@@ -193,9 +194,15 @@ def _random_tree_net(parents, r, x, p, q):
     zbase = 12.66**2 / 1.0
     for i, par in enumerate(parents):
         pp.create_line_from_parameters(
-            net, buses[par + 1], buses[i + 1], length_km=1.0, r_ohm_per_km=r[i] * zbase,
-            x_ohm_per_km=x[i] * zbase, c_nf_per_km=0.0, max_i_ka=10.0,
-        )  # fmt: skip
+            net,
+            buses[par + 1],
+            buses[i + 1],
+            length_km=1.0,
+            r_ohm_per_km=r[i] * zbase,
+            x_ohm_per_km=x[i] * zbase,
+            c_nf_per_km=0.0,
+            max_i_ka=10.0,
+        )
         pp.create_load(net, buses[i + 1], p_mw=p[i], q_mvar=q[i])
     return net
 
@@ -337,20 +344,34 @@ def test_block_tree_transposed_solve_and_its_gradients():
             y[b * k : (b + 1) * k, a * k : (a + 1) * k] = up[b]
             y[a * k : (a + 1) * k, b * k : (b + 1) * k] = low[b]
     r, g = cplx(n, k), cplx(n, k)
-    unrolled = internal.BlockTree(jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par,
-                                  ptr, rolled=False)  # fmt: skip
+    unrolled = internal.BlockTree(
+        jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par, ptr, rolled=False
+    )
     assert tree.rolled and not unrolled.rolled
     with pytest.raises(ValueError, match="`rolled` must be"):
-        internal.BlockTree(jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par, ptr,
-                           rolled="yes")  # fmt: skip
+        internal.BlockTree(
+            jnp.asarray(diag), jnp.asarray(up), jnp.asarray(low), par, ptr, rolled="yes"
+        )
     assert tree.dinv.shape == (len(ptr) - 1, np.diff(ptr).max(), k, k)  # levels x widest
     for t in (unrolled, tree):  # the default (rolled) last: the reverse passes below use it
-        solve, sweeps, solve_t = (jax.jit(lambda x, f=f: f(x))  # compiled, not op by op
-                                  for f in (t.solve, t._sweeps, t.solve_transpose))  # fmt: skip
-        assert np.max(np.abs(np.asarray(solve(jnp.asarray(r))).ravel()
-                             - np.linalg.solve(y, r.ravel()))) <= 1e-12  # fmt: skip
-        assert np.max(np.abs(np.asarray(solve_t(jnp.asarray(g))).ravel()
-                             - np.linalg.solve(y.T, g.ravel()))) <= 1e-12  # fmt: skip
+        solve, sweeps, solve_t = (
+            jax.jit(lambda x, f=f: f(x))  # compiled, not op by op
+            for f in (t.solve, t._sweeps, t.solve_transpose)
+        )
+        assert (
+            np.max(
+                np.abs(np.asarray(solve(jnp.asarray(r))).ravel() - np.linalg.solve(y, r.ravel()))
+            )
+            <= 1e-12
+        )
+        assert (
+            np.max(
+                np.abs(
+                    np.asarray(solve_t(jnp.asarray(g))).ravel() - np.linalg.solve(y.T, g.ravel())
+                )
+            )
+            <= 1e-12
+        )
     _, vjp = jax.vjp(solve, jnp.asarray(r))
     _, vjp_sweeps = jax.vjp(sweeps, jnp.asarray(r))
     assert float(jnp.max(jnp.abs(vjp(jnp.asarray(g))[0] - vjp_sweeps(jnp.asarray(g))[0]))) <= 1e-12

@@ -147,8 +147,13 @@ def test_profiles_save_load_and_digest(lv, tmp_path):
 
     with np.load(tmp_path / "p.npz") as z:
         meta = json.loads(str(z["__meta__"]))
-        np.savez(tmp_path / "c.npz", __meta__=np.array(json.dumps(meta)), p=z["p"] + 1e-9,
-                 q=z["q"], step=z["step"])  # fmt: skip
+        np.savez(
+            tmp_path / "c.npz",
+            __meta__=np.array(json.dumps(meta)),
+            p=z["p"] + 1e-9,
+            q=z["q"],
+            step=z["step"],
+        )
     with pytest.raises(ValueError, match="digest"):
         ng.load_profiles(tmp_path / "c.npz")
     with pytest.raises(ValueError, match="made for feeder"):
@@ -222,10 +227,12 @@ def test_exact_closed_loop_agrees_with_pandapower_der_controller(lv):
     rule = ng.ieee1547_default(feeder)
     v = np.asarray(profiles.p).max(axis=1)
     steps = [int(np.argmin(v)), int(np.argmax(np.asarray(profiles.q).sum(axis=1)))]  # PV peak, ...
-    sol = ng.closed_loop("ac", feeder, rule, profiles.p[jnp.asarray(steps)],
-                         profiles.q[jnp.asarray(steps)])  # fmt: skip
-    ref = ng.pandapower_loop(net, feeder, rule, np.asarray(profiles.p)[steps],
-                             np.asarray(profiles.q)[steps]).v  # fmt: skip
+    sol = ng.closed_loop(
+        "ac", feeder, rule, profiles.p[jnp.asarray(steps)], profiles.q[jnp.asarray(steps)]
+    )
+    ref = ng.pandapower_loop(
+        net, feeder, rule, np.asarray(profiles.p)[steps], np.asarray(profiles.q)[steps]
+    ).v
     assert np.max(np.abs(ref - np.asarray(sol.v))) <= 1e-6
     assert float(np.max(sol.v)) > 1.03  # an over-voltage step, where the rule absorbs
 
@@ -239,8 +246,10 @@ def test_profile_start_comes_from_a_time_index(lv, absolute):
     prof = ng.profiles_from_pandapower(net, {"load.p_mw": frame})
     assert prof.start == "2020-06-01T12:00" and len(prof) == 96
     assert prof.times()[1] == np.datetime64("2020-06-01T12:15")
-    assert ng.profiles_from_pandapower(net, {"load.p_mw": frame}, start="2021-01-01T00:00").start \
-        == "2021-01-01T00:00"  # fmt: skip
+    assert (
+        ng.profiles_from_pandapower(net, {"load.p_mw": frame}, start="2021-01-01T00:00").start
+        == "2021-01-01T00:00"
+    )
 
 
 def test_bad_profiles_refused_with_the_element_named(lv, absolute):
@@ -272,8 +281,15 @@ def test_bad_profiles_refused_with_the_element_named(lv, absolute):
     # Profiles themselves refuse NaN and inf
     prof = ng.profiles_from_pandapower(net, {"load.p_mw": loads})
     with pytest.raises(ValueError, match="NaN or inf"):
-        ng.Profiles(prof.p.at[3, 1].set(jnp.nan), prof.q, prof.step, 900, prof.start,
-                    prof.feeder_name, prof.feeder_hash)  # fmt: skip
+        ng.Profiles(
+            prof.p.at[3, 1].set(jnp.nan),
+            prof.q,
+            prof.step,
+            900,
+            prof.start,
+            prof.feeder_name,
+            prof.feeder_hash,
+        )
 
 
 def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
@@ -285,8 +301,9 @@ def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
     feeder, year, _ = lv
     name = f"simbench:{LV}"
     settings = internal.settings_for(name, 0, True, "year")
-    run = rp.Run(internal.Target(name, feeder, "", False, False, 0, year, "year"), settings,
-                 tmp_path, False)  # fmt: skip
+    run = rp.Run(
+        internal.Target(name, feeder, "", False, False, 0, year, "year"), settings, tmp_path, False
+    )
     train, test = year.split_weeks(settings["hold_out_every"], settings["hold_out_offset"])
     sel = rp._select_simbench(run, train, test)
     week = year.week()
@@ -300,8 +317,9 @@ def test_held_out_selection_keeps_training_rows_in_training_weeks(lv, tmp_path):
     broken = np.asarray(year.p).copy()
     step = int(np.asarray(test.step)[100])
     broken[step] *= 200.0  # far beyond voltage collapse
-    bad_year = ng.Profiles(jnp.asarray(broken), year.q, year.step, 900, year.start,
-                           year.feeder_name, year.feeder_hash)  # fmt: skip
+    bad_year = ng.Profiles(
+        jnp.asarray(broken), year.q, year.step, 900, year.start, year.feeder_name, year.feeder_hash
+    )
     train, test = bad_year.split_weeks()
     with pytest.raises(
         ng.SolveError, match=rf"held-out quarter-hours does not converge \(steps \[{step}\]"
@@ -318,8 +336,9 @@ def test_profile_table_round_trip(lv, absolute, tmp_path, suffix):
     """A profile table (time column, `element.quantity.index` columns) gives the same
     profiles as the frames it was written from, to the bit."""
     feeder, profiles, net = lv
-    path = ng.save_profile_table(_table(absolute), tmp_path / f"year{suffix}",
-                                 start="2016-01-01T00:00", step_seconds=900)  # fmt: skip
+    path = ng.save_profile_table(
+        _table(absolute), tmp_path / f"year{suffix}", start="2016-01-01T00:00", step_seconds=900
+    )
     year = ng.profiles_from_pandapower(net, path, feeder=feeder)
     assert year.start == "2016-01-01T00:00" and year.step_seconds == 900 and len(year) == 200
     np.testing.assert_array_equal(np.asarray(year.p), np.asarray(profiles.p[:200]))
@@ -401,8 +420,9 @@ def test_factored_year_is_the_dense_aggregation(lv, tmp_path):
     assert train.factors is not None and test.factors is not None
     window = year.window(96 * 100, 96 * 101)
     assert window.factors is not None and len(window) == 96
-    np.testing.assert_allclose(np.asarray(window.p), np.asarray(dense.p[9600:9696]),
-                               rtol=0, atol=1e-12 * scale)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(window.p), np.asarray(dense.p[9600:9696]), rtol=0, atol=1e-12 * scale
+    )
     year.subset(slice(0, 500)).save(tmp_path / "f.npz")
     back = ng.load_profiles(tmp_path / "f.npz", feeder)
     assert back.factors is not None
@@ -433,8 +453,7 @@ def test_factored_year_is_the_dense_aggregation(lv, tmp_path):
     with pytest.raises(ValueError, match="factors"):
         ng.Profiles(None, None, year.step, 900, year.start, feeder.name, feeder.fingerprint())
     with pytest.raises(ValueError, match="agree"):
-        ng.ProfileFactors(year.factors.basis, year.factors.p_weights[:, :3],
-                          year.factors.q_weights)  # fmt: skip
+        ng.ProfileFactors(year.factors.basis, year.factors.p_weights[:, :3], year.factors.q_weights)
 
 
 def test_save_profile_table_writes_only_what_it_reads_back(lv, absolute, tmp_path):
@@ -443,8 +462,11 @@ def test_save_profile_table_writes_only_what_it_reads_back(lv, absolute, tmp_pat
     or a frame naming one element twice is refused, and no file is written."""
     feeder, profiles, net = lv
     frames = _table(absolute, 6)
-    for start, step in (("2016-01-01T00:00:30", 900), ("2016-01-01T00:00", 30),
-                        ("2016-03-01T12:00:15", 45)):  # fmt: skip
+    for start, step in (
+        ("2016-01-01T00:00:30", 900),
+        ("2016-01-01T00:00", 30),
+        ("2016-03-01T12:00:15", 45),
+    ):
         path = ng.save_profile_table(frames, tmp_path / "s.csv", start=start, step_seconds=step)
         back, back_start, back_step = ng.read_profile_table(path)
         assert back_step == step and np.datetime64(back_start) == np.datetime64(start)
@@ -452,8 +474,12 @@ def test_save_profile_table_writes_only_what_it_reads_back(lv, absolute, tmp_pat
         times = np.datetime64(start, "s") + np.arange(6) * np.timedelta64(step, "s")
         np.testing.assert_array_equal(year.times(), times)
         np.testing.assert_array_equal(np.asarray(year.p), np.asarray(profiles.p[:6]))
-    for kw, match in (({"step_seconds": 0}, "step_seconds"), ({"step_seconds": -900}, "step_seconds"),
-                      ({"step_seconds": 1.5}, "step_seconds"), ({"start": "soon"}, "ISO 8601")):  # fmt: skip
+    for kw, match in (
+        ({"step_seconds": 0}, "step_seconds"),
+        ({"step_seconds": -900}, "step_seconds"),
+        ({"step_seconds": 1.5}, "step_seconds"),
+        ({"start": "soon"}, "ISO 8601"),
+    ):
         with pytest.raises(ValueError, match=match):
             ng.save_profile_table(frames, tmp_path / "bad.csv", **kw)
         assert not (tmp_path / "bad.csv").exists()
@@ -475,8 +501,16 @@ def test_zero_rated_idle_sgens_are_no_der_sites(caplog):
     b = [pp.create_bus(net, vn_kv=0.4) for _ in range(4)]
     pp.create_ext_grid(net, b[0])
     for f, t in ((0, 1), (1, 2), (2, 3)):
-        pp.create_line_from_parameters(net, b[f], b[t], length_km=0.1, r_ohm_per_km=0.2,
-                                       x_ohm_per_km=0.08, c_nf_per_km=0.0, max_i_ka=0.4)  # fmt: skip
+        pp.create_line_from_parameters(
+            net,
+            b[f],
+            b[t],
+            length_km=0.1,
+            r_ohm_per_km=0.2,
+            x_ohm_per_km=0.08,
+            c_nf_per_km=0.0,
+            max_i_ka=0.4,
+        )
     pp.create_load(net, b[3], p_mw=0.02, q_mvar=0.005)
     pp.create_sgen(net, b[2], p_mw=0.01, sn_mva=0.02)
     idle = pp.create_sgen(net, b[3], p_mw=0.0, sn_mva=0.0, name="placeholder")
@@ -485,7 +519,7 @@ def test_zero_rated_idle_sgens_are_no_der_sites(caplog):
     assert feeder.n_der == 1 and feeder.bus_names[int(feeder.der_buses[0])] == b[2]
     lines = [r.getMessage() for r in caplog.records if "left out" in r.getMessage()]
     assert len(lines) == 1 and f"[{idle}]" in lines[0]
-    assert internal.pandapower.idle_sgens(net) == [idle]
+    assert internal.der_limits.idle_sgens(net) == [idle]
     for sn, p in ((0.0, 0.01), (np.nan, 0.01), (-0.02, 0.01)):
         bad = copy.deepcopy(net)
         bad.sgen.loc[idle, ["sn_mva", "p_mw"]] = (sn, p)

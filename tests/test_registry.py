@@ -45,9 +45,13 @@ def _kinds() -> list[type]:
 def test_every_kind_has_every_operation():
     ops, kinds = _operations(), _kinds()
     assert len(ops) >= 13 and {k.__name__ for k in kinds} >= {"Feeder", "MultiphaseFeeder"}
-    missing = [f"{name} for {kind.__name__}" for name, op in sorted(ops.items())
-               if name not in OPTIONAL for kind in kinds
-               if op.dispatch(kind) is op.registry[object]]  # fmt: skip
+    missing = [
+        f"{name} for {kind.__name__}"
+        for name, op in sorted(ops.items())
+        if name not in OPTIONAL
+        for kind in kinds
+        if op.dispatch(kind) is op.registry[object]
+    ]
     assert not missing, f"operations not registered: {missing}"
 
 

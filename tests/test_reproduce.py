@@ -13,8 +13,15 @@ import neogrid_jax as ng
 from neogrid_jax import internal
 from neogrid_jax.internal import main
 
-PNGS = ("voltage_profile.png", "vvc_rules.png", "nn_parity.png", "nn_training.png",
-        "vvc_training.png", "settings_curves.png", "tree_partition.png")  # fmt: skip
+PNGS = (
+    "voltage_profile.png",
+    "vvc_rules.png",
+    "nn_parity.png",
+    "nn_training.png",
+    "vvc_training.png",
+    "settings_curves.png",
+    "tree_partition.png",
+)
 
 
 def _numbers(results):
@@ -38,8 +45,9 @@ E2E_SETTINGS = {"vvc_epochs": 2, "vvo_scenarios": 2, "tree_steps": 300, "mlp_ste
 def _with_settings(monkeypatch, extra):
     """The job's settings with `extra` on top, for the rest of the test."""
     real = internal.reproduce.settings_for
-    monkeypatch.setattr(internal.reproduce, "settings_for",
-                        lambda *a, **k: {**real(*a, **k), **extra})  # fmt: skip
+    monkeypatch.setattr(
+        internal.reproduce, "settings_for", lambda *a, **k: {**real(*a, **k), **extra}
+    )
 
 
 # A `neogrid` process that SIGKILLs itself right after its n-th atomic file write (with
@@ -75,13 +83,17 @@ def _killed_runs(out, kills):
     args = ["reproduce", "--quick", "--out", str(out), "--no-progress"]
     # This process's CPU device count (the stage cache keys on it; the command would
     # otherwise take one device per core).
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               NEOGRID_TEST_SETTINGS=json.dumps(E2E_SETTINGS),
-               JAX_NUM_CPU_DEVICES=str(jax.local_device_count()))  # fmt: skip
+    env = dict(
+        os.environ,
+        JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        NEOGRID_TEST_SETTINGS=json.dumps(E2E_SETTINGS),
+        JAX_NUM_CPU_DEVICES=str(jax.local_device_count()),
+    )
     for k in kills:
-        proc = subprocess.run([sys.executable, "-c", KILLER, str(k), *args],
-                              capture_output=True, text=True, env=env)  # fmt: skip
+        proc = subprocess.run(
+            [sys.executable, "-c", KILLER, str(k), *args], capture_output=True, text=True, env=env
+        )
         assert proc.returncode == -signal.SIGKILL, (k, proc.stderr[-2000:])
         assert not (out / "results.json").exists()
     return proc.stdout
@@ -238,8 +250,10 @@ def test_reproduce_bad_input(tmp_path, capsys):
 def test_reproduce_quick_cigre_mv(tmp_path, monkeypatch):
     _with_settings(monkeypatch, E2E_SETTINGS)
     out = tmp_path / "mv"
-    assert main(["reproduce", "--feeder", "cigre-mv", "--quick", "--out", str(out),
-                 "--no-progress"]) == 0  # fmt: skip
+    assert (
+        main(["reproduce", "--feeder", "cigre-mv", "--quick", "--out", str(out), "--no-progress"])
+        == 0
+    )
     res = json.loads((out / "results.json").read_text())
     assert res["feeder"]["name"] == "cigre-mv" and res["feeder"]["n_der"] == 11
     assert res["feeder"]["der_buses"] == [3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 14]
@@ -277,11 +291,22 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
         monkeypatch.setattr(ng.Profiles, name, property(guarded))
     # Smaller than --quick's (the suite's time): the same stages, and Table 3 still on the
     # whole held-out year.
-    _with_settings(monkeypatch, dict(n_train_steps=1000, mlp_steps=300, tree_steps=300,
-                                     vvo_hot_steps=4, vvo_random_steps=4, vvc_epochs=2))  # fmt: skip
+    _with_settings(
+        monkeypatch,
+        dict(
+            n_train_steps=1000,
+            mlp_steps=300,
+            tree_steps=300,
+            vvo_hot_steps=4,
+            vvo_random_steps=4,
+            vvc_epochs=2,
+        ),
+    )
     out = tmp_path / "lv"
-    assert main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out",
-                 str(out)]) == 0  # fmt: skip
+    assert (
+        main(["reproduce", "--feeder", "simbench:1-LV-rural1--2-sw", "--quick", "--out", str(out)])
+        == 0
+    )
     assert not full, "a stage built the dense year"
     monkeypatch.undo()
     assert internal.spec.resolve_target("simbench:1-LV-rural1--2-sw").profiles.factors is None
@@ -322,10 +347,12 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
     net = internal.simbench_net("1-LV-rural1--2-sw")
     absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
     pp.to_json(net, str(tmp_path / "net.json"))
-    ng.save_profile_table(absolute, tmp_path / "year.parquet", start="2016-01-01T00:00",
-                          step_seconds=900)  # fmt: skip
-    mine = internal.spec.resolve_target(f"pandapower:{tmp_path / 'net.json'}",
-                                        tmp_path / "year.parquet")  # fmt: skip
+    ng.save_profile_table(
+        absolute, tmp_path / "year.parquet", start="2016-01-01T00:00", step_seconds=900
+    )
+    mine = internal.spec.resolve_target(
+        f"pandapower:{tmp_path / 'net.json'}", tmp_path / "year.parquet"
+    )
     theirs = internal.spec.resolve_target("simbench:1-LV-rural1--2-sw")
     assert mine.recipe == theirs.recipe == "year"
     for a, b in zip(jax.tree.leaves(mine.feeder), jax.tree.leaves(theirs.feeder)):
@@ -333,10 +360,13 @@ def test_reproduce_quick_simbench_lv(tmp_path, capfd, monkeypatch):
     for field in ("bus_names", "order", "levels", "base_mva"):
         assert getattr(mine.feeder, field) == getattr(theirs.feeder, field)
     for field in ("p", "q", "step"):
-        np.testing.assert_array_equal(np.asarray(getattr(mine.profiles, field)),
-                                      np.asarray(getattr(theirs.profiles, field)))  # fmt: skip
+        np.testing.assert_array_equal(
+            np.asarray(getattr(mine.profiles, field)), np.asarray(getattr(theirs.profiles, field))
+        )
     assert (mine.profiles.start, mine.profiles.step_seconds) == (
-        theirs.profiles.start, theirs.profiles.step_seconds)  # fmt: skip
+        theirs.profiles.start,
+        theirs.profiles.step_seconds,
+    )
 
 
 def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
@@ -360,26 +390,53 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     feeder = ng.from_opendss(master)
     year = ng.profiles_from_opendss(feeder, master)  # the PV on the circuit's `pvshape`
     assert len(year) == 840
-    np.testing.assert_allclose(np.asarray(year.load_scale), np.repeat(shape[:, None], 15, 1),
-                               atol=5e-7)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(year.load_scale), np.repeat(shape[:, None], 15, 1), atol=5e-7
+    )
     assert float(-np.asarray(year.p)[12, np.asarray(feeder.der_port)].sum()) > 0  # sun at noon
-    small = dict(n_train_steps=400, n_test_steps=100, vvo_hot_steps=2, vvo_random_steps=1,
-                 vvc_train_steps=16, vvc_epochs=1, vvc_batch=8, mlp_steps=300,
-                 tree_steps=300, tree_hidden=16)  # fmt: skip
+    small = dict(
+        n_train_steps=400,
+        n_test_steps=100,
+        vvo_hot_steps=2,
+        vvo_random_steps=1,
+        vvc_train_steps=16,
+        vvc_epochs=1,
+        vvc_batch=8,
+        mlp_steps=300,
+        tree_steps=300,
+        tree_hidden=16,
+    )
     _with_settings(monkeypatch, small)
     out = tmp_path / "out"
-    assert main(["reproduce", "--feeder", f"opendss:{master}", "--quick", "--out", str(out),
-                 "--no-progress"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "reproduce",
+                "--feeder",
+                f"opendss:{master}",
+                "--quick",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "results.json").read_text())
     assert res["settings"]["hold_out_every"] == 4  # the year recipe
     # the whole job on a multiphase feeder: per-port datasets on the unbalanced power flow,
     # per-phase surrogates, the NN MILP and the LPs of Table 2, DEQ-trained rules
     f = res["feeder"]
     assert f["multiphase"] and f["n_bus"] == 41 and f["n_der"] == 17
-    tables = {k: {r["model"]: r for r in res["tables"][k]["rows"]}
-              for k in ("table1", "table2", "table3")}  # fmt: skip
-    assert set(tables["table1"]) == {"Linear (fixed point)", "Linear Regression (LS)",
-                                     "NEO-Grid (NN, dense)", "NEO-Grid (NN, tree)"}  # fmt: skip
+    tables = {
+        k: {r["model"]: r for r in res["tables"][k]["rows"]} for k in ("table1", "table2", "table3")
+    }
+    assert set(tables["table1"]) == {
+        "Linear (fixed point)",
+        "Linear Regression (LS)",
+        "NEO-Grid (NN, dense)",
+        "NEO-Grid (NN, tree)",
+    }
     for label in ("NEO-Grid (NN, dense)", "NEO-Grid (NN, tree)"):
         assert res["vvo_fallbacks"][label] == 0
         assert res["vvo_binaries"][label]["interval"] >= res["vvo_binaries"][label]["solved"]
@@ -392,8 +449,10 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
     for name in PNGS + ("voltage_duration.png", "held_out_week.png"):
         with Image.open(out / name) as im:
             im.verify()
-    assert "the circuit's own year (840 hours): every load follows one load shape" in (
-        out / "report.md").read_text()  # fmt: skip
+    assert (
+        "the circuit's own year (840 hours): every load follows one load shape"
+        in (out / "report.md").read_text()
+    )
     # settings/: next to each rule's table its OpenDSS script, one curve and InvControl per
     # inverter, the curve's points those of the table's row
     tables_csv = sorted((out / "settings").glob("settings_*.csv"))
@@ -408,8 +467,9 @@ def test_reproduce_multiphase_on_the_circuits_own_year(tmp_path, monkeypatch):
         assert [r["site"] for r in rows] == list(feeder.der_names)
         for r in rows:
             name = "ng_" + r["site"].replace(".", "_")
-            line = next(ln for ln in script.splitlines()
-                        if ln.startswith(f"New XYCurve.{name}_vv "))  # fmt: skip
+            line = next(
+                ln for ln in script.splitlines() if ln.startswith(f"New XYCurve.{name}_vv ")
+            )
             xs = [float(x) for x in line.split("Xarray=[")[1].rstrip("]").split()]
             assert xs[1:5] == [float(r[f"V{k}_pu"]) for k in range(1, 5)], (key, name)
             assert f"New InvControl.{name} DERList=[PVSystem.{name}]" in script
@@ -516,15 +576,29 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     assert rerun(seed=1, quick=True) == stages
     # the profiles: the same feeder with one value of its year changed
     feeder = ng.ieee33()
-    year = ng.Profiles(jnp.tile(feeder.p_nom, (8, 1)), jnp.tile(feeder.q_nom, (8, 1)),
-                       jnp.arange(8), 900, "2016-01-01T00:00", feeder.name, feeder.fingerprint())  # fmt: skip
+    year = ng.Profiles(
+        jnp.tile(feeder.p_nom, (8, 1)),
+        jnp.tile(feeder.q_nom, (8, 1)),
+        jnp.arange(8),
+        900,
+        "2016-01-01T00:00",
+        feeder.name,
+        feeder.fingerprint(),
+    )
     target = internal.Target("simbench:fake", feeder, "fake", False, False, 0, year, "year")
     monkeypatch.setattr(rp, "resolve_target", lambda name, profiles=None, scenarios=None: target)
     assert rerun("simbench:fake") == stages and rerun("simbench:fake") == []
     target = dataclasses.replace(target, profiles=year.subset(slice(None)))  # same bytes
     assert rerun("simbench:fake") == []
-    other = ng.Profiles(year.p.at[3, 5].add(1e-9), year.q, year.step, 900, year.start,
-                        year.feeder_name, year.feeder_hash)  # fmt: skip
+    other = ng.Profiles(
+        year.p.at[3, 5].add(1e-9),
+        year.q,
+        year.step,
+        900,
+        year.start,
+        year.feeder_name,
+        year.feeder_hash,
+    )
     target = dataclasses.replace(target, profiles=other)
     assert rerun("simbench:fake") == stages
     # ... and each other part of the year, one at a time against a year equal in all else:
@@ -536,8 +610,15 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
 
     def dense(**over):
         args = dict(step=year.step, step_seconds=900, start=year.start) | over
-        return ng.Profiles(year.p, year.q, args.pop("step"), args.pop("step_seconds"),
-                           args.pop("start"), **kw, **args)  # fmt: skip
+        return ng.Profiles(
+            year.p,
+            year.q,
+            args.pop("step"),
+            args.pop("step_seconds"),
+            args.pop("start"),
+            **kw,
+            **args,
+        )
 
     def factored(f):
         return ng.Profiles(None, None, year.step, 900, year.start, factors=f, **kw)
@@ -548,11 +629,23 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
         (dense(), dense(step=year.step + 1)),
         (dense(load_scale=scale), dense(load_scale=scale.at[2, 1].add(1e-9))),
         (dense(der_p=der_p), dense(der_p=der_p.at[1, 0].add(1e-9))),
-        (factored(factors), factored(ng.ProfileFactors(factors.basis.at[4, 0].add(1e-9),
-                                                       factors.p_weights, factors.q_weights))),
-        (factored(factors), factored(ng.ProfileFactors(factors.basis, factors.p_weights,
-                                                       factors.q_weights.at[0, 7].add(1e-9)))),
-    ]  # fmt: skip
+        (
+            factored(factors),
+            factored(
+                ng.ProfileFactors(
+                    factors.basis.at[4, 0].add(1e-9), factors.p_weights, factors.q_weights
+                )
+            ),
+        ),
+        (
+            factored(factors),
+            factored(
+                ng.ProfileFactors(
+                    factors.basis, factors.p_weights, factors.q_weights.at[0, 7].add(1e-9)
+                )
+            ),
+        ),
+    ]
     for k, (before, changed) in enumerate(pairs):
         target = dataclasses.replace(target, profiles=before)
         rerun("simbench:fake")
@@ -563,12 +656,23 @@ def test_every_cache_key_field_recomputes_on_change(tmp_path, monkeypatch):
     ieee13 = ng.ieee13()
     target = internal.Target("ieee13", ieee13, "ieee13", False, False, 0, None, "multiphase")
     assert rerun("ieee13") == stages and rerun("ieee13") == []
-    for field, value in (("load_vmin", ieee13.load_vmin * 0.99), ("load_b", ieee13.load_b[::-1]),
-                         ("load_vbase", ieee13.load_vbase * 1.01),
-                         ("load_cvr", ieee13.load_cvr + 0.1),
-                         ("load_element", ieee13.load_element[::-1])):  # fmt: skip
-        target = internal.Target("ieee13", dataclasses.replace(ieee13, **{field: value}),
-                                 "ieee13", False, False, 0, None, "multiphase")  # fmt: skip
+    for field, value in (
+        ("load_vmin", ieee13.load_vmin * 0.99),
+        ("load_b", ieee13.load_b[::-1]),
+        ("load_vbase", ieee13.load_vbase * 1.01),
+        ("load_cvr", ieee13.load_cvr + 0.1),
+        ("load_element", ieee13.load_element[::-1]),
+    ):
+        target = internal.Target(
+            "ieee13",
+            dataclasses.replace(ieee13, **{field: value}),
+            "ieee13",
+            False,
+            False,
+            0,
+            None,
+            "multiphase",
+        )
         assert rerun("ieee13") == stages, field
 
 

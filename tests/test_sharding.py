@@ -23,8 +23,9 @@ def _two_device_run():
     # XLA_FLAGS must be set before JAX starts, so the check runs in a fresh interpreter.
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     script = Path(__file__).with_name("_sharded_check.py")
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                          env=env, timeout=600)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT ") :])
@@ -60,11 +61,15 @@ def test_sharded_equals_unsharded_on_two_devices():
 def test_two_processes_with_jax_distributed():
     """benchmarks/multihost_cpu.py: two CPU processes joined by jax.distributed (gloo)."""
     script = Path(__file__).parents[1] / "benchmarks" / "multihost_cpu.py"
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                          timeout=600)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
-    lines = [ln for ln in proc.stdout.splitlines()
-             if ln.startswith("process ") and "global devices" in ln]  # fmt: skip
+    lines = [
+        ln
+        for ln in proc.stdout.splitlines()
+        if ln.startswith("process ") and "global devices" in ln
+    ]
     assert len(lines) == 2
     for ln in lines:
         assert "2 global devices (1 local)" in ln and "fully addressable: False" in ln
@@ -102,10 +107,16 @@ def test_bad_mesh_and_shard_batch_errors():
 def _cli_devices(**env):
     """`neogrid info` in a fresh interpreter: the JAX devices the command ran on."""
     base = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
-    base["XLA_FLAGS"] = " ".join(f for f in base.get("XLA_FLAGS", "").split()
-                                 if "device_count" not in f)  # fmt: skip
-    proc = subprocess.run([sys.executable, "-m", "neogrid_jax._cli", "info"], capture_output=True,
-                          text=True, env={**base, "JAX_PLATFORMS": "cpu", **env}, timeout=300)  # fmt: skip
+    base["XLA_FLAGS"] = " ".join(
+        f for f in base.get("XLA_FLAGS", "").split() if "device_count" not in f
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "neogrid_jax._cli", "info"],
+        capture_output=True,
+        text=True,
+        env={**base, "JAX_PLATFORMS": "cpu", **env},
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("devices: "))
     return int(line.split()[1]), line

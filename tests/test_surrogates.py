@@ -98,8 +98,9 @@ def test_affine_relu_equivalence(smooth_data):
     x = jnp.concatenate([smooth_data.p, smooth_data.q], -1)
     direct = jax.nn.relu(x @ w1.T + b1) @ w2.T + b2
     assert float(jnp.max(jnp.abs(direct - nn(smooth_data.p, smooth_data.q)))) <= 1e-12
-    deep = ng.fit_mlp(smooth_data, hidden=(8, 8), key=jax.random.PRNGKey(1), steps=10,
-                      progress=False)  # fmt: skip
+    deep = ng.fit_mlp(
+        smooth_data, hidden=(8, 8), key=jax.random.PRNGKey(1), steps=10, progress=False
+    )
     with pytest.raises(ValueError, match="one hidden layer"):
         deep.affine_relu()
 
@@ -123,8 +124,9 @@ def test_save_load_round_trip_bit_exact(kind, smooth_data, tmp_path):
     elif kind == "ls":
         m = ng.fit_least_squares(smooth_data)
     else:
-        m = ng.fit_mlp(smooth_data, hidden=(8, 4), key=jax.random.PRNGKey(0), steps=10,
-                       progress=False)  # fmt: skip
+        m = ng.fit_mlp(
+            smooth_data, hidden=(8, 4), key=jax.random.PRNGKey(0), steps=10, progress=False
+        )
     ng.save_model(tmp_path / "m.npz", m)
     back = ng.load_model(tmp_path / "m.npz")
     assert type(back) is type(m)
@@ -208,15 +210,18 @@ def test_der_response_is_the_model_at_the_der_buses(smooth_data):
     rng = np.random.default_rng(3)
     n = feeder.n_bus
     der = feeder.der_buses
-    data = _dataset(rng.uniform(-0.1, 0.1, (200, n)), rng.uniform(-0.1, 0.1, (200, n)),
-                    rng.uniform(0.95, 1.05, (200, n)))  # fmt: skip
+    data = _dataset(
+        rng.uniform(-0.1, 0.1, (200, n)),
+        rng.uniform(-0.1, 0.1, (200, n)),
+        rng.uniform(0.95, 1.05, (200, n)),
+    )
     models = {
         "lindistflow": ng.LinDistFlow(feeder),
         "least squares": ng.fit_least_squares(data),
         "mlp": ng.fit_mlp(data, hidden=16, key=jax.random.PRNGKey(0), steps=20, progress=False),
         "deep mlp": ng.fit_mlp(
             data, hidden=(8, 6), key=jax.random.PRNGKey(0), steps=20, progress=False
-        ),  # fmt: skip
+        ),
     }
     models["a plain callable"] = lambda p, q: models["mlp"](p, q) ** 2
     p, q = jnp.asarray(data.p[0]), jnp.asarray(data.q[0])

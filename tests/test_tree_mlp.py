@@ -36,11 +36,16 @@ def _copies(feeder, k):
     n = par.size
     parent = np.concatenate([np.where(par < 0, -1, par + c * n) for c in range(k)])
     tile = lambda a: np.tile(np.asarray(a), k)  # noqa: E731
-    return ng.radial_feeder(parent, tile(feeder.r), tile(feeder.x), tile(feeder.p_nom),
-                            tile(feeder.q_nom), base_mva=feeder.base_mva,
-                            der_buses=np.concatenate([np.asarray(feeder.der_buses) + c * n
-                                                      for c in range(k)]),
-                            name=f"{feeder.name} x{k}")  # fmt: skip
+    return ng.radial_feeder(
+        parent,
+        tile(feeder.r),
+        tile(feeder.x),
+        tile(feeder.p_nom),
+        tile(feeder.q_nom),
+        base_mva=feeder.base_mva,
+        der_buses=np.concatenate([np.asarray(feeder.der_buses) + c * n for c in range(k)]),
+        name=f"{feeder.name} x{k}",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +59,15 @@ def ieee33_data():
 def tree33(ieee33_data):
     feeder, (train, _) = ieee33_data
     with optimized():  # a training loop: the optimized program repays its compile
-        return ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(0), block_size=12,
-                               hidden=8, steps=600, learning_rate=3e-3)  # fmt: skip
+        return ng.fit_tree_mlp(
+            train,
+            feeder,
+            key=jax.random.PRNGKey(0),
+            block_size=12,
+            hidden=8,
+            steps=600,
+            learning_rate=3e-3,
+        )
 
 
 def test_tree_maps_match_the_path_matrix():
@@ -120,8 +132,16 @@ def test_never_worse_than_its_linear_part(ieee33_data):
     """A step that ruins the correction (learning rate 10^3) is switched off: the model is
     then its linear part on the training data."""
     feeder, (train, _) = ieee33_data
-    bad = ng.fit_tree_mlp(train, feeder, key=jax.random.PRNGKey(1), block_size=12, hidden=4,
-                          steps=2, learning_rate=1e3, final_learning_rate=1e3)  # fmt: skip
+    bad = ng.fit_tree_mlp(
+        train,
+        feeder,
+        key=jax.random.PRNGKey(1),
+        block_size=12,
+        hidden=4,
+        steps=2,
+        learning_rate=1e3,
+        final_learning_rate=1e3,
+    )
     assert not np.any(np.asarray(bad.w2))
     ls = ng.fit_least_squares(train)
     assert (
@@ -291,10 +311,13 @@ def test_beats_least_squares_where_the_dense_network_cannot():
     ls = ng.fit_least_squares(train)
     key = jax.random.PRNGKey(0)
     dense = ng.fit_mlp(train, hidden=64, key=key, steps=400, batch_size=256)
-    tree = ng.fit_tree_mlp(train, feeder, key=key, linear=ls, block_size=32, hidden=8,
-                           steps=500, learning_rate=3e-3)  # fmt: skip
-    mse = {k: float(np.mean((np.asarray(m(test.p, test.q)) - np.asarray(test.v)) ** 2))
-           for k, m in (("ls", ls), ("dense", dense), ("tree", tree))}  # fmt: skip
+    tree = ng.fit_tree_mlp(
+        train, feeder, key=key, linear=ls, block_size=32, hidden=8, steps=500, learning_rate=3e-3
+    )
+    mse = {
+        k: float(np.mean((np.asarray(m(test.p, test.q)) - np.asarray(test.v)) ** 2))
+        for k, m in (("ls", ls), ("dense", dense), ("tree", tree))
+    }
     # measured: the dense network 5.96x least squares' MSE, least squares 2.47x the
     # topology-aware network's
     assert mse["dense"] > 2 * mse["ls"] and mse["ls"] > 2 * mse["tree"], mse
@@ -338,8 +361,9 @@ def test_hinges_recover_an_exact_branch_linear_map():
     p = rng.uniform(0, 1, (400, 32)) * np.asarray(feeder.p_nom)
     q = rng.uniform(-1, 1, (400, 32)) * np.asarray(feeder.q_nom)
     v = 1.0 + (c + (p @ t) * a + (q @ t) * b) @ t.T  # P = T^T p per row: p @ T
-    train = ng.Dataset(jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), feeder.name,
-                       feeder.fingerprint(), 0, ())  # fmt: skip
+    train = ng.Dataset(
+        jnp.asarray(p), jnp.asarray(q), jnp.asarray(v), feeder.name, feeder.fingerprint(), 0, ()
+    )
     m = ng.fit_tree_hinges(train, feeder, knots=1, iterations=200, tol=1e-12, ridge=0.0)
     w_true = np.concatenate([t @ np.diag(a) @ t.T, t @ np.diag(b) @ t.T], axis=1)
     assert np.max(np.abs(np.asarray(m.linear.W) - w_true)) < 1e-8 * np.max(np.abs(w_true))

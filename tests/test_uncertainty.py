@@ -24,8 +24,15 @@ def _year(weeks: int = 9, n: int = 3, seed: int = 0) -> ng.Profiles:
     q = 0.3 * p + 0.01 * rng.standard_normal((t.size, n))
     pad = np.zeros((t.size, feeder.n_bus - n))
     # 2024-01-01 is a Monday
-    return ng.Profiles(np.hstack([p, pad]), np.hstack([q, pad]), t, 3600, "2024-01-01T00:00",
-                       feeder.name, feeder.fingerprint())  # fmt: skip
+    return ng.Profiles(
+        np.hstack([p, pad]),
+        np.hstack([q, pad]),
+        t,
+        3600,
+        "2024-01-01T00:00",
+        feeder.name,
+        feeder.fingerprint(),
+    )
 
 
 @pytest.mark.parametrize("method", ["seasonal-naive", "regression"])
@@ -38,8 +45,9 @@ def test_a_forecast_never_sees_the_future(method):
     moved_p = np.asarray(year.p).copy()
     later = (np.arange(len(year)) >= t0) & (np.asarray(year.week()) % 4 == 3)
     moved_p[later] += 5.0
-    moved = ng.Profiles(moved_p, year.q, year.step, 3600, year.start, year.feeder_name,
-                        year.feeder_hash)  # fmt: skip
+    moved = ng.Profiles(
+        moved_p, year.q, year.step, 3600, year.start, year.feeder_name, year.feeder_hash
+    )
     fc2 = ng.forecast(moved, horizon=horizon, method=method)
     before = steps < t0 + horizon  # made at origins before t0
     a, b = np.asarray(fc.predicted.p), np.asarray(fc2.predicted.p)
@@ -78,8 +86,9 @@ def test_the_regression_beats_the_seasonal_naive_forecast_an_hour_ahead():
     rmse = {}
     for method in ("seasonal-naive", "regression"):
         fc = ng.forecast(year, horizon=1, method=method)
-        rmse[method] = np.sqrt(np.mean((np.asarray(fc.realised.p) - np.asarray(fc.predicted.p))
-                                       [:, :3] ** 2))  # fmt: skip
+        rmse[method] = np.sqrt(
+            np.mean((np.asarray(fc.realised.p) - np.asarray(fc.predicted.p))[:, :3] ** 2)
+        )
     assert rmse["regression"] < rmse["seasonal-naive"]
 
 
@@ -143,8 +152,9 @@ def test_one_scenario_without_error_is_todays_vvo(feeder, data, tiny_nn, forecas
         assert abs(sol.objective - today.objective) <= 1e-9 * max(1.0, today.objective)
 
 
-def test_the_sample_average_objective_is_the_mean_deviation_at_its_schedule(feeder, data,
-                                                                            forecast33):  # fmt: skip
+def test_the_sample_average_objective_is_the_mean_deviation_at_its_schedule(
+    feeder, data, forecast33
+):
     p, q = _scenarios(forecast33, 2, 8)
     for model in (ng.linear_model(feeder), ng.fit_least_squares(data)):
         sol = ng.StochasticVVO(model, feeder).solve(p, q)
@@ -177,9 +187,13 @@ def _joint_brute_force(model, feeder, p, q):
             sign = np.where(pat[j] > 0, -1.0, 1.0)
             rows.append(np.hstack([sign[:, None] * a, np.zeros((k, s * n))]))
             rhs.append(-sign * z0[j])
-        res = linprog(np.r_[np.zeros(d), np.full(s * n, 1.0 / s)], A_ub=np.vstack(rows),
-                      b_ub=np.concatenate(rhs), bounds=[*zip(lo, hi), *[(0, None)] * (s * n)],
-                      method="highs")  # fmt: skip
+        res = linprog(
+            np.r_[np.zeros(d), np.full(s * n, 1.0 / s)],
+            A_ub=np.vstack(rows),
+            b_ub=np.concatenate(rhs),
+            bounds=[*zip(lo, hi), *[(0, None)] * (s * n)],
+            method="highs",
+        )
         if res.status == 0:
             best = min(best, res.fun)
     return best
@@ -212,12 +226,18 @@ def _chance_reference(model, feeder, p, q, allowed, v_min, v_max):
                 rows += [np.hstack([g, -pick]), np.hstack([-g, -pick])]
                 rhs += [1 - c[j], c[j] - 1]
                 if j not in free:
-                    rows += [np.hstack([g, np.zeros((n, s * n))]),
-                             np.hstack([-g, np.zeros((n, s * n))])]  # fmt: skip
+                    rows += [
+                        np.hstack([g, np.zeros((n, s * n))]),
+                        np.hstack([-g, np.zeros((n, s * n))]),
+                    ]
                     rhs += [v_max - c[j], c[j] - v_min]
-            res = linprog(np.r_[np.zeros(d), np.full(s * n, 1.0 / s)], A_ub=np.vstack(rows),
-                          b_ub=np.concatenate(rhs),
-                          bounds=[*zip(lo, hi), *[(0, None)] * (s * n)], method="highs")  # fmt: skip
+            res = linprog(
+                np.r_[np.zeros(d), np.full(s * n, 1.0 / s)],
+                A_ub=np.vstack(rows),
+                b_ub=np.concatenate(rhs),
+                bounds=[*zip(lo, hi), *[(0, None)] * (s * n)],
+                method="highs",
+            )
             if res.status == 0:
                 best = min(best, res.fun)
     return best
@@ -226,8 +246,9 @@ def _chance_reference(model, feeder, p, q, allowed, v_min, v_max):
 def test_a_binding_chance_constraint_equals_enumeration(feeder):
     model = ng.linear_model(feeder)
     d = ng.make_dataset(feeder, 6, seed=1, q_perturbation=None)
-    fc = ng.synthetic_forecast(feeder, 0.5 * np.asarray(d.p), 0.5 * np.asarray(d.q), sigma=0.5,
-                               seed=2)  # fmt: skip
+    fc = ng.synthetic_forecast(
+        feeder, 0.5 * np.asarray(d.p), 0.5 * np.asarray(d.q), sigma=0.5, seed=2
+    )
     p, q = _scenarios(fc, 0, 6, seed=4)
     band = dict(v_min=0.985, v_max=1.015)  # a band the wide errors make bind
     free = ng.StochasticVVO(model, feeder, **band).solve(p, q)
@@ -240,16 +261,16 @@ def test_a_binding_chance_constraint_equals_enumeration(feeder):
     again = ng.StochasticVVO(model, feeder, epsilon=0.2, **band).solve(p, q, sample_average=free)
     assert again.objective == pytest.approx(sol.objective, abs=1e-12)
     with pytest.raises(ValueError, match="`sample_average`"):
-        ng.StochasticVVO(model, feeder, epsilon=0.2, **band).solve(p[::-1], q[::-1],
-                                                                   sample_average=free)  # fmt: skip
+        ng.StochasticVVO(model, feeder, epsilon=0.2, **band).solve(
+            p[::-1], q[::-1], sample_average=free
+        )
     # at epsilon -> 1 the constraint lets every scenario but one go: here it is the free one
     loose = ng.StochasticVVO(model, feeder, epsilon=0.999, **band).solve(p, q)
     assert abs(loose.objective - free.objective) <= 1e-9
     assert np.allclose(loose.q_g, free.q_g)
 
 
-def test_an_infeasible_chance_constraint_is_relaxed_to_the_fewest_violations(feeder,
-                                                                             forecast33):  # fmt: skip
+def test_an_infeasible_chance_constraint_is_relaxed_to_the_fewest_violations(feeder, forecast33):
     model = ng.linear_model(feeder)
     p, q = _scenarios(forecast33, 0, 4, seed=4)
     sol = ng.StochasticVVO(model, feeder, epsilon=0.2, v_min=0.999, v_max=1.001).solve(p, q)
@@ -316,8 +337,9 @@ def test_cvar_is_the_tail_mean():
 
 def test_table4_on_the_paper_feeder(feeder, data, forecast33):
     models = {"LinDistFlow": ng.linear_model(feeder), "LS": ng.fit_least_squares(data)}
-    table, details = evaluate_uncertainty(feeder, models, forecast33, rows=[0, 1], n_scenarios=5,
-                                          epsilons=(0.2,), progress=False)  # fmt: skip
+    table, details = evaluate_uncertainty(
+        feeder, models, forecast33, rows=[0, 1], n_scenarios=5, epsilons=(0.2,), progress=False
+    )
     labels = [label for label, _ in table.rows]
     assert labels[-1] == "No correction" and "Exact AC, stochastic (sequential LPs)" in labels
     mean = table.column("mean |v-1| (%)")

@@ -23,8 +23,9 @@ def scenarios(feeder):
 
 
 def _rule(d=1, v_ref=1.0, delta=0.02, sigma=0.08, q_bar=0.5):
-    return ng.VoltVarRule(jnp.full(d, v_ref), jnp.full(d, delta), jnp.full(d, sigma),
-                          jnp.full(d, q_bar))  # fmt: skip
+    return ng.VoltVarRule(
+        jnp.full(d, v_ref), jnp.full(d, delta), jnp.full(d, sigma), jnp.full(d, q_bar)
+    )
 
 
 def test_rule_breakpoints_symmetry_saturation():
@@ -46,9 +47,11 @@ def test_projection_feasible_idempotent_and_closest(feeder):
     ks = jax.random.split(key, 4)
     d = feeder.n_der
     raw = ng.VoltVarRule(
-        1 + 0.2 * jax.random.normal(ks[0], (d,)), 0.05 * jax.random.normal(ks[1], (d,)),
-        0.1 + 0.1 * jax.random.normal(ks[2], (d,)), jax.random.uniform(ks[3], (d,), maxval=1.0),
-    )  # fmt: skip
+        1 + 0.2 * jax.random.normal(ks[0], (d,)),
+        0.05 * jax.random.normal(ks[1], (d,)),
+        0.1 + 0.1 * jax.random.normal(ks[2], (d,)),
+        jax.random.uniform(ks[3], (d,), maxval=1.0),
+    )
     proj = ng.project_rule(raw, feeder)
     assert not any(ng.check_rule(proj, feeder).values())
     again = ng.project_rule(proj, feeder)
@@ -66,8 +69,12 @@ def test_projection_feasible_idempotent_and_closest(feeder):
         assert 0 <= pd <= 0.03 and pd + 0.02 - 1e-12 <= ps <= 0.18
     # the joint (delta, sigma, q_bar) projection with the stability half-space, per DER
     c = np.asarray(0.9 / stability_row_sums(feeder))
-    grid = np.meshgrid(np.linspace(0, 0.03, 31), np.linspace(0.02, 0.18, 161),
-                       np.linspace(0, 0.6, 301), indexing="ij")  # fmt: skip
+    grid = np.meshgrid(
+        np.linspace(0, 0.03, 31),
+        np.linspace(0.02, 0.18, 161),
+        np.linspace(0, 0.6, 301),
+        indexing="ij",
+    )
     for i in (int(np.argmin(c)), int(np.argmax(c)), 5):
         ok = (grid[1] >= grid[0] + 0.02 - 1e-12) & (grid[2] <= c[i] * (grid[1] - grid[0]) + 1e-12)
         pts3 = np.stack([g[ok] for g in grid], 1)
@@ -99,8 +106,15 @@ def test_closed_loop_equals_direct_iteration(feeder, scenarios, model_kind):
     assert np.allclose(np.asarray(sol.q_g), np.asarray(rule(sol.v[der])))
 
 
-def _fd_check(loss, rule, fields=("v_ref", "delta", "sigma", "q_bar"), idx=(5, 25), h=1e-6,
-              rtol=1e-6, floor=1e-4):  # fmt: skip
+def _fd_check(
+    loss,
+    rule,
+    fields=("v_ref", "delta", "sigma", "q_bar"),
+    idx=(5, 25),
+    h=1e-6,
+    rtol=1e-6,
+    floor=1e-4,
+):
     """Gradient against central differences at DERs whose rule is active (not in its
     deadband: a DER there has zero gradient and would make the check vacuous)."""
     loss = jax.jit(loss)
@@ -140,8 +154,7 @@ def test_mlp_deq_gradient_matches_finite_differences(feeder, scenarios):
     nn = ng.fit_mlp(train, hidden=16, key=jax.random.PRNGKey(0), steps=300, progress=False)
     p, q = scenarios.p[:3], scenarios.q[:3]
     # The MLP is piecewise linear: a step of 1e-7 stays inside one linear region.
-    _fd_check(lambda r: ng.vvc_loss(nn, feeder, r, p, q), _off_default(feeder), h=1e-7,
-              rtol=1e-5)  # fmt: skip
+    _fd_check(lambda r: ng.vvc_loss(nn, feeder, r, p, q), _off_default(feeder), h=1e-7, rtol=1e-5)
 
 
 def test_unrolled_gradient_approaches_deq(feeder, scenarios):
@@ -149,8 +162,9 @@ def test_unrolled_gradient_approaches_deq(feeder, scenarios):
     rule = ng.ieee1547_default(feeder)
     p, q = scenarios.p[:4], scenarios.q[:4]
     g = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q))(rule)
-    gu = jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, gradient="unroll",
-                                        unroll_steps=300))(rule)  # fmt: skip
+    gu = jax.grad(
+        lambda r: ng.vvc_loss(model, feeder, r, p, q, gradient="unroll", unroll_steps=300)
+    )(rule)
     a = jnp.concatenate(jax.tree.leaves(g))
     b = jnp.concatenate(jax.tree.leaves(gu))
     assert float(a @ b / (jnp.linalg.norm(a) * jnp.linalg.norm(b))) > 0.9999
@@ -158,8 +172,9 @@ def test_unrolled_gradient_approaches_deq(feeder, scenarios):
 
 def test_short_training_lowers_the_loss(feeder, scenarios):
     model = ng.LinDistFlow(feeder)
-    rule, hist = ng.train_vvc(model, feeder, scenarios, epochs=5, batch_size=8,
-                              key=jax.random.PRNGKey(0), progress=False)  # fmt: skip
+    rule, hist = ng.train_vvc(
+        model, feeder, scenarios, epochs=5, batch_size=8, key=jax.random.PRNGKey(0), progress=False
+    )
     init = ng.ieee1547_default(feeder)
     before = float(ng.vvc_loss(model, feeder, init, scenarios.p, scenarios.q))
     after = float(ng.vvc_loss(model, feeder, rule, scenarios.p, scenarios.q))
@@ -175,12 +190,14 @@ def test_train_vvc_traces_its_step_once(feeder, scenarios):
     kw = dict(batch_size=8, progress=False)
     first, _ = ng.train_vvc(model, feeder, scenarios, epochs=1, key=jax.random.PRNGKey(0), **kw)
     with jax_compile_log() as messages:
-        again, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=3e-3,
-                                key=jax.random.PRNGKey(1), **kw)  # fmt: skip
+        again, _ = ng.train_vvc(
+            model, feeder, scenarios, epochs=2, learning_rate=3e-3, key=jax.random.PRNGKey(1), **kw
+        )
     assert not [m for m in messages if "step" in m], messages
     # the learning rate is an argument of the compiled step, not a stale constant
-    slow, _ = ng.train_vvc(model, feeder, scenarios, epochs=2, learning_rate=1e-9,
-                           key=jax.random.PRNGKey(1), **kw)  # fmt: skip
+    slow, _ = ng.train_vvc(
+        model, feeder, scenarios, epochs=2, learning_rate=1e-9, key=jax.random.PRNGKey(1), **kw
+    )
     init = jax.tree.leaves(ng.ieee1547_default(feeder))
 
     def moved(rule):
@@ -204,8 +221,10 @@ def test_default_rule_and_training_share_one_compiled_projection():
 def test_evaluate_vvc_reduce_keeps_the_table_and_only_what_it_returns(feeder, scenarios):
     """`reduce` bounds the memory of Table 3 (one row's voltages at a time): the table is
     the same to the bit, and each row keeps what `reduce` made of its voltages."""
-    rules = {"default": ng.ieee1547_default(feeder), "steep": ng.project_rule(
-        _rule(d=feeder.n_der, sigma=0.04), feeder)}  # fmt: skip
+    rules = {
+        "default": ng.ieee1547_default(feeder),
+        "steep": ng.project_rule(_rule(d=feeder.n_der, sigma=0.04), feeder),
+    }
     rows = (scenarios.p[:6], scenarios.q[:6])
     table, volts = ng.evaluate_vvc(feeder, rules, rows, limits=True)
     seen = []
@@ -220,11 +239,20 @@ def test_evaluate_vvc_reduce_keeps_the_table_and_only_what_it_returns(feeder, sc
     assert seen == [(6, feeder.n_bus)] * 3
     for label, v in volts.items():
         np.testing.assert_array_equal(kept[label], v.max(axis=1))
-    assert table.column("mean |v-1| (%)")["No correction"] > table.column("mean |v-1| (%)")[
-        "default"]  # fmt: skip
+    assert (
+        table.column("mean |v-1| (%)")["No correction"] > table.column("mean |v-1| (%)")["default"]
+    )
     # in windows of 4 (the last one padded), from a factored year: the same numbers
-    year = ng.Profiles(None, None, jnp.arange(6), 900, "2016-01-01T00:00:00", feeder.name, "",
-                       factors=ng.ProfileFactors(jnp.eye(6), *rows))  # fmt: skip
+    year = ng.Profiles(
+        None,
+        None,
+        jnp.arange(6),
+        900,
+        "2016-01-01T00:00:00",
+        feeder.name,
+        "",
+        factors=ng.ProfileFactors(jnp.eye(6), *rows),
+    )
     windowed, kept = ng.evaluate_vvc(feeder, rules, year, limits=True, window=4)
     for (label, a), (_, b) in zip(table.rows, windowed.rows, strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14, err_msg=label)
@@ -245,8 +273,9 @@ def test_bad_inputs(feeder, scenarios):
         ng.evaluate_vvc(feeder, {"wild": wild}, scenarios)
     nan_p = scenarios.p.at[0, 0].set(jnp.nan)
     with pytest.raises(ValueError, match="NaN"):
-        ng.train_vvc("ac", feeder, (nan_p, scenarios.q), epochs=1, key=jax.random.PRNGKey(0),
-                     progress=False)  # fmt: skip
+        ng.train_vvc(
+            "ac", feeder, (nan_p, scenarios.q), epochs=1, key=jax.random.PRNGKey(0), progress=False
+        )
     with pytest.raises(ValueError, match="NaN"):
         ng.evaluate_vvc(feeder, {}, (nan_p, scenarios.q))
     with pytest.raises(ValueError, match="`gradient`"):
@@ -282,8 +311,9 @@ def test_ac_closed_loop_agrees_with_pandapower_der_controller(feeder, scenarios)
     )
     for rule, k in ((base, 0), (other, 1)):
         v = ng.closed_loop("ac", feeder, rule, scenarios.p[k], scenarios.q[k]).v
-        ref = ng.pandapower_loop(net, feeder, rule, np.asarray(scenarios.p[k]),
-                                 np.asarray(scenarios.q[k])).v  # fmt: skip
+        ref = ng.pandapower_loop(
+            net, feeder, rule, np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
+        ).v
         assert np.max(np.abs(ref - np.asarray(v))) <= 1e-6
 
 
@@ -314,11 +344,12 @@ def test_closed_loop_without_equilibrium_is_flagged(feeder, scenarios):
     mixed = ng.closed_loop(model, feeder, rule, p, q.at[0].set(0.0), throw=False)
     assert np.asarray(mixed.converged).tolist() == [True, False]
     # the exact loop at a load far beyond voltage collapse is flagged too, never a number
-    over = ng.closed_loop("ac", feeder, rule, 8 * scenarios.p[:2], 8 * scenarios.q[:2],
-                          throw=False)  # fmt: skip
+    over = ng.closed_loop("ac", feeder, rule, 8 * scenarios.p[:2], 8 * scenarios.q[:2], throw=False)
     assert not bool(jnp.any(over.converged))
-    table_input = (jnp.concatenate([scenarios.p[:1], 8 * scenarios.p[:1]]),
-                   jnp.concatenate([scenarios.q[:1], 8 * scenarios.q[:1]]))  # fmt: skip
+    table_input = (
+        jnp.concatenate([scenarios.p[:1], 8 * scenarios.p[:1]]),
+        jnp.concatenate([scenarios.q[:1], 8 * scenarios.q[:1]]),
+    )
     with pytest.raises(ng.SolveError, match="scenario 1 did not converge"):
         ng.evaluate_vvc(feeder, {"default": rule}, table_input)
 
@@ -332,8 +363,9 @@ def test_projection_equals_a_qp_and_satisfies_the_variational_inequality(feeder)
     c = np.asarray(0.9 / stability_row_sums(feeder))
     q_hat = np.asarray(feeder.q_hat)
     for trial in range(4):
-        x = np.stack([rng.normal(0.015, 0.04, d), rng.normal(0.08, 0.1, d),
-                      rng.normal(0.3, 0.5, d)])  # fmt: skip
+        x = np.stack(
+            [rng.normal(0.015, 0.04, d), rng.normal(0.08, 0.1, d), rng.normal(0.3, 0.5, d)]
+        )
         v_ref = rng.normal(1.0, 0.06, d)
         rule = ng.VoltVarRule(jnp.asarray(v_ref), *(jnp.asarray(a) for a in x))
         pr = ng.project_rule(rule, feeder)
@@ -341,8 +373,15 @@ def test_projection_equals_a_qp_and_satisfies_the_variational_inequality(feeder)
         assert not any(ng.check_rule(pr, feeder, tol=1e-12).values())
         np.testing.assert_allclose(np.asarray(pr.v_ref), np.clip(v_ref, 0.95, 1.05))
         y = cp.Variable((3, d))
-        cons = [y[0] >= 0, y[0] <= 0.03, y[1] >= y[0] + 0.02, y[1] <= 0.18, y[2] >= 0,
-                y[2] <= q_hat, y[2] <= cp.multiply(c, y[1] - y[0])]  # fmt: skip
+        cons = [
+            y[0] >= 0,
+            y[0] <= 0.03,
+            y[1] >= y[0] + 0.02,
+            y[1] <= 0.18,
+            y[2] >= 0,
+            y[2] <= q_hat,
+            y[2] <= cp.multiply(c, y[1] - y[0]),
+        ]
         cp.Problem(cp.Minimize(cp.sum_squares(y - x)), cons).solve(
             solver="CLARABEL", tol_gap_abs=1e-14, tol_gap_rel=1e-14, tol_feas=1e-14
         )
@@ -364,8 +403,13 @@ def test_deq_gradient_memory_does_not_grow_with_the_solver_iterations(feeder, sc
 
     def temp_bytes(method, steps):
         solver = ng.Anderson(history=3, max_steps=steps, rtol=1e-10, atol=1e-12)
-        f = jax.jit(jax.grad(lambda r: ng.vvc_loss(model, feeder, r, p, q, gradient=method,
-                                                   unroll_steps=steps, solver=solver)))  # fmt: skip
+        f = jax.jit(
+            jax.grad(
+                lambda r: ng.vvc_loss(
+                    model, feeder, r, p, q, gradient=method, unroll_steps=steps, solver=solver
+                )
+            )
+        )
         return f.lower(rule).compile().memory_analysis().temp_size_in_bytes
 
     deq = [temp_bytes("deq", s) for s in (10, 1000)]
@@ -441,8 +485,9 @@ def test_closed_loop_in_float32_says_so_up_front():
         "    print('REFUSED', e)\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300, env=env)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env
+    )
     assert "REFUSED `solver.rtol`=1e-10 cannot be met in float32" in out.stdout, out.stderr[-2000:]
     assert "jax_enable_x64" in out.stdout
 
@@ -459,8 +504,9 @@ def test_scenarios_is_the_one_form(feeder, scenarios):
     scale = jnp.ones((3, 2))
     assert ng.Scenarios.of((p, q, scale)).load_scale is scale
     rules = {"default": ng.ieee1547_default(feeder)}
-    tables = [ng.evaluate_vvc(feeder, rules, form)[0].as_dict() for form in
-              ((p, q), ng.Scenarios(p, q))]  # fmt: skip
+    tables = [
+        ng.evaluate_vvc(feeder, rules, form)[0].as_dict() for form in ((p, q), ng.Scenarios(p, q))
+    ]
     assert tables[0] == tables[1]
     with pytest.raises(ValueError, match="`scenarios` must be"):
         ng.Scenarios.of((p, q, scale, scale))

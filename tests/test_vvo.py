@@ -28,8 +28,9 @@ def scenarios(feeder):
 
 @pytest.fixture(scope="module")
 def small_nn(data):
-    return ng.fit_mlp(data, hidden=6, key=jax.random.PRNGKey(3), steps=400, ls_units=2,
-                      progress=False)  # fmt: skip
+    return ng.fit_mlp(
+        data, hidden=6, key=jax.random.PRNGKey(3), steps=400, ls_units=2, progress=False
+    )
 
 
 def _brute_force(model, feeder, p, q):
@@ -51,10 +52,14 @@ def _brute_force(model, feeder, p, q):
         sign = np.where(s > 0, -1.0, 1.0)  # active: z >= 0 -> -A qg <= z0
         a_ub = np.vstack([a_ub, np.hstack([sign[:, None] * a, np.zeros((k, n))])])
         b_ub = np.concatenate([b_ub, -sign * z0])
-        res = linprog(np.r_[np.zeros(d), np.ones(n)], A_ub=a_ub, b_ub=b_ub,
-                      bounds=[*zip(lo, hi), *[(0, None)] * n], method="highs",
-                      options=dict(primal_feasibility_tolerance=1e-10,
-                                   dual_feasibility_tolerance=1e-10))  # fmt: skip
+        res = linprog(
+            np.r_[np.zeros(d), np.ones(n)],
+            A_ub=a_ub,
+            b_ub=b_ub,
+            bounds=[*zip(lo, hi), *[(0, None)] * n],
+            method="highs",
+            options=dict(primal_feasibility_tolerance=1e-10, dual_feasibility_tolerance=1e-10),
+        )
         if res.status == 0:
             best = min(best, res.fun)
     return best
@@ -161,8 +166,10 @@ def test_fast_path_equals_plain_milp_and_scip_on_random_networks(feeder, scenari
 
     for seed in range(3):
         nn = _random_mlp(jax.random.PRNGKey(seed), feeder, 10)
-        fast, plain = ng.vvo_problem(nn, feeder), ng.vvo_problem(nn, feeder, incumbent=False,
-                                                                  tighten_rounds=0)  # fmt: skip
+        fast, plain = (
+            ng.vvo_problem(nn, feeder),
+            ng.vvo_problem(nn, feeder, incumbent=False, tighten_rounds=0),
+        )
         for k in range(2):
             p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
             a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
@@ -178,8 +185,10 @@ def test_fast_path_equals_plain_milp_and_scip_on_a_trained_network(data, scenari
 
     feeder = ng.ieee33()  # 32 DERs: the setting where units are free over the q_g box
     nn = ng.fit_mlp(data, hidden=64, key=jax.random.PRNGKey(0), steps=300, progress=False)
-    fast, plain = ng.vvo_problem(nn, feeder), ng.vvo_problem(nn, feeder, incumbent=False,
-                                                              tighten_rounds=0)  # fmt: skip
+    fast, plain = (
+        ng.vvo_problem(nn, feeder),
+        ng.vvo_problem(nn, feeder, incumbent=False, tighten_rounds=0),
+    )
     for k in range(2):
         p, q = np.asarray(scenarios.p[k]), np.asarray(scenarios.q[k])
         a, b = fast.solve(p, q, mip_gap=1e-9), plain.solve(p, q, mip_gap=1e-9)
@@ -219,8 +228,10 @@ def test_lagrangian_bounds_are_valid_and_tight_at_the_optimal_duals(feeder, scen
             assert np.all(lb <= exact + 1e-9 * (1 + abs(exact)))
             # The best scaling beta >= 0 of the multipliers: never below beta = 1, and at
             # least the best of a fine grid of betas.
-            grid = [lp.lagrangian_bounds(costs, b * mult, scale=False)
-                    for b in np.linspace(0.0, 4.0, 401)]  # fmt: skip
+            grid = [
+                lp.lagrangian_bounds(costs, b * mult, scale=False)
+                for b in np.linspace(0.0, 4.0, 401)
+            ]
             assert np.all(lb >= plain - 1e-12)
             assert np.all(lb >= np.max(grid, axis=0) - 1e-9 * (1 + abs(lb)))
     sol = prob.solve(p, q)
@@ -254,9 +265,11 @@ def test_corrupted_bounds_or_incumbent_fall_back_to_the_plain_milp(feeder, scena
         inc.objective = 0.5 * inc.objective  # claims a better objective than it has
         return inc
 
-    for cls, name, patch in ((fp.BoundTightening, "tighten", bad_bounds),
-                             (fp.BoundTightening, "tighten", subtle_bounds),
-                             (fp.IncumbentSearch, "find", bad_incumbent)):  # fmt: skip
+    for cls, name, patch in (
+        (fp.BoundTightening, "tighten", bad_bounds),
+        (fp.BoundTightening, "tighten", subtle_bounds),
+        (fp.IncumbentSearch, "find", bad_incumbent),
+    ):
         monkeypatch.setattr(cls, name, patch)
         sol = ng.vvo_problem(nn, feeder).solve(p, q, mip_gap=1e-9)
         assert sol.fallback, patch.__name__
@@ -297,8 +310,9 @@ def test_solver_failures_give_vvo_errors(feeder, small_nn, scenarios, monkeypatc
 
 
 @pytest.mark.parametrize("whole_grid", [False, True])
-def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios, whole_grid,
-                                                      monkeypatch):  # fmt: skip
+def test_lp_models_verified_within_limits_and_optimal(
+    feeder, data, scenarios, whole_grid, monkeypatch
+):
     if whole_grid:  # the dense (least-squares) LP as its dual in HiGHS, forced on IEEE 33
         monkeypatch.setattr(internal.fast_path, "LARGE_ROWS", 0)
     der = np.asarray(feeder.der_buses)
@@ -316,12 +330,21 @@ def test_lp_models_verified_within_limits_and_optimal(feeder, data, scenarios, w
             assert np.all(sol.q_g >= np.asarray(feeder.q_min) - 1e-9)
             # an independent LP: v = c + G q_g from the model itself, solved by scipy
             c = np.asarray(model(jnp.asarray(p), jnp.asarray(q)))
-            g = np.stack([np.asarray(model(jnp.asarray(p), jnp.asarray(q).at[der[j]].add(-1.0)))
-                          - c for j in range(d)], axis=1)  # fmt: skip
+            g = np.stack(
+                [
+                    np.asarray(model(jnp.asarray(p), jnp.asarray(q).at[der[j]].add(-1.0))) - c
+                    for j in range(d)
+                ],
+                axis=1,
+            )
             a_ub = np.block([[g, -np.eye(n)], [-g, -np.eye(n)]])
-            res = linprog(np.r_[np.zeros(d), np.ones(n)], A_ub=a_ub, b_ub=np.r_[1 - c, c - 1],
-                          bounds=[*zip(np.asarray(feeder.q_min), np.asarray(feeder.q_max)),
-                                  *[(0, None)] * n], method="highs")  # fmt: skip
+            res = linprog(
+                np.r_[np.zeros(d), np.ones(n)],
+                A_ub=a_ub,
+                b_ub=np.r_[1 - c, c - 1],
+                bounds=[*zip(np.asarray(feeder.q_min), np.asarray(feeder.q_max)), *[(0, None)] * n],
+                method="highs",
+            )
             assert res.status == 0 and abs(res.fun - sol.objective) <= 1e-9
     if whole_grid:  # a dual that fails its certificate: cvxpy's LP answers, marked fallback
         monkeypatch.setattr(internal.milp.DenseDualLP, "solve", lambda self, c, t=None: None)
@@ -360,8 +383,9 @@ def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
     with pytest.raises(ng.VVOError, match="objective differing.*wrong 'optimal'"):
         ng.verify_vvo(model, feeder, p, q, off)
     # a solver stopped short of an optimum (a time limit) is named as such, with its status
-    stopped = ng.VVOSolution(**(fields | {"status": "user_limit"}), q_g=sol.q_g,
-                             objective=sol.objective + 1e-4)  # fmt: skip
+    stopped = ng.VVOSolution(
+        **(fields | {"status": "user_limit"}), q_g=sol.q_g, objective=sol.objective + 1e-4
+    )
     with pytest.warns(DeprecationWarning, match="VVOSolution"):  # positional: one more release
         old = ng.VVOSolution(sol.q_g, sol.v_model, sol.objective, "optimal", 0.0, 0, 0.0)
     assert old.objective == sol.objective and old.stage_times == {} and old.n_bound_lp == 0
@@ -375,9 +399,15 @@ def test_verification_catches_a_wrong_optimum(feeder, data, scenarios):
     v = c + 10 * (x @ qv / 10)
     prob = cp.Problem(cp.Minimize(cp.sum(t)), [t >= v - 1, t >= 1 - v, qv >= -0.1, qv <= 0.6])
     prob.solve(solver=cp.HIGHS)
-    answer = ng.VVOSolution(q_g=np.asarray(qv.value), v_model=np.asarray(v.value),
-                            objective=float(prob.value), status=prob.status, solve_time=0.0,
-                            n_binary=0, gap=0.0)  # fmt: skip
+    answer = ng.VVOSolution(
+        q_g=np.asarray(qv.value),
+        v_model=np.asarray(v.value),
+        objective=float(prob.value),
+        status=prob.status,
+        solve_time=0.0,
+        n_binary=0,
+        gap=0.0,
+    )
     if tuple(int(a) for a in cp.__version__.split(".")[:2]) >= (1, 9):
         with pytest.raises(ng.VVOError):
             ng.verify_vvo(model, feeder, p, q, answer)
@@ -421,7 +451,8 @@ def test_exact_ac_reference_beats_or_matches_surrogate_setpoints(feeder, data, s
 
 
 def test_exact_reference_that_does_not_reproduce_raises_or_is_kept_and_counted(
-        feeder, scenarios, monkeypatch):  # fmt: skip
+    feeder, scenarios, monkeypatch
+):
     p, q = np.asarray(scenarios.p[0]), np.asarray(scenarios.q[0])
     der = np.asarray(feeder.der_buses)
     short = ng.ExactVVO(feeder, max_steps=1)  # one step from two starts: they disagree
@@ -473,8 +504,9 @@ def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
 
     from neogrid_jax.internal import HighsLP
 
-    lp = HighsLP(np.array([[1.0, 1.0]]), np.array([1.0]), np.array([np.inf]),
-                 np.zeros(2), np.full(2, 10.0))  # fmt: skip
+    lp = HighsLP(
+        np.array([[1.0, 1.0]]), np.array([1.0]), np.array([np.inf]), np.zeros(2), np.full(2, 10.0)
+    )
 
     class Flaky:  # the first verdict after a run is "Unknown"
         def __init__(self, h):
@@ -503,8 +535,9 @@ def test_dense_lp_retries_a_warm_start_that_ends_without_a_verdict():
     np.testing.assert_allclose(x, [1.0, 0.0], atol=1e-12)
     assert abs(obj - 1.0) <= 1e-12
     # An infeasible LP is a verdict: no retry, no answer.
-    bad = HighsLP(np.array([[1.0, 1.0]]), np.array([30.0]), np.array([np.inf]),
-                  np.zeros(2), np.full(2, 10.0))  # fmt: skip
+    bad = HighsLP(
+        np.array([[1.0, 1.0]]), np.array([30.0]), np.array([np.inf]), np.zeros(2), np.full(2, 10.0)
+    )
     bad.highs = Flaky(bad.highs)
     bad.highs.flaky = False
     assert bad.solve(np.array([1.0, 2.0])) is None and bad.highs.runs == 1
@@ -524,9 +557,14 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
     for w, nn in nets.items():
         span = np.asarray(nn.x_max - nn.x_min)
         cols = n + der
-        low, up = _box_bounds(nn.weights[0], nn.biases[0],
-                              jnp.asarray((x - np.asarray(nn.x_min)) / span), cols,
-                              -hi / span[cols], -lo / span[cols])  # fmt: skip
+        low, up = _box_bounds(
+            nn.weights[0],
+            nn.biases[0],
+            jnp.asarray((x - np.asarray(nn.x_min)) / span),
+            cols,
+            -hi / span[cols],
+            -lo / span[cols],
+        )
         # The penalty's bounds (scaled inputs) are the VVO problem's interval bounds.
         net = internal.ReluNet(nn, feeder)
         for k in range(3):
@@ -545,17 +583,39 @@ def test_stability_penalty_bounds_match_vvo_and_remove_binaries(data, scenarios)
         assert not a.fallback
         assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, b.objective)
     with pytest.raises(ValueError, match="feeder"):
-        ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0,
-                   progress=False)  # fmt: skip
+        ng.fit_mlp(
+            data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0, progress=False
+        )
     with pytest.raises(ValueError, match="one hidden layer"):
-        ng.fit_mlp(data, hidden=(4, 4), key=jax.random.PRNGKey(0), steps=1, stability=1.0,
-                   feeder=feeder, progress=False)  # fmt: skip
+        ng.fit_mlp(
+            data,
+            hidden=(4, 4),
+            key=jax.random.PRNGKey(0),
+            steps=1,
+            stability=1.0,
+            feeder=feeder,
+            progress=False,
+        )
     with pytest.raises(ValueError, match="non-negative"):
-        ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=-1.0,
-                   feeder=feeder, progress=False)  # fmt: skip
+        ng.fit_mlp(
+            data,
+            hidden=4,
+            key=jax.random.PRNGKey(0),
+            steps=1,
+            stability=-1.0,
+            feeder=feeder,
+            progress=False,
+        )
     with pytest.raises(ValueError, match="fingerprint"):  # data is the 8-DER feeder's
-        ng.fit_mlp(data, hidden=4, key=jax.random.PRNGKey(0), steps=1, stability=1.0,
-                   feeder=feeder, progress=False)  # fmt: skip
+        ng.fit_mlp(
+            data,
+            hidden=4,
+            key=jax.random.PRNGKey(0),
+            steps=1,
+            stability=1.0,
+            feeder=feeder,
+            progress=False,
+        )
 
 
 def test_each_fast_path_check_alone_forces_the_fallback(feeder, scenarios, monkeypatch):

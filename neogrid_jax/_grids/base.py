@@ -28,8 +28,9 @@ def feeder_fields(feeder) -> tuple[str, dict]:
     """`(kind, fields)`: a feeder's class name and its fields, arrays as numpy (to hand
     to another process; [`feeder_from_fields`][] rebuilds it)."""
     fields = {f.name: getattr(feeder, f.name) for f in dataclasses.fields(feeder)}
-    return type(feeder).__name__, {k: np.asarray(v) if isinstance(v, jax.Array) else v
-                                   for k, v in fields.items()}  # fmt: skip
+    return type(feeder).__name__, {
+        k: np.asarray(v) if isinstance(v, jax.Array) else v for k, v in fields.items()
+    }
 
 
 def feeder_from_fields(kind: str, fields: dict):

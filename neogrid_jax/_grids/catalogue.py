@@ -23,24 +23,13 @@ import numpy as np
 from .._errors import renamed
 from .._profiles import Profiles
 from .base import AbstractFeeder
+from .der_limits import idle_sgens, sgen_feeder
 from .multiphase import MultiphaseFeeder
-from .opendss import (
-    CIRCUIT_YEARS,
-    CIRCUITS,
-    circuit_has_year,
-    circuit_path,
-    from_opendss,
-    profiles_from_opendss,
-)
-from .pandapower import (
-    cigre_lv,
-    cigre_mv,
-    idle_sgens,
-    ieee33,
-    profiles_from_pandapower,
-    read_pandapower,
-    sgen_feeder,
-)
+from .opendss import CIRCUITS, circuit_path, from_opendss
+from .opendss_year import CIRCUIT_YEARS, circuit_has_year, profiles_from_opendss
+from .packaged import cigre_lv, cigre_mv, ieee33
+from .pandapower import read_pandapower
+from .pandapower_profiles import profiles_from_pandapower
 from .simbench import simbench, simbench_idle_sgens
 
 SIMBENCH_PREFIX = "simbench:"
@@ -78,8 +67,14 @@ class Grid:
 class _Named:
     """A named radial feeder: its builder and the job's facts about it."""
 
-    def __init__(self, build: Callable[[], AbstractFeeder], description: str, paper: bool,
-                 scaled_perturbation: bool, bus_offset: int):  # fmt: skip
+    def __init__(
+        self,
+        build: Callable[[], AbstractFeeder],
+        description: str,
+        paper: bool,
+        scaled_perturbation: bool,
+        bus_offset: int,
+    ):
         self.build, self.description = build, description
         self.paper, self.scaled_perturbation, self.bus_offset = (
             paper,
@@ -88,31 +83,59 @@ class _Named:
         )
 
     def grid(self, name: str) -> Grid:
-        return Grid(name, self.build(), self.description, self.paper, self.scaled_perturbation,
-                    self.bus_offset)  # fmt: skip
+        return Grid(
+            name,
+            self.build(),
+            self.description,
+            self.paper,
+            self.scaled_perturbation,
+            self.bus_offset,
+        )
 
 
 FEEDERS: dict[str, _Named] = {
-    "ieee33": _Named(ieee33, "IEEE 33-bus (case33bw), a DER at each of the 32 load buses",
-                     True, False, 1),
-    "ieee33-paper8": _Named(lambda: ieee33(der_buses="paper8"),
-                            "IEEE 33-bus with 8 DERs at paper buses 5, 9, 13, 17, 19, 23, 26, 33",
-                            True, False, 1),
-    "cigre-mv": _Named(cigre_mv, "CIGRE MV (14 buses, 20 kV), 11 DERs at the customer load "
-                       "buses, var limits scaled to load", False, True, 0),
-    "cigre-lv": _Named(cigre_lv, "CIGRE LV (40 buses, 0.4 kV, three transformers), 13 DERs at "
-                       "the customer buses, var limits scaled to load", False, True, 0),
-}  # fmt: skip
+    "ieee33": _Named(
+        ieee33, "IEEE 33-bus (case33bw), a DER at each of the 32 load buses", True, False, 1
+    ),
+    "ieee33-paper8": _Named(
+        lambda: ieee33(der_buses="paper8"),
+        "IEEE 33-bus with 8 DERs at paper buses 5, 9, 13, 17, 19, 23, 26, 33",
+        True,
+        False,
+        1,
+    ),
+    "cigre-mv": _Named(
+        cigre_mv,
+        "CIGRE MV (14 buses, 20 kV), 11 DERs at the customer load buses, var limits scaled to load",
+        False,
+        True,
+        0,
+    ),
+    "cigre-lv": _Named(
+        cigre_lv,
+        "CIGRE LV (40 buses, 0.4 kV, three transformers), 13 DERs at "
+        "the customer buses, var limits scaled to load",
+        False,
+        True,
+        0,
+    ),
+}
 
 
 def multiphase_description(feeder: MultiphaseFeeder) -> str:
     """One line on a multiphase feeder, its ports and its DER sites."""
     n_ll = int(np.sum(np.asarray(feeder.port_b) >= 0))
-    ports = f"{feeder.n_node} nodes" + (f", {n_ll} of its {feeder.n_port} ports line to line"
-                                        if n_ll else "")  # fmt: skip
+    ports = f"{feeder.n_node} nodes" + (
+        f", {n_ll} of its {feeder.n_port} ports line to line" if n_ll else ""
+    )
     b = np.asarray(feeder.der_b)
-    sites = ("node to ground" if np.all(b < 0) else "line to line" if np.all(b >= 0)
-             else "node to ground or line to line")  # fmt: skip
+    sites = (
+        "node to ground"
+        if np.all(b < 0)
+        else "line to line"
+        if np.all(b >= 0)
+        else "node to ground or line to line"
+    )
     return (
         f"OpenDSS circuit {feeder.name} ({ports}), {feeder.n_der} single-phase DERs "
         f"({sites}) where the loads connect, q_hat = 0.44 x their kVA, with PV"
@@ -121,12 +144,19 @@ def multiphase_description(feeder: MultiphaseFeeder) -> str:
 
 def known_names() -> str:
     """Every name and prefix, for messages and `--help`."""
-    return (f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE, "
-            f"{PANDAPOWER_PREFIX}PATH or {OPENDSS_PREFIX}PATH")  # fmt: skip
+    return (
+        f"{', '.join(FEEDERS)}, {', '.join(MULTIPHASE_NAMES)}, {SIMBENCH_PREFIX}CODE, "
+        f"{PANDAPOWER_PREFIX}PATH or {OPENDSS_PREFIX}PATH"
+    )
 
 
-def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
-                 source: str | None = None, scenarios: str | None = None) -> Grid:  # fmt: skip
+def grid_by_name(
+    name: str,
+    *,
+    profiles: str | os.PathLike | None = None,
+    source: str | None = None,
+    scenarios: str | None = None,
+) -> Grid:
     """The [`Grid`][] of a name or prefix (see the module's table).
 
     **Arguments:**
@@ -150,8 +180,10 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
     if not isinstance(name, str):
         raise ValueError(f"`name` must be a feeder name, got {name!r}.")
     if profiles is not None and not name.startswith(PANDAPOWER_PREFIX):
-        raise ValueError(f"`profiles` goes with a {PANDAPOWER_PREFIX}PATH network, not {name!r} "
-                         f"({SIMBENCH_PREFIX}CODE brings its own year).")  # fmt: skip
+        raise ValueError(
+            f"`profiles` goes with a {PANDAPOWER_PREFIX}PATH network, not {name!r} "
+            f"({SIMBENCH_PREFIX}CODE brings its own year)."
+        )
     source = renamed(source, scenarios, "grid_by_name(scenarios=...)", "grid_by_name(source=...)")
     if source not in (None, "year", "random"):
         raise ValueError(f"`source` must be 'year' or 'random', got {source!r}.")
@@ -162,9 +194,11 @@ def grid_by_name(name: str, *, profiles: str | os.PathLike | None = None,
     if name.startswith(SIMBENCH_PREFIX):
         code = name[len(SIMBENCH_PREFIX) :]
         feeder, profiles = simbench(code)
-        desc = (f"SimBench {code} ({feeder.n_bus} buses), a DER at each of the {feeder.n_der} "
-                "buses with generators, q_hat = 0.44 x their sn_mva"
-                + _idle_note(simbench_idle_sgens(code)))  # fmt: skip
+        desc = (
+            f"SimBench {code} ({feeder.n_bus} buses), a DER at each of the {feeder.n_der} "
+            "buses with generators, q_hat = 0.44 x their sn_mva"
+            + _idle_note(simbench_idle_sgens(code))
+        )
         return Grid(name, feeder, desc, profiles=profiles, recipe="year")
     if name in MULTIPHASE_NAMES or name.startswith(OPENDSS_PREFIX):
         return _opendss_grid(name, source)
@@ -198,12 +232,21 @@ def _opendss_grid(name: str, source: str | None) -> Grid:
     year = profiles_from_opendss(feeder, path)
     scale = np.asarray(year.load_scale)
     shared = bool(np.all(scale == scale[:, :1]))
-    desc += (f"; the circuit's own year ({len(year)} {year.step_name}): "
-             + ("every load follows one load shape (each customer's own shape would need one "
-                "per load in the circuit)" if shared else "each load follows its own shape")
-             + ("; PV at the DER sites from the circuit's own PVSystems (their irradiance "
-                "shapes, temperatures and limits)" if feeder.der_elements else
-                "; PV at the DER sites on the circuit's `pvshape`, if it has one"))  # fmt: skip
+    desc += (
+        f"; the circuit's own year ({len(year)} {year.step_name}): "
+        + (
+            "every load follows one load shape (each customer's own shape would need one "
+            "per load in the circuit)"
+            if shared
+            else "each load follows its own shape"
+        )
+        + (
+            "; PV at the DER sites from the circuit's own PVSystems (their irradiance "
+            "shapes, temperatures and limits)"
+            if feeder.der_elements
+            else "; PV at the DER sites on the circuit's `pvshape`, if it has one"
+        )
+    )
     return Grid(name, feeder, desc, profiles=year, recipe="year", circuit=str(path))
 
 
@@ -211,14 +254,21 @@ def _pandapower_grid(name: str, profiles) -> Grid:
     path = name[len(PANDAPOWER_PREFIX) :]
     net = read_pandapower(path)
     feeder = sgen_feeder(net, name=name)
-    desc = (f"pandapower network {os.path.basename(path)} ({feeder.n_bus} buses), a DER at each "
-            f"of the {feeder.n_der} buses with generators, q_hat = 0.44 x their sn_mva"
-            + _idle_note(idle_sgens(net)))  # fmt: skip
+    desc = (
+        f"pandapower network {os.path.basename(path)} ({feeder.n_bus} buses), a DER at each "
+        f"of the {feeder.n_der} buses with generators, q_hat = 0.44 x their sn_mva"
+        + _idle_note(idle_sgens(net))
+    )
     if profiles is None:
         return Grid(name, feeder, desc, scaled_perturbation=True)
     year = profiles_from_pandapower(net, profiles, feeder=feeder)
-    return Grid(name, feeder, desc + f", with its {len(year)}-step profile table",
-                profiles=year, recipe="year")  # fmt: skip
+    return Grid(
+        name,
+        feeder,
+        desc + f", with its {len(year)}-step profile table",
+        profiles=year,
+        recipe="year",
+    )
 
 
 def feeder_by_name(name: str) -> AbstractFeeder:

@@ -103,8 +103,9 @@ class MultiphaseFeeder(AbstractFeeder):
     source_nodes: Int[Array, " s"]
     y_source: Complex[Array, "s s"]
     bus_tree: tuple | None = eqx.field(static=True, default=None)
-    der_elements: tuple[str, ...] = eqx.field(static=True, default=(),
-                                              metadata={"digest": "omit-default"})  # fmt: skip
+    der_elements: tuple[str, ...] = eqx.field(
+        static=True, default=(), metadata={"digest": "omit-default"}
+    )
     der_devices: tuple[tuple[tuple[str, str, float], ...], ...] = eqx.field(
         static=True, default=(), metadata={"digest": "omit"}
     )
@@ -129,17 +130,21 @@ class MultiphaseFeeder(AbstractFeeder):
         s = np.asarray(self.load_s)
         n_ll = int(np.sum(np.asarray(self.port_b) >= 0))
         ports = f", {n_ll} of {self.n_port} ports line to line" if n_ll else ""
-        return (f"Multiphase feeder {self.name!r}: {self.n_node} nodes{ports}, {self.n_load} loads "
-                f"({s.size} branches, {s.real.sum() / 1e6:.3g} MW / {s.imag.sum() / 1e6:.3g} "
-                f"MVAr), {self.n_der} DERs, {len(self.taps)} frozen regulator taps")  # fmt: skip
+        return (
+            f"Multiphase feeder {self.name!r}: {self.n_node} nodes{ports}, {self.n_load} loads "
+            f"({s.size} branches, {s.real.sum() / 1e6:.3g} MW / {s.imag.sum() / 1e6:.3g} "
+            f"MVAr), {self.n_der} DERs, {len(self.taps)} frozen regulator taps"
+        )
 
     @property
     def port_phases(self) -> tuple[str, ...]:
         """Each port's phases: `"a"`, `"b"`, `"c"` to ground, `"ab"`, `"bc"`, `"ca"` between
         two phases (for per-phase plots)."""
         letters = {"1": "a", "2": "b", "3": "c"}
-        return tuple("".join(letters.get(x, x) for x in name.split("#")[0].split(".")[1:])
-                     for name in self.port_names)  # fmt: skip
+        return tuple(
+            "".join(letters.get(x, x) for x in name.split("#")[0].split(".")[1:])
+            for name in self.port_names
+        )
 
     @property
     def port_distance(self) -> np.ndarray:
@@ -174,8 +179,9 @@ class MultiphaseFeeder(AbstractFeeder):
         pos = {n: i for i, n in enumerate(self.node_names)}
         missing = [n for n in names if str(n).lower() not in pos]
         if missing:
-            raise ValueError(f"Unknown nodes {missing[:5]}; nodes are named like "
-                             f"{self.node_names[:3]}.")  # fmt: skip
+            raise ValueError(
+                f"Unknown nodes {missing[:5]}; nodes are named like {self.node_names[:3]}."
+            )
         return np.array([pos[str(n).lower()] for n in names], dtype=np.int64)
 
 
@@ -189,9 +195,13 @@ def branch_sites(load_a, load_b, site_a, site_b) -> np.ndarray:
         pair.setdefault((a, b), k)
         if b >= 0:
             pair.setdefault((b, a), k)
-    return np.array([pair.get((a, b), pair.get((a, -1), -1))
-                     for a, b in zip(np.asarray(load_a).tolist(), np.asarray(load_b).tolist())],
-                    dtype=np.int64)  # fmt: skip
+    return np.array(
+        [
+            pair.get((a, b), pair.get((a, -1), -1))
+            for a, b in zip(np.asarray(load_a).tolist(), np.asarray(load_b).tolist())
+        ],
+        dtype=np.int64,
+    )
 
 
 def load_change(
@@ -258,8 +268,10 @@ def _ports(order, delta: bool, der_a, der_b):
 
 def site_names(order, a, b) -> tuple[str, ...]:
     """`"bus.p"` to ground, `"bus.p.q"` between two phases of a bus."""
-    return tuple(order[i] + (f".{order[j].split('.')[-1]}" if j >= 0 else "")
-                 for i, j in zip(np.asarray(a).tolist(), np.asarray(b).tolist()))  # fmt: skip
+    return tuple(
+        order[i] + (f".{order[j].split('.')[-1]}" if j >= 0 else "")
+        for i, j in zip(np.asarray(a).tolist(), np.asarray(b).tolist())
+    )
 
 
 def _bus_key(node: str) -> str:
@@ -373,7 +385,8 @@ def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
         big[np.ix_(np.arange(ns), sl)] = y[np.ix_(src, rest)]
         big[np.ix_(sl, np.arange(ns))] = y[np.ix_(rest, src)]
     names = [feeder.node_names[i] for i in src] + [
-        f"{feeder.node_names[i]}#{k}" for k in range(copies) for i in rest]  # fmt: skip
+        f"{feeder.node_names[i]}#{k}" for k in range(copies) for i in rest
+    ]
     at = lambda k, idx: np.where(np.asarray(idx) >= 0, new[k, np.maximum(np.asarray(idx), 0)], -1)  # noqa: E731
     cat = lambda f: np.concatenate([np.asarray(f)] * copies)  # noqa: E731
     v0 = np.zeros(big.shape[0], complex)
@@ -396,20 +409,27 @@ def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
     for k in range(copies):
         port_of[k, copied] = shared.size + k * copied.size + np.arange(copied.size)
     order = [(0, i) for i in shared] + [(k, i) for k in range(copies) for i in copied]
-    port_names = [feeder.port_names[i] + (f"#{k}" if on_source[i] == 0 else "")
-                  for k, i in order]  # fmt: skip
+    port_names = [feeder.port_names[i] + (f"#{k}" if on_source[i] == 0 else "") for k, i in order]
     return MultiphaseFeeder(
-        name=f"{feeder.name} x{copies}", node_names=tuple(names), v_base=jnp.asarray(base),
-        distance=jnp.asarray(dist), y=jnp.asarray(big), i_source=jnp.asarray(i_src),
+        name=f"{feeder.name} x{copies}",
+        node_names=tuple(names),
+        v_base=jnp.asarray(base),
+        distance=jnp.asarray(dist),
+        y=jnp.asarray(big),
+        i_source=jnp.asarray(i_src),
         v_noload=jnp.asarray(v0),
         load_a=jnp.asarray(np.concatenate([at(k, feeder.load_a) for k in range(copies)])),
         load_b=jnp.asarray(np.concatenate([at(k, feeder.load_b) for k in range(copies)])),
-        load_s=jnp.asarray(cat(feeder.load_s)), load_vbase=jnp.asarray(cat(feeder.load_vbase)),
-        load_model=tuple(feeder.load_model) * copies, load_vmin=jnp.asarray(cat(feeder.load_vmin)),
-        load_vmax=jnp.asarray(cat(feeder.load_vmax)), load_vlow=jnp.asarray(cat(feeder.load_vlow)),
+        load_s=jnp.asarray(cat(feeder.load_s)),
+        load_vbase=jnp.asarray(cat(feeder.load_vbase)),
+        load_model=tuple(feeder.load_model) * copies,
+        load_vmin=jnp.asarray(cat(feeder.load_vmin)),
+        load_vmax=jnp.asarray(cat(feeder.load_vmax)),
+        load_vlow=jnp.asarray(cat(feeder.load_vlow)),
         load_cvr=jnp.asarray(np.concatenate([np.asarray(feeder.load_cvr)] * copies)),
-        load_element=jnp.asarray(np.concatenate(
-            [np.asarray(feeder.load_element) + k * L for k in range(copies)])),
+        load_element=jnp.asarray(
+            np.concatenate([np.asarray(feeder.load_element) + k * L for k in range(copies)])
+        ),
         load_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.load_names),
         port_a=jnp.asarray([at(k, pa[[i]])[0] for k, i in order]),
         port_b=jnp.asarray([at(k, pb[[i]])[0] for k, i in order]),
@@ -417,11 +437,15 @@ def replicate(feeder: MultiphaseFeeder, copies: int) -> MultiphaseFeeder:
         port_names=tuple(port_names),
         der_nodes=jnp.asarray(np.concatenate([at(k, feeder.der_nodes) for k in range(copies)])),
         der_b=jnp.asarray(np.concatenate([at(k, feeder.der_b) for k in range(copies)])),
-        der_port=jnp.asarray(np.concatenate([port_of[k, np.asarray(feeder.der_port)]
-                                             for k in range(copies)])),
-        q_hat=jnp.asarray(cat(feeder.q_hat)), q_min=jnp.asarray(cat(feeder.q_min)),
+        der_port=jnp.asarray(
+            np.concatenate([port_of[k, np.asarray(feeder.der_port)] for k in range(copies)])
+        ),
+        q_hat=jnp.asarray(cat(feeder.q_hat)),
+        q_min=jnp.asarray(cat(feeder.q_min)),
         q_max=jnp.asarray(cat(feeder.q_max)),
         der_names=tuple(f"{n}#{k}" for k in range(copies) for n in feeder.der_names),
-        taps=feeder.taps, source_nodes=jnp.arange(ns),
-        y_source=copies * feeder.y_source, bus_tree=bus_tree(names, big, np.arange(ns)),
-    )  # fmt: skip
+        taps=feeder.taps,
+        source_nodes=jnp.arange(ns),
+        y_source=copies * feeder.y_source,
+        bus_tree=bus_tree(names, big, np.arange(ns)),
+    )

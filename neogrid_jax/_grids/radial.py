@@ -78,8 +78,7 @@ class Feeder(AbstractFeeder):
     order: tuple[int, ...] = eqx.field(static=True)
     levels: tuple[int, ...] = eqx.field(static=True)
     parent_static: tuple[int, ...] = eqx.field(static=True)
-    bus_kv: tuple[float, ...] = eqx.field(static=True, default=(),
-                                          metadata={"digest": "omit"})  # fmt: skip
+    bus_kv: tuple[float, ...] = eqx.field(static=True, default=(), metadata={"digest": "omit"})
     der_devices: tuple[tuple[tuple[str, str, float], ...], ...] = eqx.field(
         static=True, default=(), metadata={"digest": "omit"}
     )
@@ -120,8 +119,20 @@ class Feeder(AbstractFeeder):
         and base), kept for one release so that datasets, models and profiles saved by
         0.1.0 still load (see CHANGELOG.md)."""
         h = hashlib.sha256(self.name.encode())
-        for a in (self.parent, self.r, self.x, self.y_diag, self.y_up, self.y_down, self.p_nom,
-                  self.q_nom, self.der_buses, self.q_min, self.q_max, self.q_hat):  # fmt: skip
+        for a in (
+            self.parent,
+            self.r,
+            self.x,
+            self.y_diag,
+            self.y_up,
+            self.y_down,
+            self.p_nom,
+            self.q_nom,
+            self.der_buses,
+            self.q_min,
+            self.q_max,
+            self.q_hat,
+        ):
             h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
         h.update(repr((self.base_mva, self.v0, self.v0_angle)).encode())
         return (h.hexdigest()[:16],)
@@ -233,11 +244,13 @@ def _make_feeder(
         raise ValueError(
             f"`bus_kv` must hold one nominal voltage per bus ({n}), got {len(bus_kv)}."
         )
-    der_devices = tuple(tuple((str(d), str(nm), float(kva)) for d, nm, kva in site)
-                        for site in der_devices)  # fmt: skip
+    der_devices = tuple(
+        tuple((str(d), str(nm), float(kva)) for d, nm, kva in site) for site in der_devices
+    )
     if der_devices and len(der_devices) != der.size:
-        raise ValueError(f"`der_devices` must list the devices of each DER ({der.size}), got "
-                         f"{len(der_devices)}.")  # fmt: skip
+        raise ValueError(
+            f"`der_devices` must list the devices of each DER ({der.size}), got {len(der_devices)}."
+        )
     order, ptr = levels(parent.tolist())
     return Feeder(
         name=str(name),

@@ -14,15 +14,15 @@ import pandas as pd
 from .._checks import check_positive
 from .._errors import renamed
 from .._profiles import STEP_SECONDS, ProfileFactors, Profiles
-from .pandapower import (
+from .der_limits import idle_sgens, sgen_feeder_and_map
+from .pandapower_profiles import (
     COLUMNS,
     ELEMENTS,
-    _aggregate,
-    _check_elements,
-    _check_statics,
-    _element_frames,
-    _sgen_feeder,
-    idle_sgens,
+    aggregate_profiles,
+    check_profiled_elements,
+    check_statics,
+    element_frames,
+    element_weights,
 )
 from .radial import Feeder
 
@@ -30,8 +30,12 @@ from .radial import Feeder
 # factored (a SimBench MV grid's year is 54 MB dense; an MVLV grid's 3 GB).
 DENSE_MAX_BYTES = 256 * 2**20
 # The relative profiles of each element kind's columns (simbench's get_absolute_values).
-PROFILE_TABLES = {("load", "p_mw"): ("load", "_pload"), ("load", "q_mvar"): ("load", "_qload"),
-                  ("sgen", "p_mw"): ("renewables", ""), ("storage", "p_mw"): ("storage", "")}  # fmt: skip
+PROFILE_TABLES = {
+    ("load", "p_mw"): ("load", "_pload"),
+    ("load", "q_mvar"): ("load", "_qload"),
+    ("sgen", "p_mw"): ("renewables", ""),
+    ("storage", "p_mw"): ("storage", ""),
+}
 
 SIMBENCH_INSTALL = 'pip install "neogrid-jax[simbench]"'
 
@@ -81,8 +85,11 @@ def _relative(net, kind: str, col: str):
     if (kind, col) not in PROFILE_TABLES:
         return None, ""
     table, suffix = PROFILE_TABLES[(kind, col)]
-    frames = [net.profiles[t] for t in ((table,) if table != "renewables"
-                                        else ("powerplants", "renewables")) if t in net.profiles]  # fmt: skip
+    frames = [
+        net.profiles[t]
+        for t in ((table,) if table != "renewables" else ("powerplants", "renewables"))
+        if t in net.profiles
+    ]
     if not frames:
         return None, suffix
     return pd.concat([f.drop(columns="time", errors="ignore") for f in frames], axis=1), suffix
@@ -95,20 +102,15 @@ def factored_year(net, feeder: Feeder, bus_map: dict) -> ProfileFactors:
     column per relative profile in use and one constant column (elements without a
     profile, and columns without profiles, keep their static value)."""
     if len(net.gen) and bool(net.gen.in_service.any()):
-        raise ValueError("Profiles for 'gen' elements are not supported (only "
-                         f"{', '.join(ELEMENTS)}); remove them from the network.")  # fmt: skip
+        raise ValueError(
+            "Profiles for 'gen' elements are not supported (only "
+            f"{', '.join(ELEMENTS)}); remove them from the network."
+        )
     in_service_bus = set(net.bus.index[net.bus.in_service].tolist())
     columns: dict[tuple[str, str], int] = {("const", ""): 0}
     series = [None]
     entries = {c: [] for c in COLUMNS}  # (basis column, bus, weight x value)
-    for kind, sign in ELEMENTS.items():
-        tab = net[kind]
-        if len(tab) == 0:
-            continue
-        target = np.array([bus_map.get(int(b), -1) for b in tab.bus])
-        active = tab.in_service.to_numpy(bool) & tab.bus.isin(in_service_bus).to_numpy()
-        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)
-        keep = (target >= 0) & (weight != 0)
+    for kind, tab, target, weight, keep in element_weights(net, bus_map, in_service_bus):
         profiled = {}
         for col in COLUMNS:
             rel, suffix = _relative(net, kind, col)
@@ -118,8 +120,9 @@ def factored_year(net, feeder: Feeder, bus_map: dict) -> ProfileFactors:
                 wanted = (names[has] + suffix).tolist()
                 missing = sorted(set(wanted) - set(rel.columns))
                 if missing:
-                    raise ValueError(f"`net.{kind}` profiles {missing[:5]} are missing in "
-                                     "`net.profiles`.")  # fmt: skip
+                    raise ValueError(
+                        f"`net.{kind}` profiles {missing[:5]} are missing in `net.profiles`."
+                    )
             profiled[col] = pd.DataFrame(columns=tab.index[has])
             value = tab[col].to_numpy(float)
             for e in np.nonzero(keep)[0]:
@@ -130,8 +133,9 @@ def factored_year(net, feeder: Feeder, bus_map: dict) -> ProfileFactors:
                         columns[key] = len(series)
                         series.append(rel[key[1]].to_numpy(float))
                 entries[col].append((columns[key], target[e], weight[e] * value[e]))
-        _check_elements(net, {(kind, c): f for c, f in profiled.items()}, kind, tab, target,
-                        in_service_bus)  # fmt: skip
+        check_profiled_elements(
+            net, {(kind, c): f for c, f in profiled.items()}, kind, tab, target, in_service_bus
+        )
     n_t = max((len(f) for f in net.profiles.values()), default=1)  # every table: the year
     basis = np.stack([np.ones(n_t)] + series[1:], axis=1)
     weights = {}
@@ -141,8 +145,9 @@ def factored_year(net, feeder: Feeder, bus_map: dict) -> ProfileFactors:
             k, b, x = (np.array(a) for a in zip(*entries[col]))
             np.add.at(w, (k.astype(np.int64), b.astype(np.int64)), x)
         weights[col] = w
-    return ProfileFactors(jnp.asarray(basis), jnp.asarray(weights["p_mw"]),
-                          jnp.asarray(weights["q_mvar"]))  # fmt: skip
+    return ProfileFactors(
+        jnp.asarray(basis), jnp.asarray(weights["p_mw"]), jnp.asarray(weights["q_mvar"])
+    )
 
 
 def _start(net) -> str:
@@ -155,9 +160,15 @@ def _start(net) -> str:
     return start
 
 
-def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None,
-             factored: bool | None = None, der_buses: Sequence[int] | None = None,
-             q_hat: float | Sequence[float] | None = None) -> tuple[Feeder, Profiles]:  # fmt: skip
+def simbench(
+    code: str,
+    *,
+    var_ratio: float = 0.44,
+    q_ratio: float | None = None,
+    factored: bool | None = None,
+    der_buses: Sequence[int] | None = None,
+    q_hat: float | Sequence[float] | None = None,
+) -> tuple[Feeder, Profiles]:
     """A SimBench grid and its year of load, PV, wind and storage profiles.
 
     The grid must be radial once its open switches are out. DERs: one inverter at every
@@ -193,18 +204,20 @@ def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None
     `ImportError` without the `simbench` package; `ValueError` for an unknown code, a
     meshed grid, a grid without generators, or a `factored` that is not a bool or `None`.
     """
-    var_ratio = check_positive(renamed(var_ratio, q_ratio, "q_ratio", "var_ratio", 0.44),
-                               "var_ratio")  # fmt: skip
+    var_ratio = check_positive(
+        renamed(var_ratio, q_ratio, "q_ratio", "var_ratio", 0.44), "var_ratio"
+    )
     if factored not in (None, True, False):
         raise ValueError(f"`factored` must be True, False or None (by size), got {factored!r}.")
     net = simbench_net(code)
     sb = _import_simbench()
     try:
-        feeder, bus_map = _sgen_feeder(net, f"simbench:{code}", var_ratio,
-                                       der_buses=der_buses, q_hat=q_hat)  # fmt: skip
+        feeder, bus_map = sgen_feeder_and_map(
+            net, f"simbench:{code}", var_ratio, der_buses=der_buses, q_hat=q_hat
+        )
     except (ValueError, KeyError) as e:
         raise ValueError(f"SimBench grid {code!r} cannot be used: {e}") from e
-    _check_statics(net)
+    check_statics(net)
     n_t = len(net.profiles["load"]) if "load" in net.profiles else 0
     if factored is None:
         factored = 2 * 8 * n_t * feeder.n_bus > DENSE_MAX_BYTES
@@ -214,10 +227,18 @@ def simbench(code: str, *, var_ratio: float = 0.44, q_ratio: float | None = None
         except (ValueError, KeyError) as e:
             raise ValueError(f"SimBench grid {code!r} cannot be used: {e}") from e
         steps = factors.basis.shape[0]
-        return feeder, Profiles(None, None, jnp.arange(steps), STEP_SECONDS, _start(net),
-                                feeder.name, feeder.fingerprint(), factors=factors)  # fmt: skip
+        return feeder, Profiles(
+            None,
+            None,
+            jnp.arange(steps),
+            STEP_SECONDS,
+            _start(net),
+            feeder.name,
+            feeder.fingerprint(),
+            factors=factors,
+        )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         absolute = sb.get_absolute_values(net, profiles_instead_of_study_cases=True)
-    frames = _element_frames(net, absolute)
-    return feeder, _aggregate(net, frames, feeder, bus_map, _start(net), STEP_SECONDS)
+    frames = element_frames(net, absolute)
+    return feeder, aggregate_profiles(net, frames, feeder, bus_map, _start(net), STEP_SECONDS)

@@ -110,8 +110,10 @@ class BlockTree(eqx.Module):
 
     def __init__(self, diag, up, low, parent, levels, rolled: bool | None = None):
         parent = np.asarray(parent)
-        local = [np.asarray(parent[levels[d] : levels[d + 1]] - levels[d - 1])
-                 for d in range(1, len(levels) - 1)]  # fmt: skip
+        local = [
+            np.asarray(parent[levels[d] : levels[d + 1]] - levels[d - 1])
+            for d in range(1, len(levels) - 1)
+        ]
         self.parent_local = tuple(tuple(int(x) for x in pl) for pl in local)
         self.levels = tuple(int(x) for x in levels)
         widths = np.diff(self.levels)
@@ -181,13 +183,15 @@ class BlockTree(eqx.Module):
             d, u, lo, ps = xs
             dinv = jnp.linalg.inv(d - schur)
             mult = jnp.einsum("bij,bjk->bik", lo, dinv)
-            up_schur = jax.ops.segment_sum(jnp.einsum("bij,bjk->bik", mult, u), ps,
-                                           num_segments=width + 1)[:width]  # fmt: skip
+            up_schur = jax.ops.segment_sum(
+                jnp.einsum("bij,bjk->bik", mult, u), ps, num_segments=width + 1
+            )[:width]
             return up_schur, (dinv, mult)
 
         init = jnp.zeros((width, k, k), self.diag.dtype)
-        _, (dinv, mult) = jax.lax.scan(level, init, (diag, up, low, jnp.asarray(pslot)),
-                                       reverse=True)  # fmt: skip
+        _, (dinv, mult) = jax.lax.scan(
+            level, init, (diag, up, low, jnp.asarray(pslot)), reverse=True
+        )
         return dinv, mult
 
     def _rolled_sweeps(self, rb, first, down, outer, across):
@@ -218,8 +222,10 @@ class BlockTree(eqx.Module):
 
     def _parents(self) -> np.ndarray:
         lv = self.levels
-        return np.concatenate([[0] * lv[1]] + [np.asarray(pl, dtype=np.int64) + lv[d]
-                              for d, pl in enumerate(self.parent_local)]).astype(np.int64)  # fmt: skip
+        return np.concatenate(
+            [[0] * lv[1]]
+            + [np.asarray(pl, dtype=np.int64) + lv[d] for d, pl in enumerate(self.parent_local)]
+        ).astype(np.int64)
 
     def matvec(self, xb: Complex[Array, "b k"]) -> Complex[Array, "b k"]:
         """`Y x` (blocks in, blocks out), exact: the tree holds every nonzero of `Y`."""
@@ -246,9 +252,10 @@ class BlockTree(eqx.Module):
         for k in reversed(range(1, len(blocks))):
             sl = slice(lv[k], lv[k + 1])
             blocks[k - 1] = blocks[k - 1] - jax.ops.segment_sum(
-                _bmv(self.mult[sl], blocks[k]), np.asarray(self.parent_local[k - 1]),
+                _bmv(self.mult[sl], blocks[k]),
+                np.asarray(self.parent_local[k - 1]),
                 num_segments=lv[k] - lv[k - 1],
-            )  # fmt: skip
+            )
         xs = [_bmv(self.dinv[: lv[1]], blocks[0])]
         for k in range(1, len(blocks)):
             sl = slice(lv[k], lv[k + 1])
@@ -274,9 +281,10 @@ class BlockTree(eqx.Module):
             ws[k] = _bmv(t(self.dinv[sl]), blocks[k])
             if k > 0:
                 blocks[k - 1] = blocks[k - 1] - jax.ops.segment_sum(
-                    _bmv(t(self.up[sl]), ws[k]), np.asarray(self.parent_local[k - 1]),
+                    _bmv(t(self.up[sl]), ws[k]),
+                    np.asarray(self.parent_local[k - 1]),
                     num_segments=lv[k] - lv[k - 1],
-                )  # fmt: skip
+                )
         xs = [ws[0]]
         for k in range(1, len(blocks)):
             sl = slice(lv[k], lv[k + 1])

@@ -32,8 +32,21 @@ from .._io import array_digest, atomic_write_text, file_digest, json_digest
 from .._profiles import Profiles
 
 # Packages whose versions can change a result (the library itself first).
-VERSIONED = ("neogrid-jax", "jax", "jaxlib", "equinox", "optax", "optimistix", "lineax",
-             "numpy", "pandapower", "cvxpy", "highspy", "simbench", "dss-python")  # fmt: skip
+VERSIONED = (
+    "neogrid-jax",
+    "jax",
+    "jaxlib",
+    "equinox",
+    "optax",
+    "optimistix",
+    "lineax",
+    "numpy",
+    "pandapower",
+    "cvxpy",
+    "highspy",
+    "simbench",
+    "dss-python",
+)
 
 
 def _version(package: str) -> str | None:
@@ -54,8 +67,9 @@ def _devices() -> dict:
     kind, and on their count (training sums its losses over the devices, and a host's
     chunks are shared among its CPU devices)."""
     d = jax.devices()[0]
-    return dict(platform=d.platform, kind=getattr(d, "device_kind", str(d)),
-                count=jax.device_count())  # fmt: skip
+    return dict(
+        platform=d.platform, kind=getattr(d, "device_kind", str(d)), count=jax.device_count()
+    )
 
 
 @functools.cache
@@ -75,16 +89,25 @@ def _profiles_digest(profiles: Profiles | None) -> str | None:
         return None
     if profiles.factors is not None:  # the factors: never the dense year of a large grid
         f = profiles.factors
-        arrays = (np.asarray(f.basis), np.asarray(f.p_weights), np.asarray(f.q_weights),
-                  np.asarray(profiles.step))  # fmt: skip
+        arrays = (
+            np.asarray(f.basis),
+            np.asarray(f.p_weights),
+            np.asarray(f.q_weights),
+            np.asarray(profiles.step),
+        )
     else:
         arrays = (np.asarray(profiles.p), np.asarray(profiles.q), np.asarray(profiles.step))
     if profiles.load_scale is not None:
         arrays += (np.asarray(profiles.load_scale),)
     if profiles.der_p is not None:
         arrays += (np.asarray(profiles.der_p),)
-    return json_digest(dict(arrays=array_digest(*arrays), start=profiles.start,
-                            step_seconds=int(profiles.step_seconds)))  # fmt: skip
+    return json_digest(
+        dict(
+            arrays=array_digest(*arrays),
+            start=profiles.start,
+            step_seconds=int(profiles.step_seconds),
+        )
+    )
 
 
 def cache_key(target: Grid, settings: dict) -> dict:
@@ -97,9 +120,14 @@ def cache_key(target: Grid, settings: dict) -> dict:
     digest of the package's files), `versions` (the library's and its numerical
     dependencies') and `devices` (platform, kind and count).
     """
-    return dict(settings=settings, feeder=target.feeder.fingerprint(),
-                profiles=_profiles_digest(target.profiles), code=_code_digest(),
-                versions=_versions(), devices=_devices())  # fmt: skip
+    return dict(
+        settings=settings,
+        feeder=target.feeder.fingerprint(),
+        profiles=_profiles_digest(target.profiles),
+        code=_code_digest(),
+        versions=_versions(),
+        devices=_devices(),
+    )
 
 
 def _changed(old: dict, new: dict) -> list[str]:
@@ -175,8 +203,10 @@ class StageCache:
             if record.get("key") != key:
                 old = record.get("cache_key")
                 changed = _changed(old, self.key) if isinstance(old, dict) else []
-                self.log(f"[{name}] inputs changed ({', '.join(changed) or 'earlier stages'}); "
-                         "recomputing it")  # fmt: skip
+                self.log(
+                    f"[{name}] inputs changed ({', '.join(changed) or 'earlier stages'}); "
+                    "recomputing it"
+                )
                 return None
             for file, expected in record.get("files", {}).items():
                 if file_digest(self.out / file) != expected:
@@ -186,8 +216,9 @@ class StageCache:
             self.log(f"[{name}] cache unusable ({e}); recomputing it")
             return None
 
-    def run(self, name: str, compute: Callable[[], tuple[dict, object]],
-            load: Callable[[dict], object]) -> tuple[dict, object]:  # fmt: skip
+    def run(
+        self, name: str, compute: Callable[[], tuple[dict, object]], load: Callable[[dict], object]
+    ) -> tuple[dict, object]:
         """`(record, value)` of stage `name`: reused from the cache, or computed and stored.
 
         `compute()` returns `(record, value)`; the record's `files` (names in the output
@@ -210,8 +241,14 @@ class StageCache:
         _reset_peak_rss()
         record, value = compute()
         peak = peak_rss_bytes()
-        record = dict(record, key=self.chain, cache_key=self.key, stage=name,
-                      seconds=time.perf_counter() - t0, peak_rss_bytes=peak)  # fmt: skip
+        record = dict(
+            record,
+            key=self.chain,
+            cache_key=self.key,
+            stage=name,
+            seconds=time.perf_counter() - t0,
+            peak_rss_bytes=peak,
+        )
         record["files"] = {f: file_digest(self.out / f) for f in record.get("files", ())}
         record["record_digest"] = json_digest(record)
         atomic_write_text(self._record_path(name), json.dumps(record, indent=2, sort_keys=True))

@@ -72,8 +72,7 @@ def plot_voltage_profile(
         x = np.arange(1, v.size + 1) if bus_labels is None else np.asarray(bus_labels)
         ax.plot(x, v, marker="o", ms=3, label=label)
     ax.axhline(1.0, color="black", lw=0.6)
-    _finish(fig, ax, path, xlabel="bus", ylabel="|v| (p.u.)", title=title,
-            guides=limits or ())  # fmt: skip
+    _finish(fig, ax, path, xlabel="bus", ylabel="|v| (p.u.)", title=title, guides=limits or ())
 
 
 def plot_parity(v_true, v_pred, path, *, title="NN surrogate vs exact AC voltages", n_max=4000):
@@ -94,12 +93,18 @@ def plot_parity(v_true, v_pred, path, *, title="NN surrogate vs exact AC voltage
     save_figure(fig, path)
 
 
-def plot_rules(rules: Mapping[str, object], path, *, reference: str | None = None,
-               title="Volt-var curves per DER"):  # fmt: skip
+def plot_rules(
+    rules: Mapping[str, object],
+    path,
+    *,
+    reference: str | None = None,
+    title="Volt-var curves per DER",
+):
     """The rules' q(v) curves for every DER (thin lines), one panel per rule."""
     labels = list(rules)
-    fig, axes = new_figure(figsize=(4 * len(labels), 3.5), nrows=1, ncols=len(labels),
-                           sharey=True, squeeze=False)  # fmt: skip
+    fig, axes = new_figure(
+        figsize=(4 * len(labels), 3.5), nrows=1, ncols=len(labels), sharey=True, squeeze=False
+    )
     v = np.linspace(0.85, 1.15, 301)
     for ax, label in zip(axes[0], labels):
         rule = rules[label]
@@ -118,8 +123,15 @@ def plot_rules(rules: Mapping[str, object], path, *, reference: str | None = Non
     save_figure(fig, path)
 
 
-def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabel="loss",
-                title="Training curves", logy=True):  # fmt: skip
+def plot_curves(
+    curves: Mapping[str, np.ndarray],
+    path,
+    *,
+    xlabel="epoch",
+    ylabel="loss",
+    title="Training curves",
+    logy=True,
+):
     """Loss curves, one line per label."""
     fig, ax = new_figure(figsize=(7, 4))
     for label, y in curves.items():
@@ -129,8 +141,14 @@ def plot_curves(curves: Mapping[str, np.ndarray], path, *, xlabel="epoch", ylabe
     _finish(fig, ax, path, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
-def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
-                         limits=(1.03, 1.05), unit: str = "quarter-hours"):  # fmt: skip
+def plot_duration_curves(
+    curves: Mapping[str, np.ndarray],
+    path,
+    *,
+    title: str,
+    limits=(1.03, 1.05),
+    unit: str = "quarter-hours",
+):
     """Voltage duration curves: each label's per-step maximum voltage, sorted descending.
 
     **Arguments:**
@@ -143,12 +161,25 @@ def plot_duration_curves(curves: Mapping[str, np.ndarray], path, *, title: str,
     for label, vmax in curves.items():
         v = np.sort(np.asarray(vmax))[::-1]
         ax.plot(100 * np.arange(1, v.size + 1) / v.size, v, label=label, lw=1.2)
-    _finish(fig, ax, path, xlabel=f"share of held-out {unit} (%)",
-            ylabel="max bus voltage (p.u.)", title=title, guides=limits)  # fmt: skip
+    _finish(
+        fig,
+        ax,
+        path,
+        xlabel=f"share of held-out {unit} (%)",
+        ylabel="max bus voltage (p.u.)",
+        title=title,
+        guides=limits,
+    )
 
 
-def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *, title: str,
-              limits=(0.95, 1.05)):  # fmt: skip
+def plot_week(
+    times,
+    bands: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    path,
+    *,
+    title: str,
+    limits=(0.95, 1.05),
+):
     """One week's maximum and minimum bus voltage against time, one band per label.
 
     **Arguments:**
@@ -164,12 +195,14 @@ def plot_week(times, bands: Mapping[str, tuple[np.ndarray, np.ndarray]], path, *
         ax.plot(times, vmin, color=color, lw=1.0, ls=":", label=f"{label} (min)")
     ax.legend(fontsize=7, ncol=2)
     fig.autofmt_xdate()
-    _finish(fig, ax, path, xlabel="", ylabel="bus voltage (p.u.)", title=title,
-            guides=limits, legend=0)  # fmt: skip
+    _finish(
+        fig, ax, path, xlabel="", ylabel="bus voltage (p.u.)", title=title, guides=limits, legend=0
+    )
 
 
-def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], path, *, title: str,
-                        limits=(0.95, 1.05)):  # fmt: skip
+def plot_phase_profiles(
+    distance, phases, profiles: Mapping[str, np.ndarray], path, *, title: str, limits=(0.95, 1.05)
+):
     """Port voltages against distance from the source, one panel per phase (or phase pair).
 
     **Arguments:**
@@ -183,15 +216,24 @@ def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], pa
     distance, phases = np.asarray(distance), np.asarray(phases)
     canon = ["a", "b", "c", "ab", "bc", "ca"]
     panels = sorted(set(phases.tolist()), key=lambda x: (canon.index(x) if x in canon else 99, x))
-    fig, axes = new_figure(figsize=(13 * len(panels) / 3, 4), nrows=1, ncols=len(panels),
-                           sharey=True, squeeze=False)  # fmt: skip
+    fig, axes = new_figure(
+        figsize=(13 * len(panels) / 3, 4), nrows=1, ncols=len(panels), sharey=True, squeeze=False
+    )
     axes = axes[0]
     for ax, ph in zip(axes, panels):
         at = np.nonzero(phases == ph)[0]
         order = at[np.argsort(distance[at])]
         for k, (label, v) in enumerate(profiles.items()):
-            ax.plot(distance[order], np.asarray(v)[order], "o+x."[k % 4], ms=3.5, mfc="none",
-                    alpha=0.8, color=f"C{k}", label=label)  # fmt: skip
+            ax.plot(
+                distance[order],
+                np.asarray(v)[order],
+                "o+x."[k % 4],
+                ms=3.5,
+                mfc="none",
+                alpha=0.8,
+                color=f"C{k}",
+                label=label,
+            )
         for y in limits:
             ax.axhline(y, color="grey", ls="--", lw=0.8)
         ax.set_title(f"phase {ph}" if len(ph) == 1 else f"phases {ph[0]}-{ph[1:]}")
@@ -204,8 +246,14 @@ def plot_phase_profiles(distance, phases, profiles: Mapping[str, np.ndarray], pa
 
 
 @functools.singledispatch
-def plot_profile(feeder: AbstractFeeder, profiles: Mapping[str, np.ndarray], path, *,
-                 title: str, bus_offset: int = 0) -> None:  # fmt: skip
+def plot_profile(
+    feeder: AbstractFeeder,
+    profiles: Mapping[str, np.ndarray],
+    path,
+    *,
+    title: str,
+    bus_offset: int = 0,
+) -> None:
     """Per-bus (per-port) voltage profiles of `feeder`, one line per label, as its kind
     reads best; saved as PNG.
 
@@ -220,8 +268,9 @@ def plot_profile(feeder: AbstractFeeder, profiles: Mapping[str, np.ndarray], pat
 
 @plot_profile.register
 def _(feeder: Feeder, profiles, path, *, title: str, bus_offset: int = 0) -> None:
-    plot_voltage_profile(profiles, path, bus_labels=[b + bus_offset for b in feeder.bus_names],
-                         title=title)  # fmt: skip
+    plot_voltage_profile(
+        profiles, path, bus_labels=[b + bus_offset for b in feeder.bus_names], title=title
+    )
 
 
 @plot_profile.register
@@ -241,8 +290,11 @@ def plot_settings(table: Mapping[str, list], path, *, title: str, distance_unit:
         v = [0.85] + [table[f"V{j}_pu"][k] for j in range(1, 5)] + [1.15]
         q = [table["Q1_pct_q_hat"][k]] + [table[f"Q{j}_pct_q_hat"][k] for j in range(1, 5)]
         ax.plot(v, q + [q[-1]], color=cmap(norm(dist[k])), lw=0.9, alpha=0.8)
-    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
-                 label=f"distance from the source ({distance_unit})")  # fmt: skip
+    fig.colorbar(
+        cm.ScalarMappable(norm=norm, cmap=cmap),
+        ax=ax,
+        label=f"distance from the source ({distance_unit})",
+    )
     _finish(
         fig,
         ax,

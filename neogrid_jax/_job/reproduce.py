@@ -23,7 +23,7 @@ import numpy as np
 from .._data import Dataset, load_dataset, profile_dataset, scenario_dataset
 from .._errors import SolveError
 from .._grids.base import AbstractFeeder
-from .._grids.pandapower import der_load_scale
+from .._grids.der_limits import der_load_scale
 from .._io import atomic_savez, atomic_write_text, read_npz
 from .._metrics import Table, surrogate_table
 from .._powerflow.base import exact_power_flow
@@ -99,15 +99,21 @@ def _data_paper(run: Run) -> tuple[dict, StageData]:
     # The feeder kind's own recipe (`scenario_dataset`): the paper's for a radial feeder,
     # per-port load variation and PV for a multiphase one; exact voltages either way.
     s, feeder = run.settings, run.feeder
-    recipe = dict(load_spread=s.get("load_spread"), pv_ratio=s.get("pv_ratio"),
-                  q_scale=der_load_scale(feeder) if run.target.scaled_perturbation else None)  # fmt: skip
+    recipe = dict(
+        load_spread=s.get("load_spread"),
+        pv_ratio=s.get("pv_ratio"),
+        q_scale=der_load_scale(feeder) if run.target.scaled_perturbation else None,
+    )
     d1 = scenario_dataset(feeder, s["n_dataset1"], seed=run.seed, surrogate=True, recipe=recipe)
-    d2 = scenario_dataset(feeder, s["n_dataset2"], seed=run.seed + 1, surrogate=False,
-                          recipe=recipe)  # fmt: skip
+    d2 = scenario_dataset(
+        feeder, s["n_dataset2"], seed=run.seed + 1, surrogate=False, recipe=recipe
+    )
     d1.save(run.out / "dataset1.npz")
     d2.save(run.out / "dataset2.npz")
-    rec = dict(summary=f"dataset 1: {len(d1)} scenarios, dataset 2: {len(d2)} scenarios",
-               files=["dataset1.npz", "dataset2.npz"])  # fmt: skip
+    rec = dict(
+        summary=f"dataset 1: {len(d1)} scenarios, dataset 2: {len(d2)} scenarios",
+        files=["dataset1.npz", "dataset2.npz"],
+    )
     return rec, _paper_scenarios(run, d1, d2)
 
 
@@ -123,8 +129,11 @@ def _paper_scenarios(run: Run, d1: Dataset, d2: Dataset) -> StageData:
 
 def _load_paper(run: Run, record: dict) -> StageData:
     feeder = run.feeder
-    return _paper_scenarios(run, load_dataset(run.out / "dataset1.npz", feeder),
-                            load_dataset(run.out / "dataset2.npz", feeder))  # fmt: skip
+    return _paper_scenarios(
+        run,
+        load_dataset(run.out / "dataset1.npz", feeder),
+        load_dataset(run.out / "dataset2.npz", feeder),
+    )
 
 
 def _uncontrolled_vmax(feeder, rows: Profiles, what: str) -> np.ndarray:
@@ -147,8 +156,13 @@ def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.
     """Row indices (into the year) of every scenario set the later stages use."""
     s, feeder = run.settings, run.feeder
     rng = np.random.default_rng(run.seed + 3)
-    pick = lambda prof, n: np.sort(rng.choice(np.asarray(prof.step), min(n, len(prof)),  # noqa: E731
-                                              replace=False))  # fmt: skip
+    pick = lambda prof, n: np.sort(
+        rng.choice(
+            np.asarray(prof.step),
+            min(n, len(prof)),  # noqa: E731
+            replace=False,
+        )
+    )
     vmax = _uncontrolled_vmax(feeder, test, "held-out")
     days = test.day()
     hot_day = days[int(np.argmax(vmax))]
@@ -157,11 +171,13 @@ def _select_simbench(run: Run, train: Profiles, test: Profiles) -> dict[str, np.
     hot = hot[np.argsort(-vmax[in_day])][: s["vvo_hot_steps"]] if s["quick"] else hot
     others = test.subset(~in_day)
     return dict(
-        train1=pick(train, s["n_train_steps"]), test1=pick(test, s["n_test_steps"]),
+        train1=pick(train, s["n_train_steps"]),
+        test1=pick(test, s["n_test_steps"]),
         vvo=np.concatenate([np.sort(hot), pick(others, s["vvo_random_steps"])]),
-        vvc_train=pick(train, s["vvc_train_steps"]), vvc_test=np.asarray(test.step),
+        vvc_train=pick(train, s["vvc_train_steps"]),
+        vvc_test=np.asarray(test.step),
         hot_day=np.array([hot_day]),
-    )  # fmt: skip
+    )
 
 
 def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) -> StageData:
@@ -174,15 +190,25 @@ def _simbench_scenarios(run: Run, sel: dict, train1: Dataset, test1: Dataset) ->
 
     hot = int(np.argmax(_uncontrolled_vmax(run.feeder, year.subset(sel["vvo"]), "VVO")))
     n_hot = len(sel["vvo"]) - run.settings["vvo_random_steps"]
-    note = (f"{len(sel['vvo'])} held-out {year.step_name}: {n_hot} of day {int(sel['hot_day'][0])} "
-            f"(the held-out day with the highest uncontrolled voltage) and "
-            f"{run.settings['vvo_random_steps']} random others")  # fmt: skip
+    note = (
+        f"{len(sel['vvo'])} held-out {year.step_name}: {n_hot} of day {int(sel['hot_day'][0])} "
+        f"(the held-out day with the highest uncontrolled voltage) and "
+        f"{run.settings['vvo_random_steps']} random others"
+    )
     # The held-out year stays factored where the year is (one whole grid's is 766 MB dense);
     # Table 3 builds it a window at a time.
     test = year.subset(sel["vvc_test"]) if year.factors is not None else pq(sel["vvc_test"])
-    return StageData(train1, test1, pq(sel["vvo"]), pq(sel["vvc_train"]), test,
-                     note, hot, int(np.searchsorted(sel["vvc_test"], sel["vvo"][hot])),
-                     sel["vvc_test"])  # fmt: skip
+    return StageData(
+        train1,
+        test1,
+        pq(sel["vvo"]),
+        pq(sel["vvc_train"]),
+        test,
+        note,
+        hot,
+        int(np.searchsorted(sel["vvc_test"], sel["vvo"][hot])),
+        sel["vvc_test"],
+    )
 
 
 def _data_simbench(run: Run) -> tuple[dict, StageData]:
@@ -195,17 +221,23 @@ def _data_simbench(run: Run) -> tuple[dict, StageData]:
     t1.save(run.out / "test1.npz")
     atomic_savez(run.out / "selection.npz", {"kind": "neogrid-selection"}, **sel)
     unit = year.step_name
-    summary = (f"{len(train)} training / {len(test)} held-out {unit}; surrogate data "
-               f"{len(d1)} + {len(t1)} with random DER vars; VVO {len(sel['vvo'])}, VVC "
-               f"training {len(sel['vvc_train'])}, VVC test {len(sel['vvc_test'])} {unit}")  # fmt: skip
+    summary = (
+        f"{len(train)} training / {len(test)} held-out {unit}; surrogate data "
+        f"{len(d1)} + {len(t1)} with random DER vars; VVO {len(sel['vvo'])}, VVC "
+        f"training {len(sel['vvc_train'])}, VVC test {len(sel['vvc_test'])} {unit}"
+    )
     rec = dict(summary=summary, files=["dataset1.npz", "test1.npz", "selection.npz"])
     return rec, _simbench_scenarios(run, sel, d1, t1)
 
 
 def _load_simbench(run: Run, record: dict) -> StageData:
     _, sel = read_npz(run.out / "selection.npz", "selection")
-    return _simbench_scenarios(run, sel, load_dataset(run.out / "dataset1.npz", run.feeder),
-                               load_dataset(run.out / "test1.npz", run.feeder))  # fmt: skip
+    return _simbench_scenarios(
+        run,
+        sel,
+        load_dataset(run.out / "dataset1.npz", run.feeder),
+        load_dataset(run.out / "test1.npz", run.feeder),
+    )
 
 
 # ---- stage: surrogates (Table 1) ---------------------------------------------------------
@@ -215,38 +247,63 @@ def _surrogates(run: Run, sc: StageData) -> tuple[dict, dict]:
     s = run.settings
     models = {run.target.linear_label: linear_model(run.feeder), LS: fit_least_squares(sc.train1)}
     hist, tree_hist = [], []
-    models[NN_DENSE] = fit_mlp(sc.train1, hidden=s["mlp_hidden"], key=jax.random.PRNGKey(run.seed),
-                               steps=s["mlp_steps"], batch_size=s["mlp_batch"],
-                               learning_rate=s["mlp_lr"], progress=run.progress,
-                               callback=lambda step, loss: hist.append(loss))  # fmt: skip
+    models[NN_DENSE] = fit_mlp(
+        sc.train1,
+        hidden=s["mlp_hidden"],
+        key=jax.random.PRNGKey(run.seed),
+        steps=s["mlp_steps"],
+        batch_size=s["mlp_batch"],
+        learning_rate=s["mlp_lr"],
+        progress=run.progress,
+        callback=lambda step, loss: hist.append(loss),
+    )
     # The topology-aware network contains the least-squares fit as its linear part.
-    models[NN] = fit_tree_mlp(sc.train1, run.feeder, key=jax.random.PRNGKey(run.seed),
-                              linear=models[LS], block_size=s["tree_block"],
-                              hidden=s["tree_hidden"], steps=s["tree_steps"],
-                              batch_size=s["tree_batch"], learning_rate=s["tree_lr"],
-                              progress=run.progress,
-                              callback=lambda step, loss: tree_hist.append(loss))  # fmt: skip
+    models[NN] = fit_tree_mlp(
+        sc.train1,
+        run.feeder,
+        key=jax.random.PRNGKey(run.seed),
+        linear=models[LS],
+        block_size=s["tree_block"],
+        hidden=s["tree_hidden"],
+        steps=s["tree_steps"],
+        batch_size=s["tree_batch"],
+        learning_rate=s["tree_lr"],
+        progress=run.progress,
+        callback=lambda step, loss: tree_hist.append(loss),
+    )
     for label, m in models.items():
         save_model(run.out / f"model_{file_key(label)}.npz", m)
     table = surrogate_table(models, sc.test1)
     mse = table.column("voltage MSE (p.u.^2)")
     tree = models[NN]
-    rec = dict(table=table.as_dict(), nn_history=[float(h) for h in hist],
-               tree_history=[float(h) for h in tree_hist],
-               tree=dict(blocks=tree.n_blocks, hidden=tree.hidden, units=tree.n_units,
-                         largest_block=int(max(b.size for b in tree.partition())),
-                         parameters=tree.n_parameters(),
-                         dense_parameters=int(sum(w.size + b.size for w, b in zip(
-                             models[NN_DENSE].weights, models[NN_DENSE].biases)))),
-               files=[f"model_{k}.npz" for k in _FILE_KEYS.values()],
-               summary="test MSE " + ", ".join(f"{k} {v:.2e}" for k, v in mse.items()))  # fmt: skip
+    rec = dict(
+        table=table.as_dict(),
+        nn_history=[float(h) for h in hist],
+        tree_history=[float(h) for h in tree_hist],
+        tree=dict(
+            blocks=tree.n_blocks,
+            hidden=tree.hidden,
+            units=tree.n_units,
+            largest_block=int(max(b.size for b in tree.partition())),
+            parameters=tree.n_parameters(),
+            dense_parameters=int(
+                sum(
+                    w.size + b.size
+                    for w, b in zip(models[NN_DENSE].weights, models[NN_DENSE].biases)
+                )
+            ),
+        ),
+        files=[f"model_{k}.npz" for k in _FILE_KEYS.values()],
+        summary="test MSE " + ", ".join(f"{k} {v:.2e}" for k, v in mse.items()),
+    )
     return rec, models
 
 
 def _load_surrogates(run: Run, record: dict) -> dict:
     labels = (run.target.linear_label, *SURROGATES[1:])
-    return {label: load_model(run.out / f"model_{file_key(label)}.npz", run.feeder)
-            for label in labels}  # fmt: skip
+    return {
+        label: load_model(run.out / f"model_{file_key(label)}.npz", run.feeder) for label in labels
+    }
 
 
 # ---- stage: VVO (Table 2) ----------------------------------------------------------------
@@ -256,27 +313,42 @@ def _vvo(run: Run, sc: StageData, models: dict) -> tuple[dict, dict]:
     simbench_run = run.target.profiles is not None
     lin = run.target.linear_label
     p, q, *scale = sc.vvo
-    table, details = evaluate_vvo(run.feeder, {lin: models[lin], LS: models[LS],
-                                               NN_DENSE: models[NN_DENSE], NN: models[NN]},
-                                  p, q, workers=run.settings["vvo_workers"],
-                                  limits=simbench_run, progress=run.progress,
-                                  load_scale=scale[0] if scale else None,
-                                  require_agreement=False)  # fmt: skip
+    table, details = evaluate_vvo(
+        run.feeder,
+        {lin: models[lin], LS: models[LS], NN_DENSE: models[NN_DENSE], NN: models[NN]},
+        p,
+        q,
+        workers=run.settings["vvo_workers"],
+        limits=simbench_run,
+        progress=run.progress,
+        load_scale=scale[0] if scale else None,
+        require_agreement=False,
+    )
     arrays = {}
     for i, dd in enumerate(details.values()):
         arrays[f"q_g_{i}"], arrays[f"v_{i}"] = np.asarray(dd["q_g"]), np.asarray(dd["v"])
     atomic_savez(run.out / "vvo.npz", {"labels": list(details)}, **arrays)
     mean = table.column("mean |v-1| (%)")
-    rec = dict(table=table.as_dict(), scenarios=sc.note, files=["vvo.npz"],
-               gap_to_reference_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
-               binaries={k: dict(interval=float(np.mean(details[k]["n_binary_interval"])),
-                                 solved=float(np.mean(details[k]["n_binary"])),
-                                 median_seconds=float(np.median(details[k]["solve_time"])))
-                         for k in RELU_LABELS},
-               fallbacks={k: d["fallbacks"] for k, d in details.items()},
-               reference=dict(not_reproducible=details[AC_REFERENCE]["not_reproducible"],
-                              max_start_gap=details[AC_REFERENCE]["max_start_gap"]),
-               summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
+    rec = dict(
+        table=table.as_dict(),
+        scenarios=sc.note,
+        files=["vvo.npz"],
+        gap_to_reference_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
+        binaries={
+            k: dict(
+                interval=float(np.mean(details[k]["n_binary_interval"])),
+                solved=float(np.mean(details[k]["n_binary"])),
+                median_seconds=float(np.median(details[k]["solve_time"])),
+            )
+            for k in RELU_LABELS
+        },
+        fallbacks={k: d["fallbacks"] for k, d in details.items()},
+        reference=dict(
+            not_reproducible=details[AC_REFERENCE]["not_reproducible"],
+            max_start_gap=details[AC_REFERENCE]["max_start_gap"],
+        ),
+        summary="mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()),
+    )
     return rec, {label: details[label]["v"] for label in details}
 
 
@@ -291,14 +363,26 @@ def _load_vvo(run: Run, record: dict) -> dict:
 def _vvc_rules(run: Run, sc: StageData, models: dict) -> tuple[dict, dict, dict]:
     s = run.settings
     lin = run.target.linear_label
-    rule_models = {NN: models[NN], NN_DENSE: models[NN_DENSE], LS: models[LS], lin: models[lin],
-                   AC_REFERENCE: "ac"}  # fmt: skip
+    rule_models = {
+        NN: models[NN],
+        NN_DENSE: models[NN_DENSE],
+        LS: models[LS],
+        lin: models[lin],
+        AC_REFERENCE: "ac",
+    }
     rules, histories, seconds = {}, {}, {}
     for label, m in rule_models.items():
-        rules[label], hist = train_vvc(m, run.feeder, sc.vvc_train, epochs=s["vvc_epochs"],
-                                       batch_size=s["vvc_batch"], learning_rate=s["vvc_lr"],
-                                       eps=s["vvc_eps"], key=jax.random.PRNGKey(run.seed + 2),
-                                       progress=run.progress)  # fmt: skip
+        rules[label], hist = train_vvc(
+            m,
+            run.feeder,
+            sc.vvc_train,
+            epochs=s["vvc_epochs"],
+            batch_size=s["vvc_batch"],
+            learning_rate=s["vvc_lr"],
+            eps=s["vvc_eps"],
+            key=jax.random.PRNGKey(run.seed + 2),
+            progress=run.progress,
+        )
         histories[label], seconds[label] = hist["loss"], hist["seconds"]
         save_model(run.out / f"rule_{file_key(label)}.npz", rules[label])
     rules[run.target.default_rule] = ieee1547_default(run.feeder, s["vvc_eps"])
@@ -308,29 +392,49 @@ def _vvc_rules(run: Run, sc: StageData, models: dict) -> tuple[dict, dict, dict]
 def _vvc(run: Run, sc: StageData, models: dict) -> tuple[dict, dict]:
     eps, simbench_run = run.settings["vvc_eps"], run.target.profiles is not None
     rules, histories, seconds = _vvc_rules(run, sc, models)
-    stats = {label: dict(spectral_radius=float(spectral_radius(r, run.feeder)),
-                         violations=check_rule(r, run.feeder, eps),
-                         active=active_constraints(r, run.feeder, eps))
-             for label, r in rules.items()}  # fmt: skip
+    stats = {
+        label: dict(
+            spectral_radius=float(spectral_radius(r, run.feeder)),
+            violations=check_rule(r, run.feeder, eps),
+            active=active_constraints(r, run.feeder, eps),
+        )
+        for label, r in rules.items()
+    }
     for label, st in stats.items():
         if any(st["violations"].values()):
             raise RuntimeError(f"Rule {label!r} violates its constraints: {st['violations']}")
     window = VVC_WINDOW if isinstance(sc.vvc_test, Profiles) else None  # a factored year
-    table, kept = evaluate_vvc(run.feeder, rules, sc.vvc_test, eps=eps, limits=simbench_run,
-                               reduce=lambda v: _vvc_summary(v, sc.profile_vvc), window=window)  # fmt: skip
+    table, kept = evaluate_vvc(
+        run.feeder,
+        rules,
+        sc.vvc_test,
+        eps=eps,
+        limits=simbench_run,
+        reduce=lambda v: _vvc_summary(v, sc.profile_vvc),
+        window=window,
+    )
     if simbench_run:  # the training loss beside the reported metric
         table = dataclasses.replace(
-            table, columns=(*table.columns, MSE_COLUMN), formats=(*table.formats, ".3e"),
+            table,
+            columns=(*table.columns, MSE_COLUMN),
+            formats=(*table.formats, ".3e"),
             rows=tuple((k, (*vals, kept[k]["mse"])) for k, vals in table.rows),
-        )  # fmt: skip
+        )
     bands = {f"{b}_{i}": s[b] for b in _BANDS for i, s in enumerate(kept.values())}
     atomic_savez(run.out / "vvc.npz", {"labels": list(kept)}, **bands)
     mean = table.column("mean |v-1| (%)")
-    rec = dict(table=table.as_dict(), histories=histories, train_seconds=seconds, rules=stats,
-               gap_to_ac_trained_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
-               files=[f"rule_{k}.npz" for k in RULE_KEYS.values()] + ["vvc.npz"],
-               summary="trained in " + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
-               + "; mean |v-1| " + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()))  # fmt: skip
+    rec = dict(
+        table=table.as_dict(),
+        histories=histories,
+        train_seconds=seconds,
+        rules=stats,
+        gap_to_ac_trained_pct={k: mean[k] - mean[AC_REFERENCE] for k in mean},
+        files=[f"rule_{k}.npz" for k in RULE_KEYS.values()] + ["vvc.npz"],
+        summary="trained in "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in seconds.items())
+        + "; mean |v-1| "
+        + ", ".join(f"{k} {v:.2f}%" for k, v in mean.items()),
+    )
     return rec, (rules, _bands(kept.keys(), bands))
 
 
@@ -345,8 +449,12 @@ def _vvc_summary(v: np.ndarray, profile: int) -> dict:
     scenario's highest and lowest voltage, the plotted scenario's profile and the mean
     squared deviation (the whole array is 383 MB a row on the rural MV+LV grid)."""
     # the profile is copied: a view of one row would keep the whole array alive
-    return dict(vmax=v.max(axis=1), vmin=v.min(axis=1), profile=v[profile].copy(),
-                mse=float(np.mean((v - 1) ** 2)))  # fmt: skip
+    return dict(
+        vmax=v.max(axis=1),
+        vmin=v.min(axis=1),
+        profile=v[profile].copy(),
+        mse=float(np.mean((v - 1) ** 2)),
+    )
 
 
 def _bands(labels, arrays) -> dict:
@@ -364,10 +472,18 @@ def _load_vvc(run: Run, record: dict) -> tuple[dict, dict]:
 # ---- the run -------------------------------------------------------------------------------
 
 
-def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, seed: int = 0,
-                  quick: bool = False, force: bool = False, progress: bool | None = None,
-                  log: Callable[[str], None] = print, profiles=None,
-                  source: str | None = None) -> dict:  # fmt: skip
+def run_reproduce(
+    feeder_name: str = "ieee33",
+    out: str | Path = "results",
+    *,
+    seed: int = 0,
+    quick: bool = False,
+    force: bool = False,
+    progress: bool | None = None,
+    log: Callable[[str], None] = print,
+    profiles=None,
+    source: str | None = None,
+) -> dict:
     """Run the whole pipeline; returns the `results.json` content.
 
     **Arguments:**
@@ -395,16 +511,21 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     run = Run(target, settings, out, progress)
     cache = StageCache(out, cache_key(target, settings), force, log)
     year = target.recipe == "year"
-    _, sc = cache.run("data", lambda: (_data_simbench if year else _data_paper)(run),
-                      lambda r: (_load_simbench if year else _load_paper)(run, r))  # fmt: skip
-    rec1, models = cache.run("surrogates", lambda: _surrogates(run, sc),
-                             lambda r: _load_surrogates(run, r))  # fmt: skip
+    _, sc = cache.run(
+        "data",
+        lambda: (_data_simbench if year else _data_paper)(run),
+        lambda r: (_load_simbench if year else _load_paper)(run, r),
+    )
+    rec1, models = cache.run(
+        "surrogates", lambda: _surrogates(run, sc), lambda r: _load_surrogates(run, r)
+    )
     # The surrogates are fitted: their training data (394 MB on 1-MVLV-rural) is not held
     # through the VVO and VVC stages.
     sc = dataclasses.replace(sc, train1=None)
     rec2, vvo_v = cache.run("vvo", lambda: _vvo(run, sc, models), lambda r: _load_vvo(run, r))
-    rec3, (rules, bands) = cache.run("vvc", lambda: _vvc(run, sc, models),
-                                     lambda r: _load_vvc(run, r))  # fmt: skip
+    rec3, (rules, bands) = cache.run(
+        "vvc", lambda: _vvc(run, sc, models), lambda r: _load_vvc(run, r)
+    )
     t0 = time.perf_counter()
     reporting.plots(run, sc, models, vvo_v, rules, bands, rec1, rec3)
     field = reporting.settings(run, rules)
@@ -414,8 +535,10 @@ def run_reproduce(feeder_name: str = "ieee33", out: str | Path = "results", *, s
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True))
     text = reporting.report(results)
     atomic_write_text(out / "report.md", text)
-    log(f"[report] wrote {out / 'results.json'}, {out / 'report.md'} and the plots "
-        f"({results['wall_seconds']:.1f} s in all)")  # fmt: skip
+    log(
+        f"[report] wrote {out / 'results.json'}, {out / 'report.md'} and the plots "
+        f"({results['wall_seconds']:.1f} s in all)"
+    )
     for key in ("table1", "table2", "table3"):
         log("\n" + Table.from_dict(results["tables"][key]).markdown())
     return results

@@ -14,8 +14,11 @@ from .._vvo.batch import AC_REFERENCE
 
 CACHE_FORMAT = 5
 # The paper's numbers; its network is the dense one ("NEO-Grid (NN, dense)" here).
-PAPER_TABLE1 = {"LinDistFlow": 1.95e-4, "Linear Regression (LS)": 3.16e-5,
-                "NEO-Grid (NN, dense)": 1.81e-6}  # fmt: skip
+PAPER_TABLE1 = {
+    "LinDistFlow": 1.95e-4,
+    "Linear Regression (LS)": 3.16e-5,
+    "NEO-Grid (NN, dense)": 1.81e-6,
+}
 PAPER_TABLE2 = {
     "NEO-Grid (NN, dense)": (0.94, 28.13, 5.47, 0.00),
     "Linear Regression (LS)": (0.97, 31.25, 10.78, 0.00),
@@ -84,25 +87,51 @@ def resolve_target(name: str, profiles=None, source=None) -> Target:
 
 
 # The settings of each recipe on top of the common ones: (quick, full) where they differ.
-_COMMON = dict(mlp_hidden=64, mlp_steps=(3000, 20_000), mlp_batch=512, mlp_lr=1e-3,
-               tree_block=32, tree_hidden=64, tree_steps=(3000, 20_000), tree_batch=512,
-               tree_lr=3e-3, vvc_lr=1e-3, vvc_eps=0.1)  # fmt: skip
+_COMMON = dict(
+    mlp_hidden=64,
+    mlp_steps=(3000, 20_000),
+    mlp_batch=512,
+    mlp_lr=1e-3,
+    tree_block=32,
+    tree_hidden=64,
+    tree_steps=(3000, 20_000),
+    tree_batch=512,
+    tree_lr=3e-3,
+    vvc_lr=1e-3,
+    vvc_eps=0.1,
+)
 _RECIPES = {
     "year": dict(
         n_train_steps=(3000, 20_000),  # surrogate data, from training weeks
         n_test_steps=(1000, 4000),  # Table 1, from held-out weeks
-        hold_out_every=4, hold_out_offset=3, vvo_hot_steps=(12, 96), vvo_random_steps=(12, 96),
-        vvo_workers=(1, 2), vvc_train_steps=(128, 512), vvc_epochs=(4, 60), vvc_batch=32,
+        hold_out_every=4,
+        hold_out_offset=3,
+        vvo_hot_steps=(12, 96),
+        vvo_random_steps=(12, 96),
+        vvo_workers=(1, 2),
+        vvc_train_steps=(128, 512),
+        vvc_epochs=(4, 60),
+        vvc_batch=32,
     ),
     "multiphase": dict(
-        n_dataset1=(3000, 20_000), n_dataset2=100, load_spread=0.5, pv_ratio=1.0,
-        vvo_scenarios=(4, 20), vvo_workers=(1, 2), vvc_epochs=(5, 60), vvc_batch=16,
+        n_dataset1=(3000, 20_000),
+        n_dataset2=100,
+        load_spread=0.5,
+        pv_ratio=1.0,
+        vvo_scenarios=(4, 20),
+        vvo_workers=(1, 2),
+        vvc_epochs=(5, 60),
+        vvc_batch=16,
     ),
     "paper": dict(
-        n_dataset1=(3000, 20_000), n_dataset2=100, vvo_scenarios=(4, 20), vvo_workers=1,
-        vvc_epochs=(20, 500), vvc_batch=16,
+        n_dataset1=(3000, 20_000),
+        n_dataset2=100,
+        vvo_scenarios=(4, 20),
+        vvo_workers=1,
+        vvc_epochs=(20, 500),
+        vvc_batch=16,
     ),
-}  # fmt: skip
+}
 
 
 def settings_for(feeder_name: str, seed: int, quick: bool, recipe: str = "paper") -> dict:

@@ -40,8 +40,9 @@ def physical_result(result: RESULTS, v: Complex[Array, "*batch n"]) -> RESULTS:
 
 
 @functools.singledispatch
-def exact_power_flow(feeder: AbstractFeeder, p, q, *, tol: float | None = None, mesh=None,
-                     load_scale=None):  # fmt: skip
+def exact_power_flow(
+    feeder: AbstractFeeder, p, q, *, tol: float | None = None, mesh=None, load_scale=None
+):
     """The exact AC power flow of any feeder at per-bus net loads `p`, `q`.
 
     **Arguments:**

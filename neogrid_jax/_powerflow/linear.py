@@ -109,8 +109,15 @@ class MultiphaseLinear(LinearModel):
     X: Float[Array, "n n"]
     feeder_hash: str = eqx.field(static=True, default="")
 
-    def __init__(self, feeder: MultiphaseFeeder | None = None, *, v0=None, R=None, X=None,
-                 feeder_hash: str = ""):  # fmt: skip
+    def __init__(
+        self,
+        feeder: MultiphaseFeeder | None = None,
+        *,
+        v0=None,
+        R=None,
+        X=None,
+        feeder_hash: str = "",
+    ):
         if feeder is not None:
             v0, R, X = linear_model_3ph(feeder)
             feeder_hash = feeder.fingerprint()

@@ -105,8 +105,9 @@ class _Scenario(eqx.Module):
     net: tuple[Float[Array, " n"], Float[Array, " n"]] | None  # per-node net loads (drawn)
 
 
-def _scenario(feeder: MultiphaseFeeder, scale, der_p=None, der_q=None, net_p=None,
-              net_q=None) -> _Scenario:  # fmt: skip
+def _scenario(
+    feeder: MultiphaseFeeder, scale, der_p=None, der_q=None, net_p=None, net_q=None
+) -> _Scenario:
     # scale[load_element] as a product with the (static-shaped) incidence: no gather.
     per_branch = jax.nn.one_hot(feeder.load_element, scale.shape[-1], dtype=scale.dtype) @ scale
     s = feeder.load_s
@@ -155,12 +156,14 @@ def _branch_currents(feeder: MultiphaseFeeder, sc: _Scenario, vr, vi):
     knee = jnp.where(model == 5, base, v95 / vmin**2)  # the current scale at vmin, / Yeq
     interp = (lo_v + (knee - lo_v) * (vm - lo_v) / (v95 - lo_v)) / vm * imp
     high = jnp.where(model == 5, imp / vmax, imp / vmax**2)
-    region = jnp.where(vm <= lo_v, imp, jnp.where(vm <= v95, interp,
-                                                   jnp.where(vm > vmax * base, high, -1.0)))  # fmt: skip
+    region = jnp.where(
+        vm <= lo_v, imp, jnp.where(vm <= v95, interp, jnp.where(vm > vmax * base, high, -1.0))
+    )
     special = (region >= 0) | (model == 2)
     region = jnp.where(model == 2, imp, region)
-    return _pq_current(sc.p, sc.q, jnp.where(special, region, g),
-                       jnp.where(special, region, gq), vr, vi)  # fmt: skip
+    return _pq_current(
+        sc.p, sc.q, jnp.where(special, region, g), jnp.where(special, region, gq), vr, vi
+    )
 
 
 def _injection(pq, vr, vi, sign):
@@ -190,8 +193,9 @@ def _node_injections(feeder: MultiphaseFeeder, sc: _Scenario, v):
 
 
 @_standard
-def load_currents(feeder: MultiphaseFeeder, v: Complex[Array, " n"],
-                  scale: Float[Array, " l"]) -> Complex[Array, " n"]:  # fmt: skip
+def load_currents(
+    feeder: MultiphaseFeeder, v: Complex[Array, " n"], scale: Float[Array, " l"]
+) -> Complex[Array, " n"]:
     """The current the loads inject into every node (A) at node voltages `v`.
 
     `scale` multiplies each load element's nominal power; the load models are OpenDSS's
@@ -216,8 +220,9 @@ class _ZBus3ph(eqx.Module):
     def prepare(self, scale, der_p=None, der_q=None, net_p=None, net_q=None) -> _Scenario:
         """The step's arguments for one scenario (see [`neogrid_jax.power_flow_3ph`][])."""
         if (der_p is not None) != self.der or (net_p is not None) != self.net:
-            raise ValueError("The scenario's DER / net-load inputs do not match the map's "
-                             "`der` / `net` rows.")  # fmt: skip
+            raise ValueError(
+                "The scenario's DER / net-load inputs do not match the map's `der` / `net` rows."
+            )
         with jax.numpy_dtype_promotion("standard"):
             return _scenario(self.feeder, scale, der_p, der_q, net_p, net_q)
 
@@ -319,8 +324,10 @@ class _TreeZBus(_ZBus3ph):
     @_standard
     def __init__(self, feeder: MultiphaseFeeder, *, der: bool, net: bool):
         if feeder.bus_tree is None:
-            raise ValueError("The circuit's buses do not form a tree (meshed, or a bus with "
-                             "more than 3 nodes): use method='dense'.")  # fmt: skip
+            raise ValueError(
+                "The circuit's buses do not form a tree (meshed, or a bus with "
+                "more than 3 nodes): use method='dense'."
+            )
         self.feeder, self.der, self.net = feeder, der, net
         slot, parent = np.asarray(feeder.bus_tree[0]), np.asarray(feeder.bus_tree[1])
         nb = slot.shape[0]
@@ -336,9 +343,13 @@ class _TreeZBus(_ZBus3ph):
         everything = np.arange(nb)
         child = jnp.asarray(parent >= 0)[:, None, None]
         diag = gather(everything, everything) + jax.vmap(jnp.diag)(pad.astype(y.dtype))
-        self.tree = BlockTree(diag, jnp.where(child, gather(everything, par), 0.0),
-                              jnp.where(child, gather(par, everything), 0.0), parent,
-                              feeder.bus_tree[2])  # fmt: skip
+        self.tree = BlockTree(
+            diag,
+            jnp.where(child, gather(everything, par), 0.0),
+            jnp.where(child, gather(par, everything), 0.0),
+            parent,
+            feeder.bus_tree[2],
+        )
         self.slot = tuple(tuple(int(x) for x in row) for row in slot)
 
     def _to_buses(self, x):
@@ -381,8 +392,9 @@ class _TreeZBus(_ZBus3ph):
         return self.feeder.port_voltages(self._complex(x) * self.feeder.v_base)
 
 
-def zbus_3ph(feeder: MultiphaseFeeder, method: str = "auto", *, der: bool = True,
-             net: bool = False) -> _DenseZBus | _TreeZBus:  # fmt: skip
+def zbus_3ph(
+    feeder: MultiphaseFeeder, method: str = "auto", *, der: bool = True, net: bool = False
+) -> _DenseZBus | _TreeZBus:
     """The Z-bus step of `feeder`: `"dense"` (any topology), `"tree"` (radial, linear in
     size) or `"auto"` (dense up to 2,000 nodes, the measured crossover on IEEE 123 copies
     being about 2,100)."""
@@ -466,16 +478,21 @@ def power_flow_3ph(
     batch = common_batch(inputs)
     zmap = zbus_3ph(feeder, method, der=has_der, net=has_net)
     if solver is None:  # measured: Anderson pays for the costlier tree step only
-        solver = (Anderson(history=3, rtol=0.0, atol=tol, max_steps=max_steps)
-                  if isinstance(zmap, _TreeZBus) else Picard(rtol=0.0, atol=tol, max_steps=max_steps))  # fmt: skip
+        solver = (
+            Anderson(history=3, rtol=0.0, atol=tol, max_steps=max_steps)
+            if isinstance(zmap, _TreeZBus)
+            else Picard(rtol=0.0, atol=tol, max_steps=max_steps)
+        )
     names = tuple(inputs)
 
     def one(*xs):
         kw = dict(zip(names, xs))
-        sc = zmap.prepare(kw["scale"], kw.get("der_p"), kw.get("der_q"), kw.get("net_p"),
-                          kw.get("net_q"))  # fmt: skip
-        sol = fixed_point(lambda x, args: zmap(x, args), zmap.start(), sc, solver=solver,
-                          throw=False)  # fmt: skip
+        sc = zmap.prepare(
+            kw["scale"], kw.get("der_p"), kw.get("der_q"), kw.get("net_p"), kw.get("net_q")
+        )
+        sol = fixed_point(
+            lambda x, args: zmap(x, args), zmap.start(), sc, solver=solver, throw=False
+        )
         v = zmap.voltage(sol.value, sc)
         with jax.numpy_dtype_promotion("standard"):
             v_pu = jnp.abs(v) / feeder.v_base
@@ -485,15 +502,25 @@ def power_flow_3ph(
         ambiguous = jnp.zeros((), bool)
         if check_unique:
             for factor in (1.02, 0.98):
-                other = fixed_point(lambda x, args: zmap(x, args),
-                                    jax.lax.stop_gradient(sol.value) * factor,
-                                    jax.lax.stop_gradient(sc), solver=solver, throw=False)  # fmt: skip
+                other = fixed_point(
+                    lambda x, args: zmap(x, args),
+                    jax.lax.stop_gradient(sol.value) * factor,
+                    jax.lax.stop_gradient(sc),
+                    solver=solver,
+                    throw=False,
+                )
                 w = jax.lax.stop_gradient(feeder.port_voltages(zmap.voltage(other.value, sc)))
                 apart = jnp.max(jnp.abs(w - v_port) / v_port) > UNIQUE_RTOL
                 ambiguous = ambiguous | (ok & (other.result == RESULTS.successful) & apart)
         v_port = jnp.where(ok, v_port, jnp.nan)
-        return (v_port, jnp.where(ok, v_pu, jnp.nan), jnp.where(ok, v, jnp.nan), result,
-                sol.stats, ambiguous)  # fmt: skip
+        return (
+            v_port,
+            jnp.where(ok, v_pu, jnp.nan),
+            jnp.where(ok, v, jnp.nan),
+            result,
+            sol.stats,
+            ambiguous,
+        )
 
     if batch:
         args = [jnp.broadcast_to(a, (batch, a.shape[-1])) for a in inputs.values()]
@@ -515,11 +542,11 @@ def net_loads(feeder: MultiphaseFeeder, p, q, scale):
 @exact_power_flow.register
 def _(feeder: MultiphaseFeeder, p, q, *, tol: float | None = None, mesh=None, load_scale=None):
     if load_scale is not None:
-        load_scale = check_batch(load_scale, "load_scale", feeder.n_load, 1.0,
-                                 jnp.asarray(p).dtype)  # fmt: skip
+        load_scale = check_batch(load_scale, "load_scale", feeder.n_load, 1.0, jnp.asarray(p).dtype)
         p, q = net_loads(feeder, jnp.asarray(p), jnp.asarray(q), load_scale)
-    return power_flow_3ph(feeder, load_scale, net_p=p, net_q=q,
-                          tol=1e-12 if tol is None else tol, mesh=mesh)  # fmt: skip
+    return power_flow_3ph(
+        feeder, load_scale, net_p=p, net_q=q, tol=1e-12 if tol is None else tol, mesh=mesh
+    )
 
 
 class _NetLoadMap(AbstractPowerFlowMap):

@@ -139,11 +139,13 @@ class _RadialTree(AbstractPowerFlowMap):
         parent = np.asarray(feeder.parent_static)[order]
         child = jnp.asarray(parent >= 0)[:, None, None]
         self.base_mva = feeder.base_mva
-        self.tree = BlockTree(feeder.y_diag[order][:, None, None],
-                              jnp.where(child, feeder.y_up[order][:, None, None], 0.0),
-                              jnp.where(child, feeder.y_down[order][:, None, None], 0.0),
-                              np.where(parent >= 0, inv[np.maximum(parent, 0)], -1),
-                              feeder.levels)  # fmt: skip
+        self.tree = BlockTree(
+            feeder.y_diag[order][:, None, None],
+            jnp.where(child, feeder.y_up[order][:, None, None], 0.0),
+            jnp.where(child, feeder.y_down[order][:, None, None], 0.0),
+            np.where(parent >= 0, inv[np.maximum(parent, 0)], -1),
+            feeder.levels,
+        )
         self.b_slack = _slack_injection(feeder)[order]
         self.order, self.inv = tuple(order.tolist()), tuple(inv.tolist())
 
@@ -158,8 +160,9 @@ class _RadialTree(AbstractPowerFlowMap):
         # One flat iterate (not a stacked (2, N) one, which `vmap` would transpose on
         # every step); the loads' currents in real arithmetic.
         n, order = p.shape[-1], np.asarray(self.order)
-        ir, ii = _load_currents((p / self.base_mva)[order], (q / self.base_mva)[order],
-                                x[:n], x[n:])  # fmt: skip
+        ir, ii = _load_currents(
+            (p / self.base_mva)[order], (q / self.base_mva)[order], x[:n], x[n:]
+        )
         vn = self._solve(-jax.lax.complex(ir, ii) - self.b_slack)
         return jnp.concatenate([vn.real, vn.imag])
 
@@ -236,14 +239,21 @@ def power_flow(
 
     def solve(pp, qq, batched):  # one scenario, or a chunk of them as rows of one loop
         run, each = (fixed_point_rows, jax.vmap) if batched else (fixed_point, lambda f: f)
-        sol = run(lambda x, pq: zmap.step(x, *pq), zmap.start(), (pp, qq), solver=solver,
-                  throw=False)  # fmt: skip
+        sol = run(
+            lambda x, pq: zmap.step(x, *pq), zmap.start(), (pp, qq), solver=solver, throw=False
+        )
         v = each(zmap.voltage)(sol.value)
         return v, each(physical_result)(sol.result, v), sol.stats
 
     if p.ndim == 2:
-        v, result, stats = chunked(lambda pp, qq: solve(pp, qq, True), mesh,
-                                   default_chunk(chunk_size, feeder.n_bus, 128, mesh), p, q, rows=True)  # fmt: skip
+        v, result, stats = chunked(
+            lambda pp, qq: solve(pp, qq, True),
+            mesh,
+            default_chunk(chunk_size, feeder.n_bus, 128, mesh),
+            p,
+            q,
+            rows=True,
+        )
     else:
         v, result, stats = solve(p, q, False)
     ok = (result == RESULTS.successful)[..., None]
@@ -255,8 +265,9 @@ def power_flow(
 @exact_power_flow.register
 def _(feeder: Feeder, p, q, *, tol: float | None = None, mesh=None, load_scale=None):
     if load_scale is not None:
-        raise ValueError("`load_scale`: a radial feeder's loads are `p`, `q` themselves; "
-                         "scale them there.")  # fmt: skip
+        raise ValueError(
+            "`load_scale`: a radial feeder's loads are `p`, `q` themselves; scale them there."
+        )
     return power_flow(feeder, p, q, tol=1e-11 if tol is None else tol, mesh=mesh)
 
 

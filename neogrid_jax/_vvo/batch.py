@@ -72,12 +72,23 @@ def _worker_solve(scenario) -> VVOSolution:
     return _worker_solver(scenario)
 
 
-def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
-                    cvxpy_solver: str = "HIGHS", time_limit: float | None = None,
-                    mip_gap: float = 1e-7, q0=None, progress: bool | None = None,
-                    solver: str | None = None, load_scale=None,
-                    require_agreement: bool = True,
-                    throw: bool | None = None) -> list[VVOSolution]:  # fmt: skip
+def solve_vvo_batch(
+    model,
+    feeder: AbstractFeeder,
+    p,
+    q,
+    *,
+    workers: int = 1,
+    cvxpy_solver: str = "HIGHS",
+    time_limit: float | None = None,
+    mip_gap: float = 1e-7,
+    q0=None,
+    progress: bool | None = None,
+    solver: str | None = None,
+    load_scale=None,
+    require_agreement: bool = True,
+    throw: bool | None = None,
+) -> list[VVOSolution]:
     """Solve (and verify) the VVO problem for every scenario, optionally in parallel.
 
     One problem is built per process and re-solved for every scenario.
@@ -111,10 +122,20 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     the scenario) unless every solve is optimal (or, with `require_agreement=False`, a
     non-reproducible reference) and verified.
     """
-    cvxpy_solver = renamed(cvxpy_solver, solver, "solve_vvo_batch(solver=...)",
-                           "solve_vvo_batch(cvxpy_solver=...)", "HIGHS")  # fmt: skip
-    require_agreement = renamed(require_agreement, throw, "solve_vvo_batch(throw=...)",
-                                "solve_vvo_batch(require_agreement=...)", True)  # fmt: skip
+    cvxpy_solver = renamed(
+        cvxpy_solver,
+        solver,
+        "solve_vvo_batch(solver=...)",
+        "solve_vvo_batch(cvxpy_solver=...)",
+        "HIGHS",
+    )
+    require_agreement = renamed(
+        require_agreement,
+        throw,
+        "solve_vvo_batch(throw=...)",
+        "solve_vvo_batch(require_agreement=...)",
+        True,
+    )
     p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
     model = _exact_as_name(model)
     if int(workers) != workers or workers < 1:
@@ -124,20 +145,31 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
     if q0 is not None and np.shape(q0) != (p.shape[0], feeder.n_der):
         raise ValueError(f"`q0` must have shape ({p.shape[0]}, {feeder.n_der}).")
     if q0 is not None and not isinstance(model, str):
-        raise ValueError("`q0`: starting setpoints are for the exact-AC reference ('ac'); a "
-                         "surrogate's problem is solved to its optimum from any start.")  # fmt: skip
-    options = (dict(require_agreement=bool(require_agreement)) if isinstance(model, str)
-               else dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap))  # fmt: skip
+        raise ValueError(
+            "`q0`: starting setpoints are for the exact-AC reference ('ac'); a "
+            "surrogate's problem is solved to its optimum from any start."
+        )
+    options = (
+        dict(require_agreement=bool(require_agreement))
+        if isinstance(model, str)
+        else dict(cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap)
+    )
     starts = [None] * p.shape[0] if q0 is None else list(np.asarray(q0, dtype=np.float64))
-    scales = ([None] * p.shape[0] if load_scale is None
-              else list(np.asarray(load_scale, dtype=np.float64)))  # fmt: skip
+    scales = (
+        [None] * p.shape[0]
+        if load_scale is None
+        else list(np.asarray(load_scale, dtype=np.float64))
+    )
     if len(scales) != p.shape[0]:
         raise ValueError(f"`load_scale` must have one row per scenario ({p.shape[0]}).")
     if not isinstance(model, str):
         scales = [None] * p.shape[0]  # surrogates see `p`, `q` only (documented above)
     scenarios = list(zip(p, q, starts, scales))
-    bar = progress_bar(total=len(scenarios), progress=progress,
-                       desc=f"solve_vvo[{'ac' if isinstance(model, str) else type(model).__name__}]")  # fmt: skip
+    bar = progress_bar(
+        total=len(scenarios),
+        progress=progress,
+        desc=f"solve_vvo[{'ac' if isinstance(model, str) else type(model).__name__}]",
+    )
     sols = []
     if workers == 1:
         solve = _BatchSolver(model, feeder, options)
@@ -155,8 +187,12 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
                 path = f"{tmp}/model.npz"
                 save_model(path, model)
             ctx = mp.get_context("spawn")
-            with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(kind, fields, path, options)) as pool:  # fmt: skip
+            with cf.ProcessPoolExecutor(
+                workers,
+                mp_context=ctx,
+                initializer=_worker_init,
+                initargs=(kind, fields, path, options),
+            ) as pool:
                 results = pool.map(_worker_solve, scenarios)
                 for k in range(len(scenarios)):
                     try:
@@ -175,10 +211,20 @@ def solve_vvo_batch(model, feeder: AbstractFeeder, p, q, *, workers: int = 1,
 AC_REFERENCE = "Exact AC (reference)"
 
 
-def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool = True,
-                 workers: int = 1, limits: bool = False, progress: bool | None = None,
-                 load_scale=None, require_agreement: bool = True,
-                 throw: bool | None = None) -> tuple[Table, dict]:  # fmt: skip
+def evaluate_vvo(
+    feeder: AbstractFeeder,
+    models: dict,
+    p,
+    q,
+    *,
+    reference: bool = True,
+    workers: int = 1,
+    limits: bool = False,
+    progress: bool | None = None,
+    load_scale=None,
+    require_agreement: bool = True,
+    throw: bool | None = None,
+) -> tuple[Table, dict]:
     """Paper Table 2: exact AC voltages at each method's VVO setpoints.
 
     **Arguments:**
@@ -214,8 +260,13 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     `ValueError` for scenarios of the wrong shape; [`neogrid_jax.VVOError`][] (a
     [`neogrid_jax.SolveError`][]) if a solve or a power flow at its setpoints fails.
     """
-    require_agreement = renamed(require_agreement, throw, "evaluate_vvo(throw=...)",
-                                "evaluate_vvo(require_agreement=...)", True)  # fmt: skip
+    require_agreement = renamed(
+        require_agreement,
+        throw,
+        "evaluate_vvo(throw=...)",
+        "evaluate_vvo(require_agreement=...)",
+        True,
+    )
     p, q = check_pq(p, q, feeder.n_bus, batch=True, numpy=True)
     der = np.asarray(feeder.der_buses)
     scale = {} if load_scale is None else {"load_scale": jnp.asarray(load_scale)}
@@ -223,10 +274,17 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
     runs = list(models.items()) + ([(AC_REFERENCE, "ac")] if reference else [])
     q0 = best = None  # per scenario: the models' best setpoints on the exact AC power flow
     for label, model in runs:
-        sols = solve_vvo_batch(model, feeder, p, q, workers=workers, progress=progress,
-                               q0=q0 if isinstance(model, str) else None,
-                               load_scale=load_scale,
-                               require_agreement=require_agreement)  # fmt: skip
+        sols = solve_vvo_batch(
+            model,
+            feeder,
+            p,
+            q,
+            workers=workers,
+            progress=progress,
+            q0=q0 if isinstance(model, str) else None,
+            load_scale=load_scale,
+            require_agreement=require_agreement,
+        )
         qg = np.stack([s.q_g for s in sols])
         qn = q.copy()
         qn[:, der] -= qg
@@ -240,26 +298,36 @@ def evaluate_vvo(feeder: AbstractFeeder, models: dict, p, q, *, reference: bool 
         take = np.ones(len(sols), dtype=bool) if best is None else exact <= best
         q0 = qg if q0 is None else np.where(take[:, None], qg, q0)
         best = exact if best is None else np.where(take, exact, best)
-        details[label] = dict(q_g=qg, v=np.asarray(v_exact), objective=[s.objective for s in sols],
-                              solve_time=[s.solve_time for s in sols],
-                              n_binary=[s.n_binary for s in sols],
-                              n_binary_interval=[s.n_binary_interval for s in sols],
-                              fallbacks=int(sum(s.fallback for s in sols)))  # fmt: skip
+        details[label] = dict(
+            q_g=qg,
+            v=np.asarray(v_exact),
+            objective=[s.objective for s in sols],
+            solve_time=[s.solve_time for s in sols],
+            n_binary=[s.n_binary for s in sols],
+            n_binary_interval=[s.n_binary_interval for s in sols],
+            fallbacks=int(sum(s.fallback for s in sols)),
+        )
         if isinstance(model, str):
             details[label].update(
                 not_reproducible=int(sum(s.status == "not_reproducible" for s in sols)),
-                max_start_gap=float(max(s.gap for s in sols)))  # fmt: skip
+                max_start_gap=float(max(s.gap for s in sols)),
+            )
     none = exact_power_flow(feeder, jnp.asarray(p), jnp.asarray(q), **scale)
     v0, ok0 = none.v, none.converged
     if not bool(jnp.all(ok0)):
         raise VVOError("The uncontrolled AC power flow of a scenario did not converge.")
-    details["No correction"] = dict(q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(v0),
-                                    solve_time=[0.0], fallbacks=0)  # fmt: skip
-    times = {label: (float(np.median(d["solve_time"])), float(np.max(d["solve_time"])))
-             for label, d in details.items()}  # fmt: skip
+    details["No correction"] = dict(
+        q_g=np.zeros((p.shape[0], der.size)), v=np.asarray(v0), solve_time=[0.0], fallbacks=0
+    )
+    times = {
+        label: (float(np.median(d["solve_time"])), float(np.max(d["solve_time"])))
+        for label, d in details.items()
+    }
     table = deviation_table(
-        "VVO on the exact AC power flow", {label: d["v"] for label, d in details.items()},
-        thresholds=(0.01, 0.03, 0.05), limits=limits,
+        "VVO on the exact AC power flow",
+        {label: d["v"] for label, d in details.items()},
+        thresholds=(0.01, 0.03, 0.05),
+        limits=limits,
         extra=(("median solve (s)", "max solve (s)"), (".3f", ".3f"), times),
-    )  # fmt: skip
+    )
     return table, details

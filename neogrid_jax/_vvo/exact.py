@@ -43,8 +43,13 @@ class _RadialLinearisation:
         rows = np.nonzero(par >= 0)[0]
         i = np.concatenate([np.arange(n), rows, par[rows]])
         j = np.concatenate([np.arange(n), par[rows], rows])
-        y = np.concatenate([np.asarray(feeder.y_diag), np.asarray(feeder.y_up)[rows],
-                            np.asarray(feeder.y_down)[rows]])  # fmt: skip
+        y = np.concatenate(
+            [
+                np.asarray(feeder.y_diag),
+                np.asarray(feeder.y_up)[rows],
+                np.asarray(feeder.y_down)[rows],
+            ]
+        )
         self.g = sp.csr_matrix((y.real, (i, j)), shape=(n, n))
         self.b = sp.csr_matrix((y.imag, (i, j)), shape=(n, n))
         self.der = np.asarray(feeder.der_buses)
@@ -58,13 +63,18 @@ class _RadialLinearisation:
         e = 1j / (self.base * np.conj(volts[self.der]))
         pick = sp.csr_matrix((np.ones(d), (self.der, np.arange(d))), shape=(n, d))
         cr, ci = sp.diags(c.real), sp.diags(c.imag)
-        eq = sp.bmat([
-            [pick @ sp.diags(e.real), self.g + cr, -self.b + ci],
-            [pick @ sp.diags(e.imag), self.b + ci, self.g - cr],
-        ], format="csr")  # fmt: skip
+        eq = sp.bmat(
+            [
+                [pick @ sp.diags(e.real), self.g + cr, -self.b + ci],
+                [pick @ sp.diags(e.imag), self.b + ci, self.g - cr],
+            ],
+            format="csr",
+        )
         mag = np.abs(volts)
-        dv = sp.hstack([sp.csr_matrix((n, d)), sp.diags(volts.real / mag),
-                        sp.diags(volts.imag / mag)], format="csr")  # fmt: skip
+        dv = sp.hstack(
+            [sp.csr_matrix((n, d)), sp.diags(volts.real / mag), sp.diags(volts.imag / mag)],
+            format="csr",
+        )
         return eq, dv
 
 
@@ -101,25 +111,36 @@ class ExactVVO(AbstractVVO):
     - `tol`: the deprecated old name of `radius_tol`; `method` of `linearisation`.
     """
 
-    def __init__(self, feeder: AbstractFeeder, *, max_steps: int = 200, radius_tol: float = 1e-10,
-                 linearisation: str = "auto", tol: float | None = None,
-                 method: str | None = None):  # fmt: skip
+    def __init__(
+        self,
+        feeder: AbstractFeeder,
+        *,
+        max_steps: int = 200,
+        radius_tol: float = 1e-10,
+        linearisation: str = "auto",
+        tol: float | None = None,
+        method: str | None = None,
+    ):
         der = jnp.asarray(feeder.der_buses)
-        radius_tol = renamed(radius_tol, tol, "ExactVVO(tol=...)", "ExactVVO(radius_tol=...)",
-                             1e-10)  # fmt: skip
-        method = renamed(linearisation, method, "ExactVVO(method=...)",
-                         "ExactVVO(linearisation=...)", "auto")  # fmt: skip
+        radius_tol = renamed(
+            radius_tol, tol, "ExactVVO(tol=...)", "ExactVVO(radius_tol=...)", 1e-10
+        )
+        method = renamed(
+            linearisation, method, "ExactVVO(method=...)", "ExactVVO(linearisation=...)", "auto"
+        )
         if method not in METHODS:
-            raise ValueError(f"`linearisation` must be one of {', '.join(METHODS)}; got "
-                             f"{method!r}.")  # fmt: skip
+            raise ValueError(
+                f"`linearisation` must be one of {', '.join(METHODS)}; got {method!r}."
+            )
         self.feeder, self.max_steps, self.radius_tol = feeder, int(max_steps), float(radius_tol)
         self.lo, self.hi = var_limits(feeder)
         self._linear = None
         if method != "dense" and (method == "sparse" or feeder.n_bus > DENSE_MAX_BUSES):
             self._linear = sparse_linearisation(feeder)
             if self._linear is None and method == "sparse":
-                raise ValueError(f"`linearisation='sparse'` needs a radial feeder; got "
-                                 f"{type(feeder).__name__}.")  # fmt: skip
+                raise ValueError(
+                    f"`linearisation='sparse'` needs a radial feeder; got {type(feeder).__name__}."
+                )
 
         def solution(qg, p, q, scale):
             return exact_power_flow(feeder, p, q.at[der].add(-qg), load_scale=scale)
@@ -154,12 +175,15 @@ class ExactVVO(AbstractVVO):
         eq, dv = lin.rows(volts, np.asarray(p), qn)
         n, d = lin.n, lin.der.size
         eye = sp.eye(n, format="csr")
-        a = sp.vstack([sp.hstack([eq, sp.csr_matrix((2 * n, 2 * n))]),
-                       sp.hstack([dv, -eye, eye])], format="csc")  # fmt: skip
+        a = sp.vstack(
+            [sp.hstack([eq, sp.csr_matrix((2 * n, 2 * n))]), sp.hstack([dv, -eye, eye])],
+            format="csc",
+        )
         v = np.abs(volts)
         rhs = np.concatenate([np.zeros(2 * n), 1 - v])
-        col_lo = np.concatenate([np.maximum(self.lo - qg, -radius), np.full(2 * n, -np.inf),
-                                 np.zeros(2 * n)])  # fmt: skip
+        col_lo = np.concatenate(
+            [np.maximum(self.lo - qg, -radius), np.full(2 * n, -np.inf), np.zeros(2 * n)]
+        )
         col_hi = np.concatenate([np.minimum(self.hi - qg, radius), np.full(4 * n, np.inf)])
         lp = HighsLP(a, rhs, rhs, col_lo, col_hi)
         # HiGHS's default tolerances (1e-7 per row) would blur the LP optimum by up to
@@ -218,8 +242,16 @@ class ExactVVO(AbstractVVO):
                 break
         return qg, f, v
 
-    def solve(self, p, q, *, q0=None, load_scale=None, require_agreement: bool = True,
-              throw: bool | None = None) -> VVOSolution:  # fmt: skip
+    def solve(
+        self,
+        p,
+        q,
+        *,
+        q0=None,
+        load_scale=None,
+        require_agreement: bool = True,
+        throw: bool | None = None,
+    ) -> VVOSolution:
         """The exact-AC optimum for one scenario (net loads `(N,)`), from `q0` (default 0);
         `load_scale` scales a multiphase feeder's own loads (see
         [`neogrid_jax.exact_power_flow`][]).
@@ -241,8 +273,13 @@ class ExactVVO(AbstractVVO):
         [`neogrid_jax.VVOError`][] if a power flow or step LP fails, or (with
         `require_agreement=True`) the two runs disagree.
         """
-        require_agreement = renamed(require_agreement, throw, "ExactVVO.solve(throw=...)",
-                                    "ExactVVO.solve(require_agreement=...)", True)  # fmt: skip
+        require_agreement = renamed(
+            require_agreement,
+            throw,
+            "ExactVVO.solve(throw=...)",
+            "ExactVVO.solve(require_agreement=...)",
+            True,
+        )
         p, q = check_inputs(None, self.feeder, p, q)
         t0 = time.perf_counter()
         pj, qj = jnp.asarray(p), jnp.asarray(q)
@@ -277,8 +314,16 @@ def _phasors(sol):
     return jax.lax.complex(sol.v * jnp.cos(sol.angle), sol.v * jnp.sin(sol.angle))
 
 
-def vvo_reference(feeder: AbstractFeeder, p, q, *, q0=None, max_steps: int = 200,
-                  radius_tol: float = 1e-10, tol: float | None = None) -> VVOSolution:  # fmt: skip
+def vvo_reference(
+    feeder: AbstractFeeder,
+    p,
+    q,
+    *,
+    q0=None,
+    max_steps: int = 200,
+    radius_tol: float = 1e-10,
+    tol: float | None = None,
+) -> VVOSolution:
     """The VVO optimum on the exact AC power flow for one scenario.
 
     For many scenarios build an [`neogrid_jax.ExactVVO`][] once and call its `solve`.
@@ -294,6 +339,7 @@ def vvo_reference(feeder: AbstractFeeder, p, q, *, q0=None, max_steps: int = 200
 
     A [`neogrid_jax.VVOSolution`][] whose `v_model` is the exact AC voltage.
     """
-    radius_tol = renamed(radius_tol, tol, "vvo_reference(tol=...)",
-                         "vvo_reference(radius_tol=...)", 1e-10)  # fmt: skip
+    radius_tol = renamed(
+        radius_tol, tol, "vvo_reference(tol=...)", "vvo_reference(radius_tol=...)", 1e-10
+    )
     return ExactVVO(feeder, max_steps=max_steps, radius_tol=radius_tol).solve(p, q, q0=q0)

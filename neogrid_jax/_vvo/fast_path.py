@@ -107,8 +107,9 @@ class _Relaxation(HighsLP):
         self.highs.changeColBounds(self.h_col + j, 0.0, 0.0)
         self.col_lo[self.h_col + j] = self.col_hi[self.h_col + j] = 0.0
 
-    def lagrangian_bounds(self, costs: np.ndarray, y: np.ndarray, cols=None, *,
-                          scale: bool = True) -> np.ndarray:  # fmt: skip
+    def lagrangian_bounds(
+        self, costs: np.ndarray, y: np.ndarray, cols=None, *, scale: bool = True
+    ) -> np.ndarray:
         """Lower bounds on `min c x` over the LP, one per row `c` of `costs`, from row
         multipliers `y` (any: they are clipped to the signs the row bounds allow).
 
@@ -174,16 +175,24 @@ def relaxation(net: ReluNet, lo, hi, z0, low, up, cutoff) -> _Relaxation:
     s = up[fr] / (up[fr] - low[fr])
     eye_k = sp.eye(k, format="csr")
     zeros = lambda r, c: sp.csr_matrix((r, c))  # noqa: E731
-    a = sp.vstack([
-        sp.hstack([sp.csr_matrix(-net.a[on]), eye_k[on], zeros(on.size, 2 * n)]),  # h - A q >= z0
-        # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
-        sp.hstack([sp.csr_matrix(-s[:, None] * net.a[fr]), eye_k[fr], zeros(fr.size, 2 * n)]),
-        sp.hstack([_linear_block(net), sp.csr_matrix(net.w2), -sp.eye(n), sp.eye(n)]),  # v - 1 = t+ - t-
-        sp.hstack([zeros(1, d + k), np.ones((1, 2 * n))]),  # sum t <= cutoff
-    ], format="csr")  # fmt: skip
+    a = sp.vstack(
+        [
+            sp.hstack(
+                [sp.csr_matrix(-net.a[on]), eye_k[on], zeros(on.size, 2 * n)]
+            ),  # h - A q >= z0
+            # h_j - s A_j q <= s (z0_j - L_j), s = U / (U - L)
+            sp.hstack([sp.csr_matrix(-s[:, None] * net.a[fr]), eye_k[fr], zeros(fr.size, 2 * n)]),
+            sp.hstack(
+                [_linear_block(net), sp.csr_matrix(net.w2), -sp.eye(n), sp.eye(n)]
+            ),  # v - 1 = t+ - t-
+            sp.hstack([zeros(1, d + k), np.ones((1, 2 * n))]),  # sum t <= cutoff
+        ],
+        format="csr",
+    )
     rlo = np.concatenate([z0[on], np.full(fr.size, -np.inf), 1 - net.b2, [-np.inf]])
-    rhi = np.concatenate([np.where(active[on], z0[on], np.inf), s * (z0[fr] - low[fr]),
-                          1 - net.b2, [cutoff]])  # fmt: skip
+    rhi = np.concatenate(
+        [np.where(active[on], z0[on], np.inf), s * (z0[fr] - low[fr]), 1 - net.b2, [cutoff]]
+    )
     h_hi = np.where(inactive, 0.0, np.inf)
     col_lo = np.concatenate([lo, np.zeros(k), np.zeros(2 * n)])
     col_hi = np.concatenate([hi, h_hi, np.full(2 * n, np.inf)])
@@ -274,15 +283,23 @@ class IncumbentSearch:
         # over [q, y, t+, t-] with y = A q: v = W2 (s (z0 + y)) + G q + b2, and the piece's
         # inequalities s_j (z0_j + y_j) >= 0 (active) or <= 0 (inactive) as bounds on y
         c = net.w2 @ (s * z0) + net.b2
-        a = sp.vstack([
-            sp.hstack([sp.csr_matrix(-net.a), sp.eye(k), sp.csr_matrix((k, 2 * n))]),
-            sp.hstack([_linear_block(net), sp.csr_matrix(net.w2 * s), -sp.eye(n), sp.eye(n)]),
-        ], format="csc")  # fmt: skip
+        a = sp.vstack(
+            [
+                sp.hstack([sp.csr_matrix(-net.a), sp.eye(k), sp.csr_matrix((k, 2 * n))]),
+                sp.hstack([_linear_block(net), sp.csr_matrix(net.w2 * s), -sp.eye(n), sp.eye(n)]),
+            ],
+            format="csc",
+        )
         rows = np.concatenate([np.zeros(k), 1 - c])
         y_lo = np.where(free & pattern, -z0, -np.inf)
         y_hi = np.where(free & ~pattern, -z0, np.inf)
-        lp = HighsLP(a, rows, rows, np.concatenate([self.lo, y_lo, np.zeros(2 * n)]),
-                     np.concatenate([self.hi, y_hi, np.full(2 * n, np.inf)]))  # fmt: skip
+        lp = HighsLP(
+            a,
+            rows,
+            rows,
+            np.concatenate([self.lo, y_lo, np.zeros(2 * n)]),
+            np.concatenate([self.hi, y_hi, np.full(2 * n, np.inf)]),
+        )
         if whole_grid(net.n):
             lp.highs.setOptionValue("simplex_strategy", 4)  # primal simplex, presolve on
         else:
@@ -293,8 +310,9 @@ class IncumbentSearch:
     def _region(self, z0, pattern, free, regions, solver=None):
         key = pattern.tobytes()
         if key not in regions:
-            regions[key] = (self.region_lp(z0, pattern, free) if solver is None
-                            else solver.solve(pattern))  # fmt: skip
+            regions[key] = (
+                self.region_lp(z0, pattern, free) if solver is None else solver.solve(pattern)
+            )
         return regions[key]
 
     def best_region(self, z0, low, up, incumbent: Incumbent):
@@ -361,8 +379,9 @@ class IncumbentSearch:
                 break
         q_inc = np.clip(best[0], self.lo, self.hi)
         # the first tightening round goes on from the relaxation, at its optimal basis
-        return Incumbent(q_inc, net.objective(z0, q_inc), q, (lp, low.copy(), up.copy()),
-                         regions, free, solver)  # fmt: skip
+        return Incumbent(
+            q_inc, net.objective(z0, q_inc), q, (lp, low.copy(), up.copy()), regions, free, solver
+        )
 
 
 class BoundTightening:
@@ -401,8 +420,11 @@ class BoundTightening:
         if y is None:
             y = np.asarray(lp.last_solution.row_dual)
         lb = lp.lagrangian_bounds(costs, y, slice(0, net.d))
-        settled = {int(i) for i, b in zip(rest, lb, strict=True)
-                   if self._bound(lp, int(i), b, z0, low, up, want_active)}  # fmt: skip
+        settled = {
+            int(i)
+            for i, b in zip(rest, lb, strict=True)
+            if self._bound(lp, int(i), b, z0, low, up, want_active)
+        }
         return [i for i in todo if int(i) not in settled], len(settled)
 
     def tighten(self, z0, low, up, incumbent: Incumbent, cutoff):

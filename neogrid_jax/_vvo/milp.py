@@ -125,10 +125,10 @@ class BranchFlowMap:
         n = parent.size
         child = np.nonzero(parent >= 0)[0]
         # A = I - C, C[k, c] = 1 where parent(c) = k: A Q = S q_g and A^T u = w Q
-        self.a = (sp.eye(n, format="csr")
-                  - sp.csr_matrix((np.ones(child.size), (parent[child], child)), shape=(n, n)))  # fmt: skip
-        self.s = sp.csr_matrix((np.ones(der.size), (der, np.arange(der.size))),
-                               shape=(n, der.size))  # fmt: skip
+        self.a = sp.eye(n, format="csr") - sp.csr_matrix(
+            (np.ones(child.size), (parent[child], child)), shape=(n, n)
+        )
+        self.s = sp.csr_matrix((np.ones(der.size), (der, np.arange(der.size))), shape=(n, der.size))
         self.w = w
         self.parent, self.der = parent, der
 
@@ -244,9 +244,17 @@ class VVOProblem(AbstractVVO):
             cls = _problem_kind(model)
         return super().__new__(cls)
 
-    def __init__(self, model, feeder: AbstractFeeder, *, big_m: float | None = None,
-                 incumbent: bool = True, tighten_rounds: int = 2, dual_bounds: bool = True,
-                 heuristics: bool | None = None):  # fmt: skip
+    def __init__(
+        self,
+        model,
+        feeder: AbstractFeeder,
+        *,
+        big_m: float | None = None,
+        incumbent: bool = True,
+        tighten_rounds: int = 2,
+        dual_bounds: bool = True,
+        heuristics: bool | None = None,
+    ):
         import cvxpy as cp
 
         self._t0 = time.perf_counter()
@@ -312,15 +320,25 @@ class VVOProblem(AbstractVVO):
     def _gap(self) -> float:
         return 0.0
 
-    def solve(self, p, q, *, load_scale=None, cvxpy_solver: str = "HIGHS",
-              time_limit: float | None = None, mip_gap: float = 1e-7, verify: bool = True,
-              solver: str | None = None) -> VVOSolution:  # fmt: skip
+    def solve(
+        self,
+        p,
+        q,
+        *,
+        load_scale=None,
+        cvxpy_solver: str = "HIGHS",
+        time_limit: float | None = None,
+        mip_gap: float = 1e-7,
+        verify: bool = True,
+        solver: str | None = None,
+    ) -> VVOSolution:
         """Solve for one scenario; see [`neogrid_jax.solve_vvo`][] (`solver` is the
         deprecated old name of `cvxpy_solver`; `load_scale` is refused: a surrogate sees
         per-bus net loads)."""
         no_load_scale(load_scale)
-        cvxpy_solver = renamed(cvxpy_solver, solver, "solve(solver=...)",
-                               "solve(cvxpy_solver=...)", "HIGHS")  # fmt: skip
+        cvxpy_solver = renamed(
+            cvxpy_solver, solver, "solve(solver=...)", "solve(cvxpy_solver=...)", "HIGHS"
+        )
         p, q = check_inputs(self.model, self.feeder, p, q)
         return self._solve(p, q, cvxpy_solver.upper(), time_limit, mip_gap, verify)
 
@@ -373,18 +391,32 @@ class LinearVVO(VVOProblem):
             if out is not None:
                 q_g, obj = out
                 t = time.perf_counter() - t0
-                sol = VVOSolution(q_g=q_g, v_model=c + self._g.g @ q_g, objective=obj,
-                                  status="optimal", solve_time=t, n_binary=0, gap=0.0,
-                                  stage_times={"dual": t})  # fmt: skip
+                sol = VVOSolution(
+                    q_g=q_g,
+                    v_model=c + self._g.g @ q_g,
+                    objective=obj,
+                    status="optimal",
+                    solve_time=t,
+                    n_binary=0,
+                    gap=0.0,
+                    stage_times={"dual": t},
+                )
                 return self._checked(p, q, sol, verify)
         fallback = self.dual is not None and solver == "HIGHS"
         if not hasattr(self, "problem"):
             self._build()
         self.c.value = c
         q_g, v, obj, status, gap = self._run(solver, self._options(solver, time_limit, 0, True))
-        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status=status,
-                          solve_time=time.perf_counter() - t0, n_binary=0, gap=gap,
-                          fallback=fallback)  # fmt: skip
+        sol = VVOSolution(
+            q_g=q_g,
+            v_model=v,
+            objective=obj,
+            status=status,
+            solve_time=time.perf_counter() - t0,
+            n_binary=0,
+            gap=gap,
+            fallback=fallback,
+        )
         return self._checked(p, q, sol, verify)
 
 
@@ -392,14 +424,28 @@ class ReluVVO(VVOProblem):
     """VVO on a one-hidden-layer ReLU network: a big-M MILP with exact bounds, after the
     incumbent and bound-tightening stages (see [`VVOProblem`][])."""
 
-    def __init__(self, model: MLP, feeder: AbstractFeeder, *, big_m: float | None = None,
-                 incumbent: bool = True, tighten_rounds: int = 2, dual_bounds: bool = True,
-                 heuristics: bool | None = None):  # fmt: skip
+    def __init__(
+        self,
+        model: MLP,
+        feeder: AbstractFeeder,
+        *,
+        big_m: float | None = None,
+        incumbent: bool = True,
+        tighten_rounds: int = 2,
+        dual_bounds: bool = True,
+        heuristics: bool | None = None,
+    ):
         import cvxpy as cp
 
-        super().__init__(model, feeder, big_m=big_m, incumbent=incumbent,
-                         tighten_rounds=tighten_rounds, dual_bounds=dual_bounds,
-                         heuristics=heuristics)  # fmt: skip
+        super().__init__(
+            model,
+            feeder,
+            big_m=big_m,
+            incumbent=incumbent,
+            tighten_rounds=tighten_rounds,
+            dual_bounds=dual_bounds,
+            heuristics=heuristics,
+        )
         if isinstance(model, MLP) and len(model.weights) != 2:
             raise ValueError(
                 f"The VVO MILP supports a ReLU MLP with exactly one hidden layer; got "
@@ -410,8 +456,9 @@ class ReluVVO(VVOProblem):
         self.search = self.tightening = None
         if incumbent and big_m is None:
             self.search = IncumbentSearch(net, self.lo, self.hi)
-            self.tightening = BoundTightening(net, self.lo, self.hi, rounds=int(tighten_rounds),
-                                              lagrangian=bool(dual_bounds))  # fmt: skip
+            self.tightening = BoundTightening(
+                net, self.lo, self.hi, rounds=int(tighten_rounds), lagrangian=bool(dual_bounds)
+            )
         self.fast = self.search is not None
         self.z0 = cp.Parameter(k, name="z0")
         self.lpar = cp.Parameter(k, name="L", nonpos=True)
@@ -422,9 +469,12 @@ class ReluVVO(VVOProblem):
         b = cp.Variable(k, boolean=True, name="b")
         z = self.z0 + net.a @ self.qg
         cons = [
-            h >= z, h <= z - self.lpar + cp.multiply(self.lpar, b),
-            h <= cp.multiply(self.upar, b), b >= self.blo, b <= self.bhi,
-        ]  # fmt: skip
+            h >= z,
+            h <= z - self.lpar + cp.multiply(self.lpar, b),
+            h <= cp.multiply(self.upar, b),
+            b >= self.blo,
+            b <= self.bhi,
+        ]
         self.heuristics = (not self.fast) if heuristics is None else bool(heuristics)
         # the output offset: a constant for the dense network, the linear part's voltages
         # at each scenario's loads for the topology-aware one
@@ -462,11 +512,14 @@ class ReluVVO(VVOProblem):
             if cutoff is not None:  # prune every node worse than the incumbent
                 opts["objective_bound"] = float(cutoff)
             if not heuristics:  # every primal heuristic: the incumbent is known
-                opts.update(mip_heuristic_run_rens=False, mip_heuristic_run_rins=False,
-                            mip_heuristic_run_root_reduced_cost=False,
-                            mip_heuristic_run_feasibility_jump=False,
-                            mip_heuristic_run_zi_round=False,
-                            mip_heuristic_run_shifting=False)  # fmt: skip
+                opts.update(
+                    mip_heuristic_run_rens=False,
+                    mip_heuristic_run_rins=False,
+                    mip_heuristic_run_root_reduced_cost=False,
+                    mip_heuristic_run_feasibility_jump=False,
+                    mip_heuristic_run_zi_round=False,
+                    mip_heuristic_run_shifting=False,
+                )
         return opts
 
     def _gap(self) -> float:
@@ -502,8 +555,9 @@ class ReluVVO(VVOProblem):
         times: dict = {}
         if self.fast:
             try:
-                return self._solve_fast(p, q, z0, low, up, solver, time_limit, mip_gap, verify,
-                                        t0, n_interval, times)  # fmt: skip
+                return self._solve_fast(
+                    p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval, times
+                )
             except (FastPathError, VVOError):
                 pass  # fall back to the plain interval-bound MILP below
         t1 = time.perf_counter()
@@ -512,19 +566,29 @@ class ReluVVO(VVOProblem):
             solver, self._options(solver, time_limit, mip_gap, self.heuristics or self.fast)
         )
         times["milp"] = time.perf_counter() - t1
-        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status=status,
-                          solve_time=time.perf_counter() - t0, n_binary=n_bin, gap=gap,
-                          n_binary_interval=n_interval, fallback=self.fast,
-                          stage_times=times)  # fmt: skip
+        sol = VVOSolution(
+            q_g=q_g,
+            v_model=v,
+            objective=obj,
+            status=status,
+            solve_time=time.perf_counter() - t0,
+            n_binary=n_bin,
+            gap=gap,
+            n_binary_interval=n_interval,
+            fallback=self.fast,
+            stage_times=times,
+        )
         return self._checked(p, q, sol, verify)
 
-    def _solve_fast(self, p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval,
-                    times) -> VVOSolution:  # fmt: skip
+    def _solve_fast(
+        self, p, q, z0, low, up, solver, time_limit, mip_gap, verify, t0, n_interval, times
+    ) -> VVOSolution:
         low, up, ub, cutoff, counts, inc = self._fast_bounds(z0, low, up, times)
         n_free = int(np.sum((low < 0) & (up > 0)))
         if whole_grid(self.net.n) and n_free <= ENUMERATE_MAX_FREE:
-            return self._solve_by_regions(p, q, z0, low, up, ub, inc, verify, t0, n_free,
-                                          n_interval, times, counts)  # fmt: skip
+            return self._solve_by_regions(
+                p, q, z0, low, up, ub, inc, verify, t0, n_free, n_interval, times, counts
+            )
         t1 = time.perf_counter()
         n_bin = self._set_bounds(z0, low, up)
         q_g, v, obj, status, gap = self._run(
@@ -535,14 +599,24 @@ class ReluVVO(VVOProblem):
             raise FastPathError(f"the MILP ended {status!r}")
         if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
             raise FastPathError("the MILP's objective exceeds the incumbent's")
-        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status=status,
-                          solve_time=time.perf_counter() - t0, n_binary=n_bin, gap=gap,
-                          n_binary_interval=n_interval, stage_times=times,
-                          n_bound_lp=counts[0], n_dual_settled=counts[1])  # fmt: skip
+        sol = VVOSolution(
+            q_g=q_g,
+            v_model=v,
+            objective=obj,
+            status=status,
+            solve_time=time.perf_counter() - t0,
+            n_binary=n_bin,
+            gap=gap,
+            n_binary_interval=n_interval,
+            stage_times=times,
+            n_bound_lp=counts[0],
+            n_dual_settled=counts[1],
+        )
         return self._checked(p, q, sol, verify)
 
-    def _solve_by_regions(self, p, q, z0, low, up, ub, inc, verify, t0, n_free, n_interval,
-                          times, counts) -> VVOSolution:  # fmt: skip
+    def _solve_by_regions(
+        self, p, q, z0, low, up, ub, inc, verify, t0, n_free, n_interval, times, counts
+    ) -> VVOSolution:
         """A whole grid's MILP with at most `ENUMERATE_MAX_FREE` free binaries: the best of
         the free units' region LPs (exact; see `IncumbentSearch.best_region`)."""
         t1 = time.perf_counter()
@@ -554,10 +628,19 @@ class ReluVVO(VVOProblem):
         if obj > ub + VERIFY_TOL * max(1, self.feeder.n_bus):
             raise FastPathError("the best region's objective exceeds the incumbent's")
         v = self.net.voltages(z0, q_g)
-        sol = VVOSolution(q_g=q_g, v_model=v, objective=obj, status="optimal",
-                          solve_time=time.perf_counter() - t0, n_binary=n_free, gap=0.0,
-                          n_binary_interval=n_interval, stage_times=times,
-                          n_bound_lp=counts[0], n_dual_settled=counts[1])  # fmt: skip
+        sol = VVOSolution(
+            q_g=q_g,
+            v_model=v,
+            objective=obj,
+            status="optimal",
+            solve_time=time.perf_counter() - t0,
+            n_binary=n_free,
+            gap=0.0,
+            n_binary_interval=n_interval,
+            stage_times=times,
+            n_bound_lp=counts[0],
+            n_dual_settled=counts[1],
+        )
         return self._checked(p, q, sol, verify)
 
 
@@ -585,9 +668,17 @@ def vvo_problem(model, feeder: AbstractFeeder, **options) -> VVOProblem:
     return _problem_kind(model)(model, feeder, **options)
 
 
-def solve_vvo(model, feeder: AbstractFeeder, p, q, *, cvxpy_solver: str = "HIGHS",
-              time_limit: float | None = None, mip_gap: float = 1e-7,
-              solver: str | None = None) -> VVOSolution:  # fmt: skip
+def solve_vvo(
+    model,
+    feeder: AbstractFeeder,
+    p,
+    q,
+    *,
+    cvxpy_solver: str = "HIGHS",
+    time_limit: float | None = None,
+    mip_gap: float = 1e-7,
+    solver: str | None = None,
+) -> VVOSolution:
     """Solve the VVO problem for one scenario with the surrogate embedded.
 
     For many scenarios build a [`neogrid_jax.VVOProblem`][] once and call its `solve`.
@@ -607,7 +698,9 @@ def solve_vvo(model, feeder: AbstractFeeder, p, q, *, cvxpy_solver: str = "HIGHS
     A verified [`neogrid_jax.VVOSolution`][]. Raises `VVOError` if infeasible, without an
     incumbent, on solver errors, or if the answer fails verification.
     """
-    cvxpy_solver = renamed(cvxpy_solver, solver, "solve_vvo(solver=...)",
-                           "solve_vvo(cvxpy_solver=...)", "HIGHS")  # fmt: skip
-    return vvo_problem(model, feeder).solve(p, q, cvxpy_solver=cvxpy_solver,
-                                           time_limit=time_limit, mip_gap=mip_gap)  # fmt: skip
+    cvxpy_solver = renamed(
+        cvxpy_solver, solver, "solve_vvo(solver=...)", "solve_vvo(cvxpy_solver=...)", "HIGHS"
+    )
+    return vvo_problem(model, feeder).solve(
+        p, q, cvxpy_solver=cvxpy_solver, time_limit=time_limit, mip_gap=mip_gap
+    )

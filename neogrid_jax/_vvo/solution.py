@@ -47,21 +47,46 @@ class VVOSolution(ResultCoded, eqx.Module):
     n_bound_lp: int = 0
     n_dual_settled: int = 0
 
-    def __init__(self, *args, q_g=None, v_model=None, objective=None, status=None,
-                 solve_time=None, n_binary=None, gap=None, n_binary_interval=0,
-                 fallback=False, stage_times=None, n_bound_lp=0, n_dual_settled=0):  # fmt: skip
-        given = dict(q_g=q_g, v_model=v_model, objective=objective, status=status,
-                     solve_time=solve_time, n_binary=n_binary, gap=gap,
-                     n_binary_interval=n_binary_interval, fallback=fallback,
-                     stage_times=stage_times, n_bound_lp=n_bound_lp,
-                     n_dual_settled=n_dual_settled)  # fmt: skip
+    def __init__(
+        self,
+        *args,
+        q_g=None,
+        v_model=None,
+        objective=None,
+        status=None,
+        solve_time=None,
+        n_binary=None,
+        gap=None,
+        n_binary_interval=0,
+        fallback=False,
+        stage_times=None,
+        n_bound_lp=0,
+        n_dual_settled=0,
+    ):
+        given = dict(
+            q_g=q_g,
+            v_model=v_model,
+            objective=objective,
+            status=status,
+            solve_time=solve_time,
+            n_binary=n_binary,
+            gap=gap,
+            n_binary_interval=n_binary_interval,
+            fallback=fallback,
+            stage_times=stage_times,
+            n_bound_lp=n_bound_lp,
+            n_dual_settled=n_dual_settled,
+        )
         if args:
             deprecated("VVOSolution(q_g, v_model, ...)", "VVOSolution(q_g=..., v_model=..., ...)")
             if len(args) > len(given):
                 raise TypeError(f"VVOSolution takes {len(given)} fields, got {len(args)}.")
             given.update(zip(given, args))
-        missing = [k for k in ("q_g", "v_model", "objective", "status", "solve_time",
-                               "n_binary", "gap") if given[k] is None]  # fmt: skip
+        missing = [
+            k
+            for k in ("q_g", "v_model", "objective", "status", "solve_time", "n_binary", "gap")
+            if given[k] is None
+        ]
         if missing:
             raise TypeError(f"VVOSolution needs {missing}.")
         given["stage_times"] = {} if given["stage_times"] is None else given["stage_times"]
@@ -110,8 +135,10 @@ class AbstractVVO(abc.ABC):
 def no_load_scale(load_scale) -> None:
     """Refuse `load_scale` where a method sees per-bus net loads only (a surrogate)."""
     if load_scale is not None:
-        raise ValueError("`load_scale`: a surrogate's VVO sees the per-bus net loads `p`, `q` "
-                         "only; put the loads' change into them.")  # fmt: skip
+        raise ValueError(
+            "`load_scale`: a surrogate's VVO sees the per-bus net loads `p`, `q` "
+            "only; put the loads' change into them."
+        )
 
 
 def var_limits(feeder: AbstractFeeder) -> tuple[np.ndarray, np.ndarray]:
@@ -129,9 +156,17 @@ def check_inputs(model, feeder: AbstractFeeder, p, q):
     return check_pq(p, q, n, batch=False, finite=True, numpy=True)
 
 
-def verify_vvo(model, feeder: AbstractFeeder, p, q, sol: VVOSolution,
-               atol: float = VERIFY_TOL, *, slack: float | None = None,
-               tol: float | None = None) -> None:  # fmt: skip
+def verify_vvo(
+    model,
+    feeder: AbstractFeeder,
+    p,
+    q,
+    sol: VVOSolution,
+    atol: float = VERIFY_TOL,
+    *,
+    slack: float | None = None,
+    tol: float | None = None,
+) -> None:
     """Re-evaluate the surrogate at `sol.q_g`; raise `VVOError` unless it matches.
 
     Checks the var limits, that the optimiser's voltages equal the model's at `q_g` (to
@@ -155,7 +190,10 @@ def verify_vvo(model, feeder: AbstractFeeder, p, q, sol: VVOSolution,
         raise VVOError(
             f"Verification failed: at the returned q_g the model gives voltages differing by "
             f"{err_v:.2e} p.u. and an objective differing by {err_obj:.2e} from the solver's "
-            + ("answer (a wrong 'optimal' from the solver interface?)." if sol.status == "optimal"
-               else f"answer (solver status {sol.status!r}: it stopped before an optimum, "
-               "for example at its time limit).")
-        )  # fmt: skip
+            + (
+                "answer (a wrong 'optimal' from the solver interface?)."
+                if sol.status == "optimal"
+                else f"answer (solver status {sol.status!r}: it stopped before an optimum, "
+                "for example at its time limit)."
+            )
+        )

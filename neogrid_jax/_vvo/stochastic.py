@@ -99,8 +99,9 @@ def check_epsilon(epsilon) -> float | None:
     if epsilon is None:
         return None
     if not (isinstance(epsilon, int | float | np.floating) and 0 < float(epsilon) < 1):
-        raise ValueError(f"`epsilon` must lie in (0, 1) (the allowed violation probability), "
-                         f"got {epsilon!r}.")  # fmt: skip
+        raise ValueError(
+            f"`epsilon` must lie in (0, 1) (the allowed violation probability), got {epsilon!r}."
+        )
     return float(epsilon)
 
 
@@ -266,8 +267,11 @@ class _Problem:
         self.row_lo, self.row_hi = np.concatenate(r_lo), np.concatenate(r_hi)
         self.col_lo, self.col_hi = np.concatenate(col_lo), np.concatenate(col_hi)
         self.cost = np.concatenate(cost)
-        self.integer = np.concatenate([np.asarray(x, dtype=np.int64) for x in integer]) if integer \
-            else np.zeros(0, dtype=np.int64)  # fmt: skip
+        self.integer = (
+            np.concatenate([np.asarray(x, dtype=np.int64) for x in integer])
+            if integer
+            else np.zeros(0, dtype=np.int64)
+        )
         self.n_rows = r
 
     def point(self, q: np.ndarray) -> np.ndarray:
@@ -287,13 +291,23 @@ class _Problem:
                 v = v + pc.w[k] @ h
             x[self.t0 + k * self.n : self.t0 + (k + 1) * self.n] = np.maximum(v - 1, 0.0)
             x[self.t0 + (self.s + k) * self.n : self.t0 + (self.s + k + 1) * self.n] = np.maximum(
-                1 - v, 0.0)  # fmt: skip
+                1 - v, 0.0
+            )
             if self.allowed is not None:
                 x[self.y0 + k] = float(np.any((v > self.v_max) | (v < self.v_min)))
         return x
 
-    def solve(self, cost=None, *, time_limit=None, mip_gap=1e-7, budget=None, start=None,
-              cutoff=None, basis=None):  # fmt: skip
+    def solve(
+        self,
+        cost=None,
+        *,
+        time_limit=None,
+        mip_gap=1e-7,
+        budget=None,
+        start=None,
+        cutoff=None,
+        basis=None,
+    ):
         """`(x, objective, status, gap)`; `status` "optimal", "infeasible" or HiGHS's word.
         `start`: a schedule `q` to start the MIP from; `cutoff`: HiGHS's `objective_bound`;
         `basis`: an LP's starting basis (the last one is kept in `last_basis`)."""
@@ -373,8 +387,15 @@ class StochasticVVO:
     `ValueError` for a model of another kind or size, or `epsilon` outside (0, 1).
     """
 
-    def __init__(self, model, feeder: AbstractFeeder, *, epsilon: float | None = None,
-                 v_min: float = V_MIN, v_max: float = V_MAX):  # fmt: skip
+    def __init__(
+        self,
+        model,
+        feeder: AbstractFeeder,
+        *,
+        epsilon: float | None = None,
+        v_min: float = V_MIN,
+        v_max: float = V_MAX,
+    ):
         self.epsilon = check_epsilon(epsilon)
         if not (0 < v_min < v_max):
             raise ValueError(f"`v_min` < `v_max` must hold, got {v_min}, {v_max}.")
@@ -387,12 +408,15 @@ class StochasticVVO:
             self.net, self.g, self._c = None, _affine_g(model, feeder), model_voltages(model)
         elif isinstance(model, MLP | TreeMLP):
             if isinstance(model, MLP) and len(model.weights) != 2:
-                raise ValueError(f"`model`: the MILP supports one hidden layer; got "
-                                 f"hidden={model.hidden}.")  # fmt: skip
+                raise ValueError(
+                    f"`model`: the MILP supports one hidden layer; got hidden={model.hidden}."
+                )
             self.net = ReluNet(model, feeder)
         else:
-            raise ValueError(f"`model` must be LinDistFlow, MultiphaseLinear, LeastSquares or a "
-                             f"one-hidden-layer ReLU network; got {type(model).__name__}.")  # fmt: skip
+            raise ValueError(
+                f"`model` must be LinDistFlow, MultiphaseLinear, LeastSquares or a "
+                f"one-hidden-layer ReLU network; got {type(model).__name__}."
+            )
 
     def _pieces(self, p, q, bounds=None) -> _Pieces:
         """Each scenario's affine piece; for a ReLU network its free units under `bounds`
@@ -438,9 +462,16 @@ class StochasticVVO:
         f = jax.vmap(self.model)
         return np.asarray(f(jnp.asarray(p), jnp.asarray(qn)), dtype=np.float64)
 
-    def solve(self, p, q, *, time_limit: float | None = None, mip_gap: float = 1e-7,
-              verify: bool = True,
-              sample_average: StochasticSolution | None = None) -> StochasticSolution:  # fmt: skip
+    def solve(
+        self,
+        p,
+        q,
+        *,
+        time_limit: float | None = None,
+        mip_gap: float = 1e-7,
+        verify: bool = True,
+        sample_average: StochasticSolution | None = None,
+    ) -> StochasticSolution:
         """One schedule `q_g` for the scenarios `p`, `q` (`(S, N)`, MW / MVAr).
 
         **Returns:**
@@ -463,8 +494,9 @@ class StochasticVVO:
             # the same problem without the constraint (its binaries and rows)
             base = self._sample_average(p, q, t0, time_limit, mip_gap, verify)
         elif base.epsilon is not None or np.shape(base.v_model) != p.shape:
-            raise ValueError("`sample_average` must be the sample-average solution of these "
-                             "scenarios.")  # fmt: skip
+            raise ValueError(
+                "`sample_average` must be the sample-average solution of these scenarios."
+            )
         else:  # checked: it must be the sample average's answer for these scenarios
             v = self.voltages(p, q, base.q_g)
             if np.max(np.abs(v - base.v_model)) > VERIFY_TOL:
@@ -472,11 +504,15 @@ class StochasticVVO:
         allowed = int(math.floor(self.epsilon * p.shape[0] + 1e-12))
         times = {"sample_average": base.solve_time}
         if base.n_violating <= allowed:
-            return dataclasses.replace(base, epsilon=self.epsilon, allowed=allowed,
-                                       solve_time=time.perf_counter() - t0, stage_times=times)  # fmt: skip
+            return dataclasses.replace(
+                base,
+                epsilon=self.epsilon,
+                allowed=allowed,
+                solve_time=time.perf_counter() - t0,
+                stage_times=times,
+            )
         t1 = time.perf_counter()
-        prob = _Problem(self._pieces(p, q), self.lo, self.hi, self.epsilon, self.v_min,
-                        self.v_max)  # fmt: skip
+        prob = _Problem(self._pieces(p, q), self.lo, self.hi, self.epsilon, self.v_min, self.v_max)
         left = _left(time_limit, t0)
         x, obj, status, gap = prob.solve(time_limit=left, mip_gap=mip_gap)
         relaxed = False
@@ -484,20 +520,32 @@ class StochasticVVO:
             # the fewest violating scenarios any q_g allows, then the best schedule there
             few = np.zeros(prob.ncol)
             few[prob.y0 : prob.y0 + prob.s] = 1.0
-            xf, kf, st, _ = prob.solve(few, time_limit=_left(time_limit, t0), mip_gap=0.0,
-                                       budget=float(prob.s))  # fmt: skip
+            xf, kf, st, _ = prob.solve(
+                few, time_limit=_left(time_limit, t0), mip_gap=0.0, budget=float(prob.s)
+            )
             if xf is None:
                 raise VVOError(f"The chance-constrained VVO found no schedule ({st}).")
             allowed, relaxed = int(round(kf)), True
-            x, obj, status, gap = prob.solve(time_limit=_left(time_limit, t0), mip_gap=mip_gap,
-                                             budget=allowed, start=xf[: prob.d])  # fmt: skip
+            x, obj, status, gap = prob.solve(
+                time_limit=_left(time_limit, t0),
+                mip_gap=mip_gap,
+                budget=allowed,
+                start=xf[: prob.d],
+            )
         times["chance_milp"] = time.perf_counter() - t1
         if x is None:  # out of time before any schedule in the budget: the sample average's
-            return dataclasses.replace(base, epsilon=self.epsilon, allowed=base.n_violating,
-                                       relaxed=True, status=status,
-                                       solve_time=time.perf_counter() - t0, stage_times=times)  # fmt: skip
-        return self._finish(p, q, prob, x, obj, status, gap, t0, times, verify,
-                            allowed=allowed, relaxed=relaxed)  # fmt: skip
+            return dataclasses.replace(
+                base,
+                epsilon=self.epsilon,
+                allowed=base.n_violating,
+                relaxed=True,
+                status=status,
+                solve_time=time.perf_counter() - t0,
+                stage_times=times,
+            )
+        return self._finish(
+            p, q, prob, x, obj, status, gap, t0, times, verify, allowed=allowed, relaxed=relaxed
+        )
 
     def _sample_average(self, p, q, t0, time_limit, mip_gap, verify) -> StochasticSolution:
         start = cutoff = None
@@ -509,35 +557,66 @@ class StochasticVVO:
             z0 = stacked.z0(p, q)
             # the local stage takes at most half the time limit
             deadline = None if time_limit is None else t0 + 0.5 * time_limit
-            start, f_loc, _, n_steps = self._local(p, q, stacked, z0, np.zeros(self.lo.size),
-                                                   deadline)  # fmt: skip
+            start, f_loc, _, n_steps = self._local(
+                p, q, stacked, z0, np.zeros(self.lo.size), deadline
+            )
             cutoff = f_loc + BOUND_MARGIN * (1 + f_loc)
             times["local"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         prob = _Problem(self._pieces(p, q), self.lo, self.hi, None, self.v_min, self.v_max)
-        x, obj, status, gap = prob.solve(time_limit=_left(time_limit, t0), mip_gap=mip_gap,
-                                         start=start, cutoff=cutoff)  # fmt: skip
+        x, obj, status, gap = prob.solve(
+            time_limit=_left(time_limit, t0), mip_gap=mip_gap, start=start, cutoff=cutoff
+        )
         times["milp" if self.net is not None else "lp"] = time.perf_counter() - t1
         if x is None and start is not None and status != "infeasible":
             # out of time before the MILP improved on the local optimum: keep that, no bound
             x, obj, gap = prob.point(start), f_loc, float("nan")
         if x is None:
             raise VVOError(f"The stochastic VVO problem ended {status!r} without a schedule.")
-        return self._finish(p, q, prob, x, obj, status, gap, t0, times, verify, n_steps=n_steps,
-                            epsilon=None)  # fmt: skip
+        return self._finish(
+            p, q, prob, x, obj, status, gap, t0, times, verify, n_steps=n_steps, epsilon=None
+        )
 
-    def _finish(self, p, q, prob, x, obj, status, gap, t0, times, verify, *, allowed=0,
-                relaxed=False, n_steps=0, epsilon="own") -> StochasticSolution:  # fmt: skip
+    def _finish(
+        self,
+        p,
+        q,
+        prob,
+        x,
+        obj,
+        status,
+        gap,
+        t0,
+        times,
+        verify,
+        *,
+        allowed=0,
+        relaxed=False,
+        n_steps=0,
+        epsilon="own",
+    ) -> StochasticSolution:
         """The verified solution at `x`; `epsilon` its chance constraint (the problem's own,
         or `None` for the sample average a chance-constrained solve starts from)."""
         epsilon = self.epsilon if epsilon == "own" else epsilon
         q_g = np.clip(x[: prob.d], self.lo, self.hi)
         v = self.voltages(p, q, q_g)
         sol = StochasticSolution(
-            q_g, v, float(np.mean(np.abs(v - 1).sum(1))), status, time.perf_counter() - t0,
-            int(prob.integer.size), prob.n_rows, prob.ncol, gap, epsilon,
-            n_violating(v, self.v_min, self.v_max), allowed, relaxed, n_steps, times,
-        )  # fmt: skip
+            q_g,
+            v,
+            float(np.mean(np.abs(v - 1).sum(1))),
+            status,
+            time.perf_counter() - t0,
+            int(prob.integer.size),
+            prob.n_rows,
+            prob.ncol,
+            gap,
+            epsilon,
+            n_violating(v, self.v_min, self.v_max),
+            allowed,
+            relaxed,
+            n_steps,
+            times,
+        )
         if verify:
             self._verify(sol, obj, prob.s)
         return sol
@@ -552,8 +631,10 @@ class StochasticVVO:
         if sol.epsilon is not None and sol.status == "optimal":
             loose = n_violating(sol.v_model, self.v_min - VERIFY_TOL, self.v_max + VERIFY_TOL)
             if loose > sol.allowed:
-                raise VVOError(f"Verification failed: {loose} of {s} scenarios leave the band at "
-                               f"the returned q_g, {sol.allowed} allowed.")  # fmt: skip
+                raise VVOError(
+                    f"Verification failed: {loose} of {s} scenarios leave the band at "
+                    f"the returned q_g, {sol.allowed} allowed."
+                )
 
 
 def _left(time_limit, t0):
@@ -611,8 +692,10 @@ class ExactStochasticVVO:
         pj, qj = jnp.asarray(p), jnp.asarray(q)
         start = np.zeros(self.lo.size) if q0 is None else np.asarray(q0, dtype=np.float64)
         if start.shape != self.lo.shape or not np.all(np.isfinite(start)):
-            raise ValueError(f"`q0` must be finite, of shape ({self.lo.size},) (one setpoint per "
-                             f"DER); got shape {start.shape}.")  # fmt: skip
+            raise ValueError(
+                f"`q0` must be finite, of shape ({self.lo.size},) (one setpoint per "
+                f"DER); got shape {start.shape}."
+            )
 
         def objective(qg):
             return self._objective(qg, pj, qj)
@@ -624,14 +707,24 @@ class ExactStochasticVVO:
                 pieces.add(v[k] - jac[k] @ qg, jac[k])
             return pieces
 
-        qg, f, v, steps = trust_region(objective, linearise, self.lo, self.hi, start,
-                                       self.max_steps, self.radius_tol)  # fmt: skip
-        return StochasticSolution(qg, v, f, "optimal", time.perf_counter() - t0,
-                                  n_violating=n_violating(v), n_steps=steps)  # fmt: skip
+        qg, f, v, steps = trust_region(
+            objective, linearise, self.lo, self.hi, start, self.max_steps, self.radius_tol
+        )
+        return StochasticSolution(
+            qg, v, f, "optimal", time.perf_counter() - t0, n_violating=n_violating(v), n_steps=steps
+        )
 
 
-def trust_region(objective, linearise, lo, hi, start, max_steps: int = 100,
-                 radius_tol: float = 1e-8, deadline: float | None = None):  # fmt: skip
+def trust_region(
+    objective,
+    linearise,
+    lo,
+    hi,
+    start,
+    max_steps: int = 100,
+    radius_tol: float = 1e-8,
+    deadline: float | None = None,
+):
     """Sequential LPs with a box trust region for a sample-average VVO.
 
     `objective(q) -> (mean deviation, v (S, N))`; `linearise(q, v) -> _Pieces` affine
@@ -648,8 +741,10 @@ def trust_region(objective, linearise, lo, hi, start, max_steps: int = 100,
     qg = np.clip(start, lo, hi)
     f, v = objective(qg)
     if not np.isfinite(f):
-        raise VVOError("The objective at the sequential LPs' start is not finite (a power flow "
-                       "that did not converge?).")  # fmt: skip
+        raise VVOError(
+            "The objective at the sequential LPs' start is not finite (a power flow "
+            "that did not converge?)."
+        )
     radius = 0.1 * float(np.max(hi - lo))
     steps, basis = 0, None
     while steps < max_steps:

@@ -17,8 +17,14 @@ from .._progress import progress_bar
 from .milp import vvo_problem
 from .stochastic import V_MAX, V_MIN, ExactStochasticVVO, StochasticVVO, check_epsilon
 
-COLUMNS = ("mean |v-1| (%)", "> 1.05 p.u. (%)", "< 0.95 p.u. (%)", "P(violation) (%)",
-           "CVaR95 max |v-1| (%)", "median solve (s)")  # fmt: skip
+COLUMNS = (
+    "mean |v-1| (%)",
+    "> 1.05 p.u. (%)",
+    "< 0.95 p.u. (%)",
+    "P(violation) (%)",
+    "CVaR95 max |v-1| (%)",
+    "median solve (s)",
+)
 FORMATS = (".3f", ".3f", ".3f", ".2f", ".3f", ".3f")
 HINDSIGHT, DETERMINISTIC, STOCHASTIC = "in hindsight", "deterministic", "stochastic"
 EXACT_STOCHASTIC = "Exact AC, stochastic (sequential LPs)"
@@ -43,16 +49,29 @@ def cvar(x, alpha: float = 0.95) -> float:
 def uncertainty_row(v: np.ndarray, seconds) -> tuple[float, ...]:
     """Table 4's columns for the exact voltages `v` `(B, N)` of one row and its solve times."""
     dev = np.abs(v - 1)
-    return (100 * float(dev.mean()), 100 * float(np.mean(v > V_MAX)),
-            100 * float(np.mean(v < V_MIN)),
-            100 * float(np.mean(np.any((v > V_MAX) | (v < V_MIN), axis=1))),
-            100 * cvar(dev.max(axis=1)), float(np.median(seconds)))  # fmt: skip
+    return (
+        100 * float(dev.mean()),
+        100 * float(np.mean(v > V_MAX)),
+        100 * float(np.mean(v < V_MIN)),
+        100 * float(np.mean(np.any((v > V_MAX) | (v < V_MIN), axis=1))),
+        100 * cvar(dev.max(axis=1)),
+        float(np.median(seconds)),
+    )
 
 
-def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecast, *, rows=None,
-                         n_scenarios: int = 20, epsilons=(0.05, 0.01), seed: int = 0,
-                         exact: bool = True, time_limit: float | None = None,
-                         progress: bool | None = None) -> tuple[Table, dict]:  # fmt: skip
+def evaluate_uncertainty(
+    feeder: AbstractFeeder,
+    models: dict,
+    forecast: Forecast,
+    *,
+    rows=None,
+    n_scenarios: int = 20,
+    epsilons=(0.05, 0.01),
+    seed: int = 0,
+    exact: bool = True,
+    time_limit: float | None = None,
+    progress: bool | None = None,
+) -> tuple[Table, dict]:
     """Table 4: each formulation's schedules, judged on the realised loads (exact AC).
 
     For every selected forecast row and every surrogate: the deterministic VVO on the
@@ -94,8 +113,10 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
     if forecast.realised.n_bus != feeder.n_bus or not feeder.made_for(
         forecast.realised.feeder_hash
     ):
-        raise ValueError(f"`forecast` was made for feeder {forecast.realised.feeder_name!r}, not "
-                         f"for {feeder.name!r}.")  # fmt: skip
+        raise ValueError(
+            f"`forecast` was made for feeder {forecast.realised.feeder_name!r}, not "
+            f"for {feeder.name!r}."
+        )
     rows = np.arange(len(forecast)) if rows is None else np.asarray(rows, dtype=np.int64)
     if rows.ndim != 1 or rows.size == 0 or rows.min() < 0 or rows.max() >= len(forecast):
         raise ValueError(f"`rows` must be indices into the forecast's {len(forecast)} rows.")
@@ -110,9 +131,17 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
     schedules: dict[str, dict] = {}
 
     def record(label, k, q_g, seconds, sol=None):
-        d = schedules.setdefault(label, dict(q_g=[None] * b, solve_time=[0.0] * b,
-                                             violating=[0] * b, relaxed=[False] * b,
-                                             status={}, gap=[0.0] * b))  # fmt: skip
+        d = schedules.setdefault(
+            label,
+            dict(
+                q_g=[None] * b,
+                solve_time=[0.0] * b,
+                violating=[0] * b,
+                relaxed=[False] * b,
+                status={},
+                gap=[0.0] * b,
+            ),
+        )
         d["q_g"][k], d["solve_time"][k] = q_g, seconds
         if sol is not None:
             d["violating"][k], d["relaxed"][k] = sol.n_violating, sol.relaxed
@@ -122,9 +151,10 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
     problems = {}
     for label, m in models.items():
         problems[label] = dict(
-            det=vvo_problem(m, feeder), saa=StochasticVVO(m, feeder),
+            det=vvo_problem(m, feeder),
+            saa=StochasticVVO(m, feeder),
             cc={e: StochasticVVO(m, feeder, epsilon=e) for e in epsilons},
-        )  # fmt: skip
+        )
     ac = ExactStochasticVVO(feeder) if exact else None
     bar = progress_bar(total=b, progress=progress, desc="uncertainty")
     for k in range(b):
@@ -159,12 +189,20 @@ def evaluate_uncertainty(feeder: AbstractFeeder, models: dict, forecast: Forecas
             raise VVOError(f"{label}: the AC power flow at the realised loads did not converge.")
         v = np.asarray(sol.v, dtype=np.float64)
         seconds = [0.0] if d is None else d["solve_time"]
-        details[label] = dict(q_g=qg, v=v, solve_time=list(seconds),
-                              violating=None if d is None else list(d["violating"]),
-                              relaxed=None if d is None else int(sum(d["relaxed"])),
-                              status={} if d is None else d["status"],
-                              gap=np.asarray([] if d is None else d["gap"], dtype=float))  # fmt: skip
+        details[label] = dict(
+            q_g=qg,
+            v=v,
+            solve_time=list(seconds),
+            violating=None if d is None else list(d["violating"]),
+            relaxed=None if d is None else int(sum(d["relaxed"])),
+            status={} if d is None else d["status"],
+            gap=np.asarray([] if d is None else d["gap"], dtype=float),
+        )
         table_rows.append((label, uncertainty_row(v, seconds)))
-    table = Table("VVO under forecast error, on the exact AC power flow at the realised loads",
-                  COLUMNS, tuple(table_rows), FORMATS)  # fmt: skip
+    table = Table(
+        "VVO under forecast error, on the exact AC power flow at the realised loads",
+        COLUMNS,
+        tuple(table_rows),
+        FORMATS,
+    )
     return table, details
