@@ -59,6 +59,7 @@ UNITS = {
     "der_index": "",
     "site": "",
     "bus": "",
+    "bus_name": "",
     "phases": "",
     "nominal_kV": "kV",
     "rating_kVA": "kVA",
@@ -83,7 +84,7 @@ _SITE_COLUMNS = ("v_ref_pu", "delta_pu", "sigma_pu")
 
 @functools.singledispatch
 def inverter_sites(feeder: AbstractFeeder, pmpp_kw=None) -> dict[str, list]:
-    """Each DER site's `site` name, `bus`, `phases`, `distance` from the source,
+    """Each DER site's `site` name, `bus` (and its `bus_name`: pandapower's `net.bus.name`), `phases`, `distance` from the source,
     `nominal_kV` (`None` where the network does not say) and `devices`, per feeder kind.
 
     The distance is in km on a multiphase feeder, as the path's series impedance in p.u.
@@ -123,6 +124,7 @@ def settings_columns(feeder: AbstractFeeder) -> tuple[str, ...]:
         "der_index",
         "site",
         "bus",
+        "bus_name",
         "phases",
         "nominal_kV",
         "rating_kVA",
@@ -151,9 +153,11 @@ def _(feeder: Feeder, pmpp_kw=None) -> dict[str, list]:
         [(f"der_{b}", "", None, "")] for b in buses
     ]
     kv = [feeder.bus_kv[i] for i in at] if feeder.bus_kv else [None] * len(at)
+    labels = [feeder.bus_labels[i] for i in at] if feeder.bus_labels else [""] * len(at)
     return {
         "site": [f"der_{b}" for b in buses],
         "bus": buses,
+        "bus_name": labels,
         "phases": ["abc"] * len(buses),
         "distance": [float(dist[i]) for i in at],
         "nominal_kV": kv,
@@ -179,6 +183,7 @@ def _(feeder: MultiphaseFeeder, pmpp_kw=None) -> dict[str, list]:
     return {
         "site": names,
         "bus": [n.split(".")[0] for n in names],
+        "bus_name": [n.split(".")[0] for n in names],
         "phases": ["".join(letters.get(x, x) for x in n.split(".")[1:]) for n in names],
         "distance": [float(d) for d in dist],
         "nominal_kV": [float(x) for x in kv],
@@ -224,6 +229,7 @@ def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *, pmpp_kw=None) -
     )
     sites = inverter_sites(feeder, pmpp_kw)
     columns = settings_columns(feeder)
+    dist = next(c for c in columns if c.startswith("distance_"))
     cols: dict[str, list] = {k: [] for k in columns}
     for i, devices in enumerate(sites["devices"]):
         known = [kva for _, _, kva, _ in devices if kva is not None]
@@ -239,10 +245,11 @@ def settings_table(rule: VoltVarRule, feeder: AbstractFeeder, *, pmpp_kw=None) -
                 "der_index": i,
                 "site": sites["site"][i],
                 "bus": sites["bus"][i],
+                "bus_name": sites["bus_name"][i],
                 "phases": sites["phases"][i],
                 "nominal_kV": sites["nominal_kV"][i],
                 "rating_kVA": kva,
-                columns[10]: sites["distance"][i],
+                dist: sites["distance"][i],
                 "q_hat_kvar": share * float(q_hat[i]),
                 "v_ref_pu": float(r.v_ref[i]),
                 "delta_pu": float(r.delta[i]),
@@ -311,7 +318,7 @@ def _settings_rows(path: Path) -> tuple[dict, list[dict]]:
             f"`path`: {str(path)!r} is not a settings file of this library "
             f"(with its .meta.json sidecar for a CSV): {e}"
         ) from e
-    text_cols = {"device", "device_name", "controlled_element", "site", "bus", "phases"}
+    text_cols = {"device", "device_name", "controlled_element", "site", "bus", "bus_name", "phases"}
     rows = []
     for rec in csv.DictReader(io.StringIO(text)):
         rows.append(

@@ -592,6 +592,7 @@ def test_settings_name_each_sgen_and_read_back(tmp_path):
     loses digits)."""
     net = _scaled_net(switch=True)
     net.sgen.loc[0, "name"] = "roof A"
+    net.bus.loc[2, "name"] = "Elm St. 4"
     feeder = ng.sgen_feeder(net, name="scaled")
     rule = _varied_rule(feeder, seed=3)
     table = ng.settings_table(rule, feeder)
@@ -602,6 +603,7 @@ def test_settings_name_each_sgen_and_read_back(tmp_path):
         table["device_share"], [40 / 55, 15 / 55, 30 / 50, 20 / 50], rtol=1e-15
     )
     assert table["nominal_kV"] == [0.4] * 4
+    assert table["bus"][:2] == [2, 2] and table["bus_name"][:2] == ["Elm St. 4"] * 2
     share, site = np.asarray(table["device_share"]), np.asarray(table["der_index"])
     q_bar = 1e3 * np.asarray(rule.q_bar)[site]
     np.testing.assert_allclose(table["Q1_kvar"], share * q_bar, rtol=1e-14)

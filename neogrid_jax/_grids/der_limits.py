@@ -12,7 +12,7 @@ import pandas as pd
 
 from .._checks import check_positive
 from .._errors import renamed
-from .pandapower import PandapowerImport, import_pandapower, place_ders
+from .pandapower import PandapowerImport, element_label, import_pandapower, place_ders
 from .radial import IEEE33_Q_HAT, Feeder, _make_feeder
 
 logger = logging.getLogger("neogrid_jax")
@@ -216,6 +216,6 @@ def _sgen_devices(sgen, at, der) -> tuple:
     sites: dict[int, list] = {int(i): [] for i in der}
     for g, site, nm, sn in zip(sgen.index, at, names, sgen.sn_mva.to_numpy(float)):
         if int(site) in sites:
-            label = "" if nm is None or (isinstance(nm, float) and np.isnan(nm)) else str(nm)
+            label = element_label(nm)
             sites[int(site)].append((f"sgen.{int(g)}", label, 1e3 * float(sn)))
     return tuple(tuple(sites[int(i)]) for i in der)

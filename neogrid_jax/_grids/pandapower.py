@@ -194,9 +194,21 @@ def import_pandapower(net) -> PandapowerImport:
         v0=float(bus[slack, VM].real),
         v0_angle=float(np.deg2rad(bus[slack, VA].real)),
         bus_kv=net.bus.vn_kv.loc[[pp_names[k] for k in rows]].to_numpy(np.float64),
+        bus_labels=np.array(
+            [
+                element_label(net.bus.name.get(pp_names[k])) if "name" in net.bus else ""
+                for k in rows
+            ],
+            dtype=str,
+        ),
     )
     bus_map = {b: pos[idx[k]] for b, k in ppc_of_pp.items() if k in idx and idx[k] in pos}
     return PandapowerImport(fields, bus_map)
+
+
+def element_label(name) -> str:
+    """A pandapower element's `name` as text (`""` where it has none)."""
+    return "" if name is None or (isinstance(name, float) and np.isnan(name)) else str(name)
 
 
 def place_ders(imp: PandapowerImport, der_buses) -> list[int]:

@@ -56,6 +56,8 @@ class Feeder(AbstractFeeder):
     - `der_devices`: per DER, the field devices behind it as `(device, name, kva)`
         (pandapower: `("sgen.12", the sgen's name, its rating in kVA)`), where the reader
         knows them, else empty. A label like `bus_kv`.
+    - `bus_labels`: each bus's name in the source network (pandapower's `net.bus.name`),
+        where it has one, else empty. A label like `bus_kv`.
     """
 
     name: str = eqx.field(static=True)
@@ -79,6 +81,7 @@ class Feeder(AbstractFeeder):
     levels: tuple[int, ...] = eqx.field(static=True)
     parent_static: tuple[int, ...] = eqx.field(static=True)
     bus_kv: tuple[float, ...] = eqx.field(static=True, default=(), metadata={"digest": "omit"})
+    bus_labels: tuple[str, ...] = eqx.field(static=True, default=(), metadata={"digest": "omit"})
     der_devices: tuple[tuple[tuple[str, str, float], ...], ...] = eqx.field(
         static=True, default=(), metadata={"digest": "omit"}
     )
@@ -213,6 +216,7 @@ def _make_feeder(
     q_max,
     q_hat,
     bus_kv=(),
+    bus_labels=(),
     der_devices=(),
 ) -> Feeder:
     parent = np.asarray(parent, dtype=np.int64)
@@ -240,6 +244,9 @@ def _make_feeder(
     der = check_der_buses(n, der_buses)
     qmin, qmax, qhat = check_var_limits(q_min, q_max, q_hat, der.size)
     bus_kv = tuple(float(v) for v in np.asarray(bus_kv, dtype=np.float64).ravel())
+    bus_labels = tuple(str(v) for v in np.asarray(bus_labels).ravel())
+    if bus_labels and len(bus_labels) != n:
+        raise ValueError(f"`bus_labels` must hold one name per bus ({n}), got {len(bus_labels)}.")
     if bus_kv and len(bus_kv) != n:
         raise ValueError(
             f"`bus_kv` must hold one nominal voltage per bus ({n}), got {len(bus_kv)}."
@@ -274,6 +281,7 @@ def _make_feeder(
         levels=tuple(ptr),
         parent_static=tuple(int(p) for p in parent),
         bus_kv=bus_kv,
+        bus_labels=bus_labels,
         der_devices=der_devices,
     )
 
