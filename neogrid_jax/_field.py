@@ -320,10 +320,16 @@ def _settings_rows(path: Path) -> tuple[dict, list[dict]]:
         ) from e
     text_cols = {"device", "device_name", "controlled_element", "site", "bus", "bus_name", "phases"}
     rows = []
-    for rec in csv.DictReader(io.StringIO(text)):
-        rows.append(
-            {k: v if k in text_cols else (None if v == "" else float(v)) for k, v in rec.items()}
-        )
+    try:
+        for rec in csv.DictReader(io.StringIO(text)):
+            rows.append(
+                {
+                    k: v if k in text_cols else (None if v == "" else float(v))
+                    for k, v in rec.items()
+                }
+            )
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"`path`: {str(path)!r} holds a value that is not a number: {e}") from e
     return header, rows
 
 
@@ -358,7 +364,13 @@ def read_settings(
             f"`feeder`: {str(path)!r} holds settings for {header.get('feeder')!r} "
             f"(fingerprint {header.get('fingerprint')}), not {feeder.name!r}."
         )
-    index = [int(r["der_index"]) for r in rows]
+    try:
+        index = [int(r["der_index"]) for r in rows]
+        values = [[float(r[k]) for k in (*_SITE_COLUMNS, "q_bar_kvar")] for r in rows]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"`path`: {str(path)!r} lacks a DER's index or setting: {e}") from e
+    if not np.all(np.isfinite(np.asarray(values, dtype=float).reshape(-1))):
+        raise ValueError(f"`path`: {str(path)!r} holds a setting that is not finite.")
     d = max(index, default=-1) + 1
     if d == 0 or sorted(set(index)) != list(range(d)):
         raise ValueError(f"`path`: {str(path)!r} does not list DERs 0..{d - 1} each.")
@@ -367,7 +379,12 @@ def read_settings(
     first = {}
     q_bar = np.zeros(d)
     for i, r in zip(index, rows):
-        first.setdefault(i, r)
+        head = first.setdefault(i, r)
+        if any(float(r[k]) != float(head[k]) for k in _SITE_COLUMNS):
+            raise ValueError(
+                f"`path`: the devices of DER {i} in {str(path)!r} disagree on its "
+                "curve (v_ref_pu, delta_pu, sigma_pu)."
+            )
         q_bar[i] += float(r["q_bar_kvar"]) / 1e3
     site = {k: jnp.asarray([float(first[i][k]) for i in range(d)]) for k in _SITE_COLUMNS}
     rule = VoltVarRule(

@@ -618,6 +618,11 @@ def test_settings_name_each_sgen_and_read_back(tmp_path):
         back, header = ng.read_settings(files[kind], feeder)
         assert _rule_error(back, rule) <= 1e-12, kind
         assert header["fingerprint"] == feeder.fingerprint()
+    data = json.loads(files["json"].read_text())
+    data["inverters"][1]["delta_pu"] += 1e-3  # sgen.1 of DER 0 with a curve of its own
+    (tmp_path / "split.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="devices of DER 0.*disagree"):
+        ng.read_settings(tmp_path / "split.json")
 
 
 def test_read_settings_refuses_other_feeders_and_files(ieee13, tmp_path):
@@ -634,6 +639,17 @@ def test_read_settings_refuses_other_feeders_and_files(ieee13, tmp_path):
     with pytest.raises(ValueError, match="`path`.*version-2"):
         ng.read_settings(tmp_path / "other.json")
     data = json.loads(files["json"].read_text())
+    bad = json.loads(files["json"].read_text())
+    bad["inverters"][1]["v_ref_pu"] = float("nan")
+    (tmp_path / "nan.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="`path`.*not finite"):
+        ng.read_settings(tmp_path / "nan.json")
+    (tmp_path / "text.csv").write_text(files["csv"].read_text().replace(",0.0,", ",zero,", 1))
+    (tmp_path / "text.meta.json").write_text(
+        json.dumps({k: v for k, v in data.items() if k != "inverters"})
+    )
+    with pytest.raises(ValueError, match="`path`.*not a number"):
+        ng.read_settings(tmp_path / "text.csv")
     data["inverters"] = [r for r in data["inverters"] if r["der_index"] != 2]
     (tmp_path / "gap.json").write_text(json.dumps(data))
     with pytest.raises(ValueError, match="`path`.*does not list DERs"):
