@@ -847,11 +847,11 @@ MUTATIONS = [
     ),
     (
         "scale: factored year without the elements' scaling",
-        "neogrid_jax/_grids/pandapower_profiles.py",
+        "neogrid_jax/_grids/simbench.py",
         [
             (
-                "        weight = np.where(active, sign * tab.scaling.to_numpy(float), 0.0)",
-                "        weight = np.where(active, sign, 0.0)",
+                "entries[col].append((columns[key], target[e], weight[e] * value[e]))",
+                "entries[col].append((columns[key], target[e], np.sign(weight[e]) * value[e]))",
             )
         ],
         "tests/test_profiles.py -k factored",
