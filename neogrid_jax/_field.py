@@ -376,23 +376,17 @@ def read_settings(
         raise ValueError(f"`path`: {str(path)!r} does not list DERs 0..{d - 1} each.")
     if feeder is not None and d != feeder.n_der:
         raise ValueError(f"`feeder`: {feeder.name!r} has {feeder.n_der} DERs, the file {d}.")
-    first = {}
+    curve = {}  # per DER: its (v_ref, delta, sigma), which all its devices must share
     q_bar = np.zeros(d)
-    for i, r in zip(index, rows):
-        head = first.setdefault(i, r)
-        if any(float(r[k]) != float(head[k]) for k in _SITE_COLUMNS):
+    for i, row in zip(index, values):
+        if curve.setdefault(i, row[:3]) != row[:3]:
             raise ValueError(
                 f"`path`: the devices of DER {i} in {str(path)!r} disagree on its "
                 "curve (v_ref_pu, delta_pu, sigma_pu)."
             )
-        q_bar[i] += float(r["q_bar_kvar"]) / 1e3
-    site = {k: jnp.asarray([float(first[i][k]) for i in range(d)]) for k in _SITE_COLUMNS}
-    rule = VoltVarRule(
-        v_ref=site["v_ref_pu"],
-        delta=site["delta_pu"],
-        sigma=site["sigma_pu"],
-        q_bar=jnp.asarray(q_bar),
-    )
+        q_bar[i] += row[3] / 1e3
+    v_ref, delta, sigma = (jnp.asarray(a) for a in np.array([curve[i] for i in range(d)]).T)
+    rule = VoltVarRule(v_ref=v_ref, delta=delta, sigma=sigma, q_bar=jnp.asarray(q_bar))
     return rule, header
 
 
@@ -778,7 +772,8 @@ def to_pandapower(
     - `absolute_tolerance`: `False` (default) adds pandapower's own `DERController`,
         whose convergence test `np.allclose` also has a relative tolerance of 1e-5 of the
         vars, so that `max_q_error` below that does nothing (its loop stops 1e-8..1e-7 p.u.
-        short of the equilibrium); `True` adds `neogrid_jax._vvc.AbsoluteDERController`,
+        short of the equilibrium); `True` adds
+        `neogrid_jax._grids.pandapower_control.AbsoluteDERController`,
         the same controller with an absolute test `|target - q| <= max_q_error`.
     - `var_ratio`: if given, the var capability per MVA of generation the feeder was built
         with ([`neogrid_jax.sgen_feeder`][], [`neogrid_jax.simbench`][]): each DER's

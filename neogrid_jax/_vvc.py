@@ -28,6 +28,7 @@ from ._fixed_point import (
     results_where,
 )
 from ._grids.base import AbstractFeeder
+from ._grids.pandapower_control import _absolute_der_controller
 from ._metrics import Table, deviation_table
 from ._powerflow.base import ExactPowerFlow, exact_power_flow, power_flow_map
 from ._profiles import Profiles
@@ -732,3 +733,12 @@ def _rows(scenarios, start: int, stop: int):
     s = Scenarios.of(scenarios)
     out = (s.p[start:stop], s.q[start:stop])
     return out if s.load_scale is None else (*out, s.load_scale[start:stop])
+
+
+def __getattr__(name: str):
+    # Networks saved with `pandapower.to_json` before the controller moved to
+    # `_grids/pandapower_control.py` name it `neogrid_jax._vvc.AbsoluteDERController`:
+    # they still load (kept for one release).
+    if name == "AbsoluteDERController":
+        return _absolute_der_controller()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

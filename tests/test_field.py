@@ -654,3 +654,23 @@ def test_read_settings_refuses_other_feeders_and_files(ieee13, tmp_path):
     (tmp_path / "gap.json").write_text(json.dumps(data))
     with pytest.raises(ValueError, match="`path`.*does not list DERs"):
         ng.read_settings(tmp_path / "gap.json")
+
+
+def test_a_saved_network_with_absolute_controllers_loads_back():
+    """`pandapower.to_json` of a network with the exported `AbsoluteDERController`s loads
+    back with them, and so does one saved before the class moved (its old module path,
+    `neogrid_jax._vvc`; fails where that path is gone)."""
+    import pandapower as pp
+
+    net = _scaled_net()
+    feeder = ng.sgen_feeder(net, name="scaled")
+    ng.to_pandapower(net, feeder, ng.ieee1547_default(feeder), absolute_tolerance=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        text = pp.to_json(net)
+        old = text.replace("neogrid_jax._grids.pandapower_control", "neogrid_jax._vvc")
+        for saved in (text, old):
+            back = pp.from_json_string(saved)
+            assert [type(c).__name__ for c in back.controller.object] == [
+                "AbsoluteDERController"
+            ] * feeder.n_der

@@ -22,7 +22,9 @@ def _absolute_der_controller():
         pandapower's own test is `np.allclose(target, value, atol=max_q_error)`, whose
         default relative tolerance (1e-5 of the value) dominates any `max_q_error` below
         about 1e-5 of the vars: a loop stops 1e-8..1e-7 p.u. short of its equilibrium. This
-        class is importable as `neogrid_jax._vvc.AbsoluteDERController`, so that
+        class is importable as `neogrid_jax._grids.pandapower_control.AbsoluteDERController`
+        (and, for networks saved by earlier releases, `neogrid_jax._vvc.AbsoluteDERController`),
+        so that
         `pandapower.from_json` finds it where neogrid-jax is installed (pandapower 3.5.6
         does not restore a `DERController`'s Q model from JSON, this one's or its own).
         """

@@ -1003,8 +1003,8 @@ MUTATIONS = [
         "neogrid_jax/_field.py",
         [
             (
-                '        q_bar[i] += float(r["q_bar_kvar"]) / 1e3\n',
-                '        q_bar[i] = float(r["q_bar_kvar"]) / 1e3\n',
+                "        q_bar[i] += row[3] / 1e3\n",
+                "        q_bar[i] = row[3] / 1e3\n",
             )
         ],
         "tests/test_field.py -k name_each_sgen",
@@ -1025,6 +1025,12 @@ MUTATIONS = [
         "neogrid_jax/_vvo/milp.py",
         [("        no_load_scale(load_scale)\n", "")],
         "tests/test_vvo.py -k one_interface",
+    ),
+    (
+        "field: networks saved before the controller moved no longer load (added 2026-12-25)",
+        "neogrid_jax/_vvc.py",
+        [('    if name == "AbsoluteDERController":', '    if name == "NoSuchController":')],
+        "tests/test_field.py -k saved_network",
     ),
     (
         "field: the script's label unchecked (added 2026-12-25)",
